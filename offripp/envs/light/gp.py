@@ -1,0 +1,156 @@
+"""Incremental Gaussian-process belief with scikit-learn's semantics.
+
+Model (CAtNIPP reference): Matern kernel with nu = 1.5 and isotropic length scale 0.45, no
+signal-variance factor (prior variance 1), ``alpha`` = 1e-10 added to the training
+covariance diagonal, prior mean 0, no hyper-parameter fitting. Predictions are the latent
+mean and standard deviation at a fixed set of target points (graph nodes and the grid).
+
+Instead of refitting on every step, each new measurement appends one row to the Cholesky
+factor L of K(X, X) + alpha I, and one row to V = L^-1 K(X, targets). Then
+``mean = V^T L^-1 y`` and ``var = 1 - sum(V**2, axis=0)`` are updated in O(m T) per point.
+
+Jitter policy: the new diagonal entry of L is the Schur complement
+``s = 1 + alpha - l.l``; exactly, s >= alpha always holds, but when a point (almost)
+coincides with an earlier one rounding can push s to or below zero. We clamp
+``s = max(s, alpha)``, the smallest value exact arithmetic allows, so the update never fails
+and a duplicate measurement adds (essentially) no information, as it should. Predicted
+variances are clipped at 0, as scikit-learn does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
+
+LENGTH_SCALE = 0.45
+ALPHA = 1e-10
+_SQRT3 = np.sqrt(3.0)
+
+
+def matern15(a: np.ndarray, b: np.ndarray, length_scale: float = LENGTH_SCALE) -> np.ndarray:
+    """Matern nu = 1.5 kernel matrix between (A, 2) and (B, 2) points."""
+    diff = np.asarray(a, dtype=np.float64)[:, None, :] - np.asarray(b, dtype=np.float64)[None, :, :]
+    scaled = _SQRT3 * np.sqrt((diff * diff).sum(axis=2)) / length_scale
+    return (1.0 + scaled) * np.exp(-scaled)
+
+
+class IncrementalGP:
+    """GP posterior at fixed target points, updated one measurement at a time.
+
+    Args:
+        targets: (T, 2) points where mean and variance are maintained.
+        length_scale: Matern length scale.
+        alpha: value added to the training covariance diagonal (scikit-learn's ``alpha``).
+    """
+
+    def __init__(self, targets: np.ndarray, length_scale: float = LENGTH_SCALE, alpha: float = ALPHA) -> None:
+        self.targets = np.asarray(targets, dtype=np.float64)
+        self.length_scale = float(length_scale)
+        self.alpha = float(alpha)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all measurements (back to the prior: mean 0, variance 1)."""
+        capacity = 64
+        self._x = np.empty((capacity, 2))
+        self._y = np.empty(capacity)
+        self._chol = np.zeros((capacity, capacity))
+        self._whitened_y = np.empty(capacity)
+        self._proj = np.empty((capacity, len(self.targets)))
+        self.count = 0
+        self.mean = np.zeros(len(self.targets))
+        self._var = np.ones(len(self.targets))
+
+    @property
+    def points(self) -> np.ndarray:
+        """(m, 2) measurement locations so far."""
+        return self._x[: self.count]
+
+    @property
+    def values(self) -> np.ndarray:
+        """(m,) measured values so far."""
+        return self._y[: self.count]
+
+    @property
+    def variance(self) -> np.ndarray:
+        """Posterior latent variance at the targets, clipped at 0."""
+        return np.maximum(self._var, 0.0)
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.variance)
+
+    def _grow(self) -> None:
+        capacity = 2 * len(self._x)
+        for name in ("_x", "_y", "_whitened_y", "_proj"):
+            old = getattr(self, name)
+            new = np.empty((capacity,) + old.shape[1:])
+            new[: self.count] = old[: self.count]
+            setattr(self, name, new)
+        chol = np.zeros((capacity, capacity))
+        chol[: self.count, : self.count] = self._chol[: self.count, : self.count]
+        self._chol = chol
+
+    def add(self, points: np.ndarray, values: np.ndarray) -> None:
+        """Condition on measurements ``values`` taken at (M, 2) ``points``, in order."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        values = np.asarray(values, dtype=np.float64).reshape(-1)
+        if len(points) == 0:
+            return
+        target_cov = matern15(points, self.targets, self.length_scale)
+        for i in range(len(points)):
+            if self.count == len(self._x):
+                self._grow()
+            m = self.count
+            point = points[i]
+            if m:
+                cross = matern15(self._x[:m], point[None, :], self.length_scale)[:, 0]
+                lower = solve_triangular(self._chol[:m, :m], cross, lower=True, check_finite=False)
+                schur = 1.0 + self.alpha - lower @ lower
+            else:
+                lower = np.empty(0)
+                schur = 1.0 + self.alpha
+            diag = np.sqrt(max(schur, self.alpha))  # jitter policy, see module docstring
+            whitened = (values[i] - lower @ self._whitened_y[:m]) / diag
+            proj = (target_cov[i] - lower @ self._proj[:m]) / diag
+            self._chol[m, :m] = lower
+            self._chol[m, m] = diag
+            self._whitened_y[m] = whitened
+            self._proj[m] = proj
+            self._x[m] = point
+            self._y[m] = values[i]
+            self.mean += proj * whitened
+            self._var -= proj * proj
+            self.count = m + 1
+
+    def fantasized_variance(self, points: np.ndarray, target_index: np.ndarray) -> np.ndarray:
+        """Posterior variance at ``targets[target_index]`` if measurements were also taken at
+        ``points`` (values are irrelevant for the variance). The belief is not modified.
+
+        Used by planners to score candidate routes ("measurement off" updates).
+        """
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        base = self.variance[target_index]
+        if len(points) == 0:
+            return base
+        m = self.count
+        new_cov = matern15(points, self.targets[target_index], self.length_scale)
+        schur = matern15(points, points, self.length_scale)
+        if m:
+            lower = solve_triangular(self._chol[:m, :m], matern15(self._x[:m], points, self.length_scale),
+                                     lower=True, check_finite=False)
+            schur -= lower.T @ lower
+            new_cov -= lower.T @ self._proj[:m][:, target_index]
+        # Same policy as add(): the smallest jitter that makes the factorisation succeed,
+        # starting at alpha and growing tenfold (needed only for coinciding points).
+        jitter = self.alpha
+        while True:
+            try:
+                factor = cho_factor(schur + jitter * np.eye(len(points)), lower=True, check_finite=False)
+                break
+            except np.linalg.LinAlgError:
+                jitter *= 10.0
+                if jitter > 1e-2:
+                    raise
+        reduction = (new_cov * cho_solve(factor, new_cov, check_finite=False)).sum(axis=0)
+        return np.maximum(base - reduction, 0.0)

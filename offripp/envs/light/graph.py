@@ -1,0 +1,116 @@
+"""Probabilistic roadmap (PRM) graph of the light-intensity task.
+
+Conventions (CAtNIPP reference): node 0 is the destination, node 1 the start, the rest are
+uniform samples. Every node is linked to its k nearest neighbours *including itself* in slot
+0, so slot 0 is a self-loop and k - 1 slots are real moves. Edges are directed and not
+symmetrised (j in i's list does not imply i in j's). All-pairs shortest paths run on that
+directed graph; an unreachable pair gets the distance ``UNREACHABLE`` = 1000.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+UNREACHABLE = 1000.0
+POS_ENCODING_DIM = 32
+
+
+class PRMGraph:
+    """A k-nearest-neighbour roadmap over fixed node coordinates.
+
+    Args:
+        coords: (n, 2) node coordinates, destination at index 0 and start at index 1.
+        k: neighbour slots per node, the node itself included (slot 0).
+
+    Attributes:
+        neighbors: (n, k) int64 neighbour table, rows sorted by distance, ``neighbors[i, 0] == i``.
+        edge_lengths: (n, k) Euclidean lengths matching ``neighbors``.
+        shortest: (n, n) shortest-path distances on the directed graph (1000 if unreachable).
+        predecessors: (n, n) predecessor of j on the shortest path from i (-9999 if none).
+    """
+
+    def __init__(self, coords: np.ndarray, k: int = 20) -> None:
+        coords = np.asarray(coords, dtype=np.float64)
+        if coords.ndim != 2 or coords.shape[1] != 2:
+            raise ValueError(f"node coordinates must have shape (n, 2), got {coords.shape}")
+        n = len(coords)
+        if n < 2:
+            raise ValueError("a graph needs at least a destination (node 0) and a start (node 1)")
+        if not isinstance(k, (int, np.integer)) or k < 2:
+            raise ValueError(f"k must be an integer >= 2 (the node itself plus a neighbour), got {k!r}")
+        if k > n:
+            raise ValueError(f"k = {k} neighbour slots need at least {k} nodes, the graph has {n}")
+        if not np.all(np.isfinite(coords)):
+            raise ValueError("node coordinates must be finite")
+        if len(np.unique(coords, axis=0)) != n:
+            raise ValueError("node coordinates contain duplicates; every node must be distinct")
+        self.coords = coords
+        self.k = int(k)
+        self.num_nodes = n
+
+        lengths, neighbors = cKDTree(coords).query(coords, k=self.k)
+        neighbors = neighbors.astype(np.int64)
+        # Distinct coordinates make self the unique distance-0 hit, so slot 0 is the node.
+        assert np.array_equal(neighbors[:, 0], np.arange(n))
+        self.neighbors = neighbors
+        self.edge_lengths = lengths
+
+        rows = np.repeat(np.arange(n), self.k - 1)
+        adjacency = csr_matrix(
+            (lengths[:, 1:].ravel(), (rows, neighbors[:, 1:].ravel())), shape=(n, n)
+        )
+        shortest, predecessors = dijkstra(adjacency, directed=True, return_predecessors=True)
+        shortest[~np.isfinite(shortest)] = UNREACHABLE
+        self.shortest = shortest
+        self.predecessors = predecessors
+        for array in (self.coords, self.neighbors, self.edge_lengths, self.shortest, self.predecessors):
+            array.flags.writeable = False
+
+    def slot_of(self, node: int, neighbor: int) -> int:
+        """Slot index of ``neighbor`` in ``node``'s row; raises ValueError if not an edge."""
+        hits = np.flatnonzero(self.neighbors[node] == neighbor)
+        if len(hits) == 0:
+            raise ValueError(f"{node} -> {neighbor} is not an edge of the roadmap")
+        return int(hits[0])
+
+    def shortest_path(self, source: int, target: int) -> list[int]:
+        """Node sequence of the shortest directed path source -> target (both included)."""
+        if source == target:
+            return [source]
+        if self.shortest[source, target] >= UNREACHABLE:
+            raise ValueError(f"node {target} is unreachable from node {source}")
+        path = [target]
+        while path[-1] != source:
+            path.append(int(self.predecessors[source, path[-1]]))
+        return path[::-1]
+
+    @cached_property
+    def positional_encoding(self) -> np.ndarray:
+        """(n, 32) graph-Laplacian positional encoding, as the reference defines it.
+
+        L = I - A / sqrt(k - 1) with A the directed 0/1 adjacency without self-loops;
+        eigen-decomposed with a general solver, eigenvalues sorted ascending (real part,
+        then imaginary part), the real parts of eigenvectors 1..32 kept (the first dropped).
+        Sign convention (ours; LAPACK's is arbitrary): each column is flipped so that its
+        entry of largest magnitude is positive (the first such entry on ties). Graphs with
+        fewer than 33 nodes are zero-padded.
+        """
+        n = self.num_nodes
+        adjacency = np.zeros((n, n))
+        adjacency[np.repeat(np.arange(n), self.k - 1), self.neighbors[:, 1:].ravel()] = 1.0
+        laplacian = np.eye(n) - adjacency / np.sqrt(self.k - 1)
+        eigenvalues, eigenvectors = np.linalg.eig(laplacian)
+        order = np.lexsort((eigenvalues.imag, eigenvalues.real))
+        kept = np.real(eigenvectors[:, order[1 : POS_ENCODING_DIM + 1]])
+        largest = np.argmax(np.abs(kept), axis=0)
+        signs = np.sign(kept[largest, np.arange(kept.shape[1])])
+        signs[signs == 0] = 1.0
+        encoding = np.zeros((n, POS_ENCODING_DIM))
+        encoding[:, : kept.shape[1]] = kept * signs
+        encoding.flags.writeable = False
+        return encoding

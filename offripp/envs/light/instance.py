@@ -1,0 +1,133 @@
+"""Problem instances as explicit data, so any route can be replayed and cross-checked.
+
+An :class:`Instance` holds everything that defines an episode: the PRM node coordinates
+(destination at index 0, start at index 1), the ground-truth mixture (means and per-axis
+sigmas as the reference defines them, sigma = sqrt(variance)) and the budget.
+
+JSON schema (``Instance.to_json`` / ``Instance.from_json``)::
+
+    {"node_coords": [[x, y], ...],   # n >= 2 rows; row 0 destination, row 1 start
+     "field_means": [[x, y], ...],   # G >= 1 rows
+     "field_sigmas": [[sx, sy], ...],# G rows, all > 0
+     "budget": 8.0}                  # > 0
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from offripp.envs.light.field import sample_mixture
+
+
+class InstanceError(ValueError):
+    """An instance description is malformed."""
+
+
+def evaluation_seed(base_seed: int, episode: int) -> int:
+    """Seed of evaluation instance ``episode`` (0-based): the reference's 1 + 100 i with
+    i = episode + 1, shifted by ``base_seed``."""
+    return int(base_seed) + 1 + 100 * (int(episode) + 1)
+
+
+@dataclass
+class Instance:
+    """One light-intensity problem: roadmap nodes, ground-truth mixture and budget."""
+
+    node_coords: np.ndarray
+    field_means: np.ndarray
+    field_sigmas: np.ndarray
+    budget: float
+
+    def __post_init__(self) -> None:
+        self.node_coords = _as_points(self.node_coords, "node_coords")
+        self.field_means = _as_points(self.field_means, "field_means")
+        self.field_sigmas = _as_points(self.field_sigmas, "field_sigmas")
+        if len(self.node_coords) < 2:
+            raise InstanceError("node_coords needs at least the destination and the start")
+        if len(self.field_means) == 0 or len(self.field_means) != len(self.field_sigmas):
+            raise InstanceError("field_means and field_sigmas must be non-empty and the same length")
+        if np.any(self.field_sigmas <= 0):
+            raise InstanceError("field_sigmas must all be positive")
+        try:
+            self.budget = float(self.budget)
+        except (TypeError, ValueError):
+            raise InstanceError(f"budget must be a number, got {self.budget!r}") from None
+        if not np.isfinite(self.budget) or self.budget <= 0:
+            raise InstanceError(f"budget must be positive and finite, got {self.budget}")
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.node_coords)
+
+    @classmethod
+    def sample(cls, seed: int, num_nodes: int = 400, budget: float | None = None,
+               budget_range: tuple[float, float] = (6.0, 8.0),
+               start: Sequence[float] | None = None,
+               destination: Sequence[float] | None = None) -> "Instance":
+        """Draw an instance from ``seed`` with numpy's legacy MT19937 generator.
+
+        Call order (as the reference): seed -> budget draw; seed -> start, destination
+        (if random) and PRM points; seed -> field. ``num_nodes`` counts the random PRM points;
+        the graph has num_nodes + 2 nodes. A fixed ``budget`` overrides ``budget_range``.
+        """
+        if num_nodes < 1:
+            raise InstanceError(f"num_nodes must be >= 1, got {num_nodes}")
+        rng = np.random.RandomState(seed)
+        drawn_budget = rng.uniform(*budget_range) if budget is None else budget
+        rng = np.random.RandomState(seed)
+        dest = np.asarray(destination, dtype=np.float64) if destination is not None else rng.rand(2)
+        begin = np.asarray(start, dtype=np.float64) if start is not None else rng.rand(2)
+        points = rng.rand(num_nodes, 2)
+        means, sigmas = sample_mixture(np.random.RandomState(seed))
+        coords = np.concatenate([dest[None, :], begin[None, :], points])
+        return cls(coords, means, sigmas, drawn_budget)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "node_coords": self.node_coords.tolist(),
+            "field_means": self.field_means.tolist(),
+            "field_sigmas": self.field_sigmas.tolist(),
+            "budget": self.budget,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Any) -> "Instance":
+        if not isinstance(data, dict):
+            raise InstanceError("an instance must be a JSON object")
+        missing = {"node_coords", "field_means", "field_sigmas", "budget"} - set(data)
+        if missing:
+            raise InstanceError(f"instance is missing the key(s): {', '.join(sorted(missing))}")
+        return cls(data["node_coords"], data["field_means"], data["field_sigmas"], data["budget"])
+
+    def to_json(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict()))
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> "Instance":
+        try:
+            data = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise InstanceError(f"instance file not found: {path}") from None
+        except json.JSONDecodeError as err:
+            raise InstanceError(f"{path}: not valid JSON ({err})") from None
+        try:
+            return cls.from_dict(data)
+        except InstanceError as err:
+            raise InstanceError(f"{path}: {err}") from None
+
+
+def _as_points(value: Any, name: str) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InstanceError(f"{name} must be a list of [x, y] number pairs") from None
+    if array.ndim != 2 or array.shape[1] != 2:
+        raise InstanceError(f"{name} must be a list of [x, y] pairs, got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise InstanceError(f"{name} must contain only finite numbers")
+    return array

@@ -1,0 +1,24 @@
+"""The one interface every planner implements, learned or not.
+
+A planner sees the environment's observation dict and returns a neighbour slot. Planners
+that reason about the belief itself (RAOr) also receive the environment at ``reset``: on a
+robot this is the robot's own belief state (graph, GP, remaining budget), never the ground
+truth, and planners must not read ``env.field``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """``reset(obs, env)`` at the start of an episode, then ``act(obs) -> slot`` per step."""
+
+    name: str
+
+    def reset(self, obs: dict[str, Any], env: Any = None) -> None:
+        ...
+
+    def act(self, obs: dict[str, Any]) -> int:
+        ...
