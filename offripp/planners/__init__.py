@@ -1,0 +1,111 @@
+"""Planners: everything that picks the next neighbour slot, behind one interface.
+
+Method specs (used by ``offripp evaluate --methods`` and later ``collect --behaviour``):
+
+* ``greedy`` - greedy entropy planning;
+* ``raor`` or ``raor:iterations=200,horizon=...`` - randomised anytime orienteering with
+  keyword overrides;
+* ``package.module:ClassName`` - any importable class implementing :class:`Planner`.
+
+Register more with :func:`register_planner`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from typing import Any, Callable
+
+from offripp.planners.base import Planner
+from offripp.planners.greedy import GreedyPlanner
+
+PlannerFactory = Callable[..., Planner]
+_REGISTRY: dict[str, PlannerFactory] = {}
+
+
+class UnknownMethodError(ValueError):
+    """A method spec names no registered planner and no importable class."""
+
+
+def register_planner(name: str, factory: PlannerFactory) -> None:
+    """Make ``name`` (or ``name:args``) usable as a method spec."""
+    _REGISTRY[name] = factory
+
+
+def available_planners() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def _parse_kwargs(text: str) -> dict[str, Any]:
+    kwargs: dict[str, Any] = {}
+    for part in filter(None, text.split(",")):
+        if "=" not in part:
+            raise ValueError(f"expected key=value in method options, got {part!r}")
+        key, raw = part.split("=", 1)
+        value: Any = raw
+        for cast in (int, float):
+            try:
+                value = cast(raw)
+                break
+            except ValueError:
+                continue
+        if raw in ("true", "false"):
+            value = raw == "true"
+        kwargs[key.strip()] = value
+    return kwargs
+
+
+def make_planner(spec: str, seed: int | None = None) -> Planner:
+    """Build a planner from a method spec; ``seed`` goes to factories that accept one."""
+    name, _, arg = spec.partition(":")
+    if name in _REGISTRY:
+        factory = _REGISTRY[name]
+        kwargs = _parse_kwargs(arg) if "=" in arg or not arg else {"path": arg}
+    elif arg and "." in name or (arg and arg[:1].isupper()):
+        try:
+            module = importlib.import_module(name)
+            factory = getattr(module, arg)
+        except (ImportError, AttributeError) as err:
+            raise UnknownMethodError(f"cannot import planner class {spec!r}: {err}") from None
+        kwargs = {}
+    else:
+        raise UnknownMethodError(
+            f"unknown method {spec!r}; known: {', '.join(available_planners())}, "
+            "or module:Class for your own planner")
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        params = {}
+    if seed is not None and "seed" in params:
+        kwargs["seed"] = seed
+    try:
+        planner = factory(**kwargs)
+    except TypeError as err:
+        raise UnknownMethodError(f"bad options for method {spec!r}: {err}") from None
+    if not isinstance(planner, Planner):
+        raise UnknownMethodError(f"{spec!r} does not implement Planner (reset(obs, env), act(obs))")
+    if not getattr(planner, "name", None):
+        planner.name = spec
+    return planner
+
+
+def validate_method(spec: str) -> None:
+    """Raise UnknownMethodError early (before workers start) for an unusable spec."""
+    make_planner(spec)
+
+
+register_planner("greedy", GreedyPlanner)
+
+
+def _register_raor() -> None:
+    try:
+        from offripp.planners.raor import RAOrPlanner
+    except ImportError:  # pragma: no cover - raor is part of the package
+        return
+    register_planner("raor", RAOrPlanner)
+
+
+_register_raor()
+
+__all__ = ["Planner", "GreedyPlanner", "make_planner", "register_planner", "available_planners",
+           "UnknownMethodError", "validate_method"]

@@ -1,0 +1,159 @@
+"""The ``offripp`` command line.
+
+Sub-commands:
+  evaluate   run methods on the seeded evaluation instances; write results.csv, summary.md, pictures
+  replay     drive a route (JSON list of nodes) on an instance (JSON) and print Tr(P), RMSE, budget
+  instance   write an evaluation instance as JSON (to replay routes or feed another implementation)
+  bench      speed benchmarks against straightforward reference implementations
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from offripp import __version__
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate", help="evaluate planners on the seeded test instances",
+        description="Run every method on the same seeded instances (start (0,0), destination (1,1)) "
+                    "at each budget; print mean ± std of final Tr(P), RMSE, success rate and planning "
+                    "time, and write DIR/results.csv, DIR/summary.md, DIR/config.json and pictures.")
+    p.add_argument("--preset", default="quick", help="named config preset: quick (default) or paper")
+    p.add_argument("--config", type=Path, help="EvalConfig JSON file (overrides --preset)")
+    p.add_argument("--methods", nargs="+", help="method specs, e.g. greedy raor raor:iterations=50 module:Class")
+    p.add_argument("--budgets", nargs="+", type=float, help="budgets (default 6 8 10)")
+    p.add_argument("--episodes", type=int, help="instances per budget (quick: 4, paper: 50)")
+    p.add_argument("--seed", type=int, help="base seed of the instances (default 0)")
+    p.add_argument("--nodes", type=int, help="random PRM points per instance (default 400)")
+    p.add_argument("--k", type=int, help="neighbour slots per node incl. itself (default 20)")
+    p.add_argument("--workers", type=int, help="local worker processes (0 = one per core, 1 = in-process)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster: 'auto', an address, or 'local'")
+    p.add_argument("--gif", action="store_true", help="also save a GIF of the first episode per method and budget")
+    p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
+    p.add_argument("--out", type=Path, default=Path("runs/evaluate"), help="output folder (default runs/evaluate)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from offripp.config import EvalConfig, eval_preset
+    from offripp.eval.runner import evaluate
+    from offripp.eval.tables import summary_markdown
+
+    config = EvalConfig.load(args.config) if args.config else eval_preset(args.preset)
+    changes = {name: getattr(args, name) for name in ("methods", "budgets", "episodes", "seed", "workers")
+               if getattr(args, name) is not None}
+    env_changes = {key: value for key, value in (("num_nodes", args.nodes), ("k", args.k)) if value is not None}
+    if env_changes:
+        changes["env"] = config.env.replace(**env_changes)
+    if args.gif:
+        changes["gif"] = True
+    if args.no_pictures:
+        changes["pictures"] = False
+    config = config.replace(**changes)
+    rows = evaluate(config, out_dir=args.out, ray_address=args.ray, progress=not args.quiet)
+    print(summary_markdown(rows, config))
+    print(f"wrote {args.out / 'results.csv'}, {args.out / 'summary.md'} and pictures in {args.out / 'pictures'}")
+    return 0
+
+
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "replay", help="replay a route on an instance",
+        description="Drive a route (JSON list of node indices, start node 1 optional) on an instance "
+                    "(JSON, see README) and print as JSON the Tr(P), RMSE and remaining budget before "
+                    "the first move and after every move.")
+    p.add_argument("--instance", type=Path, required=True, help="instance JSON file")
+    p.add_argument("--route", type=Path, required=True, help="route JSON file: [1, 57, ..., 0]")
+    p.add_argument("--k", type=int, default=20, help="neighbour slots per node incl. itself (default 20)")
+    p.set_defaults(func=_cmd_replay)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from offripp.envs.light import Instance
+    from offripp.envs.light.replay import load_route, replay_route
+
+    records = replay_route(Instance.from_json(args.instance), load_route(args.route), k=args.k)
+    print(json.dumps(records, indent=1))
+    return 0
+
+
+def _add_instance(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("instance", help="write an evaluation instance as JSON",
+                       description="Write evaluation instance EPISODE (seeded as `evaluate` does) as JSON.")
+    p.add_argument("--episode", type=int, default=0, help="instance index (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument("--budget", type=float, default=8.0, help="budget (default 8)")
+    p.add_argument("--nodes", type=int, default=400, help="random PRM points (default 400)")
+    p.add_argument("--out", type=Path, required=True, help="output JSON file")
+    p.set_defaults(func=_cmd_instance)
+
+
+def _cmd_instance(args: argparse.Namespace) -> int:
+    from offripp.config import EnvConfig
+    from offripp.eval.runner import evaluation_instance
+
+    instance = evaluation_instance(EnvConfig(num_nodes=args.nodes), args.budget, args.episode, args.seed)
+    instance.to_json(args.out)
+    print(f"wrote {args.out} ({instance.num_nodes} nodes, budget {instance.budget:g})")
+    return 0
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="speed benchmarks against reference implementations")
+    bench = p.add_subparsers(dest="target", required=True, metavar="TARGET")
+    env = bench.add_parser(
+        "env", help="environment step and graph build vs. a refit-every-step reference",
+        description="Replay the same greedy routes through offripp's environment and through a "
+                    "straightforward reference (scikit-learn GP refit every step, Python Dijkstra), "
+                    "side by side in one run; print speed-ups and the largest Tr(P) difference.")
+    env.add_argument("--episodes", type=int, default=3, help="routes to replay (default 3)")
+    env.add_argument("--budget", type=float, default=8.0, help="budget of the routes (default 8)")
+    env.add_argument("--nodes", type=int, default=400, help="random PRM points (default 400)")
+    env.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    env.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    env.set_defaults(func=_cmd_bench_env)
+
+
+def _cmd_bench_env(args: argparse.Namespace) -> int:
+    from offripp.bench.env_bench import format_env_bench, run_env_bench
+
+    result = run_env_bench(episodes=args.episodes, budget=args.budget, num_nodes=args.nodes, seed=args.seed)
+    print(json.dumps(result) if args.json else format_env_bench(result))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="offripp", description="Offline RL for informative path planning (OffRIPP).",
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n", 1)[1])
+    parser.add_argument("--version", action="version", version=f"offripp {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_evaluate, _add_replay, _add_instance, _add_bench):
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("offripp: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, RuntimeError, OSError) as err:
+        # Our own errors (bad config, instance, route, method) are ValueErrors with a message
+        # meant for the user; show it without a traceback.
+        print(f"offripp: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""Typed configurations with named presets, saved next to every artifact they produce.
+
+``quick`` is the embedded default (minutes on 2 CPU cores); ``paper`` is the paper's scale.
+Every config is a dataclass that round-trips through JSON (``save``/``load``); unknown keys
+and wrong types are rejected with a clear error instead of being silently ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T", bound="ConfigBase")
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is invalid."""
+
+
+@dataclass
+class ConfigBase:
+    """JSON round-trip and validation shared by every config."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps({"kind": type(self).__name__, **self.to_dict()}, indent=2) + "\n")
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def from_dict(cls: type[T], data: dict[str, Any]) -> T:
+        if not isinstance(data, dict):
+            raise ConfigError(f"{cls.__name__}: expected a JSON object")
+        data = dict(data)
+        kind = data.pop("kind", cls.__name__)
+        if kind != cls.__name__:
+            raise ConfigError(f"expected a {cls.__name__} config, the file holds a {kind}")
+        hints = typing.get_type_hints(cls)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ConfigError(f"{cls.__name__}: unknown key(s) {', '.join(sorted(unknown))}; "
+                              f"valid keys: {', '.join(sorted(names))}")
+        values = {key: _coerce(cls.__name__, key, hints[key], value) for key, value in data.items()}
+        config = cls(**values)
+        config.validate()
+        return config
+
+    @classmethod
+    def load(cls: type[T], path: str | Path) -> T:
+        try:
+            data = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"{path}: not valid JSON ({err})") from None
+        try:
+            return cls.from_dict(data)
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from None
+
+    def replace(self: T, **changes: Any) -> T:
+        config = dataclasses.replace(self, **changes)
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        """Raise ConfigError on an inconsistent value (subclasses extend)."""
+
+
+def _coerce(owner: str, key: str, hint: Any, value: Any) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin is typing.Union or origin is types.UnionType:
+        if value is None and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{owner}.{key}: expected a list, got {value!r}")
+        item = args[0] if args else Any
+        items = [_coerce(owner, key, item, v) for v in value]
+        return tuple(items) if origin is tuple else items
+    if hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if hint in (int, str, bool) and not (type(value) is hint):
+        raise ConfigError(f"{owner}.{key}: expected {hint.__name__}, got {value!r}")
+    return value
+
+
+@dataclass
+class EnvConfig(ConfigBase):
+    """The light-intensity task (defaults: the paper's data-collection setting)."""
+
+    num_nodes: int = 400
+    k: int = 20
+    budget_range: tuple[float, ...] = (6.0, 8.0)
+    sample_length: float = 0.2
+    max_steps: int = 256
+    length_scale: float = 0.45
+    alpha: float = 1e-10
+    threshold: float = 0.4
+    beta: float = 1.0
+    measurement_noise_std: float = 0.0
+
+    def validate(self) -> None:
+        if self.num_nodes < 1:
+            raise ConfigError(f"EnvConfig.num_nodes must be >= 1, got {self.num_nodes}")
+        if not 2 <= self.k <= self.num_nodes + 2:
+            raise ConfigError(f"EnvConfig.k must be in [2, num_nodes + 2], got {self.k}")
+        if len(self.budget_range) != 2 or not 0 < self.budget_range[0] <= self.budget_range[1]:
+            raise ConfigError(f"EnvConfig.budget_range must be (low, high) with 0 < low <= high, got {self.budget_range}")
+        if self.sample_length <= 0 or self.max_steps < 1:
+            raise ConfigError("EnvConfig.sample_length must be > 0 and max_steps >= 1")
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for :class:`~offripp.envs.light.LightIntensityEnv`."""
+        return {
+            "num_nodes": self.num_nodes, "k": self.k, "budget_range": tuple(self.budget_range),
+            "sample_length": self.sample_length, "max_steps": self.max_steps,
+            "length_scale": self.length_scale, "alpha": self.alpha, "threshold": self.threshold,
+            "beta": self.beta, "measurement_noise_std": self.measurement_noise_std,
+        }
+
+
+@dataclass
+class EvalConfig(ConfigBase):
+    """An evaluation run: methods x budgets x seeded instances (start (0,0), destination (1,1))."""
+
+    methods: list[str] = field(default_factory=lambda: ["greedy", "raor"])
+    budgets: list[float] = field(default_factory=lambda: [6.0, 8.0, 10.0])
+    episodes: int = 50
+    seed: int = 0
+    env: EnvConfig = field(default_factory=EnvConfig)
+    workers: int = 0  # 0 = one per CPU core
+    pictures: bool = True
+    gif: bool = False
+
+    def validate(self) -> None:
+        if not self.methods:
+            raise ConfigError("EvalConfig.methods must name at least one method")
+        if not self.budgets or any(b <= 0 for b in self.budgets):
+            raise ConfigError(f"EvalConfig.budgets must be positive numbers, got {self.budgets}")
+        if self.episodes < 1:
+            raise ConfigError(f"EvalConfig.episodes must be >= 1, got {self.episodes}")
+        if self.workers < 0:
+            raise ConfigError("EvalConfig.workers must be >= 0 (0 = one per core)")
+        self.env.validate()
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "EvalConfig":
+        data = dict(data)
+        env = data.pop("env", {})
+        env_config = env if isinstance(env, EnvConfig) else EnvConfig.from_dict(env)
+        config = super().from_dict(data)
+        config.env = env_config
+        config.validate()
+        return config
+
+
+EVAL_PRESETS: dict[str, EvalConfig] = {
+    # Embedded default: a few instances per budget, minutes on 2 cores.
+    "quick": EvalConfig(episodes=4),
+    # The paper's protocol: 50 seeded instances at budgets 6, 8 and 10.
+    "paper": EvalConfig(episodes=50),
+}
+
+
+def eval_preset(name: str) -> EvalConfig:
+    """A fresh copy of a named evaluation preset."""
+    if name not in EVAL_PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(EVAL_PRESETS)}")
+    return EvalConfig.from_dict(EVAL_PRESETS[name].to_dict())
