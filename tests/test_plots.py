@@ -1,0 +1,145 @@
+"""Rendering and plotting: frames, env.render(), PNG/GIF output and the quality-vs-time plot."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from offripp.envs.light import Instance, LightIntensityEnv
+from offripp.eval.plots import (
+    _grid_image,
+    plot_episode,
+    plot_quality_vs_time,
+    render_frame,
+    save_gif,
+)
+from offripp.planners.greedy import GreedyPlanner
+
+
+@pytest.fixture(scope="module")
+def episode():
+    """A small env and the frames of its first few greedy steps (rendered once per module)."""
+    inst = Instance.sample(101, 60, budget=3, start=(0, 0), destination=(1, 1))
+    env = LightIntensityEnv.from_instance(inst, render_mode="rgb_array")
+    obs, _ = env.reset()
+    planner = GreedyPlanner()
+    planner.reset(obs, env)
+    frames = [render_frame(env, title="greedy")]
+    for _ in range(3):
+        obs, _, terminated, truncated, _ = env.step(planner.act(obs))
+        frames.append(render_frame(env, title="greedy"))
+        if terminated or truncated:
+            break
+    return env, frames
+
+
+def test_frame_shape_dtype_and_fixed_size(episode):
+    env, frames = episode
+    assert len(frames) == 4
+    for frame in frames:
+        assert frame.dtype == np.uint8
+        assert frame.ndim == 3 and frame.shape[2] == 3
+        assert frame.shape == frames[0].shape
+        assert frame.flags.c_contiguous
+    height, width, _ = frames[0].shape
+    assert width > 2 * height > 200
+    # Not a blank canvas.
+    assert frames[0].std() > 10
+
+
+def test_frames_after_different_states_differ(episode):
+    env, frames = episode
+    assert env.gp.count > 0, "the greedy moves should have taken measurements"
+    for before, after in zip(frames, frames[1:]):
+        assert np.any(before != after)
+    # Same state, same picture (deterministic rendering).
+    assert np.array_equal(render_frame(env, title="greedy"), frames[-1])
+
+
+def test_env_render_returns_frame(episode):
+    env, frames = episode
+    image = env.render()
+    assert isinstance(image, np.ndarray)
+    assert image.shape == frames[0].shape and image.dtype == np.uint8
+
+
+def test_render_before_reset_raises():
+    env = LightIntensityEnv(num_nodes=30, render_mode="rgb_array")
+    with pytest.raises(RuntimeError):
+        render_frame(env)
+
+
+def test_grid_image_orientation():
+    # x-major grid (index = 30 i + j, x = axis[i], y = axis[j]) -> image[row = y, col = x].
+    side = 30
+    i, j = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
+    values = (10 * i + j).ravel().astype(float)  # x dominates
+    image = _grid_image(values)
+    assert image.shape == (side, side)
+    assert image[0, side - 1] == 10 * (side - 1)  # bottom row (y = 0), right column (x = 1)
+    assert image[side - 1, 0] == side - 1  # top row (y = 1), left column (x = 0)
+
+
+def test_plot_episode_writes_png(episode, tmp_path):
+    env, _ = episode
+    path = plot_episode(env, tmp_path / "sub" / "episode.png", title="greedy")
+    assert path == tmp_path / "sub" / "episode.png" and path.is_file()
+    with Image.open(path) as image:
+        assert image.format == "PNG"
+        assert image.size[0] > 2 * image.size[1] > 200
+
+
+def test_save_gif_frame_count(episode, tmp_path):
+    _, frames = episode
+    path = save_gif(frames, tmp_path / "episode.gif", fps=5)
+    with Image.open(path) as image:
+        assert image.format == "GIF"
+        assert image.n_frames == len(frames)
+        assert image.size == (frames[0].shape[1], frames[0].shape[0])
+        durations = []
+        for index in range(image.n_frames):
+            image.seek(index)
+            durations.append(image.info["duration"])
+    assert durations[:-1] == [200] * (len(frames) - 1)
+    assert durations[-1] > durations[0]
+
+
+def test_save_gif_rejects_bad_frames(episode, tmp_path):
+    _, frames = episode
+    with pytest.raises(ValueError):
+        save_gif([], tmp_path / "empty.gif")
+    with pytest.raises(ValueError):
+        save_gif([frames[0], frames[0][:-1]], tmp_path / "misaligned.gif")
+    with pytest.raises(ValueError):
+        save_gif([frames[0].astype(np.float32)], tmp_path / "float.gif")
+
+
+def test_plot_quality_vs_time(tmp_path):
+    rng = np.random.default_rng(0)
+    rows = [
+        {"method": method, "budget": budget, "cov_trace": float(rng.uniform(1, 30)),
+         "planning_time_s": scale * budget * float(rng.uniform(0.5, 1.5)), "seed": seed}
+        for method, scale in (("greedy", 1e-3), ("raor-100", 0.5), ("raor-1000", 5.0))
+        for budget in (6.0, 8.0)
+        for seed in range(3)
+    ]
+    rows.append({"method": "greedy", "budget": 6.0, "cov_trace": float("nan"), "planning_time_s": 0.1})
+    path = plot_quality_vs_time(rows, tmp_path / "quality.png")
+    with Image.open(path) as image:
+        assert image.format == "PNG"
+    with pytest.raises(ValueError):
+        plot_quality_vs_time([], tmp_path / "none.png")
+
+
+def test_env_checker_with_render():
+    from gymnasium.utils.env_checker import check_env
+
+    env = LightIntensityEnv(num_nodes=40, render_mode="rgb_array")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3
