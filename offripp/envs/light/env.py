@@ -28,7 +28,7 @@ from gymnasium import spaces
 
 from offripp.envs.light.field import GaussianMixtureField, evaluation_grid
 from offripp.envs.light.gp import ALPHA, LENGTH_SCALE, IncrementalGP
-from offripp.envs.light.graph import POS_ENCODING_DIM, PRMGraph
+from offripp.envs.light.graph import POS_ENCODING_DIM, UNREACHABLE, PRMGraph
 from offripp.envs.light.instance import Instance, InstanceError
 from offripp.envs.light.measurements import place_measurements
 
@@ -164,6 +164,9 @@ class LightIntensityEnv(gym.Env):
     def _load(self, instance: Instance) -> None:
         graph = PRMGraph(instance.node_coords, self.k)
         to_destination = graph.shortest[1, 0]
+        if to_destination >= UNREACHABLE:
+            raise InstanceError("the destination (node 0) is unreachable from the start (node 1) "
+                                f"on the directed {self.k}-nearest-neighbour roadmap")
         if not instance.budget > to_destination:
             raise InstanceError(
                 f"budget {instance.budget:.4f} is too small: the shortest path from the start "
@@ -217,6 +220,8 @@ class LightIntensityEnv(gym.Env):
         feature = self.budget_feature() if budget_feature is None else budget_feature
         mask = (feature[self.graph.neighbors[self.current_node]] > 0).astype(np.int8)
         mask[0] = 0
+        if self.current_node == 0:
+            mask[:] = 0  # the episode is over at the destination: nothing is allowed
         return mask
 
     def _observation(self) -> dict[str, Any]:

@@ -54,6 +54,8 @@ class Instance:
         if np.any(self.field_sigmas <= 0):
             raise InstanceError("field_sigmas must all be positive")
         try:
+            if isinstance(self.budget, (str, bytes, bool, np.bool_)):
+                raise TypeError  # float() would accept "8" and True
             self.budget = float(self.budget)
         except (TypeError, ValueError):
             raise InstanceError(f"budget must be a number, got {self.budget!r}") from None
@@ -113,7 +115,7 @@ class Instance:
             data = json.loads(Path(path).read_text())
         except FileNotFoundError:
             raise InstanceError(f"instance file not found: {path}") from None
-        except json.JSONDecodeError as err:
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise InstanceError(f"{path}: not valid JSON ({err})") from None
         try:
             return cls.from_dict(data)
@@ -123,6 +125,8 @@ class Instance:
 
 def _as_points(value: Any, name: str) -> np.ndarray:
     try:
+        if np.asarray(value).dtype.kind not in "iuf":  # not strings, booleans or None
+            raise TypeError
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise InstanceError(f"{name} must be a list of [x, y] number pairs") from None

@@ -1,0 +1,110 @@
+"""Shared test helpers: slow, straightforward reference implementations (written
+independently of the package) that the tests compare against."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+
+
+# ---------------------------------------------------------------- field
+def ref_grid(size: int = 30) -> np.ndarray:
+    """x-major evaluation grid written out with explicit loops."""
+    pts = []
+    for i in range(size):
+        for j in range(size):
+            pts.append((i / (size - 1), j / (size - 1)))
+    return np.array(pts)
+
+
+def ref_field_unnormalised(means, sigmas, points) -> np.ndarray:
+    """CAtNIPP field with its quirk: squared offset divided by sigma (not sigma**2)."""
+    out = []
+    for x, y in np.asarray(points, dtype=float):
+        total = 0.0
+        for (mx, my), (sx, sy) in zip(means, sigmas):
+            total += 1.0 / (2 * math.pi * sx * sy) * math.exp(-0.5 * ((x - mx) ** 2 / sx + (y - my) ** 2 / sy))
+        out.append(total)
+    return np.array(out)
+
+
+# ---------------------------------------------------------------- GP
+def ref_matern15(a, b, length_scale=0.45) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    out = np.empty((len(a), len(b)))
+    for i in range(len(a)):
+        r = np.sqrt(((b - a[i]) ** 2).sum(axis=1)) / length_scale
+        out[i] = (1.0 + math.sqrt(3.0) * r) * np.exp(-math.sqrt(3.0) * r)
+    return out
+
+
+def ref_gp(X, y, targets, length_scale=0.45, alpha=1e-10):
+    """Textbook GP posterior: K + alpha I, full Cholesky, latent mean and variance."""
+    X = np.asarray(X, dtype=float).reshape(-1, 2)
+    y = np.asarray(y, dtype=float)
+    if len(X) == 0:
+        return np.zeros(len(targets)), np.ones(len(targets))
+    K = ref_matern15(X, X, length_scale) + alpha * np.eye(len(X))
+    Ks = ref_matern15(X, targets, length_scale)
+    L = np.linalg.cholesky(K)
+    weights = np.linalg.solve(L.T, np.linalg.solve(L, y))
+    v = np.linalg.solve(L, Ks)
+    mean = Ks.T @ weights
+    var = 1.0 - (v * v).sum(axis=0)
+    return mean, np.maximum(var, 0.0)
+
+
+# ---------------------------------------------------------------- graph
+def brute_knn(coords, k):
+    """(n, k) neighbour table by sorting all distances (self first, distance 0)."""
+    coords = np.asarray(coords, dtype=float)
+    d = np.sqrt(((coords[:, None, :] - coords[None, :, :]) ** 2).sum(axis=2))
+    order = np.argsort(d, axis=1, kind="stable")[:, :k]
+    return order, np.take_along_axis(d, order, axis=1)
+
+
+def floyd_warshall(coords, neighbors, unreachable=1000.0):
+    """All-pairs shortest paths on the directed graph i -> neighbors[i, 1:]."""
+    coords = np.asarray(coords, dtype=float)
+    n = len(coords)
+    dist = np.full((n, n), np.inf)
+    np.fill_diagonal(dist, 0.0)
+    for i in range(n):
+        for j in neighbors[i][1:]:
+            dist[i, j] = min(dist[i, j], float(np.hypot(*(coords[j] - coords[i]))))
+    for m in range(n):
+        dist = np.minimum(dist, dist[:, m : m + 1] + dist[m : m + 1, :])
+    dist[np.isinf(dist)] = unreachable
+    return dist
+
+
+# ---------------------------------------------------------------- measurements
+def ref_measurements(route_coords, spacing=0.2):
+    """Points at path length spacing, 2*spacing, ... strictly before the route's end."""
+    route_coords = np.asarray(route_coords, dtype=float)
+    seg = np.hypot(*(route_coords[1:] - route_coords[:-1]).T) if len(route_coords) > 1 else np.empty(0)
+    total = float(seg.sum())
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    pts = []
+    m = 1
+    while spacing * m < total - 1e-12:
+        s = spacing * m
+        e = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
+        frac = (s - cum[e]) / seg[e]
+        pts.append(route_coords[e] + frac * (route_coords[e + 1] - route_coords[e]))
+        m += 1
+    return np.array(pts).reshape(-1, 2)
+
+
+@pytest.fixture
+def ref():
+    """Namespace of the reference implementations above."""
+    return SimpleNamespace(
+        grid=ref_grid, field=ref_field_unnormalised, matern=ref_matern15, gp=ref_gp,
+        knn=brute_knn, floyd_warshall=floyd_warshall, measurements=ref_measurements,
+    )
