@@ -92,8 +92,10 @@ def _coerce(owner: str, key: str, hint: Any, value: Any) -> Any:
         item = args[0] if args else Any
         items = [_coerce(owner, key, item, v) for v in value]
         return tuple(items) if origin is tuple else items
-    if hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{owner}.{key}: expected a number, got {value!r}")
     if hint in (int, str, bool) and not (type(value) is hint):
         raise ConfigError(f"{owner}.{key}: expected {hint.__name__}, got {value!r}")
     return value
@@ -160,6 +162,8 @@ class EvalConfig(ConfigBase):
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "EvalConfig":
+        if not isinstance(data, dict):
+            raise ConfigError(f"{cls.__name__}: expected a JSON object")
         data = dict(data)
         env = data.pop("env", {})
         env_config = env if isinstance(env, EnvConfig) else EnvConfig.from_dict(env)

@@ -151,8 +151,9 @@ def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
                 picture = gif = ""
                 if out_dir is not None and episode == 0:
                     stem = out_dir / "pictures" / f"{method_slug(method)}_B{budget:g}_ep0"
-                    picture = str(stem.with_suffix(".png")) if config.pictures else ""
-                    gif = str(stem.with_suffix(".gif")) if config.gif else ""
+                    # Not with_suffix: the stem itself may contain dots ("B3.5", "raor-x-2.5").
+                    picture = f"{stem}.png" if config.pictures else ""
+                    gif = f"{stem}.gif" if config.gif else ""
                 tasks.append(EvalTask(method, float(budget), episode, config.seed, env, picture, gif))
     return tasks
 

@@ -82,7 +82,9 @@ def make_planner(spec: str, seed: int | None = None) -> Planner:
         planner = factory(**kwargs)
     except TypeError as err:
         raise UnknownMethodError(f"bad options for method {spec!r}: {err}") from None
-    if not isinstance(planner, Planner):
+    # Not isinstance(planner, Planner): the runtime protocol check also demands ``name``,
+    # which is optional here (it defaults to the spec below).
+    if not all(callable(getattr(planner, method, None)) for method in ("reset", "act")):
         raise UnknownMethodError(f"{spec!r} does not implement Planner (reset(obs, env), act(obs))")
     if not getattr(planner, "name", None):
         planner.name = spec
