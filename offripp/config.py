@@ -152,7 +152,7 @@ class EvalConfig(ConfigBase):
     def validate(self) -> None:
         if not self.methods:
             raise ConfigError("EvalConfig.methods must name at least one method")
-        if not self.budgets or any(b <= 0 for b in self.budgets):
+        if not self.budgets or not all(b > 0 and b < float("inf") for b in self.budgets):
             raise ConfigError(f"EvalConfig.budgets must be positive numbers, got {self.budgets}")
         if self.episodes < 1:
             raise ConfigError(f"EvalConfig.episodes must be >= 1, got {self.episodes}")
