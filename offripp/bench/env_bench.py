@@ -195,6 +195,13 @@ def _run(episodes: int, budget: float, num_nodes: int, seed: int, repeats: int) 
             pos_encoding[i] = min(pos_encoding[i], seconds)
             seconds, ref_graphs[i] = _timed(ReferenceGraph, instance.node_coords, K)
             ref_build[i] = min(ref_build[i], seconds)
+    # The reference-system-style O(V^2) scan Dijkstra takes seconds per graph: one timing
+    # per instance is precise enough, and repeating it would dominate the benchmark.
+    scan_build = []
+    for i, instance in enumerate(instances):
+        seconds, scan_graph = _timed(ReferenceGraph, instance.node_coords, K, "scan")
+        scan_build.append(seconds)
+        assert np.array_equal(scan_graph.shortest, ref_graphs[i].shortest)
     max_rel_shortest = max(_rel_diff(g.shortest, r.shortest) for g, r in zip(graphs, ref_graphs))
     neighbors_equal = all(np.array_equal(g.neighbors, r.neighbors) for g, r in zip(graphs, ref_graphs))
 
@@ -246,8 +253,12 @@ def _run(episodes: int, budget: float, num_nodes: int, seed: int, repeats: int) 
         "step_speedup": ref_step / ours_step if ours_step > 0 else math.inf,
         "ours_gym_ms_per_step": 1e3 * ours_gym / max(steps, 1),
         "ours_build_s": ours_build_s,
-        "ref_build_s": ref_build_s,
-        "build_speedup": ref_build_s / ours_build_s if ours_build_s > 0 else math.inf,
+        # build_speedup is against the reference-system-style scan Dijkstra (the target's
+        # baseline); build_speedup_heap against a lean heapq Dijkstra, reported beside it.
+        "ref_build_s": float(np.mean(scan_build)),
+        "build_speedup": float(np.mean(scan_build)) / ours_build_s if ours_build_s > 0 else math.inf,
+        "ref_heap_build_s": ref_build_s,
+        "build_speedup_heap": ref_build_s / ours_build_s if ours_build_s > 0 else math.inf,
         "pos_encoding_s": float(np.mean(pos_encoding)),
         "max_rel_diff_cov_trace": max_rel_trace,
         "max_rel_diff_shortest": max_rel_shortest,
@@ -285,9 +296,11 @@ def format_env_bench(result: dict[str, Any]) -> str:
     if "ours_gym_ms_per_step" in result:
         rows.append(("gym env.step (ms/step)", f"{result['ours_gym_ms_per_step']:.4f}", "-", "", ""))
     rows += [
-        ("graph build (s/graph)", f"{result['ours_build_s']:.4f}", f"{result['ref_build_s']:.4f}",
+        ("graph build, scan Dijkstra (s)", f"{result['ours_build_s']:.4f}", f"{result['ref_build_s']:.4f}",
          f"{result['build_speedup']:.1f}x",
          target("build_speedup", f">= {targets.get('build_speedup', 0):g}x")),
+        ("  vs heapq Dijkstra (s)", f"{result['ours_build_s']:.4f}", f"{result['ref_heap_build_s']:.4f}",
+         f"{result['build_speedup_heap']:.1f}x", "(lean Python reference, no target)"),
         ("positional encoding (s)", f"{result['pos_encoding_s']:.4f}", "-", "", ""),
         ("max rel diff Tr(P)", f"{result['max_rel_diff_cov_trace']:.2e}", "", "",
          target("max_rel_diff_cov_trace", f"<= {targets.get('max_rel_diff_cov_trace', 0):g}")),

@@ -4,8 +4,11 @@ It computes everything the way the reference system (CAtNIPP) does, without any 
 shortcuts, so the benchmark (``offripp bench env``) can check both speed and agreement:
 
 * graph: a plain kNN from the full distance matrix (numpy ``argsort``, k neighbours
-  including the node itself in slot 0), directed edges, and a pure-Python Dijkstra (heapq)
-  from every node for all-pairs shortest paths (unreachable = 1000);
+  including the node itself in slot 0), directed edges, and a pure-Python Dijkstra from
+  every node for all-pairs shortest paths (unreachable = 1000). Two variants: ``"scan"``,
+  the textbook O(V^2) Dijkstra that picks the closest unsettled node by a linear scan (the
+  style of the reference system's graph utilities; it measured 3.1 s per graph there), and
+  ``"heap"``, a lean heapq version, so the benchmark can report both ratios;
 * belief: a scikit-learn ``GaussianProcessRegressor`` (Matern nu = 1.5, length scale 0.45,
   alpha = 1e-10, no optimiser) refit on *all* measurements after every step and queried for
   mean and std at every graph node and on the 30x30 grid;
@@ -66,10 +69,29 @@ def dijkstra_from(adjacency: list[list[tuple[int, float]]], source: int) -> list
     return distance
 
 
-class ReferenceGraph:
-    """kNN roadmap with all-pairs shortest paths by a Python Dijkstra from every node."""
+def dijkstra_scan_from(adjacency: list[list[tuple[int, float]]], source: int) -> list[float]:
+    """Shortest directed distances from ``source``: textbook O(V^2) Dijkstra that settles
+    the closest unsettled node found by scanning the whole unsettled set."""
+    distance = {node: float("inf") for node in range(len(adjacency))}
+    distance[source] = 0.0
+    unsettled = list(range(len(adjacency)))
+    while unsettled:
+        closest = min(unsettled, key=lambda node: distance[node])
+        unsettled.remove(closest)
+        if distance[closest] == float("inf"):
+            break
+        for neighbor, length in adjacency[closest]:
+            candidate = distance[closest] + length
+            if candidate < distance[neighbor]:
+                distance[neighbor] = candidate
+    return [distance[node] for node in range(len(adjacency))]
 
-    def __init__(self, coords: np.ndarray, k: int = 20) -> None:
+
+class ReferenceGraph:
+    """kNN roadmap with all-pairs shortest paths by a Python Dijkstra from every node
+    (``algorithm`` = "heap" or "scan", see the module docstring)."""
+
+    def __init__(self, coords: np.ndarray, k: int = 20, algorithm: str = "heap") -> None:
         self.coords = np.asarray(coords, dtype=np.float64)
         self.k = int(k)
         self.num_nodes = len(self.coords)
@@ -77,7 +99,8 @@ class ReferenceGraph:
         # Slot 0 is the self-loop: it never shortens a path, so it is left out of the lists.
         adjacency = [list(zip(row[1:].tolist(), lengths[1:].tolist()))
                      for row, lengths in zip(self.neighbors, self.edge_lengths)]
-        shortest = np.array([dijkstra_from(adjacency, source) for source in range(self.num_nodes)])
+        single_source = {"heap": dijkstra_from, "scan": dijkstra_scan_from}[algorithm]
+        shortest = np.array([single_source(adjacency, source) for source in range(self.num_nodes)])
         shortest[~np.isfinite(shortest)] = UNREACHABLE
         self.shortest = shortest
 

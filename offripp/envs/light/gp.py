@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg.blas import dtrsv
 
 LENGTH_SCALE = 0.45
 ALPHA = 1e-10
@@ -45,6 +46,8 @@ class IncrementalGP:
 
     def __init__(self, targets: np.ndarray, length_scale: float = LENGTH_SCALE, alpha: float = ALPHA) -> None:
         self.targets = np.asarray(targets, dtype=np.float64)
+        self._target_x = np.ascontiguousarray(self.targets[:, 0])
+        self._target_y = np.ascontiguousarray(self.targets[:, 1])
         self.length_scale = float(length_scale)
         self.alpha = float(alpha)
         self.reset()
@@ -80,6 +83,14 @@ class IncrementalGP:
     def std(self) -> np.ndarray:
         return np.sqrt(self.variance)
 
+    def _matern_to_targets(self, points: np.ndarray) -> np.ndarray:
+        """(M, T) kernel from points to all targets, per coordinate (no (M, T, 2) temporary)."""
+        dx = points[:, 0:1] - self._target_x[None, :]
+        dy = points[:, 1:2] - self._target_y[None, :]
+        scaled = np.sqrt(dx * dx + dy * dy)
+        scaled *= _SQRT3 / self.length_scale
+        return (1.0 + scaled) * np.exp(-scaled)
+
     def _grow(self) -> None:
         capacity = 2 * len(self._x)
         for name in ("_x", "_y", "_whitened_y", "_proj"):
@@ -97,15 +108,20 @@ class IncrementalGP:
         values = np.asarray(values, dtype=np.float64).reshape(-1)
         if len(points) == 0:
             return
-        target_cov = matern15(points, self.targets, self.length_scale)
+        target_cov = self._matern_to_targets(points)
         for i in range(len(points)):
             if self.count == len(self._x):
                 self._grow()
             m = self.count
             point = points[i]
             if m:
-                cross = matern15(self._x[:m], point[None, :], self.length_scale)[:, 0]
-                lower = solve_triangular(self._chol[:m, :m], cross, lower=True, check_finite=False)
+                offset = self._x[:m] - point
+                scaled = _SQRT3 * np.sqrt((offset * offset).sum(axis=1)) / self.length_scale
+                cross = (1.0 + scaled) * np.exp(-scaled)
+                # Raw BLAS triangular solve: same result as scipy's solve_triangular, without
+                # its ~7 us wrapper overhead on this hot path. The C-order factor's transpose
+                # is a Fortran-order *upper* matrix U = L^T (no copy); solve U^T x = cross.
+                lower = dtrsv(self._chol[:m, :m].T, cross, lower=0, trans=1)
                 schur = 1.0 + self.alpha - lower @ lower
             else:
                 lower = np.empty(0)
