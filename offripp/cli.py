@@ -59,7 +59,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     config = config.replace(**changes)
     rows = evaluate(config, out_dir=args.out, ray_address=args.ray, progress=not args.quiet)
     print(summary_markdown(rows, config))
-    print(f"wrote {args.out / 'results.csv'}, {args.out / 'summary.md'} and pictures in {args.out / 'pictures'}")
+    print(f"wrote {args.out / 'results.csv'}, {args.out / 'summary.md'}, {args.out / 'config.json'}"
+          + (f", {args.out / 'quality_vs_time.png'} and pictures in {args.out / 'pictures'}" if config.pictures else ""))
     return 0
 
 

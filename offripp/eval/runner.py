@@ -226,6 +226,11 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
         from offripp.eval.tables import summary_markdown
 
         (out / "summary.md").write_text(summary_markdown(rows, config))
+        if config.pictures:
+            from offripp.eval.plots import plot_quality_vs_time
+
+            plot_quality_vs_time(rows, out / "quality_vs_time.png",
+                                 title="final Tr(P) vs planning time per trajectory")
     return rows
 
 

@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 from offripp.planners.base import Planner
 from offripp.planners.greedy import GreedyPlanner
+from offripp.planners.raor import RAOrPlanner
 
 PlannerFactory = Callable[..., Planner]
 _REGISTRY: dict[str, PlannerFactory] = {}
@@ -97,17 +98,7 @@ def validate_method(spec: str) -> None:
 
 
 register_planner("greedy", GreedyPlanner)
+register_planner("raor", RAOrPlanner)
 
-
-def _register_raor() -> None:
-    try:
-        from offripp.planners.raor import RAOrPlanner
-    except ImportError:  # pragma: no cover - raor is part of the package
-        return
-    register_planner("raor", RAOrPlanner)
-
-
-_register_raor()
-
-__all__ = ["Planner", "GreedyPlanner", "make_planner", "register_planner", "available_planners",
+__all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "make_planner", "register_planner", "available_planners",
            "UnknownMethodError", "validate_method"]

@@ -1,0 +1,514 @@
+"""RAOr: randomised anytime orienteering (after Arora & Scherer, ICRA 2017), receding horizon
+on the PRM roadmap, scored by the GP's fantasised Tr(P).
+
+Written from the paper's idea (see ``/work/shared/design/catnipp-reference.md`` section 8.2),
+not from any published code. Every choice below is ours.
+
+Problem per decision
+    From the current node ``s`` to the destination ``g`` (node 0) with the remaining budget
+    ``B``, choose an ordered set of PRM waypoints ``s -> w_1 -> ... -> w_k -> g`` whose length on
+    the shortest-path (SP) metric is at most ``B``, minimising the fantasised Tr(P): the sum of
+    GP variances over the *current* high-information grid points after (value-free)
+    measurements every ``sample_length`` along the expanded PRM polyline, the residual of the
+    robot carried over (the same rule as the environment). Only the first PRM edge of the
+    best route is executed; the belief is updated with real measurements and we replan.
+
+Metric
+    ``env.graph.shortest`` is the directed all-pairs SP. A shortest path between two
+    intermediate waypoints may pass *through* the destination, and arriving there ends the
+    episode; so legs that end at an intermediate waypoint use a second all-pairs SP computed
+    once per episode on the roadmap with the edges into node 0 removed, and only legs that end
+    at node 0 use ``env.graph.shortest``. The metric keeps the triangle inequality, so a
+    candidate that does not fit now never fits after more insertions; we drop it for good.
+
+Candidates
+    The budget ellipse: nodes ``v`` (not ``s``, not ``g``) with ``SP(s,v) + SP(v,g) <= B``.
+
+One iteration (= one candidate route)
+    * Either a *fresh* route ``[s, g]`` or, with probability ``perturb_prob`` once an incumbent
+      exists, the incumbent with each waypoint removed with probability ``removal_fraction``
+      (a large-neighbourhood perturbation: RAOr's random restarts plus a warm-start bias, the
+      anytime heuristic the paper suggests).
+    * The route is then filled: candidates are drawn in random order without replacement and
+      each is inserted by cheapest insertion on the SP metric if the route still fits in
+      ``B``, until the pool is exhausted (a maximal feasible set) or ``max_attempts`` draws
+      have been made. The order is biased: a Gumbel-top-k draw proportional to
+      ``weight ** bias_power``, where the weight of node ``v`` is the Tr(P) drop that a single
+      measurement at ``v`` would give (``bias="info"``, default), the GP std at ``v``
+      (``bias="std"``) or constant (``bias="uniform"``, or ``bias_power=0``).
+      Implementation: drawing candidates one by one and testing each is equivalent to
+      repeatedly taking the first candidate in the order that currently fits (every earlier
+      one does not fit and is dropped); we keep each candidate's cheapest insertion cost
+      up to date incrementally after each insertion, so a fill costs O(candidates) numpy
+      work per inserted waypoint instead of per draw. Candidates whose insertion costs
+      nothing (already on the expanded path) are dropped, they would not change the route.
+    * Warm start: before the iterations, the previous decision's best route without its first
+      edge (its remaining waypoints) is re-scored, and also filled with the new slack.
+    * The best-scoring route over all iterations is kept (lower Tr(P) is better; ties keep
+      the earlier route, so the warm start wins ties).
+
+Scoring
+    Mathematically ``env.gp.fantasized_variance(points, num_nodes + flatnonzero(high_info))``
+    summed (``fast_scoring=False`` calls exactly that). The default fast path computes the
+    same quantity with everything that does not depend on the route cached once per decision
+    (the Cholesky factor and projections of the GP, the high-information targets) and Matern
+    kernels through ``scipy.spatial.distance.cdist``; the tests check that both agree.
+    Measurement points along the polyline are placed with a vectorised equivalent of
+    ``path_measurements`` (same rule; checked in the tests). The whole route is scored by
+    default; ``horizon`` (path length) limits scoring to a prefix if one wants it cheaper.
+    Identical routes within a decision are scored once.
+
+Execution and safety
+    Routes are planned against ``B - 1e-6`` so the executed edge always satisfies the
+    environment's strict mask (budget feature > 0). If the chosen slot is masked anyway (ties
+    at the budget boundary), we fall back to the unmasked slot that minimises
+    ``edge + SP(neighbour, g)``, i.e. the feasible move on a shortest path toward ``g``.
+
+Seeding
+    The planner owns a ``np.random.Generator``. ``reset`` reseeds it from
+    ``SeedSequence([seed, episode])`` where ``episode`` is ``self.episode_seed`` if set (an int,
+    e.g. the evaluation episode index; it is not changed by the planner), otherwise the number
+    of previous ``reset`` calls of this planner. So a fresh planner with the same ``seed``
+    on the same instance gives the same route; ``time_limit`` makes the result depend on
+    the machine's speed and so breaks that.
+
+Planning cost
+    Grows linearly with ``iterations`` (routes built and scored per decision); ``time_limit``
+    (seconds per decision, optional) stops earlier. ``stats`` accumulates decisions,
+    routes scored and wall time of ``act``. BLAS is limited to one thread inside ``act``
+    (``blas_threads``): with matrices this small, threads only contend.
+
+Defaults and measured trade-off
+    ``iterations=8, bias="info", bias_power=1, perturb_prob=0.8, removal_fraction=0.3``,
+    whole-route scoring. On 400-node instances ``Instance.sample(1 + 100 i, 400, budget=B,
+    start=(0, 0), destination=(1, 1))``, i = 0..7, one CPU core, mean final Tr(P) / mean
+    ``act`` wall time per episode:
+
+    ===========  ==============  ==============  ==============
+    iterations   B = 6           B = 8           B = 10
+    ===========  ==============  ==============  ==============
+    2            13.2 / 0.6 s    7.2 / 1.0 s     4.4 / 1.5 s
+    8 (default)  12.3 / 1.1 s    6.0 / 2.1 s     3.9 / 3.6 s
+    32           10.7 / 3.3 s    5.7 / 6.8 s     3.8 / 12.5 s
+    ===========  ==============  ==============  ==============
+
+    (GreedyPlanner on the same instances: median 25.4 / 15.0 / 13.7, mean 67 / 60 / 58.)
+    Bias "uniform" was within noise of "info" at 8 iterations and a little cheaper;
+    ``bias_power=2`` was worse; ``perturb_prob`` 0.5 vs 0.8 within noise.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial.distance import cdist
+
+_SQRT3 = np.sqrt(3.0)
+_MARGIN = 1e-6  # plan against B - margin, so the executed move is strictly feasible
+_ZERO_COST = 1e-9  # insertion cost treated as "already on the route"
+
+
+def _matern15(a: np.ndarray, b: np.ndarray, length_scale: float) -> np.ndarray:
+    scaled = cdist(a, b) * (_SQRT3 / length_scale)
+    return (1.0 + scaled) * np.exp(-scaled)
+
+
+def polyline_measurements(coords: np.ndarray, residual: float, spacing: float) -> np.ndarray:
+    """Measurement points along the polyline ``coords`` (P, 2): the rule of
+    :func:`offripp.envs.light.measurements.path_measurements` in arc-length form. With
+    ``r`` the residual, points lie at arc length ``spacing - r + j * spacing`` strictly before
+    the end of the polyline (a point exactly on an inner vertex is kept)."""
+    coords = np.asarray(coords, dtype=np.float64)
+    if len(coords) < 2:
+        return np.empty((0, 2))
+    seg = np.hypot(*(coords[1:] - coords[:-1]).T)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    first = spacing - residual
+    if not total > first:
+        return np.empty((0, 2))
+    count = int(np.ceil((total - first) / spacing))
+    arc = first + spacing * np.arange(count + 1)
+    arc = arc[arc < total]
+    return np.stack([np.interp(arc, cum, coords[:, 0]), np.interp(arc, cum, coords[:, 1])], axis=1)
+
+
+class _Scorer:
+    """Fantasised Tr(P) over fixed targets for the current GP, with per-decision caches."""
+
+    def __init__(self, gp: Any, target_index: np.ndarray, fast: bool = True) -> None:
+        self.gp = gp
+        self.target_index = target_index
+        self.fast = fast and all(hasattr(gp, name) for name in ("_chol", "_proj", "_x"))
+        self.base = gp.variance[target_index]
+        self.base_sum = float(self.base.sum())
+        if not self.fast or len(target_index) == 0:
+            return
+        m = gp.count
+        self.m = m
+        self.length_scale = gp.length_scale
+        self.alpha = gp.alpha
+        self.targets = gp.targets[target_index]
+        self.chol = gp._chol[:m, :m]
+        self.x = gp._x[:m]
+        self.proj = gp._proj[:m][:, target_index]
+
+    def __call__(self, points: np.ndarray) -> float:
+        if len(self.target_index) == 0:
+            return 0.0
+        if len(points) == 0:
+            return self.base_sum
+        if not self.fast:
+            return float(self.gp.fantasized_variance(points, self.target_index).sum())
+        ls = self.length_scale
+        new_cov = _matern15(points, self.targets, ls)
+        schur = _matern15(points, points, ls)
+        if self.m:
+            lower = solve_triangular(self.chol, _matern15(self.x, points, ls), lower=True,
+                                     check_finite=False)
+            schur -= lower.T @ lower
+            new_cov -= lower.T @ self.proj
+        jitter = self.alpha
+        eye = np.eye(len(points))
+        while True:  # the GP's own jitter policy (fantasized_variance)
+            try:
+                factor = cho_factor(schur + jitter * eye, lower=True, check_finite=False)
+                break
+            except np.linalg.LinAlgError:
+                jitter *= 10.0
+                if jitter > 1e-2:
+                    raise
+        reduction = (new_cov * cho_solve(factor, new_cov, check_finite=False)).sum(axis=0)
+        return float(np.maximum(self.base - reduction, 0.0).sum())
+
+    def single_point_gain(self, nodes_xy: np.ndarray) -> np.ndarray:
+        """Tr(P) drop from one measurement at each of the (C, 2) points (bias weights)."""
+        if len(self.target_index) == 0:
+            return np.ones(len(nodes_xy))
+        gp = self.gp
+        if not self.fast:
+            return np.array([self.base_sum - self(p[None, :]) for p in nodes_xy])
+        ls = self.length_scale
+        cov = _matern15(nodes_xy, self.targets, ls)
+        var = np.ones(len(nodes_xy))
+        if self.m:
+            lower = solve_triangular(self.chol, _matern15(self.x, nodes_xy, ls), lower=True,
+                                     check_finite=False)
+            cov -= lower.T @ self.proj
+            var -= (lower * lower).sum(axis=0)
+        var = np.maximum(var, 0.0) + gp.alpha
+        gain = np.minimum(cov * cov / var[:, None], self.base[None, :]).sum(axis=1)
+        return np.maximum(gain, 0.0)
+
+
+class RAOrPlanner:
+    """Randomised anytime orienteering, receding horizon; see the module docstring.
+
+    Args:
+        iterations: candidate routes built and scored per decision (the warm start is extra).
+        seed: base seed of the planner's generator (reseeded per episode, see module doc).
+        time_limit: optional wall-clock seconds per decision (at least one route is built).
+        bias: candidate-order weights: "info" (single-measurement Tr(P) drop), "std" or "uniform".
+        bias_power: exponent on the weights (0 = uniform order).
+        perturb_prob: probability that an iteration perturbs the incumbent instead of a
+            fresh route.
+        removal_fraction: per-waypoint removal probability of a perturbation.
+        max_attempts: cap on candidate draws per fill (None: the whole ellipse).
+        horizon: score only the first ``horizon`` of path length (None: the whole route).
+        fast_scoring: use the cached scorer (False: ``env.gp.fantasized_variance`` itself).
+        episode_seed: fixed per-episode seed component (None: count resets).
+        blas_threads: BLAS threads during ``act`` via threadpoolctl if installed (None: leave
+            as is). The matrices are tiny; extra BLAS threads only add contention.
+    """
+
+    name = "raor"
+
+    def __init__(self, iterations: int = 8, seed: int = 0, time_limit: float | None = None,
+                 bias: str = "info", bias_power: float = 1.0, perturb_prob: float = 0.8,
+                 removal_fraction: float = 0.3, max_attempts: int | None = None,
+                 horizon: float | None = None, fast_scoring: bool = True,
+                 episode_seed: int | None = None, blas_threads: int | None = 1) -> None:
+        if int(iterations) < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations}")
+        if bias not in ("info", "std", "uniform"):
+            raise ValueError(f"bias must be 'info', 'std' or 'uniform', got {bias!r}")
+        if not 0.0 <= perturb_prob <= 1.0 or not 0.0 <= removal_fraction <= 1.0:
+            raise ValueError("perturb_prob and removal_fraction must lie in [0, 1]")
+        if max_attempts is not None and max_attempts < 1:
+            raise ValueError("max_attempts must be >= 1 or None")
+        if time_limit is not None and not time_limit > 0:
+            raise ValueError("time_limit must be positive or None")
+        if horizon is not None and not horizon > 0:
+            raise ValueError("horizon must be positive or None")
+        self.iterations = int(iterations)
+        self.seed = int(seed)
+        self.time_limit = time_limit
+        self.bias = bias
+        self.bias_power = float(bias_power)
+        self.perturb_prob = float(perturb_prob)
+        self.removal_fraction = float(removal_fraction)
+        self.max_attempts = max_attempts
+        self.horizon = horizon
+        self.fast_scoring = bool(fast_scoring)
+        self.episode_seed = episode_seed
+        self.blas_threads = blas_threads
+        self._resets = 0
+        self.env: Any = None
+        self.rng = np.random.default_rng(self.seed)
+        self.plan: list[int] | None = None
+        self.stats = {"decisions": 0, "routes": 0, "act_time": 0.0}
+
+    # ------------------------------------------------------------------ episode set-up
+    def reset(self, obs: dict[str, Any], env: Any = None) -> None:
+        if env is None:
+            raise ValueError("RAOrPlanner needs the environment (the robot's belief) at reset")
+        self.env = env
+        episode = self.episode_seed if self.episode_seed is not None else self._resets
+        self._resets += 1
+        self.rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(episode)]))
+        self.plan = None
+        self.stats = {"decisions": 0, "routes": 0, "act_time": 0.0}
+        graph = env.graph
+        n = graph.num_nodes
+        self._coords = np.asarray(graph.coords)
+        # SP metric for legs ending at an intermediate waypoint: no path may pass through the
+        # destination (arriving there ends the episode). Legs ending at node 0 use graph.shortest.
+        rows = np.repeat(np.arange(n), graph.k - 1)
+        cols = np.asarray(graph.neighbors)[:, 1:].ravel()
+        vals = np.asarray(graph.edge_lengths)[:, 1:].ravel()
+        keep = cols != 0
+        adjacency = csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n, n))
+        metric, pred = dijkstra(adjacency, directed=True, return_predecessors=True)
+        full = np.asarray(graph.shortest, dtype=np.float64)
+        metric[:, 0] = np.where(full[:, 0] >= 1000.0, np.inf, full[:, 0])
+        metric[0, :] = np.inf  # never leave the destination
+        metric[0, 0] = 0.0
+        self._metric = metric
+        self._metric_t = np.ascontiguousarray(metric.T)
+        self._pred = pred
+        self._legs: dict[tuple[int, int], list[int]] = {}
+
+    # ------------------------------------------------------------------ helpers
+    def _leg(self, a: int, b: int) -> list[int]:
+        """PRM node path a -> b (both included) on the planner's metric."""
+        key = (a, b)
+        path = self._legs.get(key)
+        if path is None:
+            if a == b:
+                path = [a]
+            elif b == 0:
+                path = self.env.graph.shortest_path(a, 0)
+            else:
+                path = [b]
+                while path[-1] != a:
+                    path.append(int(self._pred[a, path[-1]]))
+                path.reverse()
+            self._legs[key] = path
+        return path
+
+    def _expand(self, route: list[int]) -> list[int]:
+        nodes = [route[0]]
+        for a, b in zip(route[:-1], route[1:]):
+            nodes.extend(self._leg(a, b)[1:])
+        return nodes
+
+    def _length(self, route: list[int]) -> float:
+        r = np.asarray(route)
+        return float(self._metric[r[:-1], r[1:]].sum())
+
+    def _score(self, route: list[int]) -> float:
+        key = tuple(route)
+        cached = self._cache.get(key)
+        if cached is not None:
+            return cached
+        coords = self._coords[self._expand(route)]
+        if self.horizon is not None:
+            coords = _truncate_polyline(coords, self.horizon)
+        points = polyline_measurements(coords, self.env.residual, self.env.sample_length)
+        value = self._scorer(points)
+        self._cache[key] = value
+        self.stats["routes"] += 1
+        return value
+
+    def _fill(self, route: list[int], total: float, budget: float) -> tuple[list[int], float]:
+        """Insert candidates in a fresh random (biased) order by cheapest insertion while the
+        route fits in ``budget``; see the module docstring for the equivalence used."""
+        metric, metric_t = self._metric, self._metric_t
+        cand = self._candidates
+        if len(route) > 2:
+            cand = cand[~np.isin(cand, route)]
+        if len(cand) == 0:
+            return route, total
+        keys = self.rng.gumbel(size=len(cand)) + self._log_weight[cand]
+        order = np.argsort(-keys, kind="stable")
+        if self.max_attempts is not None:
+            order = order[: self.max_attempts]
+        cand = cand[order]  # draw order
+        w = np.asarray(route)
+        heads, tails = w[:-1], w[1:]
+        delta = (metric[heads[:, None], cand[None, :]] + metric_t[tails[:, None], cand[None, :]]
+                 - metric[heads, tails][:, None])  # (legs, candidates)
+        pos = np.argmin(delta, axis=0)
+        best = delta[pos, np.arange(len(cand))]
+        keep = (best > _ZERO_COST) & (total + best <= budget)
+        cand, best, pos = cand[keep], best[keep], pos[keep]
+        route = list(route)
+        # Invariant: cand holds, in draw order, the candidates that fit now; best/pos are their
+        # cheapest insertion cost and leg. The next draw that fits is therefore cand[0].
+        while len(cand):
+            u, p = int(cand[0]), int(pos[0])
+            total += float(best[0])
+            a, b = route[p], route[p + 1]
+            route.insert(p + 1, u)
+            cand, best, pos = cand[1:], best[1:], pos[1:]
+            if not len(cand):
+                break
+            d1 = metric[a, cand] + metric_t[u, cand] - metric[a, u]
+            d2 = metric[u, cand] + metric_t[b, cand] - metric[u, b]
+            stale = pos == p  # their cheapest leg (a, b) is gone
+            pos = pos + (pos > p)
+            fresh = np.minimum(d1, d2)
+            better = stale | (fresh < best)
+            best = np.where(better, fresh, best)
+            pos = np.where(better, np.where(d1 <= d2, p, p + 1), pos)
+            if stale.any():
+                idx = np.flatnonzero(stale)
+                c = cand[idx]
+                w = np.asarray(route)
+                heads, tails = w[:-1], w[1:]
+                dd = (metric[heads[:, None], c[None, :]] + metric_t[tails[:, None], c[None, :]]
+                      - metric[heads, tails][:, None])
+                bp = np.argmin(dd, axis=0)
+                pos[idx] = bp
+                best[idx] = dd[bp, np.arange(len(c))]
+            keep = (best > _ZERO_COST) & (total + best <= budget)
+            if not keep.all():
+                cand, best, pos = cand[keep], best[keep], pos[keep]
+        return route, total
+
+    def _repair(self, route: list[int], budget: float) -> tuple[list[int], float]:
+        """Drop waypoints (largest saving first) until the route fits."""
+        total = self._length(route)
+        metric = self._metric
+        while total > budget and len(route) > 2:
+            r = np.asarray(route)
+            saving = metric[r[:-2], r[1:-1]] + metric[r[1:-1], r[2:]] - metric[r[:-2], r[2:]]
+            j = int(np.argmax(saving))
+            route.pop(j + 1)
+            total -= float(saving[j])
+        return route, self._length(route)
+
+    def _fallback_slot(self, obs: dict[str, Any]) -> int:
+        mask = np.asarray(obs["action_mask"]) > 0
+        if not mask.any():
+            raise RuntimeError("no feasible move: every neighbour slot is masked")
+        cur = int(obs["current_node"])
+        graph = self.env.graph
+        progress = np.asarray(graph.edge_lengths)[cur] + np.asarray(graph.shortest)[graph.neighbors[cur], 0]
+        return int(np.argmin(np.where(mask, progress, np.inf)))
+
+    # ------------------------------------------------------------------ decision
+    def act(self, obs: dict[str, Any]) -> int:
+        if self.env is None:
+            raise RuntimeError("call reset(obs, env) before act()")
+        started = time.perf_counter()
+        controller = _blas_controller() if self.blas_threads is not None else None
+        if controller is None:
+            slot = self._act(obs, started)
+        else:
+            with controller.limit(limits=self.blas_threads, user_api="blas"):
+                slot = self._act(obs, started)
+        self.stats["decisions"] += 1
+        self.stats["act_time"] += time.perf_counter() - started
+        return slot
+
+    def _act(self, obs: dict[str, Any], started: float) -> int:
+        env = self.env
+        cur = int(obs["current_node"])
+        budget = float(env.remaining_budget) - _MARGIN
+        metric = self._metric
+        n = env.graph.num_nodes
+
+        target_index = env.num_nodes + np.flatnonzero(np.asarray(env.high_info))
+        self._scorer = _Scorer(env.gp, target_index, fast=self.fast_scoring)
+        self._cache: dict[tuple[int, ...], float] = {}
+
+        ellipse = metric[cur] + metric[:, 0] <= budget
+        ellipse[[cur, 0]] = False
+        self._candidates = np.flatnonzero(ellipse)
+        if self.bias_power == 0.0 or self.bias == "uniform" or len(self._candidates) == 0:
+            weight = np.ones(n)
+        elif self.bias == "std":
+            weight = np.zeros(n)
+            weight[self._candidates] = np.asarray(env.gp.std)[self._candidates]
+        else:
+            weight = np.zeros(n)
+            weight[self._candidates] = self._scorer.single_point_gain(self._coords[self._candidates])
+        self._log_weight = self.bias_power * np.log(np.maximum(weight, 1e-300))
+
+        # Incumbent: the direct route, then the warm start (previous plan's remaining waypoints).
+        best_route = [cur, 0]
+        best_score = self._score(best_route)
+        if self.plan is not None:
+            warm = [cur] + [w for w in self.plan[1:] if w != cur]
+            warm, total = self._repair(warm, budget)
+            for candidate in (warm, self._fill(warm, total, budget)[0]):
+                score = self._score(candidate)
+                if score < best_score:
+                    best_route, best_score = candidate, score
+        for it in range(self.iterations):
+            if self.time_limit is not None and it > 0 and time.perf_counter() - started > self.time_limit:
+                break
+            if len(best_route) > 2 and self.rng.random() < self.perturb_prob:
+                inner = best_route[1:-1]
+                kept = [w for w, drop in zip(inner, self.rng.random(len(inner)) < self.removal_fraction)
+                        if not drop]
+                start = [cur] + kept + [0]
+            else:
+                start = [cur, 0]
+            route, _ = self._fill(start, self._length(start), budget)
+            score = self._score(route)
+            if score < best_score:
+                best_route, best_score = route, score
+
+        self.plan = best_route
+        self.last_score = best_score
+        nxt = self._leg(best_route[0], best_route[1])[1]
+        slot = int(np.flatnonzero(np.asarray(obs["neighbors"])[cur] == nxt)[0])
+        if not np.asarray(obs["action_mask"])[slot]:
+            slot = self._fallback_slot(obs)
+            self.plan = None
+        return slot
+
+
+_CONTROLLER: Any = None
+
+
+def _blas_controller() -> Any:
+    """A process-wide threadpoolctl controller, or None if threadpoolctl is missing."""
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:
+            _CONTROLLER = False
+        else:
+            _CONTROLLER = ThreadpoolController()
+    return _CONTROLLER or None
+
+
+def _truncate_polyline(coords: np.ndarray, length: float) -> np.ndarray:
+    """The first ``length`` of the polyline ``coords`` (P, 2)."""
+    seg = np.hypot(*(coords[1:] - coords[:-1]).T)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    if cum[-1] <= length:
+        return coords
+    j = int(np.searchsorted(cum, length))  # cum[j-1] < length <= cum[j]
+    frac = (length - cum[j - 1]) / seg[j - 1]
+    end = coords[j - 1] + frac * (coords[j] - coords[j - 1])
+    return np.concatenate([coords[:j], end[None, :]])

@@ -1,0 +1,217 @@
+"""RAOr planner: feasibility, determinism, anytime behaviour, scoring equivalences."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from offripp.envs.light.env import LightIntensityEnv
+from offripp.envs.light.instance import Instance
+from offripp.envs.light.measurements import path_measurements
+from offripp.planners.base import Planner
+from offripp.planners.greedy import GreedyPlanner
+from offripp.planners.raor import RAOrPlanner, _Scorer, polyline_measurements
+
+
+def make_env(seed: int, num_nodes: int = 80, budget: float = 3.5) -> LightIntensityEnv:
+    inst = Instance.sample(seed, num_nodes, budget=budget, start=(0, 0), destination=(1, 1))
+    return LightIntensityEnv.from_instance(inst, invalid_action="raise", include_pos_encoding=False)
+
+
+class RandomFeasiblePlanner:
+    name = "random"
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, obs, env=None) -> None:
+        pass
+
+    def act(self, obs) -> int:
+        return int(self.rng.choice(np.flatnonzero(obs["action_mask"])))
+
+
+def run_episode(planner, env) -> tuple[LightIntensityEnv, list[int]]:
+    obs, _ = env.reset()
+    planner.reset(obs, env)
+    while True:
+        slot = planner.act(obs)
+        assert 0 <= slot < env.k and obs["action_mask"][slot] == 1, "chose a masked slot"
+        obs, _, terminated, truncated, _ = env.step(slot)
+        assert env.remaining_budget >= 0.0
+        if terminated or truncated:
+            break
+    return env, list(env.route)
+
+
+def advance(env, steps: int):
+    """Reset and take a few greedy steps so the GP is not at its prior."""
+    obs, _ = env.reset()
+    greedy = GreedyPlanner()
+    for _ in range(steps):
+        obs, *_ = env.step(greedy.act(obs))
+    return obs
+
+
+def test_protocol_and_arguments():
+    planner = RAOrPlanner()
+    assert isinstance(planner, Planner) and planner.name == "raor"
+    with pytest.raises(ValueError):
+        RAOrPlanner(iterations=-1)
+    with pytest.raises(ValueError):
+        RAOrPlanner(bias="nope")
+    env = make_env(3)
+    obs, _ = env.reset()
+    with pytest.raises(ValueError):
+        planner.reset(obs)  # needs the env (the belief)
+    with pytest.raises(RuntimeError):
+        RAOrPlanner().act(obs)
+
+
+@pytest.mark.parametrize("seed,num_nodes,budget", [(1, 60, 3.0), (101, 80, 4.0), (201, 100, 3.5),
+                                                   (301, 70, 2.0)])
+def test_episode_is_feasible_and_reaches_destination(seed, num_nodes, budget):
+    env = make_env(seed, num_nodes, budget)
+    env, route = run_episode(RAOrPlanner(iterations=3, seed=seed), env)
+    assert env.current_node == 0 and route[-1] == 0
+    assert 0 not in route[:-1], "passed through the destination before the end"
+    assert env.remaining_budget >= 0.0
+    # A reasonable planner spends most of its budget collecting information.
+    assert env.path_length > 0.8 * budget
+
+
+def test_deterministic_for_same_seed():
+    routes = []
+    for _ in range(2):
+        env = make_env(11)
+        routes.append(run_episode(RAOrPlanner(iterations=3, seed=5), env)[1])
+    assert routes[0] == routes[1]
+    env = make_env(11)
+    other = run_episode(RAOrPlanner(iterations=3, seed=6), env)[1]
+    assert other != routes[0]  # overwhelmingly likely on this instance
+
+
+def test_episode_seed_and_reset_counter():
+    env = make_env(21)
+    reused = RAOrPlanner(iterations=2, seed=1)
+    first = run_episode(reused, env)[1]
+    second = run_episode(reused, env)[1]  # reset counter 1: a different episode seed
+    fresh = run_episode(RAOrPlanner(iterations=2, seed=1, episode_seed=1), env)[1]
+    assert second == fresh
+    reused.episode_seed = 0
+    assert run_episode(reused, env)[1] == first
+
+
+def test_more_iterations_never_worse_planned_score_and_cost_more():
+    env = make_env(31, 100, 4.0)
+    obs = advance(env, 6)
+    scores, routes = [], []
+    for iterations in (0, 2, 8, 32):
+        planner = RAOrPlanner(iterations=iterations, seed=3)
+        planner.reset(obs, env)
+        planner.act(obs)
+        scores.append(planner.last_score)
+        routes.append(planner.stats["routes"])
+    # Same seed: the first k iterations are identical, so the best can only improve.
+    assert all(b <= a + 1e-12 for a, b in zip(scores, scores[1:]))
+    assert scores[-1] < scores[0]
+    assert all(b > a for a, b in zip(routes, routes[1:]))
+
+
+def test_more_iterations_not_worse_on_average():
+    finals = {1: [], 12: []}
+    for seed in (41, 141, 241):
+        for iterations in finals:
+            env = make_env(seed, 80, 4.0)
+            finals[iterations].append(run_episode(RAOrPlanner(iterations=iterations, seed=0), env)[0].cov_trace)
+    # Generous slack: final Tr(P) is noisy; the search itself is checked exactly above.
+    assert np.mean(finals[12]) <= 1.1 * np.mean(finals[1])
+
+
+def test_beats_random_feasible_planner():
+    raor, rand = [], []
+    for seed in (51, 151, 251):
+        raor.append(run_episode(RAOrPlanner(iterations=3, seed=0), make_env(seed, 80, 4.0))[0].cov_trace)
+        rand.append(run_episode(RandomFeasiblePlanner(seed), make_env(seed, 80, 4.0))[0].cov_trace)
+    assert np.mean(raor) < np.mean(rand)
+
+
+def test_time_limit_caps_decision_time():
+    env = make_env(61, 100, 4.0)
+    obs, _ = env.reset()
+    planner = RAOrPlanner(iterations=100000, time_limit=0.05)
+    planner.reset(obs, env)
+    start = time.perf_counter()
+    planner.act(obs)
+    assert time.perf_counter() - start < 2.0
+
+
+def test_polyline_measurements_match_the_environment_rule():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        coords = rng.random((int(rng.integers(2, 12)), 2))
+        residual = float(rng.uniform(0.0, 0.2))
+        expected, _ = path_measurements(coords, residual, 0.2)
+        got = polyline_measurements(coords, residual, 0.2)
+        assert got.shape == expected.shape
+        np.testing.assert_allclose(got, expected, atol=1e-9)
+    assert polyline_measurements(np.zeros((1, 2)), 0.0, 0.2).shape == (0, 2)
+
+
+def test_fast_scorer_matches_gp_fantasized_variance():
+    env = make_env(71, 100, 4.0)
+    advance(env, 8)
+    target_index = env.num_nodes + np.flatnonzero(env.high_info)
+    assert len(target_index) > 0
+    fast = _Scorer(env.gp, target_index, fast=True)
+    slow = _Scorer(env.gp, target_index, fast=False)
+    assert fast.fast and not slow.fast
+    rng = np.random.default_rng(1)
+    for size in (0, 1, 5, 30):
+        points = rng.random((size, 2))
+        reference = float(env.gp.fantasized_variance(points, target_index).sum())
+        assert fast(points) == pytest.approx(reference, rel=1e-9, abs=1e-9)
+        assert slow(points) == pytest.approx(reference, rel=1e-12, abs=1e-12)
+    # Bias weights: the single-point Tr(P) drop.
+    xy = rng.random((6, 2))
+    gains = fast.single_point_gain(xy)
+    expected = [fast.base_sum - float(env.gp.fantasized_variance(p[None, :], target_index).sum()) for p in xy]
+    np.testing.assert_allclose(gains, expected, rtol=1e-6, atol=1e-8)
+
+
+def test_planned_route_is_feasible_and_avoids_destination():
+    env = make_env(81, 100, 4.0)
+    obs = advance(env, 4)
+    planner = RAOrPlanner(iterations=6, seed=2)
+    planner.reset(obs, env)
+    slot = planner.act(obs)
+    route = planner.plan
+    assert route[0] == env.current_node and route[-1] == 0
+    assert planner._length(route) <= env.remaining_budget
+    nodes = planner._expand(route)
+    assert 0 not in nodes[:-1]
+    assert env.graph.neighbors[env.current_node, slot] == nodes[1]
+    # Each leg of the expansion is a chain of roadmap edges.
+    for a, b in zip(nodes[:-1], nodes[1:]):
+        assert b in env.graph.neighbors[a, 1:]
+
+
+def test_fallback_slot_moves_toward_destination():
+    env = make_env(91, 80, 3.0)
+    obs, _ = env.reset()
+    planner = RAOrPlanner()
+    planner.reset(obs, env)
+    slot = planner._fallback_slot(obs)
+    cur = env.current_node
+    assert obs["action_mask"][slot] == 1
+    progress = env.graph.edge_lengths[cur] + env.graph.shortest[env.graph.neighbors[cur], 0]
+    assert progress[slot] == pytest.approx(np.min(progress[obs["action_mask"] == 1]))
+
+
+@pytest.mark.parametrize("bias", ["std", "uniform"])
+def test_other_biases_and_horizon_run(bias):
+    env = make_env(95, 60, 3.0)
+    env, route = run_episode(RAOrPlanner(iterations=2, bias=bias, horizon=1.0, seed=1), env)
+    assert env.current_node == 0
