@@ -1,0 +1,425 @@
+"""Online PPO for the CAtNIPP network (the expert and medium behaviour policies).
+
+Reads top to bottom: config and presets, rollout of one round of episodes in lock-step (one
+batched forward pass per decision), advantages, the PPO update, checkpoints and the
+training loop with exact resume.
+
+Reference recipe (preset ``reference``, CAtNIPP): Adam lr 1e-4 decayed x0.96 every 32 PPO
+updates; gamma 1; one-step TD advantages r + V(s') - V(s) from rollout-time values; batches
+of 1024 transitions, 8 full-batch epochs each, clip 0.2, value coefficient 0.5, entropy 0,
+gradient norm clipped at 10; training graphs of 200-399 nodes (one size per round),
+budgets 6-8, random start and destination; "old" log-probabilities recomputed by the
+learner just before the epochs; leftover transitions of a round dropped.
+
+LSTM state: the reference's way, kept: every transition stores the (h, c) *before* its
+decision from the rollout, and the update feeds those as fixed inputs for one LSTM step, so
+there is no back-propagation through time.
+
+Determinism and resume: round r draws its graph size, instances and action samples from
+generators seeded by (seed, r), and a checkpoint is written only between rounds, so a run
+resumed from its last checkpoint continues exactly as if it had never stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from offripp.config import ConfigBase, ConfigError
+from offripp.envs.light import LightIntensityEnv
+from offripp.nets import CatnippNet, NetInput, observations_to_input
+from offripp.nets.checkpoint import load_checkpoint, load_model_state, save_checkpoint
+
+
+# ----------------------------------------------------------------------------- config
+@dataclass
+class PPOConfig(ConfigBase):
+    """Online PPO training (defaults: the CAtNIPP reference recipe)."""
+
+    total_episodes: int = 51200
+    episodes_per_round: int = 32
+    nodes_range: tuple[int, ...] = (200, 399)
+    budget_range: tuple[float, ...] = (6.0, 8.0)
+    k: int = 20
+    max_steps: int = 256
+    lr: float = 1e-4
+    lr_decay: float = 0.96
+    lr_decay_every: int = 32  # PPO updates
+    gamma: float = 1.0
+    gae_lambda: float | None = None  # None: one-step TD advantage (reference)
+    batch_size: int = 1024
+    epochs: int = 8
+    minibatch_size: int | None = None  # None: full-batch gradient steps (reference)
+    clip: float = 0.2
+    value_coef: float = 0.5
+    entropy_coef: float = 0.0
+    grad_clip: float = 10.0
+    old_logp: str = "learner"  # "learner" (reference) or "behaviour" (rollout-time)
+    snapshot_every: int = 32  # episodes between kept weight snapshots
+    seed: int = 0
+    threads: int = 0  # torch intra-op threads (0 = leave torch's default)
+
+    def validate(self) -> None:
+        if self.total_episodes < 1 or self.episodes_per_round < 1:
+            raise ConfigError("PPOConfig.total_episodes and episodes_per_round must be >= 1")
+        if len(self.nodes_range) != 2 or not 1 <= self.nodes_range[0] <= self.nodes_range[1]:
+            raise ConfigError(f"PPOConfig.nodes_range must be (low, high) with 1 <= low <= high, got {self.nodes_range}")
+        if self.k > self.nodes_range[0] + 2:
+            raise ConfigError(f"PPOConfig.k = {self.k} needs graphs of at least {self.k} nodes")
+        if len(self.budget_range) != 2 or not 0 < self.budget_range[0] <= self.budget_range[1]:
+            raise ConfigError(f"PPOConfig.budget_range must be (low, high) with 0 < low <= high")
+        if self.batch_size < 1 or self.epochs < 1 or (self.minibatch_size is not None and self.minibatch_size < 1):
+            raise ConfigError("PPOConfig.batch_size, epochs and minibatch_size must be >= 1")
+        if self.old_logp not in ("learner", "behaviour"):
+            raise ConfigError("PPOConfig.old_logp must be 'learner' or 'behaviour'")
+        if self.gae_lambda is not None and not 0 <= self.gae_lambda <= 1:
+            raise ConfigError("PPOConfig.gae_lambda must be in [0, 1] or null")
+        if self.snapshot_every < 1 or self.snapshot_every % self.episodes_per_round:
+            raise ConfigError("PPOConfig.snapshot_every must be a positive multiple of episodes_per_round")
+
+
+PPO_PRESETS: dict[str, PPOConfig] = {
+    "reference": PPOConfig(),
+    # A few minutes on 2 cores: small graphs, small batches; for smoke tests and demos.
+    "quick": PPOConfig(total_episodes=128, episodes_per_round=16, nodes_range=(40, 60),
+                       budget_range=(2.0, 3.0), batch_size=256, epochs=4, lr=3e-4,
+                       snapshot_every=32),
+}
+
+
+def ppo_preset(name: str) -> PPOConfig:
+    if name not in PPO_PRESETS:
+        raise ConfigError(f"unknown PPO preset {name!r}; choose from {', '.join(PPO_PRESETS)}")
+    return PPOConfig.from_dict(PPO_PRESETS[name].to_dict())
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN or infinite; no checkpoint is written from that state."""
+
+
+# ----------------------------------------------------------------------------- rollout
+@dataclass
+class Episode:
+    """One rollout episode: per-step tensors stacked along the first axis."""
+
+    node_features: torch.Tensor  # (T, n, 4)
+    budget_feature: torch.Tensor  # (T, n, 1)
+    pos_encoding: torch.Tensor  # (n, 32), static per episode
+    current: torch.Tensor  # (T,)
+    neighbor_slots: torch.Tensor  # (T, k)
+    action_mask: torch.Tensor  # (T, k) bool
+    hidden: torch.Tensor  # (T, D) LSTM state before each decision
+    cell: torch.Tensor
+    action: torch.Tensor  # (T,)
+    logp: torch.Tensor  # (T,) behaviour log-probability of the action
+    value: torch.Tensor  # (T,)
+    reward: torch.Tensor  # (T,)
+    next_value: torch.Tensor  # (T,) V(s') from the rollout; 0 after the terminal step
+    final_cov_trace: float = 0.0
+    success: bool = False
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+
+def round_generators(seed: int, round_index: int) -> tuple[np.random.Generator, torch.Generator]:
+    """Per-round generators: numpy for sizes and instance seeds, torch for action sampling."""
+    sequence = np.random.SeedSequence([seed, round_index])
+    numpy_rng = np.random.default_rng(sequence)
+    torch_rng = torch.Generator().manual_seed(int(sequence.generate_state(1, np.uint64)[0] % (2**63)))
+    return numpy_rng, torch_rng
+
+
+@torch.no_grad()
+def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int) -> list[Episode]:
+    """Play ``episodes_per_round`` episodes in lock-step with one batched forward per decision."""
+    numpy_rng, torch_rng = round_generators(config.seed, round_index)
+    num_nodes = int(numpy_rng.integers(config.nodes_range[0], config.nodes_range[1] + 1))
+    count = config.episodes_per_round
+    envs = [LightIntensityEnv(num_nodes=num_nodes, k=config.k, budget_range=tuple(config.budget_range),
+                              max_steps=config.max_steps, invalid_action="raise") for _ in range(count)]
+    observations = [env.reset(seed=int(s))[0] for env, s in zip(envs, numpy_rng.integers(2**31 - 1, size=count))]
+    hidden, cell = net.initial_state(count)
+    steps: list[list[dict[str, Any]]] = [[] for _ in range(count)]
+    active = list(range(count))
+    final_info: list[dict[str, Any]] = [{} for _ in range(count)]
+    truncated_ids = []
+    while active:
+        index = torch.as_tensor(active)
+        x = observations_to_input([observations[i] for i in active], hidden[index], cell[index])
+        log_probs, values, out = net(x)
+        actions = torch.multinomial(log_probs.exp(), 1, generator=torch_rng)[:, 0]
+        still_active = []
+        for j, i in enumerate(active):
+            action = int(actions[j])
+            steps[i].append({
+                "node_features": x.node_features[j], "budget_feature": x.budget_feature[j],
+                "current": x.current[j], "neighbor_slots": x.neighbor_slots[j], "action_mask": x.action_mask[j],
+                "hidden": x.hidden[j], "cell": x.cell[j], "action": action,
+                "logp": float(log_probs[j, action]), "value": float(values[j])})
+            observations[i], reward, terminated, truncated, info = envs[i].step(action)
+            steps[i][-1]["reward"] = float(reward)
+            if terminated or truncated:
+                final_info[i] = info
+                if truncated:
+                    truncated_ids.append(i)
+            else:
+                still_active.append(i)
+        hidden[index], cell[index] = out.hidden, out.cell
+        active = still_active
+    # Truncated episodes bootstrap from V(s_T), evaluated once all lanes have stopped.
+    bootstrap = {i: 0.0 for i in range(count)}
+    if truncated_ids:
+        index = torch.as_tensor(truncated_ids)
+        x = observations_to_input([observations[i] for i in truncated_ids], hidden[index], cell[index])
+        _, values, _ = net(x)
+        bootstrap.update({i: float(v) for i, v in zip(truncated_ids, values)})
+    episodes = []
+    for i in range(count):
+        record = steps[i]
+        values = torch.tensor([s["value"] for s in record])
+        next_values = torch.cat([values[1:], torch.tensor([bootstrap[i]])])
+        episodes.append(Episode(
+            node_features=torch.stack([s["node_features"] for s in record]),
+            budget_feature=torch.stack([s["budget_feature"] for s in record]),
+            pos_encoding=torch.as_tensor(observations[i]["pos_encoding"]),
+            current=torch.stack([s["current"] for s in record]),
+            neighbor_slots=torch.stack([s["neighbor_slots"] for s in record]),
+            action_mask=torch.stack([s["action_mask"] for s in record]),
+            hidden=torch.stack([s["hidden"] for s in record]), cell=torch.stack([s["cell"] for s in record]),
+            action=torch.tensor([s["action"] for s in record]), logp=torch.tensor([s["logp"] for s in record]),
+            value=values, reward=torch.tensor([s["reward"] for s in record]), next_value=next_values,
+            final_cov_trace=float(final_info[i]["cov_trace"]), success=bool(final_info[i]["success"])))
+    return episodes
+
+
+# ----------------------------------------------------------------------------- advantages
+def advantages_and_returns(episode: Episode, gamma: float, gae_lambda: float | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(advantage, value target) per step.
+
+    Reference (gae_lambda None): advantage = r + gamma V(s') - V(s); target = discounted
+    return-to-go plus the bootstrap value of a truncated episode. With gae_lambda: GAE and
+    target = advantage + V(s).
+    """
+    deltas = episode.reward + gamma * episode.next_value - episode.value
+    if gae_lambda is None:
+        returns = torch.empty_like(episode.reward)
+        running = float(episode.next_value[-1])  # 0 at a terminal step, V(s_T) if truncated
+        for t in range(len(episode) - 1, -1, -1):
+            running = float(episode.reward[t]) + gamma * running
+            returns[t] = running
+        return deltas, returns
+    advantages = torch.empty_like(deltas)
+    running = 0.0
+    for t in range(len(episode) - 1, -1, -1):
+        running = float(deltas[t]) + gamma * gae_lambda * running
+        advantages[t] = running
+    return advantages, advantages + episode.value
+
+
+def batch_input(episodes: list[Episode], rows: list[tuple[int, int]]) -> NetInput:
+    """Network input for transitions ``rows`` = [(episode index, step), ...] (padded)."""
+    sizes = [episodes[e].node_features.shape[1] for e, _ in rows]
+    n = max(sizes)
+    b = len(rows)
+    node_features = torch.zeros(b, n, 4)
+    budget = torch.zeros(b, n, 1)
+    pos = torch.zeros(b, n, episodes[rows[0][0]].pos_encoding.shape[1])
+    for j, (e, t) in enumerate(rows):
+        size = sizes[j]
+        node_features[j, :size] = episodes[e].node_features[t]
+        budget[j, :size] = episodes[e].budget_feature[t]
+        pos[j, :size] = episodes[e].pos_encoding
+    valid = None if min(sizes) == n else torch.arange(n)[None, :] < torch.tensor(sizes)[:, None]
+    pick = lambda name: torch.stack([getattr(episodes[e], name)[t] for e, t in rows])  # noqa: E731
+    return NetInput(node_features=node_features, pos_encoding=pos, budget_feature=budget,
+                    current=pick("current"), neighbor_slots=pick("neighbor_slots"),
+                    action_mask=pick("action_mask"), hidden=pick("hidden"), cell=pick("cell"), node_valid=valid)
+
+
+# ----------------------------------------------------------------------------- update
+def ppo_update(net: CatnippNet, optimizer: torch.optim.Optimizer, config: PPOConfig, x: NetInput,
+               actions: torch.Tensor, behaviour_logp: torch.Tensor, advantages: torch.Tensor,
+               returns: torch.Tensor, generator: torch.Generator) -> dict[str, float]:
+    """``epochs`` passes of clipped PPO over one batch; returns mean losses."""
+    if config.old_logp == "learner":
+        with torch.no_grad():
+            old_logp = net(x)[0].gather(1, actions[:, None])[:, 0]
+    else:
+        old_logp = behaviour_logp
+    size = len(actions)
+    minibatch = config.minibatch_size or size
+    totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0}
+    count = 0
+    for _ in range(config.epochs):
+        order = torch.randperm(size, generator=generator) if minibatch < size else torch.arange(size)
+        for start in range(0, size, minibatch):
+            idx = order[start:start + minibatch]
+            sub = NetInput(**{name: (None if value is None else value[idx]) for name, value in vars(x).items()})
+            log_probs, values, _ = net(sub)
+            new_logp = log_probs.gather(1, actions[idx, None])[:, 0]
+            ratio = torch.exp(new_logp - old_logp[idx])
+            adv = advantages[idx]
+            policy_loss = -torch.min(ratio * adv, ratio.clamp(1 - config.clip, 1 + config.clip) * adv).mean()
+            value_loss = torch.mean((values - returns[idx]) ** 2)
+            probs = log_probs.exp()
+            entropy = -(probs * log_probs).sum(dim=-1).mean()
+            loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * entropy
+            if not torch.isfinite(loss):
+                raise TrainingDiverged(f"PPO loss became {float(loss)} (policy {float(policy_loss)}, "
+                                       f"value {float(value_loss)}); stopping without writing a checkpoint")
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+            optimizer.step()
+            totals["policy_loss"] += policy_loss.item()
+            totals["value_loss"] += value_loss.item()
+            totals["entropy"] += entropy.item()
+            totals["approx_kl"] += (old_logp[idx] - new_logp).mean().item()
+            count += 1
+    return {key: value / count for key, value in totals.items()}
+
+
+# ----------------------------------------------------------------------------- run state
+LOG_COLUMNS = ["round", "episodes", "updates", "mean_final_cov_trace", "success_rate", "mean_return",
+               "mean_length", "policy_loss", "value_loss", "entropy", "approx_kl", "lr", "transitions",
+               "rollout_s", "update_s", "wall_s"]
+
+
+def _checkpoint_payload(net, optimizer, scheduler, config, state) -> dict[str, Any]:
+    return {"architecture": CatnippNet.architecture, "model": net.state_dict(),
+            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+            "config": config.to_dict(), "algo": "ppo", **state}
+
+
+def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, progress: bool = True,
+              max_rounds: int | None = None) -> Path:
+    """Train (or resume) a PPO run in ``run_dir``; returns the path of the last checkpoint.
+
+    ``run_dir`` holds ``config.json``, ``log.csv``, ``last.pt`` (full state, rewritten
+    atomically after every round) and ``snapshots/ep{episodes:06d}.pt`` (weights every
+    ``snapshot_every`` episodes; the medium policy is picked from these). ``max_rounds``
+    stops early (tests, time-boxed sessions); resuming continues exactly.
+    """
+    run = Path(run_dir)
+    last = run / "last.pt"
+    if resume:
+        if not last.exists():
+            raise ConfigError(f"{run}: nothing to resume (no last.pt)")
+        config = PPOConfig.load(run / "config.json")
+    elif last.exists():
+        raise ConfigError(f"{run} already holds a run; use --resume to continue it or choose another --out")
+    config.validate()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    run.mkdir(parents=True, exist_ok=True)
+    config.save(run / "config.json")
+
+    torch.manual_seed(config.seed)
+    net = CatnippNet()
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay)
+    state = {"round": 0, "episodes": 0, "updates": 0, "wall_s": 0.0}
+    if resume:
+        payload = load_checkpoint(last, CatnippNet.architecture)
+        load_model_state(net, payload, last)
+        optimizer.load_state_dict(payload["optimizer"])
+        scheduler.load_state_dict(payload["scheduler"])
+        state = {key: payload[key] for key in state}
+    log_path = run / "log.csv"
+    _truncate_log(log_path, state["round"])
+
+    total_rounds = math.ceil(config.total_episodes / config.episodes_per_round)
+    bar = tqdm(total=total_rounds * config.episodes_per_round, initial=state["episodes"], desc="ppo",
+               unit="ep", disable=not progress)
+    rounds_done = 0
+    try:
+        while state["round"] < total_rounds and (max_rounds is None or rounds_done < max_rounds):
+            started = time.perf_counter()
+            round_index = state["round"]
+            episodes = rollout_round(net, config, round_index)
+            rollout_s = time.perf_counter() - started
+
+            # Episode-level shuffle, then time order inside each episode (as the reference).
+            _, torch_rng = round_generators(config.seed + 1_000_003, round_index)
+            order = torch.randperm(len(episodes), generator=torch_rng).tolist()
+            rows, advantages, returns = [], [], []
+            per_episode = [advantages_and_returns(ep, config.gamma, config.gae_lambda) for ep in episodes]
+            for e in order:
+                rows.extend((e, t) for t in range(len(episodes[e])))
+                advantages.append(per_episode[e][0])
+                returns.append(per_episode[e][1])
+            advantages_all, returns_all = torch.cat(advantages), torch.cat(returns)
+            losses: list[dict[str, float]] = []
+            update_started = time.perf_counter()
+            for start in range(0, len(rows) - config.batch_size + 1, config.batch_size):
+                chunk = rows[start:start + config.batch_size]
+                x = batch_input(episodes, chunk)
+                actions = torch.stack([episodes[e].action[t] for e, t in chunk])
+                behaviour = torch.stack([episodes[e].logp[t] for e, t in chunk])
+                losses.append(ppo_update(net, optimizer, config, x, actions, behaviour,
+                                         advantages_all[start:start + config.batch_size],
+                                         returns_all[start:start + config.batch_size], torch_rng))
+                state["updates"] += 1
+                scheduler.step()
+            update_s = time.perf_counter() - update_started
+
+            state["round"] += 1
+            state["episodes"] += len(episodes)
+            state["wall_s"] += time.perf_counter() - started
+            _append_log(log_path, {
+                "round": state["round"], "episodes": state["episodes"], "updates": state["updates"],
+                "mean_final_cov_trace": float(np.mean([ep.final_cov_trace for ep in episodes])),
+                "success_rate": float(np.mean([ep.success for ep in episodes])),
+                "mean_return": float(np.mean([float(ep.reward.sum()) for ep in episodes])),
+                "mean_length": float(np.mean([len(ep) for ep in episodes])),
+                **{key: float(np.mean([l[key] for l in losses])) if losses else float("nan")
+                   for key in ("policy_loss", "value_loss", "entropy", "approx_kl")},
+                "lr": optimizer.param_groups[0]["lr"], "transitions": len(rows),
+                "rollout_s": rollout_s, "update_s": update_s, "wall_s": state["wall_s"]})
+            payload = _checkpoint_payload(net, optimizer, scheduler, config, state)
+            if state["episodes"] % config.snapshot_every == 0:
+                save_checkpoint({"architecture": CatnippNet.architecture, "model": net.state_dict(),
+                                 "config": config.to_dict(), "algo": "ppo", "episodes": state["episodes"],
+                                 "wall_s": state["wall_s"]},
+                                run / "snapshots" / f"ep{state['episodes']:06d}.pt")
+            save_checkpoint(payload, last)
+            bar.update(len(episodes))
+            bar.set_postfix(trace=f"{np.mean([ep.final_cov_trace for ep in episodes]):.1f}")
+            rounds_done += 1
+    finally:
+        bar.close()
+    return last
+
+
+def _append_log(path: Path, row: dict[str, Any]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=LOG_COLUMNS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+        handle.flush()
+
+
+def _truncate_log(path: Path, rounds: int) -> None:
+    """Drop log rows past the checkpointed round (written by a run killed before its
+    checkpoint), so a resumed run's log has each round exactly once."""
+    if not path.exists():
+        return
+    with path.open() as handle:
+        rows = list(csv.DictReader(handle))
+    kept = [row for row in rows if int(row["round"]) <= rounds]
+    if len(kept) != len(rows):
+        with path.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=LOG_COLUMNS)
+            writer.writeheader()
+            writer.writerows(kept)

@@ -1,0 +1,238 @@
+"""The CAtNIPP attention network as a shared trunk plus small heads.
+
+Trunk (design notes, section 5): node and destination embeddings plus the Laplacian
+positional encoding; one pre-LayerNorm encoder layer (4 heads, full attention over all
+nodes, padded nodes masked out); per-node fusion with the budget feature and the constant
+0.4 (the adaptive-threshold channel); an LSTM step over the current node's embedding; a
+query from [LSTM output, destination embedding]; one pre-LayerNorm decoder layer that
+cross-attends from the query to the current node's k neighbour-slot embeddings (masked by
+the action mask; the decoder's first LayerNorm normalises both query and memory).
+
+The trunk returns the *decision embedding* (B, D) and the *neighbour-slot embeddings*
+(B, k, D, un-normalised, as the pointer expects). Heads: :class:`PointerHead` (policy
+logits, tanh-clipped at 10), :class:`ValueHead` (state value) and, for OffRIPP,
+:class:`QHead` (one Q-value per slot). CAtNIPP = trunk + pointer + value
+(:class:`CatnippNet`); OffRIPP reuses the same trunk and adds a Q head beside the pointer.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+EMBEDDING_DIM = 128
+NUM_HEADS = 4
+POS_ENCODING_DIM = 32
+ADAPTIVE_THRESHOLD = 0.4
+LOGIT_CLIP = 10.0
+MASKED_LOGIT = -1e4
+
+
+class MultiHeadAttention(nn.Module):
+    """Multi-head attention without projection biases, attention-matrix init uniform(+-1/sqrt(d)).
+
+    ``fused=True`` uses ``torch.nn.functional.scaled_dot_product_attention``; ``False`` the
+    plain softmax(QK^T / sqrt(d_head)) V. Both give the same result (tested). ``key_mask``
+    (B, K) or (B, Q, K) is True where attention is allowed; queries with no allowed key
+    return zeros (the reference zeroes masked weights).
+    """
+
+    def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True) -> None:
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"embedding dim {dim} is not divisible by {heads} heads")
+        self.dim, self.heads, self.head_dim = dim, heads, dim // heads
+        self.fused = fused
+        self.w_query = nn.Parameter(torch.empty(heads, dim, self.head_dim))
+        self.w_key = nn.Parameter(torch.empty(heads, dim, self.head_dim))
+        self.w_value = nn.Parameter(torch.empty(heads, dim, self.head_dim))
+        self.w_out = nn.Parameter(torch.empty(heads, self.head_dim, dim))
+        for weight in self.parameters():
+            bound = 1.0 / math.sqrt(weight.size(-1))
+            nn.init.uniform_(weight, -bound, bound)
+
+    def forward(self, query: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        # (B, L, D) x (H, D, d) -> (B, H, L, d)
+        q = torch.einsum("bld,hde->bhle", query, self.w_query)
+        k = torch.einsum("bld,hde->bhle", memory, self.w_key)
+        v = torch.einsum("bld,hde->bhle", memory, self.w_value)
+        mask = None
+        if key_mask is not None:
+            mask = key_mask[:, None, None, :] if key_mask.dim() == 2 else key_mask[:, None, :, :]
+        if self.fused:
+            if mask is not None:
+                # Rows with no allowed key would give NaN; let them attend to everything and
+                # zero them below, which is what the plain path computes.
+                empty = ~mask.any(dim=-1, keepdim=True)
+                attended = F.scaled_dot_product_attention(q, k, v, attn_mask=mask | empty)
+                attended = attended.masked_fill(empty, 0.0)
+            else:
+                attended = F.scaled_dot_product_attention(q, k, v)
+        else:
+            scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(self.head_dim)
+            if mask is not None:
+                scores = scores.masked_fill(~mask, float("-inf"))
+            weights = torch.softmax(scores, dim=-1)
+            if mask is not None:
+                weights = torch.nan_to_num(weights, nan=0.0).masked_fill(~mask, 0.0)
+            attended = torch.matmul(weights, v)
+        return torch.einsum("bhle,hed->bld", attended, self.w_out)
+
+
+class _FeedForward(nn.Sequential):
+    def __init__(self, dim: int, hidden: int = 512) -> None:
+        super().__init__(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, dim))
+
+
+class EncoderLayer(nn.Module):
+    """Pre-LayerNorm self-attention block: h = x + MHA(LN1 x); out = h + FFN(LN2 h)."""
+
+    def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True) -> None:
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attention = MultiHeadAttention(dim, heads, fused)
+        self.feed_forward = _FeedForward(dim)
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        normed = self.norm1(x)
+        h = x + self.attention(normed, normed, key_mask)
+        return h + self.feed_forward(self.norm2(h))
+
+
+class DecoderLayer(nn.Module):
+    """Pre-LayerNorm cross-attention block; LN1 normalises both the query and the memory."""
+
+    def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True) -> None:
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attention = MultiHeadAttention(dim, heads, fused)
+        self.feed_forward = _FeedForward(dim)
+
+    def forward(self, query: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+        h = query + self.attention(self.norm1(query), self.norm1(memory), key_mask)
+        return h + self.feed_forward(self.norm2(h))
+
+
+@dataclass
+class NetInput:
+    """A batch of observations as tensors (see :func:`offripp.nets.batch.observations_to_input`).
+
+    node_features (B, n, 4); pos_encoding (B, n, 32); budget_feature (B, n, 1);
+    current (B,) long; neighbor_slots (B, k) long: the current node's neighbour row;
+    action_mask (B, k) bool (True = allowed); node_valid (B, n) bool or None (padding);
+    hidden, cell (B, D): the LSTM state *before* this decision.
+    """
+
+    node_features: torch.Tensor
+    pos_encoding: torch.Tensor
+    budget_feature: torch.Tensor
+    current: torch.Tensor
+    neighbor_slots: torch.Tensor
+    action_mask: torch.Tensor
+    hidden: torch.Tensor
+    cell: torch.Tensor
+    node_valid: torch.Tensor | None = None
+
+
+@dataclass
+class TrunkOutput:
+    decision: torch.Tensor  # (B, D)
+    slots: torch.Tensor  # (B, k, D) neighbour-slot embeddings (un-normalised)
+    hidden: torch.Tensor  # (B, D) LSTM state after this decision
+    cell: torch.Tensor
+
+
+class CatnippTrunk(nn.Module):
+    """Everything of the CAtNIPP network except its final layers."""
+
+    def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True) -> None:
+        super().__init__()
+        self.dim = dim
+        self.destination_embedding = nn.Linear(4, dim)
+        self.node_embedding = nn.Linear(4, dim)
+        self.pos_embedding = nn.Linear(POS_ENCODING_DIM, dim)
+        self.encoder = EncoderLayer(dim, heads, fused)
+        self.budget_fusion = nn.Linear(dim + 2, dim)
+        self.lstm = nn.LSTMCell(dim, dim)
+        self.query = nn.Linear(2 * dim, dim)
+        self.decoder = DecoderLayer(dim, heads, fused)
+
+    def forward(self, x: NetInput) -> TrunkOutput:
+        batch, n, _ = x.node_features.shape
+        embedded = torch.cat([self.destination_embedding(x.node_features[:, :1]),
+                              self.node_embedding(x.node_features[:, 1:])], dim=1)
+        embedded = embedded + self.pos_embedding(x.pos_encoding)
+        encoded = self.encoder(embedded, x.node_valid)
+        threshold = torch.full_like(x.budget_feature, ADAPTIVE_THRESHOLD)
+        nodes = self.budget_fusion(torch.cat([encoded, x.budget_feature, threshold], dim=-1))
+        rows = torch.arange(batch, device=nodes.device)
+        slots = nodes[rows[:, None], x.neighbor_slots]  # (B, k, D)
+        hidden, cell = self.lstm(nodes[rows, x.current], (x.hidden, x.cell))
+        query = self.query(torch.cat([hidden, nodes[:, 0]], dim=-1))[:, None, :]
+        decision = self.decoder(query, slots, x.action_mask)[:, 0]
+        return TrunkOutput(decision, slots, hidden, cell)
+
+
+class PointerHead(nn.Module):
+    """Single-head pointer: logits_j = 10 tanh((q W_q) . (M_j W_k) / sqrt(D)), masked, log-softmax."""
+
+    def __init__(self, dim: int = EMBEDDING_DIM) -> None:
+        super().__init__()
+        self.w_query = nn.Parameter(torch.empty(dim, dim))
+        self.w_key = nn.Parameter(torch.empty(dim, dim))
+        for weight in (self.w_query, self.w_key):
+            bound = 1.0 / math.sqrt(weight.size(-1))
+            nn.init.uniform_(weight, -bound, bound)
+
+    def forward(self, decision: torch.Tensor, slots: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        query = decision @ self.w_query  # (B, D)
+        keys = slots @ self.w_key  # (B, k, D)
+        logits = LOGIT_CLIP * torch.tanh(torch.einsum("bd,bkd->bk", query, keys) / math.sqrt(query.size(-1)))
+        logits = logits.masked_fill(~action_mask, MASKED_LOGIT)
+        return torch.log_softmax(logits, dim=-1)
+
+
+class ValueHead(nn.Linear):
+    """State value V(s) = Linear(D -> 1)(decision embedding)."""
+
+    def __init__(self, dim: int = EMBEDDING_DIM) -> None:
+        super().__init__(dim, 1)
+
+    def forward(self, decision: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        return super().forward(decision)[:, 0]
+
+
+class QHead(nn.Module):
+    """Q(s, slot) for every slot: an MLP on [decision embedding, slot embedding]."""
+
+    def __init__(self, dim: int = EMBEDDING_DIM, hidden: int = 128) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(2 * dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, decision: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        expanded = decision[:, None, :].expand_as(slots)
+        return self.mlp(torch.cat([expanded, slots], dim=-1))[..., 0]
+
+
+class CatnippNet(nn.Module):
+    """CAtNIPP: trunk + pointer (policy) + value. Returns (log_probs (B, k), value (B,), trunk output)."""
+
+    architecture = "catnipp-v1"
+
+    def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True) -> None:
+        super().__init__()
+        self.trunk = CatnippTrunk(dim, heads, fused)
+        self.pointer = PointerHead(dim)
+        self.value = ValueHead(dim)
+
+    def forward(self, x: NetInput) -> tuple[torch.Tensor, torch.Tensor, TrunkOutput]:
+        out = self.trunk(x)
+        return self.pointer(out.decision, out.slots, x.action_mask), self.value(out.decision), out
+
+    def initial_state(self, batch: int, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+        zeros = torch.zeros(batch, self.trunk.dim, device=device)
+        return zeros, zeros.clone()

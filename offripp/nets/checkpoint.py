@@ -1,0 +1,60 @@
+"""Checkpoint files: atomic writes, clear errors for corrupt or foreign files.
+
+A checkpoint is a ``torch.save`` dict with at least ``format`` (= CHECKPOINT_FORMAT),
+``architecture`` (e.g. "catnipp-v1") and ``model`` (a state dict). Training checkpoints add
+the optimizer, schedule, RNG states, counters and the config.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINT_FORMAT = "offripp-checkpoint-v1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, corrupt, or from another architecture."""
+
+
+def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
+    """Write ``payload`` atomically: temporary file, fsync, rename. A crash mid-write leaves
+    the previous file intact."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": CHECKPOINT_FORMAT, **payload}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as handle:
+        torch.save(payload, handle)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path, architecture: str | None = None) -> dict[str, Any]:
+    """Read a checkpoint; raise CheckpointError naming the file if it is unusable."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises many types for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?): {err}") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT or "model" not in payload:
+        raise CheckpointError(f"{path}: not an offripp checkpoint")
+    if architecture is not None and payload.get("architecture") != architecture:
+        raise CheckpointError(f"{path}: checkpoint is for architecture {payload.get('architecture')!r}, "
+                              f"expected {architecture!r}")
+    return payload
+
+
+def load_model_state(model: torch.nn.Module, payload: dict[str, Any], path: str | Path) -> None:
+    """Load ``payload['model']`` into ``model`` or raise CheckpointError naming the file."""
+    try:
+        model.load_state_dict(payload["model"])
+    except (RuntimeError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{path}: weights do not fit this network: {err}") from None
