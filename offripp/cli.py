@@ -4,6 +4,8 @@ Sub-commands:
   evaluate   run methods on the seeded evaluation instances; write results.csv, summary.md, pictures
   replay     drive a route (JSON list of nodes) on an instance (JSON) and print Tr(P), RMSE, budget
   instance   write an evaluation instance as JSON (to replay routes or feed another implementation)
+  train      train a policy (online PPO for now); resumable with --resume RUN
+  plot       learning curve of a training run
   bench      speed benchmarks against straightforward reference implementations
 """
 
@@ -130,13 +132,68 @@ def _cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train", help="train a policy",
+        description="Train a policy. --algo ppo: online PPO of the CAtNIPP network (preset 'reference' = "
+                    "the CAtNIPP recipe, 'quick' = a small smoke-test run). RUN gets config.json, log.csv, "
+                    "last.pt (full state after every round) and snapshots/ep*.pt (weights). A killed run "
+                    "continues exactly with --resume RUN.")
+    p.add_argument("--algo", default="ppo", choices=["ppo"], help="training algorithm (default ppo)")
+    p.add_argument("--preset", default="reference", help="config preset: reference (default) or quick")
+    p.add_argument("--config", type=Path, help="PPOConfig JSON file (overrides --preset)")
+    p.add_argument("--episodes", type=int, help="total training episodes")
+    p.add_argument("--seed", type=int, help="training seed")
+    p.add_argument("--out", type=Path, help="run folder for a new run")
+    p.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in RUN where it stopped")
+    p.add_argument("--max-rounds", type=int, help="stop after this many rounds (resume later)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from offripp.algos.ppo import PPOConfig, ppo_preset, train_ppo
+
+    if args.resume:
+        last = train_ppo(PPOConfig(), args.resume, resume=True, progress=not args.quiet, max_rounds=args.max_rounds)
+    else:
+        if args.out is None:
+            raise ValueError("give --out RUN for a new run (or --resume RUN to continue one)")
+        config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset)
+        changes = {name: value for name, value in (("total_episodes", args.episodes), ("seed", args.seed))
+                   if value is not None}
+        config = config.replace(**changes)
+        last = train_ppo(config, args.out, progress=not args.quiet, max_rounds=args.max_rounds)
+    print(f"checkpoint: {last}")
+    return 0
+
+
+def _add_plot(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plot", help="learning curve of a training run",
+                       description="Draw RUN/learning_curve.png from RUN/log.csv (final Tr(P), return, losses).")
+    p.add_argument("run", type=Path, help="training run folder")
+    p.add_argument("--out", type=Path, help="PNG path (default RUN/learning_curve.png)")
+    p.set_defaults(func=_cmd_plot)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from offripp.eval.plots import plot_learning_curve
+
+    log = args.run / "log.csv"
+    if not log.exists():
+        raise ValueError(f"{args.run}: no log.csv (is this a training run folder?)")
+    out = plot_learning_curve(log, args.out or args.run / "learning_curve.png", title=str(args.run))
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="offripp", description="Offline RL for informative path planning (OffRIPP).",
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n", 1)[1])
     parser.add_argument("--version", action="version", version=f"offripp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_evaluate, _add_replay, _add_instance, _add_bench):
+    for add in (_add_evaluate, _add_replay, _add_instance, _add_train, _add_plot, _add_bench):
         add(sub)
     return parser
 

@@ -282,3 +282,37 @@ def plot_quality_vs_time(rows: Iterable[Any], path: str | Path, title: str | Non
     path = _output_path(path)
     fig.savefig(path, format="png")
     return path
+
+
+def plot_learning_curve(log_csv: str | Path, path: str | Path, title: str | None = None) -> Path:
+    """Learning curve of a training run from its ``log.csv``: mean final Tr(P), mean return
+    and the losses against training episodes (one point per logged round)."""
+    import csv
+
+    with Path(log_csv).open() as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows:
+        raise ValueError(f"{log_csv}: no logged rounds yet")
+    episodes = np.array([float(r["episodes"]) for r in rows])
+    panels = [("mean_final_cov_trace", "final Tr(P) (lower is better)"), ("mean_return", "episode return"),
+              ("policy_loss", "policy loss"), ("value_loss", "value loss")]
+    panels = [(key, label) for key, label in panels if key in rows[0]]
+    fig = Figure(figsize=(3.4 * len(panels), 3.0), dpi=110)
+    FigureCanvasAgg(fig)
+    for i, (key, label) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
+        values = np.array([float(r[key]) if r[key] not in ("", "nan") else np.nan for r in rows])
+        ax.plot(episodes, values, color="0.75", linewidth=0.8)
+        if len(values) >= 5:
+            width = max(1, len(values) // 20)
+            smooth = np.convolve(np.nan_to_num(values), np.ones(width) / width, mode="valid")
+            ax.plot(episodes[width - 1:], smooth, color="C0", linewidth=1.5)
+        ax.set_xlabel("training episodes")
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out = _output_path(path)
+    fig.savefig(out)
+    return out

@@ -5,6 +5,7 @@ Method specs (used by ``offripp evaluate --methods`` and later ``collect --behav
 * ``greedy`` - greedy entropy planning;
 * ``raor`` or ``raor:iterations=200,horizon=...`` - randomised anytime orienteering with
   keyword overrides;
+* ``catnipp:PATH`` or ``catnipp:path=PATH,mode=sample`` - a trained CAtNIPP checkpoint;
 * ``package.module:ClassName`` - any importable class implementing :class:`Planner`.
 
 Register more with :func:`register_planner`.
@@ -99,6 +100,16 @@ def validate_method(spec: str) -> None:
 
 register_planner("greedy", GreedyPlanner)
 register_planner("raor", RAOrPlanner)
+
+
+def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int = 1) -> Planner:
+    # Imported lazily: torch is only needed when a learned planner is used.
+    from offripp.planners.catnipp import CatnippPlanner
+
+    return CatnippPlanner(path, mode=mode, seed=seed, threads=threads)
+
+
+register_planner("catnipp", _catnipp)
 
 __all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "make_planner", "register_planner", "available_planners",
            "UnknownMethodError", "validate_method"]
