@@ -7,9 +7,7 @@ PYTHON=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
-# PyTorch (needed from the network/offline-RL milestones on) must be the pinned CPU build:
-# a looser requirement would pull a multi-GB CUDA build. Install it first when it is used.
-if grep -q '"torch' pyproject.toml; then
-  .venv/bin/pip install --quiet --disable-pip-version-check "torch==2.13.0"
-fi
+# PyTorch first, pinned: the CPU build torch==2.13.0 (a looser requirement would pull a
+# multi-GB CUDA build); pyproject.toml's loose "torch>=2.1" is then already satisfied.
+.venv/bin/pip install --quiet --disable-pip-version-check "torch==2.13.0"
 .venv/bin/pip install --quiet --disable-pip-version-check -e ".[dev]"
