@@ -169,7 +169,9 @@ def test_positional_encoding_columns_are_eigenvectors(graph):
             continue  # complex pair: the real part is not an eigenvector; degenerate: ambiguous
         v = enc[:, c]
         assert np.linalg.norm(v) > 0.5
-        np.testing.assert_allclose(L @ v, lam.real * v, rtol=0, atol=1e-8)
+        # The encoding is rounded to float16 precision (relative 2**-11), so the
+        # eigen-equation holds to that precision.
+        np.testing.assert_allclose(L @ v, lam.real * v, rtol=0, atol=5e-3)
         checked += 1
     assert checked >= 3
 
@@ -180,3 +182,8 @@ def test_positional_encoding_small_graph_is_zero_padded():
     assert enc.shape == (12, 32)
     np.testing.assert_array_equal(enc[:, 11:], 0.0)
     assert np.all(np.abs(enc[:, :11]).max(axis=0) > 0)
+
+
+def test_positional_encoding_is_exactly_representable_in_float16(graph):
+    enc = graph.positional_encoding
+    np.testing.assert_array_equal(enc.astype(np.float16).astype(np.float64), enc)

@@ -276,16 +276,25 @@ class LightIntensityEnv(gym.Env):
         truncated = not terminated and self.steps >= self.max_steps
         return self._observation(), reward, terminated, truncated, self._info()
 
-    def move_to(self, node: int) -> float:
+    def move_to(self, node: int, measured_values: np.ndarray | None = None) -> float:
         """Drive the edge to ``node``, measure, update the belief; returns the reward.
-        ``step`` checks the mask first; this assumes the move is an allowed edge."""
+
+        ``measured_values`` replaces the simulated measurements (one per measurement point
+        of the edge; used to replay datasets and robot logs). ``step`` checks the mask
+        first; this assumes the move is an allowed edge."""
         coords = self.graph.coords
         start, end = coords[self.current_node], coords[node]
         points, self.residual = place_measurements(start, end, self.residual, self.sample_length)
+        if measured_values is not None and len(measured_values) != len(points):
+            raise ValueError(f"move {self.current_node} -> {node} takes {len(points)} measurement(s), "
+                             f"{len(measured_values)} value(s) were given")
         if len(points):
-            values = self.field(points)
-            if self.measurement_noise_std > 0:
-                values = values + self.np_random.normal(0.0, self.measurement_noise_std, len(values))
+            if measured_values is not None:
+                values = np.asarray(measured_values, dtype=np.float64)
+            else:
+                values = self.field(points)
+                if self.measurement_noise_std > 0:
+                    values = values + self.np_random.normal(0.0, self.measurement_noise_std, len(values))
             self.gp.add(points, values)
             self.measurement_points = np.concatenate([self.measurement_points, points])
             self.measurement_values = np.concatenate([self.measurement_values, values])

@@ -98,7 +98,7 @@ class PRMGraph:
         then imaginary part), the real parts of eigenvectors 1..32 kept (the first dropped).
         Sign convention (ours; LAPACK's is arbitrary): each column is flipped so that its
         entry of largest magnitude is positive (the first such entry on ties). Graphs with
-        fewer than 33 nodes are zero-padded.
+        fewer than 33 nodes are zero-padded. Values are rounded to float16 precision.
         """
         n = self.num_nodes
         adjacency = np.zeros((n, n))
@@ -112,5 +112,8 @@ class PRMGraph:
         signs[signs == 0] = 1.0
         encoding = np.zeros((n, POS_ENCODING_DIM))
         encoding[:, : kept.shape[1]] = kept * signs
+        # Quantised to float16 precision (relative 5e-4, far below what a network resolves)
+        # so that datasets store it exactly in half the space.
+        encoding = encoding.astype(np.float16).astype(np.float64)
         encoding.flags.writeable = False
         return encoding

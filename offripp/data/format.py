@@ -1,0 +1,190 @@
+"""The offripp dataset format: a folder of shards plus a manifest.
+
+Layout of a dataset folder ``DIR``::
+
+    DIR/manifest.json        what the dataset is and which shards are finished (with SHA-256)
+    DIR/shard-00000.npz      episodes [0, E), then shard-00001.npz episodes [E, 2E), ...
+
+Each shard is a plain NumPy ``.npz`` (readable without offripp). Per-episode static data is
+stored once, per-step data as flat arrays; ``*_offsets`` arrays (length count + 1) slice the
+flat arrays: the rows of episode j are ``offsets[j]:offsets[j+1]``.
+
+========================  ==========  =============================================================
+key                       dtype       shape / meaning
+========================  ==========  =============================================================
+episode_index             int64       (E,) global episode number
+episode_seed              int64       (E,) seed the instance and the behaviour were drawn from
+budget                    float64     (E,) total budget
+node_offsets              int64       (E+1,) into node_coords / pos_encoding
+node_coords               float64     (N, 2) roadmap nodes; per episode row 0 = destination, 1 = start
+pos_encoding              float16     (N, 32) Laplacian positional encoding (exact: the env
+                                      quantises it to float16 precision)
+field_offsets             int64       (E+1,) into field_means / field_sigmas
+field_means, field_sigmas float64     (G, 2) ground-truth mixture (sigma = sqrt(variance))
+step_offsets              int64       (E+1,) into the per-step arrays
+action                    int8        (T,) neighbour slot chosen
+node                      int16       (T,) node moved to
+reward                    float64     (T,) reward received
+behaviour_probs           float16     (T, k) the behaviour's action probabilities (zeros if none)
+has_probs                 bool        (E,) whether behaviour_probs is meaningful for the episode
+measurement_offsets       int64       (T+1,) into the measurement arrays, per step
+measurement_points        float64     (M, 2) where each measurement was taken, in order
+measurement_values        float64     (M,) the measured values
+terminated, truncated     bool        (E,) how the episode ended (destination / step cap)
+final_cov_trace           float64     (E,) Tr(P) at the end
+final_rmse                float64     (E,) RMSE at the end
+remaining_budget          float64     (E,) budget left at the end
+========================  ==========  =============================================================
+
+A transition t of an episode is (s_t, action[t], reward[t], s_{t+1}); s_0 is the reset
+state. Observations are rebuilt exactly by replaying the episode: the instance (nodes, field,
+budget) gives the roadmap and the prior, and each step applies the stored measurements.
+
+Crash safety: a shard is written to a temporary file, fsynced, renamed, and only then entered
+in the manifest (also written atomically) with its SHA-256 and size. A shard file that is not
+in the manifest, or whose checksum does not match, is not part of the dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DATASET_FORMAT = "offripp-dataset-v1"
+MANIFEST = "manifest.json"
+
+SHARD_KEYS = {
+    "episode_index": np.int64, "episode_seed": np.int64, "budget": np.float64,
+    "node_offsets": np.int64, "node_coords": np.float64, "pos_encoding": np.float16,
+    "field_offsets": np.int64, "field_means": np.float64, "field_sigmas": np.float64,
+    "step_offsets": np.int64, "action": np.int8, "node": np.int16, "reward": np.float64,
+    "behaviour_probs": np.float16, "has_probs": np.bool_,
+    "measurement_offsets": np.int64, "measurement_points": np.float64, "measurement_values": np.float64,
+    "terminated": np.bool_, "truncated": np.bool_, "final_cov_trace": np.float64,
+    "final_rmse": np.float64, "remaining_budget": np.float64,
+}
+
+
+class DatasetError(ValueError):
+    """A dataset folder, manifest or shard is missing, corrupt or inconsistent."""
+
+
+def shard_name(index: int) -> str:
+    return f"shard-{index:05d}.npz"
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    try:  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> tuple[str, int]:
+    """Atomically write one shard; returns (sha256, bytes)."""
+    missing = set(SHARD_KEYS) - set(arrays)
+    if missing:
+        raise ValueError(f"shard is missing arrays: {sorted(missing)}")
+    buffer = io.BytesIO()
+    np.savez(buffer, **{key: np.asarray(arrays[key], dtype=SHARD_KEYS[key]) for key in SHARD_KEYS})
+    data = buffer.getvalue()
+    _atomic_write_bytes(path, data)
+    return hashlib.sha256(data).hexdigest(), len(data)
+
+
+def read_manifest(directory: Path) -> dict[str, Any]:
+    path = Path(directory) / MANIFEST
+    if not path.is_file():
+        raise DatasetError(f"{directory}: not a dataset (no {MANIFEST})")
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path}: corrupt manifest ({err})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
+        raise DatasetError(f"{path}: not an {DATASET_FORMAT} manifest")
+    return manifest
+
+
+def write_manifest(directory: Path, manifest: dict[str, Any]) -> None:
+    _atomic_write_bytes(Path(directory) / MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
+
+
+def load_shard(directory: Path, entry: dict[str, Any], verify: bool = True) -> dict[str, np.ndarray]:
+    """Read a shard listed in the manifest; with ``verify`` check size, checksum and structure.
+    Raises DatasetError naming the shard on any problem, never returns partial data."""
+    path = Path(directory) / entry["file"]
+    if not path.is_file():
+        raise DatasetError(f"{path}: shard listed in the manifest is missing")
+    data = path.read_bytes()
+    if verify:
+        if len(data) != entry["bytes"]:
+            raise DatasetError(f"{path}: truncated or resized shard ({len(data)} bytes, manifest says {entry['bytes']})")
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise DatasetError(f"{path}: checksum mismatch (corrupt shard)")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+            arrays = {key: archive[key] for key in archive.files}
+    except Exception as err:  # zipfile/numpy raise several types on damaged archives
+        raise DatasetError(f"{path}: unreadable shard ({err})") from None
+    check_shard_structure(arrays, entry, path)
+    return arrays
+
+
+def check_shard_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], path: Path) -> None:
+    """Consistency of offsets, shapes and dtypes; raises DatasetError naming the shard."""
+    def fail(message: str) -> None:
+        raise DatasetError(f"{path}: {message}")
+
+    missing = set(SHARD_KEYS) - set(arrays)
+    if missing:
+        fail(f"missing arrays {sorted(missing)}")
+    for key, dtype in SHARD_KEYS.items():
+        if arrays[key].dtype != np.dtype(dtype):
+            fail(f"array {key} has dtype {arrays[key].dtype}, expected {np.dtype(dtype)}")
+    start, stop = entry["episodes"]
+    count = stop - start
+    if len(arrays["episode_index"]) != count or not np.array_equal(arrays["episode_index"], np.arange(start, stop)):
+        fail(f"episode indices do not match the manifest range [{start}, {stop})")
+    for offsets, rows in (("node_offsets", ["node_coords", "pos_encoding"]),
+                          ("field_offsets", ["field_means", "field_sigmas"]),
+                          ("step_offsets", ["action", "node", "reward", "behaviour_probs"])):
+        o = arrays[offsets]
+        if len(o) != count + 1 or o[0] != 0 or np.any(np.diff(o) < 0):
+            fail(f"{offsets} is not a valid offset array for {count} episodes")
+        for key in rows:
+            if len(arrays[key]) != o[-1]:
+                fail(f"{key} has {len(arrays[key])} rows, {offsets} says {o[-1]}")
+    m = arrays["measurement_offsets"]
+    if len(m) != len(arrays["action"]) + 1 or m[0] != 0 or np.any(np.diff(m) < 0) \
+            or len(arrays["measurement_points"]) != m[-1] or len(arrays["measurement_values"]) != m[-1]:
+        fail("measurement offsets are inconsistent with the measurement arrays")
+    for key in ("episode_seed", "budget", "has_probs", "terminated", "truncated", "final_cov_trace",
+                "final_rmse", "remaining_budget"):
+        if len(arrays[key]) != count:
+            fail(f"{key} has {len(arrays[key])} entries, expected {count}")
+    if int(arrays["step_offsets"][-1]) != entry.get("transitions", arrays["step_offsets"][-1]):
+        fail("transition count differs from the manifest")
