@@ -13,12 +13,9 @@ local processes, a single process and Ray give identical rows apart from the tim
 from __future__ import annotations
 
 import csv
-import os
 import re
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, fields
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -27,6 +24,7 @@ from tqdm.auto import tqdm
 
 from offripp.config import EnvConfig, EvalConfig
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
+from offripp.parallel import run_tasks
 from offripp.planners import make_planner, validate_method
 
 RESULT_COLUMNS = ["method", "budget", "episode", "seed", "cov_trace", "rmse", "success",
@@ -125,23 +123,6 @@ def run_episode(task: EvalTask) -> EpisodeResult:
         picture=task.picture_path)
 
 
-def _single_thread_environment() -> dict[str, str | None]:
-    """Pin BLAS threads to 1 in worker processes (one task per core; fair timings)."""
-    saved = {}
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        saved[name] = os.environ.get(name)
-        os.environ[name] = "1"
-    return saved
-
-
-def _restore_environment(saved: dict[str, str | None]) -> None:
-    for name, value in saved.items():
-        if value is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = value
-
-
 def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
     tasks = []
     env = config.env.to_dict()
@@ -156,47 +137,6 @@ def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
                     gif = f"{stem}.gif" if config.gif else ""
                 tasks.append(EvalTask(method, float(budget), episode, config.seed, env, picture, gif))
     return tasks
-
-
-def _run_local(tasks: list[EvalTask], workers: int, progress: bool) -> Iterable[EpisodeResult]:
-    bar = tqdm(total=len(tasks), desc="evaluate", unit="ep", disable=not progress)
-    try:
-        if workers == 1:
-            for task in tasks:
-                yield run_episode(task)
-                bar.update()
-            return
-        saved = _single_thread_environment()
-        try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-                futures = [pool.submit(run_episode, task) for task in tasks]
-                for future in as_completed(futures):
-                    yield future.result()
-                    bar.update()
-        finally:
-            _restore_environment(saved)
-    finally:
-        bar.close()
-
-
-def _run_ray(tasks: list[EvalTask], address: str, progress: bool) -> Iterable[EpisodeResult]:
-    try:
-        import ray
-    except ImportError:
-        raise RuntimeError("--ray needs the optional extra: pip install 'offripp[ray]'") from None
-    if not ray.is_initialized():
-        ray.init(address=None if address == "local" else address, ignore_reinit_error=True,
-                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}})
-    remote = ray.remote(num_cpus=1)(run_episode)
-    pending = [remote.remote(task) for task in tasks]
-    bar = tqdm(total=len(tasks), desc="evaluate (ray)", unit="ep", disable=not progress)
-    try:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(done[0])
-            bar.update()
-    finally:
-        bar.close()
 
 
 def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address: str | None = None,
@@ -214,11 +154,11 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
         (out / "pictures").mkdir(exist_ok=True)
         config.save(out / "config.json")
     tasks = make_tasks(config, out)
-    if ray_address:
-        rows = list(_run_ray(tasks, ray_address, progress))
-    else:
-        workers = config.workers or os.cpu_count() or 1
-        rows = list(_run_local(tasks, min(workers, len(tasks)), progress))
+    rows = []
+    with tqdm(total=len(tasks), desc="evaluate", unit="ep", disable=not progress) as bar:
+        for row in run_tasks(run_episode, [(task,) for task in tasks], config.workers, ray_address):
+            rows.append(row)
+            bar.update()
     order = {m: i for i, m in enumerate(config.methods)}
     rows.sort(key=lambda r: (order[r.method], r.budget, r.episode))
     if out is not None:

@@ -108,6 +108,8 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial.distance import cdist
 
+from offripp.parallel import blas_controller
+
 _SQRT3 = np.sqrt(3.0)
 _MARGIN = 1e-6  # plan against B - margin, so the executed move is strictly feasible
 _ZERO_COST = 1e-9  # insertion cost treated as "already on the route"
@@ -417,11 +419,10 @@ class RAOrPlanner:
         if self.env is None:
             raise RuntimeError("call reset(obs, env) before act()")
         started = time.perf_counter()
-        controller = _blas_controller() if self.blas_threads is not None else None
-        if controller is None:
+        if self.blas_threads is None:
             slot = self._act(obs, started)
         else:
-            with controller.limit(limits=self.blas_threads, user_api="blas"):
+            with blas_controller().limit(limits=self.blas_threads, user_api="blas"):
                 slot = self._act(obs, started)
         self.stats["decisions"] += 1
         self.stats["act_time"] += time.perf_counter() - started
@@ -484,22 +485,6 @@ class RAOrPlanner:
             slot = self._fallback_slot(obs)
             self.plan = None
         return slot
-
-
-_CONTROLLER: Any = None
-
-
-def _blas_controller() -> Any:
-    """A process-wide threadpoolctl controller, or None if threadpoolctl is missing."""
-    global _CONTROLLER
-    if _CONTROLLER is None:
-        try:
-            from threadpoolctl import ThreadpoolController
-        except ImportError:
-            _CONTROLLER = False
-        else:
-            _CONTROLLER = ThreadpoolController()
-    return _CONTROLLER or None
 
 
 def _truncate_polyline(coords: np.ndarray, length: float) -> np.ndarray:

@@ -16,6 +16,8 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from offripp.parallel import blas_controller
+
 UNREACHABLE = 1000.0
 POS_ENCODING_DIM = 32
 
@@ -104,7 +106,10 @@ class PRMGraph:
         adjacency = np.zeros((n, n))
         adjacency[np.repeat(np.arange(n), self.k - 1), self.neighbors[:, 1:].ravel()] = 1.0
         laplacian = np.eye(n) - adjacency / np.sqrt(self.k - 1)
-        eigenvalues, eigenvectors = np.linalg.eig(laplacian)
+        # One BLAS thread: for a 400x400 matrix threads only contend (measured 0.15 s pinned
+        # vs 1.7-4.5 s with default threading on a loaded 2-core machine).
+        with blas_controller().limit(limits=1, user_api="blas"):
+            eigenvalues, eigenvectors = np.linalg.eig(laplacian)
         order = np.lexsort((eigenvalues.imag, eigenvalues.real))
         kept = np.real(eigenvectors[:, order[1 : POS_ENCODING_DIM + 1]])
         largest = np.argmax(np.abs(kept), axis=0)

@@ -1,0 +1,312 @@
+"""Collect an offline dataset with any behaviour (a Planner), in crash-safe shards.
+
+Episode e is fully determined by (config seed, e): its instance (random start and
+destination, a budget drawn from the range, ``num_nodes`` PRM points) and the behaviour's
+own randomness. Shard i holds episodes [i E, (i + 1) E). A shard is one task (a worker
+process or a Ray task); it is written atomically and entered in the manifest only when
+complete, so an interrupted collection resumed with the same command recollects only the
+unfinished shards and produces exactly the dataset an uninterrupted run would have.
+
+Behaviours: any method spec of :func:`offripp.planners.make_planner` (``greedy``, ``raor``,
+``catnipp:PATH``, ``module:Class``), plus ``expert`` (the shipped expert policy) and
+``medium`` (episodes spread round-robin over the shipped checkpoints trained for 256-512
+episodes). Network behaviours run all episodes of a shard in lock-step with one batched
+forward pass per decision and record the behaviour's action probabilities.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from offripp import __version__
+from offripp.config import ConfigBase, ConfigError, EnvConfig
+from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, read_manifest, shard_name,
+                                 write_manifest, write_shard)
+from offripp.envs.light import LightIntensityEnv
+from offripp.parallel import run_tasks
+from offripp.planners import make_planner, validate_method
+
+MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "light"
+
+
+@dataclass
+class CollectConfig(ConfigBase):
+    """What to collect. ``workers`` does not change the data, everything else does."""
+
+    behaviour: str = "greedy"
+    episodes: int = 18500
+    seed: int = 0
+    env: EnvConfig = field(default_factory=EnvConfig)
+    episodes_per_shard: int = 100
+    workers: int = 0  # 0 = one per core
+
+    def validate(self) -> None:
+        if self.episodes < 1 or self.episodes_per_shard < 1:
+            raise ConfigError("CollectConfig.episodes and episodes_per_shard must be >= 1")
+        if self.workers < 0:
+            raise ConfigError("CollectConfig.workers must be >= 0")
+        self.env.validate()
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "CollectConfig":
+        data = dict(data)
+        env = data.pop("env", {})
+        config = super().from_dict(data)
+        config.env = env if isinstance(env, EnvConfig) else EnvConfig.from_dict(env)
+        config.validate()
+        return config
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that determine the data (compared on resume)."""
+        data = self.to_dict()
+        data.pop("workers")
+        return data
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.episodes // self.episodes_per_shard)
+
+
+COLLECT_PRESETS: dict[str, CollectConfig] = {
+    # Embedded default: a few hundred episodes, minutes on 2 cores.
+    "quick": CollectConfig(episodes=300, episodes_per_shard=50),
+    # The paper's datasets: 18,500 episodes, 400 nodes, k = 20, budgets 6-8.
+    "paper": CollectConfig(episodes=18500),
+}
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """Seed of episode ``episode`` (instance and behaviour randomness)."""
+    return int(np.random.SeedSequence([int(seed), int(episode)]).generate_state(1)[0])
+
+
+def medium_checkpoints() -> list[Path]:
+    """The shipped checkpoints trained for 256-512 episodes (the 'medium' behaviour)."""
+    paths = sorted((MODELS_DIR / "medium").glob("*.pt"))
+    if not paths:
+        raise ConfigError(f"no medium checkpoints in {MODELS_DIR / 'medium'}")
+    return paths
+
+
+def resolve_behaviour(spec: str, episode: int) -> str:
+    """Method spec used for ``episode`` (expands 'expert' and 'medium')."""
+    if spec == "expert":
+        path = MODELS_DIR / "catnipp-expert.pt"
+        if not path.exists():
+            raise ConfigError(f"the expert policy {path} is not shipped yet")
+        return f"catnipp:{path}"
+    if spec == "medium":
+        paths = medium_checkpoints()
+        return f"catnipp:{paths[episode % len(paths)]}"
+    return spec
+
+
+# ----------------------------------------------------------------------------- one shard
+class _EpisodeRecorder:
+    """Accumulates one episode's arrays while it is played."""
+
+    def __init__(self, env: LightIntensityEnv, index: int, seed: int) -> None:
+        self.env, self.index, self.seed = env, index, seed
+        self.actions: list[int] = []
+        self.nodes: list[int] = []
+        self.rewards: list[float] = []
+        self.probs: list[np.ndarray] = []
+        self.measure_counts: list[int] = []
+        self.last_measurement = 0
+
+    def record(self, action: int, reward: float, probs: np.ndarray | None) -> None:
+        env = self.env
+        self.actions.append(action)
+        self.nodes.append(env.current_node)
+        self.rewards.append(reward)
+        self.probs.append(np.zeros(env.k) if probs is None else probs)
+        self.measure_counts.append(env.gp.count - self.last_measurement)
+        self.last_measurement = env.gp.count
+
+
+def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos: list[dict]) -> dict[str, np.ndarray]:
+    envs = [r.env for r in records]
+    lengths = [len(r.actions) for r in records]
+    def offsets(counts): return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return {
+        "episode_index": np.array([r.index for r in records]),
+        "episode_seed": np.array([r.seed for r in records]),
+        "budget": np.array([e.total_budget for e in envs]),
+        "node_offsets": offsets([e.num_nodes for e in envs]),
+        "node_coords": np.concatenate([e.graph.coords for e in envs]),
+        "pos_encoding": np.concatenate([e.graph.positional_encoding for e in envs]),
+        "field_offsets": offsets([len(e.instance.field_means) for e in envs]),
+        "field_means": np.concatenate([e.instance.field_means for e in envs]),
+        "field_sigmas": np.concatenate([e.instance.field_sigmas for e in envs]),
+        "step_offsets": offsets(lengths),
+        "action": np.concatenate([r.actions for r in records]),
+        "node": np.concatenate([r.nodes for r in records]),
+        "reward": np.concatenate([r.rewards for r in records]),
+        "behaviour_probs": np.concatenate([np.stack(r.probs) for r in records]),
+        "has_probs": np.array(has_probs),
+        "measurement_offsets": offsets(np.concatenate([r.measure_counts for r in records])),
+        "measurement_points": np.concatenate([e.measurement_points for e in envs]),
+        "measurement_values": np.concatenate([e.measurement_values for e in envs]),
+        "terminated": np.array([bool(i["success"]) for i in infos]),
+        "truncated": np.array([not i["success"] for i in infos]),
+        "final_cov_trace": np.array([i["cov_trace"] for i in infos]),
+        "final_rmse": np.array([i["rmse"] for i in infos]),
+        "remaining_budget": np.array([i["remaining_budget"] for i in infos]),
+    }
+
+
+def _make_env(config: CollectConfig) -> LightIntensityEnv:
+    return LightIntensityEnv(invalid_action="raise", **config.env.env_kwargs())
+
+
+def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> dict[str, Any]:
+    """Play and write shard ``shard``; returns its manifest entry (picklable task)."""
+    config = CollectConfig.from_dict(config_dict)
+    start = shard * config.episodes_per_shard
+    stop = min(start + config.episodes_per_shard, config.episodes)
+    episodes = list(range(start, stop))
+    seeds = [episode_seed(config.seed, e) for e in episodes]
+    started = time.perf_counter()
+    specs = [resolve_behaviour(config.behaviour, e) for e in episodes]
+    if all(spec.startswith("catnipp:") for spec in specs):
+        records, has_probs, infos = _play_network_lockstep(config, episodes, seeds, specs)
+    else:
+        records, has_probs, infos = [], [], []
+        for e, s, spec in zip(episodes, seeds, specs):
+            record, probs_known, info = _play_single(config, e, s, spec)
+            records.append(record)
+            has_probs.append(probs_known)
+            infos.append(info)
+    arrays = _shard_arrays(records, has_probs, infos)
+    name = shard_name(shard)
+    checksum, size = write_shard(Path(directory) / name, arrays)
+    return {"shard": shard, "file": name, "sha256": checksum, "bytes": size, "episodes": [start, stop],
+            "transitions": int(arrays["step_offsets"][-1]), "seconds": time.perf_counter() - started}
+
+
+def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tuple[_EpisodeRecorder, bool, dict]:
+    env = _make_env(config)
+    planner = make_planner(spec, seed=seed)
+    obs, info = env.reset(seed=seed)
+    planner.reset(obs, env)
+    record = _EpisodeRecorder(env, index, seed)
+    probs_known = False
+    while True:
+        action = planner.act(obs)
+        probs = getattr(planner, "last_action_probs", None)
+        probs_known = probs is not None
+        obs, reward, terminated, truncated, info = env.step(action)
+        record.record(action, reward, probs)
+        if terminated or truncated:
+            return record, probs_known, info
+
+
+def _play_network_lockstep(config: CollectConfig, episodes: list[int], seeds: list[int],
+                           specs: list[str]) -> tuple[list[_EpisodeRecorder], list[bool], list[dict]]:
+    """All episodes of the shard in lock-step: one batched forward per checkpoint per decision."""
+    import torch
+
+    from offripp.nets import observations_to_input
+    from offripp.planners.catnipp import load_catnipp
+
+    nets = {spec: load_catnipp(spec.split(":", 1)[1]) for spec in sorted(set(specs))}
+    envs = [_make_env(config) for _ in episodes]
+    observations = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+    records = [_EpisodeRecorder(env, e, s) for env, e, s in zip(envs, episodes, seeds)]
+    infos: list[dict] = [{} for _ in episodes]
+    hidden = torch.zeros(len(episodes), 128)
+    cell = torch.zeros(len(episodes), 128)
+    active = list(range(len(episodes)))
+    with torch.no_grad():
+        while active:
+            still = []
+            for spec, net in nets.items():
+                lanes = [i for i in active if specs[i] == spec]
+                if not lanes:
+                    continue
+                index = torch.as_tensor(lanes)
+                x = observations_to_input([observations[i] for i in lanes], hidden[index], cell[index])
+                log_probs, _, out = net(x)
+                hidden[index], cell[index] = out.hidden, out.cell
+                probs = log_probs.exp().numpy()
+                actions = probs.argmax(axis=1)  # the greedy variant, as the paper's datasets
+                for j, i in enumerate(lanes):
+                    observations[i], reward, terminated, truncated, info = envs[i].step(int(actions[j]))
+                    records[i].record(int(actions[j]), reward, probs[j])
+                    if terminated or truncated:
+                        infos[i] = info
+                    else:
+                        still.append(i)
+            active = sorted(still)
+    return records, [True] * len(episodes), infos
+
+
+# ----------------------------------------------------------------------------- driver
+def collect(config: CollectConfig, directory: str | Path, ray_address: str | None = None,
+            progress: bool = True) -> dict[str, Any]:
+    """Collect (or resume collecting) ``config`` into ``directory``; returns the manifest."""
+    config.validate()
+    validate_method(resolve_behaviour(config.behaviour, 0))
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "manifest.json").exists():
+        manifest = read_manifest(out)
+        if manifest.get("config") != config.identity():
+            raise DatasetError(f"{out} holds a dataset collected with another configuration; "
+                               "use the same options to resume, or another --out")
+        manifest["shards"] = _verified_shards(out, manifest)
+    else:
+        manifest = {"format": DATASET_FORMAT, "created_by": f"offripp {__version__}",
+                    "behaviour": config.behaviour, "config": config.identity(),
+                    "num_shards": config.num_shards, "episodes": config.episodes, "shards": {},
+                    "complete": False}
+    write_manifest(out, manifest)
+    config.save(out / "collect_config.json")
+    todo = [i for i in range(config.num_shards) if f"{i:05d}" not in manifest["shards"]]
+    bar = tqdm(total=config.episodes, initial=config.episodes - sum(_shard_size(config, i) for i in todo),
+               desc=f"collect {config.behaviour}", unit="ep", disable=not progress)
+    started = time.perf_counter()
+    done_now = 0
+
+    def finished(entry: dict[str, Any]) -> None:
+        nonlocal done_now
+        manifest["shards"][f"{entry['shard']:05d}"] = entry
+        write_manifest(out, manifest)
+        count = entry["episodes"][1] - entry["episodes"][0]
+        done_now += count
+        bar.update(count)
+        bar.set_postfix(ep_per_s=f"{done_now / max(time.perf_counter() - started, 1e-9):.2f}")
+
+    config_dict = config.to_dict()
+    try:
+        for entry in run_tasks(collect_shard, [(config_dict, shard, str(out)) for shard in todo],
+                               config.workers, ray_address):
+            finished(entry)
+    finally:
+        bar.close()
+    manifest["complete"] = len(manifest["shards"]) == config.num_shards
+    write_manifest(out, manifest)
+    return manifest
+
+
+def _shard_size(config: CollectConfig, shard: int) -> int:
+    start = shard * config.episodes_per_shard
+    return min(start + config.episodes_per_shard, config.episodes) - start
+
+
+def _verified_shards(directory: Path, manifest: dict[str, Any]) -> dict[str, Any]:
+    """Manifest entries whose shard file is intact; a damaged one is dropped (recollected)."""
+    kept = {}
+    for key, entry in manifest["shards"].items():
+        try:
+            load_shard(directory, entry, verify=True)
+        except DatasetError:
+            continue
+        kept[key] = entry
+    return kept

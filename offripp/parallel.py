@@ -1,0 +1,82 @@
+"""Run independent tasks in local worker processes or on a Ray cluster, results as they finish.
+
+Used by evaluation (one task per episode) and collection (one task per shard). Workers are
+spawned with BLAS/OpenMP pinned to one thread each: one task per core, no oversubscription,
+and planning times that are comparable between methods.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
+from functools import lru_cache
+from multiprocessing import get_context
+from typing import Any, Callable, Iterator, Sequence
+
+from threadpoolctl import ThreadpoolController
+
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@lru_cache(maxsize=1)
+def blas_controller() -> ThreadpoolController:
+    """The process-wide threadpoolctl controller (inspecting the libraries costs ~2 ms, once).
+    Use ``with blas_controller().limit(limits=1, user_api="blas"):`` around small dense
+    linear algebra, where extra BLAS threads only contend."""
+    return ThreadpoolController()
+
+
+@contextmanager
+def single_threaded_children() -> Iterator[None]:
+    """Processes started inside the block inherit one-thread BLAS/OpenMP settings."""
+    saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+    os.environ.update({name: "1" for name in _THREAD_VARIABLES})
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], workers: int = 0,
+              ray_address: str | None = None) -> Iterator[Any]:
+    """Yield ``fn(*task)`` for every task, in completion order.
+
+    ``workers``: local processes (0 = one per core, 1 = in this process). ``ray_address``:
+    'auto', a cluster address or 'local' to run on Ray instead (optional extra).
+    """
+    if not tasks:
+        return
+    if ray_address:
+        try:
+            import ray
+        except ImportError:
+            raise RuntimeError("--ray needs the optional extra: pip install 'offripp[ray]'") from None
+        if not ray.is_initialized():
+            ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
+                     runtime_env={"env_vars": {name: "1" for name in _THREAD_VARIABLES}})
+        remote = ray.remote(num_cpus=1)(fn)
+        pending = [remote.remote(*task) for task in tasks]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+        return
+    count = min(workers or os.cpu_count() or 1, len(tasks))
+    if count == 1:
+        for task in tasks:
+            yield fn(*task)
+        return
+    with single_threaded_children():
+        with ProcessPoolExecutor(max_workers=count, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(fn, *task) for task in tasks]
+            try:
+                for future in as_completed(futures):
+                    yield future.result()
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
