@@ -89,8 +89,10 @@ class PPOConfig(ConfigBase):
 PPO_PRESETS: dict[str, PPOConfig] = {
     "reference": PPOConfig(),
     # A few minutes on 2 cores: small graphs, small batches; for smoke tests and demos.
+    # A round yields ~145-175 transitions (16 short episodes), so the batch must be well
+    # below that or no update ever happens (a round's leftover transitions are dropped).
     "quick": PPOConfig(total_episodes=128, episodes_per_round=16, nodes_range=(40, 60),
-                       budget_range=(2.0, 3.0), batch_size=256, epochs=4, lr=3e-4,
+                       budget_range=(2.0, 3.0), batch_size=64, epochs=4, lr=3e-4,
                        snapshot_every=32),
 }
 
@@ -102,7 +104,7 @@ def ppo_preset(name: str) -> PPOConfig:
 
 
 class TrainingDiverged(RuntimeError):
-    """A loss became NaN or infinite; no checkpoint is written from that state."""
+    """A loss or gradient norm became NaN or infinite; no checkpoint is written from that state."""
 
 
 # ----------------------------------------------------------------------------- rollout
@@ -274,11 +276,16 @@ def ppo_update(net: CatnippNet, optimizer: torch.optim.Optimizer, config: PPOCon
             entropy = -(probs * log_probs).sum(dim=-1).mean()
             loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * entropy
             if not torch.isfinite(loss):
-                raise TrainingDiverged(f"PPO loss became {float(loss)} (policy {float(policy_loss)}, "
-                                       f"value {float(value_loss)}); stopping without writing a checkpoint")
+                raise TrainingDiverged(f"PPO loss became {loss.item()} (policy {policy_loss.item()}, "
+                                       f"value {value_loss.item()}); stopping without writing a checkpoint")
             optimizer.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+            grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+            if not torch.isfinite(grad_norm):
+                # Clipping an infinite norm scales the gradient by 0 (inf * 0 = NaN): the
+                # step would write NaN weights into the next checkpoint.
+                raise TrainingDiverged(f"PPO gradient norm became {grad_norm.item()} (loss {loss.item()}); "
+                                       "stopping without writing a checkpoint")
             optimizer.step()
             totals["policy_loss"] += policy_loss.item()
             totals["value_loss"] += value_loss.item()
