@@ -4,6 +4,8 @@ Sub-commands:
   evaluate   run methods on the seeded evaluation instances; write results.csv, summary.md, pictures
   replay     drive a route (JSON list of nodes) on an instance (JSON) and print Tr(P), RMSE, budget
   instance   write an evaluation instance as JSON (to replay routes or feed another implementation)
+  collect    collect an offline dataset with any behaviour (crash-safe shards, resumable)
+  dataset    info, validate or export-minari an offline dataset
   train      train a policy (online PPO for now); resumable with --resume RUN
   plot       learning curve of a training run
   bench      speed benchmarks against straightforward reference implementations
@@ -132,6 +134,98 @@ def _cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_collect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "collect", help="collect an offline dataset",
+        description="Collect episodes with a behaviour into DIR as crash-safe shards (see README, dataset "
+                    "format). An interrupted collection (Ctrl-C, kill) resumed with the same command continues "
+                    "and produces exactly the dataset an uninterrupted run would have.")
+    p.add_argument("--behaviour", help="greedy | raor | catnipp:PATH | medium | expert | module:Class (default greedy)")
+    p.add_argument("--preset", default="quick", help="quick (300 episodes, default) or paper (18,500)")
+    p.add_argument("--config", type=Path, help="CollectConfig JSON file (overrides --preset)")
+    p.add_argument("--episodes", type=int, help="number of episodes")
+    p.add_argument("--seed", type=int, help="base seed (default 0)")
+    p.add_argument("--budget-range", nargs=2, type=float, metavar=("LOW", "HIGH"), help="budget range (default 6 8)")
+    p.add_argument("--nodes", type=int, help="random PRM points per episode (default 400)")
+    p.add_argument("--k", type=int, help="neighbour slots incl. the node itself (default 20)")
+    p.add_argument("--episodes-per-shard", type=int, help="episodes per shard (default 100; quick 50)")
+    p.add_argument("--workers", type=int, help="local worker processes (0 = one per core, 1 = in-process)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster: 'auto', an address, or 'local'")
+    p.add_argument("--out", type=Path, required=True, help="dataset folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_collect)
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from offripp.data.collect import COLLECT_PRESETS, CollectConfig, collect
+
+    if args.config:
+        config = CollectConfig.load(args.config)
+    else:
+        if args.preset not in COLLECT_PRESETS:
+            raise ValueError(f"unknown preset {args.preset!r}; choose from {', '.join(COLLECT_PRESETS)}")
+        config = CollectConfig.from_dict(COLLECT_PRESETS[args.preset].to_dict())
+    changes = {name: value for name, value in (("behaviour", args.behaviour), ("episodes", args.episodes),
+                                               ("seed", args.seed), ("workers", args.workers),
+                                               ("episodes_per_shard", args.episodes_per_shard)) if value is not None}
+    env_changes = {name: value for name, value in (("num_nodes", args.nodes), ("k", args.k),
+                                                   ("budget_range", tuple(args.budget_range) if args.budget_range else None))
+                   if value is not None}
+    if env_changes:
+        changes["env"] = config.env.replace(**env_changes)
+    config = config.replace(**changes)
+    manifest = collect(config, args.out, ray_address=args.ray, progress=not args.quiet)
+    done = sum(e["episodes"][1] - e["episodes"][0] for e in manifest["shards"].values())
+    print(f"{args.out}: {done} of {config.episodes} episodes in {len(manifest['shards'])} shards"
+          + ("" if manifest["complete"] else " (incomplete: run the same command again to resume)"))
+    return 0
+
+
+def _add_dataset(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("dataset", help="inspect, validate or export an offline dataset")
+    verbs = p.add_subparsers(dest="verb", required=True, metavar="VERB")
+    info = verbs.add_parser("info", help="counts, budgets, returns and the behaviour's performance")
+    info.add_argument("directory", type=Path)
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    info.set_defaults(func=_cmd_dataset_info)
+    validate = verbs.add_parser("validate", help="verify checksums and structure; non-zero exit on any problem")
+    validate.add_argument("directory", type=Path)
+    validate.set_defaults(func=_cmd_dataset_validate)
+    export = verbs.add_parser("export-minari", help="write a Minari dataset (pip install 'offripp[minari]')")
+    export.add_argument("directory", type=Path)
+    export.add_argument("--id", required=True, help="Minari dataset id, e.g. offripp/light-expert-v0")
+    export.add_argument("--root", type=Path, help="Minari datasets folder (default: MINARI_DATASETS_PATH or ~/.minari)")
+    export.set_defaults(func=_cmd_dataset_export)
+
+
+def _cmd_dataset_info(args: argparse.Namespace) -> int:
+    from offripp.data.reader import dataset_info, format_dataset_info
+
+    info = dataset_info(args.directory)
+    print(json.dumps(info) if args.json else format_dataset_info(info))
+    return 0
+
+
+def _cmd_dataset_validate(args: argparse.Namespace) -> int:
+    from offripp.data.reader import validate_dataset
+
+    problems = validate_dataset(args.directory)
+    for problem in problems:
+        print(f"offripp: {problem}", file=sys.stderr)
+    if problems:
+        return 1
+    print(f"{args.directory}: valid")
+    return 0
+
+
+def _cmd_dataset_export(args: argparse.Namespace) -> int:
+    from offripp.data.minari_export import export_minari
+
+    path = export_minari(args.directory, dataset_id=args.id, minari_root=args.root)
+    print(f"wrote Minari dataset {args.id} to {path}")
+    return 0
+
+
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train", help="train a policy",
@@ -193,7 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n", 1)[1])
     parser.add_argument("--version", action="version", version=f"offripp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_evaluate, _add_replay, _add_instance, _add_train, _add_plot, _add_bench):
+    for add in (_add_evaluate, _add_replay, _add_instance, _add_collect, _add_dataset, _add_train, _add_plot,
+                _add_bench):
         add(sub)
     return parser
 

@@ -102,7 +102,7 @@ register_planner("greedy", GreedyPlanner)
 register_planner("raor", RAOrPlanner)
 
 
-def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int = 1) -> Planner:
+def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int | None = None) -> Planner:
     # Imported lazily: torch is only needed when a learned planner is used.
     from offripp.planners.catnipp import CatnippPlanner
 

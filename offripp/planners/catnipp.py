@@ -30,7 +30,7 @@ class CatnippPlanner:
 
     uses_pos_encoding = True
 
-    def __init__(self, path: str | Path, mode: str = "greedy", seed: int = 0, threads: int | None = 1) -> None:
+    def __init__(self, path: str | Path, mode: str = "greedy", seed: int = 0, threads: int | None = None) -> None:
         if mode not in ("greedy", "sample"):
             raise ValueError(f"mode must be 'greedy' or 'sample', got {mode!r}")
         self.path = Path(path)
@@ -42,6 +42,8 @@ class CatnippPlanner:
         self.generator = torch.Generator().manual_seed(self.seed)
 
     def reset(self, obs: dict[str, Any], env: Any = None) -> None:
+        # threads=None leaves torch's process-wide setting alone (evaluation workers are
+        # spawned with one thread each already).
         if self.threads:
             torch.set_num_threads(self.threads)
         self.hidden, self.cell = self.net.initial_state(1)
