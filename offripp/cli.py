@@ -124,6 +124,17 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     env.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     env.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     env.set_defaults(func=_cmd_bench_env)
+    policy = bench.add_parser(
+        "policy", help="CAtNIPP network: decisions/s at batch 1 vs lock-step batches, PPO transitions/s",
+        description="Forward passes of the CAtNIPP network one environment at a time (the reference's way) "
+                    "and in lock-step batches, side by side in one run, plus the transitions/s of a PPO update.")
+    policy.add_argument("--nodes", type=int, default=400, help="random PRM points (default 400)")
+    policy.add_argument("--batch", type=int, default=32, help="lock-step batch size (default 32)")
+    policy.add_argument("--ppo-batch", type=int, default=256, help="transitions per PPO update (default 256)")
+    policy.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    policy.add_argument("--device", default="cpu", help="torch device (default cpu; e.g. cuda)")
+    policy.add_argument("--json", action="store_true", help="print one JSON object")
+    policy.set_defaults(func=_cmd_bench_policy)
 
 
 def _cmd_bench_env(args: argparse.Namespace) -> int:
@@ -278,6 +289,15 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.run}: no log.csv (is this a training run folder?)")
     out = plot_learning_curve(log, args.out or args.run / "learning_curve.png", title=str(args.run))
     print(f"wrote {out}")
+    return 0
+
+
+def _cmd_bench_policy(args: argparse.Namespace) -> int:
+    from offripp.bench.policy_bench import format_policy_bench, run_policy_bench
+
+    result = run_policy_bench(num_nodes=args.nodes, batch=args.batch, ppo_batch=args.ppo_batch,
+                              threads=args.threads, device=args.device)
+    print(json.dumps(result) if args.json else format_policy_bench(result))
     return 0
 
 
