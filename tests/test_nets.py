@@ -465,3 +465,35 @@ def test_save_is_atomic(tmp_path, net, monkeypatch):
     save_checkpoint({**_payload(net), "round": 3}, path)
     assert load_checkpoint(path)["round"] == 3
     assert sorted(os.listdir(tmp_path)) == ["last.pt"]
+
+
+def test_forward_sequence_equals_step_by_step():
+    """forward_sequence (encoder/decoder batched over time, LSTM stepped) == forward per step."""
+    from offripp.envs.light import LightIntensityEnv
+    from offripp.nets import CatnippNet, NetInput, observations_to_input
+
+    torch.manual_seed(3)
+    net = CatnippNet().eval()
+    steps, batch = 4, 2
+    sequences = []
+    for b in range(batch):
+        env = LightIntensityEnv(num_nodes=30, budget_range=(3.0, 3.0))
+        obs, _ = env.reset(seed=b)
+        seq = [obs]
+        for _ in range(steps - 1):
+            obs, *_ = env.step(int(np.flatnonzero(obs["action_mask"])[0]))
+            seq.append(obs)
+        sequences.append(seq)
+    with torch.no_grad():
+        expected = []
+        for seq in sequences:
+            hidden, cell = net.initial_state(1)
+            for obs in seq:
+                out = net.trunk(observations_to_input([obs], hidden, cell))
+                hidden, cell = out.hidden, out.cell
+                expected.append(out.decision[0])
+        flat = [obs for seq in sequences for obs in seq]
+        x = observations_to_input(flat, *net.initial_state(len(flat)))
+        x = NetInput(**{**vars(x), "hidden": torch.zeros(batch, 128), "cell": torch.zeros(batch, 128)})
+        got = net.trunk.forward_sequence(x, steps).decision
+    torch.testing.assert_close(got, torch.stack(expected), atol=1e-5, rtol=1e-5)

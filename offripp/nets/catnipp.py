@@ -177,6 +177,39 @@ class CatnippTrunk(nn.Module):
         return TrunkOutput(decision, slots, hidden, cell)
 
 
+    def forward_sequence(self, x: NetInput, steps: int) -> TrunkOutput:
+        """Run whole sequences: ``x`` holds B*T decisions laid out (B, T) row-major, and
+        ``x.hidden``/``x.cell`` (B, D) are the states before each sequence's first step.
+
+        The encoder and decoder run on all B*T decisions at once; only the LSTM runs step by
+        step, so the state at every step is computed by this network from the sequence
+        itself (no stored behaviour state). Equals calling ``forward`` step by step.
+        Returns per-decision outputs (B*T rows; ``hidden``/``cell`` after each step).
+        """
+        total, n, _ = x.node_features.shape
+        batch = total // steps
+        embedded = torch.cat([self.destination_embedding(x.node_features[:, :1]),
+                              self.node_embedding(x.node_features[:, 1:])], dim=1)
+        embedded = embedded + self.pos_embedding(x.pos_encoding)
+        encoded = self.encoder(embedded, x.node_valid)
+        threshold = torch.full_like(x.budget_feature, ADAPTIVE_THRESHOLD)
+        nodes = self.budget_fusion(torch.cat([encoded, x.budget_feature, threshold], dim=-1))
+        rows = torch.arange(total, device=nodes.device)
+        slots = nodes[rows[:, None], x.neighbor_slots]
+        lstm_input = nodes[rows, x.current].view(batch, steps, -1)
+        hidden, cell = x.hidden, x.cell
+        hiddens, cells = [], []
+        for t in range(steps):
+            hidden, cell = self.lstm(lstm_input[:, t], (hidden, cell))
+            hiddens.append(hidden)
+            cells.append(cell)
+        hidden_all = torch.stack(hiddens, dim=1).reshape(total, -1)
+        cell_all = torch.stack(cells, dim=1).reshape(total, -1)
+        query = self.query(torch.cat([hidden_all, nodes[:, 0]], dim=-1))[:, None, :]
+        decision = self.decoder(query, slots, x.action_mask)[:, 0]
+        return TrunkOutput(decision, slots, hidden_all, cell_all)
+
+
 class PointerHead(nn.Module):
     """Single-head pointer: logits_j = 10 tanh((q W_q) . (M_j W_k) / sqrt(D)), masked, log-softmax."""
 
