@@ -6,6 +6,7 @@ Method specs (used by ``offripp evaluate --methods`` and later ``collect --behav
 * ``raor`` or ``raor:iterations=200,horizon=...`` - randomised anytime orienteering with
   keyword overrides;
 * ``catnipp:PATH`` or ``catnipp:path=PATH,mode=sample`` - a trained CAtNIPP checkpoint;
+* ``offripp:RUN`` (or ``offripp:path=RUN,tau=0.2``) and ``bc:RUN`` - offline-trained runs;
 * ``package.module:ClassName`` - any importable class implementing :class:`Planner`.
 
 Register more with :func:`register_planner`.
@@ -102,14 +103,35 @@ register_planner("greedy", GreedyPlanner)
 register_planner("raor", RAOrPlanner)
 
 
-def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int | None = None) -> Planner:
+def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int | None = None, **options: Any) -> Planner:
     # Imported lazily: torch is only needed when a learned planner is used.
     from offripp.planners.catnipp import CatnippPlanner
 
-    return CatnippPlanner(path, mode=mode, seed=seed, threads=threads)
+    return CatnippPlanner(path, mode=mode, seed=seed, threads=threads, **options)
 
 
 register_planner("catnipp", _catnipp)
+
+
+def _offripp(path: str, tau: float | None = None, threshold_rule: str | None = None) -> Planner:
+    from offripp.algos.offripp import OffRIPPPlanner
+
+    return OffRIPPPlanner(path, tau=tau, threshold_rule=threshold_rule)
+
+
+def _bc(path: str, mode: str = "greedy", seed: int = 0) -> Planner:
+    from pathlib import Path
+
+    from offripp.planners.catnipp import CatnippPlanner
+
+    model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
+    planner = CatnippPlanner(model, mode=mode, seed=seed)
+    planner.name = f"bc:{path}"
+    return planner
+
+
+register_planner("offripp", _offripp)
+register_planner("bc", _bc)
 
 __all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "make_planner", "register_planner", "available_planners",
            "UnknownMethodError", "validate_method"]
