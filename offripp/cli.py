@@ -239,24 +239,72 @@ def _cmd_dataset_export(args: argparse.Namespace) -> int:
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "train", help="train a policy",
-        description="Train a policy. --algo ppo: online PPO of the CAtNIPP network (preset 'reference' = "
-                    "the CAtNIPP recipe, 'quick' = a small smoke-test run). RUN gets config.json, log.csv, "
-                    "last.pt (full state after every round) and snapshots/ep*.pt (weights). A killed run "
-                    "continues exactly with --resume RUN.")
-    p.add_argument("--algo", default="ppo", choices=["ppo"], help="training algorithm (default ppo)")
-    p.add_argument("--preset", default="reference", help="config preset: reference (default) or quick")
-    p.add_argument("--config", type=Path, help="PPOConfig JSON file (overrides --preset)")
-    p.add_argument("--episodes", type=int, help="total training episodes")
+        "train", help="train a policy online (ppo) or from a dataset (offripp, bc, ppo-offline)",
+        description="Train a policy. --algo ppo: online PPO of the CAtNIPP network (preset 'reference' = the "
+                    "CAtNIPP recipe, 'quick' = a small smoke-test run); RUN gets config.json, log.csv, last.pt "
+                    "(full state after every round) and snapshots/ep*.pt, and a killed run continues exactly with "
+                    "--resume RUN. --algo offripp | bc | ppo-offline --dataset DIR: offline training from a "
+                    "collected dataset; RUN gets config.json, log.csv and model.pt.")
+    p.add_argument("--algo", default="ppo", choices=["ppo", "offripp", "bc", "ppo-offline"],
+                   help="training algorithm (default ppo)")
+    p.add_argument("--dataset", type=Path, help="dataset folder (offline algorithms)")
+    p.add_argument("--preset", default="reference", help="PPO config preset: reference (default) or quick")
+    p.add_argument("--config", type=Path, help="config JSON file of the algorithm (PPOConfig, OffRIPPConfig, BCConfig)")
+    p.add_argument("--episodes", type=int, help="total training episodes (ppo)")
+    p.add_argument("--epochs", type=float, help="passes over the dataset (offline algorithms; default 1)")
+    p.add_argument("--tau", type=float, help="OffRIPP threshold in (0, 1)")
+    p.add_argument("--threshold-rule", choices=["absolute", "relative"], help="OffRIPP threshold rule")
     p.add_argument("--seed", type=int, help="training seed")
+    p.add_argument("--threads", type=int, help="torch threads (1 is fastest on a shared machine)")
     p.add_argument("--out", type=Path, help="run folder for a new run")
-    p.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in RUN where it stopped")
-    p.add_argument("--max-rounds", type=int, help="stop after this many rounds (resume later)")
+    p.add_argument("--resume", type=Path, metavar="RUN", help="continue the PPO run in RUN where it stopped")
+    p.add_argument("--max-rounds", type=int, help="stop after this many rounds (ppo; resume later)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    if args.algo == "ppo":
+        return _train_online_ppo(args)
+    if args.dataset is None or args.out is None:
+        raise ValueError(f"--algo {args.algo} needs --dataset DIR and --out RUN")
+    from offripp.data.reader import OfflineDataset
+    from offripp.data.sequences import dataset_sequences
+
+    dataset = OfflineDataset(args.dataset)
+    metadata = {"path": str(args.dataset), "behaviour": dataset.behaviour, "episodes": dataset.num_episodes,
+                "transitions": dataset.num_transitions}
+    common = {name: value for name, value in (("seed", args.seed), ("threads", args.threads)) if value is not None}
+    seed = args.seed or 0
+    episodes = lambda epoch: dataset_sequences(dataset, epoch, seed)  # noqa: E731
+    if args.algo == "offripp":
+        from offripp.algos.offripp import OffRIPPConfig, train_offripp
+
+        config = OffRIPPConfig.load(args.config) if args.config else OffRIPPConfig()
+        changes = {**common, **{name: value for name, value in (("epochs", args.epochs), ("tau", args.tau),
+                                                                ("threshold_rule", args.threshold_rule))
+                                if value is not None}}
+        path = train_offripp(config.replace(**changes), episodes, args.out, dataset.num_transitions,
+                             progress=not args.quiet, metadata=metadata)
+    elif args.algo == "bc":
+        from offripp.algos.bc import BCConfig, train_bc
+
+        config = BCConfig.load(args.config) if args.config else BCConfig()
+        changes = {**common, **({"epochs": args.epochs} if args.epochs is not None else {})}
+        path = train_bc(config.replace(**changes), episodes, args.out, dataset.num_transitions,
+                        progress=not args.quiet, metadata=metadata)
+    else:
+        from offripp.algos.ppo import PPOConfig, ppo_preset
+        from offripp.algos.ppo_offline import train_ppo_offline
+
+        config = PPOConfig.load(args.config) if args.config else ppo_preset("reference")
+        path = train_ppo_offline(config.replace(**common), episodes, args.out, dataset.num_transitions,
+                                 epochs=args.epochs or 1.0, progress=not args.quiet, metadata=metadata)
+    print(f"model: {path}")
+    return 0
+
+
+def _train_online_ppo(args: argparse.Namespace) -> int:
     from offripp.algos.ppo import PPOConfig, ppo_preset, train_ppo
 
     if args.resume:
@@ -265,8 +313,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if args.out is None:
             raise ValueError("give --out RUN for a new run (or --resume RUN to continue one)")
         config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset)
-        changes = {name: value for name, value in (("total_episodes", args.episodes), ("seed", args.seed))
-                   if value is not None}
+        changes = {name: value for name, value in (("total_episodes", args.episodes), ("seed", args.seed),
+                                                   ("threads", args.threads)) if value is not None}
         config = config.replace(**changes)
         last = train_ppo(config, args.out, progress=not args.quiet, max_rounds=args.max_rounds)
     print(f"checkpoint: {last}")

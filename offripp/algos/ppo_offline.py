@@ -1,0 +1,102 @@
+"""CAtNIPP trained offline (paper Sec. V-C baseline): the online PPO update of
+:mod:`offripp.algos.ppo`, run on a dataset's trajectories as if they were its own rollouts,
+with no environment interaction.
+
+Faithful on purpose (the paper uses it to show that naive offline RL fails): each batch of
+whole episodes is treated like a PPO rollout batch. The network computes, without gradient,
+its LSTM states (the pre-step (h, c) of every decision, which then enter the update as
+fixed inputs, as in online PPO), its values V(s_t) and V(s_{t+1}); advantages are the
+reference's one-step TD r + gamma V(s') - V(s), value targets the return-to-go; "old"
+log-probabilities are the learner's own (the reference's choice), so the importance ratio
+never sees the behaviour policy. Then the clipped PPO epochs of ``ppo_update``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from pathlib import Path
+from typing import Callable, Iterable
+
+import torch
+from tqdm.auto import tqdm
+
+from offripp.algos.offripp import episode_batches
+from offripp.algos.ppo import PPOConfig, ppo_update
+from offripp.data.sequences import EpisodeSequence, SequenceBatch
+from offripp.nets import CatnippNet, NetInput
+from offripp.nets.checkpoint import save_checkpoint
+
+
+def batch_as_rollout(net: CatnippNet, batch: SequenceBatch, gamma: float):
+    """(NetInput of the real decisions with pre-step LSTM states, actions, advantages, returns)."""
+    x, steps = batch.x, batch.steps
+    with torch.no_grad():
+        out = net.trunk.forward_sequence(x, steps)
+        values = net.value(out.decision).view(-1, steps)
+        hidden = out.hidden.view(-1, steps, out.hidden.shape[-1])
+        cell = out.cell.view(-1, steps, out.cell.shape[-1])
+        # the state *before* decision t is the state after decision t - 1 (zeros at t = 0)
+        pre_hidden = torch.cat([torch.zeros_like(hidden[:, :1]), hidden[:, :-1]], dim=1).reshape(-1, hidden.shape[-1])
+        pre_cell = torch.cat([torch.zeros_like(cell[:, :1]), cell[:, :-1]], dim=1).reshape(-1, cell.shape[-1])
+    valid = batch.step_valid
+    last = torch.arange(steps)[None, :] == (batch.lengths[:, None] - 1)
+    next_values = torch.cat([values[:, 1:], values[:, -1:]], dim=1)
+    next_values = torch.where(last & batch.terminated[:, None], torch.zeros_like(next_values), next_values)
+    advantages = batch.rewards + gamma * next_values - values
+    returns = torch.zeros_like(values)
+    running = torch.where(batch.terminated, torch.zeros(len(values)),
+                          values.gather(1, batch.lengths[:, None].clamp(max=steps - 1))[:, 0])
+    for t in range(steps - 1, -1, -1):
+        running = torch.where(valid[:, t], batch.rewards[:, t] + gamma * running, running)
+        returns[:, t] = running
+    rows = valid.reshape(-1)
+    picked = NetInput(node_features=x.node_features[rows], pos_encoding=x.pos_encoding[rows],
+                      budget_feature=x.budget_feature[rows], current=x.current[rows],
+                      neighbor_slots=x.neighbor_slots[rows], action_mask=x.action_mask[rows],
+                      hidden=pre_hidden[rows], cell=pre_cell[rows],
+                      node_valid=None if x.node_valid is None else x.node_valid[rows])
+    return picked, batch.actions.reshape(-1)[rows], advantages.reshape(-1)[rows], returns.reshape(-1)[rows]
+
+
+def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Iterable[EpisodeSequence]],
+                      run_dir: str | Path, num_transitions: int, epochs: float = 1.0, progress: bool = True,
+                      metadata: dict | None = None) -> Path:
+    """PPO on dataset batches of about ``config.batch_size`` transitions; writes model.pt."""
+    config.validate()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    config.save(run / "config.json")
+    torch.manual_seed(config.seed)
+    net = CatnippNet()
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay)
+    generator = torch.Generator().manual_seed(config.seed)
+    budget = int(math.ceil(epochs * num_transitions))
+    seen = updates = epoch = 0
+    started = time.perf_counter()
+    with (run / "log.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["update", "epoch", "policy_loss", "value_loss", "entropy", "transitions", "wall_s"])
+        with tqdm(total=budget, desc="ppo-offline", unit="tr", disable=not progress) as bar:
+            while seen < budget:
+                for batch in episode_batches(episodes_per_epoch(epoch), config.batch_size):
+                    x, actions, advantages, returns = batch_as_rollout(net, batch, config.gamma)
+                    losses = ppo_update(net, optimizer, config, x, actions, torch.zeros_like(advantages),
+                                        advantages, returns, generator)
+                    scheduler.step()
+                    updates += 1
+                    seen += len(actions)
+                    bar.update(len(actions))
+                    writer.writerow([updates, epoch, losses["policy_loss"], losses["value_loss"], losses["entropy"],
+                                     seen, time.perf_counter() - started])
+                    if seen >= budget:
+                        break
+                epoch += 1
+    return save_checkpoint({"architecture": CatnippNet.architecture, "model": net.state_dict(),
+                            "algo": "ppo-offline", "config": config.to_dict(), "updates": updates,
+                            "transitions": seen, "wall_s": time.perf_counter() - started,
+                            "dataset": metadata or {}}, run / "model.pt")
