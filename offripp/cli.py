@@ -8,6 +8,7 @@ Sub-commands:
   dataset    info, validate or export-minari an offline dataset
   train      train a policy (online PPO for now); resumable with --resume RUN
   plot       learning curve of a training run
+  reproduce  the paper's Table I pipeline (datasets, offline training, one evaluation), resumable
   bench      speed benchmarks against straightforward reference implementations
 """
 
@@ -349,6 +350,34 @@ def _cmd_bench_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_reproduce(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("reproduce", help="reproduce the paper's Table I (resumable)")
+    what = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    table = what.add_parser(
+        "table1", help="datasets -> OffRIPP, BC, offline PPO -> one evaluation with greedy and RAOr",
+        description="Collect (or reuse) a dataset per behaviour, train OffRIPP, BC and offline PPO on each, "
+                    "evaluate all of them, the behaviours, greedy planning and RAOr on the same instances, and "
+                    "write DIR/table1.md and DIR/table1.csv. A killed run continues where it stopped.")
+    table.add_argument("--preset", default="quick", help="quick (default, 2 CPU cores) or paper")
+    table.add_argument("--config", type=Path, help="ReproduceConfig JSON file (overrides --preset)")
+    table.add_argument("--behaviours", nargs="+", help="datasets to use (default: the preset's)")
+    table.add_argument("--out", type=Path, default=Path("runs/table1"), help="output folder")
+    table.add_argument("--quiet", action="store_true", help="no progress bars")
+    table.set_defaults(func=_cmd_reproduce_table1)
+
+
+def _cmd_reproduce_table1(args: argparse.Namespace) -> int:
+    from offripp.eval.reproduce import ReproduceConfig, reproduce_preset, reproduce_table1
+
+    config = ReproduceConfig.load(args.config) if args.config else reproduce_preset(args.preset)
+    if args.behaviours:
+        config = config.replace(behaviours=list(args.behaviours))
+    path = reproduce_table1(config, args.out, progress=not args.quiet)
+    print(path.read_text())
+    print(f"wrote {path} and {path.with_suffix('.csv')}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="offripp", description="Offline RL for informative path planning (OffRIPP).",
@@ -356,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"offripp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_evaluate, _add_replay, _add_instance, _add_collect, _add_dataset, _add_train, _add_plot,
-                _add_bench):
+                _add_reproduce, _add_bench):
         add(sub)
     return parser
 

@@ -1,0 +1,203 @@
+"""Reproduce the paper's Table I pipeline: datasets -> offline training -> one evaluation.
+
+``offripp reproduce table1 --preset quick|paper --out DIR``:
+
+1. collect (or reuse) one dataset per behaviour into ``DIR/datasets/<behaviour>``;
+2. train OffRIPP, BC and offline PPO on each into ``DIR/runs/<behaviour>/<algo>``;
+3. evaluate every trained model, the behaviour itself, greedy planning and RAOr on the same
+   seeded instances at every budget (``DIR/eval``);
+4. write ``DIR/table1.md`` and ``DIR/table1.csv`` in the paper's layout (mean ± std of final
+   Tr(P)).
+
+Every step is skipped when its artifact is complete, so a killed reproduction continues
+where it stopped (collection itself resumes shard by shard). Each artifact's config is saved
+beside it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from offripp.config import ConfigBase, ConfigError, EnvConfig, EvalConfig
+
+ALGOS = ("offripp", "bc", "ppo-offline")
+ROW_NAMES = {"behaviour": "Behavior Policy (Dataset)", "ppo-offline": "CAtNIPP (Offline Trained)",
+             "bc": "BC", "offripp": "OffRIPP"}
+
+
+@dataclass
+class ReproduceConfig(ConfigBase):
+    """Scale of a Table I reproduction."""
+
+    behaviours: list[str] = field(default_factory=lambda: ["expert", "medium", "greedy"])
+    dataset_episodes: int = 18500
+    episodes_per_shard: int = 100
+    env: EnvConfig = field(default_factory=EnvConfig)
+    epochs: float = 1.0
+    tau: float = 0.3
+    threshold_rule: str = "relative"
+    eval_episodes: int = 50
+    budgets: list[float] = field(default_factory=lambda: [6.0, 8.0, 10.0])
+    raor: str = "raor"
+    seed: int = 0
+    threads: int = 1
+    workers: int = 0
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ReproduceConfig":
+        data = dict(data)
+        env = data.pop("env", {})
+        config = super().from_dict(data)
+        config.env = env if isinstance(env, EnvConfig) else EnvConfig.from_dict(env)
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        if not self.behaviours:
+            raise ConfigError("ReproduceConfig.behaviours must name at least one behaviour")
+        if self.dataset_episodes < 1 or self.eval_episodes < 1:
+            raise ConfigError("ReproduceConfig.dataset_episodes and eval_episodes must be >= 1")
+        self.env.validate()
+
+
+REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
+    # 2 CPU cores: 100-node graphs, 300-episode datasets, 10 instances per budget.
+    "quick": ReproduceConfig(behaviours=["greedy", "medium"], dataset_episodes=300, episodes_per_shard=50,
+                             env=EnvConfig(num_nodes=100), eval_episodes=10, raor="raor:iterations=2"),
+    "paper": ReproduceConfig(),
+}
+
+
+def reproduce_preset(name: str) -> ReproduceConfig:
+    if name not in REPRODUCE_PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(REPRODUCE_PRESETS)}")
+    return ReproduceConfig.from_dict(REPRODUCE_PRESETS[name].to_dict())
+
+
+def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:
+    from offripp.data.reader import OfflineDataset
+    from offripp.data.sequences import dataset_sequences
+
+    model = run_dir / "model.pt"
+    if model.exists():
+        return model
+    dataset = OfflineDataset(dataset_dir)
+    metadata = {"path": str(dataset_dir), "behaviour": dataset.behaviour, "episodes": dataset.num_episodes,
+                "transitions": dataset.num_transitions}
+    episodes = lambda epoch: dataset_sequences(dataset, epoch, config.seed)  # noqa: E731
+    if algo == "offripp":
+        from offripp.algos.offripp import OffRIPPConfig, train_offripp
+
+        algo_config = OffRIPPConfig(epochs=config.epochs, tau=config.tau, threshold_rule=config.threshold_rule,
+                                    seed=config.seed, threads=config.threads)
+        return train_offripp(algo_config, episodes, run_dir, dataset.num_transitions, progress, metadata)
+    if algo == "bc":
+        from offripp.algos.bc import BCConfig, train_bc
+
+        algo_config = BCConfig(epochs=config.epochs, seed=config.seed, threads=config.threads)
+        return train_bc(algo_config, episodes, run_dir, dataset.num_transitions, progress, metadata)
+    from offripp.algos.ppo import ppo_preset
+    from offripp.algos.ppo_offline import train_ppo_offline
+
+    algo_config = ppo_preset("reference").replace(seed=config.seed, threads=config.threads)
+    return train_ppo_offline(algo_config, episodes, run_dir, dataset.num_transitions, config.epochs, progress, metadata)
+
+
+def _method_spec(algo: str, run_dir: Path) -> str:
+    return {"offripp": f"offripp:{run_dir}", "bc": f"bc:{run_dir}", "ppo-offline": f"catnipp:{run_dir / 'model.pt'}"}[algo]
+
+
+def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
+    """Run (or resume) the whole Table I pipeline; returns the path of table1.md."""
+    from offripp.data.collect import CollectConfig, collect, resolve_behaviour
+    from offripp.eval.runner import evaluate, read_results_csv
+
+    config.validate()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config.save(out / "reproduce_config.json")
+    for behaviour in config.behaviours:
+        resolve_behaviour(behaviour, 0)  # fail early if a behaviour policy is not shipped
+
+    methods: dict[str, str] = {}  # table row key -> method spec
+    for behaviour in config.behaviours:
+        dataset_dir = out / "datasets" / behaviour
+        collect(CollectConfig(behaviour=behaviour, episodes=config.dataset_episodes, seed=config.seed,
+                              env=config.env, episodes_per_shard=config.episodes_per_shard,
+                              workers=config.workers), dataset_dir, progress=progress)
+        for algo in ALGOS:
+            run_dir = out / "runs" / behaviour / algo
+            _train(algo, dataset_dir, run_dir, config, progress)
+            methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
+        if behaviour == "medium":
+            # The medium behaviour mixes checkpoints: its row pools each of them on the instances.
+            from offripp.data.collect import medium_checkpoints
+
+            for path in medium_checkpoints():
+                methods[f"medium/behaviour/{path.stem}"] = f"catnipp:{path}"
+        else:
+            methods[f"{behaviour}/behaviour"] = resolve_behaviour(behaviour, 0)
+    methods["solver/greedy"] = "greedy"
+    methods["solver/raor"] = config.raor
+
+    rows = []
+    for key, spec in methods.items():
+        eval_dir = out / "eval" / key.replace("/", "__")
+        if not (eval_dir / "results.csv").exists():
+            evaluate(EvalConfig(methods=[spec], budgets=list(config.budgets), episodes=config.eval_episodes,
+                                seed=config.seed, env=config.env, workers=config.workers, pictures=False),
+                     out_dir=eval_dir, progress=progress)
+        for row in read_results_csv(eval_dir / "results.csv"):
+            rows.append((key, row))
+    return write_table1(rows, config, out)
+
+
+def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path) -> Path:
+    """table1.md and table1.csv in the paper's layout (dataset blocks, then solvers)."""
+    from offripp.eval.runner import mean_std
+
+    groups: dict[tuple[str, str, float], list[float]] = {}
+    for key, row in rows:
+        parts = key.split("/")
+        block, name = parts[0], parts[1]
+        groups.setdefault((block, name, row.budget), []).append(row.cov_trace)
+    budgets = list(config.budgets)
+    lines = ["| Model | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |",
+             "|---|" + "---|" * len(budgets)]
+    csv_rows = []
+
+    def add(block: str, name: str, label: str) -> None:
+        cells = []
+        for budget in budgets:
+            values = groups.get((block, name, float(budget)))
+            if not values:
+                cells.append("-")
+                continue
+            mean, std = mean_std(values)
+            cells.append(f"{mean:.2f} ± {std:.2f}")
+            csv_rows.append({"dataset": block, "model": label, "budget": budget, "mean_cov_trace": mean,
+                             "std_cov_trace": std, "instances": len(values)})
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+
+    for behaviour in config.behaviours:
+        lines.append(f"| **{behaviour.capitalize()} dataset** |" + " |" * len(budgets))
+        add(behaviour, "behaviour", ROW_NAMES["behaviour"])
+        for algo in ("ppo-offline", "bc", "offripp"):
+            add(behaviour, algo, ROW_NAMES[algo])
+    lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
+    add("solver", "greedy", "Greedy Planning")
+    add("solver", "raor", f"RAOr ({config.raor})")
+    header = (f"Final Tr(P), mean ± std over {config.eval_episodes} instances per budget (lower is better); "
+              f"datasets of {config.dataset_episodes} episodes on {config.env.num_nodes}-node graphs.\n\n")
+    (out / "table1.md").write_text(header + "\n".join(lines) + "\n")
+    with (out / "table1.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["dataset", "model", "budget", "mean_cov_trace", "std_cov_trace",
+                                                    "instances"])
+        writer.writeheader()
+        writer.writerows(csv_rows)
+    (out / "table1.json").write_text(json.dumps(csv_rows, indent=1))
+    return out / "table1.md"
