@@ -364,6 +364,31 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     table.add_argument("--out", type=Path, default=Path("runs/table1"), help="output folder")
     table.add_argument("--quiet", action="store_true", help="no progress bars")
     table.set_defaults(func=_cmd_reproduce_table1)
+    timing = what.add_parser(
+        "planning-time", help="planning time per trajectory of OffRIPP, BC and RAOr in one run",
+        description="Evaluate the given trained runs and RAOr on the same instances in one process and report "
+                    "the total planning time per trajectory (paper: OffRIPP 0.64 s, BC 0.62 s, RAOr 6.11 s).")
+    timing.add_argument("--offripp", type=Path, required=True, help="OffRIPP run folder")
+    timing.add_argument("--bc", type=Path, required=True, help="BC run folder")
+    timing.add_argument("--raor", default="raor", help="RAOr method spec (default raor)")
+    timing.add_argument("--budget", type=float, default=8.0)
+    timing.add_argument("--episodes", type=int, default=10)
+    timing.add_argument("--nodes", type=int, default=400)
+    timing.add_argument("--out", type=Path, default=Path("runs/planning-time"))
+    timing.add_argument("--quiet", action="store_true")
+    timing.set_defaults(func=_cmd_reproduce_planning_time)
+    size = what.add_parser(
+        "datasize", help="OffRIPP Tr(P) against the number of training episodes, RAOr as a line (PNG)",
+        description="Train OffRIPP on the first N episodes of DATASET for every N, evaluate at one budget "
+                    "with RAOr, and plot final Tr(P) against N (DIR/datasize.png, DIR/datasize.csv). Resumable.")
+    size.add_argument("--dataset", type=Path, required=True, help="dataset folder (the paper uses the expert one)")
+    size.add_argument("--sizes", nargs="+", type=int, default=[500, 1000, 2000, 5000, 10000, 18500])
+    size.add_argument("--budget", type=float, default=10.0)
+    size.add_argument("--episodes", type=int, default=50, help="evaluation instances")
+    size.add_argument("--raor", default="raor", help="RAOr method spec (default raor)")
+    size.add_argument("--out", type=Path, default=Path("runs/datasize"))
+    size.add_argument("--quiet", action="store_true")
+    size.set_defaults(func=_cmd_reproduce_datasize)
 
 
 def _cmd_reproduce_table1(args: argparse.Namespace) -> int:
@@ -375,6 +400,27 @@ def _cmd_reproduce_table1(args: argparse.Namespace) -> int:
     path = reproduce_table1(config, args.out, progress=not args.quiet)
     print(path.read_text())
     print(f"wrote {path} and {path.with_suffix('.csv')}")
+    return 0
+
+
+def _cmd_reproduce_planning_time(args: argparse.Namespace) -> int:
+    from offripp.config import EnvConfig
+    from offripp.eval.reproduce import reproduce_planning_time
+
+    methods = {"OffRIPP": f"offripp:{args.offripp}", "BC": f"bc:{args.bc}", "RAOr": args.raor}
+    path = reproduce_planning_time(methods, args.out, budget=args.budget, episodes=args.episodes,
+                                   env=EnvConfig(num_nodes=args.nodes), progress=not args.quiet)
+    print(path.read_text())
+    return 0
+
+
+def _cmd_reproduce_datasize(args: argparse.Namespace) -> int:
+    from offripp.eval.reproduce import ReproduceConfig, reproduce_datasize
+
+    png = reproduce_datasize(args.dataset, args.sizes, args.out, budget=args.budget, episodes=args.episodes,
+                             config=ReproduceConfig(raor=args.raor), progress=not args.quiet)
+    print((args.out / "datasize.csv").read_text())
+    print(f"wrote {png}")
     return 0
 
 

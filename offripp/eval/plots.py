@@ -316,3 +316,26 @@ def plot_learning_curve(log_csv: str | Path, path: str | Path, title: str | None
     out = _output_path(path)
     fig.savefig(out)
     return out
+
+
+def plot_datasize(curve: Sequence[tuple[int, float, float]], raor: tuple[float, float], path: str | Path,
+                  budget: float = 10.0) -> Path:
+    """Final Tr(P) of OffRIPP against training episodes, RAOr as a horizontal band."""
+    fig = Figure(figsize=(5.0, 3.4), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    sizes = np.array([c[0] for c in curve], dtype=float)
+    means = np.array([c[1] for c in curve])
+    stds = np.array([c[2] for c in curve])
+    ax.errorbar(sizes, means, yerr=stds, marker="o", capsize=3, label="OffRIPP")
+    ax.axhline(raor[0], color="C3", linestyle="--", label="RAOr")
+    ax.axhspan(raor[0] - raor[1], raor[0] + raor[1], color="C3", alpha=0.1)
+    ax.set_xscale("log")
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel(f"final Tr(P) at budget {budget:g}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    out = _output_path(path)
+    fig.savefig(out)
+    return out

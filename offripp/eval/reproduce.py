@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from offripp.config import ConfigBase, ConfigError, EnvConfig, EvalConfig
+from offripp.parallel import blas_controller
 
 ALGOS = ("offripp", "bc", "ppo-offline")
 ROW_NAMES = {"behaviour": "Behavior Policy (Dataset)", "ppo-offline": "CAtNIPP (Offline Trained)",
@@ -201,3 +202,97 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
         writer.writerows(csv_rows)
     (out / "table1.json").write_text(json.dumps(csv_rows, indent=1))
     return out / "table1.md"
+
+
+# ----------------------------------------------------------------------------- planning time
+def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: float = 8.0, episodes: int = 10,
+                            env: EnvConfig | None = None, seed: int = 0, progress: bool = True) -> Path:
+    """Total planning time per trajectory of each method (label -> method spec), measured the
+    same way for all in one run on the same instances, one process (no worker contention).
+    Writes ``planning_time.md`` / ``.csv``; paper: OffRIPP 0.64 s, BC 0.62 s, RAOr 6.11 s."""
+    from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S
+    from offripp.eval.runner import evaluate, mean_std
+
+    import torch
+
+    out = Path(out)
+    config = EvalConfig(methods=list(methods.values()), budgets=[budget], episodes=episodes, seed=seed,
+                        env=env or EnvConfig(), workers=1, pictures=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one core for every method, as the paper's per-trajectory figure
+    try:
+        with blas_controller().limit(limits=1, user_api="blas"):
+            rows = evaluate(config, out_dir=out / "eval", progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+    lines = [f"Planning time per trajectory at budget {budget:g}, {episodes} instances, one process "
+             "(wall time inside the planner; the environment's GP updates excluded).", "",
+             "| method | planning time (s) | GP/env update time (s) | final Tr(P) | paper (s) |", "|---|---|---|---|---|"]
+    records = []
+    for label, spec in methods.items():
+        group = [r for r in rows if r.method == spec]
+        plan, env_time, trace = (mean_std(getattr(r, key) for r in group)
+                                 for key in ("planning_time_s", "env_time_s", "cov_trace"))
+        paper = PUBLISHED_PLANNING_TIME_S.get(label.lower())
+        lines.append(f"| {label} | {plan[0]:.3f} ± {plan[1]:.3f} | {env_time[0]:.3f} | {trace[0]:.2f} ± {trace[1]:.2f} "
+                     f"| {paper if paper is not None else '-'} |")
+        records.append({"method": label, "spec": spec, "planning_time_s": plan[0], "planning_time_std": plan[1],
+                        "env_time_s": env_time[0], "cov_trace": trace[0]})
+    (out / "planning_time.md").write_text("\n".join(lines) + "\n")
+    with (out / "planning_time.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(records[0]))
+        writer.writeheader()
+        writer.writerows(records)
+    return out / "planning_time.md"
+
+
+# ----------------------------------------------------------------------------- dataset size
+def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Path, budget: float = 10.0,
+                       episodes: int = 50, config: ReproduceConfig | None = None, progress: bool = True) -> Path:
+    """OffRIPP trained on the first N episodes of a dataset for each N, evaluated at one budget,
+    with RAOr as a horizontal line (the paper's dataset-size figure). Resumable per size."""
+    from offripp.algos.offripp import OffRIPPConfig, train_offripp
+    from offripp.data.reader import OfflineDataset
+    from offripp.data.sequences import dataset_sequences
+    from offripp.eval.runner import evaluate, mean_std, read_results_csv
+
+    config = config or ReproduceConfig()
+    out = Path(out)
+    dataset = OfflineDataset(dataset_dir)
+    env = dataset.config.env
+    points = []
+    for size in sorted(set(sizes)):
+        if size > dataset.num_episodes:
+            raise ConfigError(f"dataset {dataset_dir} has {dataset.num_episodes} episodes, fewer than {size}")
+        run = out / f"offripp_n{size}"
+        if not (run / "model.pt").exists():
+            subset = lambda epoch, n=size: _first(dataset_sequences(dataset, epoch, config.seed, shuffle=False), n)  # noqa: E731
+            transitions = sum(len(e.action) for e in _first(dataset.iter_episodes(), size))
+            train_offripp(OffRIPPConfig(epochs=config.epochs, tau=config.tau, threshold_rule=config.threshold_rule,
+                                        seed=config.seed, threads=config.threads),
+                          subset, run, transitions, progress, {"path": str(dataset_dir), "episodes": size})
+        points.append((size, f"offripp:{run}"))
+    specs = [spec for _, spec in points] + [config.raor]
+    eval_dir = out / "eval"
+    if not (eval_dir / "results.csv").exists():
+        evaluate(EvalConfig(methods=specs, budgets=[budget], episodes=episodes, seed=config.seed, env=env,
+                            workers=config.workers, pictures=False), out_dir=eval_dir, progress=progress)
+    rows = read_results_csv(eval_dir / "results.csv")
+    curve = [(size, *mean_std(r.cov_trace for r in rows if r.method == spec)) for size, spec in points]
+    raor = mean_std(r.cov_trace for r in rows if r.method == config.raor)
+    from offripp.eval.plots import plot_datasize
+
+    png = plot_datasize(curve, raor, out / "datasize.png", budget=budget)
+    with (out / "datasize.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["episodes", "mean_cov_trace", "std_cov_trace"])
+        writer.writerows(curve)
+        writer.writerow(["raor", *raor])
+    return png
+
+
+def _first(iterable, count: int):
+    for i, item in enumerate(iterable):
+        if i >= count:
+            return
+        yield item
