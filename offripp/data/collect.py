@@ -16,6 +16,7 @@ forward pass per decision and record the behaviour's action probabilities.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -125,7 +126,13 @@ class _EpisodeRecorder:
         self.actions.append(action)
         self.nodes.append(env.current_node)
         self.rewards.append(reward)
-        self.probs.append(np.zeros(env.k) if probs is None else probs)
+        if probs is None:
+            probs = np.zeros(env.k)
+        else:  # a copy: a planner may update its array in place at the next step
+            probs = np.array(probs, dtype=np.float64)
+            if probs.shape != (env.k,):
+                raise ValueError(f"behaviour action probabilities must have shape ({env.k},), got {probs.shape}")
+        self.probs.append(probs)
         self.measure_counts.append(env.gp.count - self.last_measurement)
         self.last_measurement = env.gp.count
 
@@ -196,11 +203,11 @@ def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tup
     obs, info = env.reset(seed=seed)
     planner.reset(obs, env)
     record = _EpisodeRecorder(env, index, seed)
-    probs_known = False
+    probs_known = True
     while True:
         action = planner.act(obs)
         probs = getattr(planner, "last_action_probs", None)
-        probs_known = probs is not None
+        probs_known = probs_known and probs is not None  # meaningful only if given at every step
         obs, reward, terminated, truncated, info = env.step(action)
         record.record(action, reward, probs)
         if terminated or truncated:
@@ -257,7 +264,8 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
     out.mkdir(parents=True, exist_ok=True)
     if (out / "manifest.json").exists():
         manifest = read_manifest(out)
-        if manifest.get("config") != config.identity():
+        # Compare in JSON form: the manifest holds lists where the config has tuples.
+        if manifest.get("config") != json.loads(json.dumps(config.identity())):
             raise DatasetError(f"{out} holds a dataset collected with another configuration; "
                                "use the same options to resume, or another --out")
         manifest["shards"] = _verified_shards(out, manifest)

@@ -77,5 +77,9 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
         order = rng.permutation(len(episodes)) if shuffle else range(len(episodes))
         for i in order:
             episode = episodes[i]
-            yield EpisodeSequence(episode.observations(), episode.action.astype(np.int64), episode.reward,
+            # The stored positional encoding, as the reader's training iterators use: no
+            # eigen-decomposition per episode, and no DatasetError on a machine whose LAPACK
+            # rounds an eigenvector differently from the collecting one.
+            yield EpisodeSequence(episode.observations(verify_encoding=False), episode.action.astype(np.int64),
+                                  episode.reward,
                                   bool(episode.terminated))

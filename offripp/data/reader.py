@@ -1,0 +1,857 @@
+"""Read offripp datasets: episodes, exact observation rebuild, training batches, info, validation.
+
+    from offripp.data.reader import OfflineDataset
+    data = OfflineDataset("runs/data/greedy")          # checks the manifest; shards load lazily
+    for episode in data.iter_episodes():                # one shard in memory at a time
+        observations = episode.observations()           # s_0 ... s_T, bit-identical to the env's
+    for batch in data.iter_transitions(256, seed=0):    # dicts of torch tensors (see below)
+        x = transition_input(batch, hidden, cell)       # NetInput of s_t (next_state=True: s_{t+1})
+
+Observations are not stored (the format stores per-episode data once, see
+:mod:`offripp.data.format`); they are rebuilt by replaying the episode's instance in
+:class:`~offripp.envs.light.LightIntensityEnv` and applying the *stored* measurement values
+at every step (``env.move_to(node, measured_values=...)``), so noisy and real-robot logs rebuild
+exactly too. Every replay is checked against the stored data (action feasibility and target
+node, measurement points, rewards, how the episode ended and its final metrics); a mismatch is
+a :class:`DatasetError`: the dataset does not match its instance (or the env code changed).
+
+Positional encoding: the shards hold it as float16, which is exact (the env rounds it to
+float16 precision). :meth:`EpisodeData.observations` recomputes it with the env and checks it
+equals the stored one (``verify_encoding=True``). The training iterators default to
+``verify_encoding=False``: they skip the env's eigen-decomposition (most of the rebuild cost
+on large graphs) and use the stored encoding, which is also the safe choice on a machine
+whose LAPACK could round an eigenvector differently from the collecting one.
+
+Batches (:meth:`OfflineDataset.iter_transitions`): ``node_features`` (B, n, 4) float32,
+``pos_encoding`` (B, n, 32) float32, ``budget_feature`` (B, n, 1) float32, ``current`` (B,)
+int64, ``neighbor_slots`` (B, k) int64, ``action_mask`` (B, k) bool, ``node_valid`` (B, n)
+bool or None (None when every graph of the batch has the same size), the same for s_{t+1}
+with the prefix ``next_`` (``next_pos_encoding`` and ``next_node_valid`` are the same tensors
+as for s_t: one episode, one graph), ``action`` (B,) int64, ``reward`` (B,) float32, ``done``
+(B,) bool (s_{t+1} is the episode's last state, whether it terminated or was truncated),
+``terminal`` (B,) bool (s_{t+1} is the destination: do not bootstrap), ``behaviour_probs``
+(B, k) float32, ``has_probs`` (B,) bool, ``episode_index`` (B,) int64, ``step`` (B,) int64.
+
+Streaming and shuffling: shards are visited in a random order (a permutation drawn from
+``seed``), their episodes in a random order, and rebuilt into a buffer of about
+``buffer_episodes`` episodes whose transitions are shuffled together; the fewer than
+``batch_size`` transitions left when a buffer runs out are carried into the next buffer. One
+call is one pass: every transition exactly once, the order a function of ``seed`` only.
+
+Cost: the rebuild dominates. Per episode of the paper's size (402 nodes, ~80 steps) about
+30 ms on one core, most of it the roadmap's all-pairs shortest paths (``PRMGraph``), ~4 ms
+the step replay; stacking into batches is ~50x cheaper. ``workers`` > 1 rebuilds shards in
+worker processes ahead of the training loop (same batches for any ``workers``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from offripp.config import ConfigError, EnvConfig
+from offripp.data.format import DATASET_FORMAT, MANIFEST, DatasetError, load_shard, read_manifest, shard_name
+from offripp.envs.light import Instance, InstanceError, LightIntensityEnv
+from offripp.envs.light.graph import POS_ENCODING_DIM
+
+__all__ = ["OfflineDataset", "EpisodeData", "DatasetError", "rebuild_observations", "transition_input",
+           "dataset_info", "format_dataset_info", "validate_dataset"]
+
+_SHARD_FILE = re.compile(r"shard-(\d{5})\.npz(\.tmp)?$")
+
+
+# ----------------------------------------------------------------------------- episodes
+@dataclass(eq=False)
+class EpisodeData:
+    """One stored episode (T transitions). Arrays are copies, independent of the shard.
+
+    ``instance`` (graph nodes, ground-truth field, budget) is the static part;
+    ``pos_encoding`` (n, 32) float16 the stored encoding; per step: ``action`` (T,) int8
+    slot, ``node`` (T,) int16 node moved to, ``reward`` (T,) float64, ``behaviour_probs``
+    (T, k) float16 (meaningful when ``has_probs``); measurements of step t are
+    ``measurement_points[o[t]:o[t+1]]`` / ``measurement_values[...]`` with
+    ``o = measurement_offsets`` (T + 1,), see :meth:`measurements`.
+    """
+
+    index: int
+    seed: int
+    instance: Instance
+    pos_encoding: np.ndarray
+    action: np.ndarray
+    node: np.ndarray
+    reward: np.ndarray
+    behaviour_probs: np.ndarray
+    has_probs: bool
+    measurement_offsets: np.ndarray
+    measurement_points: np.ndarray
+    measurement_values: np.ndarray
+    terminated: bool
+    truncated: bool
+    final_cov_trace: float
+    final_rmse: float
+    remaining_budget: float
+    env_config: EnvConfig
+    source: str = "<memory>"  # shard file, for error messages
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    @property
+    def length(self) -> int:
+        return len(self.action)
+
+    @property
+    def budget(self) -> float:
+        return self.instance.budget
+
+    @property
+    def num_nodes(self) -> int:
+        return self.instance.num_nodes
+
+    @property
+    def episode_return(self) -> float:
+        return float(self.reward.sum())
+
+    def measurements(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (m, 2), values (m,)) measured during step t."""
+        a, b = self.measurement_offsets[t], self.measurement_offsets[t + 1]
+        return self.measurement_points[a:b], self.measurement_values[a:b]
+
+    def make_env(self, include_pos_encoding: bool = True) -> LightIntensityEnv:
+        """The dataset's environment on this episode's instance (masked actions raise)."""
+        kwargs = {key: value for key, value in self.env_config.env_kwargs().items()
+                  if key not in ("num_nodes", "k", "budget_range")}
+        return LightIntensityEnv.from_instance(self.instance, k=self.env_config.k, invalid_action="raise",
+                                               include_pos_encoding=include_pos_encoding, **kwargs)
+
+    def observations(self, verify_encoding: bool = True) -> list[dict[str, Any]]:
+        """The T + 1 observations s_0 ... s_T, bit-identical to those the env produced during
+        collection (same keys and dtypes). ``verify_encoding=False`` skips recomputing the
+        positional encoding (uses the stored one). Raises DatasetError if the replay does not
+        reproduce the stored episode."""
+        observations: list[dict[str, Any]] = []
+        _replay(self, observations.append, verify_encoding)
+        return observations
+
+    def where(self) -> str:
+        return f"{self.source}: episode {self.index}"
+
+
+def rebuild_observations(episode: EpisodeData, verify_encoding: bool = True) -> list[dict[str, Any]]:
+    """Function form of :meth:`EpisodeData.observations`."""
+    return episode.observations(verify_encoding)
+
+
+def _replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:
+    """Replay ``episode`` calling ``visit(obs)`` for s_0 ... s_T; checks every step."""
+    where = episode.where()
+    stored_encoding = episode.pos_encoding.astype(np.float32)
+    try:
+        env = episode.make_env(include_pos_encoding=verify_encoding)
+        obs, _ = env.reset()
+    except (InstanceError, ValueError) as err:
+        raise DatasetError(f"{where}: the stored instance does not load ({err})") from None
+    if verify_encoding:
+        if not (obs["pos_encoding"].dtype == stored_encoding.dtype
+                and np.array_equal(obs["pos_encoding"], stored_encoding)):
+            raise DatasetError(f"{where}: the stored positional encoding differs from the env's")
+    else:
+        stored_encoding.flags.writeable = False
+        obs["pos_encoding"] = stored_encoding.copy()
+    visit(obs)
+    offsets = episode.measurement_offsets
+    k = env.k
+    for t in range(len(episode.action)):
+        action, node = int(episode.action[t]), int(episode.node[t])
+        current = env.current_node
+        if current == 0 or env.steps >= env.max_steps:
+            raise DatasetError(f"{where}, step {t}: the episode had already ended (destination or step cap)")
+        if not 0 <= action < k or not obs["action_mask"][action]:
+            raise DatasetError(f"{where}, step {t}: action {action} is not allowed at node {current}")
+        if int(env.graph.neighbors[current, action]) != node:
+            raise DatasetError(f"{where}, step {t}: slot {action} of node {current} leads to node "
+                               f"{int(env.graph.neighbors[current, action])}, the dataset says {node}")
+        try:
+            reward = env.move_to(node, measured_values=episode.measurement_values[offsets[t]:offsets[t + 1]])
+        except ValueError as err:
+            raise DatasetError(f"{where}, step {t}: the dataset does not match its instance ({err})") from None
+        if reward != episode.reward[t]:
+            raise DatasetError(f"{where}, step {t}: replayed reward {reward!r} differs from the stored "
+                               f"{float(episode.reward[t])!r}")
+        obs = env._observation()  # what env.step would have returned
+        if not verify_encoding:
+            obs["pos_encoding"] = stored_encoding.copy()
+        visit(obs)
+    if not np.array_equal(env.measurement_points, episode.measurement_points):
+        raise DatasetError(f"{where}: the stored measurement points differ from the env's "
+                           "(the dataset does not match its instance)")
+    terminated = env.current_node == 0
+    truncated = not terminated and env.steps >= env.max_steps
+    if (terminated, truncated) != (episode.terminated, episode.truncated):
+        raise DatasetError(f"{where}: the replay ends with terminated={terminated}, truncated={truncated}; "
+                           f"the dataset says {episode.terminated}, {episode.truncated}")
+    for name, replayed, stored in (("Tr(P)", env.cov_trace, episode.final_cov_trace),
+                                   ("RMSE", env.rmse, episode.final_rmse),
+                                   ("remaining budget", env.remaining_budget, episode.remaining_budget)):
+        if replayed != stored:
+            raise DatasetError(f"{where}: replayed final {name} {replayed!r} differs from the stored {stored!r}")
+
+
+def _episodes_of_shard(arrays: dict[str, np.ndarray], env_config: EnvConfig, source: str,
+                       order: Iterable[int] | None = None) -> Iterator[EpisodeData]:
+    no, fo, so, mo = (arrays[key] for key in ("node_offsets", "field_offsets", "step_offsets",
+                                                "measurement_offsets"))
+    for j in (range(len(arrays["episode_index"])) if order is None else order):
+        n0, n1, f0, f1, s0, s1 = no[j], no[j + 1], fo[j], fo[j + 1], so[j], so[j + 1]
+        m0, m1 = mo[s0], mo[s1]
+        index = int(arrays["episode_index"][j])
+        try:
+            instance = Instance(arrays["node_coords"][n0:n1].copy(), arrays["field_means"][f0:f1].copy(),
+                                arrays["field_sigmas"][f0:f1].copy(), float(arrays["budget"][j]))
+        except InstanceError as err:
+            raise DatasetError(f"{source}: episode {index}: invalid instance ({err})") from None
+        yield EpisodeData(
+            index=index, seed=int(arrays["episode_seed"][j]), instance=instance,
+            pos_encoding=arrays["pos_encoding"][n0:n1].copy(), action=arrays["action"][s0:s1].copy(),
+            node=arrays["node"][s0:s1].copy(), reward=arrays["reward"][s0:s1].copy(),
+            behaviour_probs=arrays["behaviour_probs"][s0:s1].copy(), has_probs=bool(arrays["has_probs"][j]),
+            measurement_offsets=(mo[s0:s1 + 1] - m0).astype(np.int64),
+            measurement_points=arrays["measurement_points"][m0:m1].copy(),
+            measurement_values=arrays["measurement_values"][m0:m1].copy(),
+            terminated=bool(arrays["terminated"][j]), truncated=bool(arrays["truncated"][j]),
+            final_cov_trace=float(arrays["final_cov_trace"][j]), final_rmse=float(arrays["final_rmse"][j]),
+            remaining_budget=float(arrays["remaining_budget"][j]), env_config=env_config, source=source)
+
+
+def _check_shapes(arrays: dict[str, np.ndarray], k: int, path: Path) -> None:
+    """Shape checks that format.check_shard_structure leaves out (trailing dimensions)."""
+    for key, shape in (("node_coords", (2,)), ("pos_encoding", (POS_ENCODING_DIM,)), ("field_means", (2,)),
+                       ("field_sigmas", (2,)), ("behaviour_probs", (k,)), ("measurement_points", (2,))):
+        if arrays[key].shape[1:] != shape:
+            raise DatasetError(f"{path}: array {key} has shape {arrays[key].shape}, expected (*, {shape[0]})")
+    for key in ("action", "node", "reward", "measurement_values", "episode_index"):
+        if arrays[key].ndim != 1:
+            raise DatasetError(f"{path}: array {key} should be one-dimensional, has shape {arrays[key].shape}")
+    if len(arrays["action"]) and (arrays["action"].min() < 0 or arrays["action"].max() >= k):
+        raise DatasetError(f"{path}: actions outside the {k} neighbour slots")
+    if np.any(np.diff(arrays["node_offsets"]) < 2) or np.any(np.diff(arrays["field_offsets"]) < 1):
+        raise DatasetError(f"{path}: an episode has fewer than 2 nodes or no field component")
+    if np.any(np.diff(arrays["step_offsets"]) < 1):
+        raise DatasetError(f"{path}: an episode has no steps")
+
+
+# ----------------------------------------------------------------------------- batching helpers
+_STATE_KEYS = ("node_features", "budget_feature", "current", "neighbor_slots", "action_mask")
+_TRANSITION_KEYS = ("action", "reward", "done", "terminal", "behaviour_probs", "has_probs", "episode_index", "step")
+
+
+def _episode_arrays(episode: EpisodeData, verify_encoding: bool) -> dict[str, np.ndarray]:
+    """States s_0 ... s_T of a replayed episode as stacked arrays, plus its transitions."""
+    T, n, k = len(episode.action), episode.num_nodes, episode.env_config.k
+    node_features = np.empty((T + 1, n, 4), np.float32)
+    budget = np.empty((T + 1, n, 1), np.float32)
+    current = np.empty(T + 1, np.int64)
+    slots = np.empty((T + 1, k), np.int64)
+    mask = np.empty((T + 1, k), np.bool_)
+    row = 0
+
+    def visit(obs: dict[str, Any]) -> None:
+        nonlocal row
+        node_features[row] = obs["node_features"]
+        budget[row] = obs["budget_feature"]
+        c = obs["current_node"]
+        current[row] = c
+        slots[row] = obs["neighbors"][c]
+        mask[row] = obs["action_mask"] > 0
+        row += 1
+
+    _replay(episode, visit, verify_encoding)
+    done = np.zeros(T, np.bool_)
+    done[-1] = True
+    terminal = np.zeros(T, np.bool_)
+    terminal[-1] = episode.terminated
+    return {
+        "node_features": node_features, "budget_feature": budget, "current": current,
+        "neighbor_slots": slots, "action_mask": mask,
+        "pos_encoding": episode.pos_encoding.astype(np.float32)[None], "size": np.array([n]),
+        "state_row": np.arange(T), "next_row": np.arange(1, T + 1), "pos_id": np.zeros(T, np.int64),
+        "action": episode.action.astype(np.int64), "reward": episode.reward.astype(np.float32),
+        "done": done, "terminal": terminal, "behaviour_probs": episode.behaviour_probs.astype(np.float32),
+        "has_probs": np.full(T, episode.has_probs), "episode_index": np.full(T, episode.index, np.int64),
+        "step": np.arange(T, dtype=np.int64),
+    }
+
+
+def _rebuild_shard(directory: str, entry: dict[str, Any], env_config: dict[str, Any], verify: bool,
+                   order: list[int], verify_encoding: bool) -> list[dict[str, np.ndarray]]:
+    """Load one shard and rebuild its episodes ``order`` (a picklable task for worker processes)."""
+    path = Path(directory) / entry["file"]
+    config = EnvConfig.from_dict(env_config)
+    arrays = load_shard(Path(directory), entry, verify=verify)
+    _check_shapes(arrays, config.k, path)
+    return [_episode_arrays(episode, verify_encoding) for episode in _episodes_of_shard(arrays, config, str(path), order)]
+
+
+def _pad_nodes(array: np.ndarray, n: int) -> np.ndarray:
+    if array.shape[1] == n:
+        return array
+    out = np.zeros((array.shape[0], n) + array.shape[2:], array.dtype)
+    out[:, : array.shape[1]] = array
+    return out
+
+
+def _concat_pieces(pieces: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """One pool from episode pieces (and a carried-over piece), node axes padded alike."""
+    if len(pieces) == 1:
+        return pieces[0]
+    n = max(p["node_features"].shape[1] for p in pieces)
+    state_offsets = np.cumsum([0] + [len(p["current"]) for p in pieces])
+    pos_offsets = np.cumsum([0] + [len(p["pos_encoding"]) for p in pieces])
+    pool = {key: np.concatenate([_pad_nodes(p[key], n) for p in pieces])
+            for key in ("node_features", "budget_feature", "pos_encoding")}
+    pool.update({key: np.concatenate([p[key] for p in pieces])
+                 for key in ("current", "neighbor_slots", "action_mask", "size") + _TRANSITION_KEYS})
+    pool["state_row"] = np.concatenate([p["state_row"] + o for p, o in zip(pieces, state_offsets)])
+    pool["next_row"] = np.concatenate([p["next_row"] + o for p, o in zip(pieces, state_offsets)])
+    pool["pos_id"] = np.concatenate([p["pos_id"] + o for p, o in zip(pieces, pos_offsets)])
+    return pool
+
+
+def _gather(pool: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, Any]:
+    """Transitions ``idx`` of a pool as a batch of numpy arrays (node_valid may be None)."""
+    s, s1, p = pool["state_row"][idx], pool["next_row"][idx], pool["pos_id"][idx]
+    sizes = pool["size"][p]
+    n = int(sizes.max())
+    full = pool["node_features"].shape[1]
+
+    def nodes(key: str, rows: np.ndarray) -> np.ndarray:
+        taken = pool[key][rows]
+        return taken if n == full else np.ascontiguousarray(taken[:, :n])
+
+    batch: dict[str, Any] = {}
+    pos = nodes("pos_encoding", p)
+    valid = None if int(sizes.min()) == n else np.arange(n)[None, :] < sizes[:, None]
+    for prefix, rows in (("", s), ("next_", s1)):
+        batch[prefix + "node_features"] = nodes("node_features", rows)
+        batch[prefix + "pos_encoding"] = pos
+        batch[prefix + "budget_feature"] = nodes("budget_feature", rows)
+        batch[prefix + "current"] = pool["current"][rows]
+        batch[prefix + "neighbor_slots"] = pool["neighbor_slots"][rows]
+        batch[prefix + "action_mask"] = pool["action_mask"][rows]
+        batch[prefix + "node_valid"] = valid
+    for key in _TRANSITION_KEYS:
+        batch[key] = pool[key][idx]
+    return batch
+
+
+def _carry_piece(batch: dict[str, Any]) -> dict[str, np.ndarray]:
+    """A gathered (leftover) batch as a pool piece: rows 0..L-1 = s_t, L..2L-1 = s_{t+1}."""
+    L = len(batch["action"])
+    n = batch["node_features"].shape[1]
+    valid = batch["node_valid"]
+    piece = {key: np.concatenate([batch[key], batch["next_" + key]]) for key in _STATE_KEYS}
+    piece["pos_encoding"] = batch["pos_encoding"]
+    piece["size"] = np.full(L, n) if valid is None else valid.sum(axis=1)
+    piece["state_row"], piece["next_row"] = np.arange(L), np.arange(L, 2 * L)
+    piece["pos_id"] = np.arange(L)
+    piece.update({key: batch[key] for key in _TRANSITION_KEYS})
+    return piece
+
+
+def _to_torch(batch: dict[str, Any]) -> dict[str, Any]:
+    import torch
+
+    out: dict[str, Any] = {}
+    cache: dict[int, Any] = {}  # shared arrays (pos_encoding, node_valid) become one shared tensor
+    for key, value in batch.items():
+        if value is None:
+            out[key] = None
+        elif id(value) in cache:
+            out[key] = cache[id(value)]
+        else:
+            out[key] = cache[id(value)] = torch.from_numpy(np.ascontiguousarray(value))
+    return out
+
+
+def transition_input(batch: dict[str, Any], hidden=None, cell=None, next_state: bool = False):
+    """:class:`~offripp.nets.NetInput` for s_t (``next_state=True``: s_{t+1}) of a transition batch.
+    ``hidden``/``cell`` default to zeros (the dataset holds no LSTM state)."""
+    import torch
+
+    from offripp.nets import NetInput
+    from offripp.nets.catnipp import EMBEDDING_DIM
+
+    prefix = "next_" if next_state else ""
+    size = len(batch["action"])
+    if hidden is None:
+        hidden = torch.zeros(size, EMBEDDING_DIM)
+    if cell is None:
+        cell = torch.zeros(size, EMBEDDING_DIM)
+    return NetInput(node_features=batch[prefix + "node_features"], pos_encoding=batch[prefix + "pos_encoding"],
+                    budget_feature=batch[prefix + "budget_feature"], current=batch[prefix + "current"],
+                    neighbor_slots=batch[prefix + "neighbor_slots"], action_mask=batch[prefix + "action_mask"],
+                    hidden=hidden, cell=cell, node_valid=batch[prefix + "node_valid"])
+
+
+# ----------------------------------------------------------------------------- the dataset
+class OfflineDataset:
+    """An offripp dataset folder (manifest + shards), read one shard at a time.
+
+    Args:
+        directory: the dataset folder.
+        verify: check each shard's size and SHA-256 against the manifest when it is loaded.
+        allow_incomplete: open a dataset whose collection has not finished (only the finished
+            shards are read); otherwise that is a DatasetError.
+    """
+
+    def __init__(self, directory: str | Path, verify: bool = True, allow_incomplete: bool = False) -> None:
+        self.directory = Path(directory)
+        self.verify = verify
+        self.manifest = read_manifest(self.directory)
+        manifest_path = self.directory / MANIFEST
+        try:
+            self.config = _collect_config(self.manifest)
+        except (ConfigError, TypeError, KeyError) as err:
+            raise DatasetError(f"{manifest_path}: invalid collection config ({err})") from None
+        if not self.manifest.get("complete"):
+            if not allow_incomplete:
+                raise DatasetError(f"{self.directory}: the dataset is incomplete ({len(self.manifest.get('shards', {}))} "
+                                   f"of {self.manifest.get('num_shards', '?')} shards; resume the collection "
+                                   "with the same command, or pass allow_incomplete=True)")
+        self.complete = bool(self.manifest.get("complete"))
+        self.shards = _sorted_entries(self.directory, self.manifest, self.config)
+        for entry in self.shards:
+            path = self.directory / entry["file"]
+            if not path.is_file():
+                raise DatasetError(f"{path}: shard listed in the manifest is missing")
+            if verify and path.stat().st_size != entry["bytes"]:
+                raise DatasetError(f"{path}: truncated or resized shard ({path.stat().st_size} bytes, "
+                                   f"manifest says {entry['bytes']})")
+        self.behaviour = str(self.manifest.get("behaviour", self.config.behaviour))
+        self.num_episodes = sum(e["episodes"][1] - e["episodes"][0] for e in self.shards)
+        self.num_transitions = sum(int(e["transitions"]) for e in self.shards)
+
+    @property
+    def env_config(self) -> EnvConfig:
+        return self.config.env
+
+    def __len__(self) -> int:
+        return self.num_episodes
+
+    def __repr__(self) -> str:
+        return (f"OfflineDataset({str(self.directory)!r}: {self.num_episodes} episodes, {self.num_transitions} "
+                f"transitions, {len(self.shards)} shards, behaviour {self.behaviour!r})")
+
+    # ---------------------------------------------------------------- shards and episodes
+    def _select(self, shards: Sequence[int | dict] | None) -> list[dict[str, Any]]:
+        if shards is None:
+            return list(self.shards)
+        by_index = {e["shard"]: e for e in self.shards}
+        chosen = []
+        for item in shards:
+            key = item["shard"] if isinstance(item, dict) else int(item)
+            if key not in by_index:
+                raise DatasetError(f"{self.directory}: no finished shard {key}")
+            chosen.append(by_index[key])
+        return chosen
+
+    def load_shard(self, entry: dict[str, Any] | int) -> dict[str, np.ndarray]:
+        """The arrays of one shard (checked; DatasetError naming the file on any problem)."""
+        entry = self._select([entry])[0]
+        path = self.directory / entry["file"]
+        arrays = load_shard(self.directory, entry, verify=self.verify)
+        _check_shapes(arrays, self.config.env.k, path)
+        return arrays
+
+    def iter_episodes(self, shards: Sequence[int | dict] | None = None) -> Iterator[EpisodeData]:
+        """Episodes in episode order (of ``shards``: shard numbers or manifest entries; default all)."""
+        for entry in self._select(shards):
+            arrays = self.load_shard(entry)
+            yield from _episodes_of_shard(arrays, self.config.env, str(self.directory / entry["file"]))
+
+    def episode(self, index: int) -> EpisodeData:
+        """Episode ``index`` (loads its shard)."""
+        shard = int(index) // self.config.episodes_per_shard
+        for entry in self.shards:
+            if entry["shard"] == shard:
+                arrays = self.load_shard(entry)
+                j = int(index) - entry["episodes"][0]
+                return next(_episodes_of_shard(arrays, self.config.env, str(self.directory / entry["file"]), [j]))
+        raise IndexError(f"episode {index} is not in a finished shard of {self.directory}")
+
+    def _rebuilt_pieces(self, shards, shuffle: bool, rng: np.random.Generator, verify_encoding: bool,
+                        workers: int) -> Iterator[dict[str, np.ndarray]]:
+        """Rebuilt episodes (state arrays) in the pass's order: shards in a random order, their
+        episodes in a random order (all drawn up front, so the order does not depend on
+        ``workers``). ``workers`` > 1 rebuilds shards in that many processes, in order."""
+        if workers < 0:
+            raise ValueError("workers must be >= 0 (0 = one per core, 1 = in this process)")
+        entries = self._select(shards)
+        if shuffle:
+            entries = [entries[i] for i in rng.permutation(len(entries))]
+        counts = [e["episodes"][1] - e["episodes"][0] for e in entries]
+        orders = [rng.permutation(c).tolist() if shuffle else list(range(c)) for c in counts]
+        tasks = [(str(self.directory), entry, self.config.env.to_dict(), self.verify, order, verify_encoding)
+                 for entry, order in zip(entries, orders)]
+        count = min(workers or os.cpu_count() or 1, len(tasks))
+        if count <= 1:
+            for task in tasks:
+                yield from _rebuild_shard(*task)
+            return
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        from offripp.parallel import single_threaded_children
+
+        pool = ProcessPoolExecutor(max_workers=count, mp_context=get_context("spawn"))
+        try:
+            with single_threaded_children():  # the workers are spawned by these first submits
+                pending = deque(pool.submit(_rebuild_shard, *task) for task in tasks[: 2 * count])
+            upcoming = iter(tasks[2 * count:])
+            while pending:
+                pieces = pending.popleft().result()
+                task = next(upcoming, None)
+                if task is not None:  # keep at most 2 * workers shards in flight (bounded memory)
+                    pending.append(pool.submit(_rebuild_shard, *task))
+                yield from pieces
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def _default_buffer(self, buffer_episodes: int | None) -> int:
+        if buffer_episodes is None:
+            return 2 * self.config.episodes_per_shard
+        if buffer_episodes < 1:
+            raise ValueError("buffer_episodes must be >= 1")
+        return int(buffer_episodes)
+
+    # ---------------------------------------------------------------- transitions
+    def iter_transitions(self, batch_size: int, shuffle: bool = True, seed: int = 0,
+                         buffer_episodes: int | None = None, drop_last: bool = False,
+                         verify_encoding: bool = False, shards: Sequence[int | dict] | None = None,
+                         as_torch: bool = True, workers: int = 1) -> Iterator[dict[str, Any]]:
+        """One pass over the transitions in batches (see the module docstring for the keys).
+
+        ``buffer_episodes`` (default: two shards' worth) bounds memory: about 5 n float32 per
+        state, e.g. ~1 MB per 90-step episode of 402 nodes. ``drop_last`` drops the final
+        partial batch. ``as_torch=False`` yields numpy arrays instead of tensors.
+        ``workers``: processes rebuilding shards ahead (1 = in this process, 0 = one per
+        core; > 1 needs an ``if __name__ == "__main__":`` guard in the calling script, the
+        processes are spawned); the batches do not depend on it.
+        """
+        if batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        buffer = self._default_buffer(buffer_episodes)
+        rng = np.random.default_rng(seed)
+        convert = _to_torch if as_torch else (lambda batch: batch)
+        carry: dict[str, np.ndarray] | None = None
+        pieces: list[dict[str, np.ndarray]] = []
+
+        def drain(final: bool) -> Iterator[dict[str, Any]]:
+            nonlocal carry, pieces
+            if carry is not None:
+                pieces.insert(0, carry)
+            carry = None
+            if not pieces:
+                return
+            pool = _concat_pieces(pieces)
+            pieces = []
+            count = len(pool["action"])
+            order = rng.permutation(count) if shuffle else np.arange(count)
+            full = count - count % batch_size
+            for start in range(0, full, batch_size):
+                yield convert(_gather(pool, order[start:start + batch_size]))
+            if full < count:
+                rest = _gather(pool, order[full:])
+                if final:
+                    if not drop_last:
+                        yield convert(rest)
+                else:
+                    carry = _carry_piece(rest)
+
+        episodes_in_buffer = 0
+        for piece in self._rebuilt_pieces(shards, shuffle, rng, verify_encoding, workers):
+            pieces.append(piece)
+            episodes_in_buffer += 1
+            if episodes_in_buffer >= buffer:
+                yield from drain(final=False)
+                episodes_in_buffer = 0
+        yield from drain(final=True)
+
+    # ---------------------------------------------------------------- whole episodes
+    def iter_episode_batches(self, batch_size: int, shuffle: bool = True, seed: int = 0,
+                             buffer_episodes: int | None = None, drop_last: bool = False,
+                             verify_encoding: bool = False, shards: Sequence[int | dict] | None = None,
+                             as_torch: bool = True, workers: int = 1) -> Iterator[dict[str, Any]]:
+        """Batches of whole episodes (for recurrent training), padded to the longest.
+
+        Keys, L = the longest episode of the batch: states s_0 ... s_L as ``node_features``
+        (B, L+1, n, 4), ``budget_feature`` (B, L+1, n, 1), ``current`` (B, L+1),
+        ``neighbor_slots`` (B, L+1, k), ``action_mask`` (B, L+1, k) bool (all False on padding),
+        ``state_valid`` (B, L+1); per episode ``pos_encoding`` (B, n, 32), ``node_valid`` (B, n)
+        or None, ``length`` (B,), ``episode_index`` (B,), ``has_probs`` (B,); per step (the
+        transition s_t -> s_{t+1}) ``action`` (B, L), ``reward`` (B, L), ``done`` (B, L),
+        ``terminal`` (B, L), ``behaviour_probs`` (B, L, k), ``step_valid`` (B, L) bool. Padding
+        is zeros. Episodes are shuffled within a buffer of ``buffer_episodes``; ``workers`` as
+        in :meth:`iter_transitions`.
+        """
+        if batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        buffer = self._default_buffer(buffer_episodes)
+        rng = np.random.default_rng(seed)
+        convert = _to_torch if as_torch else (lambda batch: batch)
+        pending: list[dict[str, np.ndarray]] = []
+
+        def drain(final: bool) -> Iterator[dict[str, Any]]:
+            nonlocal pending
+            order = rng.permutation(len(pending)) if shuffle else np.arange(len(pending))
+            items = [pending[i] for i in order]
+            full = len(items) - len(items) % batch_size
+            for start in range(0, full, batch_size):
+                yield convert(_pad_episodes(items[start:start + batch_size]))
+            rest = items[full:]
+            pending = []
+            if rest:
+                if final:
+                    if not drop_last:
+                        yield convert(_pad_episodes(rest))
+                else:
+                    pending = rest
+
+        fresh = 0
+        for piece in self._rebuilt_pieces(shards, shuffle, rng, verify_encoding, workers):
+            pending.append(piece)
+            fresh += 1
+            if fresh >= buffer:
+                yield from drain(final=False)
+                fresh = 0
+        yield from drain(final=True)
+
+
+def _pad_episodes(items: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    B = len(items)
+    lengths = np.array([len(item["action"]) for item in items])
+    sizes = np.array([int(item["size"][0]) for item in items])
+    L, n = int(lengths.max()), int(sizes.max())
+    k = items[0]["neighbor_slots"].shape[1]
+    out: dict[str, Any] = {
+        "node_features": np.zeros((B, L + 1, n, 4), np.float32),
+        "budget_feature": np.zeros((B, L + 1, n, 1), np.float32),
+        "current": np.zeros((B, L + 1), np.int64),
+        "neighbor_slots": np.zeros((B, L + 1, k), np.int64),
+        "action_mask": np.zeros((B, L + 1, k), np.bool_),
+        "state_valid": np.zeros((B, L + 1), np.bool_),
+        "pos_encoding": np.zeros((B, n, POS_ENCODING_DIM), np.float32),
+        "node_valid": None if sizes.min() == n else np.arange(n)[None, :] < sizes[:, None],
+        "length": lengths.astype(np.int64),
+        "episode_index": np.array([int(item["episode_index"][0]) for item in items], np.int64),
+        "has_probs": np.array([bool(item["has_probs"][0]) for item in items]),
+        "action": np.zeros((B, L), np.int64), "reward": np.zeros((B, L), np.float32),
+        "done": np.zeros((B, L), np.bool_), "terminal": np.zeros((B, L), np.bool_),
+        "behaviour_probs": np.zeros((B, L, k), np.float32), "step_valid": np.zeros((B, L), np.bool_),
+    }
+    for b, item in enumerate(items):
+        T, size = int(lengths[b]), int(sizes[b])
+        out["node_features"][b, : T + 1, :size] = item["node_features"]
+        out["budget_feature"][b, : T + 1, :size] = item["budget_feature"]
+        for key in ("current", "neighbor_slots", "action_mask"):
+            out[key][b, : T + 1] = item[key]
+        out["state_valid"][b, : T + 1] = True
+        out["pos_encoding"][b, :size] = item["pos_encoding"][0]
+        for key in ("action", "reward", "done", "terminal", "behaviour_probs"):
+            out[key][b, :T] = item[key]
+        out["step_valid"][b, :T] = True
+    return out
+
+
+def _collect_config(manifest: dict[str, Any]):
+    from offripp.data.collect import CollectConfig
+
+    config = manifest.get("config")
+    if not isinstance(config, dict):
+        raise ConfigError("the manifest has no 'config' object")
+    return CollectConfig.from_dict(config)
+
+
+def _sorted_entries(directory: Path, manifest: dict[str, Any], config) -> list[dict[str, Any]]:
+    """The manifest's shard entries sorted by shard number; DatasetError on an inconsistent entry."""
+    shards = manifest.get("shards")
+    manifest_path = directory / MANIFEST
+    if not isinstance(shards, dict):
+        raise DatasetError(f"{manifest_path}: 'shards' is not an object")
+    entries = []
+    for key, entry in shards.items():
+        problem = _entry_problem(key, entry, config)
+        if problem:
+            raise DatasetError(f"{manifest_path}: {problem}")
+        entries.append(entry)
+    return sorted(entries, key=lambda e: e["shard"])
+
+
+def _entry_problem(key: str, entry: Any, config) -> str | None:
+    if not isinstance(entry, dict) or not {"shard", "file", "sha256", "bytes", "episodes", "transitions"} <= set(entry):
+        return f"shard entry {key!r} is malformed"
+    shard = entry["shard"]
+    if not isinstance(shard, int) or key != f"{shard:05d}" or entry["file"] != shard_name(shard):
+        return f"shard entry {key!r} names shard {shard!r} / file {entry.get('file')!r}"
+    start = shard * config.episodes_per_shard
+    expected = [start, min(start + config.episodes_per_shard, config.episodes)]
+    if not 0 <= shard < config.num_shards or list(entry["episodes"]) != expected:
+        return f"{entry['file']}: episodes {entry['episodes']} do not match the configuration (expected {expected})"
+    return None
+
+
+# ----------------------------------------------------------------------------- info
+def _stats(values: Sequence[float] | np.ndarray) -> dict[str, float] | None:
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return None
+    return {"mean": float(values.mean()), "std": float(values.std()), "min": float(values.min()),
+            "max": float(values.max())}
+
+
+def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
+    """Summary of a dataset (complete or not) as a JSON-serialisable dict: counts and sizes,
+    budgets, returns (sum of rewards per episode), lengths, success rate and the behaviour's
+    performance (final Tr(P) and RMSE). Reads the shards one at a time; no replay."""
+    data = OfflineDataset(directory, verify=verify, allow_incomplete=True)
+    budgets, returns, lengths, successes, traces, rmses, remaining, probs = [], [], [], [], [], [], [], []
+    shard_bytes = 0
+    for entry in data.shards:
+        arrays = data.load_shard(entry)
+        shard_bytes += (data.directory / entry["file"]).stat().st_size
+        offsets = arrays["step_offsets"]
+        budgets.append(arrays["budget"])
+        returns.append(np.add.reduceat(arrays["reward"], offsets[:-1]))
+        lengths.append(np.diff(offsets))
+        successes.append(arrays["terminated"])
+        traces.append(arrays["final_cov_trace"])
+        rmses.append(arrays["final_rmse"])
+        remaining.append(arrays["remaining_budget"])
+        probs.append(arrays["has_probs"])
+    join = (lambda parts: np.concatenate(parts) if parts else np.empty(0))
+    other_bytes = sum(p.stat().st_size for p in (data.directory / MANIFEST, data.directory / "collect_config.json")
+                      if p.is_file())
+    episodes = data.num_episodes
+    env = data.config.env
+    return {
+        "directory": str(data.directory), "format": data.manifest.get("format", DATASET_FORMAT),
+        "created_by": data.manifest.get("created_by"), "behaviour": data.behaviour, "complete": data.complete,
+        "episodes": episodes, "episodes_planned": data.config.episodes, "transitions": data.num_transitions,
+        "shards": len(data.shards), "shards_planned": data.config.num_shards,
+        "bytes_on_disk": shard_bytes + other_bytes, "shard_bytes": shard_bytes,
+        "bytes_per_episode": shard_bytes / episodes if episodes else None,
+        "bytes_per_transition": shard_bytes / data.num_transitions if data.num_transitions else None,
+        "seed": data.config.seed, "num_nodes": env.num_nodes + 2, "k": env.k,
+        "budget_range": list(env.budget_range), "measurement_noise_std": env.measurement_noise_std,
+        "budget": _stats(join(budgets)), "return": _stats(join(returns)), "length": _stats(join(lengths)),
+        "success_rate": float(join(successes).mean()) if episodes else None,
+        "has_probs_rate": float(join(probs).mean()) if episodes else None,
+        "final_cov_trace": _stats(join(traces)), "final_rmse": _stats(join(rmses)),
+        "remaining_budget": _stats(join(remaining)),
+    }
+
+
+def _bytes(count: float | None) -> str:
+    if count is None:
+        return "-"
+    for unit in ("B", "KB", "MB", "GB"):
+        if count < 1024 or unit == "GB":
+            return f"{count:.0f} {unit}" if unit == "B" else f"{count:.1f} {unit}"
+        count /= 1024
+    return f"{count:.1f} GB"
+
+
+def format_dataset_info(info: dict[str, Any]) -> str:
+    """Human-readable text of :func:`dataset_info`."""
+    def stat(name: str, digits: int = 3) -> str:
+        s = info.get(name)
+        if not s:
+            return "-"
+        return (f"{s['mean']:.{digits}f} +- {s['std']:.{digits}f} "
+                f"(min {s['min']:.{digits}f}, max {s['max']:.{digits}f})")
+
+    status = "complete" if info["complete"] else f"INCOMPLETE ({info['episodes']} of {info['episodes_planned']} episodes)"
+    rate = (lambda x: "-" if x is None else f"{100 * x:.1f}%")
+    lines = [
+        f"dataset       {info['directory']} ({info['format']}, {status})",
+        f"behaviour     {info['behaviour']}",
+        f"episodes      {info['episodes']} in {info['shards']} shards, {info['transitions']} transitions",
+        f"size          {_bytes(info['bytes_on_disk'])} on disk, {_bytes(info['bytes_per_episode'])} per episode, "
+        f"{_bytes(info['bytes_per_transition'])} per transition",
+        f"env           {info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
+        f"noise std {info['measurement_noise_std']}, seed {info['seed']}",
+        f"budget        {stat('budget')}",
+        f"length        {stat('length', 1)} steps",
+        f"return        {stat('return')}",
+        f"success rate  {rate(info['success_rate'])}   action probabilities: {rate(info['has_probs_rate'])} of episodes",
+        f"final Tr(P)   {stat('final_cov_trace', 2)}",
+        f"final RMSE    {stat('final_rmse', 4)}",
+    ]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- validation
+def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
+    """Every problem found in a dataset folder, each naming the file it concerns; [] when the
+    dataset is valid. Checks the manifest (JSON, format, config, entries, completeness), that
+    every listed shard exists with the manifest's size and SHA-256 and a consistent structure,
+    and that there are no shard files the manifest does not list. ``replay=True`` also replays
+    every episode against its instance (slow: a full rebuild)."""
+    directory = Path(directory)
+    problems: list[str] = []
+    try:
+        manifest = read_manifest(directory)
+    except DatasetError as err:
+        return [str(err)]
+    manifest_path = directory / MANIFEST
+    try:
+        config = _collect_config(manifest)
+    except (ConfigError, TypeError, KeyError) as err:
+        return [f"{manifest_path}: invalid collection config ({err})"]
+    shards = manifest.get("shards")
+    if not isinstance(shards, dict):
+        return [f"{manifest_path}: 'shards' is not an object"]
+    entries: dict[int, dict[str, Any]] = {}
+    for key, entry in shards.items():
+        problem = _entry_problem(key, entry, config)
+        if problem:
+            problems.append(f"{manifest_path}: {problem}")
+        else:
+            entries[entry["shard"]] = entry
+    if manifest.get("num_shards") != config.num_shards or manifest.get("episodes") != config.episodes:
+        problems.append(f"{manifest_path}: num_shards/episodes ({manifest.get('num_shards')}, "
+                        f"{manifest.get('episodes')}) disagree with the config ({config.num_shards}, {config.episodes})")
+    missing = [i for i in range(config.num_shards) if i not in entries and f"{i:05d}" not in shards]
+    if not manifest.get("complete"):
+        problems.append(f"{manifest_path}: the manifest is incomplete ({len(shards)} of {config.num_shards} shards "
+                        "finished; resume the collection with the same command)")
+    elif missing:
+        problems.append(f"{manifest_path}: marked complete but shard(s) "
+                        f"{', '.join(shard_name(i) for i in missing)} are not listed")
+    for shard in sorted(entries):
+        entry = entries[shard]
+        path = directory / entry["file"]
+        try:
+            arrays = load_shard(directory, entry, verify=True)
+            _check_shapes(arrays, config.env.k, path)
+            if replay:
+                for episode in _episodes_of_shard(arrays, config.env, str(path)):
+                    _replay(episode, lambda obs: None, verify_encoding=True)
+        except DatasetError as err:
+            problems.append(str(err))
+        except (KeyError, TypeError, ValueError) as err:
+            problems.append(f"{path}: unreadable shard ({err})")
+    listed = {entry["file"] for entry in entries.values()}
+    for path in sorted(directory.iterdir()):
+        match = _SHARD_FILE.match(path.name)
+        if match and match.group(2):
+            problems.append(f"{path}: leftover temporary file of an interrupted write (not part of the dataset)")
+        elif match and path.name not in listed:
+            problems.append(f"{path}: extra shard file not listed in the manifest (not part of the dataset)")
+    return problems

@@ -1,0 +1,447 @@
+"""Offline datasets: exact observation rebuild, training batches, corruption detection,
+resume after kill -9, user planners as behaviours (offripp.data.reader / collect / format)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offripp.config import EnvConfig
+from offripp.data.collect import CollectConfig, collect
+from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
+from offripp.data.reader import (EpisodeData, OfflineDataset, dataset_info, format_dataset_info,
+                                 rebuild_observations, transition_input, validate_dataset)
+from offripp.envs.light import LightIntensityEnv
+
+TINY = CollectConfig(behaviour="greedy", episodes=12, episodes_per_shard=4,
+                     env=EnvConfig(num_nodes=40, budget_range=(2.0, 3.0)), workers=1)
+NOISY = CollectConfig(behaviour="greedy", episodes=4, episodes_per_shard=2,
+                      env=EnvConfig(num_nodes=40, budget_range=(2.0, 3.0), measurement_noise_std=0.05), workers=1)
+CHILD = Path(__file__).with_name("_collect_child.py")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("tiny")
+    collect(TINY, directory, progress=False)
+    return directory
+
+
+@pytest.fixture
+def tiny_copy(tiny, tmp_path):
+    target = tmp_path / "copy"
+    shutil.copytree(tiny, target)
+    return target
+
+
+# ----------------------------------------------------------------------------- exact rebuild
+def _env_episode(config: CollectConfig, episode: EpisodeData):
+    """Replay the episode's actions in a fresh env of the collection, independently of the reader."""
+    env = LightIntensityEnv(invalid_action="raise", **config.env.env_kwargs())
+    obs, _ = env.reset(seed=episode.seed)
+    observations, rewards = [obs], []
+    for action in episode.action:
+        obs, reward, terminated, truncated, _ = env.step(int(action))
+        observations.append(obs)
+        rewards.append(reward)
+    assert (terminated, truncated) == (episode.terminated, episode.truncated)
+    return observations, rewards
+
+
+def _assert_same_observations(expected, rebuilt):
+    assert len(expected) == len(rebuilt)
+    for t, (a, b) in enumerate(zip(expected, rebuilt)):
+        assert list(a) == list(b), t
+        for key in a:
+            assert type(a[key]) is type(b[key]), (t, key)
+            if isinstance(a[key], np.ndarray):
+                assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, (t, key)
+            assert np.array_equal(a[key], b[key]), (t, key)
+
+
+@pytest.mark.parametrize("config", [TINY, NOISY], ids=["noiseless", "noisy"])
+def test_rebuild_is_bit_identical_to_the_env(config, tiny, tmp_path):
+    directory = tiny if config is TINY else tmp_path / "noisy"
+    if config is NOISY:
+        collect(config, directory, progress=False)
+    data = OfflineDataset(directory)
+    episodes = list(data.iter_episodes())
+    assert [e.index for e in episodes] == list(range(config.episodes))
+    for episode in episodes:
+        expected, rewards = _env_episode(config, episode)
+        rebuilt = episode.observations()
+        _assert_same_observations(expected, rebuilt)
+        assert np.array_equal(np.array(rewards), episode.reward)
+        # Stored float16 encoding = the env's; skipping the env's recomputation changes nothing.
+        assert np.array_equal(episode.pos_encoding.astype(np.float32), expected[0]["pos_encoding"])
+        _assert_same_observations(expected, rebuild_observations(episode, verify_encoding=False))
+        assert episode.instance.num_nodes == config.env.num_nodes + 2
+        assert len(episode.measurement_offsets) == len(episode) + 1
+        assert episode.final_cov_trace > 0 and episode.remaining_budget >= 0
+    if config is NOISY:  # the stored (noisy) values were applied, not the noiseless field
+        episode = episodes[0]
+        points, values = episode.measurement_points, episode.measurement_values
+        env = episode.make_env()
+        env.reset()
+        assert not np.allclose(env.field(points), values)
+
+
+def test_rebuild_detects_a_dataset_that_does_not_match_its_instance(tiny):
+    episode = next(OfflineDataset(tiny).iter_episodes())
+    assert len(episode.measurement_points) > 0
+    moved = EpisodeData(**{**vars(episode), "measurement_points": episode.measurement_points + 1e-9})
+    with pytest.raises(DatasetError, match="measurement points"):
+        moved.observations()
+    fewer = episode.measurement_offsets.copy()
+    fewer[1:] -= 1  # a measurement missing from the first step that has one
+    first = int(np.flatnonzero(np.diff(episode.measurement_offsets))[0])
+    fewer[: first + 1] = episode.measurement_offsets[: first + 1]
+    with pytest.raises(DatasetError, match="does not match its instance"):
+        EpisodeData(**{**vars(episode), "measurement_offsets": fewer}).observations()
+    wrong_node = episode.node.copy()
+    wrong_node[0] = (wrong_node[0] + 1) % episode.num_nodes
+    with pytest.raises(DatasetError, match="leads to node"):
+        EpisodeData(**{**vars(episode), "node": wrong_node}).observations()
+    with pytest.raises(DatasetError, match="reward"):
+        EpisodeData(**{**vars(episode), "reward": episode.reward + 1e-12}).observations()
+
+
+# ----------------------------------------------------------------------------- batches
+def _pairs(batches):
+    return [(int(e), int(t)) for b in batches for e, t in zip(b["episode_index"], b["step"])]
+
+
+def test_iter_transitions_covers_every_transition_once_with_the_right_states(tiny):
+    import torch
+
+    torch.set_num_threads(1)
+    data = OfflineDataset(tiny)
+    assert (data.num_episodes, len(data.shards)) == (12, 3)
+    episodes = {e.index: e for e in data.iter_episodes()}
+    observations = {i: e.observations() for i, e in episodes.items()}
+    assert data.num_transitions == sum(len(e) for e in episodes.values())
+
+    batches = list(data.iter_transitions(16, seed=3, buffer_episodes=3))
+    pairs = _pairs(batches)
+    assert len(pairs) == data.num_transitions and len(set(pairs)) == len(pairs)
+    assert [len(b["action"]) for b in batches[:-1]] == [16] * (len(batches) - 1)
+    assert pairs != sorted(pairs)  # shuffled
+    n, k = TINY.env.num_nodes + 2, TINY.env.k
+    for batch in batches:
+        B = len(batch["action"])
+        for prefix in ("", "next_"):
+            assert batch[prefix + "node_features"].shape == (B, n, 4)
+            assert batch[prefix + "node_features"].dtype == torch.float32
+            assert batch[prefix + "pos_encoding"].shape == (B, n, 32)
+            assert batch[prefix + "budget_feature"].shape == (B, n, 1)
+            assert batch[prefix + "current"].shape == (B,) and batch[prefix + "current"].dtype == torch.int64
+            assert batch[prefix + "neighbor_slots"].shape == (B, k)
+            assert batch[prefix + "action_mask"].shape == (B, k) and batch[prefix + "action_mask"].dtype == torch.bool
+            assert batch[prefix + "node_valid"] is None
+        assert batch["behaviour_probs"].shape == (B, k) and batch["action"].dtype == torch.int64
+        for j in range(B):
+            e, t = int(batch["episode_index"][j]), int(batch["step"][j])
+            episode, obs = episodes[e], observations[e]
+            last = t == len(episode) - 1
+            assert bool(batch["done"][j]) == last and bool(batch["terminal"][j]) == (last and episode.terminated)
+            assert int(batch["action"][j]) == episode.action[t]
+            assert float(batch["reward"][j]) == np.float32(episode.reward[t])
+            for prefix, o in (("", obs[t]), ("next_", obs[t + 1])):
+                assert np.array_equal(batch[prefix + "node_features"][j].numpy(), o["node_features"])
+                assert np.array_equal(batch[prefix + "budget_feature"][j].numpy(), o["budget_feature"])
+                assert np.array_equal(batch[prefix + "pos_encoding"][j].numpy(), o["pos_encoding"])
+                assert int(batch[prefix + "current"][j]) == o["current_node"]
+                assert np.array_equal(batch[prefix + "neighbor_slots"][j].numpy(), o["neighbors"][o["current_node"]])
+                assert np.array_equal(batch[prefix + "action_mask"][j].numpy(), o["action_mask"] > 0)
+            if last and episode.terminated:
+                assert int(batch["next_current"][j]) == 0 and not batch["next_action_mask"][j].any()
+    # deterministic for a seed, different for another; unshuffled = episode order
+    again = list(data.iter_transitions(16, seed=3, buffer_episodes=3))
+    assert _pairs(again) == pairs
+    assert all(torch.equal(a["next_node_features"], b["next_node_features"]) for a, b in zip(batches, again))
+    assert _pairs(data.iter_transitions(16, seed=4, buffer_episodes=3)) != pairs
+    ordered = _pairs(data.iter_transitions(7, shuffle=False, buffer_episodes=5))
+    assert ordered == sorted(pairs)
+    dropped = list(data.iter_transitions(16, seed=3, drop_last=True))
+    assert sum(len(b["action"]) for b in dropped) == data.num_transitions // 16 * 16
+
+    # rebuilding in worker processes gives the same batches
+    parallel = list(data.iter_transitions(16, seed=3, buffer_episodes=3, workers=2))
+    assert _pairs(parallel) == pairs
+    assert all(torch.equal(a["node_features"], b["node_features"]) for a, b in zip(batches, parallel))
+
+    # the batch feeds the network as is
+    from offripp.nets import CatnippNet
+
+    torch.manual_seed(0)
+    with torch.no_grad():
+        log_probs, value, _ = CatnippNet()(transition_input(batches[0]))
+        assert log_probs.shape == (16, k) and torch.isfinite(value).all()
+        assert torch.isfinite(CatnippNet()(transition_input(batches[0], next_state=True))[1]).all()
+
+
+def test_iter_episode_batches_pads_whole_episodes(tiny):
+    data = OfflineDataset(tiny)
+    episodes = {e.index: e for e in data.iter_episodes()}
+    seen = []
+    for batch in data.iter_episode_batches(5, seed=1, buffer_episodes=4, as_torch=False):
+        lengths = batch["length"]
+        L = int(lengths.max())
+        assert batch["action"].shape == (len(lengths), L) and batch["node_features"].shape[:2] == (len(lengths), L + 1)
+        assert np.array_equal(batch["step_valid"].sum(axis=1), lengths)
+        assert np.array_equal(batch["state_valid"].sum(axis=1), lengths + 1)
+        for b, index in enumerate(batch["episode_index"]):
+            episode = episodes[int(index)]
+            T = len(episode)
+            obs = episode.observations(verify_encoding=False)
+            seen.append(int(index))
+            assert np.array_equal(batch["action"][b, :T], episode.action)
+            assert np.array_equal(batch["node_features"][b, : T + 1], np.stack([o["node_features"] for o in obs]))
+            assert np.array_equal(batch["current"][b, : T + 1], [o["current_node"] for o in obs])
+            assert batch["done"][b, T - 1] and not batch["done"][b, : T - 1].any()
+            assert not batch["action_mask"][b, T + 1:].any() and not batch["step_valid"][b, T:].any()
+    assert sorted(seen) == list(range(12)) and seen != sorted(seen)
+
+
+def test_dataset_info(tiny):
+    data = OfflineDataset(tiny)
+    episodes = list(data.iter_episodes())
+    info = dataset_info(tiny)
+    json.dumps(info)
+    returns = [e.episode_return for e in episodes]
+    assert (info["episodes"], info["transitions"], info["shards"], info["complete"]) == (12, data.num_transitions, 3, True)
+    assert info["shard_bytes"] == sum(e["bytes"] for e in data.shards) and info["bytes_on_disk"] > info["shard_bytes"]
+    assert info["return"]["mean"] == pytest.approx(np.mean(returns))
+    assert info["return"]["max"] == pytest.approx(max(returns))
+    assert info["length"]["mean"] == pytest.approx(data.num_transitions / 12)
+    assert info["success_rate"] == pytest.approx(np.mean([e.terminated for e in episodes]))
+    assert info["final_cov_trace"]["std"] == pytest.approx(np.std([e.final_cov_trace for e in episodes]))
+    assert info["final_rmse"]["mean"] == pytest.approx(np.mean([e.final_rmse for e in episodes]))
+    assert 2.0 <= info["budget"]["min"] <= info["budget"]["max"] <= 3.0
+    text = format_dataset_info(info)
+    assert "greedy" in text and "12 in 3 shards" in text and "Tr(P)" in text and "RMSE" in text
+
+
+# ----------------------------------------------------------------------------- corruption
+def _raises_naming(directory: Path, name: str):
+    with pytest.raises(DatasetError, match=name.replace(".", r"\.")):
+        list(OfflineDataset(directory).iter_episodes())
+
+
+def test_valid_dataset_has_no_problems(tiny):
+    assert validate_dataset(tiny) == []
+    assert validate_dataset(tiny, replay=True) == []
+
+
+def test_flipped_byte(tiny_copy):
+    path = tiny_copy / "shard-00001.npz"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    problems = validate_dataset(tiny_copy)
+    assert len(problems) == 1 and "shard-00001.npz" in problems[0] and "checksum" in problems[0]
+    _raises_naming(tiny_copy, "shard-00001.npz")
+    # the shards before it are read fine
+    assert [e.index for e in OfflineDataset(tiny_copy).iter_episodes(shards=[0])] == [0, 1, 2, 3]
+
+
+def test_truncated_shard(tiny_copy):
+    path = tiny_copy / "shard-00002.npz"
+    path.write_bytes(path.read_bytes()[:-100])
+    problems = validate_dataset(tiny_copy)
+    assert len(problems) == 1 and "shard-00002.npz" in problems[0] and "truncated" in problems[0]
+    _raises_naming(tiny_copy, "shard-00002.npz")
+    with pytest.raises(DatasetError, match="shard-00002"):  # also unverified: an unreadable archive
+        list(OfflineDataset(tiny_copy, verify=False).iter_episodes())
+
+
+def test_deleted_and_extra_shards(tiny_copy):
+    (tiny_copy / "shard-00000.npz").unlink()
+    shutil.copy(tiny_copy / "shard-00001.npz", tiny_copy / "shard-00007.npz")
+    problems = validate_dataset(tiny_copy)
+    assert len(problems) == 2
+    assert "shard-00000.npz" in problems[0] and "missing" in problems[0]
+    assert "shard-00007.npz" in problems[1] and "extra" in problems[1]
+    _raises_naming(tiny_copy, "shard-00000.npz")
+
+
+def test_structure_error_with_a_matching_checksum(tiny_copy):
+    manifest = read_manifest(tiny_copy)
+    entry = manifest["shards"]["00001"]
+    arrays = load_shard(tiny_copy, entry)
+    arrays["step_offsets"] = arrays["step_offsets"].copy()
+    arrays["step_offsets"][2] = arrays["step_offsets"][3] + 1  # not monotone
+    entry["sha256"], entry["bytes"] = write_shard(tiny_copy / entry["file"], arrays)
+    write_manifest(tiny_copy, manifest)
+    problems = validate_dataset(tiny_copy)
+    assert len(problems) == 1 and "shard-00001.npz" in problems[0] and "offset" in problems[0]
+    _raises_naming(tiny_copy, "shard-00001.npz")
+
+
+def test_bad_and_incomplete_manifest(tiny_copy):
+    manifest_path = tiny_copy / "manifest.json"
+    original = manifest_path.read_text()
+    manifest = json.loads(original)
+    manifest["complete"] = False
+    del manifest["shards"]["00002"]
+    write_manifest(tiny_copy, manifest)
+    with pytest.raises(DatasetError, match="incomplete"):
+        OfflineDataset(tiny_copy)
+    partial = OfflineDataset(tiny_copy, allow_incomplete=True)
+    assert (partial.num_episodes, len(list(partial.iter_episodes()))) == (8, 8)
+    problems = validate_dataset(tiny_copy)
+    assert any("incomplete" in p for p in problems)
+    assert any("shard-00002.npz" in p and "extra" in p for p in problems)  # written but not entered
+    assert dataset_info(tiny_copy)["complete"] is False
+
+    manifest_path.write_text(original[: len(original) // 2])
+    problems = validate_dataset(tiny_copy)
+    assert len(problems) == 1 and "manifest.json" in problems[0] and "corrupt" in problems[0]
+    with pytest.raises(DatasetError, match="manifest"):
+        OfflineDataset(tiny_copy)
+
+
+# ----------------------------------------------------------------------------- resume after kill
+KILL = CollectConfig(behaviour="greedy", episodes=200, episodes_per_shard=20, seed=7,
+                     env=EnvConfig(num_nodes=100, budget_range=(4.0, 6.0)), workers=1)
+
+
+def test_resume_after_kill_gives_the_uninterrupted_dataset(tmp_path):
+    killed = tmp_path / "killed"
+    child = subprocess.Popen([sys.executable, str(CHILD), str(killed), json.dumps(KILL.to_dict())],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and child.poll() is None:
+            try:
+                if read_manifest(killed)["shards"]:
+                    break
+            except DatasetError:  # not written yet
+                pass
+            time.sleep(0.005)
+        assert child.poll() is None, child.communicate()
+        os.kill(child.pid, signal.SIGKILL)
+    finally:
+        if child.poll() is None:
+            child.kill()
+        child.communicate()
+    assert child.returncode == -signal.SIGKILL
+    partial = read_manifest(killed)
+    assert not partial["complete"] and 1 <= len(partial["shards"]) < KILL.num_shards
+    assert OfflineDataset(killed, allow_incomplete=True).num_episodes == 20 * len(partial["shards"])
+
+    with pytest.raises(DatasetError, match="another configuration"):
+        collect(KILL.replace(seed=8), killed, progress=False)
+    resumed = collect(KILL, killed, progress=False)
+    fresh = collect(KILL, tmp_path / "fresh", progress=False)
+    assert resumed["complete"] and fresh["complete"]
+
+    shard_files = sorted(p.name for p in (tmp_path / "fresh").glob("shard-*"))
+    assert len(shard_files) == KILL.num_shards
+    assert sorted(p.name for p in killed.glob("shard-*")) == shard_files  # no leftovers
+    for name in shard_files:
+        assert (killed / name).read_bytes() == (tmp_path / "fresh" / name).read_bytes(), name
+    episodes = [e for entry in sorted(resumed["shards"].values(), key=lambda e: e["shard"])
+                for e in range(*entry["episodes"])]
+    assert episodes == list(range(KILL.episodes))
+    assert {k: v["sha256"] for k, v in resumed["shards"].items()} == {k: v["sha256"] for k, v in fresh["shards"].items()}
+    assert validate_dataset(killed) == []
+    assert collect(KILL, killed, progress=False)["shards"].keys() == resumed["shards"].keys()  # nothing to do
+
+
+# ----------------------------------------------------------------------------- user planners
+PLANNERS = """
+import numpy as np
+
+LOG = []
+
+
+class FirstAllowed:
+    def reset(self, obs, env=None):
+        pass
+
+    def act(self, obs):
+        return int(np.flatnonzero(obs["action_mask"])[0])
+
+
+class Uniform:
+    def __init__(self, seed=0):
+        self.rng = np.random.default_rng(seed)
+        self.last_action_probs = None
+
+    def reset(self, obs, env=None):
+        self.last_action_probs = None
+
+    def act(self, obs):
+        mask = obs["action_mask"].astype(np.float64)
+        self.last_action_probs = mask / mask.sum()
+        LOG.append(self.last_action_probs.copy())
+        return int(self.rng.choice(len(mask), p=self.last_action_probs))
+"""
+
+
+def test_user_planner_behaviour(tmp_path, monkeypatch):
+    import importlib
+
+    module_dir = tmp_path / "planners"
+    module_dir.mkdir()
+    (module_dir / "offripp_test_user_planners.py").write_text(textwrap.dedent(PLANNERS))
+    monkeypatch.syspath_prepend(str(module_dir))
+    module = importlib.import_module("offripp_test_user_planners")
+    env = EnvConfig(num_nodes=40, budget_range=(2.0, 3.0))
+
+    first = CollectConfig(behaviour="offripp_test_user_planners:FirstAllowed", episodes=3, episodes_per_shard=2,
+                          env=env, workers=1)
+    collect(first, tmp_path / "first", progress=False)
+    data = OfflineDataset(tmp_path / "first")
+    assert data.behaviour == first.behaviour
+    for episode in data.iter_episodes():
+        assert not episode.has_probs and not episode.behaviour_probs.any()
+        obs = episode.observations()
+        assert all(episode.action[t] == np.flatnonzero(obs[t]["action_mask"])[0] for t in range(len(episode)))
+
+    module.LOG.clear()
+    uniform = first.replace(behaviour="offripp_test_user_planners:Uniform")
+    collect(uniform, tmp_path / "uniform", progress=False)
+    episodes = list(OfflineDataset(tmp_path / "uniform").iter_episodes())
+    assert all(e.has_probs for e in episodes)
+    stored = np.concatenate([e.behaviour_probs for e in episodes])
+    assert stored.dtype == np.float16 and np.array_equal(stored, np.stack(module.LOG).astype(np.float16))
+    batch = next(OfflineDataset(tmp_path / "uniform").iter_transitions(64, shuffle=False))
+    assert batch["has_probs"].all()
+    assert np.array_equal(batch["behaviour_probs"].numpy(), stored.astype(np.float32)[: len(batch["action"])])
+    assert validate_dataset(tmp_path / "uniform", replay=True) == []
+
+
+def test_mixed_graph_sizes_are_padded_with_node_valid(tiny, tmp_path):
+    from offripp.data.reader import _carry_piece, _concat_pieces, _episode_arrays, _gather, _pad_episodes
+
+    small = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2,
+                          env=EnvConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)
+    collect(small, tmp_path / "small", progress=False)
+    episodes = list(OfflineDataset(tiny).iter_episodes(shards=[0]))[:2] + list(OfflineDataset(tmp_path / "small").iter_episodes())
+    pieces = [_episode_arrays(e, verify_encoding=False) for e in episodes]
+    pool = _concat_pieces(pieces)
+    count = len(pool["action"])
+    batch = _gather(pool, np.arange(count))
+    sizes = np.concatenate([np.full(len(e), e.num_nodes) for e in episodes])
+    assert batch["node_features"].shape[1] == 42 and np.array_equal(batch["node_valid"].sum(axis=1), sizes)
+    assert not batch["node_features"][~batch["node_valid"]].any()
+    only_small = _gather(pool, np.arange(count - len(episodes[-1]), count))
+    assert only_small["node_valid"] is None and only_small["node_features"].shape[1] == 32
+    # carried over into another pool, the padded transitions keep their contents
+    again = _gather(_concat_pieces([_carry_piece(batch), pieces[0]]), np.arange(count))
+    for key, value in batch.items():
+        assert np.array_equal(again[key], value), key
+    padded = _pad_episodes(pieces)
+    assert padded["node_valid"].sum(axis=1).tolist() == [e.num_nodes for e in episodes]
