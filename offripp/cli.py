@@ -136,6 +136,18 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     policy.add_argument("--device", default="cpu", help="torch device (default cpu; e.g. cuda)")
     policy.add_argument("--json", action="store_true", help="print one JSON object")
     policy.set_defaults(func=_cmd_bench_policy)
+    coll = bench.add_parser(
+        "collect", help="collection episodes/s vs a one-env-at-a-time loop, disk size, loading transitions/s",
+        description="Collect the same episodes with offripp (sharded workers; lock-step batches for network "
+                    "behaviours) and with a plain one-environment-at-a-time loop, side by side; report disk size "
+                    "per episode and loading speed.")
+    coll.add_argument("--episodes", type=int, default=40, help="greedy episodes (default 40)")
+    coll.add_argument("--network-episodes", type=int, default=16, help="network-behaviour episodes (default 16)")
+    coll.add_argument("--nodes", type=int, default=400)
+    coll.add_argument("--workers", type=int, default=2)
+    coll.add_argument("--checkpoint", help="CAtNIPP checkpoint for the network behaviour (default: random weights)")
+    coll.add_argument("--json", action="store_true")
+    coll.set_defaults(func=_cmd_bench_collect)
 
 
 def _cmd_bench_env(args: argparse.Namespace) -> int:
@@ -421,6 +433,15 @@ def _cmd_reproduce_datasize(args: argparse.Namespace) -> int:
                              config=ReproduceConfig(raor=args.raor), progress=not args.quiet)
     print((args.out / "datasize.csv").read_text())
     print(f"wrote {png}")
+    return 0
+
+
+def _cmd_bench_collect(args: argparse.Namespace) -> int:
+    from offripp.bench.collect_bench import format_collect_bench, run_collect_bench
+
+    result = run_collect_bench(episodes=args.episodes, num_nodes=args.nodes, workers=args.workers,
+                               network_episodes=args.network_episodes, checkpoint=args.checkpoint)
+    print(json.dumps(result) if args.json else format_collect_bench(result))
     return 0
 
 
