@@ -187,3 +187,13 @@ def test_positional_encoding_small_graph_is_zero_padded():
 def test_positional_encoding_is_exactly_representable_in_float16(graph):
     enc = graph.positional_encoding
     np.testing.assert_array_equal(enc.astype(np.float16).astype(np.float64), enc)
+
+
+def test_lazy_rows_equal_all_pairs_and_destination_column(graph):
+    lazy = PRMGraph(graph.coords.copy(), k=graph.k, all_pairs=False)
+    for node in (0, 1, 5, graph.num_nodes - 1):
+        np.testing.assert_array_equal(lazy.shortest_row(node), graph.shortest[node])
+    np.testing.assert_array_equal(lazy.to_destination, graph.to_destination)
+    # reversed-graph column equals the all-pairs column up to summation order
+    np.testing.assert_allclose(graph.to_destination, graph.shortest[:, 0], rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(lazy.shortest, graph.shortest)  # computed on first use

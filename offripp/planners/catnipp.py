@@ -103,7 +103,7 @@ class FantasyBelief:
         self.remaining_budget = float(env.remaining_budget)
         self.residual = float(env.residual)
         self.pos_encoding = pos_encoding
-        self._to_destination = np.asarray(self.graph.shortest[:, 0])
+        self._to_destination = self.graph.to_destination
         self._coords32 = np.asarray(self.graph.coords, dtype=np.float32)
         self._mean32 = self.node_mean.astype(np.float32)
         self.node_std = np.sqrt(np.maximum(self.gp._var[: self.num_nodes], 0.0))
@@ -118,7 +118,7 @@ class FantasyBelief:
         return float(self.grid_var[self.high_info].sum())
 
     def budget_feature(self) -> np.ndarray:
-        return (self.remaining_budget - self.graph.shortest[self.current_node]
+        return (self.remaining_budget - self.graph.shortest_row(self.current_node)
                 - self._to_destination) / _BUDGET_FEATURE_SCALE
 
     def action_mask(self, feature: np.ndarray | None = None) -> np.ndarray:

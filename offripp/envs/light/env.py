@@ -57,6 +57,9 @@ class LightIntensityEnv(gym.Env):
         include_pos_encoding: put the 32-d Laplacian encoding in the observation (one
             eigen-decomposition per episode).
         instance: if given, every reset replays this instance (see :meth:`from_instance`).
+        all_pairs_shortest_paths: build all-pairs shortest paths at reset (fast steps, default)
+            or only the rows of visited nodes (faster replays of stored episodes); the
+            observations are bit-identical either way.
 
     Observation (dict): ``node_features`` (n, 4) float32 [x, y, GP mean, GP std];
     ``neighbors`` (n, k) int64; ``budget_feature`` (n, 1) float32; ``current_node`` int;
@@ -75,7 +78,7 @@ class LightIntensityEnv(gym.Env):
                  threshold: float = 0.4, beta: float = 1.0,
                  invalid_action: str = "penalize", invalid_action_penalty: float = -1.0,
                  include_pos_encoding: bool = True, render_mode: str | None = None,
-                 instance: Instance | None = None) -> None:
+                 instance: Instance | None = None, all_pairs_shortest_paths: bool = True) -> None:
         if instance is not None:
             num_nodes = instance.num_nodes - 2
         if not isinstance(num_nodes, (int, np.integer)) or num_nodes < 0:
@@ -111,6 +114,7 @@ class LightIntensityEnv(gym.Env):
         self.include_pos_encoding = bool(include_pos_encoding)
         self.render_mode = render_mode
         self.fixed_instance = instance
+        self.all_pairs_shortest_paths = bool(all_pairs_shortest_paths)
 
         n, kk = self.num_nodes, self.k
         obs_spaces = {
@@ -162,8 +166,8 @@ class LightIntensityEnv(gym.Env):
         return self._observation(), self._info()
 
     def _load(self, instance: Instance) -> None:
-        graph = PRMGraph(instance.node_coords, self.k)
-        to_destination = graph.shortest[1, 0]
+        graph = PRMGraph(instance.node_coords, self.k, all_pairs=self.all_pairs_shortest_paths)
+        to_destination = graph.to_destination[1]
         if to_destination >= UNREACHABLE:
             raise InstanceError("the destination (node 0) is unreachable from the start (node 1) "
                                 f"on the directed {self.k}-nearest-neighbour roadmap")
@@ -185,7 +189,7 @@ class LightIntensityEnv(gym.Env):
         self.path_length = 0.0
         self.measurement_points = np.empty((0, 2))
         self.measurement_values = np.empty(0)
-        self._to_destination = np.asarray(graph.shortest[:, 0])
+        self._to_destination = graph.to_destination
         if self.include_pos_encoding:
             self._pos_encoding = graph.positional_encoding.astype(np.float32)
             self._pos_encoding.flags.writeable = False
@@ -212,7 +216,7 @@ class LightIntensityEnv(gym.Env):
 
     def budget_feature(self) -> np.ndarray:
         """(n,) (B_remaining - SP(current, i) - SP(i, destination)) / 10, float64."""
-        return (self.remaining_budget - self.graph.shortest[self.current_node]
+        return (self.remaining_budget - self.graph.shortest_row(self.current_node)
                 - self._to_destination) / BUDGET_FEATURE_SCALE
 
     def action_mask(self, budget_feature: np.ndarray | None = None) -> np.ndarray:

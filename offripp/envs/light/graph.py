@@ -28,6 +28,8 @@ class PRMGraph:
     Args:
         coords: (n, 2) node coordinates, destination at index 0 and start at index 1.
         k: neighbour slots per node, the node itself included (slot 0).
+        all_pairs: compute all-pairs shortest paths now (fast steps; what the environment
+            and planners use); False computes rows on demand (cheap replays of datasets).
 
     Attributes:
         neighbors: (n, k) int64 neighbour table, rows sorted by distance, ``neighbors[i, 0] == i``.
@@ -36,7 +38,7 @@ class PRMGraph:
         predecessors: (n, n) predecessor of j on the shortest path from i (-9999 if none).
     """
 
-    def __init__(self, coords: np.ndarray, k: int = 20) -> None:
+    def __init__(self, coords: np.ndarray, k: int = 20, all_pairs: bool = True) -> None:
         coords = np.asarray(coords, dtype=np.float64)
         if coords.ndim != 2 or coords.shape[1] != 2:
             raise ValueError(f"node coordinates must have shape (n, 2), got {coords.shape}")
@@ -63,15 +65,59 @@ class PRMGraph:
         self.edge_lengths = lengths
 
         rows = np.repeat(np.arange(n), self.k - 1)
-        adjacency = csr_matrix(
-            (lengths[:, 1:].ravel(), (rows, neighbors[:, 1:].ravel())), shape=(n, n)
-        )
-        shortest, predecessors = dijkstra(adjacency, directed=True, return_predecessors=True)
-        shortest[~np.isfinite(shortest)] = UNREACHABLE
-        self.shortest = shortest
-        self.predecessors = predecessors
-        for array in (self.coords, self.neighbors, self.edge_lengths, self.shortest, self.predecessors):
+        self._adjacency = csr_matrix(
+            (lengths[:, 1:].ravel(), (rows, neighbors[:, 1:].ravel())), shape=(n, n))
+        self._shortest: np.ndarray | None = None
+        self._predecessors: np.ndarray | None = None
+        self._rows: dict[int, np.ndarray] = {}
+        for array in (self.coords, self.neighbors, self.edge_lengths):
             array.flags.writeable = False
+        if all_pairs:
+            self._all_pairs()
+
+    def _all_pairs(self) -> None:
+        shortest, predecessors = dijkstra(self._adjacency, directed=True, return_predecessors=True)
+        shortest[~np.isfinite(shortest)] = UNREACHABLE
+        shortest.flags.writeable = False
+        predecessors.flags.writeable = False
+        self._shortest, self._predecessors = shortest, predecessors
+
+    @property
+    def shortest(self) -> np.ndarray:
+        """(n, n) all-pairs shortest directed distances (computed on first use if lazy)."""
+        if self._shortest is None:
+            self._all_pairs()
+        return self._shortest
+
+    @property
+    def predecessors(self) -> np.ndarray:
+        if self._predecessors is None:
+            self._all_pairs()
+        return self._predecessors
+
+    def shortest_row(self, source: int) -> np.ndarray:
+        """(n,) shortest distances from ``source``: a row of ``shortest`` (bit-identical:
+        the same single-source Dijkstra), computed alone when the graph is lazy."""
+        if self._shortest is not None:
+            return self._shortest[source]
+        row = self._rows.get(source)
+        if row is None:
+            row = dijkstra(self._adjacency, directed=True, indices=source)
+            row[~np.isfinite(row)] = UNREACHABLE
+            row.flags.writeable = False
+            self._rows[source] = row
+        return row
+
+    @cached_property
+    def to_destination(self) -> np.ndarray:
+        """(n,) shortest distance from every node to the destination (node 0), by one
+        Dijkstra from node 0 on the reversed graph. Used for the budget feature in both eager
+        and lazy graphs, so the two give bit-identical observations (the sums run in another
+        order than in ``shortest[:, 0]`` and may differ from it in the last bit)."""
+        column = dijkstra(self._adjacency.T.tocsr(), directed=True, indices=0)
+        column[~np.isfinite(column)] = UNREACHABLE
+        column.flags.writeable = False
+        return column
 
     def slot_of(self, node: int, neighbor: int) -> int:
         """Slot index of ``neighbor`` in ``node``'s row; raises ValueError if not an edge."""
