@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 
 from offripp.algos.offripp import episode_batches
 from offripp.algos.ppo import PPOConfig, ppo_update
+from offripp.config import ConfigError
 from offripp.data.sequences import EpisodeSequence, SequenceBatch
 from offripp.nets import CatnippNet, NetInput
 from offripp.nets.checkpoint import save_checkpoint
@@ -65,6 +66,10 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
                       metadata: dict | None = None) -> Path:
     """PPO on dataset batches of about ``config.batch_size`` transitions; writes model.pt."""
     config.validate()
+    if config.old_logp != "learner":
+        # The batches carry no behaviour log-probabilities (zeros are passed below).
+        raise ConfigError("ppo-offline needs PPOConfig.old_logp = 'learner' (the dataset batches carry no "
+                          "behaviour log-probabilities)")
     if config.threads:
         torch.set_num_threads(config.threads)
     run = Path(run_dir)

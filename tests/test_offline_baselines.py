@@ -1,0 +1,168 @@
+"""The offline baselines of paper Sec. V-C: behaviour cloning (offripp.algos.bc) and CAtNIPP's
+PPO run on a dataset (offripp.algos.ppo_offline). Hand-checked advantages, returns and LSTM
+states of ``batch_as_rollout`` against the network run step by step; BC's NLL against a
+step-by-step reference and its decrease under training. Tiny greedy dataset (8 episodes,
+30-node graphs); a few seconds of CPU."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+
+from offripp.algos.bc import BCConfig, bc_loss, train_bc
+from offripp.algos.ppo import PPOConfig, ppo_preset
+from offripp.algos.ppo_offline import batch_as_rollout, train_ppo_offline
+from offripp.config import ConfigError, EnvConfig
+from offripp.data.collect import CollectConfig, collect
+from offripp.data.reader import OfflineDataset
+from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
+from offripp.nets import CatnippNet, observations_to_input
+from offripp.nets.checkpoint import load_checkpoint, load_model_state
+
+TINY = CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
+                     env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("greedy")
+    collect(TINY, directory, progress=False)
+    return list(dataset_sequences(OfflineDataset(directory), 0, shuffle=False))
+
+
+def _prefix(episode: EpisodeSequence, steps: int) -> EpisodeSequence:
+    """The first ``steps`` decisions as a truncated episode (its last state is not the destination)."""
+    assert steps < len(episode.actions)
+    return EpisodeSequence(episode.observations[: steps + 1], episode.actions[:steps], episode.rewards[:steps], False)
+
+
+@torch.no_grad()
+def _step_by_step(net: CatnippNet, observations):
+    """(values V(s_0..s_T), pre-step hidden states, pre-step cells, log-probs), LSTM from zeros."""
+    hidden, cell = net.initial_state(1)
+    values, hiddens, cells, log_probs = [], [], [], []
+    for obs in observations:
+        x = observations_to_input([obs], hidden, cell)
+        lp, value, out = net(x)
+        values.append(float(value[0]))
+        hiddens.append(hidden[0].clone())
+        cells.append(cell[0].clone())
+        log_probs.append(lp[0])
+        hidden, cell = out.hidden, out.cell
+    return values, hiddens, cells, log_probs
+
+
+# ----------------------------------------------------------------------------- ppo-offline
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_batch_as_rollout_by_hand(episodes, gamma):
+    chosen = [episodes[1], _prefix(episodes[6], 4), episodes[7]]  # terminated, truncated, terminated
+    batch = make_sequence_batch(chosen)
+    torch.manual_seed(3)
+    net = CatnippNet()
+    with torch.no_grad():
+        net.value.bias.fill_(0.7)  # values clearly away from 0: a missing bootstrap would show
+    x, actions, advantages, returns = batch_as_rollout(net, batch, gamma)
+    row = 0
+    for episode in chosen:
+        values, hiddens, cells, _ = _step_by_step(net, episode.observations)
+        T = len(episode.actions)
+        rewards = [float(r) for r in torch.as_tensor(episode.rewards, dtype=torch.float32)]
+        for t in range(T):
+            last = t == T - 1
+            next_value = 0.0 if last and episode.terminated else values[t + 1]
+            assert advantages[row].item() == pytest.approx(rewards[t] + gamma * next_value - values[t], abs=1e-5)
+            expected_return = sum(gamma ** (j - t) * rewards[j] for j in range(t, T))
+            if not episode.terminated:
+                expected_return += gamma ** (T - t) * values[T]
+            assert returns[row].item() == pytest.approx(expected_return, abs=1e-5)
+            assert int(actions[row]) == int(episode.actions[t])
+            # the LSTM state *before* decision t, zeros at t = 0
+            assert torch.allclose(x.hidden[row], hiddens[t], atol=1e-5)
+            assert torch.allclose(x.cell[row], cells[t], atol=1e-5)
+            if t == 0:
+                assert not x.hidden[row].any() and not x.cell[row].any()
+            obs = episode.observations[t]
+            assert torch.equal(x.node_features[row], torch.as_tensor(obs["node_features"]))
+            assert torch.equal(x.action_mask[row], torch.as_tensor(obs["action_mask"] > 0))
+            assert int(x.current[row]) == obs["current_node"]
+            row += 1
+    assert row == len(actions) == batch.num_transitions
+    # one LSTM step from the stored pre-step states reproduces the sequence's values
+    with torch.no_grad():
+        _, values_again, _ = net(x)
+    expected = [v for episode in chosen for v in _step_by_step(net, episode.observations)[0][:-1]]
+    assert values_again.tolist() == pytest.approx(expected, abs=1e-5)
+
+
+def test_ppo_offline_trains_and_writes_a_catnipp_checkpoint(episodes, tmp_path):
+    config = ppo_preset("quick").replace(batch_size=32, epochs=2)
+    total = sum(len(e.actions) for e in episodes)
+    path = train_ppo_offline(config, lambda epoch: episodes, tmp_path / "run", total, epochs=1.0, progress=False)
+    payload = load_checkpoint(path, CatnippNet.architecture)
+    load_model_state(CatnippNet(), payload, path)
+    assert payload["algo"] == "ppo-offline" and payload["transitions"] == total
+    with (tmp_path / "run" / "log.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert rows and int(rows[-1]["transitions"]) == total
+    assert all(float(r["policy_loss"]) == float(r["policy_loss"]) for r in rows)  # no NaN
+
+
+def test_ppo_offline_refuses_behaviour_old_logp(episodes, tmp_path):
+    """The dataset batches carry no behaviour log-probabilities: 'behaviour' would silently
+    use zeros (probability 1) as the old policy."""
+    config = PPOConfig(old_logp="behaviour")
+    with pytest.raises(ConfigError, match="old_logp"):
+        train_ppo_offline(config, lambda epoch: episodes, tmp_path / "run", 10, progress=False)
+
+
+# ----------------------------------------------------------------------------- BC
+def test_bc_loss_matches_a_step_by_step_reference(episodes):
+    chosen = episodes[:3]
+    torch.manual_seed(1)
+    net = CatnippNet()
+    loss = bc_loss(net, make_sequence_batch(chosen))
+    terms = []
+    for episode in chosen:
+        _, _, _, log_probs = _step_by_step(net, episode.observations)
+        terms.extend(-float(log_probs[t][int(a)]) for t, a in enumerate(episode.actions))
+    assert loss.item() == pytest.approx(sum(terms) / len(terms), abs=1e-5)
+
+
+def test_bc_reduces_its_nll_on_a_fixed_batch(episodes):
+    batch = make_sequence_batch(episodes[:4])
+    torch.manual_seed(0)
+    net = CatnippNet()
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    initial = bc_loss(net, batch).item()
+    for _ in range(20):
+        loss = bc_loss(net, batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    final = bc_loss(net, batch).item()
+    assert final < initial
+    assert final < 0.9 * initial  # a clear decrease, not noise
+
+
+def test_train_bc_writes_log_and_checkpoint(episodes, tmp_path):
+    total = sum(len(e.actions) for e in episodes)
+    path = train_bc(BCConfig(epochs=2.0, batch_transitions=20, lr=1e-3), lambda epoch: episodes, tmp_path / "run",
+                    total, progress=False)
+    payload = load_checkpoint(path, CatnippNet.architecture)
+    assert payload["algo"] == "bc" and payload["transitions"] == 2 * total
+    with (tmp_path / "run" / "log.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["step"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert int(rows[-1]["transitions"]) == 2 * total
+    assert {int(r["epoch"]) for r in rows} == {0, 1}

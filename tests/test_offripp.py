@@ -1,0 +1,414 @@
+"""OffRIPP (offripp.algos.offripp): the threshold rule (Eq. 5), the TD target (Eq. 6), the
+losses against a slow step-by-step reference, the target-network timing, the pretrain phase,
+the planner and the command line end to end. A tiny greedy dataset (8 episodes on 30-node
+graphs, ~60 transitions) keeps the whole file to a few seconds of CPU."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import offripp.algos.offripp as offripp_module
+from offripp.algos.offripp import (LOG_COLUMNS, OffRIPPConfig, OffRIPPNet, OffRIPPPlanner, allowed_slots,
+                                   constrained_argmax, offripp_losses, td_targets, train_offripp)
+from offripp.cli import main
+from offripp.config import EnvConfig
+from offripp.data.collect import CollectConfig, collect
+from offripp.data.format import DatasetError
+from offripp.data.reader import OfflineDataset
+from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
+from offripp.envs.light import LightIntensityEnv
+from offripp.nets import CatnippNet, observations_to_input
+from offripp.nets.checkpoint import load_checkpoint, load_model_state
+
+TINY = CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
+                     env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """One intra-op thread (tiny tensors, busy machine); restored afterwards, also after the
+    CLI's --threads 1."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory) -> Path:
+    directory = tmp_path_factory.mktemp("greedy")
+    collect(TINY, directory, progress=False)
+    return directory
+
+
+@pytest.fixture(scope="module")
+def episodes(dataset_dir):
+    """All episodes of the tiny dataset, in a fixed order."""
+    return list(dataset_sequences(OfflineDataset(dataset_dir), 0, shuffle=False))
+
+
+def read_log(path: Path) -> list[dict[str, str]]:
+    with path.open() as handle:
+        return list(csv.DictReader(handle))
+
+
+# ----------------------------------------------------------------------------- threshold rule
+def _log(probs) -> torch.Tensor:
+    return torch.log(torch.tensor(probs, dtype=torch.float64))
+
+
+def test_absolute_rule_keeps_slots_above_tau_and_never_masked_ones():
+    probs = [[0.50, 0.25, 0.15, 0.06, 0.04],  # slot 0 is the most likely but masked
+             [0.05, 0.45, 0.35, 0.10, 0.05]]
+    mask = torch.tensor([[False, True, True, True, True],
+                         [True, True, True, True, False]])
+    allowed = allowed_slots(_log(probs), mask, tau=0.12, rule="absolute")
+    assert allowed.tolist() == [[False, True, True, False, False],
+                                [False, True, True, False, False]]
+
+
+def test_relative_rule_compares_with_the_most_likely_feasible_slot():
+    probs = [[0.40, 0.30, 0.15, 0.10, 0.05],  # ratios 1, .75, .375, .25 (slot 4 masked)
+             [0.60, 0.20, 0.10, 0.07, 0.03]]  # slot 0 masked: the max is 0.20, ratios 1, .5, .35, .15
+    mask = torch.tensor([[True, True, True, True, False],
+                         [False, True, True, True, True]])
+    allowed = allowed_slots(_log(probs), mask, tau=0.3, rule="relative")
+    assert allowed.tolist() == [[True, True, True, False, False],
+                                [False, True, True, True, False]]
+    allowed = allowed_slots(_log(probs), mask, tau=0.4, rule="relative")
+    assert allowed.tolist() == [[True, True, False, False, False],
+                                [False, True, True, False, False]]
+    # a masked slot is never allowed, whatever its probability and tau
+    for rule in ("absolute", "relative"):
+        for tau in (0.01, 0.3, 0.9):
+            assert not (allowed_slots(_log(probs), mask, tau, rule) & ~mask).any()
+
+
+def test_fallback_is_the_most_likely_feasible_slot_when_nothing_passes():
+    flat = [[0.2] * 5, [0.1, 0.1, 0.3, 0.3, 0.2]]
+    mask = torch.tensor([[False, True, True, True, True],
+                         [True, True, False, True, True]])
+    allowed = allowed_slots(_log(flat), mask, tau=0.9, rule="absolute")
+    # exactly one slot per row: the arg-max of pi_beta among the feasible slots
+    assert allowed.tolist() == [[False, True, False, False, False],
+                                [False, False, False, True, False]]
+    # relative: the arg-max always passes (ratio 1 > tau), so there is no fallback needed
+    relative = allowed_slots(_log(flat), mask, tau=0.9, rule="relative")
+    assert relative.tolist() == [[False, True, True, True, True],
+                                 [False, False, False, True, False]]
+
+
+def test_tau_limits_greedy_q_learning_and_imitation():
+    probs = [[0.05, 0.45, 0.30, 0.20]]
+    mask = torch.tensor([[True, True, True, True]])
+    for rule in ("absolute", "relative"):
+        assert allowed_slots(_log(probs), mask, 1e-6, rule).all()
+        assert allowed_slots(_log(probs), mask, 1 - 1e-6, rule).tolist() == [[False, True, False, False]]
+
+
+def test_constrained_argmax_picks_the_best_allowed_q_not_the_global_best():
+    q = torch.tensor([[10.0, 1.0, 5.0, 3.0], [0.0, -2.0, -1.0, 7.0]])
+    allowed = torch.tensor([[False, True, False, True], [True, True, True, False]])
+    assert constrained_argmax(q, allowed).tolist() == [3, 0]
+    assert q.argmax(dim=-1).tolist() == [0, 3]  # the unconstrained choice differs
+
+
+# ----------------------------------------------------------------------------- TD target
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+@pytest.mark.parametrize("terminated", [True, False])
+def test_td_target_of_a_two_step_episode_by_hand(gamma, terminated):
+    rewards = torch.tensor([0.3, -0.2])
+    # Q_target(s_1, .) and Q_target(s_2, .); the largest values sit on slots that are not allowed
+    next_q = torch.tensor([[9.0, 2.0, 1.5, -1.0], [8.0, -0.5, 0.7, 0.4]])
+    next_allowed = torch.tensor([[False, True, True, False], [False, True, False, True]])
+    last_step = torch.tensor([False, True])
+    done = torch.tensor([terminated, terminated])
+    targets = td_targets(rewards, next_q, next_allowed, last_step, done, gamma)
+    expected0 = 0.3 + gamma * 2.0
+    expected1 = -0.2 if terminated else -0.2 + gamma * 0.4
+    assert targets.tolist() == pytest.approx([expected0, expected1], abs=1e-6)
+
+
+def test_td_target_with_no_allowed_next_slot_does_not_bootstrap():
+    targets = td_targets(torch.tensor([1.0]), torch.tensor([[5.0, 6.0]]), torch.tensor([[False, False]]),
+                         torch.tensor([True]), torch.tensor([False]), 1.0)
+    assert targets.tolist() == [1.0]
+
+
+# ----------------------------------------------------------------------------- losses vs reference
+def _reference_allowed(probs: list[float], mask: list[bool], tau: float, rule: str) -> list[bool]:
+    feasible = [p if m else 0.0 for p, m in zip(probs, mask)]
+    top = max(feasible)
+    if rule == "absolute":
+        allowed = [m and p > tau for p, m in zip(feasible, mask)]
+    else:
+        allowed = [m and p > tau * top for p, m in zip(feasible, mask)]
+    if not any(allowed):
+        best = max(range(len(feasible)), key=lambda j: (feasible[j], -j))
+        allowed = [j == best and mask[j] for j in range(len(feasible))]
+    return allowed
+
+
+def _step_by_step(net: OffRIPPNet, observations):
+    """log pi_beta and Q of every observation of one episode, LSTM state carried from zeros."""
+    hidden, cell = net.initial_state(1)
+    log_betas, qs = [], []
+    for obs in observations:
+        x = observations_to_input([obs], hidden, cell)
+        out = net.trunk(x)
+        log_betas.append(net.behaviour(out.decision, out.slots, x.action_mask)[0])
+        qs.append(net.q(out.decision, out.slots)[0])
+        hidden, cell = out.hidden, out.cell
+    return log_betas, qs
+
+
+def _reference_losses(net, target, config, episodes, terminated):
+    nll_terms, td_terms = [], []
+    for episode, done in zip(episodes, terminated):
+        log_betas, qs = _step_by_step(net, episode.observations)
+        with torch.no_grad():
+            _, target_qs = _step_by_step(target, episode.observations)
+        T = len(episode.actions)
+        for t in range(T):
+            a = int(episode.actions[t])
+            nll_terms.append(-log_betas[t][a])
+            if t == T - 1 and done:
+                bootstrap = 0.0
+            else:
+                mask = [bool(m) for m in episode.observations[t + 1]["action_mask"]]
+                probs = [float(p) for p in log_betas[t + 1].detach().exp()]
+                allowed = _reference_allowed(probs, mask, config.tau, config.threshold_rule)
+                values = [float(target_qs[t + 1][j]) for j in range(len(mask)) if allowed[j]]
+                bootstrap = max(values) if values else 0.0
+            y = float(episode.rewards[t]) + config.gamma * bootstrap
+            error = qs[t][a] - y
+            if config.td_loss == "huber":
+                td_terms.append(0.5 * error ** 2 if abs(float(error.detach())) < 1.0 else error.abs() - 0.5)
+            else:
+                td_terms.append(error ** 2)
+    return sum(nll_terms) / len(nll_terms), sum(td_terms) / len(td_terms)
+
+
+def _prefix(episode: EpisodeSequence, steps: int, terminated: bool) -> EpisodeSequence:
+    assert steps < len(episode.actions)
+    return EpisodeSequence(episode.observations[: steps + 1], episode.actions[:steps], episode.rewards[:steps],
+                           terminated)
+
+
+def _nets(seed: int = 0) -> tuple[OffRIPPNet, OffRIPPNet]:
+    torch.manual_seed(seed)
+    net = OffRIPPNet()
+    target = OffRIPPNet()  # different weights: the target must really be the one used
+    with torch.no_grad():
+        target.q.mlp[-1].bias.add_(0.5)
+        net.q.mlp[-1].weight.mul_(20.0)  # Q errors beyond 1, so both Huber branches occur
+    return net, target
+
+
+@pytest.mark.parametrize("rule,tau,gamma,td_loss", [("relative", 0.3, 1.0, "huber"),
+                                                    ("absolute", 0.08, 0.9, "huber"),
+                                                    ("relative", 0.6, 0.9, "mse")])
+def test_losses_match_a_step_by_step_reference(episodes, rule, tau, gamma, td_loss):
+    # A whole episode (its last state is the destination, nothing allowed there), and two
+    # prefixes whose last state still has feasible slots: one truncated (must bootstrap), one
+    # marked terminated (must not). Lengths differ, so the padding is exercised too.
+    chosen = [episodes[1], _prefix(episodes[6], 5, terminated=False), _prefix(episodes[2], 3, terminated=True)]
+    terminated = [True, False, True]
+    batch = make_sequence_batch(chosen)
+    assert batch.terminated.tolist() == terminated
+    config = OffRIPPConfig(tau=tau, threshold_rule=rule, gamma=gamma, td_loss=td_loss)
+    net, target = _nets()
+    losses = offripp_losses(net, target, config, batch, policy_learning=True)
+    nll, td = (value.item() for value in _reference_losses(net, target, config, chosen, terminated))
+    assert losses["nll"].item() == pytest.approx(nll, abs=1e-4)
+    assert losses["td"].item() == pytest.approx(td, abs=1e-4)
+    assert losses["loss"].item() == pytest.approx(td + nll, abs=1e-4)
+    pretrain = offripp_losses(net, target, config, batch, policy_learning=False)
+    assert set(pretrain) == {"nll", "loss"}
+    assert pretrain["loss"].item() == pytest.approx(nll, abs=1e-4)
+
+
+def _td_grads(net, target, config, batch):
+    td = offripp_losses(net, target, config, batch, policy_learning=True)["td"]
+    modules = {"trunk": net.trunk, "behaviour": net.behaviour, "q": net.q}
+    grads = {}
+    for name, module in modules.items():
+        params = list(module.parameters())
+        got = torch.autograd.grad(td, params, retain_graph=True, allow_unused=True)
+        grads[name] = sum(0.0 if g is None else float(g.abs().sum()) for g in got)
+    return grads
+
+
+def test_td_through_trunk_false_leaves_the_trunk_without_td_gradient(episodes):
+    batch = make_sequence_batch(episodes[:3])
+    net, target = _nets()
+    detached = _td_grads(net, target, OffRIPPConfig(td_through_trunk=False), batch)
+    assert detached["trunk"] == 0.0 and detached["behaviour"] == 0.0
+    assert detached["q"] > 0.0
+    through = _td_grads(net, target, OffRIPPConfig(td_through_trunk=True), batch)
+    assert through["trunk"] > 0.0 and through["behaviour"] == 0.0 and through["q"] > 0.0
+
+
+# ----------------------------------------------------------------------------- training loop
+def _states_equal(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[key], b[key]) for key in a)
+
+
+def test_target_network_is_refreshed_exactly_every_target_update_every_steps(episodes, tmp_path, monkeypatch):
+    seen: list[bool] = []
+    real = offripp_module.offripp_losses
+
+    def spy(net, target, config, batch, policy_learning):
+        # called before gradient step len(seen) + 1, i.e. right after step len(seen)
+        seen.append(_states_equal(net.state_dict(), target.state_dict()))
+        return real(net, target, config, batch, policy_learning)
+
+    monkeypatch.setattr(offripp_module, "offripp_losses", spy)
+    config = OffRIPPConfig(epochs=2.0, batch_transitions=1, lr=1e-3, pretrain_steps=2, target_update_every=3)
+    total = sum(len(e.actions) for e in episodes)
+    train_offripp(config, lambda epoch: episodes, tmp_path / "run", total, progress=False)
+    assert len(seen) == 2 * len(episodes) == 16  # one episode per batch, two epochs
+    # after step s the target equals the online network iff s is a multiple of 3 (s = 0: the copy)
+    assert seen == [s % 3 == 0 for s in range(len(seen))]
+
+
+def test_pretrain_rows_then_policy_rows(episodes, tmp_path):
+    config = OffRIPPConfig(epochs=1.0, batch_transitions=1, lr=1e-3, pretrain_steps=3, target_update_every=2)
+    total = sum(len(e.actions) for e in episodes)
+    path = train_offripp(config, lambda epoch: episodes, tmp_path / "run", total, progress=False)
+    rows = read_log(tmp_path / "run" / "log.csv")
+    assert list(rows[0]) == LOG_COLUMNS
+    assert [int(r["step"]) for r in rows] == list(range(1, 9))
+    assert [r["phase"] for r in rows] == ["pretrain"] * 3 + ["policy"] * 5
+    assert all(math.isnan(float(r["td"])) and math.isnan(float(r["q_mean"])) for r in rows[:3])
+    assert all(math.isfinite(float(r["td"])) for r in rows[3:])
+    assert all(math.isfinite(float(r["nll"])) for r in rows)
+    assert int(rows[-1]["transitions"]) == total
+    payload = load_checkpoint(path, OffRIPPNet.architecture)
+    assert payload["steps"] == 8 and payload["transitions"] == total and payload["algo"] == "offripp"
+    assert payload["config"]["pretrain_steps"] == 3
+
+
+def test_planner_never_returns_a_masked_slot(episodes, tmp_path):
+    config = OffRIPPConfig(epochs=1.0, batch_transitions=16, lr=1e-3, pretrain_steps=1, target_update_every=2)
+    run = tmp_path / "run"
+    train_offripp(config, lambda epoch: episodes, run, sum(len(e.actions) for e in episodes), progress=False)
+    for tau, rule in ((None, None), (0.9, "absolute"), (0.01, "absolute"), (0.01, "relative"), (0.99, "relative")):
+        planner = OffRIPPPlanner(run, tau=tau, threshold_rule=rule)
+        real_heads = planner.net.heads
+
+        def adversarial(decision, slots, mask, detach_q=False):
+            # pi_beta and Q both strongly prefer the masked slots: they must still never be picked
+            log_beta, q = real_heads(decision, slots, mask, detach_q)
+            log_beta = torch.log_softmax(log_beta + 50.0 * (~mask), dim=-1)
+            return log_beta, torch.where(mask, q, torch.full_like(q, 1e6))
+
+        planner.net.heads = adversarial
+        for seed in range(2):
+            env = LightIntensityEnv(num_nodes=30, budget_range=(2.0, 2.5), invalid_action="raise")
+            obs, _ = env.reset(seed=seed)
+            planner.reset(obs, env)
+            while True:
+                action = planner.act(obs)
+                assert obs["action_mask"][action] == 1
+                obs, _, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    break
+            assert info["success"]
+
+
+def test_dataset_sequences_use_the_stored_positional_encoding(dataset_dir, monkeypatch):
+    """Training must not depend on recomputing the Laplacian eigenvectors (LAPACK may round
+    them differently on another machine): the stored encoding is used."""
+    from offripp.data import reader
+
+    calls = []
+    real = reader.EpisodeData.observations
+
+    def spy(self, verify_encoding=True):
+        calls.append(verify_encoding)
+        return real(self, verify_encoding)
+
+    monkeypatch.setattr(reader.EpisodeData, "observations", spy)
+    data = OfflineDataset(dataset_dir)
+    sequences = list(dataset_sequences(data, 0, shuffle=False))
+    assert calls and not any(calls)
+    stored = next(data.iter_episodes()).pos_encoding.astype(np.float32)
+    assert np.array_equal(sequences[0].observations[0]["pos_encoding"], stored)
+
+
+def test_dataset_sequences_shuffle_per_epoch_and_cover_everything(dataset_dir):
+    data = OfflineDataset(dataset_dir)
+    key = lambda seq: [(len(e.actions), float(e.rewards.sum())) for e in seq]  # noqa: E731
+    first, again, other = (key(dataset_sequences(data, epoch, seed=3)) for epoch in (0, 0, 1))
+    assert first == again
+    assert sorted(first) == sorted(other) == sorted(key(dataset_sequences(data, 0, shuffle=False)))
+
+
+# ----------------------------------------------------------------------------- command line
+def test_train_evaluate_end_to_end(dataset_dir, tmp_path, capsys):
+    runs = {algo: tmp_path / algo for algo in ("offripp", "bc", "ppo-offline")}
+    for algo, run in runs.items():
+        code = main(["train", "--algo", algo, "--dataset", str(dataset_dir), "--out", str(run), "--epochs", "1",
+                     "--threads", "1", "--quiet"])
+        assert code == 0, capsys.readouterr().err
+        assert (run / "model.pt").is_file() and (run / "config.json").is_file() and (run / "log.csv").is_file()
+    torch.set_num_threads(1)
+    offripp_payload = load_checkpoint(runs["offripp"] / "model.pt", OffRIPPNet.architecture)
+    load_model_state(OffRIPPNet(), offripp_payload, runs["offripp"] / "model.pt")
+    assert offripp_payload["dataset"]["episodes"] == 8 and offripp_payload["dataset"]["behaviour"] == "greedy"
+    for algo in ("bc", "ppo-offline"):
+        payload = load_checkpoint(runs[algo] / "model.pt", CatnippNet.architecture)
+        load_model_state(CatnippNet(), payload, runs[algo] / "model.pt")
+        assert payload["algo"] == algo
+    out = tmp_path / "eval"
+    methods = ["greedy", f"offripp:{runs['offripp']}", f"bc:{runs['bc']}", f"catnipp:{runs['ppo-offline']}/model.pt"]
+    code = main(["evaluate", "--methods", *methods, "--nodes", "30", "--budgets", "2.5", "--episodes", "2",
+                 "--workers", "1", "--no-pictures", "--out", str(out), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    rows = read_log(out / "results.csv")
+    assert len(rows) == 8
+    assert {r["method"] for r in rows} == set(methods)
+    assert all(r["success"] == "True" for r in rows)
+
+
+@pytest.mark.parametrize("algo", ["offripp", "bc", "ppo-offline"])
+def test_offline_algo_without_dataset_exits_2(algo, tmp_path, capsys):
+    code = main(["train", "--algo", algo, "--out", str(tmp_path / "run"), "--quiet"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert f"--algo {algo} needs --dataset" in err
+    assert not (tmp_path / "run").exists()
+
+
+def _corrupt(dataset_dir: Path, target: Path, shard: str = "shard-00001.npz") -> Path:
+    shutil.copytree(dataset_dir, target)
+    path = target / shard
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 16] = bytes(b ^ 0xFF for b in data[middle:middle + 16])  # same size
+    path.write_bytes(bytes(data))
+    return target
+
+
+def test_a_corrupt_shard_fails_training_naming_the_shard(dataset_dir, tmp_path, capsys):
+    bad = _corrupt(dataset_dir, tmp_path / "bad")
+    data = OfflineDataset(bad)  # only sizes are checked on open
+    with pytest.raises(DatasetError, match="shard-00001.npz"):
+        train_offripp(OffRIPPConfig(pretrain_steps=1), lambda epoch: dataset_sequences(data, epoch), tmp_path / "run",
+                      data.num_transitions, progress=False)
+    code = main(["train", "--algo", "offripp", "--dataset", str(bad), "--out", str(tmp_path / "cli"), "--epochs", "1",
+                 "--threads", "1", "--quiet"])
+    torch.set_num_threads(1)
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "shard-00001.npz" in err and "checksum" in err
+    assert not (tmp_path / "cli" / "model.pt").exists()
