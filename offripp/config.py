@@ -86,6 +86,9 @@ def _coerce(owner: str, key: str, hint: Any, value: Any) -> Any:
             return None
         hint = next(a for a in args if a is not type(None))
         origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if isinstance(hint, type) and issubclass(hint, ConfigBase):
+        # Nested configs (e.g. EvalConfig.env) load from their own JSON object.
+        return value if isinstance(value, hint) else hint.from_dict(value)
     if origin in (list, tuple):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{owner}.{key}: expected a list, got {value!r}")
@@ -159,18 +162,6 @@ class EvalConfig(ConfigBase):
         if self.workers < 0:
             raise ConfigError("EvalConfig.workers must be >= 0 (0 = one per core)")
         self.env.validate()
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "EvalConfig":
-        if not isinstance(data, dict):
-            raise ConfigError(f"{cls.__name__}: expected a JSON object")
-        data = dict(data)
-        env = data.pop("env", {})
-        env_config = env if isinstance(env, EnvConfig) else EnvConfig.from_dict(env)
-        config = super().from_dict(data)
-        config.env = env_config
-        config.validate()
-        return config
 
 
 EVAL_PRESETS: dict[str, EvalConfig] = {

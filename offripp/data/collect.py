@@ -54,15 +54,6 @@ class CollectConfig(ConfigBase):
             raise ConfigError("CollectConfig.workers must be >= 0")
         self.env.validate()
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "CollectConfig":
-        data = dict(data)
-        env = data.pop("env", {})
-        config = super().from_dict(data)
-        config.env = env if isinstance(env, EnvConfig) else EnvConfig.from_dict(env)
-        config.validate()
-        return config
-
     def identity(self) -> dict[str, Any]:
         """The fields that determine the data (compared on resume)."""
         data = self.to_dict()

@@ -48,15 +48,6 @@ class ReproduceConfig(ConfigBase):
     threads: int = 1
     workers: int = 0
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ReproduceConfig":
-        data = dict(data)
-        env = data.pop("env", {})
-        config = super().from_dict(data)
-        config.env = env if isinstance(env, EnvConfig) else EnvConfig.from_dict(env)
-        config.validate()
-        return config
-
     def validate(self) -> None:
         if not self.behaviours:
             raise ConfigError("ReproduceConfig.behaviours must name at least one behaviour")

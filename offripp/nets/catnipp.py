@@ -161,20 +161,29 @@ class CatnippTrunk(nn.Module):
         self.query = nn.Linear(2 * dim, dim)
         self.decoder = DecoderLayer(dim, heads, fused)
 
-    def forward(self, x: NetInput) -> TrunkOutput:
-        batch, n, _ = x.node_features.shape
+    def node_embeddings(self, x: NetInput) -> torch.Tensor:
+        """(B, n, D) context-aware node embeddings E: embeddings + positional encoding,
+        the encoder, and the fusion with the budget feature and the 0.4 channel."""
         embedded = torch.cat([self.destination_embedding(x.node_features[:, :1]),
                               self.node_embedding(x.node_features[:, 1:])], dim=1)
         embedded = embedded + self.pos_embedding(x.pos_encoding)
         encoded = self.encoder(embedded, x.node_valid)
         threshold = torch.full_like(x.budget_feature, ADAPTIVE_THRESHOLD)
-        nodes = self.budget_fusion(torch.cat([encoded, x.budget_feature, threshold], dim=-1))
-        rows = torch.arange(batch, device=nodes.device)
+        return self.budget_fusion(torch.cat([encoded, x.budget_feature, threshold], dim=-1))
+
+    def _decide(self, nodes: torch.Tensor, hidden: torch.Tensor, slots: torch.Tensor,
+                action_mask: torch.Tensor) -> torch.Tensor:
+        """Decision embedding from the LSTM output, the destination embedding E[0] and the
+        neighbour-slot memory (decoder cross-attention)."""
+        query = self.query(torch.cat([hidden, nodes[:, 0]], dim=-1))[:, None, :]
+        return self.decoder(query, slots, action_mask)[:, 0]
+
+    def forward(self, x: NetInput) -> TrunkOutput:
+        nodes = self.node_embeddings(x)
+        rows = torch.arange(len(nodes), device=nodes.device)
         slots = nodes[rows[:, None], x.neighbor_slots]  # (B, k, D)
         hidden, cell = self.lstm(nodes[rows, x.current], (x.hidden, x.cell))
-        query = self.query(torch.cat([hidden, nodes[:, 0]], dim=-1))[:, None, :]
-        decision = self.decoder(query, slots, x.action_mask)[:, 0]
-        return TrunkOutput(decision, slots, hidden, cell)
+        return TrunkOutput(self._decide(nodes, hidden, slots, x.action_mask), slots, hidden, cell)
 
 
     def forward_sequence(self, x: NetInput, steps: int) -> TrunkOutput:
@@ -186,14 +195,9 @@ class CatnippTrunk(nn.Module):
         itself (no stored behaviour state). Equals calling ``forward`` step by step.
         Returns per-decision outputs (B*T rows; ``hidden``/``cell`` after each step).
         """
-        total, n, _ = x.node_features.shape
+        nodes = self.node_embeddings(x)
+        total = len(nodes)
         batch = total // steps
-        embedded = torch.cat([self.destination_embedding(x.node_features[:, :1]),
-                              self.node_embedding(x.node_features[:, 1:])], dim=1)
-        embedded = embedded + self.pos_embedding(x.pos_encoding)
-        encoded = self.encoder(embedded, x.node_valid)
-        threshold = torch.full_like(x.budget_feature, ADAPTIVE_THRESHOLD)
-        nodes = self.budget_fusion(torch.cat([encoded, x.budget_feature, threshold], dim=-1))
         rows = torch.arange(total, device=nodes.device)
         slots = nodes[rows[:, None], x.neighbor_slots]
         lstm_input = nodes[rows, x.current].view(batch, steps, -1)
@@ -205,9 +209,7 @@ class CatnippTrunk(nn.Module):
             cells.append(cell)
         hidden_all = torch.stack(hiddens, dim=1).reshape(total, -1)
         cell_all = torch.stack(cells, dim=1).reshape(total, -1)
-        query = self.query(torch.cat([hidden_all, nodes[:, 0]], dim=-1))[:, None, :]
-        decision = self.decoder(query, slots, x.action_mask)[:, 0]
-        return TrunkOutput(decision, slots, hidden_all, cell_all)
+        return TrunkOutput(self._decide(nodes, hidden_all, slots, x.action_mask), slots, hidden_all, cell_all)
 
 
 class PointerHead(nn.Module):
