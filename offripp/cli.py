@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -313,7 +314,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         config = PPOConfig.load(args.config) if args.config else ppo_preset("reference")
         path = train_ppo_offline(config.replace(**common), episodes, args.out, dataset.num_transitions,
                                  epochs=args.epochs or 1.0, progress=not args.quiet, metadata=metadata)
-    print(f"model: {path}")
+    if int(os.environ.get("RANK", "0")) == 0:  # one line per run, also under torchrun
+        print(f"model: {path}")
     return 0
 
 

@@ -22,6 +22,11 @@ that deploys the result.
 * LSTM state: computed by our own network over each episode from its start
   (``CatnippTrunk.forward_sequence``), never taken from the behaviour policy; training
   batches are whole episodes.
+* Data-parallel training: launched by ``torchrun`` (``WORLD_SIZE`` > 1), every process
+  takes a disjoint share of each batch's episodes and DistributedDataParallel averages the
+  gradients; the losses are normalised by the whole batch's transition count, so the
+  result is that of one process up to floating-point reduction order (see
+  :func:`train_offripp`).
 
 Choices the paper leaves open, all in :class:`OffRIPPConfig`: discount (default 1, as the
 reference, on finite episodes), Huber or squared TD loss, reward as logged, whether TD
@@ -33,10 +38,11 @@ from __future__ import annotations
 import copy
 import csv
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -70,8 +76,11 @@ class OffRIPPConfig(ConfigBase):
     grad_clip: float = 10.0
     seed: int = 0
     threads: int = 0
+    device: str = "cpu"  # "cpu" or "cuda" (under torchrun: the GPU of LOCAL_RANK)
 
     def validate(self) -> None:
+        if self.device not in ("cpu", "cuda"):
+            raise ConfigError(f"OffRIPPConfig.device must be 'cpu' or 'cuda', got {self.device!r}")
         if not 0.0 < self.tau < 1.0:
             raise ConfigError(f"OffRIPPConfig.tau must lie in (0, 1), got {self.tau}")
         if self.threshold_rule not in ("absolute", "relative"):
@@ -146,14 +155,25 @@ def td_targets(rewards: torch.Tensor, next_q_target: torch.Tensor, next_allowed:
 
 # ----------------------------------------------------------------------------- update
 def offripp_losses(net: OffRIPPNet, target: OffRIPPNet, config: OffRIPPConfig, batch: SequenceBatch,
-                   policy_learning: bool) -> dict[str, torch.Tensor]:
-    """Behaviour NLL and TD loss on a batch of whole episodes."""
+                   policy_learning: bool, normalizer: float | None = None) -> dict[str, torch.Tensor]:
+    """Behaviour NLL and TD loss on a batch of whole episodes.
+
+    ``normalizer`` None: every loss (and ``q_mean``) is the plain mean over the batch's real
+    decisions. A number: their sums over the batch's real decisions divided by it.
+    Data-parallel training passes (real decisions of the whole batch) / (world size), so that
+    the average DDP takes of the processes' gradients is the gradient of the whole batch's
+    mean; ``math.inf`` gives zero losses that still reach every parameter a real batch's
+    losses reach (a process with no episode of its own in a batch).
+    """
+    def reduce(values: torch.Tensor) -> torch.Tensor:
+        return values.mean() if normalizer is None else values.sum() / normalizer
+
     x, steps = batch.x, batch.steps
     out = net.trunk.forward_sequence(x, steps)
     log_beta, q = net.heads(out.decision, out.slots, x.action_mask, detach_q=not config.td_through_trunk)
     valid = batch.step_valid.reshape(-1)
     actions = batch.actions.reshape(-1)
-    nll = -log_beta.gather(1, actions[:, None])[:, 0][valid].mean()
+    nll = reduce(-log_beta.gather(1, actions[:, None])[:, 0][valid])
     losses = {"nll": nll}
     if not policy_learning:
         losses["loss"] = config.bc_weight * nll
@@ -163,72 +183,202 @@ def offripp_losses(net: OffRIPPNet, target: OffRIPPNet, config: OffRIPPConfig, b
         _, q_target = target.heads(target_out.decision, target_out.slots, x.action_mask)
         allowed = allowed_slots(log_beta.detach(), x.action_mask, config.tau, config.threshold_rule)
         # s_{t+1} of row (b, t) is row (b, t + 1); the padding repeats s_T, so the shift is safe.
-        next_index = torch.arange(len(valid)).view(-1, steps)
+        next_index = torch.arange(len(valid), device=valid.device).view(-1, steps)
         next_index = torch.cat([next_index[:, 1:], next_index[:, -1:]], dim=1).reshape(-1)
-        last_step = (torch.arange(steps)[None, :] == (batch.lengths[:, None] - 1)).reshape(-1)
+        last_step = (torch.arange(steps, device=valid.device)[None, :] == (batch.lengths[:, None] - 1)).reshape(-1)
         terminated = batch.terminated[:, None].expand(-1, steps).reshape(-1)
         targets = td_targets(batch.rewards.reshape(-1), q_target[next_index], allowed[next_index],
                              last_step, terminated, config.gamma)
     q_taken = q.gather(1, actions[:, None])[:, 0]
     error = q_taken[valid] - targets[valid]
-    td = F.smooth_l1_loss(error, torch.zeros_like(error)) if config.td_loss == "huber" else (error ** 2).mean()
-    losses.update(td=td, q_mean=q_taken[valid].mean().detach(), loss=td + config.bc_weight * nll)
+    if config.td_loss == "huber":
+        td = reduce(F.smooth_l1_loss(error, torch.zeros_like(error), reduction="none"))
+    else:
+        td = reduce(error ** 2)
+    losses.update(td=td, q_mean=reduce(q_taken[valid].detach()), loss=td + config.bc_weight * nll)
     return losses
+
+
+class OffRIPPLoss(nn.Module):
+    """The loss computation as a module: ``forward(batch, policy_learning, normalizer=None)``
+    returns :func:`offripp_losses` of the online network ``net`` against the frozen
+    ``target``, so that DistributedDataParallel's forward and backward hooks see it."""
+
+    def __init__(self, net: OffRIPPNet, target: OffRIPPNet, config: OffRIPPConfig) -> None:
+        super().__init__()
+        self.net = net
+        self.target = target
+        self.config = config
+
+    def forward(self, batch: SequenceBatch, policy_learning: bool,
+                normalizer: float | None = None) -> dict[str, torch.Tensor]:
+        if normalizer is None:
+            return offripp_losses(self.net, self.target, self.config, batch, policy_learning)
+        return offripp_losses(self.net, self.target, self.config, batch, policy_learning, normalizer)
 
 
 # ----------------------------------------------------------------------------- training
 LOG_COLUMNS = ["step", "epoch", "phase", "nll", "td", "q_mean", "transitions", "wall_s"]
 
 
-def episode_batches(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[SequenceBatch]:
-    """Group episodes into batches of about ``batch_transitions`` decisions."""
+def episode_groups(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[list[EpisodeSequence]]:
+    """Group episodes into lists of about ``batch_transitions`` decisions (episodes are added
+    until a list holds at least that many). Only the episode lengths are used: lazy
+    sequences are not rebuilt."""
     pending: list[EpisodeSequence] = []
     count = 0
     for episode in episodes:
         pending.append(episode)
         count += len(episode.actions)
         if count >= batch_transitions:
-            yield make_sequence_batch(pending)
+            yield pending
             pending, count = [], 0
     if pending:
-        yield make_sequence_batch(pending)
+        yield pending
 
 
-def train_offripp(config: OffRIPPConfig, episodes_per_epoch: "callable", run_dir: str | Path,
-                  num_transitions: int, progress: bool = True, metadata: dict[str, Any] | None = None) -> Path:
+def episode_batches(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[SequenceBatch]:
+    """Group episodes into batches of about ``batch_transitions`` decisions."""
+    for group in episode_groups(episodes, batch_transitions):
+        yield make_sequence_batch(group)
+
+
+def rank_share(group: Sequence[EpisodeSequence], rank: int, world: int) -> tuple[list[EpisodeSequence], float]:
+    """The episodes of ``group`` that process ``rank`` of ``world`` trains on
+    (``group[rank::world]``) and the ``normalizer`` of its losses (see
+    :func:`offripp_losses`). A process left without an episode (fewer episodes than
+    processes) takes the group's shortest one with normalizer ``inf``: zero losses and
+    gradients, but the same parameters used as its peers'. Only the returned episodes need
+    rebuilding."""
+    share = list(group[rank::world])
+    if not share:
+        return [min(group, key=lambda episode: len(episode.actions))], math.inf
+    return share, sum(len(episode.actions) for episode in group) / world
+
+
+@dataclass
+class _Parallel:
+    """Where this process stands: its rank among ``world`` processes and its device."""
+
+    world: int
+    rank: int
+    device: torch.device
+    owns_group: bool  # the process group was initialised here (destroyed at the end)
+
+
+def _start_parallel(config: OffRIPPConfig) -> _Parallel:
+    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    if config.device == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError("OffRIPPConfig.device is 'cuda' but CUDA is not available")
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0") or 0))
+        torch.cuda.set_device(device)
+    else:
+        device = torch.device("cpu")
+    import torch.distributed as dist
+
+    initialised = dist.is_available() and dist.is_initialized()
+    if world <= 1 and not (initialised and dist.get_world_size() > 1):
+        return _Parallel(1, 0, device, False)
+    if not dist.is_available():
+        raise RuntimeError(f"WORLD_SIZE={world} but this torch build has no torch.distributed")
+    if not initialised:
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return _Parallel(dist.get_world_size(), dist.get_rank(), device, not initialised)
+
+
+def _global_stats(losses: dict[str, torch.Tensor], world: int) -> dict[str, float]:
+    """loss, nll, td, q_mean of the whole batch (NaN where not computed): under DDP the sum
+    over processes of their normalised values, divided by the world size."""
+    nan = torch.tensor(float("nan"), device=losses["loss"].device)
+    names = ("loss", "nll", "td", "q_mean")
+    values = torch.stack([losses.get(name, nan).detach().float() for name in names])
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.all_reduce(values)
+        values = values / world
+    return dict(zip(names, values.tolist()))
+
+
+def train_offripp(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Iterable[EpisodeSequence]],
+                  run_dir: str | Path, num_transitions: int, progress: bool = True,
+                  metadata: dict[str, Any] | None = None) -> Path:
     """Train OffRIPP from ``episodes_per_epoch(epoch) -> iterable of EpisodeSequence``.
 
     Writes ``run_dir/config.json``, ``log.csv`` and ``model.pt`` (atomically, at the end and
     after every epoch). ``num_transitions`` (dataset size) drives the progress bar and the
     fractional-epoch budget.
+
+    Launched as several processes (``torchrun``: ``WORLD_SIZE`` > 1, or with a process group
+    already initialised), every process iterates the same episodes and groups them into the
+    same batches (by length alone: lazy sequences, see
+    :func:`~offripp.data.sequences.dataset_sequences`, are rebuilt only by the process that
+    trains on them), trains on its share (:func:`rank_share`) through
+    DistributedDataParallel (backend "nccl" with ``device="cuda"``, else "gloo"), and the
+    result equals one process's up to floating-point reduction order. Rank 0 alone writes
+    the run folder; the other processes return the same model path once it is written.
     """
     config.validate()
     if config.threads:
         torch.set_num_threads(config.threads)
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
-    config.save(run / "config.json")
+    parallel = _start_parallel(config)
+    try:
+        path = _train(config, episodes_per_epoch, Path(run_dir), num_transitions, progress, metadata, parallel)
+        if parallel.world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
+        return path
+    finally:
+        if parallel.owns_group:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _train(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Iterable[EpisodeSequence]], run: Path,
+           num_transitions: int, progress: bool, metadata: dict[str, Any] | None, parallel: _Parallel) -> Path:
+    writer = parallel.rank == 0
+    device = parallel.device
+    if writer:
+        run.mkdir(parents=True, exist_ok=True)
+        config.save(run / "config.json")
     torch.manual_seed(config.seed)
-    net = OffRIPPNet()
+    net = OffRIPPNet().to(device)
     target = copy.deepcopy(net)
     for p in target.parameters():
         p.requires_grad_(False)
+    model: nn.Module = OffRIPPLoss(net, target, config)
+    if parallel.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # find_unused_parameters: while pre-training the Q head gets no gradient.
+        model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                        find_unused_parameters=True)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     budget = int(math.ceil(config.epochs * num_transitions))
     seen = step = 0
     started = time.perf_counter()
     log_path = run / "log.csv"
-    with log_path.open("w", newline="") as handle:
-        csv.DictWriter(handle, fieldnames=LOG_COLUMNS).writeheader()
-    bar = tqdm(total=budget, desc="offripp", unit="tr", disable=not progress)
+    if writer:
+        with log_path.open("w", newline="") as handle:
+            csv.DictWriter(handle, fieldnames=LOG_COLUMNS).writeheader()
+    bar = tqdm(total=budget, desc="offripp", unit="tr", disable=not (progress and writer))
     epoch = 0
     try:
         while seen < budget:
-            for batch in episode_batches(episodes_per_epoch(epoch), config.batch_transitions):
+            for group in episode_groups(episodes_per_epoch(epoch), config.batch_transitions):
                 policy_learning = step >= config.pretrain_steps
-                losses = offripp_losses(net, target, config, batch, policy_learning)
-                if not torch.isfinite(losses["loss"]):
-                    raise RuntimeError(f"OffRIPP loss became {losses['loss'].item()} at step {step}")
+                transitions = sum(len(episode.actions) for episode in group)
+                if parallel.world > 1:
+                    share, normalizer = rank_share(group, parallel.rank, parallel.world)
+                    losses = model(make_sequence_batch(share).to(device), policy_learning, normalizer)
+                else:
+                    losses = model(make_sequence_batch(group).to(device), policy_learning)
+                stats = _global_stats(losses, parallel.world)
+                if not math.isfinite(stats["loss"]):
+                    raise RuntimeError(f"OffRIPP loss became {stats['loss']} at step {step}")
                 optimizer.zero_grad()
                 losses["loss"].backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
@@ -236,18 +386,21 @@ def train_offripp(config: OffRIPPConfig, episodes_per_epoch: "callable", run_dir
                 step += 1
                 if step % config.target_update_every == 0:
                     target.load_state_dict(net.state_dict())
-                seen += batch.num_transitions
-                bar.update(batch.num_transitions)
-                _log(log_path, {"step": step, "epoch": epoch, "phase": "policy" if policy_learning else "pretrain",
-                                "nll": losses["nll"].item(), "td": losses.get("td", torch.tensor(float("nan"))).item(),
-                                "q_mean": losses.get("q_mean", torch.tensor(float("nan"))).item(),
-                                "transitions": seen, "wall_s": time.perf_counter() - started})
+                seen += transitions
+                bar.update(transitions)
+                if writer:
+                    _log(log_path, {"step": step, "epoch": epoch, "phase": "policy" if policy_learning else "pretrain",
+                                    "nll": stats["nll"], "td": stats["td"], "q_mean": stats["q_mean"],
+                                    "transitions": seen, "wall_s": time.perf_counter() - started})
                 if seen >= budget:
                     break
             epoch += 1
-            _save(net, config, run, step, seen, time.perf_counter() - started, metadata)
+            if writer:
+                _save(net, config, run, step, seen, time.perf_counter() - started, metadata)
     finally:
         bar.close()
+    if not writer:
+        return run / "model.pt"
     return _save(net, config, run, step, seen, time.perf_counter() - started, metadata)
 
 
@@ -258,7 +411,8 @@ def _log(path: Path, row: dict[str, Any]) -> None:
 
 def _save(net: OffRIPPNet, config: OffRIPPConfig, run: Path, step: int, seen: int, wall: float,
           metadata: dict[str, Any] | None) -> Path:
-    return save_checkpoint({"architecture": OffRIPPNet.architecture, "model": net.state_dict(), "algo": "offripp",
+    state = {name: value.detach().cpu() for name, value in net.state_dict().items()}
+    return save_checkpoint({"architecture": OffRIPPNet.architecture, "model": state, "algo": "offripp",
                             "config": config.to_dict(), "steps": step, "transitions": seen, "wall_s": wall,
                             "dataset": metadata or {}}, run / "model.pt")
 

@@ -9,8 +9,10 @@ zero LSTM state at each episode's start.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Sequence
+import functools
+import os
+from dataclasses import dataclass, fields, is_dataclass, replace
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -18,14 +20,44 @@ import torch
 from offripp.nets import NetInput, observations_to_input
 
 
-@dataclass
 class EpisodeSequence:
-    """What offline training needs of one episode (built from a dataset episode)."""
+    """What offline training needs of one episode (built from a dataset episode).
 
-    observations: list[dict[str, Any]]  # T + 1 observation dicts
-    actions: np.ndarray  # (T,) slots
-    rewards: np.ndarray  # (T,)
-    terminated: bool  # ended at the destination (False: truncated at the step cap)
+    ``observations`` is either the list of the T + 1 observation dicts or a zero-argument
+    callable that rebuilds it (a *lazy* sequence): the rebuild then runs on the first access
+    of :attr:`observations` and its result is kept. ``actions`` (and so the episode length)
+    is always at hand, so episodes can be grouped into batches and shared among processes
+    before any of them is rebuilt.
+    """
+
+    __slots__ = ("_observations", "_rebuild", "actions", "rewards", "terminated")
+
+    def __init__(self, observations: list[dict[str, Any]] | Callable[[], list[dict[str, Any]]],
+                 actions: np.ndarray, rewards: np.ndarray, terminated: bool) -> None:
+        if callable(observations):
+            self._observations, self._rebuild = None, observations
+        else:
+            self._observations, self._rebuild = observations, None
+        self.actions = actions  # (T,) slots
+        self.rewards = rewards  # (T,)
+        self.terminated = terminated  # ended at the destination (False: truncated at the step cap)
+
+    @property
+    def observations(self) -> list[dict[str, Any]]:
+        """The T + 1 observation dicts (rebuilt now if the sequence is lazy and not yet built)."""
+        if self._observations is None:
+            self._observations = list(self._rebuild())
+            self._rebuild = None
+        return self._observations
+
+    @property
+    def built(self) -> bool:
+        """Whether the observations are at hand (an eager sequence, or a lazy one already rebuilt)."""
+        return self._observations is not None
+
+    def __repr__(self) -> str:
+        return (f"EpisodeSequence(steps={len(self.actions)}, terminated={self.terminated}, "
+                f"{'built' if self.built else 'lazy'})")
 
 
 @dataclass
@@ -41,6 +73,19 @@ class SequenceBatch:
     @property
     def num_transitions(self) -> int:
         return int(self.step_valid.sum())
+
+    def to(self, device: torch.device | str) -> "SequenceBatch":
+        """The batch with every tensor (the network input's too) on ``device``."""
+        return _to_device(self, torch.device(device))
+
+
+def _to_device(value: Any, device: torch.device) -> Any:
+    if isinstance(value, torch.Tensor):
+        return value.to(device)
+    if is_dataclass(value) and not isinstance(value, type):
+        return replace(value, **{f.name: _to_device(getattr(value, f.name), device) for f in fields(value)
+                                 if f.init})
+    return value
 
 
 def make_sequence_batch(episodes: Sequence[EpisodeSequence], dim: int = 128) -> SequenceBatch:
@@ -64,10 +109,20 @@ def make_sequence_batch(episodes: Sequence[EpisodeSequence], dim: int = 128) -> 
                          lengths=torch.tensor(lengths))
 
 
-def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = True):
+def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = True,
+                      lazy: bool | None = None) -> Iterator[EpisodeSequence]:
     """Episodes of an :class:`~offripp.data.reader.OfflineDataset` as EpisodeSequence, with
     exactly rebuilt observations; shuffled per epoch (shard order, then episodes within a
-    shard) from (seed, epoch), streaming one shard at a time."""
+    shard) from (seed, epoch), streaming one shard at a time.
+
+    ``lazy=True`` yields lazy sequences: an episode's observations are rebuilt only when
+    first used (a data-parallel process rebuilds only the episodes it trains on). The
+    default (None) is lazy when launched as one of several processes (environment variable
+    ``WORLD_SIZE`` > 1, as ``torchrun`` sets), eager otherwise: in a single process every
+    episode is rebuilt anyway, as it is yielded. The order and the rebuilt observations are
+    the same either way."""
+    if lazy is None:
+        lazy = _world_size_from_env() > 1
     rng = np.random.default_rng([int(seed), int(epoch)])
     shards = list(range(len(dataset.shards)))
     if shuffle:
@@ -80,6 +135,13 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
             # The stored positional encoding, as the reader's training iterators use: no
             # eigen-decomposition per episode, and no DatasetError on a machine whose LAPACK
             # rounds an eigenvector differently from the collecting one.
-            yield EpisodeSequence(episode.observations(verify_encoding=False), episode.action.astype(np.int64),
-                                  episode.reward,
+            rebuild = functools.partial(episode.observations, verify_encoding=False)
+            yield EpisodeSequence(rebuild if lazy else rebuild(), episode.action.astype(np.int64), episode.reward,
                                   bool(episode.terminated))
+
+
+def _world_size_from_env() -> int:
+    try:
+        return int(os.environ.get("WORLD_SIZE", "1"))
+    except ValueError:
+        return 1
