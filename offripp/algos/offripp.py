@@ -6,7 +6,8 @@ that deploys the result.
 
 * Behaviour policy approximator pi_beta(a|s): the CAtNIPP pointer head on the shared trunk,
   trained by negative log-likelihood on the dataset's actions (masked slots excluded), and
-  pre-trained alone for ``pretrain_steps`` gradient steps before policy learning.
+  pre-trained alone for the first ``pretrain_fraction`` of the training transitions (or
+  exactly ``pretrain_steps`` gradient steps when set) before policy learning.
 * Q(s, a) over the k neighbour slots: a small MLP head on the same trunk (the two modules
   share everything but their final layers).
 * Policy (Eq. 5): pi(s) = argmax over {a : allowed(a, s)} of Q(s, a), where with
@@ -65,7 +66,8 @@ class OffRIPPConfig(ConfigBase):
     epochs: float = 1.0
     batch_transitions: int = 256  # episodes are added to a batch until it holds this many
     lr: float = 1e-4
-    pretrain_steps: int = 200  # behaviour-model-only steps before policy learning
+    pretrain_fraction: float = 0.1  # share of the training transitions spent on pi_beta alone
+    pretrain_steps: int | None = None  # exact number of pre-training steps (overrides the fraction)
     target_update_every: int = 100
     tau: float = 0.3
     threshold_rule: str = "relative"  # "absolute" (Eq. 5 as written) or "relative" (discrete BCQ)
@@ -87,6 +89,8 @@ class OffRIPPConfig(ConfigBase):
             raise ConfigError("OffRIPPConfig.threshold_rule must be 'absolute' or 'relative'")
         if self.td_loss not in ("huber", "mse"):
             raise ConfigError("OffRIPPConfig.td_loss must be 'huber' or 'mse'")
+        if not 0.0 <= self.pretrain_fraction < 1.0:
+            raise ConfigError("OffRIPPConfig.pretrain_fraction must lie in [0, 1)")
         if self.epochs <= 0 or self.batch_transitions < 1 or self.target_update_every < 1:
             raise ConfigError("OffRIPPConfig.epochs, batch_transitions and target_update_every must be positive")
 
@@ -369,7 +373,8 @@ def _train(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Iterable[E
     try:
         while seen < budget:
             for group in episode_groups(episodes_per_epoch(epoch), config.batch_transitions):
-                policy_learning = step >= config.pretrain_steps
+                policy_learning = (step >= config.pretrain_steps if config.pretrain_steps is not None
+                                   else seen >= config.pretrain_fraction * budget)
                 transitions = sum(len(episode.actions) for episode in group)
                 if parallel.world > 1:
                     share, normalizer = rank_share(group, parallel.rank, parallel.world)

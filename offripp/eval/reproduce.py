@@ -38,7 +38,7 @@ class ReproduceConfig(ConfigBase):
     dataset_episodes: int = 18500
     episodes_per_shard: int = 100
     env: EnvConfig = field(default_factory=EnvConfig)
-    epochs: float = 1.0
+    epochs: float = 1.0  # OffRIPP and BC passes over each dataset (offline PPO: one pass of 8-epoch batches)
     tau: float = 0.3
     threshold_rule: str = "relative"
     eval_episodes: int = 50
@@ -59,7 +59,7 @@ class ReproduceConfig(ConfigBase):
 REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
     # 2 CPU cores: 100-node graphs, 300-episode datasets, 10 instances per budget.
     "quick": ReproduceConfig(behaviours=["greedy", "medium"], dataset_episodes=300, episodes_per_shard=50,
-                             env=EnvConfig(num_nodes=100), eval_episodes=10, raor="raor:iterations=2"),
+                             env=EnvConfig(num_nodes=100), epochs=3.0, eval_episodes=10, raor="raor:iterations=2"),
     "paper": ReproduceConfig(),
 }
 
@@ -95,8 +95,9 @@ def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig,
     from offripp.algos.ppo import ppo_preset
     from offripp.algos.ppo_offline import train_ppo_offline
 
+    # One pass: every PPO batch is already used for 8 epochs.
     algo_config = ppo_preset("reference").replace(seed=config.seed, threads=config.threads)
-    return train_ppo_offline(algo_config, episodes, run_dir, dataset.num_transitions, config.epochs, progress, metadata)
+    return train_ppo_offline(algo_config, episodes, run_dir, dataset.num_transitions, 1.0, progress, metadata)
 
 
 def _method_spec(algo: str, run_dir: Path) -> str:
