@@ -108,3 +108,16 @@ def ref():
         grid=ref_grid, field=ref_field_unnormalised, matern=ref_matern15, gp=ref_gp,
         knn=brute_knn, floyd_warshall=floyd_warshall, measurements=ref_measurements,
     )
+
+
+# ---------------------------------------------------------------- torch threads
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """One intra-op torch thread for the whole suite: the tensors are tiny, and on a busy
+    2-core machine multi-threaded torch is up to 100x slower. Restored at the end."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -22,16 +22,6 @@ from offripp.planners import make_planner
 from offripp.planners.catnipp import CatnippPlanner
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread (tiny tensors, busy CPU); the planner's reset also pins torch to
-    one thread, so restore the caller's setting afterwards."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
     """One PPO round on tiny graphs: a real training checkpoint (optimizer and all)."""

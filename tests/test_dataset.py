@@ -124,7 +124,6 @@ def _pairs(batches):
 def test_iter_transitions_covers_every_transition_once_with_the_right_states(tiny):
     import torch
 
-    torch.set_num_threads(1)
     data = OfflineDataset(tiny)
     assert (data.num_episodes, len(data.shards)) == (12, 3)
     episodes = {e.index: e for e in data.iter_episodes()}

@@ -27,16 +27,6 @@ from offripp.nets.checkpoint import (CHECKPOINT_FORMAT, CheckpointError, load_ch
 D, K = 128, 20
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: these tensors are tiny, and with a busy CPU torch's thread pool
-    makes them 10-20x slower. Restored afterwards."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 # ---------------------------------------------------------------- fixtures
 def _episode_observations(num_nodes: int, seed: int, steps: int, budget: float | None = None) -> list[dict]:
     """Observations along a random feasible walk (each one a different decision)."""

@@ -7,7 +7,6 @@ step-by-step reference and its decrease under training. Tiny greedy dataset (8 e
 from __future__ import annotations
 
 import csv
-from pathlib import Path
 
 import pytest
 import torch
@@ -24,14 +23,6 @@ from offripp.nets.checkpoint import load_checkpoint, load_model_state
 
 TINY = CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
                      env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")

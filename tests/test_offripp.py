@@ -5,7 +5,6 @@ graphs, ~60 transitions) keeps the whole file to a few seconds of CPU."""
 
 from __future__ import annotations
 
-import copy
 import csv
 import math
 import shutil
@@ -30,16 +29,6 @@ from offripp.nets.checkpoint import load_checkpoint, load_model_state
 
 TINY = CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
                      env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread (tiny tensors, busy machine); restored afterwards, also after the
-    CLI's --threads 1."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")

@@ -24,16 +24,6 @@ from offripp.nets.checkpoint import load_checkpoint
 TIMING_COLUMNS = {"rollout_s", "update_s", "wall_s"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: these tensors are tiny, and with a busy CPU torch's thread pool
-    makes them 10-20x slower. Restored afterwards."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def tiny(**changes) -> PPOConfig:
     return ppo_preset("quick").replace(total_episodes=16, episodes_per_round=8, nodes_range=(30, 40),
                                        batch_size=32, epochs=1, snapshot_every=8).replace(**changes)

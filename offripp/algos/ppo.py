@@ -25,7 +25,7 @@ from __future__ import annotations
 import csv
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +75,7 @@ class PPOConfig(ConfigBase):
         if self.k > self.nodes_range[0] + 2:
             raise ConfigError(f"PPOConfig.k = {self.k} needs graphs of at least {self.k} nodes")
         if len(self.budget_range) != 2 or not 0 < self.budget_range[0] <= self.budget_range[1]:
-            raise ConfigError(f"PPOConfig.budget_range must be (low, high) with 0 < low <= high")
+            raise ConfigError("PPOConfig.budget_range must be (low, high) with 0 < low <= high")
         if self.batch_size < 1 or self.epochs < 1 or (self.minibatch_size is not None and self.minibatch_size < 1):
             raise ConfigError("PPOConfig.batch_size, epochs and minibatch_size must be >= 1")
         if self.old_logp not in ("learner", "behaviour"):
