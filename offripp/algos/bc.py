@@ -79,6 +79,7 @@ def train_bc(config: BCConfig, episodes_per_epoch: Callable[[int], Iterable[Epis
                     seen += batch.num_transitions
                     bar.update(batch.num_transitions)
                     writer.writerow([step, epoch, loss.item(), seen, time.perf_counter() - started])
+                    handle.flush()  # the log is readable while training runs
                     if seen >= budget:
                         break
                 epoch += 1

@@ -98,6 +98,7 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
                     bar.update(len(actions))
                     writer.writerow([updates, epoch, losses["policy_loss"], losses["value_loss"], losses["entropy"],
                                      seen, time.perf_counter() - started])
+                    handle.flush()  # the log is readable while training runs
                     if seen >= budget:
                         break
                 epoch += 1
