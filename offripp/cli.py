@@ -9,6 +9,7 @@ Sub-commands:
   train      train a policy (online PPO for now); resumable with --resume RUN
   plot       learning curve of a training run
   reproduce  the paper's Table I pipeline (datasets, offline training, one evaluation), resumable
+  sweep      OffRIPP threshold sweep: tau x rule on one dataset, one evaluation
   bench      speed benchmarks against straightforward reference implementations
 """
 
@@ -447,6 +448,32 @@ def _cmd_bench_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sweep", help="OffRIPP threshold sweep over tau and the threshold rule",
+        description="Train OffRIPP on DATASET for every tau in --taus and rule in --rules ('absolute' = Eq. 5 as "
+                    "written, 'relative' = discrete BCQ), evaluate all on the same instances, write DIR/sweep.md "
+                    "and DIR/sweep.csv. Resumable.")
+    p.add_argument("--dataset", type=Path, required=True)
+    p.add_argument("--taus", nargs="+", type=float, default=[0.05, 0.1, 0.3, 0.5, 0.7, 0.9])
+    p.add_argument("--rules", nargs="+", choices=["absolute", "relative"], default=["absolute", "relative"])
+    p.add_argument("--budgets", nargs="+", type=float, default=[6.0, 8.0, 10.0])
+    p.add_argument("--episodes", type=int, default=10, help="evaluation instances per budget")
+    p.add_argument("--epochs", type=float, default=1.0)
+    p.add_argument("--out", type=Path, default=Path("runs/sweep"))
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_sweep)
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from offripp.eval.reproduce import ReproduceConfig, sweep_tau
+
+    path = sweep_tau(args.dataset, args.taus, args.rules, args.out, budgets=args.budgets, episodes=args.episodes,
+                     config=ReproduceConfig(epochs=args.epochs), progress=not args.quiet)
+    print(path.read_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="offripp", description="Offline RL for informative path planning (OffRIPP).",
@@ -454,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"offripp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_evaluate, _add_replay, _add_instance, _add_collect, _add_dataset, _add_train, _add_plot,
-                _add_reproduce, _add_bench):
+                _add_reproduce, _add_sweep, _add_bench):
         add(sub)
     return parser
 

@@ -288,3 +288,53 @@ def _first(iterable, count: int):
         if i >= count:
             return
         yield item
+
+
+# ----------------------------------------------------------------------------- tau sweep
+def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out: str | Path,
+              budgets: list[float] | None = None, episodes: int = 10, config: ReproduceConfig | None = None,
+              progress: bool = True) -> Path:
+    """Train OffRIPP for every (threshold rule, tau) on one dataset and evaluate all of them on
+    the same instances; writes ``sweep.md`` / ``sweep.csv``. Resumable per run."""
+    from offripp.algos.offripp import OffRIPPConfig, train_offripp
+    from offripp.data.reader import OfflineDataset
+    from offripp.data.sequences import dataset_sequences
+    from offripp.eval.runner import evaluate, mean_std, read_results_csv
+
+    config = config or ReproduceConfig()
+    budgets = list(budgets or config.budgets)
+    out = Path(out)
+    dataset = OfflineDataset(dataset_dir)
+    specs: dict[tuple[str, float], str] = {}
+    for rule in rules:
+        for tau in taus:
+            run = out / f"{rule}_tau{tau:g}"
+            if not (run / "model.pt").exists():
+                train_offripp(OffRIPPConfig(epochs=config.epochs, tau=tau, threshold_rule=rule, seed=config.seed,
+                                            threads=config.threads),
+                              lambda epoch: dataset_sequences(dataset, epoch, config.seed), run,
+                              dataset.num_transitions, progress, {"path": str(dataset_dir)})
+            specs[(rule, tau)] = f"offripp:{run}"
+    eval_dir = out / "eval"
+    if not (eval_dir / "results.csv").exists():
+        evaluate(EvalConfig(methods=list(specs.values()), budgets=budgets, episodes=episodes, seed=config.seed,
+                            env=dataset.config.env, workers=config.workers, pictures=False),
+                 out_dir=eval_dir, progress=progress)
+    rows = read_results_csv(eval_dir / "results.csv")
+    lines = [f"OffRIPP tau sweep on {dataset_dir} ({episodes} instances per budget; final Tr(P), lower is better). "
+             "tau -> 0 admits every supported slot (greedy Q), tau -> 1 only the behaviour's favourite (imitation).", "",
+             "| rule | tau | " + " | ".join(f"B={b:g}" for b in budgets) + " |", "|---|---|" + "---|" * len(budgets)]
+    records = []
+    for (rule, tau), spec in specs.items():
+        cells = []
+        for budget in budgets:
+            mean, std = mean_std(r.cov_trace for r in rows if r.method == spec and r.budget == budget)
+            cells.append(f"{mean:.2f} ± {std:.2f}")
+            records.append({"rule": rule, "tau": tau, "budget": budget, "mean_cov_trace": mean, "std_cov_trace": std})
+        lines.append(f"| {rule} | {tau:g} | " + " | ".join(cells) + " |")
+    (out / "sweep.md").write_text("\n".join(lines) + "\n")
+    with (out / "sweep.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(records[0]))
+        writer.writeheader()
+        writer.writerows(records)
+    return out / "sweep.md"

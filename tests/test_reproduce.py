@@ -1,0 +1,70 @@
+"""offripp reproduce table1 / planning-time / datasize and offripp sweep on a tiny scale:
+every artifact is written, a rerun reuses them (resumable), and the table has the paper's rows."""
+
+import csv
+import time
+
+import pytest
+
+from offripp.cli import main
+from offripp.config import EnvConfig
+from offripp.eval.reproduce import ReproduceConfig, reproduce_datasize, reproduce_table1
+
+TINY = ReproduceConfig(behaviours=["greedy"], dataset_episodes=8, episodes_per_shard=4, env=EnvConfig(num_nodes=30),
+                       eval_episodes=2, budgets=[2.5, 3.0], raor="raor:iterations=1", workers=1)
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+    out = tmp_path_factory.mktemp("table1")
+    return out, reproduce_table1(TINY, out, progress=False)
+
+
+def test_table1_has_the_paper_layout(table):
+    out, path = table
+    text = path.read_text()
+    for row in ("Greedy dataset", "Behavior Policy (Dataset)", "CAtNIPP (Offline Trained)", "| BC |", "| OffRIPP |",
+                "Greedy Planning", "RAOr"):
+        assert row in text
+    with (out / "table1.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert {r["model"] for r in rows} >= {"OffRIPP", "BC", "CAtNIPP (Offline Trained)", "Greedy Planning"}
+    assert all(int(r["instances"]) == 2 for r in rows)
+    # the greedy dataset's behaviour is greedy planning itself: identical rows
+    behaviour = [r["mean_cov_trace"] for r in rows if r["model"] == "Behavior Policy (Dataset)"]
+    greedy = [r["mean_cov_trace"] for r in rows if r["model"] == "Greedy Planning"]
+    assert behaviour == greedy
+    for artifact in ("reproduce_config.json", "datasets/greedy/manifest.json", "runs/greedy/offripp/model.pt",
+                     "runs/greedy/bc/config.json", "runs/greedy/ppo-offline/log.csv"):
+        assert (out / artifact).exists(), artifact
+
+
+def test_table1_rerun_reuses_every_artifact(table):
+    out, path = table
+    model = out / "runs" / "greedy" / "offripp" / "model.pt"
+    before = model.stat().st_mtime_ns
+    started = time.perf_counter()
+    reproduce_table1(TINY, out, progress=False)
+    assert model.stat().st_mtime_ns == before
+    assert time.perf_counter() - started < 30
+
+
+def test_datasize_and_sweep_and_planning_time(table, tmp_path, capsys):
+    out, _ = table
+    dataset = out / "datasets" / "greedy"
+    png = reproduce_datasize(dataset, [4, 8], tmp_path / "size", budget=3.0, episodes=2,
+                             config=ReproduceConfig(raor="raor:iterations=1", workers=1), progress=False)
+    assert png.is_file() and png.stat().st_size > 0
+    with (tmp_path / "size" / "datasize.csv").open() as handle:
+        rows = list(csv.reader(handle))
+    assert [r[0] for r in rows[1:]] == ["4", "8", "raor"]
+    assert main(["sweep", "--dataset", str(dataset), "--taus", "0.2", "0.8", "--rules", "relative", "--budgets", "3",
+                 "--episodes", "2", "--out", str(tmp_path / "sweep"), "--quiet"]) == 0
+    assert "| relative | 0.2 |" in (tmp_path / "sweep" / "sweep.md").read_text()
+    runs = out / "runs" / "greedy"
+    assert main(["reproduce", "planning-time", "--offripp", str(runs / "offripp"), "--bc", str(runs / "bc"),
+                 "--raor", "raor:iterations=1", "--nodes", "30", "--budget", "3", "--episodes", "2",
+                 "--out", str(tmp_path / "pt"), "--quiet"]) == 0
+    text = (tmp_path / "pt" / "planning_time.md").read_text()
+    assert "| OffRIPP |" in text and "| BC |" in text and "| RAOr |" in text
+    capsys.readouterr()
