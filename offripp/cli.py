@@ -6,9 +6,9 @@ Sub-commands:
   instance   write an evaluation instance as JSON (to replay routes or feed another implementation)
   collect    collect an offline dataset with any behaviour (crash-safe shards, resumable)
   dataset    info, validate or export-minari an offline dataset
-  train      train a policy (online PPO for now); resumable with --resume RUN
+  train      train a policy: online PPO (resumable with --resume RUN) or offline from a dataset
   plot       learning curve of a training run
-  reproduce  the paper's Table I pipeline (datasets, offline training, one evaluation), resumable
+  reproduce  Table I (datasets, offline training, one evaluation), planning time, dataset size; resumable
   sweep      OffRIPP threshold sweep: tau x rule on one dataset, one evaluation
   bench      speed benchmarks against straightforward reference implementations
 """
@@ -366,7 +366,7 @@ def _cmd_bench_policy(args: argparse.Namespace) -> int:
 
 
 def _add_reproduce(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reproduce", help="reproduce the paper's Table I (resumable)")
+    p = sub.add_parser("reproduce", help="reproduce Table I, the planning-time comparison and the dataset-size study")
     what = p.add_subparsers(dest="what", required=True, metavar="WHAT")
     table = what.add_parser(
         "table1", help="datasets -> OffRIPP, BC, offline PPO -> one evaluation with greedy and RAOr",
