@@ -66,6 +66,7 @@ class PPOConfig(ConfigBase):
     snapshot_every: int = 32  # episodes between kept weight snapshots
     seed: int = 0
     threads: int = 0  # torch intra-op threads (0 = leave torch's default)
+    device: str = "cpu"  # learner and rollout forward passes ("cuda" on a GPU; exact resume is CPU-only)
 
     def validate(self) -> None:
         if self.total_episodes < 1 or self.episodes_per_round < 1:
@@ -140,6 +141,17 @@ def round_generators(seed: int, round_index: int) -> tuple[np.random.Generator, 
     return numpy_rng, torch_rng
 
 
+def _forward_on_cpu(net: CatnippNet, x: NetInput):
+    """Forward ``x`` (built on the CPU) on the net's device; results back on the CPU, where
+    the environments, the sampling generator and the stored transitions live."""
+    device = next(net.parameters()).device
+    if device.type == "cpu":
+        return net(x)
+    log_probs, values, out = net(x.to(device))
+    out.hidden, out.cell = out.hidden.cpu(), out.cell.cpu()
+    return log_probs.cpu(), values.cpu(), out
+
+
 @torch.no_grad()
 def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int) -> list[Episode]:
     """Play ``episodes_per_round`` episodes in lock-step with one batched forward per decision."""
@@ -157,7 +169,7 @@ def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int) -> list[
     while active:
         index = torch.as_tensor(active)
         x = observations_to_input([observations[i] for i in active], hidden[index], cell[index])
-        log_probs, values, out = net(x)
+        log_probs, values, out = _forward_on_cpu(net, x)
         actions = torch.multinomial(log_probs.exp(), 1, generator=torch_rng)[:, 0]
         still_active = []
         for j, i in enumerate(active):
@@ -182,7 +194,7 @@ def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int) -> list[
     if truncated_ids:
         index = torch.as_tensor(truncated_ids)
         x = observations_to_input([observations[i] for i in truncated_ids], hidden[index], cell[index])
-        _, values, _ = net(x)
+        _, values, _ = _forward_on_cpu(net, x)
         bootstrap.update({i: float(v) for i, v in zip(truncated_ids, values)})
     episodes = []
     for i in range(count):
@@ -331,13 +343,16 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
     config.save(run / "config.json")
 
     torch.manual_seed(config.seed)
+    device = torch.device(config.device)
     net = CatnippNet()
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay)
     state = {"round": 0, "episodes": 0, "updates": 0, "wall_s": 0.0}
     if resume:
         payload = load_checkpoint(last, CatnippNet.architecture)
         load_model_state(net, payload, last)
+    net.to(device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay)
+    if resume:
         optimizer.load_state_dict(payload["optimizer"])
         scheduler.load_state_dict(payload["scheduler"])
         state = {key: payload[key] for key in state}
@@ -369,12 +384,12 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
             update_started = time.perf_counter()
             for start in range(0, len(rows) - config.batch_size + 1, config.batch_size):
                 chunk = rows[start:start + config.batch_size]
-                x = batch_input(episodes, chunk)
-                actions = torch.stack([episodes[e].action[t] for e, t in chunk])
-                behaviour = torch.stack([episodes[e].logp[t] for e, t in chunk])
+                x = batch_input(episodes, chunk).to(device)
+                actions = torch.stack([episodes[e].action[t] for e, t in chunk]).to(device)
+                behaviour = torch.stack([episodes[e].logp[t] for e, t in chunk]).to(device)
                 losses.append(ppo_update(net, optimizer, config, x, actions, behaviour,
-                                         advantages_all[start:start + config.batch_size],
-                                         returns_all[start:start + config.batch_size], torch_rng))
+                                         advantages_all[start:start + config.batch_size].to(device),
+                                         returns_all[start:start + config.batch_size].to(device), torch_rng))
                 state["updates"] += 1
                 scheduler.step()
             update_s = time.perf_counter() - update_started

@@ -137,6 +137,10 @@ class NetInput:
     cell: torch.Tensor
     node_valid: torch.Tensor | None = None
 
+    def to(self, device: torch.device | str) -> "NetInput":
+        """The same batch on ``device``."""
+        return NetInput(**{name: None if value is None else value.to(device) for name, value in vars(self).items()})
+
 
 @dataclass
 class TrunkOutput:
