@@ -100,6 +100,14 @@ def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig,
     return train_ppo_offline(algo_config, episodes, run_dir, dataset.num_transitions, 1.0, progress, metadata)
 
 
+def _write_records(path: Path, records: list[dict[str, Any]], columns: list[str] | None = None) -> None:
+    """A list of flat dicts as CSV (columns: the given ones, else the first record's keys)."""
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns or list(records[0]))
+        writer.writeheader()
+        writer.writerows(records)
+
+
 def _method_spec(algo: str, run_dir: Path) -> str:
     return {"offripp": f"offripp:{run_dir}", "bc": f"bc:{run_dir}", "ppo-offline": f"catnipp:{run_dir / 'model.pt'}"}[algo]
 
@@ -187,11 +195,8 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
     header = (f"Final Tr(P), mean ± std over {config.eval_episodes} instances per budget (lower is better); "
               f"datasets of {config.dataset_episodes} episodes on {config.env.num_nodes}-node graphs.\n\n")
     (out / "table1.md").write_text(header + "\n".join(lines) + "\n")
-    with (out / "table1.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=["dataset", "model", "budget", "mean_cov_trace", "std_cov_trace",
-                                                    "instances"])
-        writer.writeheader()
-        writer.writerows(csv_rows)
+    _write_records(out / "table1.csv", csv_rows,
+                   ["dataset", "model", "budget", "mean_cov_trace", "std_cov_trace", "instances"])
     (out / "table1.json").write_text(json.dumps(csv_rows, indent=1))
     return out / "table1.md"
 
@@ -231,10 +236,7 @@ def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: fl
         records.append({"method": label, "spec": spec, "planning_time_s": plan[0], "planning_time_std": plan[1],
                         "env_time_s": env_time[0], "cov_trace": trace[0]})
     (out / "planning_time.md").write_text("\n".join(lines) + "\n")
-    with (out / "planning_time.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(records[0]))
-        writer.writeheader()
-        writer.writerows(records)
+    _write_records(out / "planning_time.csv", records)
     return out / "planning_time.md"
 
 
@@ -333,8 +335,5 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
             records.append({"rule": rule, "tau": tau, "budget": budget, "mean_cov_trace": mean, "std_cov_trace": std})
         lines.append(f"| {rule} | {tau:g} | " + " | ".join(cells) + " |")
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
-    with (out / "sweep.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(records[0]))
-        writer.writeheader()
-        writer.writerows(records)
+    _write_records(out / "sweep.csv", records)
     return out / "sweep.md"
