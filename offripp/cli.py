@@ -263,7 +263,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--algo", default="ppo", choices=["ppo", "offripp", "bc", "ppo-offline"],
                    help="training algorithm (default ppo)")
     p.add_argument("--dataset", type=Path, help="dataset folder (offline algorithms)")
-    p.add_argument("--preset", default="reference", help="PPO config preset: reference (default) or quick")
+    p.add_argument("--preset", default="reference", help="PPO config preset: reference (default), fast (2 epochs of 256-transition minibatches, GAE 0.95) or quick")
     p.add_argument("--config", type=Path, help="config JSON file of the algorithm (PPOConfig, OffRIPPConfig, BCConfig)")
     p.add_argument("--episodes", type=int, help="total training episodes (ppo)")
     p.add_argument("--epochs", type=float, help="passes over the dataset (offline algorithms; default 1)")

@@ -89,6 +89,13 @@ class PPOConfig(ConfigBase):
 
 PPO_PRESETS: dict[str, PPOConfig] = {
     "reference": PPOConfig(),
+    # Candidate for more learning per CPU hour (compared against "reference" in the model
+    # card): the update is >90% of a reference round's time, so 2 epochs of 256-transition
+    # minibatches make the same 8 gradient steps per batch at a quarter of the cost; GAE
+    # lowers the variance of the one-step TD advantage; rollout-time log-probabilities
+    # save the learner's extra forward pass (they equal the learner's when one update
+    # follows each round).
+    "fast": PPOConfig(epochs=2, minibatch_size=256, gae_lambda=0.95, old_logp="behaviour"),
     # A few minutes on 2 cores: small graphs, small batches; for smoke tests and demos.
     # A round yields ~145-175 transitions (16 short episodes), so the batch must be well
     # below that or no update ever happens (a round's leftover transitions are dropped).
