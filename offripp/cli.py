@@ -150,6 +150,20 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     coll.add_argument("--checkpoint", help="CAtNIPP checkpoint for the network behaviour (default: random weights)")
     coll.add_argument("--json", action="store_true")
     coll.set_defaults(func=_cmd_bench_collect)
+    train = bench.add_parser(
+        "train", help="offline training transitions/s: data, BC, OffRIPP, vs one-episode batches",
+        description="Collect a few episodes, then time the data pipeline (replay + whole-episode batches) and "
+                    "the gradient steps of BC and OffRIPP (pre-training and policy phase) on them, side by side "
+                    "with the OffRIPP step fed one episode per batch; project one epoch over 18,500 episodes.")
+    train.add_argument("--nodes", type=int, default=400, help="random PRM points (default 400)")
+    train.add_argument("--episodes", type=int, default=12, help="episodes to collect and train on (default 12)")
+    train.add_argument("--behaviour", default="greedy", help="behaviour that collects them (default greedy)")
+    train.add_argument("--batch-transitions", type=int, default=256, help="decisions per batch (default 256)")
+    train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    train.add_argument("--device", default="cpu", help="torch device (default cpu; e.g. cuda)")
+    train.add_argument("--repeats", type=int, default=1, help="timed passes, best taken (default 1)")
+    train.add_argument("--json", action="store_true", help="print one JSON object")
+    train.set_defaults(func=_cmd_bench_train)
 
 
 def _cmd_bench_env(args: argparse.Namespace) -> int:
@@ -353,6 +367,16 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.run}: no log.csv (is this a training run folder?)")
     out = plot_learning_curve(log, args.out or args.run / "learning_curve.png", title=str(args.run))
     print(f"wrote {out}")
+    return 0
+
+
+def _cmd_bench_train(args: argparse.Namespace) -> int:
+    from offripp.bench.train_bench import format_train_bench, run_train_bench
+
+    result = run_train_bench(num_nodes=args.nodes, episodes=args.episodes, batch_transitions=args.batch_transitions,
+                             behaviour=args.behaviour, threads=args.threads, device=args.device,
+                             repeats=args.repeats)
+    print(json.dumps(result) if args.json else format_train_bench(result))
     return 0
 
 
