@@ -277,7 +277,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--algo", default="ppo", choices=["ppo", "offripp", "bc", "ppo-offline"],
                    help="training algorithm (default ppo)")
     p.add_argument("--dataset", type=Path, help="dataset folder (offline algorithms)")
-    p.add_argument("--preset", default="reference", help="PPO config preset: reference (default), fast (2 epochs of 256-transition minibatches, GAE 0.95) or quick")
+    p.add_argument("--preset", help="config preset. ppo: reference (default, the CAtNIPP recipe), fast (2 epochs of "
+                                    "256-transition minibatches, GAE 0.95) or quick; offripp and bc: paper (default) or "
+                                    "quick (datasets of a few hundred episodes); ppo-offline: the PPO presets")
     p.add_argument("--config", type=Path, help="config JSON file of the algorithm (PPOConfig, OffRIPPConfig, BCConfig)")
     p.add_argument("--episodes", type=int, help="total training episodes (ppo)")
     p.add_argument("--epochs", type=float, help="passes over the dataset (offline algorithms; default 1)")
@@ -307,18 +309,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
     seed = args.seed or 0
     episodes = lambda epoch: dataset_sequences(dataset, epoch, seed)  # noqa: E731
     if args.algo == "offripp":
-        from offripp.algos.offripp import OffRIPPConfig, train_offripp
+        from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 
-        config = OffRIPPConfig.load(args.config) if args.config else OffRIPPConfig()
+        config = OffRIPPConfig.load(args.config) if args.config else offripp_preset(args.preset or "paper")
         changes = {**common, **{name: value for name, value in (("epochs", args.epochs), ("tau", args.tau),
                                                                 ("threshold_rule", args.threshold_rule))
                                 if value is not None}}
         path = train_offripp(config.replace(**changes), episodes, args.out, dataset.num_transitions,
                              progress=not args.quiet, metadata=metadata)
     elif args.algo == "bc":
-        from offripp.algos.bc import BCConfig, train_bc
+        from offripp.algos.bc import BCConfig, bc_preset, train_bc
 
-        config = BCConfig.load(args.config) if args.config else BCConfig()
+        config = BCConfig.load(args.config) if args.config else bc_preset(args.preset or "paper")
         changes = {**common, **({"epochs": args.epochs} if args.epochs is not None else {})}
         path = train_bc(config.replace(**changes), episodes, args.out, dataset.num_transitions,
                         progress=not args.quiet, metadata=metadata)
@@ -326,7 +328,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         from offripp.algos.ppo import PPOConfig, ppo_preset
         from offripp.algos.ppo_offline import train_ppo_offline
 
-        config = PPOConfig.load(args.config) if args.config else ppo_preset("reference")
+        config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset or "reference")
         path = train_ppo_offline(config.replace(**common), episodes, args.out, dataset.num_transitions,
                                  epochs=args.epochs or 1.0, progress=not args.quiet, metadata=metadata)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, also under torchrun
@@ -342,7 +344,7 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
     else:
         if args.out is None:
             raise ValueError("give --out RUN for a new run (or --resume RUN to continue one)")
-        config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset)
+        config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset or "reference")
         changes = {name: value for name, value in (("total_episodes", args.episodes), ("seed", args.seed),
                                                    ("threads", args.threads)) if value is not None}
         config = config.replace(**changes)
@@ -425,6 +427,7 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     size.add_argument("--budget", type=float, default=10.0)
     size.add_argument("--episodes", type=int, default=50, help="evaluation instances")
     size.add_argument("--raor", default="raor", help="RAOr method spec (default raor)")
+    size.add_argument("--preset", default="paper", help="OffRIPP training preset: paper (default) or quick")
     size.add_argument("--out", type=Path, default=Path("runs/datasize"))
     size.add_argument("--quiet", action="store_true")
     size.set_defaults(func=_cmd_reproduce_datasize)
@@ -454,10 +457,12 @@ def _cmd_reproduce_planning_time(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce_datasize(args: argparse.Namespace) -> int:
+    from offripp.algos.offripp import offripp_preset
     from offripp.eval.reproduce import ReproduceConfig, reproduce_datasize
 
     png = reproduce_datasize(args.dataset, args.sizes, args.out, budget=args.budget, episodes=args.episodes,
-                             config=ReproduceConfig(raor=args.raor), progress=not args.quiet)
+                             config=ReproduceConfig(raor=args.raor, offripp=offripp_preset(args.preset)),
+                             progress=not args.quiet)
     print((args.out / "datasize.csv").read_text())
     print(f"wrote {png}")
     return 0
@@ -483,17 +488,22 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rules", nargs="+", choices=["absolute", "relative"], default=["absolute", "relative"])
     p.add_argument("--budgets", nargs="+", type=float, default=[6.0, 8.0, 10.0])
     p.add_argument("--episodes", type=int, default=10, help="evaluation instances per budget")
-    p.add_argument("--epochs", type=float, default=1.0)
+    p.add_argument("--preset", default="paper", help="OffRIPP training preset: paper (default) or quick")
+    p.add_argument("--epochs", type=float, help="passes over the dataset (default: the preset's)")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"))
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_sweep)
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    from offripp.algos.offripp import offripp_preset
     from offripp.eval.reproduce import ReproduceConfig, sweep_tau
 
+    training = offripp_preset(args.preset)
+    if args.epochs is not None:
+        training = training.replace(epochs=args.epochs)
     path = sweep_tau(args.dataset, args.taus, args.rules, args.out, budgets=args.budgets, episodes=args.episodes,
-                     config=ReproduceConfig(epochs=args.epochs), progress=not args.quiet)
+                     config=ReproduceConfig(offripp=training), progress=not args.quiet)
     print(path.read_text())
     return 0
 

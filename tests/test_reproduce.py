@@ -68,3 +68,43 @@ def test_datasize_and_sweep_and_planning_time(table, tmp_path, capsys):
     text = (tmp_path / "pt" / "planning_time.md").read_text()
     assert "| OffRIPP |" in text and "| BC |" in text and "| RAOr |" in text
     capsys.readouterr()
+
+
+def test_reproduce_config_nests_the_training_configs(tmp_path):
+    from offripp.algos.bc import BCConfig
+    from offripp.algos.offripp import OffRIPPConfig
+    from offripp.eval.reproduce import reproduce_preset
+
+    quick = reproduce_preset("quick")
+    assert isinstance(quick.offripp, OffRIPPConfig) and isinstance(quick.bc, BCConfig)
+    # The quick preset trains on small datasets: more, smaller steps than the paper's.
+    assert quick.offripp.batch_transitions < reproduce_preset("paper").offripp.batch_transitions
+    path = tmp_path / "reproduce.json"
+    quick.replace(seed=7, threads=1).save(path)
+    loaded = ReproduceConfig.load(path)
+    assert loaded == quick.replace(seed=7, threads=1)
+    assert loaded.offripp_config().seed == 7 and loaded.bc_config().threads == 1
+    assert loaded.offripp_config(tau=0.6).tau == 0.6
+
+
+def test_each_run_saves_the_training_config_it_used(table):
+    from offripp.algos.offripp import OffRIPPConfig
+
+    out, _ = table
+    saved = OffRIPPConfig.load(out / "runs" / "greedy" / "offripp" / "config.json")
+    assert saved == TINY.offripp_config()
+
+
+def test_a_rerun_with_another_training_config_is_refused(table):
+    """Reusing a run trained with other settings would mix two setups in one table."""
+    from offripp.config import ConfigError
+
+    out, _ = table
+    changed = TINY.replace(offripp=TINY.offripp.replace(lr=TINY.offripp.lr * 2))
+    with pytest.raises(ConfigError, match="different config.*lr"):
+        reproduce_table1(changed, out, progress=False)
+    # Threads and workers change speed, not results: the same artifacts are reused.
+    model = out / "runs" / "greedy" / "offripp" / "model.pt"
+    written = model.stat().st_mtime_ns
+    reproduce_table1(TINY.replace(threads=2, workers=1), out, progress=False)
+    assert model.stat().st_mtime_ns == written

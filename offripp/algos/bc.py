@@ -39,6 +39,19 @@ class BCConfig(ConfigBase):
             raise ConfigError("BCConfig.epochs, batch_transitions and lr must be positive")
 
 
+BC_PRESETS: dict[str, BCConfig] = {
+    "paper": BCConfig(),
+    # Small datasets: the same step budget as OffRIPP's quick preset.
+    "quick": BCConfig(epochs=3.0, batch_transitions=64, lr=3e-4),
+}
+
+
+def bc_preset(name: str) -> BCConfig:
+    if name not in BC_PRESETS:
+        raise ConfigError(f"unknown BC preset {name!r}; choose from {', '.join(BC_PRESETS)}")
+    return BCConfig.from_dict(BC_PRESETS[name].to_dict())
+
+
 def bc_loss(net: CatnippNet, batch) -> torch.Tensor:
     """Mean NLL of the dataset actions over the batch's real decisions."""
     out = net.trunk.forward_sequence(batch.x, batch.steps)

@@ -94,6 +94,22 @@ class OffRIPPConfig(ConfigBase):
             raise ConfigError("OffRIPPConfig.epochs, batch_transitions and target_update_every must be positive")
 
 
+OFFRIPP_PRESETS: dict[str, OffRIPPConfig] = {
+    "paper": OffRIPPConfig(),
+    # Datasets of a few hundred episodes: one epoch of 256-transition batches is ~40 gradient
+    # steps, too few for the TD targets to move (the target network would be refreshed once).
+    # Smaller batches, a higher learning rate and a faster target refresh give ~450 steps and
+    # ~20 target refreshes in the same compute.
+    "quick": OffRIPPConfig(epochs=3.0, batch_transitions=64, lr=3e-4, target_update_every=20),
+}
+
+
+def offripp_preset(name: str) -> OffRIPPConfig:
+    if name not in OFFRIPP_PRESETS:
+        raise ConfigError(f"unknown OffRIPP preset {name!r}; choose from {', '.join(OFFRIPP_PRESETS)}")
+    return OffRIPPConfig.from_dict(OFFRIPP_PRESETS[name].to_dict())
+
+
 # ----------------------------------------------------------------------------- network
 class OffRIPPNet(nn.Module):
     """Shared CAtNIPP trunk + behaviour pointer head (pi_beta) + Q head."""

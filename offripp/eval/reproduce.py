@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from offripp.algos.bc import BCConfig, bc_preset, train_bc
+from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 from offripp.config import ConfigBase, ConfigError, EnvConfig, EvalConfig
 from offripp.parallel import blas_controller
 
@@ -32,15 +34,16 @@ ROW_NAMES = {"behaviour": "Behavior Policy (Dataset)", "ppo-offline": "CAtNIPP (
 
 @dataclass
 class ReproduceConfig(ConfigBase):
-    """Scale of a Table I reproduction."""
+    """Scale of a Table I reproduction. ``offripp`` and ``bc`` are the training configs of
+    the two (their ``seed`` and ``threads`` are replaced by this config's); offline PPO uses
+    the reference PPO recipe, one pass."""
 
     behaviours: list[str] = field(default_factory=lambda: ["expert", "medium", "greedy"])
     dataset_episodes: int = 18500
     episodes_per_shard: int = 100
     env: EnvConfig = field(default_factory=EnvConfig)
-    epochs: float = 1.0  # OffRIPP and BC passes over each dataset (offline PPO: one pass of 8-epoch batches)
-    tau: float = 0.3
-    threshold_rule: str = "relative"
+    offripp: OffRIPPConfig = field(default_factory=OffRIPPConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
     eval_episodes: int = 50
     budgets: list[float] = field(default_factory=lambda: [6.0, 8.0, 10.0])
     raor: str = "raor"
@@ -54,12 +57,22 @@ class ReproduceConfig(ConfigBase):
         if self.dataset_episodes < 1 or self.eval_episodes < 1:
             raise ConfigError("ReproduceConfig.dataset_episodes and eval_episodes must be >= 1")
         self.env.validate()
+        self.offripp.validate()
+        self.bc.validate()
+
+    def offripp_config(self, **changes: Any) -> OffRIPPConfig:
+        """The OffRIPP training config with this reproduction's seed and threads."""
+        return self.offripp.replace(seed=self.seed, threads=self.threads, **changes)
+
+    def bc_config(self, **changes: Any) -> BCConfig:
+        return self.bc.replace(seed=self.seed, threads=self.threads, **changes)
 
 
 REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
     # 2 CPU cores: 100-node graphs, 300-episode datasets, 10 instances per budget.
     "quick": ReproduceConfig(behaviours=["greedy", "medium"], dataset_episodes=300, episodes_per_shard=50,
-                             env=EnvConfig(num_nodes=100), epochs=3.0, eval_episodes=10, raor="raor:iterations=2"),
+                             env=EnvConfig(num_nodes=100), offripp=offripp_preset("quick"), bc=bc_preset("quick"),
+                             eval_episodes=10, raor="raor:iterations=2"),
     "paper": ReproduceConfig(),
 }
 
@@ -70,33 +83,53 @@ def reproduce_preset(name: str) -> ReproduceConfig:
     return ReproduceConfig.from_dict(REPRODUCE_PRESETS[name].to_dict())
 
 
+# Fields that change how fast an artifact is made, not what it is.
+_SPEED_ONLY_FIELDS = ("threads", "workers")
+
+
+def _reusable(artifact: Path, config: ConfigBase) -> bool:
+    """True when ``artifact`` exists and was made with ``config`` (its folder's config.json);
+    False when it does not exist yet. An artifact made with another config raises
+    ConfigError: resuming into it would silently mix two setups in one table."""
+    if not artifact.exists():
+        return False
+    saved_path = artifact.parent / "config.json"
+    try:
+        saved = type(config).load(saved_path).to_dict()
+    except (OSError, ConfigError, ValueError) as err:
+        raise ConfigError(f"{artifact} exists but its config {saved_path} does not load ({err}); "
+                          "delete the folder to redo it, or use another --out") from None
+    wanted = config.to_dict()
+    for name in _SPEED_ONLY_FIELDS:
+        saved.pop(name, None)
+        wanted.pop(name, None)
+    if json.loads(json.dumps(saved)) != json.loads(json.dumps(wanted)):
+        changed = sorted(key for key in set(saved) | set(wanted) if saved.get(key) != wanted.get(key))
+        raise ConfigError(f"{artifact} was made with a different config (differs in: {', '.join(changed)}); "
+                          "delete the folder to redo it, or use another --out")
+    return True
+
+
 def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:
+    from offripp.algos.ppo import ppo_preset
+    from offripp.algos.ppo_offline import train_ppo_offline
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
 
+    # Offline PPO: one pass, every PPO batch is already used for 8 epochs.
+    algo_config = {"offripp": config.offripp_config, "bc": config.bc_config}.get(
+        algo, lambda: ppo_preset("reference").replace(seed=config.seed, threads=config.threads))()
     model = run_dir / "model.pt"
-    if model.exists():
+    if _reusable(model, algo_config):
         return model
     dataset = OfflineDataset(dataset_dir)
     metadata = {"path": str(dataset_dir), "behaviour": dataset.behaviour, "episodes": dataset.num_episodes,
                 "transitions": dataset.num_transitions}
     episodes = lambda epoch: dataset_sequences(dataset, epoch, config.seed)  # noqa: E731
     if algo == "offripp":
-        from offripp.algos.offripp import OffRIPPConfig, train_offripp
-
-        algo_config = OffRIPPConfig(epochs=config.epochs, tau=config.tau, threshold_rule=config.threshold_rule,
-                                    seed=config.seed, threads=config.threads)
         return train_offripp(algo_config, episodes, run_dir, dataset.num_transitions, progress, metadata)
     if algo == "bc":
-        from offripp.algos.bc import BCConfig, train_bc
-
-        algo_config = BCConfig(epochs=config.epochs, seed=config.seed, threads=config.threads)
         return train_bc(algo_config, episodes, run_dir, dataset.num_transitions, progress, metadata)
-    from offripp.algos.ppo import ppo_preset
-    from offripp.algos.ppo_offline import train_ppo_offline
-
-    # One pass: every PPO batch is already used for 8 epochs.
-    algo_config = ppo_preset("reference").replace(seed=config.seed, threads=config.threads)
     return train_ppo_offline(algo_config, episodes, run_dir, dataset.num_transitions, 1.0, progress, metadata)
 
 
@@ -148,10 +181,10 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
     rows = []
     for key, spec in methods.items():
         eval_dir = out / "eval" / key.replace("/", "__")
-        if not (eval_dir / "results.csv").exists():
-            evaluate(EvalConfig(methods=[spec], budgets=list(config.budgets), episodes=config.eval_episodes,
-                                seed=config.seed, env=config.env, workers=config.workers, pictures=False),
-                     out_dir=eval_dir, progress=progress)
+        eval_config = EvalConfig(methods=[spec], budgets=list(config.budgets), episodes=config.eval_episodes,
+                                 seed=config.seed, env=config.env, workers=config.workers, pictures=False)
+        if not _reusable(eval_dir / "results.csv", eval_config):
+            evaluate(eval_config, out_dir=eval_dir, progress=progress)
         for row in read_results_csv(eval_dir / "results.csv"):
             rows.append((key, row))
     return write_table1(rows, config, out)
@@ -245,7 +278,6 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
                        episodes: int = 50, config: ReproduceConfig | None = None, progress: bool = True) -> Path:
     """OffRIPP trained on the first N episodes of a dataset for each N, evaluated at one budget,
     with RAOr as a horizontal line (the paper's dataset-size figure). Resumable per size."""
-    from offripp.algos.offripp import OffRIPPConfig, train_offripp
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
     from offripp.eval.runner import evaluate, mean_std, read_results_csv
@@ -259,18 +291,18 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
         if size > dataset.num_episodes:
             raise ConfigError(f"dataset {dataset_dir} has {dataset.num_episodes} episodes, fewer than {size}")
         run = out / f"offripp_n{size}"
-        if not (run / "model.pt").exists():
+        if not _reusable(run / "model.pt", config.offripp_config()):
             subset = lambda epoch, n=size: _first(dataset_sequences(dataset, epoch, config.seed, shuffle=False), n)  # noqa: E731
             transitions = sum(len(e.action) for e in _first(dataset.iter_episodes(), size))
-            train_offripp(OffRIPPConfig(epochs=config.epochs, tau=config.tau, threshold_rule=config.threshold_rule,
-                                        seed=config.seed, threads=config.threads),
-                          subset, run, transitions, progress, {"path": str(dataset_dir), "episodes": size})
+            train_offripp(config.offripp_config(), subset, run, transitions, progress,
+                          {"path": str(dataset_dir), "episodes": size})
         points.append((size, f"offripp:{run}"))
     specs = [spec for _, spec in points] + [config.raor]
     eval_dir = out / "eval"
-    if not (eval_dir / "results.csv").exists():
-        evaluate(EvalConfig(methods=specs, budgets=[budget], episodes=episodes, seed=config.seed, env=env,
-                            workers=config.workers, pictures=False), out_dir=eval_dir, progress=progress)
+    eval_config = EvalConfig(methods=specs, budgets=[budget], episodes=episodes, seed=config.seed, env=env,
+                             workers=config.workers, pictures=False)
+    if not _reusable(eval_dir / "results.csv", eval_config):
+        evaluate(eval_config, out_dir=eval_dir, progress=progress)
     rows = read_results_csv(eval_dir / "results.csv")
     curve = [(size, *mean_std(r.cov_trace for r in rows if r.method == spec)) for size, spec in points]
     raor = mean_std(r.cov_trace for r in rows if r.method == config.raor)
@@ -298,7 +330,6 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
               progress: bool = True) -> Path:
     """Train OffRIPP for every (threshold rule, tau) on one dataset and evaluate all of them on
     the same instances; writes ``sweep.md`` / ``sweep.csv``. Resumable per run."""
-    from offripp.algos.offripp import OffRIPPConfig, train_offripp
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
     from offripp.eval.runner import evaluate, mean_std, read_results_csv
@@ -311,17 +342,16 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
     for rule in rules:
         for tau in taus:
             run = out / f"{rule}_tau{tau:g}"
-            if not (run / "model.pt").exists():
-                train_offripp(OffRIPPConfig(epochs=config.epochs, tau=tau, threshold_rule=rule, seed=config.seed,
-                                            threads=config.threads),
+            if not _reusable(run / "model.pt", config.offripp_config(tau=tau, threshold_rule=rule)):
+                train_offripp(config.offripp_config(tau=tau, threshold_rule=rule),
                               lambda epoch: dataset_sequences(dataset, epoch, config.seed), run,
                               dataset.num_transitions, progress, {"path": str(dataset_dir)})
             specs[(rule, tau)] = f"offripp:{run}"
     eval_dir = out / "eval"
-    if not (eval_dir / "results.csv").exists():
-        evaluate(EvalConfig(methods=list(specs.values()), budgets=budgets, episodes=episodes, seed=config.seed,
-                            env=dataset.config.env, workers=config.workers, pictures=False),
-                 out_dir=eval_dir, progress=progress)
+    eval_config = EvalConfig(methods=list(specs.values()), budgets=budgets, episodes=episodes, seed=config.seed,
+                             env=dataset.config.env, workers=config.workers, pictures=False)
+    if not _reusable(eval_dir / "results.csv", eval_config):
+        evaluate(eval_config, out_dir=eval_dir, progress=progress)
     rows = read_results_csv(eval_dir / "results.csv")
     lines = [f"OffRIPP tau sweep on {dataset_dir} ({episodes} instances per budget; final Tr(P), lower is better). "
              "tau -> 0 admits every supported slot (greedy Q), tau -> 1 only the behaviour's favourite (imitation).", "",
