@@ -189,27 +189,39 @@ def test_iter_transitions_covers_every_transition_once_with_the_right_states(tin
         assert torch.isfinite(CatnippNet()(transition_input(batches[0], next_state=True))[1]).all()
 
 
-def test_iter_episode_batches_pads_whole_episodes(tiny):
+def test_iter_episode_batches_hold_whole_rebuilt_episodes(tiny):
+    import torch
+
+    from offripp.nets import observations_to_input
+
     data = OfflineDataset(tiny)
     episodes = {e.index: e for e in data.iter_episodes()}
+    by_actions = {tuple(e.action.tolist()): e for e in episodes.values()}
+    assert len(by_actions) == len(episodes)  # the test identifies episodes by their actions
     seen = []
-    for batch in data.iter_episode_batches(5, seed=1, buffer_episodes=4, as_torch=False):
-        lengths = batch["length"]
-        L = int(lengths.max())
-        assert batch["action"].shape == (len(lengths), L) and batch["node_features"].shape[:2] == (len(lengths), L + 1)
-        assert np.array_equal(batch["step_valid"].sum(axis=1), lengths)
-        assert np.array_equal(batch["state_valid"].sum(axis=1), lengths + 1)
-        for b, index in enumerate(batch["episode_index"]):
-            episode = episodes[int(index)]
-            T = len(episode)
+    batches = list(data.iter_episode_batches(10, epoch=1, seed=1))
+    # Episodes are added until a batch holds 10 decisions; only the last may hold fewer.
+    assert all(batch.num_transitions >= 10 for batch in batches[:-1])
+    for batch in batches:
+        L = batch.steps
+        assert batch.actions.shape == (len(batch.lengths), L) and L == int(batch.lengths.max()) + 1
+        assert torch.equal(batch.step_valid.sum(dim=1), batch.lengths)
+        for b in range(len(batch.lengths)):
+            T = int(batch.lengths[b])
+            episode = by_actions[tuple(batch.actions[b, :T].tolist())]
+            seen.append(episode.index)
+            assert bool(batch.terminated[b]) == episode.terminated
+            assert np.array_equal(batch.rewards[b, :T].numpy(), episode.reward.astype(np.float32))
             obs = episode.observations(verify_encoding=False)
-            seen.append(int(index))
-            assert np.array_equal(batch["action"][b, :T], episode.action)
-            assert np.array_equal(batch["node_features"][b, : T + 1], np.stack([o["node_features"] for o in obs]))
-            assert np.array_equal(batch["current"][b, : T + 1], [o["current_node"] for o in obs])
-            assert batch["done"][b, T - 1] and not batch["done"][b, : T - 1].any()
-            assert not batch["action_mask"][b, T + 1:].any() and not batch["step_valid"][b, T:].any()
+            rows = slice(b * L, b * L + T + 1)
+            expected = observations_to_input(obs, torch.zeros(T + 1, 128), torch.zeros(T + 1, 128))
+            assert torch.equal(batch.x.node_features[rows], expected.node_features)
+            assert torch.equal(batch.x.action_mask[rows], expected.action_mask)
+            assert torch.equal(batch.x.current[rows], expected.current)
     assert sorted(seen) == list(range(12)) and seen != sorted(seen)
+    # One pass per (seed, epoch), reproducible.
+    again = list(data.iter_episode_batches(10, epoch=1, seed=1))
+    assert len(again) == len(batches) and all(torch.equal(x.actions, y.actions) for x, y in zip(again, batches))
 
 
 def test_dataset_info(tiny):
@@ -423,7 +435,8 @@ def test_user_planner_behaviour(tmp_path, monkeypatch):
 
 
 def test_mixed_graph_sizes_are_padded_with_node_valid(tiny, tmp_path):
-    from offripp.data.reader import _carry_piece, _concat_pieces, _episode_arrays, _gather, _pad_episodes
+    from offripp.data.reader import _carry_piece, _concat_pieces, _episode_arrays, _gather
+    from offripp.data.sequences import EpisodeSequence, make_sequence_batch
 
     small = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2,
                           env=EnvConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)
@@ -442,5 +455,9 @@ def test_mixed_graph_sizes_are_padded_with_node_valid(tiny, tmp_path):
     again = _gather(_concat_pieces([_carry_piece(batch), pieces[0]]), np.arange(count))
     for key, value in batch.items():
         assert np.array_equal(again[key], value), key
-    padded = _pad_episodes(pieces)
-    assert padded["node_valid"].sum(axis=1).tolist() == [e.num_nodes for e in episodes]
+    # whole-episode batches pad the node axis the same way
+    sequences = [EpisodeSequence(e.observations(verify_encoding=False), e.action, e.reward, e.terminated)
+                 for e in episodes]
+    whole = make_sequence_batch(sequences)
+    per_episode = whole.x.node_valid.view(len(episodes), whole.steps, -1)[:, 0]
+    assert per_episode.sum(dim=1).tolist() == [e.num_nodes for e in episodes]

@@ -19,7 +19,8 @@ import pytest
 import torch
 import torch.distributed as dist
 
-from offripp.algos.offripp import (OffRIPPConfig, OffRIPPNet, episode_groups, offripp_losses, rank_share)
+from offripp.algos.offripp import (OffRIPPConfig, OffRIPPNet, offripp_losses, rank_share)
+from offripp.data.sequences import episode_groups
 from offripp.config import EnvConfig
 from offripp.data.collect import CollectConfig, collect
 from offripp.data.reader import OfflineDataset

@@ -18,9 +18,8 @@ from typing import Any, Callable, Iterable
 import torch
 from tqdm.auto import tqdm
 
-from offripp.algos.offripp import episode_batches
 from offripp.config import ConfigBase, ConfigError
-from offripp.data.sequences import EpisodeSequence
+from offripp.data.sequences import EpisodeSequence, episode_batches
 from offripp.nets import CatnippNet
 from offripp.nets.checkpoint import save_checkpoint
 

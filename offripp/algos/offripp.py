@@ -43,7 +43,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -51,7 +51,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from offripp.config import ConfigBase, ConfigError
-from offripp.data.sequences import EpisodeSequence, SequenceBatch, make_sequence_batch
+from offripp.data.sequences import EpisodeSequence, SequenceBatch, episode_groups, make_sequence_batch
 from offripp.nets import CatnippTrunk, NetInput, PointerHead, QHead, observations_to_input
 from offripp.nets.checkpoint import load_checkpoint, load_model_state, save_checkpoint
 
@@ -238,28 +238,6 @@ class OffRIPPLoss(nn.Module):
 
 # ----------------------------------------------------------------------------- training
 LOG_COLUMNS = ["step", "epoch", "phase", "nll", "td", "q_mean", "transitions", "wall_s"]
-
-
-def episode_groups(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[list[EpisodeSequence]]:
-    """Group episodes into lists of about ``batch_transitions`` decisions (episodes are added
-    until a list holds at least that many). Only the episode lengths are used: lazy
-    sequences are not rebuilt."""
-    pending: list[EpisodeSequence] = []
-    count = 0
-    for episode in episodes:
-        pending.append(episode)
-        count += len(episode.actions)
-        if count >= batch_transitions:
-            yield pending
-            pending, count = [], 0
-    if pending:
-        yield pending
-
-
-def episode_batches(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[SequenceBatch]:
-    """Group episodes into batches of about ``batch_transitions`` decisions."""
-    for group in episode_groups(episodes, batch_transitions):
-        yield make_sequence_batch(group)
 
 
 def rank_share(group: Sequence[EpisodeSequence], rank: int, world: int) -> tuple[list[EpisodeSequence], float]:

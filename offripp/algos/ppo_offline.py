@@ -22,10 +22,9 @@ from typing import Callable, Iterable
 import torch
 from tqdm.auto import tqdm
 
-from offripp.algos.offripp import episode_batches
 from offripp.algos.ppo import PPOConfig, ppo_update
 from offripp.config import ConfigError
-from offripp.data.sequences import EpisodeSequence, SequenceBatch
+from offripp.data.sequences import EpisodeSequence, SequenceBatch, episode_batches
 from offripp.nets import CatnippNet, NetInput
 from offripp.nets.checkpoint import save_checkpoint
 

@@ -25,11 +25,11 @@ from typing import Any, Callable
 import torch
 
 from offripp.algos.bc import bc_loss
-from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, episode_groups, offripp_losses
+from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
 from offripp.config import EnvConfig
 from offripp.data.collect import CollectConfig, collect
 from offripp.data.reader import OfflineDataset
-from offripp.data.sequences import SequenceBatch, dataset_sequences, make_sequence_batch
+from offripp.data.sequences import SequenceBatch, dataset_sequences, episode_groups, make_sequence_batch
 from offripp.nets import CatnippNet
 
 PAPER_EPISODES = 18500

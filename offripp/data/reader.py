@@ -6,6 +6,8 @@
         observations = episode.observations()           # s_0 ... s_T, bit-identical to the env's
     for batch in data.iter_transitions(256, seed=0):    # dicts of torch tensors (see below)
         x = transition_input(batch, hidden, cell)       # NetInput of s_t (next_state=True: s_{t+1})
+    for batch in data.iter_episode_batches(256):       # whole episodes, for the LSTM (SequenceBatch)
+        ...
 
 Observations are not stored (the format stores per-episode data once, see
 :mod:`offripp.data.format`); they are rebuilt by replaying the episode's instance in
@@ -589,89 +591,19 @@ class OfflineDataset:
         yield from drain(final=True)
 
     # ---------------------------------------------------------------- whole episodes
-    def iter_episode_batches(self, batch_size: int, shuffle: bool = True, seed: int = 0,
-                             buffer_episodes: int | None = None, drop_last: bool = False,
-                             verify_encoding: bool = False, shards: Sequence[int | dict] | None = None,
-                             as_torch: bool = True, workers: int = 1) -> Iterator[dict[str, Any]]:
-        """Batches of whole episodes (for recurrent training), padded to the longest.
+    def iter_episode_batches(self, batch_transitions: int = 256, epoch: int = 0, seed: int = 0,
+                             shuffle: bool = True) -> Iterator[Any]:
+        """Batches of whole episodes for recurrent training, about ``batch_transitions``
+        decisions each: :class:`~offripp.data.sequences.SequenceBatch` (network input of
+        every state s_0 ... s_L of every episode, padded in time; actions, rewards,
+        ``step_valid``, ``terminated``, ``lengths``), exactly what OffRIPP, BC and offline PPO
+        train on. The order is a function of (``seed``, ``epoch``), streaming one shard at a
+        time (see :func:`~offripp.data.sequences.dataset_sequences`)."""
+        from offripp.data.sequences import dataset_sequences, episode_batches
 
-        Keys, L = the longest episode of the batch: states s_0 ... s_L as ``node_features``
-        (B, L+1, n, 4), ``budget_feature`` (B, L+1, n, 1), ``current`` (B, L+1),
-        ``neighbor_slots`` (B, L+1, k), ``action_mask`` (B, L+1, k) bool (all False on padding),
-        ``state_valid`` (B, L+1); per episode ``pos_encoding`` (B, n, 32), ``node_valid`` (B, n)
-        or None, ``length`` (B,), ``episode_index`` (B,), ``has_probs`` (B,); per step (the
-        transition s_t -> s_{t+1}) ``action`` (B, L), ``reward`` (B, L), ``done`` (B, L),
-        ``terminal`` (B, L), ``behaviour_probs`` (B, L, k), ``step_valid`` (B, L) bool. Padding
-        is zeros. Episodes are shuffled within a buffer of ``buffer_episodes``; ``workers`` as
-        in :meth:`iter_transitions`.
-        """
-        if batch_size < 1:
-            raise ValueError("batch_size must be >= 1")
-        buffer = self._default_buffer(buffer_episodes)
-        rng = np.random.default_rng(seed)
-        convert = _to_torch if as_torch else (lambda batch: batch)
-        pending: list[dict[str, np.ndarray]] = []
-
-        def drain(final: bool) -> Iterator[dict[str, Any]]:
-            nonlocal pending
-            order = rng.permutation(len(pending)) if shuffle else np.arange(len(pending))
-            items = [pending[i] for i in order]
-            full = len(items) - len(items) % batch_size
-            for start in range(0, full, batch_size):
-                yield convert(_pad_episodes(items[start:start + batch_size]))
-            rest = items[full:]
-            pending = []
-            if rest:
-                if final:
-                    if not drop_last:
-                        yield convert(_pad_episodes(rest))
-                else:
-                    pending = rest
-
-        fresh = 0
-        for piece in self._rebuilt_pieces(shards, shuffle, rng, verify_encoding, workers):
-            pending.append(piece)
-            fresh += 1
-            if fresh >= buffer:
-                yield from drain(final=False)
-                fresh = 0
-        yield from drain(final=True)
-
-
-def _pad_episodes(items: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-    B = len(items)
-    lengths = np.array([len(item["action"]) for item in items])
-    sizes = np.array([int(item["size"][0]) for item in items])
-    L, n = int(lengths.max()), int(sizes.max())
-    k = items[0]["neighbor_slots"].shape[1]
-    out: dict[str, Any] = {
-        "node_features": np.zeros((B, L + 1, n, 4), np.float32),
-        "budget_feature": np.zeros((B, L + 1, n, 1), np.float32),
-        "current": np.zeros((B, L + 1), np.int64),
-        "neighbor_slots": np.zeros((B, L + 1, k), np.int64),
-        "action_mask": np.zeros((B, L + 1, k), np.bool_),
-        "state_valid": np.zeros((B, L + 1), np.bool_),
-        "pos_encoding": np.zeros((B, n, POS_ENCODING_DIM), np.float32),
-        "node_valid": None if sizes.min() == n else np.arange(n)[None, :] < sizes[:, None],
-        "length": lengths.astype(np.int64),
-        "episode_index": np.array([int(item["episode_index"][0]) for item in items], np.int64),
-        "has_probs": np.array([bool(item["has_probs"][0]) for item in items]),
-        "action": np.zeros((B, L), np.int64), "reward": np.zeros((B, L), np.float32),
-        "done": np.zeros((B, L), np.bool_), "terminal": np.zeros((B, L), np.bool_),
-        "behaviour_probs": np.zeros((B, L, k), np.float32), "step_valid": np.zeros((B, L), np.bool_),
-    }
-    for b, item in enumerate(items):
-        T, size = int(lengths[b]), int(sizes[b])
-        out["node_features"][b, : T + 1, :size] = item["node_features"]
-        out["budget_feature"][b, : T + 1, :size] = item["budget_feature"]
-        for key in ("current", "neighbor_slots", "action_mask"):
-            out[key][b, : T + 1] = item[key]
-        out["state_valid"][b, : T + 1] = True
-        out["pos_encoding"][b, :size] = item["pos_encoding"][0]
-        for key in ("action", "reward", "done", "terminal", "behaviour_probs"):
-            out[key][b, :T] = item[key]
-        out["step_valid"][b, :T] = True
-    return out
+        if batch_transitions < 1:
+            raise ValueError("batch_transitions must be >= 1")
+        return episode_batches(dataset_sequences(self, epoch, seed, shuffle=shuffle), batch_transitions)
 
 
 def _collect_config(manifest: dict[str, Any]):

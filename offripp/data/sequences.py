@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 import os
 from dataclasses import dataclass, fields, is_dataclass, replace
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -107,6 +107,28 @@ def make_sequence_batch(episodes: Sequence[EpisodeSequence], dim: int = 128) -> 
     return SequenceBatch(x=x, steps=steps, actions=torch.as_tensor(actions), rewards=torch.as_tensor(rewards),
                          step_valid=valid, terminated=torch.tensor([ep.terminated for ep in episodes]),
                          lengths=torch.tensor(lengths))
+
+
+def episode_groups(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[list[EpisodeSequence]]:
+    """Group episodes into lists of about ``batch_transitions`` decisions (episodes are added
+    until a list holds at least that many). Only the episode lengths are used: lazy
+    sequences are not rebuilt."""
+    pending: list[EpisodeSequence] = []
+    count = 0
+    for episode in episodes:
+        pending.append(episode)
+        count += len(episode.actions)
+        if count >= batch_transitions:
+            yield pending
+            pending, count = [], 0
+    if pending:
+        yield pending
+
+
+def episode_batches(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[SequenceBatch]:
+    """Group episodes into batches of about ``batch_transitions`` decisions."""
+    for group in episode_groups(episodes, batch_transitions):
+        yield make_sequence_batch(group)
 
 
 def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = True,
