@@ -354,20 +354,31 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
 
 
 def _add_plot(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("plot", help="learning curve of a training run",
-                       description="Draw RUN/learning_curve.png from RUN/log.csv (final Tr(P), return, losses).")
-    p.add_argument("run", type=Path, help="training run folder")
-    p.add_argument("--out", type=Path, help="PNG path (default RUN/learning_curve.png)")
+    p = sub.add_parser("plot", help="learning curve of a training run, or several runs compared",
+                       description="One RUN: draw RUN/learning_curve.png from RUN/log.csv (final Tr(P), return, "
+                                   "losses). Several PPO runs: draw their final Tr(P) against training episodes "
+                                   "and against wall-clock hours side by side (default FIRST_RUN/comparison.png).")
+    p.add_argument("run", type=Path, nargs="+", help="training run folder(s)")
+    p.add_argument("--label", nargs="+", help="legend labels of the runs (default: the folder names)")
+    p.add_argument("--out", type=Path, help="PNG path")
     p.set_defaults(func=_cmd_plot)
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from offripp.eval.plots import plot_learning_curve
+    from offripp.eval.plots import plot_learning_curve, plot_run_comparison
 
-    log = args.run / "log.csv"
-    if not log.exists():
-        raise ValueError(f"{args.run}: no log.csv (is this a training run folder?)")
-    out = plot_learning_curve(log, args.out or args.run / "learning_curve.png", title=str(args.run))
+    for run in args.run:
+        if not (run / "log.csv").exists():
+            raise ValueError(f"{run}: no log.csv (is this a training run folder?)")
+    if len(args.run) == 1:
+        out = plot_learning_curve(args.run[0] / "log.csv", args.out or args.run[0] / "learning_curve.png",
+                                  title=str(args.run[0]))
+    else:
+        labels = args.label or [run.name for run in args.run]
+        if len(labels) != len(args.run):
+            raise ValueError(f"{len(labels)} label(s) for {len(args.run)} runs")
+        out = plot_run_comparison({label: run / "log.csv" for label, run in zip(labels, args.run)},
+                                  args.out or args.run[0] / "comparison.png")
     print(f"wrote {out}")
     return 0
 

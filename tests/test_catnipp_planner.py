@@ -158,6 +158,14 @@ def test_cli_train_resume_and_plot(tmp_path, capsys):
     assert f"checkpoint: {run / 'last.pt'}" in stdout and "learning_curve.png" in stdout
     with Image.open(run / "learning_curve.png") as image:
         assert image.format == "PNG" and image.size[0] > 100
+    # Several runs: one comparison figure (here the run against a copy of itself).
+    twin = tmp_path / "twin"
+    twin.mkdir()
+    (twin / "log.csv").write_text((run / "log.csv").read_text())
+    assert main(["plot", str(run), str(twin), "--label", "a", "b", "--out", str(tmp_path / "cmp.png")]) == 0
+    with Image.open(tmp_path / "cmp.png") as image:
+        assert image.format == "PNG" and image.size[0] > image.size[1]
+    assert main(["plot", str(run), str(twin), "--label", "only-one"]) == 2
     # A second new run into the same folder is refused (exit 2, names --resume).
     assert main(["train", "--preset", "quick", "--episodes", "32", "--out", str(run), "--quiet"]) == 2
     assert "--resume" in capsys.readouterr().err

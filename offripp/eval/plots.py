@@ -305,11 +305,50 @@ def plot_learning_curve(log_csv: str | Path, path: str | Path, title: str | None
         ax.plot(episodes, values, color="0.75", linewidth=0.8)
         if len(values) >= 5:
             width = max(1, len(values) // 20)
-            smooth = np.convolve(np.nan_to_num(values), np.ones(width) / width, mode="valid")
-            ax.plot(episodes[width - 1:], smooth, color="C0", linewidth=1.5)
+            ax.plot(episodes[width - 1:], _smooth(values, width), color="C0", linewidth=1.5)
         ax.set_xlabel("training episodes")
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out = _output_path(path)
+    fig.savefig(out)
+    return out
+
+
+def _smooth(values: np.ndarray, width: int) -> np.ndarray:
+    return np.convolve(np.nan_to_num(values), np.ones(width) / width, mode="valid")
+
+
+def plot_run_comparison(logs: dict[str, str | Path], path: str | Path, title: str | None = None) -> Path:
+    """Mean final Tr(P) of several PPO runs (their ``log.csv``) against training episodes
+    and against wall-clock hours, side by side: which recipe learns more per episode, and
+    which per hour of compute. Curves are running means over ~1/20 of each run's rounds."""
+    import csv
+
+    fig = Figure(figsize=(9.0, 3.4), dpi=110)
+    FigureCanvasAgg(fig)
+    by_episode = fig.add_subplot(1, 2, 1)
+    by_hour = fig.add_subplot(1, 2, 2)
+    for i, (label, log_csv) in enumerate(logs.items()):
+        with Path(log_csv).open() as handle:
+            rows = list(csv.DictReader(handle))
+        if not rows:
+            raise ValueError(f"{log_csv}: no logged rounds yet")
+        episodes = np.array([float(r["episodes"]) for r in rows])
+        hours = np.array([float(r["wall_s"]) for r in rows]) / 3600
+        trace = np.array([float(r["mean_final_cov_trace"]) for r in rows])
+        width = max(1, len(rows) // 20)
+        for ax, x in ((by_episode, episodes), (by_hour, hours)):
+            ax.plot(x[width - 1:], _smooth(trace, width), color=f"C{i}", linewidth=1.5, label=label)
+    by_episode.set_xlabel("training episodes")
+    by_hour.set_xlabel("wall-clock hours")
+    for ax in (by_episode, by_hour):
+        ax.set_ylabel("mean final Tr(P) of the round")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    by_episode.legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
