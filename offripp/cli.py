@@ -413,6 +413,8 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     table.add_argument("--preset", default="quick", help="quick (default, 2 CPU cores) or paper")
     table.add_argument("--config", type=Path, help="ReproduceConfig JSON file (overrides --preset)")
     table.add_argument("--behaviours", nargs="+", help="datasets to use (default: the preset's)")
+    table.add_argument("--algos", nargs="+", choices=["offripp", "bc", "ppo-offline"],
+                       help="offline algorithms to train (default: all three)")
     table.add_argument("--out", type=Path, default=Path("runs/table1"), help="output folder")
     table.add_argument("--quiet", action="store_true", help="no progress bars")
     table.set_defaults(func=_cmd_reproduce_table1)
@@ -450,6 +452,8 @@ def _cmd_reproduce_table1(args: argparse.Namespace) -> int:
     config = ReproduceConfig.load(args.config) if args.config else reproduce_preset(args.preset)
     if args.behaviours:
         config = config.replace(behaviours=list(args.behaviours))
+    if args.algos:
+        config = config.replace(algos=list(args.algos))
     path = reproduce_table1(config, args.out, progress=not args.quiet)
     print(path.read_text())
     print(f"wrote {path} and {path.with_suffix('.csv')}")

@@ -108,3 +108,14 @@ def test_a_rerun_with_another_training_config_is_refused(table):
     written = model.stat().st_mtime_ns
     reproduce_table1(TINY.replace(threads=2, workers=1), out, progress=False)
     assert model.stat().st_mtime_ns == written
+
+
+def test_algos_select_the_trained_rows(tmp_path):
+    from offripp.config import ConfigError
+
+    with pytest.raises(ConfigError, match="algos"):
+        TINY.replace(algos=["offripp", "cql"]).validate()
+    config = TINY.replace(algos=["bc"], budgets=[3.0], eval_episodes=1)
+    text = reproduce_table1(config, tmp_path, progress=False).read_text()
+    assert "| BC |" in text and "| OffRIPP |" not in text and "Offline Trained" not in text
+    assert not (tmp_path / "runs" / "greedy" / "offripp").exists()

@@ -39,6 +39,7 @@ class ReproduceConfig(ConfigBase):
     the reference PPO recipe, one pass."""
 
     behaviours: list[str] = field(default_factory=lambda: ["expert", "medium", "greedy"])
+    algos: list[str] = field(default_factory=lambda: list(ALGOS))  # rows to train: offripp, bc, ppo-offline
     dataset_episodes: int = 18500
     episodes_per_shard: int = 100
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -54,6 +55,10 @@ class ReproduceConfig(ConfigBase):
     def validate(self) -> None:
         if not self.behaviours:
             raise ConfigError("ReproduceConfig.behaviours must name at least one behaviour")
+        unknown = [algo for algo in self.algos if algo not in ALGOS]
+        if unknown or not self.algos:
+            raise ConfigError(f"ReproduceConfig.algos must be a non-empty subset of {', '.join(ALGOS)}; "
+                              f"got {self.algos}")
         if self.dataset_episodes < 1 or self.eval_episodes < 1:
             raise ConfigError("ReproduceConfig.dataset_episodes and eval_episodes must be >= 1")
         self.env.validate()
@@ -163,7 +168,7 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
         collect(CollectConfig(behaviour=behaviour, episodes=config.dataset_episodes, seed=config.seed,
                               env=config.env, episodes_per_shard=config.episodes_per_shard,
                               workers=config.workers), dataset_dir, progress=progress)
-        for algo in ALGOS:
+        for algo in config.algos:
             run_dir = out / "runs" / behaviour / algo
             _train(algo, dataset_dir, run_dir, config, progress)
             methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
@@ -221,7 +226,8 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
         lines.append(f"| **{behaviour.capitalize()} dataset** |" + " |" * len(budgets))
         add(behaviour, "behaviour", ROW_NAMES["behaviour"])
         for algo in ("ppo-offline", "bc", "offripp"):
-            add(behaviour, algo, ROW_NAMES[algo])
+            if algo in config.algos:
+                add(behaviour, algo, ROW_NAMES[algo])
     lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
     add("solver", "greedy", "Greedy Planning")
     add("solver", "raor", f"RAOr ({config.raor})")
