@@ -318,3 +318,18 @@ def test_non_finite_gradient_raises_before_the_step():
         handle.remove()
     assert same_weights(before, net.state_dict())
     assert all(torch.isfinite(v).all() for v in net.state_dict().values())
+
+
+def test_presets_keep_the_reference_recipe_reachable():
+    reference, fast = ppo_preset("reference"), ppo_preset("fast")
+    # The CAtNIPP recipe, field by field (design notes section 6).
+    assert (reference.lr, reference.lr_decay, reference.lr_decay_every, reference.gamma, reference.batch_size,
+            reference.epochs, reference.clip, reference.value_coef, reference.entropy_coef, reference.grad_clip,
+            reference.minibatch_size, reference.gae_lambda) == (1e-4, 0.96, 32, 1.0, 1024, 8, 0.2, 0.5, 0.0, 10.0,
+                                                              None, None)
+    # "fast" makes the same number of gradient steps per batch at a quarter of the passes.
+    steps = lambda c: c.epochs * c.batch_size // (c.minibatch_size or c.batch_size)  # noqa: E731
+    assert steps(fast) == steps(reference) and fast.epochs * 4 == reference.epochs
+    assert fast.replace(epochs=8, minibatch_size=None, gae_lambda=None, old_logp="learner") == reference
+    with pytest.raises(ConfigError):
+        ppo_preset("fastest")
