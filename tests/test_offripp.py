@@ -401,3 +401,21 @@ def test_a_corrupt_shard_fails_training_naming_the_shard(dataset_dir, tmp_path, 
     err = capsys.readouterr().err
     assert "shard-00001.npz" in err and "checksum" in err
     assert not (tmp_path / "cli" / "model.pt").exists()
+
+
+def test_cli_training_presets(dataset_dir, tmp_path, capsys):
+    """--preset picks the offline algorithm's preset; the run saves what it used."""
+    from offripp.algos.bc import BCConfig, bc_preset
+    from offripp.algos.offripp import offripp_preset
+
+    run = tmp_path / "offripp-quick"
+    assert main(["train", "--algo", "offripp", "--preset", "quick", "--dataset", str(dataset_dir), "--out", str(run),
+                 "--epochs", "0.5", "--threads", "1", "--quiet"]) == 0
+    assert OffRIPPConfig.load(run / "config.json") == offripp_preset("quick").replace(epochs=0.5, threads=1)
+    run = tmp_path / "bc-paper"
+    assert main(["train", "--algo", "bc", "--dataset", str(dataset_dir), "--out", str(run), "--epochs", "0.5",
+                 "--quiet"]) == 0
+    assert BCConfig.load(run / "config.json") == bc_preset("paper").replace(epochs=0.5)
+    assert main(["train", "--algo", "bc", "--preset", "huge", "--dataset", str(dataset_dir), "--out",
+                 str(tmp_path / "x"), "--quiet"]) == 2
+    assert "unknown BC preset 'huge'" in capsys.readouterr().err
