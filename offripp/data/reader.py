@@ -170,8 +170,6 @@ def _replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:
         stored_encoding.flags.writeable = False
         obs["pos_encoding"] = stored_encoding.copy()
     visit(obs)
-    # Every step's budget feature needs the Dijkstra row of the node it stands on.
-    env.graph.prefetch_rows(episode.node)
     offsets = episode.measurement_offsets
     k = env.k
     for t in range(len(episode.action)):

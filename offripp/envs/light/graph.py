@@ -108,24 +108,6 @@ class PRMGraph:
             self._rows[source] = row
         return row
 
-    def prefetch_rows(self, sources: np.ndarray) -> None:
-        """Compute the rows of ``sources`` in one Dijkstra call (lazy graphs; replays know
-        their whole path up front). scipy validates the graph on every call, which costs
-        more than a 400-node search itself, so one call for all rows is ~4x cheaper; each
-        row is the same single-source search, bit-identical to :meth:`shortest_row`."""
-        if self._shortest is not None:
-            return
-        todo = np.unique(np.asarray(sources, dtype=np.int64))
-        todo = todo[[int(source) not in self._rows for source in todo]]
-        if len(todo) == 0:
-            return
-        rows = dijkstra(self._adjacency, directed=True, indices=todo)
-        rows[~np.isfinite(rows)] = UNREACHABLE
-        for source, row in zip(todo, rows):
-            row = row.copy()
-            row.flags.writeable = False
-            self._rows[int(source)] = row
-
     @cached_property
     def to_destination(self) -> np.ndarray:
         """(n,) shortest distance from every node to the destination (node 0), by one
