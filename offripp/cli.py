@@ -269,17 +269,18 @@ def _cmd_dataset_export(args: argparse.Namespace) -> int:
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train", help="train a policy online (ppo) or from a dataset (offripp, bc, ppo-offline)",
-        description="Train a policy. --algo ppo: online PPO of the CAtNIPP network (preset 'reference' = the "
-                    "CAtNIPP recipe, 'quick' = a small smoke-test run); RUN gets config.json, log.csv, last.pt "
+        description="Train a policy. --algo ppo: online PPO of the CAtNIPP network (preset 'fast' = the default, "
+                    "'reference' = the CAtNIPP recipe, 'quick' = a small smoke-test run); RUN gets config.json, log.csv, last.pt "
                     "(full state after every round) and snapshots/ep*.pt, and a killed run continues exactly with "
                     "--resume RUN. --algo offripp | bc | ppo-offline --dataset DIR: offline training from a "
                     "collected dataset; RUN gets config.json, log.csv and model.pt.")
     p.add_argument("--algo", default="ppo", choices=["ppo", "offripp", "bc", "ppo-offline"],
                    help="training algorithm (default ppo)")
     p.add_argument("--dataset", type=Path, help="dataset folder (offline algorithms)")
-    p.add_argument("--preset", help="config preset. ppo: reference (default, the CAtNIPP recipe), fast (2 epochs of "
-                                    "256-transition minibatches, GAE 0.95) or quick; offripp and bc: paper (default) or "
-                                    "quick (datasets of a few hundred episodes); ppo-offline: the PPO presets")
+    p.add_argument("--preset", help="config preset. ppo: fast (default; 2 epochs of 256-transition minibatches, "
+                                    "GAE 0.95: more policy per CPU hour), reference (the CAtNIPP recipe) or quick; "
+                                    "offripp and bc: paper (default) or quick (datasets of a few hundred episodes); "
+                                    "ppo-offline: the PPO presets (default reference)")
     p.add_argument("--config", type=Path, help="config JSON file of the algorithm (PPOConfig, OffRIPPConfig, BCConfig)")
     p.add_argument("--episodes", type=int, help="total training episodes (ppo)")
     p.add_argument("--epochs", type=float, help="passes over the dataset (offline algorithms; default 1)")
@@ -344,7 +345,7 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
     else:
         if args.out is None:
             raise ValueError("give --out RUN for a new run (or --resume RUN to continue one)")
-        config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset or "reference")
+        config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset or "fast")
         changes = {name: value for name, value in (("total_episodes", args.episodes), ("seed", args.seed),
                                                    ("threads", args.threads)) if value is not None}
         config = config.replace(**changes)

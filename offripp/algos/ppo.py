@@ -4,9 +4,14 @@ Reads top to bottom: config and presets, rollout of one round of episodes in loc
 batched forward pass per decision), advantages, the PPO update, checkpoints and the
 training loop with exact resume.
 
-Reference recipe (preset ``reference``, CAtNIPP): Adam lr 1e-4 decayed x0.96 every 32 PPO
-updates; gamma 1; one-step TD advantages r + V(s') - V(s) from rollout-time values; batches
-of 1024 transitions, 8 full-batch epochs each, clip 0.2, value coefficient 0.5, entropy 0,
+Presets: ``fast`` (the command line's default; 2 epochs of 256-transition minibatches per
+batch, GAE 0.95, rollout-time log-probabilities: about 3x the episodes per CPU hour and a
+better policy after the same training time, see ``models/light/README.md``), ``reference``
+and ``quick`` (a smoke test).
+
+Reference recipe (preset ``reference`` and the defaults of :class:`PPOConfig`; CAtNIPP):
+Adam lr 1e-4 decayed x0.96 every 32 PPO updates; gamma 1; one-step TD advantages
+r + V(s') - V(s) from rollout-time values; batches of 1024 transitions, 8 full-batch epochs each, clip 0.2, value coefficient 0.5, entropy 0,
 gradient norm clipped at 10; training graphs of 200-399 nodes (one size per round),
 budgets 6-8, random start and destination; "old" log-probabilities recomputed by the
 learner just before the epochs; leftover transitions of a round dropped.
@@ -89,8 +94,8 @@ class PPOConfig(ConfigBase):
 
 PPO_PRESETS: dict[str, PPOConfig] = {
     "reference": PPOConfig(),
-    # Candidate for more learning per CPU hour (compared against "reference" in the model
-    # card): the update is >90% of a reference round's time, so 2 epochs of 256-transition
+    # The command line's default: more learning per CPU hour than "reference" (measured in
+    # models/light/README.md): the update is >90% of a reference round's time, so 2 epochs of 256-transition
     # minibatches make the same 8 gradient steps per batch at a quarter of the cost; GAE
     # lowers the variance of the one-step TD advantage; rollout-time log-probabilities
     # save the learner's extra forward pass (they equal the learner's when one update
