@@ -1,8 +1,9 @@
 """Run independent tasks in local worker processes or on a Ray cluster, results as they finish.
 
 Used by evaluation (one task per episode) and collection (one task per shard). Workers are
-spawned with BLAS/OpenMP pinned to one thread each: one task per core, no oversubscription,
-and planning times that are comparable between methods.
+spawned with BLAS/OpenMP pinned to one thread each, and ``workers=1`` runs the tasks in this
+process with one thread too: one task per core, no oversubscription, and planning times that
+are comparable between methods and worker counts.
 """
 
 from __future__ import annotations
@@ -67,8 +68,7 @@ def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], workers: int = 0,
         return
     count = min(workers or os.cpu_count() or 1, len(tasks))
     if count == 1:
-        for task in tasks:
-            yield fn(*task)
+        yield from _in_this_process(fn, tasks)
         return
     with single_threaded_children():
         with ProcessPoolExecutor(max_workers=count, mp_context=get_context("spawn")) as pool:
@@ -80,3 +80,19 @@ def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], workers: int = 0,
                 for future in futures:
                     future.cancel()
                 raise
+
+
+def _in_this_process(fn: Callable[..., Any], tasks: Sequence[tuple]) -> Iterator[Any]:
+    """The tasks in this process, one torch and BLAS thread as in the workers: planning times
+    do not depend on the worker count, and a busy machine is not oversubscribed (default
+    threading measured 10x slower per decision here). The caller's settings come back after."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with blas_controller().limit(limits=1):
+            for task in tasks:
+                yield fn(*task)
+    finally:
+        torch.set_num_threads(threads)
