@@ -121,9 +121,13 @@ def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig,
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
 
-    # Offline PPO: one pass, every PPO batch is already used for 8 epochs.
-    algo_config = {"offripp": config.offripp_config, "bc": config.bc_config}.get(
-        algo, lambda: ppo_preset("reference").replace(seed=config.seed, threads=config.threads))()
+    algo_config: ConfigBase
+    if algo == "offripp":
+        algo_config = config.offripp_config()
+    elif algo == "bc":
+        algo_config = config.bc_config()
+    else:  # offline PPO: one pass, every PPO batch is already used for 8 epochs
+        algo_config = ppo_preset("reference").replace(seed=config.seed, threads=config.threads)
     model = run_dir / "model.pt"
     if _reusable(model, algo_config):
         return model
