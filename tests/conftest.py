@@ -110,6 +110,20 @@ def ref():
     )
 
 
+# ---------------------------------------------------------------- a tiny dataset
+@pytest.fixture(scope="session")
+def tiny_greedy_dataset(tmp_path_factory):
+    """8 greedy episodes on 32-node graphs (budgets 2-2.5), collected once for the whole
+    suite; tests only read it (copy it before damaging it)."""
+    from offripp.config import EnvConfig
+    from offripp.data.collect import CollectConfig, collect
+
+    directory = tmp_path_factory.mktemp("tiny-greedy")
+    collect(CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
+                          env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1), directory, progress=False)
+    return directory
+
+
 # ---------------------------------------------------------------- torch threads
 @pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():

@@ -21,13 +21,9 @@ import torch.distributed as dist
 
 from offripp.algos.offripp import (OffRIPPConfig, OffRIPPNet, offripp_losses, rank_share)
 from offripp.data.sequences import episode_groups
-from offripp.config import EnvConfig
-from offripp.data.collect import CollectConfig, collect
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
 
-TINY = CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
-                     env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
 # Small batches (1 to 3 episodes, so a process is sometimes left without an episode of its
 # own), both phases and target refreshes within the 9 steps of two epochs; the default lr.
 TRAIN = {"kind": "OffRIPPConfig", "batch_transitions": 10, "pretrain_steps": 3, "target_update_every": 2}
@@ -38,10 +34,8 @@ needs_gloo = pytest.mark.skipif(not (dist.is_available() and dist.is_gloo_availa
 
 
 @pytest.fixture(scope="module")
-def dataset_dir(tmp_path_factory) -> Path:
-    directory = tmp_path_factory.mktemp("greedy")
-    collect(TINY, directory, progress=False)
-    return directory
+def dataset_dir(tiny_greedy_dataset) -> Path:
+    return tiny_greedy_dataset
 
 
 @pytest.fixture(scope="module")

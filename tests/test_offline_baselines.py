@@ -14,22 +14,15 @@ import torch
 from offripp.algos.bc import BCConfig, bc_loss, train_bc
 from offripp.algos.ppo import PPOConfig, ppo_preset
 from offripp.algos.ppo_offline import batch_as_rollout, train_ppo_offline
-from offripp.config import ConfigError, EnvConfig
-from offripp.data.collect import CollectConfig, collect
+from offripp.config import ConfigError
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
 from offripp.nets import CatnippNet, observations_to_input
 from offripp.nets.checkpoint import load_checkpoint, load_model_state
 
-TINY = CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
-                     env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
-
-
 @pytest.fixture(scope="module")
-def episodes(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("greedy")
-    collect(TINY, directory, progress=False)
-    return list(dataset_sequences(OfflineDataset(directory), 0, shuffle=False))
+def episodes(tiny_greedy_dataset):
+    return list(dataset_sequences(OfflineDataset(tiny_greedy_dataset), 0, shuffle=False))
 
 
 def _prefix(episode: EpisodeSequence, steps: int) -> EpisodeSequence:

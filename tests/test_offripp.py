@@ -18,8 +18,6 @@ import offripp.algos.offripp as offripp_module
 from offripp.algos.offripp import (LOG_COLUMNS, OffRIPPConfig, OffRIPPNet, OffRIPPPlanner, allowed_slots,
                                    constrained_argmax, offripp_losses, td_targets, train_offripp)
 from offripp.cli import main
-from offripp.config import EnvConfig
-from offripp.data.collect import CollectConfig, collect
 from offripp.data.format import DatasetError
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
@@ -27,15 +25,9 @@ from offripp.envs.light import LightIntensityEnv
 from offripp.nets import CatnippNet, observations_to_input
 from offripp.nets.checkpoint import load_checkpoint, load_model_state
 
-TINY = CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
-                     env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
-
-
 @pytest.fixture(scope="module")
-def dataset_dir(tmp_path_factory) -> Path:
-    directory = tmp_path_factory.mktemp("greedy")
-    collect(TINY, directory, progress=False)
-    return directory
+def dataset_dir(tiny_greedy_dataset) -> Path:
+    return tiny_greedy_dataset
 
 
 @pytest.fixture(scope="module")
