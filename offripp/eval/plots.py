@@ -230,6 +230,27 @@ def _field(row: Any, key: str) -> Any:
     return row[key] if isinstance(row, Mapping) else getattr(row, key)
 
 
+def _save_figure(fig: Figure, path: str | Path, title: str | None = None) -> Path:
+    """Lay out ``fig`` (with an optional overall title) and write it as PNG."""
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out = _output_path(path)
+    fig.savefig(out, format="png")
+    return out
+
+
+def _read_run_log(log_csv: str | Path) -> list[dict[str, str]]:
+    """The rows of a training run's ``log.csv``; ValueError if none is logged yet."""
+    import csv
+
+    with Path(log_csv).open() as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows:
+        raise ValueError(f"{log_csv}: no logged rounds yet")
+    return rows
+
+
 def plot_quality_vs_time(rows: Iterable[Any], path: str | Path, title: str | None = None,
                          min_time_s: float = 1e-6, error_bars: bool = True) -> Path:
     """Mean final Tr(P) vs mean planning time per (method, budget); saves a PNG.
@@ -278,21 +299,13 @@ def plot_quality_vs_time(rows: Iterable[Any], path: str | Path, title: str | Non
     ax.grid(True, which="major", alpha=0.3)
     ax.grid(True, which="minor", alpha=0.1)
     ax.legend(fontsize=8, frameon=False)
-    fig.tight_layout()
-    path = _output_path(path)
-    fig.savefig(path, format="png")
-    return path
+    return _save_figure(fig, path)
 
 
 def plot_learning_curve(log_csv: str | Path, path: str | Path, title: str | None = None) -> Path:
     """Learning curve of a training run from its ``log.csv``: mean final Tr(P), mean return
     and the losses against training episodes (one point per logged round)."""
-    import csv
-
-    with Path(log_csv).open() as handle:
-        rows = list(csv.DictReader(handle))
-    if not rows:
-        raise ValueError(f"{log_csv}: no logged rounds yet")
+    rows = _read_run_log(log_csv)
     episodes = np.array([float(r["episodes"]) for r in rows])
     panels = [("mean_final_cov_trace", "final Tr(P) (lower is better)"), ("mean_return", "episode return"),
               ("policy_loss", "policy loss"), ("value_loss", "value loss")]
@@ -309,12 +322,7 @@ def plot_learning_curve(log_csv: str | Path, path: str | Path, title: str | None
         ax.set_xlabel("training episodes")
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    out = _output_path(path)
-    fig.savefig(out)
-    return out
+    return _save_figure(fig, path, title)
 
 
 def _smooth(values: np.ndarray, width: int) -> np.ndarray:
@@ -325,17 +333,12 @@ def plot_run_comparison(logs: dict[str, str | Path], path: str | Path, title: st
     """Mean final Tr(P) of several PPO runs (their ``log.csv``) against training episodes
     and against wall-clock hours, side by side: which recipe learns more per episode, and
     which per hour of compute. Curves are running means over ~1/20 of each run's rounds."""
-    import csv
-
     fig = Figure(figsize=(9.0, 3.4), dpi=110)
     FigureCanvasAgg(fig)
     by_episode = fig.add_subplot(1, 2, 1)
     by_hour = fig.add_subplot(1, 2, 2)
     for i, (label, log_csv) in enumerate(logs.items()):
-        with Path(log_csv).open() as handle:
-            rows = list(csv.DictReader(handle))
-        if not rows:
-            raise ValueError(f"{log_csv}: no logged rounds yet")
+        rows = _read_run_log(log_csv)
         episodes = np.array([float(r["episodes"]) for r in rows])
         hours = np.array([float(r["wall_s"]) for r in rows]) / 3600
         trace = np.array([float(r["mean_final_cov_trace"]) for r in rows])
@@ -349,12 +352,7 @@ def plot_run_comparison(logs: dict[str, str | Path], path: str | Path, title: st
         ax.set_yscale("log")
         ax.grid(alpha=0.3)
     by_episode.legend(fontsize=8)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    out = _output_path(path)
-    fig.savefig(out)
-    return out
+    return _save_figure(fig, path, title)
 
 
 def plot_datasize(curve: Sequence[tuple[int, float, float]], raor: tuple[float, float], path: str | Path,
@@ -374,7 +372,4 @@ def plot_datasize(curve: Sequence[tuple[int, float, float]], raor: tuple[float, 
     ax.set_ylabel(f"final Tr(P) at budget {budget:g}")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    out = _output_path(path)
-    fig.savefig(out)
-    return out
+    return _save_figure(fig, path)
