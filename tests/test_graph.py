@@ -1,7 +1,11 @@
 import numpy as np
 import pytest
 
+from scipy.sparse.linalg import ArpackNoConvergence
+
 from offripp.envs.light import UNREACHABLE, PRMGraph
+from offripp.envs.light import graph as graph_module
+from offripp.envs.light.graph import SPARSE_EIGEN_MIN_NODES
 
 
 def random_coords(n, seed=0):
@@ -197,3 +201,45 @@ def test_lazy_rows_equal_all_pairs_and_destination_column(graph):
     # reversed-graph column equals the all-pairs column up to summation order
     np.testing.assert_allclose(graph.to_destination, graph.shortest[:, 0], rtol=1e-12, atol=0)
     np.testing.assert_array_equal(lazy.shortest, graph.shortest)  # computed on first use
+
+
+def reference_encoding(g):
+    """The definition, computed the plain way: a full dense eigen-decomposition, real parts of
+    eigenvectors 1..32 as LAPACK returns them, the sign convention, float16 rounding."""
+    eigenvalues, eigenvectors = np.linalg.eig(laplacian(g))
+    order = np.lexsort((eigenvalues.imag, eigenvalues.real))
+    kept = np.real(eigenvectors[:, order[1:33]])
+    signs = np.sign(kept[np.argmax(np.abs(kept), axis=0), np.arange(kept.shape[1])])
+    encoding = np.zeros((g.num_nodes, 32))
+    encoding[:, : kept.shape[1]] = kept * signs
+    return encoding.astype(np.float16).astype(np.float64)
+
+
+@pytest.mark.parametrize("n, k, seed", [(100, 10, 0), (150, 20, 1), (250, 20, 2), (402, 20, 3), (402, 20, 4)])
+def test_sparse_positional_encoding_equals_the_dense_definition(n, k, seed):
+    g = PRMGraph(random_coords(n, seed=seed), k=k, all_pairs=False)
+    assert n >= SPARSE_EIGEN_MIN_NODES  # the ARPACK path is the one under test
+    np.testing.assert_array_equal(g.positional_encoding, reference_encoding(g))
+
+
+def test_positional_encoding_falls_back_to_the_dense_solver_when_arpack_fails(monkeypatch):
+    coords = random_coords(150, seed=5)
+    expected = PRMGraph(coords, k=20, all_pairs=False).positional_encoding
+
+    calls = []
+
+    def failing_eigs(*args, **kwargs):
+        calls.append(1)
+        raise ArpackNoConvergence("no convergence", np.empty(0), np.empty((0, 0)))
+
+    monkeypatch.setattr(graph_module, "eigs", failing_eigs)
+    np.testing.assert_array_equal(PRMGraph(coords, k=20, all_pairs=False).positional_encoding, expected)
+    assert calls  # the sparse solver was tried and failed
+
+
+def test_positional_encoding_is_independent_of_arpack_call_history():
+    coords = random_coords(200, seed=6)
+    first = PRMGraph(coords, k=20, all_pairs=False).positional_encoding
+    for seed in range(3):  # other decompositions in between advance ARPACK's internal RNG
+        PRMGraph(random_coords(200, seed=10 + seed), k=20, all_pairs=False).positional_encoding
+    np.testing.assert_array_equal(PRMGraph(coords, k=20, all_pairs=False).positional_encoding, first)

@@ -129,8 +129,8 @@ class EpisodeData:
         """The dataset's environment on this episode's instance (masked actions raise)."""
         kwargs = {key: value for key, value in self.env_config.env_kwargs().items()
                   if key not in ("num_nodes", "k", "budget_range")}
-        # Rows of the visited nodes only: a replay needs no all-pairs shortest paths (27 ms
-        # of the 31 ms per 400-node episode); the observations are bit-identical.
+        # Rows of the visited nodes only (the env's default, explicit here: a replay never
+        # needs all pairs); the observations are bit-identical either way.
         return LightIntensityEnv.from_instance(self.instance, k=self.env_config.k, invalid_action="raise",
                                                include_pos_encoding=include_pos_encoding,
                                                all_pairs_shortest_paths=False, **kwargs)

@@ -57,8 +57,10 @@ class LightIntensityEnv(gym.Env):
         include_pos_encoding: put the 32-d Laplacian encoding in the observation (one
             eigen-decomposition per episode).
         instance: if given, every reset replays this instance (see :meth:`from_instance`).
-        all_pairs_shortest_paths: build all-pairs shortest paths at reset (fast steps, default)
-            or only the rows of visited nodes (faster replays of stored episodes); the
+        all_pairs_shortest_paths: build all-pairs shortest paths at reset, or (default) only
+            the rows of visited nodes, one single-source Dijkstra each (0.06 ms at 402 nodes,
+            against 25 ms for all pairs: cheaper for any episode under ~300 decisions). A
+            planner that needs all pairs (RAOr) gets them computed on first use. The
             observations are bit-identical either way.
 
     Observation (dict): ``node_features`` (n, 4) float32 [x, y, GP mean, GP std];
@@ -78,7 +80,7 @@ class LightIntensityEnv(gym.Env):
                  threshold: float = 0.4, beta: float = 1.0,
                  invalid_action: str = "penalize", invalid_action_penalty: float = -1.0,
                  include_pos_encoding: bool = True, render_mode: str | None = None,
-                 instance: Instance | None = None, all_pairs_shortest_paths: bool = True) -> None:
+                 instance: Instance | None = None, all_pairs_shortest_paths: bool = False) -> None:
         if instance is not None:
             num_nodes = instance.num_nodes - 2
         if not isinstance(num_nodes, (int, np.integer)) or num_nodes < 0:

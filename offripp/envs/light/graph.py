@@ -14,6 +14,7 @@ from functools import cached_property
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
 from scipy.spatial import cKDTree
 
 from offripp.parallel import blas_controller
@@ -142,29 +143,69 @@ class PRMGraph:
         """(n, 32) graph-Laplacian positional encoding, as the reference defines it.
 
         L = I - A / sqrt(k - 1) with A the directed 0/1 adjacency without self-loops;
-        eigen-decomposed with a general solver, eigenvalues sorted ascending (real part,
-        then imaginary part), the real parts of eigenvectors 1..32 kept (the first dropped).
-        Sign convention (ours; LAPACK's is arbitrary): each column is flipped so that its
-        entry of largest magnitude is positive (the first such entry on ties). Graphs with
-        fewer than 33 nodes are zero-padded. Values are rounded to float16 precision.
+        eigenvalues sorted ascending (real part, then imaginary part), the real parts of
+        eigenvectors 1..32 kept (the first dropped). Each eigenvector is normalised as LAPACK's
+        general solver does (unit norm, its component of largest modulus made real); then
+        (our sign convention, LAPACK's is arbitrary) each column is flipped so that its entry
+        of largest magnitude is positive (the first such entry on ties). Graphs with fewer
+        than 33 nodes are zero-padded. Values are rounded to float16 precision.
+
+        That makes the encoding a function of the graph alone, whichever solver computes it:
+        graphs of ``SPARSE_EIGEN_MIN_NODES`` nodes or more use ARPACK for just the 34
+        eigenvalues of largest real part of A (8 ms instead of 56 ms for a full dense
+        decomposition at 402 nodes), smaller ones and any ARPACK failure the dense solver.
+        ``tests/test_graph.py`` checks both give the same bits on random roadmaps.
         """
-        n = self.num_nodes
-        adjacency = np.zeros((n, n))
-        adjacency[np.repeat(np.arange(n), self.k - 1), self.neighbors[:, 1:].ravel()] = 1.0
-        laplacian = np.eye(n) - adjacency / np.sqrt(self.k - 1)
+        wanted = min(POS_ENCODING_DIM + 1, self.num_nodes)
         # One BLAS thread: for a 400x400 matrix threads only contend (measured 0.15 s pinned
         # vs 1.7-4.5 s with default threading on a loaded 2-core machine).
         with blas_controller().limit(limits=1, user_api="blas"):
-            eigenvalues, eigenvectors = np.linalg.eig(laplacian)
+            eigenvalues = eigenvectors = None
+            if self.num_nodes >= SPARSE_EIGEN_MIN_NODES:
+                eigenvalues, eigenvectors = self._sparse_laplacian_eigen(wanted + 1)
+            if eigenvalues is None:
+                eigenvalues, eigenvectors = np.linalg.eig(self._laplacian_dense())
         order = np.lexsort((eigenvalues.imag, eigenvalues.real))
-        kept = np.real(eigenvectors[:, order[1 : POS_ENCODING_DIM + 1]])
-        largest = np.argmax(np.abs(kept), axis=0)
-        signs = np.sign(kept[largest, np.arange(kept.shape[1])])
-        signs[signs == 0] = 1.0
-        encoding = np.zeros((n, POS_ENCODING_DIM))
-        encoding[:, : kept.shape[1]] = kept * signs
-        # Quantised to float16 precision (relative 5e-4, far below what a network resolves)
-        # so that datasets store it exactly in half the space.
-        encoding = encoding.astype(np.float16).astype(np.float64)
-        encoding.flags.writeable = False
-        return encoding
+        return _encoding_from_eigenvectors(eigenvectors[:, order[1:wanted]], self.num_nodes)
+
+    def _adjacency_01(self) -> csr_matrix:
+        n = self.num_nodes
+        return csr_matrix((np.ones(n * (self.k - 1)), (np.repeat(np.arange(n), self.k - 1),
+                                                      self.neighbors[:, 1:].ravel())), shape=(n, n))
+
+    def _laplacian_dense(self) -> np.ndarray:
+        return np.eye(self.num_nodes) - self._adjacency_01().toarray() / np.sqrt(self.k - 1)
+
+    def _sparse_laplacian_eigen(self, count: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The ``count`` eigenpairs of L with smallest real part, from ARPACK on A (they are
+        A's of largest real part: L's eigenvalues are 1 - mu / sqrt(k - 1)); (None, None)
+        if ARPACK fails. A fixed start vector keeps the result independent of call history
+        (ARPACK's own random start depends on earlier calls in the process)."""
+        start = np.random.default_rng(12345).random(self.num_nodes)
+        try:
+            mu, vectors = eigs(self._adjacency_01(), k=count, which="LR", tol=0, v0=start)
+        except (ArpackNoConvergence, ArpackError):
+            return None, None
+        return 1.0 - mu / np.sqrt(self.k - 1), vectors
+
+
+SPARSE_EIGEN_MIN_NODES = 100
+
+
+def _encoding_from_eigenvectors(vectors: np.ndarray, num_nodes: int) -> np.ndarray:
+    """Normalise eigenvectors as LAPACK does, keep their real parts, fix signs, round to
+    float16 precision and zero-pad to ``POS_ENCODING_DIM`` columns (see positional_encoding)."""
+    vectors = np.asarray(vectors, dtype=np.complex128)
+    vectors = vectors / np.linalg.norm(vectors, axis=0)
+    columns = np.arange(vectors.shape[1])
+    pivot = vectors[np.argmax(np.abs(vectors) ** 2, axis=0), columns]
+    kept = (vectors * (np.conj(pivot) / np.abs(pivot))).real
+    signs = np.sign(kept[np.argmax(np.abs(kept), axis=0), columns])
+    signs[signs == 0] = 1.0
+    encoding = np.zeros((num_nodes, POS_ENCODING_DIM))
+    encoding[:, : kept.shape[1]] = kept * signs
+    # Quantised to float16 precision (relative 5e-4, far below what a network resolves)
+    # so that datasets store it exactly in half the space.
+    encoding = encoding.astype(np.float16).astype(np.float64)
+    encoding.flags.writeable = False
+    return encoding
