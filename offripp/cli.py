@@ -5,7 +5,7 @@ Sub-commands:
   replay     drive a route (JSON list of nodes) on an instance (JSON) and print Tr(P), RMSE, budget
   instance   write an evaluation instance as JSON (to replay routes or feed another implementation)
   collect    collect an offline dataset with any behaviour (crash-safe shards, resumable)
-  dataset    info, validate or export-minari an offline dataset
+  dataset    info, validate, cache or export-minari an offline dataset
   train      train a policy: online PPO (resumable with --resume RUN) or offline from a dataset
   plot       learning curve of a training run
   reproduce  Table I (datasets, offline training, one evaluation), planning time, dataset size; resumable
@@ -231,6 +231,17 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
     validate = verbs.add_parser("validate", help="verify checksums and structure; non-zero exit on any problem")
     validate.add_argument("directory", type=Path)
     validate.set_defaults(func=_cmd_dataset_validate)
+    cache = verbs.add_parser(
+        "cache", help="write the state cache: ~10x faster training batches for ~5 kB per state on disk",
+        description="Replay every episode once (with all of the replay's checks) and store the rebuilt GP and "
+                    "budget features beside the dataset in DIR/cache/ (see offripp.data.cache). Training "
+                    "iterators then read them instead of replaying; the batches are identical. Resumable: "
+                    "shards already cached are kept.")
+    cache.add_argument("directory", type=Path)
+    cache.add_argument("--workers", type=int, default=1, help="local worker processes (0 = one per core, default 1)")
+    cache.add_argument("--rebuild", action="store_true", help="rewrite existing shard caches too")
+    cache.add_argument("--quiet", action="store_true", help="no progress bar")
+    cache.set_defaults(func=_cmd_dataset_cache)
     export = verbs.add_parser("export-minari", help="write a Minari dataset (pip install 'offripp[minari]')")
     export.add_argument("directory", type=Path)
     export.add_argument("--id", required=True, help="Minari dataset id, e.g. offripp/light-expert-v0")
@@ -255,6 +266,17 @@ def _cmd_dataset_validate(args: argparse.Namespace) -> int:
     if problems:
         return 1
     print(f"{args.directory}: valid")
+    return 0
+
+
+def _cmd_dataset_cache(args: argparse.Namespace) -> int:
+    from offripp.data.cache import build_cache
+    from offripp.data.reader import OfflineDataset
+
+    result = build_cache(OfflineDataset(args.directory), workers=args.workers, rebuild=args.rebuild,
+                         progress=not args.quiet)
+    print(f"{args.directory}: cached {result['shards']} shard(s) now ({result['states']} states); "
+          f"cache size {result['bytes'] / 1e9:.2f} GB")
     return 0
 
 

@@ -9,7 +9,8 @@ Side by side in one run, on the same episodes (same seeds):
   vs the one-environment-at-a-time loop with a batch-1 forward per decision;
 * disk: bytes per episode, extrapolated to the paper's 18,500-episode dataset;
 * loading: transitions per second of ``OfflineDataset.iter_transitions`` into
-  training-ready batches, on one core.
+  training-ready batches, on one core, by replay and from the state cache
+  (:mod:`offripp.data.cache`), with the cache's size per state.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 import torch
 
 from offripp.config import EnvConfig
+from offripp.data.cache import build_cache
 from offripp.data.collect import CollectConfig, collect, episode_seed
 from offripp.data.reader import OfflineDataset
 from offripp.envs.light import LightIntensityEnv
@@ -64,9 +66,18 @@ def run_collect_bench(episodes: int = 40, num_nodes: int = 400, workers: int = 2
         transitions = sum(entry["transitions"] for entry in manifest["shards"].values())
 
         dataset = OfflineDataset(work / "greedy")
+
+        def load(use_cache: bool) -> tuple[int, float]:
+            begun = time.perf_counter()
+            count = sum(len(batch["action"])
+                        for batch in dataset.iter_transitions(256, shuffle=True, seed=0, use_cache=use_cache))
+            return count, time.perf_counter() - begun
+
+        loaded, load_s = load(False)
         started = time.perf_counter()
-        loaded = sum(len(batch["action"]) for batch in dataset.iter_transitions(256, shuffle=True, seed=0))
-        load_s = time.perf_counter() - started
+        cache = build_cache(dataset, progress=False)
+        cache_build_s = time.perf_counter() - started
+        cached, cached_s = load(True)
 
         if checkpoint is None:
             from offripp.nets import CatnippNet
@@ -76,7 +87,7 @@ def run_collect_bench(episodes: int = 40, num_nodes: int = 400, workers: int = 2
             checkpoint = str(save_checkpoint({"architecture": CatnippNet.architecture,
                                               "model": CatnippNet().state_dict()}, work / "random.pt"))
         network = CollectConfig(behaviour=f"catnipp:{checkpoint}", episodes=network_episodes, seed=seed, env=env,
-                                episodes_per_shard=network_episodes, workers=1)
+                                episodes_per_shard=-(-network_episodes // max(workers, 1)), workers=workers)
         started = time.perf_counter()
         collect(network, work / "network", progress=False)
         ours_network = time.perf_counter() - started
@@ -98,20 +109,28 @@ def run_collect_bench(episodes: int = 40, num_nodes: int = 400, workers: int = 2
         "paper_greedy_minutes": PAPER_EPISODES / greedy_rate / 60,
         "paper_network_hours": PAPER_EPISODES / network_rate / 3600,
         "load_transitions_per_s": loaded / load_s,
+        "load_cached_transitions_per_s": cached / cached_s,
+        "cache_bytes_per_state": cache["bytes"] / cache["states"],
+        "cache_build_states_per_s": cache["states"] / cache_build_s,
+        "paper_cache_gb": cache["bytes"] / episodes * PAPER_EPISODES / 1e9,
     }
 
 
 def format_collect_bench(result: dict[str, Any]) -> str:
     return "\n".join([
-        f"collect bench: {result['num_nodes']} nodes, {result['episodes']} greedy episodes "
-        f"({result['workers']} workers), {result['network_episodes']} network episodes (1 process, 1 thread)",
+        f"collect bench: {result['num_nodes']} nodes, {result['episodes']} greedy and {result['network_episodes']} "
+        f"network episodes, ours with {result['workers']} worker process(es) of 1 thread; loops in 1 process",
         f"  greedy : ours {result['greedy_ours_episodes_per_s']:.2f} ep/s  vs one-env loop "
         f"{result['greedy_loop_episodes_per_s']:.2f} ep/s  ({result['greedy_speedup']:.2f}x); "
         f"18,500 episodes: {result['paper_greedy_minutes']:.1f} min",
         f"  network: ours {result['network_ours_episodes_per_s']:.2f} ep/s  vs batch-1 loop "
         f"{result['network_loop_episodes_per_s']:.2f} ep/s  ({result['network_speedup']:.2f}x); "
-        f"18,500 episodes: {result['paper_network_hours']:.2f} h (one process)",
+        f"18,500 episodes: {result['paper_network_hours']:.2f} h",
         f"  disk   : {result['bytes_per_episode'] / 1e3:.1f} kB/episode, {result['bytes_per_transition']:.0f} B/transition; "
         f"18,500 episodes: {result['paper_dataset_gb']:.2f} GB",
-        f"  loading: {result['load_transitions_per_s']:.0f} transitions/s into batches of 256 (rebuild included, 1 core)",
+        f"  loading: {result['load_transitions_per_s']:.0f} transitions/s into batches of 256 by replay, "
+        f"{result['load_cached_transitions_per_s']:.0f} from the state cache "
+        f"({result['load_cached_transitions_per_s'] / result['load_transitions_per_s']:.1f}x; 1 core)",
+        f"  cache  : {result['cache_bytes_per_state'] / 1e3:.1f} kB/state, built at {result['cache_build_states_per_s']:.0f} "
+        f"states/s; 18,500 episodes: {result['paper_cache_gb']:.1f} GB",
     ])

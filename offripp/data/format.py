@@ -87,7 +87,8 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: temporary file, fsync, rename, fsync the folder."""
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as handle:
         handle.write(data)
@@ -112,7 +113,7 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> tuple[str, int]:
     buffer = io.BytesIO()
     np.savez(buffer, **{key: np.asarray(arrays[key], dtype=SHARD_KEYS[key]) for key in SHARD_KEYS})
     data = buffer.getvalue()
-    _atomic_write_bytes(path, data)
+    atomic_write_bytes(path, data)
     return hashlib.sha256(data).hexdigest(), len(data)
 
 
@@ -130,7 +131,7 @@ def read_manifest(directory: Path) -> dict[str, Any]:
 
 
 def write_manifest(directory: Path, manifest: dict[str, Any]) -> None:
-    _atomic_write_bytes(Path(directory) / MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
+    atomic_write_bytes(Path(directory) / MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
 
 
 def load_shard(directory: Path, entry: dict[str, Any], verify: bool = True) -> dict[str, np.ndarray]:

@@ -294,12 +294,23 @@ def _episode_arrays(episode: EpisodeData, verify_encoding: bool) -> dict[str, np
 
 
 def _rebuild_shard(directory: str, entry: dict[str, Any], env_config: dict[str, Any], verify: bool,
-                   order: list[int], verify_encoding: bool) -> list[dict[str, np.ndarray]]:
-    """Load one shard and rebuild its episodes ``order`` (a picklable task for worker processes)."""
+                   order: list[int], verify_encoding: bool, use_cache: bool | None = None) -> list[dict[str, np.ndarray]]:
+    """Load one shard and rebuild its episodes ``order`` (a picklable task for worker processes):
+    from its state cache when there is one (``use_cache`` None) or must be one (True), else by
+    replay. ``verify_encoding`` needs the replay, so it ignores the cache."""
+    from offripp.data.cache import cache_path, cached_pieces, load_cache
+
     path = Path(directory) / entry["file"]
     config = EnvConfig.from_dict(env_config)
     arrays = load_shard(Path(directory), entry, verify=verify)
     _check_shapes(arrays, config.k, path)
+    if use_cache and verify_encoding:
+        raise ValueError("verify_encoding=True replays every episode; it cannot use the state cache")
+    cached = cache_path(directory, entry).is_file()
+    if use_cache and not cached:
+        raise DatasetError(f"{cache_path(directory, entry)}: no state cache (run `offripp dataset cache {directory}`)")
+    if cached and use_cache is not False and not verify_encoding:
+        return list(cached_pieces(arrays, load_cache(directory, entry, arrays, config.k), order))
     return [_episode_arrays(episode, verify_encoding) for episode in _episodes_of_shard(arrays, config, str(path), order)]
 
 
@@ -491,7 +502,7 @@ class OfflineDataset:
         raise IndexError(f"episode {index} is not in a finished shard of {self.directory}")
 
     def _rebuilt_pieces(self, shards, shuffle: bool, rng: np.random.Generator, verify_encoding: bool,
-                        workers: int) -> Iterator[dict[str, np.ndarray]]:
+                        workers: int, use_cache: bool | None = None) -> Iterator[dict[str, np.ndarray]]:
         """Rebuilt episodes (state arrays) in the pass's order: shards in a random order, their
         episodes in a random order (all drawn up front, so the order does not depend on
         ``workers``). ``workers`` > 1 rebuilds shards in that many processes, in order."""
@@ -502,7 +513,8 @@ class OfflineDataset:
             entries = [entries[i] for i in rng.permutation(len(entries))]
         counts = [e["episodes"][1] - e["episodes"][0] for e in entries]
         orders = [rng.permutation(c).tolist() if shuffle else list(range(c)) for c in counts]
-        tasks = [(str(self.directory), entry, self.config.env.to_dict(), self.verify, order, verify_encoding)
+        tasks = [(str(self.directory), entry, self.config.env.to_dict(), self.verify, order, verify_encoding,
+                  use_cache)
                  for entry, order in zip(entries, orders)]
         count = min(workers or os.cpu_count() or 1, len(tasks))
         if count <= 1:
@@ -539,7 +551,8 @@ class OfflineDataset:
     def iter_transitions(self, batch_size: int, shuffle: bool = True, seed: int = 0,
                          buffer_episodes: int | None = None, drop_last: bool = False,
                          verify_encoding: bool = False, shards: Sequence[int | dict] | None = None,
-                         as_torch: bool = True, workers: int = 1) -> Iterator[dict[str, Any]]:
+                         as_torch: bool = True, workers: int = 1,
+                         use_cache: bool | None = None) -> Iterator[dict[str, Any]]:
         """One pass over the transitions in batches (see the module docstring for the keys).
 
         ``buffer_episodes`` (default: two shards' worth) bounds memory: about 5 n float32 per
@@ -547,7 +560,9 @@ class OfflineDataset:
         partial batch. ``as_torch=False`` yields numpy arrays instead of tensors.
         ``workers``: processes rebuilding shards ahead (1 = in this process, 0 = one per
         core; > 1 needs an ``if __name__ == "__main__":`` guard in the calling script, the
-        processes are spawned); the batches do not depend on it.
+        processes are spawned); the batches do not depend on it. ``use_cache``: read the
+        shards' state caches (:mod:`offripp.data.cache`) where they exist (None, the default),
+        require them (True) or always replay (False); the batches are the same either way.
         """
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
@@ -580,7 +595,7 @@ class OfflineDataset:
                     carry = _carry_piece(rest)
 
         episodes_in_buffer = 0
-        for piece in self._rebuilt_pieces(shards, shuffle, rng, verify_encoding, workers):
+        for piece in self._rebuilt_pieces(shards, shuffle, rng, verify_encoding, workers, use_cache):
             pieces.append(piece)
             episodes_in_buffer += 1
             if episodes_in_buffer >= buffer:
@@ -736,8 +751,10 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
     """Every problem found in a dataset folder, each naming the file it concerns; [] when the
     dataset is valid. Checks the manifest (JSON, format, config, entries, completeness), that
     every listed shard exists with the manifest's size and SHA-256 and a consistent structure,
-    and that there are no shard files the manifest does not list. ``replay=True`` also replays
+    that any state cache (:mod:`offripp.data.cache`) is readable and matches its shard, and that there are no shard files the manifest does not list. ``replay=True`` also replays
     every episode against its instance (slow: a full rebuild)."""
+    from offripp.data.cache import has_cache, load_cache
+
     directory = Path(directory)
     problems: list[str] = []
     try:
@@ -775,6 +792,8 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
         try:
             arrays = load_shard(directory, entry, verify=True)
             _check_shapes(arrays, config.env.k, path)
+            if has_cache(directory, entry):
+                load_cache(directory, entry, arrays, config.env.k)
             if replay:
                 for episode in _episodes_of_shard(arrays, config.env, str(path)):
                     _replay(episode, lambda obs: None, verify_encoding=True)

@@ -132,7 +132,7 @@ def episode_batches(episodes: Iterable[EpisodeSequence], batch_transitions: int)
 
 
 def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = True,
-                      lazy: bool | None = None) -> Iterator[EpisodeSequence]:
+                      lazy: bool | None = None, use_cache: bool | None = None) -> Iterator[EpisodeSequence]:
     """Episodes of an :class:`~offripp.data.reader.OfflineDataset` as EpisodeSequence, with
     exactly rebuilt observations; shuffled per epoch (shard order, then episodes within a
     shard) from (seed, epoch), streaming one shard at a time.
@@ -142,7 +142,13 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
     default (None) is lazy when launched as one of several processes (environment variable
     ``WORLD_SIZE`` > 1, as ``torchrun`` sets), eager otherwise: in a single process every
     episode is rebuilt anyway, as it is yielded. The order and the rebuilt observations are
-    the same either way."""
+    the same either way.
+
+    ``use_cache``: observations of a shard with a state cache (:mod:`offripp.data.cache`)
+    come from the cache when None (default) or True (then a missing cache is an error), by
+    replay when False; they are identical either way."""
+    from offripp.data.cache import has_cache
+
     if lazy is None:
         lazy = _world_size_from_env() > 1
     rng = np.random.default_rng([int(seed), int(epoch)])
@@ -150,6 +156,10 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
     if shuffle:
         shards = [shards[i] for i in rng.permutation(len(shards))]
     for shard in shards:
+        entry = dataset.shards[shard]
+        if use_cache or (use_cache is None and has_cache(dataset.directory, entry)):
+            yield from _cached_sequences(dataset, entry, rng, shuffle, lazy)
+            continue
         episodes = list(dataset.iter_episodes(shards=[shard]))
         order = rng.permutation(len(episodes)) if shuffle else range(len(episodes))
         for i in order:
@@ -160,6 +170,40 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
             rebuild = functools.partial(episode.observations, verify_encoding=False)
             yield EpisodeSequence(rebuild if lazy else rebuild(), episode.action.astype(np.int64), episode.reward,
                                   bool(episode.terminated))
+
+
+def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Generator, shuffle: bool,
+                      lazy: bool) -> Iterator[EpisodeSequence]:
+    """The episodes of one shard from its state cache, in the same order as the replay path."""
+    from offripp.data.cache import load_cache
+
+    arrays = dataset.load_shard(entry)
+    cache = load_cache(dataset.directory, entry, arrays, dataset.env_config.k)
+    count = len(arrays["episode_index"])
+    order = rng.permutation(count) if shuffle else range(count)
+    for j in order:
+        rebuild = functools.partial(_cached_observations, arrays, cache, int(j), dataset.env_config.k)
+        s0, s1 = arrays["step_offsets"][j], arrays["step_offsets"][j + 1]
+        yield EpisodeSequence(rebuild if lazy else rebuild(), arrays["action"][s0:s1].astype(np.int64),
+                              arrays["reward"][s0:s1].copy(), bool(arrays["terminated"][j]))
+
+
+def _cached_observations(arrays: dict[str, np.ndarray], cache: dict[str, np.ndarray], j: int,
+                         k: int) -> list[dict[str, Any]]:
+    """Observation dicts of episode ``j`` of a shard from its state cache (the keys and dtypes
+    of the env's observations; the neighbour table comes from the stored nodes)."""
+    from offripp.data.cache import cached_pieces
+    from offripp.envs.light.graph import PRMGraph
+
+    piece = next(cached_pieces(arrays, cache, [j]))
+    n0, n1 = arrays["node_offsets"][j], arrays["node_offsets"][j + 1]
+    neighbors = PRMGraph(arrays["node_coords"][n0:n1], k, all_pairs=False).neighbors
+    encoding = piece["pos_encoding"][0]
+    encoding.flags.writeable = False
+    return [{"node_features": piece["node_features"][t], "neighbors": neighbors,
+             "budget_feature": piece["budget_feature"][t], "current_node": int(piece["current"][t]),
+             "action_mask": piece["action_mask"][t].astype(np.int8), "pos_encoding": encoding}
+            for t in range(len(piece["current"]))]
 
 
 def _world_size_from_env() -> int:
