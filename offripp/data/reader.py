@@ -41,9 +41,11 @@ Streaming and shuffling: shards are visited in a random order (a permutation dra
 call is one pass: every transition exactly once, the order a function of ``seed`` only.
 
 Cost: the rebuild dominates. Per episode of the paper's size (402 nodes, ~80 steps) about
-30 ms on one core, most of it the roadmap's all-pairs shortest paths (``PRMGraph``), ~4 ms
-the step replay; stacking into batches is ~50x cheaper. ``workers`` > 1 rebuilds shards in
-worker processes ahead of the training loop (same batches for any ``workers``).
+15 ms on one core (~5,000 transitions/s), most of it one single-source Dijkstra per visited
+node (the budget feature), then the GP updates; stacking into batches is much cheaper.
+``workers`` > 1 rebuilds shards in worker processes ahead of the training loop (same batches
+for any ``workers``). A shard with a state cache (:mod:`offripp.data.cache`, written by
+``offripp dataset cache DIR``) skips the replay: the same batches, ~6x faster.
 """
 
 from __future__ import annotations
