@@ -108,3 +108,13 @@ def test_cli_dataset_cache(tiny_greedy_dataset, tmp_path, capsys):
     assert "cached 2 shard(s)" in capsys.readouterr().out
     assert all(cache_path(directory, e).is_file() for e in OfflineDataset(directory).shards)
     assert main(["dataset", "validate", str(directory)]) == 0
+
+
+def test_dataset_info_reports_the_cache(cached_copy, tiny_greedy_dataset):
+    from offripp.data.reader import dataset_info, format_dataset_info
+
+    info = dataset_info(cached_copy.directory)
+    assert info["cached_shards"] == len(cached_copy.shards)
+    assert info["cache_bytes"] == sum(cache_path(cached_copy.directory, e).stat().st_size for e in cached_copy.shards)
+    plain = dataset_info(tiny_greedy_dataset)
+    assert plain["cached_shards"] == 0 and "offripp dataset cache" in format_dataset_info(plain)

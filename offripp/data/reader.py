@@ -691,6 +691,10 @@ def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
                       if p.is_file())
     episodes = data.num_episodes
     env = data.config.env
+    from offripp.data.cache import cache_path
+
+    cached = [cache_path(data.directory, entry) for entry in data.shards]
+    cached = [path for path in cached if path.is_file()]
     return {
         "directory": str(data.directory), "format": data.manifest.get("format", DATASET_FORMAT),
         "created_by": data.manifest.get("created_by"), "behaviour": data.behaviour, "complete": data.complete,
@@ -706,6 +710,7 @@ def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
         "has_probs_rate": float(join(probs).mean()) if episodes else None,
         "final_cov_trace": _stats(join(traces)), "final_rmse": _stats(join(rmses)),
         "remaining_budget": _stats(join(remaining)),
+        "cached_shards": len(cached), "cache_bytes": sum(path.stat().st_size for path in cached),
     }
 
 
@@ -736,6 +741,8 @@ def format_dataset_info(info: dict[str, Any]) -> str:
         f"episodes      {info['episodes']} in {info['shards']} shards, {info['transitions']} transitions",
         f"size          {_bytes(info['bytes_on_disk'])} on disk, {_bytes(info['bytes_per_episode'])} per episode, "
         f"{_bytes(info['bytes_per_transition'])} per transition",
+        f"state cache   {info['cached_shards']} of {info['shards']} shards, {_bytes(info['cache_bytes'])}"
+        + ("" if info["cached_shards"] else " (none: training replays; `offripp dataset cache DIR` writes it)"),
         f"env           {info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
         f"noise std {info['measurement_noise_std']}, seed {info['seed']}",
         f"budget        {stat('budget')}",
