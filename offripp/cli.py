@@ -313,6 +313,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="run folder for a new run")
     p.add_argument("--resume", type=Path, metavar="RUN", help="continue the PPO run in RUN where it stopped")
     p.add_argument("--max-rounds", type=int, help="stop after this many rounds (ppo; resume later)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="ppo: worker processes playing each round's rollouts (0 = one per core; default 1 = "
+                        "in this process, lock-step); the episodes do not depend on it")
+    p.add_argument("--ray", metavar="ADDRESS", help="ppo: play the rollouts as Ray tasks ('auto', an address or 'local')")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
 
@@ -363,7 +367,8 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
     from offripp.algos.ppo import PPOConfig, ppo_preset, train_ppo
 
     if args.resume:
-        last = train_ppo(PPOConfig(), args.resume, resume=True, progress=not args.quiet, max_rounds=args.max_rounds)
+        last = train_ppo(PPOConfig(), args.resume, resume=True, progress=not args.quiet, max_rounds=args.max_rounds,
+                         workers=args.workers, ray_address=args.ray)
     else:
         if args.out is None:
             raise ValueError("give --out RUN for a new run (or --resume RUN to continue one)")
@@ -371,7 +376,8 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
         changes = {name: value for name, value in (("total_episodes", args.episodes), ("seed", args.seed),
                                                    ("threads", args.threads)) if value is not None}
         config = config.replace(**changes)
-        last = train_ppo(config, args.out, progress=not args.quiet, max_rounds=args.max_rounds)
+        last = train_ppo(config, args.out, progress=not args.quiet, max_rounds=args.max_rounds,
+                         workers=args.workers, ray_address=args.ray)
     print(f"checkpoint: {last}")
     return 0
 

@@ -1,6 +1,7 @@
 """Run independent tasks in local worker processes or on a Ray cluster, results as they finish.
 
-Used by evaluation (one task per episode) and collection (one task per shard). Workers are
+Used by evaluation (one task per episode) and collection (one task per shard), and through
+:class:`TaskPool` (workers kept alive between rounds) by PPO's rollouts. Workers are
 spawned with BLAS/OpenMP pinned to one thread each, and ``workers=1`` runs the tasks in this
 process with one thread too: one task per core, no oversubscription, and planning times that
 are comparable between methods and worker counts.
@@ -96,3 +97,59 @@ def _in_this_process(fn: Callable[..., Any], tasks: Sequence[tuple]) -> Iterator
                 yield fn(*task)
     finally:
         torch.set_num_threads(threads)
+
+
+class TaskPool:
+    """Workers kept alive across calls of :meth:`map`, for work that comes in rounds (PPO
+    rollouts): ``workers`` local processes (0 = one per core), spawned with one BLAS/OpenMP
+    thread each, or tasks on Ray (``ray_address``: 'auto', an address or 'local'). Use as a
+    context manager, or call :meth:`close`.
+    """
+
+    def __init__(self, workers: int = 0, ray_address: str | None = None) -> None:
+        if workers < 0:
+            raise ValueError("workers must be >= 0 (0 = one per core)")
+        self.ray_address = ray_address
+        self._pool: ProcessPoolExecutor | None = None
+        if ray_address:
+            try:
+                import ray
+            except ImportError:
+                raise RuntimeError("--ray needs the optional extra: pip install 'offripp[ray]'") from None
+            if not ray.is_initialized():
+                ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
+                         runtime_env={"env_vars": {name: "1" for name in _THREAD_VARIABLES}})
+            self.size = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        else:
+            self.size = workers or os.cpu_count() or 1
+            if self.size > 1:
+                self._pool = ProcessPoolExecutor(max_workers=self.size, mp_context=get_context("spawn"))
+
+    def map(self, fn: Callable[..., Any], tasks: Sequence[tuple]) -> list[Any]:
+        """``[fn(*task) for task in tasks]``, run by the workers; results in task order."""
+        if self.ray_address:
+            import ray
+
+            remote = ray.remote(num_cpus=1)(fn)
+            return ray.get([remote.remote(*task) for task in tasks])
+        if self._pool is None:
+            return [fn(*task) for task in tasks]
+        with single_threaded_children():  # processes spawned by these submits get one thread
+            futures = [self._pool.submit(fn, *task) for task in tasks]
+        try:
+            return [future.result() for future in futures]
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> "TaskPool":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

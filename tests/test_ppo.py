@@ -333,3 +333,37 @@ def test_presets_keep_the_reference_recipe_reachable():
     assert fast.replace(epochs=8, minibatch_size=None, gae_lambda=None, old_logp="learner") == reference
     with pytest.raises(ConfigError):
         ppo_preset("fastest")
+
+
+def test_rollouts_split_among_worker_processes_play_the_same_episodes():
+    from offripp.parallel import TaskPool
+
+    config = tiny(episodes_per_round=5, snapshot_every=5)
+    torch.manual_seed(3)
+    net = CatnippNet()
+    here = rollout_round(net, config, 4)
+    with TaskPool(workers=2) as pool:
+        assert pool.size == 2
+        split = rollout_round(net, config, 4, pool)  # lanes 0-2 in one worker, 3-4 in the other
+    assert len(split) == len(here) == 5
+    for a, b in zip(here, split):
+        assert a.action.tolist() == b.action.tolist()
+        assert torch.equal(a.reward, b.reward) and a.final_cov_trace == b.final_cov_trace
+        assert torch.equal(a.node_features, b.node_features) and torch.equal(a.action_mask, b.action_mask)
+        # Batched float arithmetic may differ in the last bits between batch compositions.
+        torch.testing.assert_close(a.logp, b.logp, rtol=0, atol=1e-5)
+        torch.testing.assert_close(a.value, b.value, rtol=0, atol=1e-5)
+
+
+def test_training_with_rollout_workers_matches_the_in_process_run(runs, tmp_path):
+    train_ppo(RUN_CONFIG, tmp_path / "workers", progress=False, workers=2)
+    here, there = read_log(runs.straight / "log.csv"), read_log(tmp_path / "workers" / "log.csv")
+    assert len(here) == len(there) == 2
+    for a, b in zip(without_timing(here), without_timing(there)):
+        assert a["episodes"] == b["episodes"] and a["transitions"] == b["transitions"]
+        assert float(a["mean_final_cov_trace"]) == pytest.approx(float(b["mean_final_cov_trace"]), rel=1e-9)
+        assert float(a["policy_loss"]) == pytest.approx(float(b["policy_loss"]), abs=1e-4)
+    straight = load_checkpoint(runs.straight / "last.pt")["model"]
+    workers = load_checkpoint(tmp_path / "workers" / "last.pt")["model"]
+    for key in straight:
+        torch.testing.assert_close(straight[key], workers[key], rtol=0, atol=1e-4)

@@ -38,3 +38,19 @@ def test_collect_on_ray_writes_identical_shards(tmp_path):
     collect(config, tmp_path / "ray", ray_address="local", progress=False)
     for shard in ("shard-00000.npz", "shard-00001.npz"):
         assert filecmp.cmp(tmp_path / "local" / shard, tmp_path / "ray" / shard, shallow=False)
+
+
+def test_ppo_rollouts_on_ray_equal_local():
+    import torch
+
+    from offripp.algos.ppo import ppo_preset, rollout_round
+    from offripp.nets import CatnippNet
+    from offripp.parallel import TaskPool
+
+    config = ppo_preset("quick").replace(episodes_per_round=4, nodes_range=(30, 40), snapshot_every=4)
+    torch.manual_seed(0)
+    net = CatnippNet()
+    local = rollout_round(net, config, 0)
+    with TaskPool(workers=2, ray_address="local") as pool:
+        remote = rollout_round(net, config, 0, pool)
+    assert [e.action.tolist() for e in remote] == [e.action.tolist() for e in local]

@@ -20,9 +20,11 @@ LSTM state: the reference's way, kept: every transition stores the (h, c) *befor
 decision from the rollout, and the update feeds those as fixed inputs for one LSTM step, so
 there is no back-propagation through time.
 
-Determinism and resume: round r draws its graph size, instances and action samples from
-generators seeded by (seed, r), and a checkpoint is written only between rounds, so a run
-resumed from its last checkpoint continues exactly as if it had never stopped.
+Determinism and resume: round r draws its graph size and instances from a generator seeded
+by (seed, r), episode i of the round samples its actions from one seeded by (seed, r, i), and
+a checkpoint is written only between rounds, so a run resumed from its last checkpoint
+continues exactly as if it had never stopped, and rollouts split among worker processes
+(``train_ppo(workers=...)``, ``offripp train --workers``) play the same episodes.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from offripp.config import ConfigBase, ConfigError
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import CatnippNet, NetInput, observations_to_input
 from offripp.nets.checkpoint import load_checkpoint, load_model_state, save_checkpoint
+from offripp.parallel import TaskPool
 
 
 # ----------------------------------------------------------------------------- config
@@ -164,15 +167,50 @@ def _forward_on_cpu(net: CatnippNet, x: NetInput):
     return log_probs.cpu(), values.cpu(), out
 
 
-@torch.no_grad()
-def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int) -> list[Episode]:
-    """Play ``episodes_per_round`` episodes in lock-step with one batched forward per decision."""
-    numpy_rng, torch_rng = round_generators(config.seed, round_index)
+def lane_generator(seed: int, round_index: int, lane: int) -> torch.Generator:
+    """Action-sampling generator of episode ``lane`` of round ``round_index``. Each episode
+    samples from its own stream, so a round's episodes do not depend on how its lanes are
+    split among worker processes."""
+    state = np.random.SeedSequence([seed, round_index, lane]).generate_state(1, np.uint64)[0]
+    return torch.Generator().manual_seed(int(state % (2**63)))
+
+
+def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int, pool: TaskPool | None = None) -> list[Episode]:
+    """Play the round's ``episodes_per_round`` episodes: in this process in lock-step (one
+    batched forward per decision), or, given a :class:`~offripp.parallel.TaskPool` of several
+    workers, split into contiguous groups of lanes, each group in lock-step in one worker on
+    a CPU copy of the weights. Episodes come back in lane order; the same episodes for any
+    split, up to the last bits of batched floating-point arithmetic."""
+    numpy_rng, _ = round_generators(config.seed, round_index)
     num_nodes = int(numpy_rng.integers(config.nodes_range[0], config.nodes_range[1] + 1))
-    count = config.episodes_per_round
+    seeds = numpy_rng.integers(2**31 - 1, size=config.episodes_per_round)
+    lanes = [(lane, int(seed)) for lane, seed in enumerate(seeds)]
+    if pool is None or pool.size <= 1:
+        return rollout_lanes(net, config, round_index, num_nodes, lanes)
+    weights = {key: value.detach().cpu() for key, value in net.state_dict().items()}
+    groups = [group.tolist() for group in np.array_split(np.arange(len(lanes)), min(pool.size, len(lanes)))]
+    tasks = [(weights, config.to_dict(), round_index, num_nodes, [lanes[i] for i in group]) for group in groups]
+    return [episode for part in pool.map(_rollout_task, tasks) for episode in part]
+
+
+def _rollout_task(weights: dict[str, torch.Tensor], config_dict: dict[str, Any], round_index: int,
+                  num_nodes: int, lanes: list[tuple[int, int]]) -> list[Episode]:
+    """A group of lanes in a worker process (picklable task)."""
+    torch.set_num_threads(1)
+    net = CatnippNet()
+    net.load_state_dict(weights)
+    return rollout_lanes(net, PPOConfig.from_dict(config_dict), round_index, num_nodes, lanes)
+
+
+@torch.no_grad()
+def rollout_lanes(net: CatnippNet, config: PPOConfig, round_index: int, num_nodes: int,
+                  lanes: list[tuple[int, int]]) -> list[Episode]:
+    """Play episodes ``lanes`` ((lane index, instance seed) pairs) of a round in lock-step."""
+    count = len(lanes)
     envs = [LightIntensityEnv(num_nodes=num_nodes, k=config.k, budget_range=tuple(config.budget_range),
                               max_steps=config.max_steps, invalid_action="raise") for _ in range(count)]
-    observations = [env.reset(seed=int(s))[0] for env, s in zip(envs, numpy_rng.integers(2**31 - 1, size=count))]
+    observations = [env.reset(seed=seed)[0] for env, (_, seed) in zip(envs, lanes)]
+    generators = [lane_generator(config.seed, round_index, lane) for lane, _ in lanes]
     hidden, cell = net.initial_state(count)
     steps: list[list[dict[str, Any]]] = [[] for _ in range(count)]
     active = list(range(count))
@@ -182,10 +220,10 @@ def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int) -> list[
         index = torch.as_tensor(active)
         x = observations_to_input([observations[i] for i in active], hidden[index], cell[index])
         log_probs, values, out = _forward_on_cpu(net, x)
-        actions = torch.multinomial(log_probs.exp(), 1, generator=torch_rng)[:, 0]
+        probs = log_probs.exp()
         still_active = []
         for j, i in enumerate(active):
-            action = int(actions[j])
+            action = int(torch.multinomial(probs[j], 1, generator=generators[i]))
             steps[i].append({
                 "node_features": x.node_features[j], "budget_feature": x.budget_feature[j],
                 "current": x.current[j], "neighbor_slots": x.neighbor_slots[j], "action_mask": x.action_mask[j],
@@ -332,13 +370,15 @@ def _checkpoint_payload(net, optimizer, scheduler, config, state) -> dict[str, A
 
 
 def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, progress: bool = True,
-              max_rounds: int | None = None) -> Path:
+              max_rounds: int | None = None, workers: int = 1, ray_address: str | None = None) -> Path:
     """Train (or resume) a PPO run in ``run_dir``; returns the path of the last checkpoint.
 
     ``run_dir`` holds ``config.json``, ``log.csv``, ``last.pt`` (full state, rewritten
     atomically after every round) and ``snapshots/ep{episodes:06d}.pt`` (weights every
     ``snapshot_every`` episodes; the medium policy is picked from these). ``max_rounds``
-    stops early (tests, time-boxed sessions); resuming continues exactly.
+    stops early (tests, time-boxed sessions); resuming continues exactly. ``workers`` > 1
+    (or ``ray_address``) plays each round's rollouts in that many worker processes (or Ray
+    tasks), kept alive for the whole run; the update stays in this process.
     """
     run = Path(run_dir)
     last = run / "last.pt"
@@ -375,11 +415,12 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
     bar = tqdm(total=total_rounds * config.episodes_per_round, initial=state["episodes"], desc="ppo",
                unit="ep", disable=not progress)
     rounds_done = 0
+    pool = TaskPool(workers, ray_address) if workers != 1 or ray_address else None
     try:
         while state["round"] < total_rounds and (max_rounds is None or rounds_done < max_rounds):
             started = time.perf_counter()
             round_index = state["round"]
-            episodes = rollout_round(net, config, round_index)
+            episodes = rollout_round(net, config, round_index, pool)
             rollout_s = time.perf_counter() - started
 
             # Episode-level shuffle, then time order inside each episode (as the reference).
@@ -431,6 +472,8 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
             rounds_done += 1
     finally:
         bar.close()
+        if pool is not None:
+            pool.close()
     return last
 
 
