@@ -11,7 +11,10 @@ Every recorded node route is then replayed through
 
 Only that step work is timed (``time.perf_counter`` around each step; resets, observation
 dicts and comparisons are outside). The full Gymnasium ``env.step`` (observation dict and
-info included) is timed separately for context. Graph build is timed on its own: ours is
+info included) is timed separately for context. Both are timed with all-pairs shortest paths
+built at reset, as the reference builds them with its graph; the env's default instead
+computes one Dijkstra row per visited node inside the steps (cheaper per episode below ~250
+decisions), timed as "step, lazy rows" for context. Graph build is timed on its own: ours is
 ``PRMGraph(coords, k)`` (cKDTree kNN + scipy Dijkstra) without the positional encoding,
 which is timed separately; the reference is the numpy-argsort kNN + pure-Python Dijkstra
 from every node. Build times are per graph (mean over episodes). Everything is warmed up
@@ -67,9 +70,14 @@ def _greedy_route(instance: Instance) -> list[int]:
     return list(env.route)
 
 
-def _replay_ours(instance: Instance, route: list[int]) -> tuple[float, dict[str, list]]:
-    """Seconds of step work and the per-state records (index 0 = after reset)."""
-    env = LightIntensityEnv.from_instance(instance, k=K, include_pos_encoding=False)
+def _replay_ours(instance: Instance, route: list[int], all_pairs: bool = True) -> tuple[float, dict[str, list]]:
+    """Seconds of step work and the per-state records (index 0 = after reset).
+
+    ``all_pairs`` (default here): shortest paths for all pairs at reset, as the reference
+    computes them at graph build, so build and step compare like with like. The env's
+    default (False) computes a Dijkstra row per visited node inside the steps instead."""
+    env = LightIntensityEnv.from_instance(instance, k=K, include_pos_encoding=False,
+                                          all_pairs_shortest_paths=all_pairs)
     env.reset()
     record = {"trace": [env.cov_trace], "mean": [env.node_mean.copy()],
               "std": [env.node_std.copy()], "feature": [env.budget_feature()],
@@ -92,7 +100,7 @@ def _replay_ours(instance: Instance, route: list[int]) -> tuple[float, dict[str,
 def _replay_ours_gym(instance: Instance, route: list[int]) -> float:
     """Seconds of full ``env.step`` calls (observation dict and info included)."""
     env = LightIntensityEnv.from_instance(instance, k=K, include_pos_encoding=False,
-                                          invalid_action="raise")
+                                          invalid_action="raise", all_pairs_shortest_paths=True)
     env.reset()
     slots = []
     for a, b in zip(route[:-1], route[1:]):
@@ -212,6 +220,7 @@ def _run(episodes: int, budget: float, num_nodes: int, seed: int, repeats: int) 
     ours_times = [math.inf] * n_inst
     ref_times = [math.inf] * n_inst
     gym_times = [math.inf] * n_inst
+    lazy_times = [math.inf] * n_inst
     records: list[tuple[dict, dict] | None] = [None] * n_inst
     for _ in range(repeats):
         for i, (instance, route) in enumerate(zip(instances, routes)):
@@ -220,6 +229,7 @@ def _run(episodes: int, budget: float, num_nodes: int, seed: int, repeats: int) 
             seconds, ref = _replay_ref(instance, route, ref_graphs[i])
             ref_times[i] = min(ref_times[i], seconds)
             gym_times[i] = min(gym_times[i], _replay_ours_gym(instance, route))
+            lazy_times[i] = min(lazy_times[i], _replay_ours(instance, route, all_pairs=False)[0])
             records[i] = (ours, ref)
     ours_step, ref_step, ours_gym = sum(ours_times), sum(ref_times), sum(gym_times)
     steps = sum(len(route) - 1 for route in routes)
@@ -252,6 +262,7 @@ def _run(episodes: int, budget: float, num_nodes: int, seed: int, repeats: int) 
         "ref_steps_per_s": steps / ref_step if ref_step > 0 else math.inf,
         "step_speedup": ref_step / ours_step if ours_step > 0 else math.inf,
         "ours_gym_ms_per_step": 1e3 * ours_gym / max(steps, 1),
+        "ours_lazy_ms_per_step": 1e3 * sum(lazy_times) / max(steps, 1),
         "ours_build_s": ours_build_s,
         # build_speedup is against the reference-system-style scan Dijkstra (the target's
         # baseline); build_speedup_heap against a lean heapq Dijkstra, reported beside it.
@@ -295,6 +306,9 @@ def format_env_bench(result: dict[str, Any]) -> str:
     ]
     if "ours_gym_ms_per_step" in result:
         rows.append(("gym env.step (ms/step)", f"{result['ours_gym_ms_per_step']:.4f}", "-", "", ""))
+    if "ours_lazy_ms_per_step" in result:
+        rows.append(("step, lazy rows (env default)", f"{result['ours_lazy_ms_per_step']:.4f}", "-", "",
+                     "(Dijkstra row per new node; no all-pairs build)"))
     rows += [
         ("graph build, scan Dijkstra (s)", f"{result['ours_build_s']:.4f}", f"{result['ref_build_s']:.4f}",
          f"{result['build_speedup']:.1f}x",

@@ -58,8 +58,9 @@ class LightIntensityEnv(gym.Env):
             eigen-decomposition per episode).
         instance: if given, every reset replays this instance (see :meth:`from_instance`).
         all_pairs_shortest_paths: build all-pairs shortest paths at reset, or (default) only
-            the rows of visited nodes, one single-source Dijkstra each (0.06 ms at 402 nodes,
-            against 25 ms for all pairs: cheaper for any episode under ~300 decisions). A
+            the rows of visited nodes, one single-source Dijkstra each (~0.1 ms per step at
+            402 nodes, against 25 ms for all pairs at reset: cheaper for any episode under
+            ~250 decisions; the paper's episodes take ~70). A
             planner that needs all pairs (RAOr) gets them computed on first use. The
             observations are bit-identical either way.
 
