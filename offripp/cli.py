@@ -470,6 +470,8 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     size.add_argument("--episodes", type=int, default=50, help="evaluation instances")
     size.add_argument("--raor", default="raor", help="RAOr method spec (default raor)")
     size.add_argument("--preset", default="paper", help="OffRIPP training preset: paper (default) or quick")
+    size.add_argument("--seeds", nargs="+", type=int,
+                      help="training seeds: one model per seed and size; error bars = spread over seeds (default 0)")
     size.add_argument("--out", type=Path, default=Path("runs/datasize"))
     size.add_argument("--quiet", action="store_true")
     size.set_defaults(func=_cmd_reproduce_datasize)
@@ -506,7 +508,7 @@ def _cmd_reproduce_datasize(args: argparse.Namespace) -> int:
 
     png = reproduce_datasize(args.dataset, args.sizes, args.out, budget=args.budget, episodes=args.episodes,
                              config=ReproduceConfig(raor=args.raor, offripp=offripp_preset(args.preset)),
-                             progress=not args.quiet)
+                             progress=not args.quiet, seeds=args.seeds)
     print((args.out / "datasize.csv").read_text())
     print(f"wrote {png}")
     return 0

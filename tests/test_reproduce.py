@@ -58,6 +58,20 @@ def test_datasize_and_sweep_and_planning_time(table, tmp_path, capsys):
     with (tmp_path / "size" / "datasize.csv").open() as handle:
         rows = list(csv.reader(handle))
     assert [r[0] for r in rows[1:]] == ["4", "8", "raor"]
+    # Two training seeds: the config's seed reuses the model above, seed 1 trains a second
+    # one; the point is the mean of the two models' means.
+    reproduce_datasize(dataset, [4], tmp_path / "size", budget=3.0, episodes=2, seeds=[0, 1],
+                       config=ReproduceConfig(raor="raor:iterations=1", workers=1), progress=False)
+    assert (tmp_path / "size" / "offripp_n4_seed1" / "model.pt").is_file()
+    with (tmp_path / "size" / "datasize_runs.csv").open() as handle:
+        runs = list(csv.DictReader(handle))
+    assert [(r["episodes"], r["seed"]) for r in runs] == [("4", "0"), ("4", "1")]
+    with (tmp_path / "size" / "datasize.csv").open() as handle:
+        point = list(csv.DictReader(handle))[0]
+    assert point["seeds"] == "2"
+    means = [float(r["mean_cov_trace"]) for r in runs]
+    assert float(point["mean_cov_trace"]) == pytest.approx(sum(means) / 2)
+    assert float(point["std_cov_trace"]) == pytest.approx(abs(means[0] - means[1]) / 2)
     assert main(["sweep", "--dataset", str(dataset), "--taus", "0.2", "0.8", "--rules", "relative", "--budgets", "3",
                  "--episodes", "2", "--out", str(tmp_path / "sweep"), "--quiet"]) == 0
     assert "| relative | 0.2 |" in (tmp_path / "sweep" / "sweep.md").read_text()

@@ -356,15 +356,16 @@ def plot_run_comparison(logs: dict[str, str | Path], path: str | Path, title: st
 
 
 def plot_datasize(curve: Sequence[tuple[int, float, float]], raor: tuple[float, float], path: str | Path,
-                  budget: float = 10.0) -> Path:
-    """Final Tr(P) of OffRIPP against training episodes, RAOr as a horizontal band."""
+                  budget: float = 10.0, error: str = "std over instances") -> Path:
+    """Final Tr(P) of OffRIPP against training episodes, RAOr as a horizontal band;
+    ``error`` says what the error bars are (for the legend)."""
     fig = Figure(figsize=(5.0, 3.4), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     sizes = np.array([c[0] for c in curve], dtype=float)
     means = np.array([c[1] for c in curve])
     stds = np.array([c[2] for c in curve])
-    ax.errorbar(sizes, means, yerr=stds, marker="o", capsize=3, label="OffRIPP")
+    ax.errorbar(sizes, means, yerr=stds, marker="o", capsize=3, label=f"OffRIPP (bars: {error})")
     ax.axhline(raor[0], color="C3", linestyle="--", label="RAOr")
     ax.axhspan(raor[0] - raor[1], raor[0] + raor[1], color="C3", alpha=0.1)
     ax.set_xscale("log")

@@ -285,45 +285,69 @@ def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: fl
 
 # ----------------------------------------------------------------------------- dataset size
 def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Path, budget: float = 10.0,
-                       episodes: int = 50, config: ReproduceConfig | None = None, progress: bool = True) -> Path:
+                       episodes: int = 50, config: ReproduceConfig | None = None, progress: bool = True,
+                       seeds: list[int] | None = None) -> Path:
     """OffRIPP trained on the first N episodes of a dataset for each N, evaluated at one budget,
-    with RAOr as a horizontal line (the paper's dataset-size figure). Resumable per size."""
+    with RAOr as a horizontal line (the paper's dataset-size figure). Resumable per model.
+
+    ``seeds`` (default: the config's seed) trains one model per training seed and size
+    (network initialisation and sampling; the N episodes are the same), all evaluated on the
+    same instances. With one seed a point's error bar is the std over instances; with several,
+    the std of the per-seed means, i.e. the run-to-run spread. ``DIR/datasize.csv`` has the
+    points, ``DIR/datasize_runs.csv`` every model's own mean and std."""
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
     from offripp.eval.runner import evaluate, mean_std, read_results_csv
 
     config = config or ReproduceConfig()
+    seeds = sorted(set(seeds)) if seeds else [config.seed]
     out = Path(out)
     dataset = OfflineDataset(dataset_dir)
     env = dataset.config.env
-    points = []
+    models = []  # (size, seed, method spec)
     for size in sorted(set(sizes)):
         if size > dataset.num_episodes:
             raise ConfigError(f"dataset {dataset_dir} has {dataset.num_episodes} episodes, fewer than {size}")
-        run = out / f"offripp_n{size}"
-        if not _reusable(run / "model.pt", config.offripp_config()):
-            subset = lambda epoch, n=size: _first(dataset_sequences(dataset, epoch, config.seed, shuffle=False), n)  # noqa: E731
-            transitions = sum(len(e.action) for e in _first(dataset.iter_episodes(), size))
-            train_offripp(config.offripp_config(), subset, run, transitions, progress,
-                          {"path": str(dataset_dir), "episodes": size})
-        points.append((size, f"offripp:{run}"))
-    specs = [spec for _, spec in points] + [config.raor]
-    eval_dir = out / "eval"
-    eval_config = EvalConfig(methods=specs, budgets=[budget], episodes=episodes, seed=config.seed, env=env,
-                             workers=config.workers, pictures=False)
-    if not _reusable(eval_dir / "results.csv", eval_config):
-        evaluate(eval_config, out_dir=eval_dir, progress=progress)
-    rows = read_results_csv(eval_dir / "results.csv")
-    curve = [(size, *mean_std(r.cov_trace for r in rows if r.method == spec)) for size, spec in points]
-    raor = mean_std(r.cov_trace for r in rows if r.method == config.raor)
+        transitions = sum(len(e.action) for e in _first(dataset.iter_episodes(), size))
+        for seed in seeds:
+            # The config's own seed keeps the plain name, so single-seed runs stay reusable.
+            run = out / (f"offripp_n{size}" if seed == config.seed else f"offripp_n{size}_seed{seed}")
+            training = config.replace(seed=seed).offripp_config()
+            if not _reusable(run / "model.pt", training):
+                subset = lambda epoch, n=size, s=seed: _first(dataset_sequences(dataset, epoch, s, shuffle=False), n)  # noqa: E731
+                train_offripp(training, subset, run, transitions, progress, {"path": str(dataset_dir), "episodes": size})
+            models.append((size, seed, f"offripp:{run}"))
+
+    def final_traces(name: str, spec: str) -> list[float]:
+        # One evaluation per method, all on the same seeded instances: adding sizes or seeds
+        # later reuses the evaluations already done.
+        eval_dir = out / "eval" / name
+        eval_config = EvalConfig(methods=[spec], budgets=[budget], episodes=episodes, seed=config.seed, env=env,
+                                 workers=config.workers, pictures=False)
+        if not _reusable(eval_dir / "results.csv", eval_config):
+            evaluate(eval_config, out_dir=eval_dir, progress=progress)
+        return [r.cov_trace for r in read_results_csv(eval_dir / "results.csv")]
+
+    per_model = [(size, seed, *mean_std(final_traces(Path(spec.split(":", 1)[1]).name, spec)))
+                 for size, seed, spec in models]
+    curve = []
+    for size in sorted(set(sizes)):
+        runs = [run for run in per_model if run[0] == size]
+        spread = mean_std([run[2] for run in runs])
+        curve.append((size, spread[0], runs[0][3] if len(runs) == 1 else spread[1], len(runs)))
+    raor = mean_std(final_traces("raor", config.raor))
     from offripp.eval.plots import plot_datasize
 
-    png = plot_datasize(curve, raor, out / "datasize.png", budget=budget)
+    png = plot_datasize([point[:3] for point in curve], raor, out / "datasize.png", budget=budget,
+                        error="std over instances" if len(seeds) == 1 else f"std over {len(seeds)} training seeds")
     with (out / "datasize.csv").open("w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["episodes", "mean_cov_trace", "std_cov_trace"])
+        writer.writerow(["episodes", "mean_cov_trace", "std_cov_trace", "seeds"])
         writer.writerows(curve)
-        writer.writerow(["raor", *raor])
+        writer.writerow(["raor", *raor, ""])
+    _write_records(out / "datasize_runs.csv",
+                   [{"episodes": size, "seed": seed, "mean_cov_trace": mean, "std_cov_trace": std}
+                    for size, seed, mean, std in per_model])
     return png
 
 
