@@ -133,3 +133,20 @@ def test_algos_select_the_trained_rows(tmp_path):
     text = reproduce_table1(config, tmp_path, progress=False).read_text()
     assert "| BC |" in text and "| OffRIPP |" not in text and "Offline Trained" not in text
     assert not (tmp_path / "runs" / "greedy" / "offripp").exists()
+
+
+def test_trainings_in_worker_processes_give_the_same_models(table, tmp_path):
+    import torch
+
+    from offripp.nets.checkpoint import load_checkpoint
+
+    out, _ = table
+    parallel = tmp_path / "parallel"
+    reproduce_table1(TINY.replace(workers=2), parallel, progress=False)
+    for algo in ("offripp", "bc", "ppo-offline"):
+        here = load_checkpoint(out / "runs" / "greedy" / algo / "model.pt")["model"]
+        there = load_checkpoint(parallel / "runs" / "greedy" / algo / "model.pt")["model"]
+        assert here.keys() == there.keys()
+        for key in here:
+            assert torch.equal(here[key], there[key]), (algo, key)
+    assert (parallel / "table1.md").read_text() == (out / "table1.md").read_text()

@@ -18,9 +18,12 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from tqdm.auto import tqdm
 
 from offripp.algos.bc import BCConfig, bc_preset, train_bc
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
@@ -115,19 +118,24 @@ def _reusable(artifact: Path, config: ConfigBase) -> bool:
     return True
 
 
-def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:
+def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
+    """The training config of ``algo`` in this reproduction."""
     from offripp.algos.ppo import ppo_preset
+
+    if algo == "offripp":
+        return config.offripp_config()
+    if algo == "bc":
+        return config.bc_config()
+    # offline PPO: one pass, every PPO batch is already used for 8 epochs
+    return ppo_preset("reference").replace(seed=config.seed, threads=config.threads)
+
+
+def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:
     from offripp.algos.ppo_offline import train_ppo_offline
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
 
-    algo_config: ConfigBase
-    if algo == "offripp":
-        algo_config = config.offripp_config()
-    elif algo == "bc":
-        algo_config = config.bc_config()
-    else:  # offline PPO: one pass, every PPO batch is already used for 8 epochs
-        algo_config = ppo_preset("reference").replace(seed=config.seed, threads=config.threads)
+    algo_config = _algo_config(algo, config)
     model = run_dir / "model.pt"
     if _reusable(model, algo_config):
         return model
@@ -140,6 +148,25 @@ def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig,
     if algo == "bc":
         return train_bc(algo_config, episodes, run_dir, dataset.num_transitions, progress, metadata)
     return train_ppo_offline(algo_config, episodes, run_dir, dataset.num_transitions, 1.0, progress, metadata)
+
+
+def _train_all(trainings: list[tuple[str, Path, Path]], config: ReproduceConfig, progress: bool) -> None:
+    """Train every (algo, dataset, run folder) not trained yet. Each training uses
+    ``config.threads`` threads, so with several workers (``config.workers``, 0 = one per core)
+    the trainings run side by side in worker processes, one per core, each with a progress bar
+    of its own turned off; the models are the same as when trained one after the other."""
+    from offripp.parallel import run_tasks
+
+    trainings = [t for t in trainings if not _reusable(t[2] / "model.pt", _algo_config(t[0], config))]
+    count = min(config.workers or os.cpu_count() or 1, len(trainings))
+    if count <= 1:
+        for algo, dataset_dir, run_dir in trainings:
+            _train(algo, dataset_dir, run_dir, config, progress)
+        return
+    tasks = [(algo, dataset_dir, run_dir, config, False) for algo, dataset_dir, run_dir in trainings]
+    with tqdm(total=len(tasks), desc=f"train ({count} processes)", unit="model", disable=not progress) as bar:
+        for _ in run_tasks(_train, tasks, count):
+            bar.update(1)
 
 
 def _write_records(path: Path, records: list[dict[str, Any]], columns: list[str] | None = None) -> None:
@@ -167,6 +194,7 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
         resolve_behaviour(behaviour, 0)  # fail early if a behaviour policy is not shipped
 
     methods: dict[str, str] = {}  # table row key -> method spec
+    trainings = []
     for behaviour in config.behaviours:
         dataset_dir = out / "datasets" / behaviour
         collect(CollectConfig(behaviour=behaviour, episodes=config.dataset_episodes, seed=config.seed,
@@ -174,8 +202,10 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
                               workers=config.workers), dataset_dir, progress=progress)
         for algo in config.algos:
             run_dir = out / "runs" / behaviour / algo
-            _train(algo, dataset_dir, run_dir, config, progress)
+            trainings.append((algo, dataset_dir, run_dir))
             methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
+    _train_all(trainings, config, progress)
+    for behaviour in config.behaviours:
         if behaviour == "medium":
             # The medium behaviour mixes checkpoints: its row pools each of them on the instances.
             from offripp.data.collect import medium_checkpoints
