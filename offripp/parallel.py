@@ -44,6 +44,19 @@ def single_threaded_children() -> Iterator[None]:
                 os.environ[name] = value
 
 
+def connect_ray(ray_address: str) -> Any:
+    """The ``ray`` module, connected to ``ray_address`` ('auto', an address, or 'local' for a
+    local cluster) unless already connected; its workers get one BLAS/OpenMP thread each."""
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--ray needs the optional extra: pip install 'offripp[ray]'") from None
+    if not ray.is_initialized():
+        ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
+                 runtime_env={"env_vars": {name: "1" for name in _THREAD_VARIABLES}})
+    return ray
+
+
 def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], workers: int = 0,
               ray_address: str | None = None) -> Iterator[Any]:
     """Yield ``fn(*task)`` for every task, in completion order.
@@ -54,13 +67,7 @@ def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], workers: int = 0,
     if not tasks:
         return
     if ray_address:
-        try:
-            import ray
-        except ImportError:
-            raise RuntimeError("--ray needs the optional extra: pip install 'offripp[ray]'") from None
-        if not ray.is_initialized():
-            ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
-                     runtime_env={"env_vars": {name: "1" for name in _THREAD_VARIABLES}})
+        ray = connect_ray(ray_address)
         remote = ray.remote(num_cpus=1)(fn)
         pending = [remote.remote(*task) for task in tasks]
         while pending:
@@ -112,13 +119,7 @@ class TaskPool:
         self.ray_address = ray_address
         self._pool: ProcessPoolExecutor | None = None
         if ray_address:
-            try:
-                import ray
-            except ImportError:
-                raise RuntimeError("--ray needs the optional extra: pip install 'offripp[ray]'") from None
-            if not ray.is_initialized():
-                ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
-                         runtime_env={"env_vars": {name: "1" for name in _THREAD_VARIABLES}})
+            ray = connect_ray(ray_address)
             self.size = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         else:
             self.size = workers or os.cpu_count() or 1
