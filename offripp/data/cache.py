@@ -136,6 +136,8 @@ def load_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, n
 def cached_pieces(arrays: dict[str, np.ndarray], cache: dict[str, np.ndarray],
                   order: Sequence[int]) -> Iterator[dict[str, np.ndarray]]:
     """Episode pieces (exactly what the reader's replay builds) from a shard and its cache."""
+    from offripp.data.reader import episode_piece_rest
+
     node_offsets, step_offsets, state_offsets = arrays["node_offsets"], arrays["step_offsets"], cache["state_offsets"]
     for j in order:
         n0, n1 = node_offsets[j], node_offsets[j + 1]
@@ -148,20 +150,11 @@ def cached_pieces(arrays: dict[str, np.ndarray], cache: dict[str, np.ndarray],
         current = np.empty(T + 1, np.int64)
         current[0] = 1
         current[1:] = arrays["node"][s0:s1]
-        done = np.zeros(T, np.bool_)
-        done[-1] = True
-        terminal = np.zeros(T, np.bool_)
-        terminal[-1] = arrays["terminated"][j]
         yield {
             "node_features": node_features, "budget_feature": cache["budget_feature"][r0:r1, :n, None].copy(),
             "current": current, "neighbor_slots": cache["neighbor_slots"][r0:r1].astype(np.int64),
             "action_mask": cache["action_mask"][r0:r1].copy(),
-            "pos_encoding": arrays["pos_encoding"][n0:n1].astype(np.float32)[None], "size": np.array([n]),
-            "state_row": np.arange(T), "next_row": np.arange(1, T + 1), "pos_id": np.zeros(T, np.int64),
-            "action": arrays["action"][s0:s1].astype(np.int64), "reward": arrays["reward"][s0:s1].astype(np.float32),
-            "done": done, "terminal": terminal,
-            "behaviour_probs": arrays["behaviour_probs"][s0:s1].astype(np.float32),
-            "has_probs": np.full(T, bool(arrays["has_probs"][j])),
-            "episode_index": np.full(T, int(arrays["episode_index"][j]), np.int64),
-            "step": np.arange(T, dtype=np.int64),
+            **episode_piece_rest(arrays["pos_encoding"][n0:n1], arrays["action"][s0:s1], arrays["reward"][s0:s1],
+                                 arrays["behaviour_probs"][s0:s1], arrays["has_probs"][j],
+                                 arrays["episode_index"][j], arrays["terminated"][j]),
         }

@@ -279,18 +279,28 @@ def _episode_arrays(episode: EpisodeData, verify_encoding: bool) -> dict[str, np
         row += 1
 
     _replay(episode, visit, verify_encoding)
+    return {"node_features": node_features, "budget_feature": budget, "current": current,
+            "neighbor_slots": slots, "action_mask": mask,
+            **episode_piece_rest(episode.pos_encoding, episode.action, episode.reward, episode.behaviour_probs,
+                                 episode.has_probs, episode.index, episode.terminated)}
+
+
+def episode_piece_rest(pos_encoding: np.ndarray, action: np.ndarray, reward: np.ndarray,
+                       behaviour_probs: np.ndarray, has_probs: bool, index: int,
+                       terminated: bool) -> dict[str, np.ndarray]:
+    """Everything of an episode's pool piece but its state arrays: the encoding, the row
+    indices of s_t and s_{t+1}, and the transitions (shared by the replay and the state cache)."""
+    T = len(action)
     done = np.zeros(T, np.bool_)
     done[-1] = True
     terminal = np.zeros(T, np.bool_)
-    terminal[-1] = episode.terminated
+    terminal[-1] = terminated
     return {
-        "node_features": node_features, "budget_feature": budget, "current": current,
-        "neighbor_slots": slots, "action_mask": mask,
-        "pos_encoding": episode.pos_encoding.astype(np.float32)[None], "size": np.array([n]),
+        "pos_encoding": pos_encoding.astype(np.float32)[None], "size": np.array([len(pos_encoding)]),
         "state_row": np.arange(T), "next_row": np.arange(1, T + 1), "pos_id": np.zeros(T, np.int64),
-        "action": episode.action.astype(np.int64), "reward": episode.reward.astype(np.float32),
-        "done": done, "terminal": terminal, "behaviour_probs": episode.behaviour_probs.astype(np.float32),
-        "has_probs": np.full(T, episode.has_probs), "episode_index": np.full(T, episode.index, np.int64),
+        "action": action.astype(np.int64), "reward": reward.astype(np.float32),
+        "done": done, "terminal": terminal, "behaviour_probs": behaviour_probs.astype(np.float32),
+        "has_probs": np.full(T, bool(has_probs)), "episode_index": np.full(T, int(index), np.int64),
         "step": np.arange(T, dtype=np.int64),
     }
 
