@@ -444,6 +444,9 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     table.add_argument("--behaviours", nargs="+", help="datasets to use (default: the preset's)")
     table.add_argument("--algos", nargs="+", choices=["offripp", "bc", "ppo-offline"],
                        help="offline algorithms to train (default: all three)")
+    table.add_argument("--seeds", nargs="+", type=int,
+                       help="training seeds of the learned rows: one model per seed, cells pool them and show "
+                            "the range of the per-seed means (default: the config's seed)")
     table.add_argument("--out", type=Path, default=Path("runs/table1"), help="output folder")
     table.add_argument("--quiet", action="store_true", help="no progress bars")
     table.set_defaults(func=_cmd_reproduce_table1)
@@ -485,6 +488,8 @@ def _cmd_reproduce_table1(args: argparse.Namespace) -> int:
         config = config.replace(behaviours=list(args.behaviours))
     if args.algos:
         config = config.replace(algos=list(args.algos))
+    if args.seeds:
+        config = config.replace(training_seeds=list(args.seeds))
     path = reproduce_table1(config, args.out, progress=not args.quiet)
     print(path.read_text())
     print(f"wrote {path} and {path.with_suffix('.csv')}")

@@ -150,3 +150,35 @@ def test_trainings_in_worker_processes_give_the_same_models(table, tmp_path):
         for key in here:
             assert torch.equal(here[key], there[key]), (algo, key)
     assert (parallel / "table1.md").read_text() == (out / "table1.md").read_text()
+
+
+def test_several_training_seeds_pool_into_one_cell(tmp_path):
+    """Seed 0 reuses the single-seed models; seed 1 trains its own; the cell pools both
+    models' instances and reports each seed's mean (checked against the per-model results)."""
+    from offripp.eval.runner import mean_std, read_results_csv
+
+    seeded = tmp_path / "seeded"
+    single = TINY.replace(algos=["offripp"], budgets=[3.0])
+    reproduce_table1(single, seeded, progress=False)
+    model = seeded / "runs" / "greedy" / "offripp" / "model.pt"
+    before = model.stat().st_mtime_ns
+    config = single.replace(training_seeds=[0, 1])
+    text = reproduce_table1(config, seeded, progress=False).read_text()
+    assert model.stat().st_mtime_ns == before
+    assert (seeded / "runs" / "greedy" / "offripp_seed1" / "model.pt").is_file()
+    assert "2 training seeds (0, 1)" in text
+    with (seeded / "table1.csv").open() as handle:
+        rows = [r for r in csv.DictReader(handle) if r["model"] == "OffRIPP"]
+    for row in rows:
+        budget = float(row["budget"])
+        per_seed = [[r.cov_trace for r in read_results_csv(seeded / "eval" / name / "results.csv")
+                     if r.budget == budget] for name in ("greedy__offripp", "greedy__offripp_seed1")]
+        assert int(row["instances"]) == 2 * single.eval_episodes and row["seeds"] == "2"
+        assert float(row["mean_cov_trace"]) == pytest.approx(mean_std(per_seed[0] + per_seed[1])[0])
+        means = dict(part.split(":") for part in row["seed_means"].split(";"))
+        assert float(means["0"]) == pytest.approx(mean_std(per_seed[0])[0], abs=1e-4)
+        assert float(means["1"]) == pytest.approx(mean_std(per_seed[1])[0], abs=1e-4)
+    behaviour = [r for r in csv.DictReader((seeded / "table1.csv").open()) if r["model"] == "Greedy Planning"]
+    assert all(r["seeds"] == "" for r in behaviour)
+    with pytest.raises(Exception, match="duplicates"):
+        TINY.replace(training_seeds=[1, 1]).validate()

@@ -3,7 +3,8 @@
 ``offripp reproduce table1 --preset quick|paper --out DIR``:
 
 1. collect (or reuse) one dataset per behaviour into ``DIR/datasets/<behaviour>``;
-2. train OffRIPP, BC and offline PPO on each into ``DIR/runs/<behaviour>/<algo>``;
+2. train OffRIPP, BC and offline PPO on each into ``DIR/runs/<behaviour>/<algo>`` (with
+   several training seeds, ``<algo>_seed<S>`` for the seeds other than the config's);
 3. evaluate every trained model, the behaviour itself, greedy planning and RAOr on the same
    seeded instances at every budget (``DIR/eval``);
 4. write ``DIR/table1.md`` and ``DIR/table1.csv`` in the paper's layout (mean ± std of final
@@ -52,10 +53,15 @@ class ReproduceConfig(ConfigBase):
     budgets: list[float] = field(default_factory=lambda: [6.0, 8.0, 10.0])
     raor: str = "raor"
     seed: int = 0
+    # Training seeds of the learned rows (network initialisation, episode order); empty = [seed].
+    # Datasets and evaluation instances always use ``seed``.
+    training_seeds: list[int] = field(default_factory=list)
     threads: int = 1
     workers: int = 0
 
     def validate(self) -> None:
+        if len(set(self.training_seeds)) != len(self.training_seeds):
+            raise ConfigError(f"ReproduceConfig.training_seeds has duplicates: {self.training_seeds}")
         if not self.behaviours:
             raise ConfigError("ReproduceConfig.behaviours must name at least one behaviour")
         unknown = [algo for algo in self.algos if algo not in ALGOS]
@@ -67,6 +73,15 @@ class ReproduceConfig(ConfigBase):
         self.env.validate()
         self.offripp.validate()
         self.bc.validate()
+
+    def seeds(self) -> list[int]:
+        """The training seeds of the learned rows."""
+        return list(self.training_seeds) or [self.seed]
+
+    def run_name(self, algo: str, seed: int) -> str:
+        """Folder name of one trained model: the plain algo name for the config's own seed (so
+        single-seed reproductions stay reusable), ``<algo>_seed<S>`` for the others."""
+        return algo if seed == self.seed else f"{algo}_seed{seed}"
 
     def offripp_config(self, **changes: Any) -> OffRIPPConfig:
         """The OffRIPP training config with this reproduction's seed and threads."""
@@ -150,20 +165,20 @@ def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig,
     return train_ppo_offline(algo_config, episodes, run_dir, dataset.num_transitions, 1.0, progress, metadata)
 
 
-def _train_all(trainings: list[tuple[str, Path, Path]], config: ReproduceConfig, progress: bool) -> None:
-    """Train every (algo, dataset, run folder) not trained yet. Each training uses
-    ``config.threads`` threads, so with several workers (``config.workers``, 0 = one per core)
-    the trainings run side by side in worker processes, one per core, each with a progress bar
-    of its own turned off; the models are the same as when trained one after the other."""
+def _train_all(trainings: list[tuple[str, Path, Path, ReproduceConfig]], workers: int, progress: bool) -> None:
+    """Train every (algo, dataset, run folder, config with the training seed) not trained yet.
+    Each training uses its config's threads, so with several ``workers`` (0 = one per core) the
+    trainings run side by side in worker processes, one per core, each with a progress bar of
+    its own turned off; the models are the same as when trained one after the other."""
     from offripp.parallel import run_tasks
 
-    trainings = [t for t in trainings if not _reusable(t[2] / "model.pt", _algo_config(t[0], config))]
-    count = min(config.workers or os.cpu_count() or 1, len(trainings))
+    trainings = [t for t in trainings if not _reusable(t[2] / "model.pt", _algo_config(t[0], t[3]))]
+    count = min(workers or os.cpu_count() or 1, len(trainings))
     if count <= 1:
-        for algo, dataset_dir, run_dir in trainings:
+        for algo, dataset_dir, run_dir, config in trainings:
             _train(algo, dataset_dir, run_dir, config, progress)
         return
-    tasks = [(algo, dataset_dir, run_dir, config, False) for algo, dataset_dir, run_dir in trainings]
+    tasks = [(algo, dataset_dir, run_dir, config, False) for algo, dataset_dir, run_dir, config in trainings]
     with tqdm(total=len(tasks), desc=f"train ({count} processes)", unit="model", disable=not progress) as bar:
         for _ in run_tasks(_train, tasks, count):
             bar.update(1)
@@ -201,10 +216,12 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
                               env=config.env, episodes_per_shard=config.episodes_per_shard,
                               workers=config.workers), dataset_dir, progress=progress)
         for algo in config.algos:
-            run_dir = out / "runs" / behaviour / algo
-            trainings.append((algo, dataset_dir, run_dir))
-            methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
-    _train_all(trainings, config, progress)
+            for seed in config.seeds():
+                name = config.run_name(algo, seed)
+                run_dir = out / "runs" / behaviour / name
+                trainings.append((algo, dataset_dir, run_dir, config.replace(seed=seed)))
+                methods[f"{behaviour}/{name}"] = _method_spec(algo, run_dir)
+    _train_all(trainings, config.workers, progress)
     for behaviour in config.behaviours:
         if behaviour == "medium":
             # The medium behaviour mixes checkpoints: its row pools each of them on the instances.
@@ -230,13 +247,23 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
 
 
 def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path) -> Path:
-    """table1.md and table1.csv in the paper's layout (dataset blocks, then solvers)."""
+    """table1.md and table1.csv in the paper's layout (dataset blocks, then solvers).
+
+    A learned row with several training seeds pools the instances of all its models (mean ±
+    std over them, as a single-seed cell) and adds the range of the per-seed means in
+    brackets; the CSV has each seed's mean."""
     from offripp.eval.runner import mean_std
 
     groups: dict[tuple[str, str, float], list[float]] = {}
+    per_seed: dict[tuple[str, str, float], dict[int, list[float]]] = {}
     for key, row in rows:
         parts = key.split("/")
         block, name = parts[0], parts[1]
+        algo, _, seed_text = name.partition("_seed")
+        if algo in ALGOS:
+            seed = int(seed_text) if seed_text else config.seed
+            name = algo
+            per_seed.setdefault((block, name, row.budget), {}).setdefault(seed, []).append(row.cov_trace)
         groups.setdefault((block, name, row.budget), []).append(row.cov_trace)
     budgets = list(config.budgets)
     lines = ["| Model | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |",
@@ -251,9 +278,16 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
                 cells.append("-")
                 continue
             mean, std = mean_std(values)
-            cells.append(f"{mean:.2f} ± {std:.2f}")
+            seeds = per_seed.get((block, name, float(budget)), {})
+            seed_means = {seed: mean_std(traces)[0] for seed, traces in sorted(seeds.items())}
+            cell = f"{mean:.2f} ± {std:.2f}"
+            if len(seed_means) > 1:
+                cell += f" [{min(seed_means.values()):.2f}-{max(seed_means.values()):.2f}]"
+            cells.append(cell)
             csv_rows.append({"dataset": block, "model": label, "budget": budget, "mean_cov_trace": mean,
-                             "std_cov_trace": std, "instances": len(values)})
+                             "std_cov_trace": std, "instances": len(values), "seeds": len(seed_means) or "",
+                             "seed_means": ";".join(f"{seed}:{value:.4f}" for seed, value in seed_means.items()),
+                             "std_of_seed_means": mean_std(seed_means.values())[1] if seed_means else ""})
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
 
     for behaviour in config.behaviours:
@@ -266,10 +300,15 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
     add("solver", "greedy", "Greedy Planning")
     add("solver", "raor", f"RAOr ({config.raor})")
     header = (f"Final Tr(P), mean ± std over {config.eval_episodes} instances per budget (lower is better); "
-              f"datasets of {config.dataset_episodes} episodes on {config.env.num_nodes}-node graphs.\n\n")
+              f"datasets of {config.dataset_episodes} episodes on {config.env.num_nodes}-node graphs.")
+    if len(config.seeds()) > 1:
+        header += (f" Learned rows pool {len(config.seeds())} training seeds ({', '.join(map(str, config.seeds()))}): "
+                   "mean ± std over all their instances, [lowest-highest per-seed mean].")
+    header += "\n\n"
     (out / "table1.md").write_text(header + "\n".join(lines) + "\n")
     _write_records(out / "table1.csv", csv_rows,
-                   ["dataset", "model", "budget", "mean_cov_trace", "std_cov_trace", "instances"])
+                   ["dataset", "model", "budget", "mean_cov_trace", "std_cov_trace", "instances", "seeds",
+                    "seed_means", "std_of_seed_means"])
     (out / "table1.json").write_text(json.dumps(csv_rows, indent=1))
     return out / "table1.md"
 
