@@ -435,14 +435,14 @@ def test_user_planner_behaviour(tmp_path, monkeypatch):
 
 
 def test_mixed_graph_sizes_are_padded_with_node_valid(tiny, tmp_path):
-    from offripp.data.reader import _carry_piece, _concat_pieces, _episode_arrays, _gather
+    from offripp.data.reader import _carry_piece, _concat_pieces, _gather, episode_arrays
     from offripp.data.sequences import EpisodeSequence, make_sequence_batch
 
     small = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2,
                           env=EnvConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)
     collect(small, tmp_path / "small", progress=False)
     episodes = list(OfflineDataset(tiny).iter_episodes(shards=[0]))[:2] + list(OfflineDataset(tmp_path / "small").iter_episodes())
-    pieces = [_episode_arrays(e, verify_encoding=False) for e in episodes]
+    pieces = [episode_arrays(e, verify_encoding=False) for e in episodes]
     pool = _concat_pieces(pieces)
     count = len(pool["action"])
     batch = _gather(pool, np.arange(count))

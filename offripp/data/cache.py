@@ -57,14 +57,14 @@ def has_cache(directory: str | Path, entry: dict[str, Any]) -> bool:
 def build_shard_cache(directory: str, entry: dict[str, Any], env_config: dict[str, Any]) -> dict[str, Any]:
     """Replay shard ``entry`` (every check of the replay, checksum verified) and write its
     state cache atomically; returns {"shard", "bytes", "states"} (a picklable task)."""
-    from offripp.data.reader import _check_shapes, _episode_arrays, _episodes_of_shard
+    from offripp.data.reader import check_shard_shapes, episode_arrays, episodes_of_shard
 
     config = EnvConfig.from_dict(env_config)
     shard_file = Path(directory) / entry["file"]
     arrays = load_shard(Path(directory), entry, verify=True)
-    _check_shapes(arrays, config.k, shard_file)
-    pieces = [_episode_arrays(episode, verify_encoding=False)
-              for episode in _episodes_of_shard(arrays, config, str(shard_file))]
+    check_shard_shapes(arrays, config.k, shard_file)
+    pieces = [episode_arrays(episode, verify_encoding=False)
+              for episode in episodes_of_shard(arrays, config, str(shard_file))]
     n_max = max(piece["node_features"].shape[1] for piece in pieces)
     states = sum(len(piece["current"]) for piece in pieces)
     gp = np.zeros((states, n_max, 2), np.float32)

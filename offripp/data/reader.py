@@ -210,8 +210,11 @@ def _replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:
             raise DatasetError(f"{where}: replayed final {name} {replayed!r} differs from the stored {stored!r}")
 
 
-def _episodes_of_shard(arrays: dict[str, np.ndarray], env_config: EnvConfig, source: str,
-                       order: Iterable[int] | None = None) -> Iterator[EpisodeData]:
+def episodes_of_shard(arrays: dict[str, np.ndarray], env_config: EnvConfig, source: str,
+                      order: Iterable[int] | None = None) -> Iterator[EpisodeData]:
+    """The episodes of one loaded shard (``order``: their positions in it, default all) as
+    :class:`EpisodeData`; ``source`` names the shard in errors. Used by the replay and by
+    the state cache (:mod:`offripp.data.cache`)."""
     no, fo, so, mo = (arrays[key] for key in ("node_offsets", "field_offsets", "step_offsets",
                                                 "measurement_offsets"))
     for j in (range(len(arrays["episode_index"])) if order is None else order):
@@ -236,7 +239,7 @@ def _episodes_of_shard(arrays: dict[str, np.ndarray], env_config: EnvConfig, sou
             remaining_budget=float(arrays["remaining_budget"][j]), env_config=env_config, source=source)
 
 
-def _check_shapes(arrays: dict[str, np.ndarray], k: int, path: Path) -> None:
+def check_shard_shapes(arrays: dict[str, np.ndarray], k: int, path: Path) -> None:
     """Shape checks that format.check_shard_structure leaves out (trailing dimensions)."""
     for key, shape in (("node_coords", (2,)), ("pos_encoding", (POS_ENCODING_DIM,)), ("field_means", (2,)),
                        ("field_sigmas", (2,)), ("behaviour_probs", (k,)), ("measurement_points", (2,))):
@@ -258,7 +261,7 @@ _STATE_KEYS = ("node_features", "budget_feature", "current", "neighbor_slots", "
 _TRANSITION_KEYS = ("action", "reward", "done", "terminal", "behaviour_probs", "has_probs", "episode_index", "step")
 
 
-def _episode_arrays(episode: EpisodeData, verify_encoding: bool) -> dict[str, np.ndarray]:
+def episode_arrays(episode: EpisodeData, verify_encoding: bool) -> dict[str, np.ndarray]:
     """States s_0 ... s_T of a replayed episode as stacked arrays, plus its transitions."""
     T, n, k = len(episode.action), episode.num_nodes, episode.env_config.k
     node_features = np.empty((T + 1, n, 4), np.float32)
@@ -315,7 +318,7 @@ def _rebuild_shard(directory: str, entry: dict[str, Any], env_config: dict[str, 
     path = Path(directory) / entry["file"]
     config = EnvConfig.from_dict(env_config)
     arrays = load_shard(Path(directory), entry, verify=verify)
-    _check_shapes(arrays, config.k, path)
+    check_shard_shapes(arrays, config.k, path)
     if use_cache and verify_encoding:
         raise ValueError("verify_encoding=True replays every episode; it cannot use the state cache")
     cached = cache_path(directory, entry).is_file()
@@ -323,7 +326,7 @@ def _rebuild_shard(directory: str, entry: dict[str, Any], env_config: dict[str, 
         raise DatasetError(f"{cache_path(directory, entry)}: no state cache (run `offripp dataset cache {directory}`)")
     if cached and use_cache is not False and not verify_encoding:
         return list(cached_pieces(arrays, load_cache(directory, entry, arrays, config.k), order))
-    return [_episode_arrays(episode, verify_encoding) for episode in _episodes_of_shard(arrays, config, str(path), order)]
+    return [episode_arrays(episode, verify_encoding) for episode in episodes_of_shard(arrays, config, str(path), order)]
 
 
 def _pad_nodes(array: np.ndarray, n: int) -> np.ndarray:
@@ -494,14 +497,14 @@ class OfflineDataset:
         entry = self._select([entry])[0]
         path = self.directory / entry["file"]
         arrays = load_shard(self.directory, entry, verify=self.verify)
-        _check_shapes(arrays, self.config.env.k, path)
+        check_shard_shapes(arrays, self.config.env.k, path)
         return arrays
 
     def iter_episodes(self, shards: Sequence[int | dict] | None = None) -> Iterator[EpisodeData]:
         """Episodes in episode order (of ``shards``: shard numbers or manifest entries; default all)."""
         for entry in self._select(shards):
             arrays = self.load_shard(entry)
-            yield from _episodes_of_shard(arrays, self.config.env, str(self.directory / entry["file"]))
+            yield from episodes_of_shard(arrays, self.config.env, str(self.directory / entry["file"]))
 
     def episode(self, index: int) -> EpisodeData:
         """Episode ``index`` (loads its shard)."""
@@ -510,7 +513,7 @@ class OfflineDataset:
             if entry["shard"] == shard:
                 arrays = self.load_shard(entry)
                 j = int(index) - entry["episodes"][0]
-                return next(_episodes_of_shard(arrays, self.config.env, str(self.directory / entry["file"]), [j]))
+                return next(episodes_of_shard(arrays, self.config.env, str(self.directory / entry["file"]), [j]))
         raise IndexError(f"episode {index} is not in a finished shard of {self.directory}")
 
     def _rebuilt_pieces(self, shards, shuffle: bool, rng: np.random.Generator, verify_encoding: bool,
@@ -810,11 +813,11 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
         path = directory / entry["file"]
         try:
             arrays = load_shard(directory, entry, verify=True)
-            _check_shapes(arrays, config.env.k, path)
+            check_shard_shapes(arrays, config.env.k, path)
             if has_cache(directory, entry):
                 load_cache(directory, entry, arrays, config.env.k)
             if replay:
-                for episode in _episodes_of_shard(arrays, config.env, str(path)):
+                for episode in episodes_of_shard(arrays, config.env, str(path)):
                     _replay(episode, lambda obs: None, verify_encoding=True)
         except DatasetError as err:
             problems.append(str(err))
