@@ -183,3 +183,32 @@ def test_validate_method_rejects_early(user_module):
         validate_method(f"{user_module}:NotAPlanner")
     with pytest.raises(UnknownMethodError):
         validate_method("nope")
+
+
+def test_random_planner_plays_feasible_reproducible_episodes():
+    """Only unmasked slots, the budget never negative, the same moves for the same seed
+    (reseeded at every reset), other moves for another seed."""
+    import numpy as np
+
+    from offripp.envs.light.env import LightIntensityEnv
+
+    def play(seed: int) -> list[int]:
+        env = LightIntensityEnv(num_nodes=40, budget_range=(3.0, 3.0))
+        planner = make_planner("random", seed=seed)
+        obs, _ = env.reset(seed=5)
+        planner.reset(obs, env)
+        moves, done = [], False
+        while not done:
+            slot = planner.act(obs)
+            assert obs["action_mask"][slot] > 0
+            moves.append(slot)
+            obs, _, terminated, truncated, _ = env.step(slot)
+            assert env.remaining_budget >= 0
+            done = terminated or truncated
+        planner.reset(obs, env)  # a second episode with the same planner starts alike
+        return moves
+
+    first = play(1)
+    assert play(1) == first
+    assert play(2) != first
+    assert len(set(first)) > 1 and np.all(np.asarray(first) >= 0)

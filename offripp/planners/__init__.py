@@ -3,6 +3,7 @@
 Method specs (used by ``offripp evaluate --methods`` and later ``collect --behaviour``):
 
 * ``greedy`` - greedy entropy planning;
+* ``random`` - a uniformly random feasible slot (a floor; seeded per episode);
 * ``raor`` or ``raor:iterations=200,horizon=...`` - randomised anytime orienteering with
   keyword overrides;
 * ``catnipp:PATH`` or ``catnipp:path=PATH,mode=sample`` - a trained CAtNIPP checkpoint;
@@ -20,6 +21,7 @@ from typing import Any, Callable
 
 from offripp.planners.base import Planner
 from offripp.planners.greedy import GreedyPlanner
+from offripp.planners.random import RandomPlanner
 from offripp.planners.raor import RAOrPlanner
 
 PlannerFactory = Callable[..., Planner]
@@ -101,6 +103,7 @@ def validate_method(spec: str) -> None:
 
 register_planner("greedy", GreedyPlanner)
 register_planner("raor", RAOrPlanner)
+register_planner("random", RandomPlanner)
 
 
 def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int | None = None, **options: Any) -> Planner:
@@ -133,5 +136,5 @@ def _bc(path: str, mode: str = "greedy", seed: int = 0) -> Planner:
 register_planner("offripp", _offripp)
 register_planner("bc", _bc)
 
-__all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "make_planner", "register_planner", "available_planners",
+__all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "RandomPlanner", "make_planner", "register_planner", "available_planners",
            "UnknownMethodError", "validate_method"]
