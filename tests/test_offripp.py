@@ -118,6 +118,23 @@ def test_td_target_of_a_two_step_episode_by_hand(gamma, terminated):
     assert targets.tolist() == pytest.approx([expected0, expected1], abs=1e-6)
 
 
+def test_double_q_target_values_the_online_choice_with_the_target_network():
+    rewards = torch.tensor([0.3, -0.2])
+    next_target = torch.tensor([[9.0, 2.0, 1.5, -1.0], [8.0, -0.5, 0.7, 0.4]])
+    # The online Q prefers slot 2 of s_1 (allowed) and slot 0 of s_2 (not allowed: slot 1 wins)
+    next_online = torch.tensor([[0.0, 1.0, 3.0, 9.0], [7.0, 0.2, 5.0, 0.1]])
+    next_allowed = torch.tensor([[False, True, True, False], [False, True, False, True]])
+    last_step, done = torch.tensor([False, False]), torch.tensor([False, False])
+    targets = td_targets(rewards, next_target, next_allowed, last_step, done, 1.0, next_online)
+    assert targets.tolist() == pytest.approx([0.3 + 1.5, -0.2 - 0.5], abs=1e-6)
+    # never above Eq. 6's max over the same allowed slots
+    plain = td_targets(rewards, next_target, next_allowed, last_step, done, 1.0)
+    assert torch.all(targets <= plain)
+    nothing = td_targets(torch.tensor([1.0]), torch.tensor([[5.0, 6.0]]), torch.tensor([[False, False]]),
+                         torch.tensor([False]), torch.tensor([False]), 1.0, torch.tensor([[1.0, 2.0]]))
+    assert nothing.tolist() == [1.0]
+
+
 def test_td_target_with_no_allowed_next_slot_does_not_bootstrap():
     targets = td_targets(torch.tensor([1.0]), torch.tensor([[5.0, 6.0]]), torch.tensor([[False, False]]),
                          torch.tensor([True]), torch.tensor([False]), 1.0)
@@ -168,7 +185,12 @@ def _reference_losses(net, target, config, episodes, terminated):
                 probs = [float(p) for p in log_betas[t + 1].detach().exp()]
                 allowed = _reference_allowed(probs, mask, config.tau, config.threshold_rule)
                 values = [float(target_qs[t + 1][j]) for j in range(len(mask)) if allowed[j]]
-                bootstrap = max(values) if values else 0.0
+                if config.target_action == "online":
+                    online = {j: float(qs[t + 1][j]) for j in range(len(mask)) if allowed[j]}
+                    best = max(online, key=lambda j: (online[j], -j)) if online else None
+                    bootstrap = float(target_qs[t + 1][best]) if best is not None else 0.0
+                else:
+                    bootstrap = max(values) if values else 0.0
             y = float(episode.rewards[t]) + config.gamma * bootstrap
             error = qs[t][a] - y
             if config.td_loss == "huber":
@@ -194,10 +216,11 @@ def _nets(seed: int = 0) -> tuple[OffRIPPNet, OffRIPPNet]:
     return net, target
 
 
-@pytest.mark.parametrize("rule,tau,gamma,td_loss", [("relative", 0.3, 1.0, "huber"),
-                                                    ("absolute", 0.08, 0.9, "huber"),
-                                                    ("relative", 0.6, 0.9, "mse")])
-def test_losses_match_a_step_by_step_reference(episodes, rule, tau, gamma, td_loss):
+@pytest.mark.parametrize("rule,tau,gamma,td_loss,target_action", [("relative", 0.3, 1.0, "huber", "target"),
+                                                                  ("absolute", 0.08, 0.9, "huber", "target"),
+                                                                  ("relative", 0.6, 0.9, "mse", "target"),
+                                                                  ("relative", 0.1, 1.0, "huber", "online")])
+def test_losses_match_a_step_by_step_reference(episodes, rule, tau, gamma, td_loss, target_action):
     # A whole episode (its last state is the destination, nothing allowed there), and two
     # prefixes whose last state still has feasible slots: one truncated (must bootstrap), one
     # marked terminated (must not). Lengths differ, so the padding is exercised too.
@@ -205,13 +228,16 @@ def test_losses_match_a_step_by_step_reference(episodes, rule, tau, gamma, td_lo
     terminated = [True, False, True]
     batch = make_sequence_batch(chosen)
     assert batch.terminated.tolist() == terminated
-    config = OffRIPPConfig(tau=tau, threshold_rule=rule, gamma=gamma, td_loss=td_loss)
+    config = OffRIPPConfig(tau=tau, threshold_rule=rule, gamma=gamma, td_loss=td_loss, target_action=target_action)
     net, target = _nets()
     losses = offripp_losses(net, target, config, batch, policy_learning=True)
     nll, td = (value.item() for value in _reference_losses(net, target, config, chosen, terminated))
     assert losses["nll"].item() == pytest.approx(nll, abs=1e-4)
     assert losses["td"].item() == pytest.approx(td, abs=1e-4)
     assert losses["loss"].item() == pytest.approx(td + nll, abs=1e-4)
+    if target_action == "online":  # the two target rules really differ on this batch
+        plain = offripp_losses(net, target, config.replace(target_action="target"), batch, policy_learning=True)
+        assert abs(plain["td"].item() - losses["td"].item()) > 1e-3
     pretrain = offripp_losses(net, target, config, batch, policy_learning=False)
     assert set(pretrain) == {"nll", "loss"}
     assert pretrain["loss"].item() == pytest.approx(nll, abs=1e-4)

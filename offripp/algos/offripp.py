@@ -19,7 +19,9 @@ that deploys the result.
   Masked slots are never allowed; if no slot passes, the arg-max of pi_beta is taken.
 * TD target (Eq. 6): r + gamma * max over allowed a' of Q_target(s', a'), 0 after the
   terminal step; the constraint uses the online pi_beta at s'. Q_target is a copy of the
-  network refreshed every ``target_update_every`` gradient steps.
+  network refreshed every ``target_update_every`` gradient steps. Option
+  ``target_action="online"``: double Q-learning as discrete BCQ (the online Q picks a',
+  Q_target values it).
 * LSTM state: computed by our own network over each episode from its start
   (``CatnippTrunk.forward_sequence``), never taken from the behaviour policy; training
   batches are whole episodes.
@@ -31,7 +33,8 @@ that deploys the result.
 
 Choices the paper leaves open, all in :class:`OffRIPPConfig`: discount (default 1, as the
 reference, on finite episodes), Huber or squared TD loss, reward as logged, whether TD
-gradients reach the trunk (default yes), the relative weight of the two losses.
+gradients reach the trunk (default yes), the relative weight of the two losses, and which
+network picks the next action in the TD target (Eq. 6 as written, or double Q).
 """
 
 from __future__ import annotations
@@ -74,6 +77,10 @@ class OffRIPPConfig(ConfigBase):
     td_loss: str = "huber"  # "huber" or "mse"
     bc_weight: float = 1.0
     td_through_trunk: bool = True
+    # Which network picks a' in the TD target: "target" (Eq. 6 as written: max of the target
+    # Q over the allowed slots) or "online" (double Q-learning, as discrete BCQ: the online Q
+    # picks the allowed a', the target network values it; less overestimation).
+    target_action: str = "target"
     grad_clip: float = 10.0
     seed: int = 0
     threads: int = 0
@@ -86,6 +93,8 @@ class OffRIPPConfig(ConfigBase):
             raise ConfigError(f"OffRIPPConfig.tau must lie in (0, 1), got {self.tau}")
         if self.threshold_rule not in ("absolute", "relative"):
             raise ConfigError("OffRIPPConfig.threshold_rule must be 'absolute' or 'relative'")
+        if self.target_action not in ("target", "online"):
+            raise ConfigError("OffRIPPConfig.target_action must be 'target' (Eq. 6) or 'online' (double Q)")
         if self.td_loss not in ("huber", "mse"):
             raise ConfigError("OffRIPPConfig.td_loss must be 'huber' or 'mse'")
         if not 0.0 <= self.pretrain_fraction < 1.0:
@@ -162,11 +171,19 @@ def constrained_argmax(q: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
 
 
 def td_targets(rewards: torch.Tensor, next_q_target: torch.Tensor, next_allowed: torch.Tensor,
-               last_step: torch.Tensor, terminated: torch.Tensor, gamma: float) -> torch.Tensor:
+               last_step: torch.Tensor, terminated: torch.Tensor, gamma: float,
+               next_q_online: torch.Tensor | None = None) -> torch.Tensor:
     """r_t + gamma * max_{allowed a'} Q_target(s_{t+1}, a') (Eq. 6); no bootstrap after a
     terminal step. ``last_step`` (N,) marks each episode's final decision, ``terminated``
-    (N,) whether that episode ended at the destination (a truncated one bootstraps)."""
-    best_next = next_q_target.masked_fill(~next_allowed, float("-inf")).max(dim=-1).values
+    (N,) whether that episode ended at the destination (a truncated one bootstraps).
+    With ``next_q_online`` (double Q), a' = argmax over the allowed slots of the online Q
+    instead, valued by Q_target."""
+    if next_q_online is None:
+        best_next = next_q_target.masked_fill(~next_allowed, float("-inf")).max(dim=-1).values
+    else:
+        picked = constrained_argmax(next_q_online, next_allowed)
+        best_next = next_q_target.gather(1, picked[:, None])[:, 0]
+        best_next = best_next.masked_fill(~next_allowed.any(dim=-1), float("-inf"))
     best_next = torch.where(torch.isfinite(best_next), best_next, torch.zeros_like(best_next))
     no_bootstrap = last_step & terminated
     return rewards + gamma * torch.where(no_bootstrap, torch.zeros_like(best_next), best_next)
@@ -206,8 +223,9 @@ def offripp_losses(net: OffRIPPNet, target: OffRIPPNet, config: OffRIPPConfig, b
         next_index = torch.cat([next_index[:, 1:], next_index[:, -1:]], dim=1).reshape(-1)
         last_step = (torch.arange(steps, device=valid.device)[None, :] == (batch.lengths[:, None] - 1)).reshape(-1)
         terminated = batch.terminated[:, None].expand(-1, steps).reshape(-1)
+        next_q_online = q.detach()[next_index] if config.target_action == "online" else None
         targets = td_targets(batch.rewards.reshape(-1), q_target[next_index], allowed[next_index],
-                             last_step, terminated, config.gamma)
+                             last_step, terminated, config.gamma, next_q_online)
     q_taken = q.gather(1, actions[:, None])[:, 0]
     error = q_taken[valid] - targets[valid]
     if config.td_loss == "huber":
