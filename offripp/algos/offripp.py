@@ -108,8 +108,12 @@ OFFRIPP_PRESETS: dict[str, OffRIPPConfig] = {
     # Datasets of a few hundred episodes: one epoch of 256-transition batches is ~40 gradient
     # steps, too few for the TD targets to move (the target network would be refreshed once).
     # Smaller batches, a higher learning rate and a faster target refresh give ~450 steps and
-    # ~20 target refreshes in the same compute.
-    "quick": OffRIPPConfig(epochs=3.0, batch_transitions=64, lr=3e-4, target_update_every=20),
+    # ~20 target refreshes in the same compute. TD gradients stop at the Q head: on 300-episode
+    # datasets the TD error through the shared trunk made some seeds unlearn pi_beta (3 seeds
+    # each, on held-out instances: greedy data 40 / 24 / 33 against 61 / 54 / 53 at B = 6/8/10,
+    # medium data a tie; README, "OffRIPP variants").
+    "quick": OffRIPPConfig(epochs=3.0, batch_transitions=64, lr=3e-4, target_update_every=20,
+                           td_through_trunk=False),
 }
 
 
