@@ -13,7 +13,7 @@ export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 {
   echo "date: $(date -Is)"
   echo "host: $(hostname)"
-  echo "cpus: $(nproc)"
+  echo "cpus: $(nproc --all)"
   python3 -c 'import platform; print("python:", platform.python_version())'
   "$OFFRIPP" --version 2>/dev/null || true
   git rev-parse HEAD 2>/dev/null | sed 's/^/commit: /' || true
