@@ -33,7 +33,7 @@ that deploys the result.
 
 Choices the paper leaves open, all in :class:`OffRIPPConfig`: discount (default 1, as the
 reference, on finite episodes), Huber or squared TD loss, reward as logged, whether TD
-gradients reach the trunk (default yes), the relative weight of the two losses, and which
+gradients reach the trunk (default yes; the quick preset: no), the relative weight of the two losses, and which
 network picks the next action in the TD target (Eq. 6 as written, or double Q).
 """
 
