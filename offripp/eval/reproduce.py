@@ -83,6 +83,14 @@ class ReproduceConfig(ConfigBase):
         single-seed reproductions stay reusable), ``<algo>_seed<S>`` for the others."""
         return algo if seed == self.seed else f"{algo}_seed{seed}"
 
+    def split_run_name(self, name: str) -> tuple[str, int | None]:
+        """The inverse of :meth:`run_name`: (algo, training seed), or (name, None) for a
+        table row that is not a trained model (behaviour, solvers)."""
+        algo, _, seed = name.partition("_seed")
+        if algo not in ALGOS:
+            return name, None
+        return algo, int(seed) if seed else self.seed
+
     def offripp_config(self, **changes: Any) -> OffRIPPConfig:
         """The OffRIPP training config with this reproduction's seed and threads."""
         return self.offripp.replace(seed=self.seed, threads=self.threads, **changes)
@@ -150,10 +158,7 @@ def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig,
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
 
-    algo_config = _algo_config(algo, config)
-    model = run_dir / "model.pt"
-    if _reusable(model, algo_config):
-        return model
+    algo_config = _algo_config(algo, config)  # reuse was decided by the caller, _train_all
     dataset = OfflineDataset(dataset_dir)
     metadata = {"path": str(dataset_dir), "behaviour": dataset.behaviour, "episodes": dataset.num_episodes,
                 "transitions": dataset.num_transitions}
@@ -259,10 +264,8 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
     for key, row in rows:
         parts = key.split("/")
         block, name = parts[0], parts[1]
-        algo, _, seed_text = name.partition("_seed")
-        if algo in ALGOS:
-            seed = int(seed_text) if seed_text else config.seed
-            name = algo
+        name, seed = config.split_run_name(name)
+        if seed is not None:
             per_seed.setdefault((block, name, row.budget), {}).setdefault(seed, []).append(row.cov_trace)
         groups.setdefault((block, name, row.budget), []).append(row.cov_trace)
     budgets = list(config.budgets)
