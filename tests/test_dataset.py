@@ -323,6 +323,35 @@ def test_bad_and_incomplete_manifest(tiny_copy):
 
 
 # ----------------------------------------------------------------------------- resume after kill
+def test_resume_refuses_a_behaviour_whose_weights_changed(tmp_path):
+    """A dataset names its behaviour by path; if the file behind the path changes (a new
+    shipped expert), resuming must not mix the two policies' episodes."""
+    from offripp.data.collect import MODELS_DIR, behaviour_weights
+
+    first, second = sorted((MODELS_DIR / "medium").glob("*.pt"))[:2]
+    weights = tmp_path / "policy.pt"
+    shutil.copyfile(first, weights)
+    config = CollectConfig(behaviour=f"catnipp:{weights}", episodes=2, episodes_per_shard=1,
+                           env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
+    out = tmp_path / "data"
+    manifest = collect(config, out, progress=False)
+    import hashlib
+
+    assert manifest["behaviour_weights"] == {"policy.pt": hashlib.sha256(first.read_bytes()).hexdigest()}
+    assert behaviour_weights("greedy") == {}
+    shutil.copyfile(second, weights)
+    with pytest.raises(DatasetError, match=r"other weights .*policy\.pt"):
+        collect(config, out, progress=False)
+    shutil.copyfile(first, weights)  # the original weights: reuse is fine again
+    assert collect(config, out, progress=False)["complete"]
+
+    legacy = read_manifest(out)
+    del legacy["behaviour_weights"]
+    write_manifest(out, legacy)
+    with pytest.warns(UserWarning, match="does not record the behaviour's weights"):
+        collect(config, out, progress=False)
+
+
 KILL = CollectConfig(behaviour="greedy", episodes=200, episodes_per_shard=20, seed=7,
                      env=EnvConfig(num_nodes=100, budget_range=(4.0, 6.0)), workers=1)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,11 +28,11 @@ from tqdm.auto import tqdm
 
 from offripp import __version__
 from offripp.config import ConfigBase, ConfigError, EnvConfig
-from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, read_manifest, shard_name,
-                                 write_manifest, write_shard)
+from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, read_manifest, sha256_file,
+                                 shard_name, write_manifest, write_shard)
 from offripp.envs.light import LightIntensityEnv
 from offripp.parallel import run_tasks
-from offripp.planners import make_planner, validate_method
+from offripp.planners import make_planner, validate_method, weights_path
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "light"
 
@@ -97,6 +98,27 @@ def resolve_behaviour(spec: str, episode: int) -> str:
         paths = medium_checkpoints()
         return f"catnipp:{paths[episode % len(paths)]}"
     return spec
+
+
+def behaviour_weights(spec: str) -> dict[str, str]:
+    """SHA-256 of every weights file the behaviour ``spec`` plays, by file name; empty for a
+    planner without weights files (greedy, RAOr, a user class).
+
+    The manifest keeps it so that resuming or reusing a dataset after the weights behind a
+    name changed (a new shipped expert, a retrained run) is refused instead of silently
+    mixing two policies in one dataset."""
+    specs = ([f"catnipp:{path}" for path in medium_checkpoints()] if spec == "medium"
+             else [resolve_behaviour(spec, 0)])
+    digests: dict[str, str] = {}
+    for one in specs:
+        path = weights_path(one)
+        if path is None:
+            continue
+        files = sorted(path.glob("*.pt")) if path.is_dir() else [path]
+        for file in files:
+            if file.is_file():
+                digests[file.name] = sha256_file(file)
+    return digests
 
 
 # ----------------------------------------------------------------------------- one shard
@@ -253,16 +275,18 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
     validate_method(resolve_behaviour(config.behaviour, 0))
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
+    weights = behaviour_weights(config.behaviour)
     if (out / "manifest.json").exists():
         manifest = read_manifest(out)
         # Compare in JSON form: the manifest holds lists where the config has tuples.
         if manifest.get("config") != json.loads(json.dumps(config.identity())):
             raise DatasetError(f"{out} holds a dataset collected with another configuration; "
                                "use the same options to resume, or another --out")
+        _check_behaviour_weights(out, manifest, weights)
         manifest["shards"] = _verified_shards(out, manifest)
     else:
         manifest = {"format": DATASET_FORMAT, "created_by": f"offripp {__version__}",
-                    "behaviour": config.behaviour, "config": config.identity(),
+                    "behaviour": config.behaviour, "behaviour_weights": weights, "config": config.identity(),
                     "num_shards": config.num_shards, "episodes": config.episodes, "shards": {},
                     "complete": False}
     write_manifest(out, manifest)
@@ -292,6 +316,21 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
     manifest["complete"] = len(manifest["shards"]) == config.num_shards
     write_manifest(out, manifest)
     return manifest
+
+
+def _check_behaviour_weights(directory: Path, manifest: dict[str, Any], weights: dict[str, str]) -> None:
+    """Refuse a dataset whose behaviour's weights files are not the ones behind its name now."""
+    if "behaviour_weights" not in manifest:
+        # Written before offripp recorded weights: nothing to compare against.
+        warnings.warn(f"{directory}: the manifest does not record the behaviour's weights, so offripp "
+                      "cannot check that they are unchanged since it was collected", stacklevel=3)
+        return
+    if manifest["behaviour_weights"] != weights:
+        changed = sorted(name for name in set(manifest["behaviour_weights"]) | set(weights)
+                         if manifest["behaviour_weights"].get(name) != weights.get(name))
+        raise DatasetError(f"{directory} was collected with other weights for behaviour "
+                           f"{manifest['behaviour']!r} (changed: {', '.join(changed)}); collect it again "
+                           "into another --out, or restore those weights")
 
 
 def _shard_size(config: CollectConfig, shard: int) -> int:

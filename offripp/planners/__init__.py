@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+from pathlib import Path
 from typing import Any, Callable
 
 from offripp.planners.base import Planner
@@ -96,6 +97,20 @@ def make_planner(spec: str, seed: int | None = None) -> Planner:
     return planner
 
 
+# Registered methods whose ``path`` option names trained weights (a file or a run folder).
+_WEIGHTS_METHODS = ("catnipp", "bc", "offripp")
+
+
+def weights_path(spec: str) -> Path | None:
+    """The weights file or run folder a learned method spec plays (``catnipp:PATH``,
+    ``bc:path=RUN,...``); None for a method without one (greedy, RAOr, a user class)."""
+    name, _, arg = spec.partition(":")
+    if name not in _WEIGHTS_METHODS or not arg:
+        return None
+    path = _parse_kwargs(arg).get("path") if "=" in arg else arg
+    return Path(str(path)) if path else None
+
+
 def validate_method(spec: str) -> None:
     """Raise UnknownMethodError early (before workers start) for an unusable spec."""
     make_planner(spec)
@@ -123,8 +138,6 @@ def _offripp(path: str, tau: float | None = None, threshold_rule: str | None = N
 
 
 def _bc(path: str, mode: str = "greedy", seed: int = 0) -> Planner:
-    from pathlib import Path
-
     from offripp.planners.catnipp import CatnippPlanner
 
     model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
@@ -137,4 +150,4 @@ register_planner("offripp", _offripp)
 register_planner("bc", _bc)
 
 __all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "RandomPlanner", "make_planner", "register_planner", "available_planners",
-           "UnknownMethodError", "validate_method"]
+           "UnknownMethodError", "validate_method", "weights_path"]
