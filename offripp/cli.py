@@ -541,6 +541,11 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=10, help="evaluation instances per budget")
     p.add_argument("--preset", default="paper", help="OffRIPP training preset: paper (default) or quick")
     p.add_argument("--epochs", type=float, help="passes over the dataset (default: the preset's)")
+    p.add_argument("--seeds", nargs="+", type=int,
+                   help="training seeds: one model per seed and setting, pooled per cell (default 0)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="local worker processes for the trainings and evaluations (0 = one per core, the "
+                        "default; 1 = in-process); the models do not depend on it")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"))
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_sweep)
@@ -554,7 +559,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.epochs is not None:
         training = training.replace(epochs=args.epochs)
     path = sweep_tau(args.dataset, args.taus, args.rules, args.out, budgets=args.budgets, episodes=args.episodes,
-                     config=ReproduceConfig(offripp=training), progress=not args.quiet)
+                     config=ReproduceConfig(offripp=training, workers=args.workers), progress=not args.quiet,
+                     seeds=args.seeds)
     print(path.read_text())
     return 0
 

@@ -181,3 +181,18 @@ def test_cli_unknown_method_lists_known(tmp_path, capsys):
     main(["evaluate", "--methods", "nope", "--quiet", "--out", str(tmp_path / "run")])
     stderr = capsys.readouterr().err
     assert "unknown method 'nope'" in stderr and "greedy" in stderr
+
+
+def test_pool_seeds_hand_computed():
+    """Seed 0: instances 1, 3 (mean 2); seed 1: instance 8. Pooled over the three
+    instances: mean 4, population std sqrt(((1-4)^2 + (3-4)^2 + (8-4)^2) / 3) = sqrt(26/3)."""
+    from offripp.eval.tables import pool_seeds
+
+    cell = pool_seeds({1: [8.0], 0: [1.0, 3.0]})
+    assert cell.mean == pytest.approx(4.0) and cell.std == pytest.approx((26 / 3) ** 0.5)
+    assert cell.instances == 3 and list(cell.seed_means) == [0, 1]
+    assert cell.seed_means == {0: pytest.approx(2.0), 1: pytest.approx(8.0)}
+    assert cell.markdown() == "4.00 ± 2.94 [2.00-8.00]"
+    assert pool_seeds({0: [2.0, 4.0]}).markdown() == "3.00 ± 1.00"  # one seed: no range
+    with pytest.raises(ValueError):
+        pool_seeds({0: []})

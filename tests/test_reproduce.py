@@ -72,9 +72,26 @@ def test_datasize_and_sweep_and_planning_time(table, tmp_path, capsys):
     means = [float(r["mean_cov_trace"]) for r in runs]
     assert float(point["mean_cov_trace"]) == pytest.approx(sum(means) / 2)
     assert float(point["std_cov_trace"]) == pytest.approx(abs(means[0] - means[1]) / 2)
+    sweep = tmp_path / "sweep"
     assert main(["sweep", "--dataset", str(dataset), "--taus", "0.2", "0.8", "--rules", "relative", "--budgets", "3",
-                 "--episodes", "2", "--out", str(tmp_path / "sweep"), "--quiet"]) == 0
-    assert "| relative | 0.2 |" in (tmp_path / "sweep" / "sweep.md").read_text()
+                 "--episodes", "2", "--workers", "1", "--out", str(sweep), "--quiet"]) == 0
+    assert "| relative | 0.2 |" in (sweep / "sweep.md").read_text()
+    # A second training seed: seed 0's model is reused, seed 1 trains its own, the cell pools
+    # both models' instances (checked against their own evaluations).
+    from offripp.eval.runner import mean_std, read_results_csv
+
+    model = sweep / "relative_tau0.2" / "model.pt"
+    before = model.stat().st_mtime_ns
+    assert main(["sweep", "--dataset", str(dataset), "--taus", "0.2", "--rules", "relative", "--budgets", "3",
+                 "--episodes", "2", "--workers", "1", "--seeds", "0", "1", "--out", str(sweep), "--quiet"]) == 0
+    assert model.stat().st_mtime_ns == before and (sweep / "relative_tau0.2_seed1" / "model.pt").is_file()
+    per_seed = [[r.cov_trace for r in read_results_csv(sweep / "eval" / name / "results.csv")]
+                for name in ("relative_tau0.2", "relative_tau0.2_seed1")]
+    with (sweep / "sweep.csv").open() as handle:
+        (record,) = list(csv.DictReader(handle))
+    assert record["seeds"] == "2" and record["instances"] == "4"
+    assert float(record["mean_cov_trace"]) == pytest.approx(mean_std(per_seed[0] + per_seed[1])[0])
+    assert "2 training seeds pooled" in (sweep / "sweep.md").read_text()
     runs = out / "runs" / "greedy"
     assert main(["reproduce", "planning-time", "--offripp", str(runs / "offripp"), "--bc", str(runs / "bc"),
                  "--raor", "raor:iterations=1", "--nodes", "30", "--budget", "3", "--episodes", "2",

@@ -21,24 +21,20 @@ for ds in greedy medium; do
     --out runs/variants/validation/$ds > /dev/null
 done
 .venv/bin/python - <<'PY'
-import csv, re
+import re
 from collections import defaultdict
 
-import numpy as np
+from offripp.eval.runner import read_results_csv
+from offripp.eval.tables import pool_seeds
 
 print("| dataset | model | B = 6 | B = 8 | B = 10 |\n|---|---|---|---|---|")
 for ds in ("greedy", "medium"):
-    per = defaultdict(lambda: defaultdict(list))
-    for r in csv.DictReader(open(f"runs/variants/validation/{ds}/results.csv")):
-        variant = re.search(r"runs/variants/([\w-]+)/", r["method"]).group(1)
-        seed = re.search(r"(_seed\d)?$", r["method"]).group(0) or "_seed0"
-        per[(variant, float(r["budget"]))][seed].append(float(r["cov_trace"]))
+    per = defaultdict(lambda: defaultdict(list))  # (variant, budget) -> seed -> Tr(P) per instance
+    for row in read_results_csv(f"runs/variants/validation/{ds}/results.csv"):
+        variant = re.search(r"runs/variants/([\w-]+)/", row.method).group(1)
+        seed = int(re.search(r"(?:_seed(\d+))?$", row.method).group(1) or 0)
+        per[(variant, row.budget)][seed].append(row.cov_trace)
     for variant in sorted({v for v, _ in per}):
-        cells = []
-        for budget in (6.0, 8.0, 10.0):
-            seeds = per[(variant, budget)]
-            means = [np.mean(v) for v in seeds.values()]
-            pooled = np.mean([x for v in seeds.values() for x in v])
-            cells.append(f"{pooled:.2f} [{min(means):.1f}-{max(means):.1f}]")
+        cells = [pool_seeds(per[(variant, budget)]).markdown() for budget in (6.0, 8.0, 10.0)]
         print(f"| {ds} | {variant} | " + " | ".join(cells) + " |")
 PY

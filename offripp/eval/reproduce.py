@@ -258,16 +258,15 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
     std over them, as a single-seed cell) and adds the range of the per-seed means in
     brackets; the CSV has each seed's mean."""
     from offripp.eval.runner import mean_std
+    from offripp.eval.tables import pool_seeds
 
-    groups: dict[tuple[str, str, float], list[float]] = {}
-    per_seed: dict[tuple[str, str, float], dict[int, list[float]]] = {}
+    # (block, row, budget) -> training seed (None: not a trained model) -> Tr(P) per instance
+    cells_by_seed: dict[tuple[str, str, float], dict[int | None, list[float]]] = {}
     for key, row in rows:
         parts = key.split("/")
         block, name = parts[0], parts[1]
         name, seed = config.split_run_name(name)
-        if seed is not None:
-            per_seed.setdefault((block, name, row.budget), {}).setdefault(seed, []).append(row.cov_trace)
-        groups.setdefault((block, name, row.budget), []).append(row.cov_trace)
+        cells_by_seed.setdefault((block, name, row.budget), {}).setdefault(seed, []).append(row.cov_trace)
     budgets = list(config.budgets)
     lines = ["| Model | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |",
              "|---|" + "---|" * len(budgets)]
@@ -276,19 +275,16 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
     def add(block: str, name: str, label: str) -> None:
         cells = []
         for budget in budgets:
-            values = groups.get((block, name, float(budget)))
-            if not values:
+            by_seed = cells_by_seed.get((block, name, float(budget)))
+            if not by_seed:
                 cells.append("-")
                 continue
-            mean, std = mean_std(values)
-            seeds = per_seed.get((block, name, float(budget)), {})
-            seed_means = {seed: mean_std(traces)[0] for seed, traces in sorted(seeds.items())}
-            cell = f"{mean:.2f} ± {std:.2f}"
-            if len(seed_means) > 1:
-                cell += f" [{min(seed_means.values()):.2f}-{max(seed_means.values()):.2f}]"
-            cells.append(cell)
-            csv_rows.append({"dataset": block, "model": label, "budget": budget, "mean_cov_trace": mean,
-                             "std_cov_trace": std, "instances": len(values), "seeds": len(seed_means) or "",
+            trained = None not in by_seed
+            cell = pool_seeds({seed if trained else 0: traces for seed, traces in by_seed.items()})
+            seed_means = cell.seed_means if trained else {}
+            cells.append(cell.markdown())
+            csv_rows.append({"dataset": block, "model": label, "budget": budget, "mean_cov_trace": cell.mean,
+                             "std_cov_trace": cell.std, "instances": cell.instances, "seeds": len(seed_means) or "",
                              "seed_means": ";".join(f"{seed}:{value:.4f}" for seed, value in seed_means.items()),
                              "std_of_seed_means": mean_std(seed_means.values())[1] if seed_means else ""})
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -433,42 +429,58 @@ def _first(iterable, count: int):
 # ----------------------------------------------------------------------------- tau sweep
 def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out: str | Path,
               budgets: list[float] | None = None, episodes: int = 10, config: ReproduceConfig | None = None,
-              progress: bool = True) -> Path:
-    """Train OffRIPP for every (threshold rule, tau) on one dataset and evaluate all of them on
-    the same instances; writes ``sweep.md`` / ``sweep.csv``. Resumable per run."""
+              progress: bool = True, seeds: list[int] | None = None) -> Path:
+    """Train OffRIPP for every (threshold rule, tau) and training seed on one dataset, evaluate
+    each model on the same seeded instances, and write ``sweep.md`` / ``sweep.csv``.
+
+    ``seeds`` (default: the config's seed) trains one model per seed; a cell then pools their
+    instances as Table I does (mean ± std, [lowest-highest per-seed mean]). Trainings run
+    side by side with ``config.workers``; resumable per model and per evaluation, so adding
+    τ values or seeds later reuses what is done."""
     from offripp.data.reader import OfflineDataset
-    from offripp.data.sequences import dataset_sequences
-    from offripp.eval.runner import evaluate, mean_std, read_results_csv
+    from offripp.eval.runner import evaluate, read_results_csv
+    from offripp.eval.tables import pool_seeds
 
     config = config or ReproduceConfig()
     budgets = list(budgets or config.budgets)
+    seeds = sorted(set(seeds)) if seeds else [config.seed]
     out = Path(out)
+    dataset_dir = Path(dataset_dir)
     dataset = OfflineDataset(dataset_dir)
-    specs: dict[tuple[str, float], str] = {}
+    runs: dict[tuple[str, float], dict[int, Path]] = {}
+    trainings = []
     for rule in rules:
         for tau in taus:
-            run = out / f"{rule}_tau{tau:g}"
-            if not _reusable(run / "model.pt", config.offripp_config(tau=tau, threshold_rule=rule)):
-                train_offripp(config.offripp_config(tau=tau, threshold_rule=rule),
-                              lambda epoch: dataset_sequences(dataset, epoch, config.seed), run,
-                              dataset.num_transitions, progress, {"path": str(dataset_dir)})
-            specs[(rule, tau)] = f"offripp:{run}"
-    eval_dir = out / "eval"
-    eval_config = EvalConfig(methods=list(specs.values()), budgets=budgets, episodes=episodes, seed=config.seed,
-                             env=dataset.config.env, workers=config.workers, pictures=False)
-    if not _reusable(eval_dir / "results.csv", eval_config):
-        evaluate(eval_config, out_dir=eval_dir, progress=progress)
-    rows = read_results_csv(eval_dir / "results.csv")
-    lines = [f"OffRIPP tau sweep on {dataset_dir} ({episodes} instances per budget; final Tr(P), lower is better). "
-             "tau -> 0 admits every supported slot (greedy Q), tau -> 1 only the behaviour's favourite (imitation).", "",
+            variant = config.replace(offripp=config.offripp.replace(tau=tau, threshold_rule=rule))
+            for seed in seeds:
+                # The config's own seed keeps the plain name, so single-seed sweeps stay reusable.
+                run = out / (f"{rule}_tau{tau:g}" if seed == config.seed else f"{rule}_tau{tau:g}_seed{seed}")
+                trainings.append(("offripp", dataset_dir, run, variant.replace(seed=seed)))
+                runs.setdefault((rule, tau), {})[seed] = run
+    _train_all(trainings, config.workers, progress)
+
+    def traces(run: Path, budget: float) -> list[float]:
+        eval_dir = out / "eval" / run.name
+        eval_config = EvalConfig(methods=[f"offripp:{run}"], budgets=budgets, episodes=episodes, seed=config.seed,
+                                 env=dataset.config.env, workers=config.workers, pictures=False)
+        if not _reusable(eval_dir / "results.csv", eval_config):
+            evaluate(eval_config, out_dir=eval_dir, progress=progress)
+        return [r.cov_trace for r in read_results_csv(eval_dir / "results.csv") if r.budget == budget]
+
+    seed_note = f", {len(seeds)} training seeds pooled: mean ± std, [lowest-highest per-seed mean]" if len(seeds) > 1 else ""
+    lines = [f"OffRIPP tau sweep on {dataset_dir} ({episodes} instances per budget{seed_note}; final Tr(P), lower "
+             "is better). tau -> 0 admits every supported slot (greedy Q), tau -> 1 only the behaviour's favourite "
+             "(imitation).", "",
              "| rule | tau | " + " | ".join(f"B={b:g}" for b in budgets) + " |", "|---|---|" + "---|" * len(budgets)]
     records = []
-    for (rule, tau), spec in specs.items():
+    for (rule, tau), by_seed in runs.items():
         cells = []
         for budget in budgets:
-            mean, std = mean_std(r.cov_trace for r in rows if r.method == spec and r.budget == budget)
-            cells.append(f"{mean:.2f} ± {std:.2f}")
-            records.append({"rule": rule, "tau": tau, "budget": budget, "mean_cov_trace": mean, "std_cov_trace": std})
+            cell = pool_seeds({seed: traces(run, budget) for seed, run in by_seed.items()})
+            cells.append(cell.markdown())
+            records.append({"rule": rule, "tau": tau, "budget": budget, "mean_cov_trace": cell.mean,
+                            "std_cov_trace": cell.std, "instances": cell.instances, "seeds": len(by_seed),
+                            "seed_means": ";".join(f"{seed}:{value:.4f}" for seed, value in cell.seed_means.items())})
         lines.append(f"| {rule} | {tau:g} | " + " | ".join(cells) + " |")
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
     _write_records(out / "sweep.csv", records)

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Any, Sequence
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
 
 from offripp.eval.anchors import published
 from offripp.eval.runner import EpisodeResult, mean_std
@@ -22,6 +23,34 @@ def summarise(rows: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
         entry["success_rate"] = sum(r.success for r in group) / len(group)
         table.append(entry)
     return table
+
+
+@dataclass(frozen=True)
+class SeedPooledCell:
+    """One table cell over several training seeds: mean ± std over all their instances (as
+    a single-seed cell) and each seed's own mean."""
+
+    mean: float
+    std: float
+    instances: int
+    seed_means: dict[int, float]
+
+    def markdown(self) -> str:
+        """``mean ± std``, plus ``[lowest-highest per-seed mean]`` when there are several seeds."""
+        text = f"{self.mean:.2f} ± {self.std:.2f}"
+        if len(self.seed_means) > 1:
+            text += f" [{min(self.seed_means.values()):.2f}-{max(self.seed_means.values()):.2f}]"
+        return text
+
+
+def pool_seeds(traces_by_seed: Mapping[int, Sequence[float]]) -> SeedPooledCell:
+    """Pool the per-instance values of each training seed into one :class:`SeedPooledCell`."""
+    pooled = [value for traces in traces_by_seed.values() for value in traces]
+    if not pooled:
+        raise ValueError("pool_seeds needs at least one value")
+    mean, std = mean_std(pooled)
+    return SeedPooledCell(mean, std, len(pooled),
+                          {seed: mean_std(traces)[0] for seed, traces in sorted(traces_by_seed.items())})
 
 
 def _pm(pair: tuple[float, float], digits: int = 2) -> str:
