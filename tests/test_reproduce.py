@@ -199,3 +199,31 @@ def test_several_training_seeds_pool_into_one_cell(tmp_path):
     assert all(r["seeds"] == "" for r in behaviour)
     with pytest.raises(Exception, match="duplicates"):
         TINY.replace(training_seeds=[1, 1]).validate()
+
+
+def test_evaluations_follow_the_weights_not_the_paths(tmp_path):
+    """A moved reproduction reuses its evaluations (same weights, new paths); a model whose
+    weights changed under the same path is evaluated again, never served stale rows."""
+    import shutil
+
+    from offripp.eval.runner import read_results_csv
+
+    config = TINY.replace(algos=["offripp"], budgets=[3.0], training_seeds=[0, 1])
+    first = tmp_path / "first"
+    reproduce_table1(config, first, progress=False)
+    moved = tmp_path / "moved"
+    shutil.move(first, moved)
+    results = moved / "eval" / "greedy__offripp" / "results.csv"
+    before = results.stat().st_mtime_ns
+    seed1_rows = read_results_csv(moved / "eval" / "greedy__offripp_seed1" / "results.csv")
+    reproduce_table1(config, moved, progress=False)
+    assert results.stat().st_mtime_ns == before  # reused after the move
+
+    runs = moved / "runs" / "greedy"
+    shutil.copyfile(runs / "offripp_seed1" / "model.pt", runs / "offripp" / "model.pt")
+    with pytest.warns(UserWarning, match="changed since it was evaluated"):
+        reproduce_table1(config, moved, progress=False)
+    again = read_results_csv(results)
+    assert results.stat().st_mtime_ns != before
+    # seed 0's row now plays seed 1's weights: the same results as seed 1's own evaluation
+    assert [r.cov_trace for r in again] == [r.cov_trace for r in seed1_rows]

@@ -28,11 +28,11 @@ from tqdm.auto import tqdm
 
 from offripp import __version__
 from offripp.config import ConfigBase, ConfigError, EnvConfig
-from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, read_manifest, sha256_file,
-                                 shard_name, write_manifest, write_shard)
+from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, read_manifest, shard_name,
+                                 write_manifest, write_shard)
 from offripp.envs.light import LightIntensityEnv
 from offripp.parallel import run_tasks
-from offripp.planners import make_planner, validate_method, weights_path
+from offripp.planners import make_planner, validate_method, weights_digests
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "light"
 
@@ -109,16 +109,7 @@ def behaviour_weights(spec: str) -> dict[str, str]:
     mixing two policies in one dataset."""
     specs = ([f"catnipp:{path}" for path in medium_checkpoints()] if spec == "medium"
              else [resolve_behaviour(spec, 0)])
-    digests: dict[str, str] = {}
-    for one in specs:
-        path = weights_path(one)
-        if path is None:
-            continue
-        files = sorted(path.glob("*.pt")) if path.is_dir() else [path]
-        for file in files:
-            if file.is_file():
-                digests[file.name] = sha256_file(file)
-    return digests
+    return {name: digest for one in specs for name, digest in weights_digests(one).items()}
 
 
 # ----------------------------------------------------------------------------- one shard

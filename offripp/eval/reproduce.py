@@ -141,6 +141,53 @@ def _reusable(artifact: Path, config: ConfigBase) -> bool:
     return True
 
 
+_WEIGHTS_RECORD = "weights.json"  # beside an evaluation's results: the evaluated methods' weights
+
+
+def _evaluate_once(config: EvalConfig, eval_dir: Path, progress: bool) -> list[Any]:
+    """The rows of ``config`` evaluated into ``eval_dir``: the saved ones when they were made
+    with the same config and the same weights, otherwise a fresh evaluation.
+
+    Method specs name weights by path, so the weights' SHA-256 is kept beside the results
+    (``weights.json``). A spec whose path moved (the reproduction folder was moved) but whose
+    weights are unchanged reuses the results; a spec whose path is the same but whose weights
+    changed (a run deleted and trained again) is evaluated again instead of reusing stale rows.
+    Any other difference is refused (see :func:`_reusable`)."""
+    import warnings
+
+    from offripp.data.format import atomic_write_bytes
+    from offripp.eval.runner import evaluate, read_results_csv
+    from offripp.planners import weights_digests, weights_path
+
+    results, record = eval_dir / "results.csv", eval_dir / _WEIGHTS_RECORD
+    weights = [weights_digests(method) for method in config.methods]
+
+    def without_paths(methods: list[str]) -> list[str]:
+        return [method.replace(str(weights_path(method)), "<weights>") if weights_path(method) else method
+                for method in methods]
+
+    if results.exists() and record.exists():
+        saved_weights = json.loads(record.read_text())
+        try:
+            saved = EvalConfig.load(eval_dir / "config.json")
+        except (OSError, ConfigError, ValueError):
+            saved = None  # _reusable below names the problem
+        if saved is not None and without_paths(saved.methods) == without_paths(config.methods):
+            if saved_weights == weights:
+                _reusable(results, config.replace(methods=saved.methods))  # every other field must match
+                return read_results_csv(results)
+            warnings.warn(f"{eval_dir}: the weights of {', '.join(config.methods)} changed since it was "
+                          "evaluated; evaluating again", stacklevel=2)
+            _reusable(results, config.replace(methods=saved.methods))
+            results.unlink()
+    elif _reusable(results, config):
+        return read_results_csv(results)  # written before weights were recorded: paths must match
+    record.unlink(missing_ok=True)
+    evaluate(config, out_dir=eval_dir, progress=progress)
+    atomic_write_bytes(record, json.dumps(weights, indent=1).encode())
+    return read_results_csv(results)  # the rows as saved, whether evaluated now or earlier
+
+
 def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
     """The training config of ``algo`` in this reproduction."""
     from offripp.algos.ppo import ppo_preset
@@ -204,7 +251,6 @@ def _method_spec(algo: str, run_dir: Path) -> str:
 def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
     """Run (or resume) the whole Table I pipeline; returns the path of table1.md."""
     from offripp.data.collect import CollectConfig, collect, resolve_behaviour
-    from offripp.eval.runner import evaluate, read_results_csv
 
     config.validate()
     out = Path(out)
@@ -244,10 +290,7 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
         eval_dir = out / "eval" / key.replace("/", "__")
         eval_config = EvalConfig(methods=[spec], budgets=list(config.budgets), episodes=config.eval_episodes,
                                  seed=config.seed, env=config.env, workers=config.workers, pictures=False)
-        if not _reusable(eval_dir / "results.csv", eval_config):
-            evaluate(eval_config, out_dir=eval_dir, progress=progress)
-        for row in read_results_csv(eval_dir / "results.csv"):
-            rows.append((key, row))
+        rows.extend((key, row) for row in _evaluate_once(eval_config, eval_dir, progress))
     return write_table1(rows, config, out)
 
 
@@ -365,7 +408,7 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
     points, ``DIR/datasize_runs.csv`` every model's own mean and std."""
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
-    from offripp.eval.runner import evaluate, mean_std, read_results_csv
+    from offripp.eval.runner import mean_std
 
     config = config or ReproduceConfig()
     seeds = sorted(set(seeds)) if seeds else [config.seed]
@@ -392,9 +435,7 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
         eval_dir = out / "eval" / name
         eval_config = EvalConfig(methods=[spec], budgets=[budget], episodes=episodes, seed=config.seed, env=env,
                                  workers=config.workers, pictures=False)
-        if not _reusable(eval_dir / "results.csv", eval_config):
-            evaluate(eval_config, out_dir=eval_dir, progress=progress)
-        return [r.cov_trace for r in read_results_csv(eval_dir / "results.csv")]
+        return [r.cov_trace for r in _evaluate_once(eval_config, eval_dir, progress)]
 
     per_model = [(size, seed, *mean_std(final_traces(Path(spec.split(":", 1)[1]).name, spec)))
                  for size, seed, spec in models]
@@ -438,7 +479,6 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
     side by side with ``config.workers``; resumable per model and per evaluation, so adding
     τ values or seeds later reuses what is done."""
     from offripp.data.reader import OfflineDataset
-    from offripp.eval.runner import evaluate, read_results_csv
     from offripp.eval.tables import pool_seeds
 
     config = config or ReproduceConfig()
@@ -463,9 +503,7 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
         eval_dir = out / "eval" / run.name
         eval_config = EvalConfig(methods=[f"offripp:{run}"], budgets=budgets, episodes=episodes, seed=config.seed,
                                  env=dataset.config.env, workers=config.workers, pictures=False)
-        if not _reusable(eval_dir / "results.csv", eval_config):
-            evaluate(eval_config, out_dir=eval_dir, progress=progress)
-        return [r.cov_trace for r in read_results_csv(eval_dir / "results.csv") if r.budget == budget]
+        return [r.cov_trace for r in _evaluate_once(eval_config, eval_dir, progress) if r.budget == budget]
 
     seed_note = f", {len(seeds)} training seeds pooled: mean ± std, [lowest-highest per-seed mean]" if len(seeds) > 1 else ""
     lines = [f"OffRIPP tau sweep on {dataset_dir} ({episodes} instances per budget{seed_note}; final Tr(P), lower "

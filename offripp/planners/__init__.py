@@ -111,6 +111,19 @@ def weights_path(spec: str) -> Path | None:
     return Path(str(path)) if path else None
 
 
+def weights_digests(spec: str) -> dict[str, str]:
+    """SHA-256 of every weights file a method spec plays, by file name (a run folder: its
+    ``*.pt`` files); empty for a method without weights. Lets a saved result tell whether
+    the weights behind a path are still the ones it was made with."""
+    from offripp.data.format import sha256_file
+
+    path = weights_path(spec)
+    if path is None:
+        return {}
+    files = sorted(path.glob("*.pt")) if path.is_dir() else [path]
+    return {file.name: sha256_file(file) for file in files if file.is_file()}
+
+
 def validate_method(spec: str) -> None:
     """Raise UnknownMethodError early (before workers start) for an unusable spec."""
     make_planner(spec)
@@ -150,4 +163,5 @@ register_planner("offripp", _offripp)
 register_planner("bc", _bc)
 
 __all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "RandomPlanner", "make_planner", "register_planner", "available_planners",
-           "UnknownMethodError", "validate_method", "weights_path"]
+           "UnknownMethodError", "validate_method", "weights_path",
+           "weights_digests"]
