@@ -100,8 +100,9 @@ class ReproduceConfig(ConfigBase):
 
 
 REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
-    # 2 CPU cores: 100-node graphs, 300-episode datasets, 10 instances per budget.
-    "quick": ReproduceConfig(behaviours=["greedy", "medium"], dataset_episodes=300, episodes_per_shard=50,
+    # 2 CPU cores: 100-node graphs, 300-episode datasets, 10 instances per budget; all three
+    # datasets of the paper.
+    "quick": ReproduceConfig(dataset_episodes=300, episodes_per_shard=50,
                              env=EnvConfig(num_nodes=100), offripp=offripp_preset("quick"), bc=bc_preset("quick"),
                              eval_episodes=10, raor="raor:iterations=2"),
     "paper": ReproduceConfig(),
