@@ -10,7 +10,8 @@ VARIANTS="eq6-trunk double-q-trunk eq6-no-trunk double-q-no-trunk"
 for v in $VARIANTS; do
   "$OFFRIPP" reproduce table1 --config docs/offripp-variants/$v.json --out runs/variants/$v --quiet
 done
-"$OFFRIPP" reproduce table1 --preset quick --algos bc --seeds 0 1 2 --out runs/variants/bc --quiet
+"$OFFRIPP" reproduce table1 --preset quick --behaviours greedy medium --algos bc --seeds 0 1 2 \
+  --out runs/variants/bc --quiet
 for ds in greedy medium; do
   methods=()
   for s in "" _seed1 _seed2; do
