@@ -227,3 +227,11 @@ def test_evaluations_follow_the_weights_not_the_paths(tmp_path):
     assert results.stat().st_mtime_ns != before
     # seed 0's row now plays seed 1's weights: the same results as seed 1's own evaluation
     assert [r.cov_trace for r in again] == [r.cov_trace for r in seed1_rows]
+
+    # Another method in an evaluated folder is still refused, naming the field.
+    from offripp.config import ConfigError
+
+    raor = moved / "eval" / "solver__raor"
+    shutil.copytree(moved / "eval" / "solver__greedy", raor, dirs_exist_ok=True)
+    with pytest.raises(ConfigError, match="differs in: methods"):
+        reproduce_table1(config, moved, progress=False)

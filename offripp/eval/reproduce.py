@@ -168,19 +168,22 @@ def _evaluate_once(config: EvalConfig, eval_dir: Path, progress: bool) -> list[A
                 for method in methods]
 
     if results.exists() and record.exists():
-        saved_weights = json.loads(record.read_text())
         try:
             saved = EvalConfig.load(eval_dir / "config.json")
         except (OSError, ConfigError, ValueError):
-            saved = None  # _reusable below names the problem
-        if saved is not None and without_paths(saved.methods) == without_paths(config.methods):
-            if saved_weights == weights:
-                _reusable(results, config.replace(methods=saved.methods))  # every other field must match
-                return read_results_csv(results)
-            warnings.warn(f"{eval_dir}: the weights of {', '.join(config.methods)} changed since it was "
-                          "evaluated; evaluating again", stacklevel=2)
-            _reusable(results, config.replace(methods=saved.methods))
-            results.unlink()
+            saved = None
+        if saved is None or without_paths(saved.methods) != without_paths(config.methods):
+            _reusable(results, config)  # raises, naming what differs
+        _reusable(results, config.replace(methods=saved.methods))  # every other field must match
+        try:
+            saved_weights = json.loads(record.read_text())
+        except (OSError, ValueError):
+            saved_weights = None  # damaged record: evaluate again
+        if saved_weights == weights:
+            return read_results_csv(results)
+        warnings.warn(f"{eval_dir}: the weights of {', '.join(config.methods)} changed since it was "
+                      "evaluated; evaluating again", stacklevel=2)
+        results.unlink()
     elif _reusable(results, config):
         return read_results_csv(results)  # written before weights were recorded: paths must match
     record.unlink(missing_ok=True)
