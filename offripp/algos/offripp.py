@@ -111,9 +111,12 @@ OFFRIPP_PRESETS: dict[str, OffRIPPConfig] = {
     # ~20 target refreshes in the same compute. TD gradients stop at the Q head: on 300-episode
     # datasets the TD error through the shared trunk made some seeds unlearn pi_beta (3 seeds
     # each, on held-out instances: greedy data 40 / 24 / 33 against 61 / 54 / 53 at B = 6/8/10,
-    # medium data a tie; README, "OffRIPP variants").
+    # medium data a tie; README, "OffRIPP variants"). The threshold is Eq. 5 as written
+    # (absolute, tau = 0.05): against the relative rule at 0.3, on held-out instances with 3
+    # seeds, greedy data 32 / 19 / 15 against 40 / 24 / 33, medium 30 / 14 / 9 against
+    # 32 / 15 / 10, expert 25 / 12 / 7.4 against 24 / 11 / 7.0 (README, "tau sweep").
     "quick": OffRIPPConfig(epochs=3.0, batch_transitions=64, lr=3e-4, target_update_every=20,
-                           td_through_trunk=False),
+                           td_through_trunk=False, tau=0.05, threshold_rule="absolute"),
 }
 
 
