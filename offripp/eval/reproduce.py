@@ -79,8 +79,9 @@ class ReproduceConfig(ConfigBase):
         return list(self.training_seeds) or [self.seed]
 
     def run_name(self, algo: str, seed: int) -> str:
-        """Folder name of one trained model: the plain algo name for the config's own seed (so
-        single-seed reproductions stay reusable), ``<algo>_seed<S>`` for the others."""
+        """Folder name of one trained model: the plain name (an algo, or a study's setting such
+        as ``offripp_n500``) for the config's own seed, so single-seed runs stay reusable, and
+        ``<name>_seed<S>`` for the others."""
         return algo if seed == self.seed else f"{algo}_seed{seed}"
 
     def split_run_name(self, name: str) -> tuple[str, int | None]:
@@ -332,7 +333,7 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
             cells.append(cell.markdown())
             csv_rows.append({"dataset": block, "model": label, "budget": budget, "mean_cov_trace": cell.mean,
                              "std_cov_trace": cell.std, "instances": cell.instances, "seeds": len(seed_means) or "",
-                             "seed_means": ";".join(f"{seed}:{value:.4f}" for seed, value in seed_means.items()),
+                             "seed_means": cell.seed_means_text() if trained else "",
                              "std_of_seed_means": mean_std(seed_means.values())[1] if seed_means else ""})
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
 
@@ -425,8 +426,7 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
             raise ConfigError(f"dataset {dataset_dir} has {dataset.num_episodes} episodes, fewer than {size}")
         transitions = sum(len(e.action) for e in _first(dataset.iter_episodes(), size))
         for seed in seeds:
-            # The config's own seed keeps the plain name, so single-seed runs stay reusable.
-            run = out / (f"offripp_n{size}" if seed == config.seed else f"offripp_n{size}_seed{seed}")
+            run = out / config.run_name(f"offripp_n{size}", seed)
             training = config.replace(seed=seed).offripp_config()
             if not _reusable(run / "model.pt", training):
                 subset = lambda epoch, n=size, s=seed: _first(dataset_sequences(dataset, epoch, s, shuffle=False), n)  # noqa: E731
@@ -497,17 +497,17 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
         for tau in taus:
             variant = config.replace(offripp=config.offripp.replace(tau=tau, threshold_rule=rule))
             for seed in seeds:
-                # The config's own seed keeps the plain name, so single-seed sweeps stay reusable.
-                run = out / (f"{rule}_tau{tau:g}" if seed == config.seed else f"{rule}_tau{tau:g}_seed{seed}")
+                run = out / config.run_name(f"{rule}_tau{tau:g}", seed)
                 trainings.append(("offripp", dataset_dir, run, variant.replace(seed=seed)))
                 runs.setdefault((rule, tau), {})[seed] = run
     _train_all(trainings, config.workers, progress)
 
-    def traces(run: Path, budget: float) -> list[float]:
-        eval_dir = out / "eval" / run.name
+    def evaluated(run: Path) -> list[Any]:
         eval_config = EvalConfig(methods=[f"offripp:{run}"], budgets=budgets, episodes=episodes, seed=config.seed,
                                  env=dataset.config.env, workers=config.workers, pictures=False)
-        return [r.cov_trace for r in _evaluate_once(eval_config, eval_dir, progress) if r.budget == budget]
+        return _evaluate_once(eval_config, out / "eval" / run.name, progress)
+
+    rows = {run: evaluated(run) for by_seed in runs.values() for run in by_seed.values()}
 
     seed_note = f", {len(seeds)} training seeds pooled: mean ± std, [lowest-highest per-seed mean]" if len(seeds) > 1 else ""
     lines = [f"OffRIPP tau sweep on {dataset_dir} ({episodes} instances per budget{seed_note}; final Tr(P), lower "
@@ -518,11 +518,12 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
     for (rule, tau), by_seed in runs.items():
         cells = []
         for budget in budgets:
-            cell = pool_seeds({seed: traces(run, budget) for seed, run in by_seed.items()})
+            cell = pool_seeds({seed: [r.cov_trace for r in rows[run] if r.budget == budget]
+                               for seed, run in by_seed.items()})
             cells.append(cell.markdown())
             records.append({"rule": rule, "tau": tau, "budget": budget, "mean_cov_trace": cell.mean,
                             "std_cov_trace": cell.std, "instances": cell.instances, "seeds": len(by_seed),
-                            "seed_means": ";".join(f"{seed}:{value:.4f}" for seed, value in cell.seed_means.items())})
+                            "seed_means": cell.seed_means_text()})
         lines.append(f"| {rule} | {tau:g} | " + " | ".join(cells) + " |")
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
     _write_records(out / "sweep.csv", records)

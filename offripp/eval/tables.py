@@ -42,6 +42,10 @@ class SeedPooledCell:
             text += f" [{min(self.seed_means.values()):.2f}-{max(self.seed_means.values()):.2f}]"
         return text
 
+    def seed_means_text(self) -> str:
+        """Each seed's mean for a CSV cell: ``0:12.3456;1:13.0000``."""
+        return ";".join(f"{seed}:{value:.4f}" for seed, value in self.seed_means.items())
+
 
 def pool_seeds(traces_by_seed: Mapping[int, Sequence[float]]) -> SeedPooledCell:
     """Pool the per-instance values of each training seed into one :class:`SeedPooledCell`."""
