@@ -6,16 +6,18 @@ Measured side by side in one run, on the same observations:
   (as the reference acts; it measured 5 ms per forward there);
 * batched: B environments in lock-step, one forward pass per decision for all of them;
 * PPO: transitions per second of a full PPO update (forward + backward + Adam step over a
-  batch, several epochs), and of a whole training round (rollout + update).
+  batch, several epochs).
+
+Timings synchronise the device (``bench.timing``), so GPU figures are finished work.
 """
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import torch
 
+from offripp.bench.timing import best_seconds
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import CatnippNet, observations_to_input
 
@@ -26,15 +28,6 @@ def _observations(count: int, num_nodes: int, seed: int) -> list[dict[str, Any]]
         env = LightIntensityEnv(num_nodes=num_nodes)
         observations.append(env.reset(seed=seed + i)[0])
     return observations
-
-
-def _best(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - started)
-    return min(times)
 
 
 @torch.no_grad()
@@ -60,8 +53,8 @@ def run_policy_bench(num_nodes: int = 400, batch: int = 32, decisions: int = 32,
     def batch_many() -> None:
         net(batched)
 
-    batch1_s = _best(batch_one, repeats) / len(single)
-    batched_s = _best(batch_many, repeats)
+    batch1_s = best_seconds(batch_one, repeats, device) / len(single)
+    batched_s = best_seconds(batch_many, repeats, device)
     result: dict[str, Any] = {
         "device": device, "threads": torch.get_num_threads(), "num_nodes": num_nodes + 2, "batch": batch,
         "batch1_ms_per_decision": 1e3 * batch1_s, "batch1_decisions_per_s": 1.0 / batch1_s,
@@ -93,7 +86,7 @@ def _ppo_update_throughput(net: CatnippNet, observations: list[dict[str, Any]], 
             ppo_update(net, optimizer, config, x, actions, zeros, zeros + 0.01, zeros, generator)
 
     update()  # warm-up
-    seconds = _best(update, repeats)
+    seconds = best_seconds(update, repeats, device)
     net.eval()
     return {"ppo_batch": ppo_batch, "ppo_epochs": epochs, "ppo_update_s": seconds,
             "ppo_transitions_per_s": ppo_batch * epochs / seconds}

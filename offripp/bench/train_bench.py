@@ -27,6 +27,7 @@ import torch
 from offripp.algos.bc import bc_loss
 from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
 from offripp.config import EnvConfig
+from offripp.bench.timing import best_seconds
 from offripp.data.collect import CollectConfig, collect
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import SequenceBatch, dataset_sequences, episode_groups, make_sequence_batch
@@ -35,17 +36,17 @@ from offripp.nets import CatnippNet
 PAPER_EPISODES = 18500
 
 
-def _steps_rate(step: Callable[[SequenceBatch], None], batches: list[SequenceBatch], repeats: int) -> float:
+def _steps_rate(step: Callable[[SequenceBatch], None], batches: list[SequenceBatch], repeats: int,
+                device: str) -> float:
     """Transitions per second of ``step`` over ``batches`` (best of ``repeats`` passes)."""
     transitions = sum(int(batch.step_valid.sum()) for batch in batches)
     step(batches[0])  # warm-up
-    best = float("inf")
-    for _ in range(repeats):
-        started = time.perf_counter()
+
+    def one_pass() -> None:
         for batch in batches:
             step(batch)
-        best = min(best, time.perf_counter() - started)
-    return transitions / best
+
+    return transitions / best_seconds(one_pass, repeats, device)
 
 
 def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions: int = 256,
@@ -92,10 +93,10 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
                 opt.step()
             return step
 
-        bc_rate = _steps_rate(bc_step, batches, repeats)
-        pretrain_rate = _steps_rate(offripp_step(False), batches, repeats)
-        policy_rate = _steps_rate(offripp_step(True), batches, repeats)
-        single_rate = _steps_rate(offripp_step(True), singles, repeats)
+        bc_rate = _steps_rate(bc_step, batches, repeats, device)
+        pretrain_rate = _steps_rate(offripp_step(False), batches, repeats, device)
+        policy_rate = _steps_rate(offripp_step(True), batches, repeats, device)
+        single_rate = _steps_rate(offripp_step(True), singles, repeats, device)
     finally:
         torch.set_num_threads(previous_threads)
         shutil.rmtree(work, ignore_errors=True)
