@@ -311,6 +311,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="training seed")
     p.add_argument("--threads", type=int, help="torch threads (1 is fastest on a shared machine)")
     p.add_argument("--out", type=Path, help="run folder for a new run")
+    p.add_argument("--overwrite", action="store_true",
+                   help="offline algorithms: replace the finished model in --out RUN (refused without it)")
     p.add_argument("--resume", type=Path, metavar="RUN", help="continue the PPO run in RUN where it stopped")
     p.add_argument("--max-rounds", type=int, help="stop after this many rounds (ppo; resume later)")
     p.add_argument("--workers", type=int, default=1,
@@ -326,38 +328,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return _train_online_ppo(args)
     if args.dataset is None or args.out is None:
         raise ValueError(f"--algo {args.algo} needs --dataset DIR and --out RUN")
-    from offripp.data.reader import OfflineDataset
-    from offripp.data.sequences import dataset_sequences
+    from offripp.algos import offline_config, train_offline
 
-    dataset = OfflineDataset(args.dataset)
-    metadata = {"path": str(args.dataset), "behaviour": dataset.behaviour, "episodes": dataset.num_episodes,
-                "transitions": dataset.num_transitions}
     common = {name: value for name, value in (("seed", args.seed), ("threads", args.threads)) if value is not None}
-    seed = args.seed or 0
-    episodes = lambda epoch: dataset_sequences(dataset, epoch, seed)  # noqa: E731
+    config = offline_config(args.algo, args.preset, args.config)
     if args.algo == "offripp":
-        from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
-
-        config = OffRIPPConfig.load(args.config) if args.config else offripp_preset(args.preset or "paper")
-        changes = {**common, **{name: value for name, value in (("epochs", args.epochs), ("tau", args.tau),
-                                                                ("threshold_rule", args.threshold_rule))
-                                if value is not None}}
-        path = train_offripp(config.replace(**changes), episodes, args.out, dataset.num_transitions,
-                             progress=not args.quiet, metadata=metadata)
-    elif args.algo == "bc":
-        from offripp.algos.bc import BCConfig, bc_preset, train_bc
-
-        config = BCConfig.load(args.config) if args.config else bc_preset(args.preset or "paper")
-        changes = {**common, **({"epochs": args.epochs} if args.epochs is not None else {})}
-        path = train_bc(config.replace(**changes), episodes, args.out, dataset.num_transitions,
-                        progress=not args.quiet, metadata=metadata)
-    else:
-        from offripp.algos.ppo import PPOConfig, ppo_preset
-        from offripp.algos.ppo_offline import train_ppo_offline
-
-        config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset or "reference")
-        path = train_ppo_offline(config.replace(**common), episodes, args.out, dataset.num_transitions,
-                                 epochs=args.epochs or 1.0, progress=not args.quiet, metadata=metadata)
+        common.update({name: value for name, value in (("epochs", args.epochs), ("tau", args.tau),
+                                                       ("threshold_rule", args.threshold_rule)) if value is not None})
+    elif args.algo == "bc" and args.epochs is not None:
+        common["epochs"] = args.epochs
+    path = train_offline(args.algo, args.dataset, args.out, config.replace(**common), progress=not args.quiet,
+                         ppo_passes=(args.epochs or 1.0) if args.algo == "ppo-offline" else 1.0,
+                         overwrite=args.overwrite)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, also under torchrun
         print(f"model: {path}")
     return 0

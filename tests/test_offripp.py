@@ -437,3 +437,53 @@ def test_cli_training_presets(dataset_dir, tmp_path, capsys):
     assert main(["train", "--algo", "bc", "--preset", "huge", "--dataset", str(dataset_dir), "--out",
                  str(tmp_path / "x"), "--quiet"]) == 2
     assert "unknown BC preset 'huge'" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- unfinished runs
+class _Killed(Exception):
+    pass
+
+
+def _killed_after_first_epoch(dataset_dir: Path, run: Path) -> None:
+    """Train two epochs, killed when the second epoch asks for its episodes."""
+    data = OfflineDataset(dataset_dir)
+
+    def episodes(epoch: int):
+        if epoch == 1:
+            raise _Killed
+        return dataset_sequences(data, epoch)
+
+    with pytest.raises(_Killed):
+        train_offripp(OffRIPPConfig(pretrain_steps=1, batch_transitions=10, epochs=2), episodes, run,
+                      data.num_transitions, progress=False)
+
+
+def test_an_epoch_checkpoint_is_marked_unfinished_and_the_planner_says_so(dataset_dir, tmp_path):
+    run = tmp_path / "killed"
+    _killed_after_first_epoch(dataset_dir, run)
+    payload = load_checkpoint(run / "model.pt")
+    assert payload["complete"] is False and payload["transitions"] == OfflineDataset(dataset_dir).num_transitions
+    with pytest.warns(UserWarning, match="unfinished training"):
+        OffRIPPPlanner(run)
+    data = OfflineDataset(dataset_dir)
+    train_offripp(OffRIPPConfig(pretrain_steps=1, batch_transitions=10, epochs=1),
+                  lambda epoch: dataset_sequences(data, epoch), tmp_path / "done", data.num_transitions, progress=False)
+    assert load_checkpoint(tmp_path / "done" / "model.pt")["complete"] is True
+
+
+def test_training_into_a_finished_run_is_refused_unless_overwrite(dataset_dir, tmp_path, capsys):
+    from offripp.algos import train_offline
+
+    run = tmp_path / "run"
+    args = ["train", "--algo", "bc", "--dataset", str(dataset_dir), "--out", str(run), "--epochs", "0.5", "--quiet"]
+    assert main(args) == 0
+    trained, config_file = (run / "model.pt").read_bytes(), (run / "config.json").read_bytes()
+    assert main([*args[:-3], "--epochs", "1", "--quiet"]) == 2
+    assert "already holds a trained model" in capsys.readouterr().err
+    assert (run / "model.pt").read_bytes() == trained and (run / "config.json").read_bytes() == config_file
+    assert main([*args, "--overwrite"]) == 0
+    # the epoch checkpoint of a killed run is no finished model: training over it is allowed
+    killed = tmp_path / "killed"
+    _killed_after_first_epoch(dataset_dir, killed)
+    config = OffRIPPConfig(pretrain_steps=1, batch_transitions=10, epochs=1)
+    assert load_checkpoint(train_offline("offripp", dataset_dir, killed, config, progress=False))["complete"]

@@ -220,7 +220,12 @@ def test_evaluations_follow_the_weights_not_the_paths(tmp_path):
     assert results.stat().st_mtime_ns == before  # reused after the move
 
     runs = moved / "runs" / "greedy"
-    shutil.copyfile(runs / "offripp_seed1" / "model.pt", runs / "offripp" / "model.pt")
+    # A retraining under the same config that gave other weights: seed 1's weights, seed 0's record.
+    from offripp.nets.checkpoint import load_checkpoint, save_checkpoint
+
+    retrained = load_checkpoint(runs / "offripp_seed1" / "model.pt")
+    retrained["config"] = load_checkpoint(runs / "offripp" / "model.pt")["config"]
+    save_checkpoint(retrained, runs / "offripp" / "model.pt")
     with pytest.warns(UserWarning, match="changed since it was evaluated"):
         reproduce_table1(config, moved, progress=False)
     again = read_results_csv(results)
@@ -235,3 +240,25 @@ def test_evaluations_follow_the_weights_not_the_paths(tmp_path):
     shutil.copytree(moved / "eval" / "solver__greedy", raor, dirs_exist_ok=True)
     with pytest.raises(ConfigError, match="differs in: methods"):
         reproduce_table1(config, moved, progress=False)
+
+
+def test_an_unfinished_model_is_trained_again_not_reused(table, tmp_path):
+    """The epoch checkpoint a killed OffRIPP training leaves (``complete`` False) must not
+    stand in for the model: a rerun trains it again, to the same weights."""
+    import shutil
+
+    import torch
+
+    from offripp.nets.checkpoint import load_checkpoint, save_checkpoint
+
+    out = tmp_path / "copy"
+    shutil.copytree(table[0], out)
+    model = out / "runs" / "greedy" / "offripp" / "model.pt"
+    finished = load_checkpoint(model)
+    unfinished = {**finished, "complete": False,
+                  "model": {name: torch.zeros_like(value) for name, value in finished["model"].items()}}
+    save_checkpoint(unfinished, model)
+    reproduce_table1(TINY, out, progress=False)
+    again = load_checkpoint(model)
+    assert again["complete"] is True
+    assert all(torch.equal(again["model"][name], finished["model"][name]) for name in finished["model"])

@@ -1,0 +1,87 @@
+"""Training algorithms, one file each: ``ppo`` (online CAtNIPP), ``offripp`` (BCQ), ``bc`` and
+``ppo_offline`` (the paper's "CAtNIPP (offline trained)" baseline).
+
+``train_offline`` is the one-call entry point for the three offline algorithms, used by
+``offripp train`` and ``offripp reproduce``::
+
+    from offripp.algos import train_offline
+    from offripp.algos.offripp import offripp_preset
+
+    model = train_offline("offripp", "runs/greedy-data", "runs/my-offripp", offripp_preset("quick"))
+    # deploy it: offripp.planners.make_planner(f"offripp:{model.parent}")
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from offripp.config import ConfigBase
+    from offripp.data.reader import OfflineDataset
+
+OFFLINE_ALGOS = ("offripp", "bc", "ppo-offline")
+
+
+def offline_config(algo: str, preset: str | None = None, path: str | Path | None = None) -> "ConfigBase":
+    """The training config of an offline algorithm: loaded from ``path`` (a saved config
+    file), else the named ``preset``, else the default preset ("paper" for OffRIPP and BC;
+    for offline PPO "reference", the PPO recipe the paper ran on the dataset)."""
+    if algo == "offripp":
+        from offripp.algos.offripp import OffRIPPConfig as config_class, offripp_preset as named
+        default = "paper"
+    elif algo == "bc":
+        from offripp.algos.bc import BCConfig as config_class, bc_preset as named
+        default = "paper"
+    elif algo == "ppo-offline":
+        from offripp.algos.ppo import PPOConfig as config_class, ppo_preset as named
+        default = "reference"
+    else:
+        raise ValueError(f"unknown offline algorithm {algo!r}; choose one of {', '.join(OFFLINE_ALGOS)}")
+    if path is not None:
+        return config_class.load(path)
+    return named(preset or default)
+
+
+def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: str | Path,
+                  config: "ConfigBase | None" = None, progress: bool = True, ppo_passes: float = 1.0,
+                  overwrite: bool = False) -> Path:
+    """Train ``algo`` ("offripp", "bc" or "ppo-offline") on a collected dataset; return the
+    path of the written ``model.pt``.
+
+    ``config`` is the algorithm's config (``OffRIPPConfig``, ``BCConfig`` or ``PPOConfig``;
+    default ``offline_config(algo)``); its ``seed`` also orders the episodes of every
+    epoch, so one config gives one model. ``run_dir`` gets ``config.json``, ``log.csv`` and
+    ``model.pt``, the config recording the dataset's path, behaviour and size. ``ppo_passes``
+    is the number of passes over the data for offline PPO, whose config's ``epochs`` means
+    PPO epochs per batch (OffRIPP and BC take their passes from ``config.epochs``).
+
+    A ``run_dir`` that already holds a finished model raises ValueError unless ``overwrite``;
+    the epoch checkpoint of a killed OffRIPP training is simply trained over.
+    """
+    from offripp.data.reader import OfflineDataset
+    from offripp.data.sequences import dataset_sequences
+
+    from offripp.nets.checkpoint import load_checkpoint
+
+    config = offline_config(algo) if config is None else config
+    model = Path(run_dir) / "model.pt"
+    if not overwrite and model.exists() and load_checkpoint(model).get("complete", True):
+        raise ValueError(f"{run_dir} already holds a trained model ({model}); choose another run folder, "
+                         "delete it, or overwrite it on purpose (--overwrite, overwrite=True)")
+    data = dataset if isinstance(dataset, OfflineDataset) else OfflineDataset(dataset)
+    metadata = {"path": str(data.directory), "behaviour": data.behaviour, "episodes": data.num_episodes,
+                "transitions": data.num_transitions}
+    seed = config.seed
+
+    def episodes(epoch: int):
+        return dataset_sequences(data, epoch, seed)
+
+    if algo == "offripp":
+        from offripp.algos.offripp import train_offripp
+        return train_offripp(config, episodes, run_dir, data.num_transitions, progress, metadata)
+    if algo == "bc":
+        from offripp.algos.bc import train_bc
+        return train_bc(config, episodes, run_dir, data.num_transitions, progress, metadata)
+    from offripp.algos.ppo_offline import train_ppo_offline
+    return train_ppo_offline(config, episodes, run_dir, data.num_transitions, ppo_passes, progress, metadata)

@@ -97,5 +97,5 @@ def train_bc(config: BCConfig, episodes_per_epoch: Callable[[int], Iterable[Epis
                 epoch += 1
     return save_checkpoint({"architecture": CatnippNet.architecture, "model": net.state_dict(), "algo": "bc",
                             "config": config.to_dict(), "steps": step, "transitions": seen,
-                            "wall_s": time.perf_counter() - started, "dataset": metadata or {}},
+                            "wall_s": time.perf_counter() - started, "dataset": metadata or {}, "complete": True},
                            run / "model.pt")

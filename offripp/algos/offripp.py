@@ -44,6 +44,7 @@ import csv
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -329,7 +330,8 @@ def train_offripp(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Ite
     """Train OffRIPP from ``episodes_per_epoch(epoch) -> iterable of EpisodeSequence``.
 
     Writes ``run_dir/config.json``, ``log.csv`` and ``model.pt`` (atomically, at the end and
-    after every epoch). ``num_transitions`` (dataset size) drives the progress bar and the
+    after every epoch; an epoch checkpoint carries ``complete: False``, so the model of a
+    killed run is not taken for a finished one, see ``offripp.eval.reproduce``). ``num_transitions`` (dataset size) drives the progress bar and the
     fractional-epoch budget.
 
     Launched as several processes (``torchrun``: ``WORLD_SIZE`` > 1, or with a process group
@@ -418,13 +420,13 @@ def _train(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Iterable[E
                 if seen >= budget:
                     break
             epoch += 1
-            if writer:
-                _save(net, config, run, step, seen, time.perf_counter() - started, metadata)
+            if writer:  # an epoch checkpoint, marked unfinished: a killed run must not pass for a trained one
+                _save(net, config, run, step, seen, time.perf_counter() - started, metadata, complete=False)
     finally:
         bar.close()
     if not writer:
         return run / "model.pt"
-    return _save(net, config, run, step, seen, time.perf_counter() - started, metadata)
+    return _save(net, config, run, step, seen, time.perf_counter() - started, metadata, complete=True)
 
 
 def _log(path: Path, row: dict[str, Any]) -> None:
@@ -433,11 +435,11 @@ def _log(path: Path, row: dict[str, Any]) -> None:
 
 
 def _save(net: OffRIPPNet, config: OffRIPPConfig, run: Path, step: int, seen: int, wall: float,
-          metadata: dict[str, Any] | None) -> Path:
+          metadata: dict[str, Any] | None, complete: bool) -> Path:
     state = {name: value.detach().cpu() for name, value in net.state_dict().items()}
     return save_checkpoint({"architecture": OffRIPPNet.architecture, "model": state, "algo": "offripp",
                             "config": config.to_dict(), "steps": step, "transitions": seen, "wall_s": wall,
-                            "dataset": metadata or {}}, run / "model.pt")
+                            "dataset": metadata or {}, "complete": complete}, run / "model.pt")
 
 
 # ----------------------------------------------------------------------------- deploy
@@ -451,6 +453,9 @@ class OffRIPPPlanner:
         if path.is_dir():
             path = path / "model.pt"
         payload = load_checkpoint(path, OffRIPPNet.architecture)
+        if not payload.get("complete", True):
+            warnings.warn(f"{path} is the epoch checkpoint of an unfinished training ({payload.get('transitions')} "
+                          "transitions seen); it is not the trained model", UserWarning, stacklevel=2)
         self.net = OffRIPPNet()
         load_model_state(self.net, payload, path)
         self.net.eval()

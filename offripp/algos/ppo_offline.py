@@ -104,4 +104,4 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
     return save_checkpoint({"architecture": CatnippNet.architecture, "model": net.state_dict(),
                             "algo": "ppo-offline", "config": config.to_dict(), "updates": updates,
                             "transitions": seen, "wall_s": time.perf_counter() - started,
-                            "dataset": metadata or {}}, run / "model.pt")
+                            "dataset": metadata or {}, "complete": True}, run / "model.pt")

@@ -26,10 +26,11 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from offripp.algos.bc import BCConfig, bc_preset, train_bc
+from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 from offripp.config import ConfigBase, ConfigError, EnvConfig, EvalConfig
 from offripp.parallel import blas_controller
+from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 
 ALGOS = ("offripp", "bc", "ppo-offline")
 ROW_NAMES = {"behaviour": "Behavior Policy (Dataset)", "ppo-offline": "CAtNIPP (Offline Trained)",
@@ -128,19 +129,45 @@ def _reusable(artifact: Path, config: ConfigBase) -> bool:
         return False
     saved_path = artifact.parent / "config.json"
     try:
-        saved = type(config).load(saved_path).to_dict()
+        saved = type(config).load(saved_path)
     except (OSError, ConfigError, ValueError) as err:
         raise ConfigError(f"{artifact} exists but its config {saved_path} does not load ({err}); "
                           "delete the folder to redo it, or use another --out") from None
-    wanted = config.to_dict()
+    _require_same_config(artifact, saved, config)
+    return True
+
+
+def _trained(model: Path, config: ConfigBase) -> bool:
+    """True when ``model`` (a run's model.pt) is a finished training with ``config``, read from
+    the checkpoint itself (the config.json beside it is rewritten when a training starts);
+    False when there is none yet, or only the epoch checkpoint of a killed run (``complete``
+    False), which is trained again rather than passed off as the model. A finished model of
+    another config raises ConfigError."""
+    if not model.exists():
+        return False
+    try:
+        payload = load_checkpoint(model)
+        saved = type(config).from_dict(dict(payload["config"]))
+    except (CheckpointError, ConfigError, KeyError, TypeError, ValueError) as err:
+        raise ConfigError(f"{model} exists but is not a readable trained model ({err}); "
+                          "delete the folder to redo it, or use another --out") from None
+    if not payload.get("complete", True):  # written before the flag existed: no way to tell, taken as finished
+        return False
+    _require_same_config(model, saved, config)
+    return True
+
+
+def _require_same_config(artifact: Path, saved: ConfigBase, config: ConfigBase) -> None:
+    """Raise ConfigError naming the fields in which ``saved`` and ``config`` differ, apart from
+    the ones that only change speed."""
+    saved_fields, wanted = saved.to_dict(), config.to_dict()
     for name in _SPEED_ONLY_FIELDS:
-        saved.pop(name, None)
+        saved_fields.pop(name, None)
         wanted.pop(name, None)
-    if json.loads(json.dumps(saved)) != json.loads(json.dumps(wanted)):
-        changed = sorted(key for key in set(saved) | set(wanted) if saved.get(key) != wanted.get(key))
+    if json.loads(json.dumps(saved_fields)) != json.loads(json.dumps(wanted)):
+        changed = sorted(key for key in set(saved_fields) | set(wanted) if saved_fields.get(key) != wanted.get(key))
         raise ConfigError(f"{artifact} was made with a different config (differs in: {', '.join(changed)}); "
                           "delete the folder to redo it, or use another --out")
-    return True
 
 
 _WEIGHTS_RECORD = "weights.json"  # beside an evaluation's results: the evaluated methods' weights
@@ -206,20 +233,11 @@ def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
 
 
 def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:
-    from offripp.algos.ppo_offline import train_ppo_offline
-    from offripp.data.reader import OfflineDataset
-    from offripp.data.sequences import dataset_sequences
+    from offripp.algos import train_offline
 
-    algo_config = _algo_config(algo, config)  # reuse was decided by the caller, _train_all
-    dataset = OfflineDataset(dataset_dir)
-    metadata = {"path": str(dataset_dir), "behaviour": dataset.behaviour, "episodes": dataset.num_episodes,
-                "transitions": dataset.num_transitions}
-    episodes = lambda epoch: dataset_sequences(dataset, epoch, config.seed)  # noqa: E731
-    if algo == "offripp":
-        return train_offripp(algo_config, episodes, run_dir, dataset.num_transitions, progress, metadata)
-    if algo == "bc":
-        return train_bc(algo_config, episodes, run_dir, dataset.num_transitions, progress, metadata)
-    return train_ppo_offline(algo_config, episodes, run_dir, dataset.num_transitions, 1.0, progress, metadata)
+    # reuse was decided by the caller, _train_all; the algo config carries this reproduction's
+    # seed, which also orders the episodes
+    return train_offline(algo, dataset_dir, run_dir, _algo_config(algo, config), progress)
 
 
 def _train_all(trainings: list[tuple[str, Path, Path, ReproduceConfig]], workers: int, progress: bool) -> None:
@@ -229,7 +247,7 @@ def _train_all(trainings: list[tuple[str, Path, Path, ReproduceConfig]], workers
     its own turned off; the models are the same as when trained one after the other."""
     from offripp.parallel import run_tasks
 
-    trainings = [t for t in trainings if not _reusable(t[2] / "model.pt", _algo_config(t[0], t[3]))]
+    trainings = [t for t in trainings if not _trained(t[2] / "model.pt", _algo_config(t[0], t[3]))]
     count = min(workers or os.cpu_count() or 1, len(trainings))
     if count <= 1:
         for algo, dataset_dir, run_dir, config in trainings:
@@ -428,7 +446,7 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
         for seed in seeds:
             run = out / config.run_name(f"offripp_n{size}", seed)
             training = config.replace(seed=seed).offripp_config()
-            if not _reusable(run / "model.pt", training):
+            if not _trained(run / "model.pt", training):
                 subset = lambda epoch, n=size, s=seed: _first(dataset_sequences(dataset, epoch, s, shuffle=False), n)  # noqa: E731
                 train_offripp(training, subset, run, transitions, progress, {"path": str(dataset_dir), "episodes": size})
             models.append((size, seed, f"offripp:{run}"))

@@ -1,0 +1,28 @@
+"""The README's offline-pipeline quickstart runs as written (collect, train, deploy)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_the_offline_quickstart_runs(tmp_path, monkeypatch, capsys):
+    blocks = [block for block in _python_blocks() if "train_offline(" in block]
+    assert len(blocks) == 1, "the README should hold one offline-pipeline quickstart"
+    monkeypatch.chdir(tmp_path)
+    exec(compile(blocks[0], "README.md (offline quickstart)", "exec"), {"__name__": "readme"})
+    printed = capsys.readouterr().out.split()
+    assert printed[0] == "runs/py-offripp/model.pt" and (tmp_path / printed[0]).is_file()
+    cov_trace, remaining_budget = float(printed[1]), float(printed[2])
+    assert 0 < cov_trace < 900 and remaining_budget >= 0  # 900: the prior's trace on 900 grid points
+    # running it again refuses to overwrite the finished model, and loses nothing
+    with pytest.raises(ValueError, match="already holds a trained model"):
+        exec(compile(blocks[0], "README.md (offline quickstart)", "exec"), {"__name__": "readme"})
