@@ -52,7 +52,7 @@ def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: st
     ``config`` is the algorithm's config (``OffRIPPConfig``, ``BCConfig`` or ``PPOConfig``;
     default ``offline_config(algo)``); its ``seed`` also orders the episodes of every
     epoch, so one config gives one model. ``run_dir`` gets ``config.json``, ``log.csv`` and
-    ``model.pt``, the config recording the dataset's path, behaviour and size. ``ppo_passes``
+    ``model.pt``; the checkpoint also records the dataset's path, behaviour and size. ``ppo_passes``
     is the number of passes over the data for offline PPO, whose config's ``epochs`` means
     PPO epochs per batch (OffRIPP and BC take their passes from ``config.epochs``).
 
@@ -61,7 +61,6 @@ def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: st
     """
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
-
     from offripp.nets.checkpoint import load_checkpoint
 
     config = offline_config(algo) if config is None else config

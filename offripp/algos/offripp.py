@@ -331,8 +331,8 @@ def train_offripp(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Ite
 
     Writes ``run_dir/config.json``, ``log.csv`` and ``model.pt`` (atomically, at the end and
     after every epoch; an epoch checkpoint carries ``complete: False``, so the model of a
-    killed run is not taken for a finished one, see ``offripp.eval.reproduce``). ``num_transitions`` (dataset size) drives the progress bar and the
-    fractional-epoch budget.
+    killed run is not taken for a finished one, see ``offripp.eval.reproduce``).
+    ``num_transitions`` (dataset size) drives the progress bar and the fractional-epoch budget.
 
     Launched as several processes (``torchrun``: ``WORLD_SIZE`` > 1, or with a process group
     already initialised), every process iterates the same episodes and groups them into the

@@ -29,8 +29,8 @@ from tqdm.auto import tqdm
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 from offripp.config import ConfigBase, ConfigError, EnvConfig, EvalConfig
-from offripp.parallel import blas_controller
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint
+from offripp.parallel import blas_controller
 
 ALGOS = ("offripp", "bc", "ppo-offline")
 ROW_NAMES = {"behaviour": "Behavior Policy (Dataset)", "ppo-offline": "CAtNIPP (Offline Trained)",
@@ -151,7 +151,7 @@ def _trained(model: Path, config: ConfigBase) -> bool:
     except (CheckpointError, ConfigError, KeyError, TypeError, ValueError) as err:
         raise ConfigError(f"{model} exists but is not a readable trained model ({err}); "
                           "delete the folder to redo it, or use another --out") from None
-    if not payload.get("complete", True):  # written before the flag existed: no way to tell, taken as finished
+    if not payload.get("complete", True):  # no flag: written before it existed, taken as finished
         return False
     _require_same_config(model, saved, config)
     return True
