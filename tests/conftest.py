@@ -4,6 +4,9 @@ independently of the package) that the tests compare against."""
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -135,3 +138,20 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+# ---------------------------------------------------------------- subprocesses
+@pytest.fixture
+def run_clean():
+    """``run_clean(args, cwd, timeout)`` runs a command (a CLI or torchrun launch) outside any
+    torchrun of our own (its rank variables removed) with one OpenMP thread, and fails the
+    test with its output unless it exits 0."""
+
+    def run(args: list[str], cwd: Path, timeout: float = 120) -> None:
+        env = {key: value for key, value in os.environ.items()
+               if key not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
+        env["OMP_NUM_THREADS"] = "1"
+        done = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+        assert done.returncode == 0, f"{' '.join(args)} failed:\n{done.stdout}\n{done.stderr}"
+
+    return run

@@ -13,8 +13,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -33,26 +31,14 @@ WEIGHT_ATOL = 1e-3
 TRAIN = {"kind": "OffRIPPConfig", "batch_transitions": 10, "pretrain_steps": 3, "target_update_every": 2}
 
 
-def _env() -> dict[str, str]:
-    env = {key: value for key, value in os.environ.items()
-           if key not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
-    env["OMP_NUM_THREADS"] = "1"
-    return env
-
-
-def _run(args: list[str], cwd: Path) -> None:
-    done = subprocess.run(args, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, f"{' '.join(args)} failed:\n{done.stdout}\n{done.stderr}"
-
-
-def _train_offripp(dataset: Path, out: Path, device: str, torchrun: bool = False) -> dict:
+def _train_offripp(run_clean, dataset: Path, out: Path, device: str, torchrun: bool = False) -> dict:
     config = out.parent / f"{out.name}.json"
     config.write_text(json.dumps({**TRAIN, "device": device}))
     command = ["-m", "offripp.cli", "train", "--algo", "offripp", "--dataset", str(dataset), "--config", str(config),
                "--epochs", "2", "--threads", "1", "--quiet", "--out", str(out)]
     if torchrun:
         command = ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "1", *command]
-    _run([sys.executable, *command], out.parent)
+    run_clean([sys.executable, *command], out.parent, timeout=300)
     return torch.load(out / "model.pt", weights_only=True)
 
 
@@ -63,17 +49,17 @@ def _assert_close_weights(a: dict, b: dict) -> None:
         torch.testing.assert_close(a["model"][name], b["model"][name], atol=WEIGHT_ATOL, rtol=1e-3, msg=name)
 
 
-def test_offripp_on_the_gpu_matches_the_cpu(tiny_greedy_dataset, tmp_path):
-    on_cpu = _train_offripp(tiny_greedy_dataset, tmp_path / "cpu", "cpu")
-    on_gpu = _train_offripp(tiny_greedy_dataset, tmp_path / "gpu", "cuda")
+def test_offripp_on_the_gpu_matches_the_cpu(tiny_greedy_dataset, tmp_path, run_clean):
+    on_cpu = _train_offripp(run_clean, tiny_greedy_dataset, tmp_path / "cpu", "cpu")
+    on_gpu = _train_offripp(run_clean, tiny_greedy_dataset, tmp_path / "gpu", "cuda")
     _assert_close_weights(on_gpu, on_cpu)
 
 
-def test_torchrun_on_one_gpu_matches_one_process(tiny_greedy_dataset, tmp_path):
+def test_torchrun_on_one_gpu_matches_one_process(tiny_greedy_dataset, tmp_path, run_clean):
     if not torch.distributed.is_nccl_available():
         pytest.skip("NCCL is not available")
-    plain = _train_offripp(tiny_greedy_dataset, tmp_path / "plain", "cuda")
-    launched = _train_offripp(tiny_greedy_dataset, tmp_path / "torchrun", "cuda", torchrun=True)
+    plain = _train_offripp(run_clean, tiny_greedy_dataset, tmp_path / "plain", "cuda")
+    launched = _train_offripp(run_clean, tiny_greedy_dataset, tmp_path / "torchrun", "cuda", torchrun=True)
     _assert_close_weights(launched, plain)
 
 

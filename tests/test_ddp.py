@@ -9,8 +9,6 @@ from __future__ import annotations
 import copy
 import csv
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -150,25 +148,13 @@ def test_normalizer_none_is_the_plain_mean(episodes):
 
 
 # ----------------------------------------------------------------------------- end to end
-def _env() -> dict[str, str]:
-    env = {key: value for key, value in os.environ.items()
-           if key not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
-    env["OMP_NUM_THREADS"] = "1"
-    return env
-
-
-def _run(args: list[str], cwd: Path) -> None:
-    done = subprocess.run(args, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, f"{' '.join(args)} failed:\n{done.stdout}\n{done.stderr}"
-
-
 def _read_log(path: Path) -> list[dict[str, str]]:
     with path.open() as handle:
         return list(csv.DictReader(handle))
 
 
 @needs_gloo
-def test_torchrun_two_processes_match_one_process(dataset_dir, tmp_path):
+def test_torchrun_two_processes_match_one_process(dataset_dir, tmp_path, run_clean):
     config = tmp_path / "offripp.json"
     config.write_text(json.dumps(TRAIN))
     # the batches cover the cases: one episode (a rank borrows one at zero weight), two, three
@@ -179,8 +165,8 @@ def test_torchrun_two_processes_match_one_process(dataset_dir, tmp_path):
     train = ["-m", "offripp.cli", "train", "--algo", "offripp", "--dataset", str(dataset_dir), "--config", str(config),
              "--epochs", str(EPOCHS), "--threads", "1", "--quiet"]
     one, two = tmp_path / "A", tmp_path / "B"
-    _run([sys.executable, *train, "--out", str(one)], tmp_path)
-    _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+    run_clean([sys.executable, *train, "--out", str(one)], tmp_path)
+    run_clean([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
           *train, "--out", str(two)], tmp_path)
 
     for run in (one, two):
