@@ -61,11 +61,11 @@ def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: st
     """
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
-    from offripp.nets.checkpoint import load_checkpoint
+    from offripp.nets.checkpoint import load_checkpoint, training_finished
 
     config = offline_config(algo) if config is None else config
     model = Path(run_dir) / "model.pt"
-    if not overwrite and model.exists() and load_checkpoint(model).get("complete", True):
+    if not overwrite and model.exists() and training_finished(load_checkpoint(model)):
         raise ValueError(f"{run_dir} already holds a trained model ({model}); choose another run folder, "
                          "delete it, or overwrite it on purpose (--overwrite, overwrite=True)")
     data = dataset if isinstance(dataset, OfflineDataset) else OfflineDataset(dataset)

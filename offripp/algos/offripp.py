@@ -57,7 +57,7 @@ from tqdm.auto import tqdm
 from offripp.config import ConfigBase, ConfigError
 from offripp.data.sequences import EpisodeSequence, SequenceBatch, episode_groups, make_sequence_batch
 from offripp.nets import CatnippTrunk, NetInput, PointerHead, QHead, observations_to_input
-from offripp.nets.checkpoint import load_checkpoint, load_model_state, save_checkpoint
+from offripp.nets.checkpoint import load_checkpoint, load_model_state, save_checkpoint, training_finished
 
 
 # ----------------------------------------------------------------------------- config
@@ -453,7 +453,7 @@ class OffRIPPPlanner:
         if path.is_dir():
             path = path / "model.pt"
         payload = load_checkpoint(path, OffRIPPNet.architecture)
-        if not payload.get("complete", True):
+        if not training_finished(payload):
             warnings.warn(f"{path} is the epoch checkpoint of an unfinished training ({payload.get('transitions')} "
                           "transitions seen); it is not the trained model", UserWarning, stacklevel=2)
         self.net = OffRIPPNet()

@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 from offripp.config import ConfigBase, ConfigError, EnvConfig, EvalConfig
-from offripp.nets.checkpoint import CheckpointError, load_checkpoint
+from offripp.nets.checkpoint import CheckpointError, load_checkpoint, training_finished
 from offripp.parallel import blas_controller
 
 ALGOS = ("offripp", "bc", "ppo-offline")
@@ -151,7 +151,7 @@ def _trained(model: Path, config: ConfigBase) -> bool:
     except (CheckpointError, ConfigError, KeyError, TypeError, ValueError) as err:
         raise ConfigError(f"{model} exists but is not a readable trained model ({err}); "
                           "delete the folder to redo it, or use another --out") from None
-    if not payload.get("complete", True):  # no flag: written before it existed, taken as finished
+    if not training_finished(payload):
         return False
     _require_same_config(model, saved, config)
     return True
@@ -222,14 +222,14 @@ def _evaluate_once(config: EvalConfig, eval_dir: Path, progress: bool) -> list[A
 
 def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
     """The training config of ``algo`` in this reproduction."""
-    from offripp.algos.ppo import ppo_preset
+    from offripp.algos import offline_config
 
     if algo == "offripp":
         return config.offripp_config()
     if algo == "bc":
         return config.bc_config()
-    # offline PPO: one pass, every PPO batch is already used for 8 epochs
-    return ppo_preset("reference").replace(seed=config.seed, threads=config.threads)
+    # offline PPO: its default (the reference recipe), one pass, every batch already used for 8 epochs
+    return offline_config(algo).replace(seed=config.seed, threads=config.threads)
 
 
 def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:

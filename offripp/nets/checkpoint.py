@@ -56,6 +56,13 @@ def load_checkpoint(path: str | Path, architecture: str | None = None) -> dict[s
     return payload
 
 
+def training_finished(payload: dict[str, Any]) -> bool:
+    """Whether a model checkpoint is the end of its training rather than an epoch checkpoint
+    of a run that may have been killed (offline trainings write ``complete``). Checkpoints
+    written before the flag existed carry none and count as finished: there is no telling."""
+    return bool(payload.get("complete", True))
+
+
 def load_model_state(model: torch.nn.Module, payload: dict[str, Any], path: str | Path) -> None:
     """Load ``payload['model']`` into ``model`` or raise CheckpointError naming the file."""
     try:
