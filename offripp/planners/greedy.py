@@ -1,6 +1,10 @@
 """Greedy planning (the paper's baseline): move to the feasible neighbour of highest GP
 entropy. For a Gaussian the entropy is monotone in the predicted std, so we take the
-arg-max of std over unmasked slots (the first slot on ties)."""
+arg-max of std over unmasked slots (the first slot on ties).
+
+The std is read from the *last* column of ``node_features``, the convention of every env
+here: column 3 of the light env's [x, y, mean, std], column 5 of fruit3d's
+[x, y, z, yaw, mean, std]."""
 
 from __future__ import annotations
 
@@ -22,5 +26,5 @@ class GreedyPlanner:
         if not mask.any():
             raise RuntimeError("no feasible move: every neighbour slot is masked")
         neighbours = np.asarray(obs["neighbors"])[int(obs["current_node"])]
-        std = np.asarray(obs["node_features"])[neighbours, 3].astype(np.float64)
+        std = np.asarray(obs["node_features"])[neighbours, -1].astype(np.float64)
         return int(np.argmax(np.where(mask, std, -np.inf)))
