@@ -140,6 +140,49 @@ class EnvConfig(ConfigBase):
 
 
 @dataclass
+class Fruit3DConfig(ConfigBase):
+    """The 3D fruit-identification task (defaults: the reference's training setting; see
+    :class:`~offripp.envs.fruit3d.Fruit3DEnv` for every field)."""
+
+    layout: str = "random"
+    budget_range: tuple[float, ...] = (7.0, 9.0)
+    lattice_size: int = 50  # 50^3 x 4 = the reference's 500,000-point high-information lattice
+    lattice_dtype: str = "float32"
+    sample_length: float = 0.2
+    max_steps: int = 256
+    yaw_cost: float = 0.05
+    length_scale: float = 0.5
+    alpha: float = 1e-10
+    threshold: float = 0.4
+    beta: float = 1.0
+    exploration_weight: float = 1.0
+    exploitation_weight: float = 0.01
+    terminal_trace_weight: float = 1.0
+    terminal_missed_weight: float = 1.0
+
+    def validate(self) -> None:
+        if self.layout not in ("random", "grid"):
+            raise ConfigError(f"Fruit3DConfig.layout must be 'random' or 'grid', got {self.layout!r}")
+        if len(self.budget_range) != 2 or not self.yaw_cost <= self.budget_range[0] <= self.budget_range[1]:
+            raise ConfigError("Fruit3DConfig.budget_range must be (low, high) with yaw_cost <= low <= high, "
+                              f"got {self.budget_range}")
+        if self.lattice_size < 2:
+            raise ConfigError(f"Fruit3DConfig.lattice_size must be >= 2, got {self.lattice_size}")
+        if self.lattice_dtype not in ("float32", "float64"):
+            raise ConfigError(f"Fruit3DConfig.lattice_dtype must be 'float32' or 'float64', got {self.lattice_dtype!r}")
+        if self.sample_length <= 0 or self.max_steps < 1 or self.yaw_cost < 0:
+            raise ConfigError("Fruit3DConfig.sample_length must be > 0, max_steps >= 1 and yaw_cost >= 0")
+        if self.length_scale <= 0 or self.alpha <= 0:
+            raise ConfigError("Fruit3DConfig.length_scale and alpha must be > 0")
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for :class:`~offripp.envs.fruit3d.Fruit3DEnv`."""
+        kwargs = self.to_dict()
+        kwargs["budget_range"] = tuple(self.budget_range)
+        return kwargs
+
+
+@dataclass
 class EvalConfig(ConfigBase):
     """An evaluation run: methods x budgets x seeded instances (start (0,0), destination (1,1))."""
 
