@@ -27,22 +27,35 @@ from offripp import __version__
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "evaluate", help="evaluate planners on the seeded test instances",
-        description="Run every method on the same seeded instances (start (0,0), destination (1,1)) "
-                    "at each budget; print mean ± std of final Tr(P), RMSE, success rate and planning "
-                    "time, and write DIR/results.csv, DIR/summary.md, DIR/config.json and pictures.")
-    p.add_argument("--preset", default="quick", help="named config preset: quick (default) or paper")
+        "evaluate", help="evaluate planners on the seeded test instances (light or fruit3d task)",
+        description="Run every method on the same seeded instances at each budget and write DIR/results.csv, "
+                    "DIR/summary.md, DIR/config.json and pictures. --task light (default): start (0,0), "
+                    "destination (1,1); reports mean ± std of final Tr(P), RMSE, success rate and planning "
+                    "time. --task fruit3d: the 3-D orchard from (0,0,0), no destination; reports the fruit "
+                    "detection rate (over fruit voxels, and over the reference's N), success and planning "
+                    "time, next to the published figures. Methods on fruit3d: greedy, random or module:Class.")
+    p.add_argument("--task", choices=["light", "fruit3d"],
+                   help="evaluation task (default: the --config file's, else light)")
+    p.add_argument("--preset", default="quick",
+                   help="named config preset for either task: quick (default, 4 instances) or paper (50 instances "
+                        "at budgets 6 8 10); default methods greedy raor (light) or greedy random (fruit3d)")
     p.add_argument("--config", type=Path, help="EvalConfig JSON file (overrides --preset)")
-    p.add_argument("--methods", nargs="+", help="method specs, e.g. greedy raor raor:iterations=50 module:Class")
+    p.add_argument("--methods", nargs="+",
+                   help="method specs, e.g. greedy raor raor:iterations=50 module:Class (fruit3d: greedy random)")
     p.add_argument("--budgets", nargs="+", type=float, help="budgets (default 6 8 10)")
     p.add_argument("--episodes", type=int, help="instances per budget (quick: 4, paper: 50)")
     p.add_argument("--seed", type=int, help="base seed of the instances (default 0)")
-    p.add_argument("--nodes", type=int, help="random PRM points per instance (default 400)")
-    p.add_argument("--k", type=int, help="neighbour slots per node incl. itself (default 20)")
+    p.add_argument("--nodes", type=int, help="light: random PRM points per instance (default 400)")
+    p.add_argument("--k", type=int, help="light: neighbour slots per node incl. itself (default 20)")
+    p.add_argument("--layout", choices=["random", "grid"], help="fruit3d: tree layout of the worlds (default random)")
+    p.add_argument("--lattice-size", type=int, metavar="N",
+                   help="fruit3d: points per axis of the GP's high-information lattice, N^3 x 4 poses (default 50, "
+                        "the reference's; the cost per step grows with N^3)")
     p.add_argument("--workers", type=int, help="local worker processes (0 = one per core, 1 = in-process)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster: 'auto', an address, or 'local'")
     p.add_argument("--gif", action="store_true", help="also save a GIF of the first episode per method and budget")
-    p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
+    p.add_argument("--no-pictures", action="store_true",
+                   help="skip the PNG pictures (first episode per method and budget) and the quality-vs-time plot")
     p.add_argument("--out", type=Path, default=Path("runs/evaluate"), help="output folder (default runs/evaluate)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_evaluate)
@@ -53,12 +66,27 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from offripp.eval.runner import evaluate
     from offripp.eval.tables import summary_markdown
 
-    config = EvalConfig.load(args.config) if args.config else eval_preset(args.preset)
+    if args.config:
+        config = EvalConfig.load(args.config)
+        if args.task is not None:
+            config = config.replace(task=args.task)
+    else:
+        config = eval_preset(args.preset, args.task or "light")
+    # Flags of the other task would be silently ignored: refuse them instead.
+    foreign = {"light": (("--layout", args.layout), ("--lattice-size", args.lattice_size)),
+               "fruit3d": (("--nodes", args.nodes), ("--k", args.k))}[config.task]
+    given = [flag for flag, value in foreign if value is not None]
+    if given:
+        raise ValueError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --task {config.task}")
     changes = {name: getattr(args, name) for name in ("methods", "budgets", "episodes", "seed", "workers")
                if getattr(args, name) is not None}
     env_changes = {key: value for key, value in (("num_nodes", args.nodes), ("k", args.k)) if value is not None}
     if env_changes:
         changes["env"] = config.env.replace(**env_changes)
+    fruit3d_changes = {key: value for key, value in (("layout", args.layout), ("lattice_size", args.lattice_size))
+                       if value is not None}
+    if fruit3d_changes:
+        changes["fruit3d"] = config.fruit3d.replace(**fruit3d_changes)
     if args.gif:
         changes["gif"] = True
     if args.no_pictures:
@@ -164,6 +192,30 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     train.add_argument("--repeats", type=int, default=1, help="timed passes, best taken (default 1)")
     train.add_argument("--json", action="store_true", help="print one JSON object")
     train.set_defaults(func=_cmd_bench_train)
+    fruit = bench.add_parser(
+        "fruit3d", help="fruit3d GP belief update vs a scikit-learn refit every step",
+        description="Play a greedy fruit3d episode, then feed its measurements step by step to offripp's "
+                    "incremental belief and to a scikit-learn GP refit on all measurements and predicted on the "
+                    "whole pose lattice (the reference system's way), side by side in one run; print ms per step, "
+                    "the speed-up and the largest relative difference of the trace T.")
+    fruit.add_argument("--lattice-size", type=int, default=50,
+                       help="lattice points per axis (default 50 = the reference's 500,000-point lattice)")
+    fruit.add_argument("--budget", type=float, default=10.0, help="episode budget (default 10)")
+    fruit.add_argument("--seed", type=int, default=101, help="reset seed of the episode (default 101)")
+    fruit.add_argument("--steps", type=int, default=12,
+                       help="greedy steps to replay (default 12; 0 = the whole episode, ~40 at budget 10)")
+    fruit.add_argument("--repeats", type=int, default=2, help="timed passes, best taken (default 2)")
+    fruit.add_argument("--json", action="store_true", help="print one JSON object")
+    fruit.set_defaults(func=_cmd_bench_fruit3d)
+
+
+def _cmd_bench_fruit3d(args: argparse.Namespace) -> int:
+    from offripp.bench.fruit3d_bench import format_fruit3d_bench, run_fruit3d_bench
+
+    result = run_fruit3d_bench(lattice_size=args.lattice_size, budget=args.budget, seed=args.seed,
+                               steps=args.steps or None, repeats=args.repeats)
+    print(json.dumps(result) if args.json else format_fruit3d_bench(result))
+    return 0
 
 
 def _cmd_bench_env(args: argparse.Namespace) -> int:
@@ -292,15 +344,22 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train", help="train a policy online (ppo) or from a dataset (offripp, bc, ppo-offline)",
         description="Train a policy. --algo ppo: online PPO of the CAtNIPP network (preset 'fast' = the default, "
-                    "'reference' = the CAtNIPP recipe, 'quick' = a small smoke-test run); RUN gets config.json, log.csv, last.pt "
+                    "'reference' = the CAtNIPP recipe, 'quick' = a small smoke-test run; --task fruit3d: the 3-D "
+                    "fruit task's network, presets 'fruit3d' = the reference recipe (default) and 'fruit3d-quick'); "
+                    "RUN gets config.json, log.csv, last.pt "
                     "(full state after every round) and snapshots/ep*.pt, and a killed run continues exactly with "
                     "--resume RUN. --algo offripp | bc | ppo-offline --dataset DIR: offline training from a "
                     "collected dataset; RUN gets config.json, log.csv and model.pt.")
     p.add_argument("--algo", default="ppo", choices=["ppo", "offripp", "bc", "ppo-offline"],
                    help="training algorithm (default ppo)")
+    p.add_argument("--task", choices=["light", "fruit3d"],
+                   help="ppo: the task (default: the preset's or --config's; light for the default preset); "
+                        "must match the preset, the config file or the resumed run")
     p.add_argument("--dataset", type=Path, help="dataset folder (offline algorithms)")
     p.add_argument("--preset", help="config preset. ppo: fast (default; 2 epochs of 256-transition minibatches, "
                                     "GAE 0.95: more policy per CPU hour), reference (the CAtNIPP recipe) or quick; "
+                                    "ppo --task fruit3d: fruit3d (default; the reference recipe, lattice 50, budgets "
+                                    "7-9) or fruit3d-quick (lattice 10, budgets 2-3: minutes on one core); "
                                     "offripp and bc: paper (default) or quick (datasets of a few hundred episodes); "
                                     "ppo-offline: the PPO presets (default reference)")
     p.add_argument("--config", type=Path, help="config JSON file of the algorithm (PPOConfig, OffRIPPConfig, BCConfig)")
@@ -326,6 +385,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     if args.algo == "ppo":
         return _train_online_ppo(args)
+    if args.task not in (None, "light"):
+        raise ValueError(f"--task {args.task}: only --algo ppo trains on it (offline datasets are light-task)")
     if args.dataset is None or args.out is None:
         raise ValueError(f"--algo {args.algo} needs --dataset DIR and --out RUN")
     from offripp.algos import offline_config, train_offline
@@ -349,12 +410,20 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
     from offripp.algos.ppo import PPOConfig, ppo_preset, train_ppo
 
     if args.resume:
+        saved = args.resume / "config.json"
+        run_task = PPOConfig.load(saved).task if args.task and saved.exists() else args.task
+        if run_task != args.task:
+            raise ValueError(f"--task {args.task}, but {args.resume} is a run of task {run_task}")
         last = train_ppo(PPOConfig(), args.resume, resume=True, progress=not args.quiet, max_rounds=args.max_rounds,
                          workers=args.workers, ray_address=args.ray)
     else:
         if args.out is None:
             raise ValueError("give --out RUN for a new run (or --resume RUN to continue one)")
-        config = PPOConfig.load(args.config) if args.config else ppo_preset(args.preset or "fast")
+        preset = args.preset or ("fruit3d" if args.task == "fruit3d" else "fast")
+        config = PPOConfig.load(args.config) if args.config else ppo_preset(preset)
+        if args.task and config.task != args.task:
+            source = str(args.config) if args.config else f"preset {preset!r}"
+            raise ValueError(f"--task {args.task}, but {source} is for task {config.task}")
         changes = {name: value for name, value in (("total_episodes", args.episodes), ("seed", args.seed),
                                                    ("threads", args.threads)) if value is not None}
         config = config.replace(**changes)

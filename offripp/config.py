@@ -182,9 +182,20 @@ class Fruit3DConfig(ConfigBase):
         return kwargs
 
 
+# The evaluation tasks: "light" (2-D light intensity, ``EvalConfig.env``) and "fruit3d"
+# (3-D fruit identification, ``EvalConfig.fruit3d``).
+TASKS = ("light", "fruit3d")
+
+
 @dataclass
 class EvalConfig(ConfigBase):
-    """An evaluation run: methods x budgets x seeded instances (start (0,0), destination (1,1))."""
+    """An evaluation run: methods x budgets x seeded instances.
+
+    ``task`` picks the environment: "light" (start (0,0), destination (1,1), configured by
+    ``env``) or "fruit3d" (start (0,0,0), no destination, configured by ``fruit3d``); the
+    other task's section is kept but unused. Files written before ``task`` existed load as
+    "light" runs.
+    """
 
     methods: list[str] = field(default_factory=lambda: ["greedy", "raor"])
     budgets: list[float] = field(default_factory=lambda: [6.0, 8.0, 10.0])
@@ -194,29 +205,48 @@ class EvalConfig(ConfigBase):
     workers: int = 0  # 0 = one per CPU core
     pictures: bool = True
     gif: bool = False
+    task: str = "light"
+    fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
 
     def validate(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"EvalConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if not self.methods:
             raise ConfigError("EvalConfig.methods must name at least one method")
         if not self.budgets or not all(b > 0 and b < float("inf") for b in self.budgets):
             raise ConfigError(f"EvalConfig.budgets must be positive numbers, got {self.budgets}")
+        if self.task == "fruit3d" and min(self.budgets) < self.fruit3d.yaw_cost:
+            # The env refuses a budget that cannot pay for a single turn on the spot.
+            raise ConfigError(f"EvalConfig.budgets must be >= fruit3d.yaw_cost = {self.fruit3d.yaw_cost:g} "
+                              f"for task fruit3d, got {self.budgets}")
         if self.episodes < 1:
             raise ConfigError(f"EvalConfig.episodes must be >= 1, got {self.episodes}")
         if self.workers < 0:
             raise ConfigError("EvalConfig.workers must be >= 0 (0 = one per core)")
         self.env.validate()
+        self.fruit3d.validate()
 
 
 EVAL_PRESETS: dict[str, EvalConfig] = {
     # Embedded default: a few instances per budget, minutes on 2 cores.
     "quick": EvalConfig(episodes=4),
-    # The paper's protocol: 50 seeded instances at budgets 6, 8 and 10.
+    # The paper's protocol: 50 seeded instances at budgets 6, 8 and 10 (Table I for light,
+    # Table "3D results" for fruit3d).
     "paper": EvalConfig(episodes=50),
 }
 
+# Default methods of a preset per task: RAOr is light-only (see offripp.planners).
+PRESET_METHODS = {"light": ["greedy", "raor"], "fruit3d": ["greedy", "random"]}
 
-def eval_preset(name: str) -> EvalConfig:
-    """A fresh copy of a named evaluation preset."""
+
+def eval_preset(name: str, task: str = "light") -> EvalConfig:
+    """A fresh copy of a named evaluation preset for ``task``: the same episodes, budgets
+    and seed for both tasks, with the task's default methods."""
     if name not in EVAL_PRESETS:
         raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(EVAL_PRESETS)}")
-    return EvalConfig.from_dict(EVAL_PRESETS[name].to_dict())
+    if task not in TASKS:
+        raise ConfigError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    config = EvalConfig.from_dict(EVAL_PRESETS[name].to_dict())
+    if task == config.task:
+        return config
+    return config.replace(task=task, methods=list(PRESET_METHODS[task]))

@@ -7,7 +7,7 @@ training loop with exact resume.
 Presets: ``fast`` (the command line's default; 2 epochs of 256-transition minibatches per
 batch, GAE 0.95, rollout-time log-probabilities: about 3x the episodes per CPU hour and a
 better policy after the same training time, see ``models/light/README.md``), ``reference``
-and ``quick`` (a smoke test).
+and ``quick`` (a smoke test); for the 3D fruit task ``fruit3d`` and ``fruit3d-quick``.
 
 Reference recipe (preset ``reference`` and the defaults of :class:`PPOConfig`; CAtNIPP):
 Adam lr 1e-4 decayed x0.96 every 32 PPO updates; gamma 1; one-step TD advantages
@@ -15,6 +15,31 @@ r + V(s') - V(s) from rollout-time values; batches of 1024 transitions, 8 full-b
 gradient norm clipped at 10; training graphs of 200-399 nodes (one size per round),
 budgets 6-8, random start and destination; "old" log-probabilities recomputed by the
 learner just before the epochs; leftover transitions of a round dropped.
+
+Tasks (``PPOConfig.task``): "light" plays ``LightIntensityEnv`` (graph size drawn per round
+from ``nodes_range``) with :class:`~offripp.nets.CatnippNet`; "fruit3d" plays
+``Fruit3DEnv(**config.fruit3d.env_kwargs())`` with :class:`~offripp.nets.Catnipp3DNet`.
+Both store the same per-step data (node features, the current node's neighbour row, mask,
+budget feature), which is what fruit3d's per-step resampled graph needs; only the light
+positional encoding is static per episode (stored once; none on fruit3d).
+
+fruit3d recipe (preset ``fruit3d``; fruit3d-reference.md section 7), kept from the
+reference: 12 episodes per round (its 12 workers), Adam lr 1e-4 x0.96 every 32 updates of
+one 64-transition batch, 8 epochs per batch, clip 0.2, value coefficient 0.5, entropy 0,
+gradient norm 10, gamma 1, one-step TD advantages (not normalised), return-to-go targets,
+learner-recomputed old log-probabilities, episode-order shuffle, leftover transitions
+dropped, budgets 7-9 on the 50^3 x 4 lattice with the reference rewards. Changed: the
+update is our working PPO (every 64-transition batch takes its 8 Adam steps; the
+reference's gradient accumulation over 1024 trains only a round's last minibatch, spec
+section 9.11); the update sees the rewards x 0.01 (``reward_scale``; the env's rewards and the
+logged returns stay the reference's): with value targets of order -100 (the terminal
+"-missed fruit voxels", spec section 9.10) the value loss of ~1e4 grows the shared decision
+embedding until the pointer's tanh saturates, a uniform policy with no gradient (measured
+on ``fruit3d-quick`` without the scale: raw logits 53-64 after 256 episodes, approx_kl
+exactly 0 from round 6 on); with gamma 1 a constant scale leaves the optimal policy as it
+is. The env follows ``Fruit3DEnv``'s documented decisions (module docstring of
+``offripp.envs.fruit3d.env``); the run has a length (``total_episodes``) instead of an
+endless loop, and snapshots every 96 episodes (a multiple of the round) instead of 32.
 
 LSTM state: the reference's way, kept: every transition stores the (h, c) *before* its
 decision from the rollout, and the update feeds those as fixed inputs for one LSTM step, so
@@ -32,7 +57,7 @@ from __future__ import annotations
 import csv
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,9 +65,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from offripp.config import ConfigBase, ConfigError
+from offripp.config import TASKS, ConfigBase, ConfigError, Fruit3DConfig
+from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
-from offripp.nets import CatnippNet, NetInput, observations_to_input
+from offripp.nets import TASK_NETWORKS, CatnippNet, NetInput, observations_to_input
 from offripp.nets.checkpoint import load_checkpoint, load_model_state, save_checkpoint
 from offripp.parallel import TaskPool
 
@@ -50,7 +76,12 @@ from offripp.parallel import TaskPool
 # ----------------------------------------------------------------------------- config
 @dataclass
 class PPOConfig(ConfigBase):
-    """Online PPO training (defaults: the CAtNIPP reference recipe)."""
+    """Online PPO training (defaults: the CAtNIPP reference recipe on the light task).
+
+    ``nodes_range``, ``budget_range``, ``k`` and ``max_steps`` configure the light env;
+    task "fruit3d" takes its env from ``fruit3d`` instead. Config files written before
+    ``task`` existed load as light runs.
+    """
 
     total_episodes: int = 51200
     episodes_per_round: int = 32
@@ -58,10 +89,13 @@ class PPOConfig(ConfigBase):
     budget_range: tuple[float, ...] = (6.0, 8.0)
     k: int = 20
     max_steps: int = 256
+    task: str = "light"  # "light" or "fruit3d"
+    fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
     lr: float = 1e-4
     lr_decay: float = 0.96
     lr_decay_every: int = 32  # PPO updates
     gamma: float = 1.0
+    reward_scale: float = 1.0  # rewards x this for advantages and value targets (the log keeps the env's)
     gae_lambda: float | None = None  # None: one-step TD advantage (reference)
     batch_size: int = 1024
     epochs: int = 8
@@ -79,16 +113,23 @@ class PPOConfig(ConfigBase):
     def validate(self) -> None:
         if self.total_episodes < 1 or self.episodes_per_round < 1:
             raise ConfigError("PPOConfig.total_episodes and episodes_per_round must be >= 1")
-        if len(self.nodes_range) != 2 or not 1 <= self.nodes_range[0] <= self.nodes_range[1]:
-            raise ConfigError(f"PPOConfig.nodes_range must be (low, high) with 1 <= low <= high, got {self.nodes_range}")
-        if self.k > self.nodes_range[0] + 2:
-            raise ConfigError(f"PPOConfig.k = {self.k} needs graphs of at least {self.k} nodes")
-        if len(self.budget_range) != 2 or not 0 < self.budget_range[0] <= self.budget_range[1]:
-            raise ConfigError("PPOConfig.budget_range must be (low, high) with 0 < low <= high")
+        if self.task not in TASKS:
+            raise ConfigError(f"PPOConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        if self.task == "light":
+            if len(self.nodes_range) != 2 or not 1 <= self.nodes_range[0] <= self.nodes_range[1]:
+                raise ConfigError("PPOConfig.nodes_range must be (low, high) with 1 <= low <= high, "
+                                  f"got {self.nodes_range}")
+            if self.k > self.nodes_range[0] + 2:
+                raise ConfigError(f"PPOConfig.k = {self.k} needs graphs of at least {self.k} nodes")
+            if len(self.budget_range) != 2 or not 0 < self.budget_range[0] <= self.budget_range[1]:
+                raise ConfigError("PPOConfig.budget_range must be (low, high) with 0 < low <= high")
+        self.fruit3d.validate()
         if self.batch_size < 1 or self.epochs < 1 or (self.minibatch_size is not None and self.minibatch_size < 1):
             raise ConfigError("PPOConfig.batch_size, epochs and minibatch_size must be >= 1")
         if self.old_logp not in ("learner", "behaviour"):
             raise ConfigError("PPOConfig.old_logp must be 'learner' or 'behaviour'")
+        if not (math.isfinite(self.reward_scale) and self.reward_scale > 0):
+            raise ConfigError(f"PPOConfig.reward_scale must be a positive number, got {self.reward_scale}")
         if self.gae_lambda is not None and not 0 <= self.gae_lambda <= 1:
             raise ConfigError("PPOConfig.gae_lambda must be in [0, 1] or null")
         if self.snapshot_every < 1 or self.snapshot_every % self.episodes_per_round:
@@ -110,6 +151,19 @@ PPO_PRESETS: dict[str, PPOConfig] = {
     "quick": PPOConfig(total_episodes=128, episodes_per_round=16, nodes_range=(40, 60),
                        budget_range=(2.0, 3.0), batch_size=64, epochs=4, lr=3e-4,
                        snapshot_every=32),
+    # The fruit3d reference recipe (module docstring): one 64-transition batch = the
+    # reference's minibatch, 8 epochs on it, the LR decayed every 32 of them; 12 episodes
+    # a round. ~30-37 steps per budget-8 episode, so a round makes ~5-7 updates. Rewards
+    # x 0.01 for the update (module docstring: without it the policy dies).
+    "fruit3d": PPOConfig(task="fruit3d", total_episodes=12000, episodes_per_round=12, batch_size=64, epochs=8,
+                         reward_scale=0.01, snapshot_every=96, fruit3d=Fruit3DConfig()),
+    # Minutes on one core: a 10^3 x 4 lattice, budgets 2-3 (~10-12 steps an episode), GAE and
+    # rollout-time log-probabilities (as "fast"). Measured: the mean detection rate of a
+    # round rises from ~0.17 (rounds 1-8) to ~0.28 (rounds 41-64); at lr 3e-4 it rose as
+    # fast but collapsed once to a uniform policy (one update of approx_kl 0.27).
+    "fruit3d-quick": PPOConfig(task="fruit3d", total_episodes=1024, episodes_per_round=16, batch_size=64,
+                               epochs=4, gae_lambda=0.95, old_logp="behaviour", reward_scale=0.01,
+                               snapshot_every=128, fruit3d=Fruit3DConfig(lattice_size=10, budget_range=(2.0, 3.0))),
 }
 
 
@@ -128,11 +182,11 @@ class TrainingDiverged(RuntimeError):
 class Episode:
     """One rollout episode: per-step tensors stacked along the first axis."""
 
-    node_features: torch.Tensor  # (T, n, 4)
+    node_features: torch.Tensor  # (T, n, F): per step (fruit3d: the node poses change every step)
     budget_feature: torch.Tensor  # (T, n, 1)
-    pos_encoding: torch.Tensor  # (n, 32), static per episode
+    pos_encoding: torch.Tensor | None  # (n, 32), static per episode (light); None on fruit3d
     current: torch.Tensor  # (T,)
-    neighbor_slots: torch.Tensor  # (T, k)
+    neighbor_slots: torch.Tensor  # (T, k): the current node's neighbour row at each step
     action_mask: torch.Tensor  # (T, k) bool
     hidden: torch.Tensor  # (T, D) LSTM state before each decision
     cell: torch.Tensor
@@ -143,6 +197,7 @@ class Episode:
     next_value: torch.Tensor  # (T,) V(s') from the rollout; 0 after the terminal step
     final_cov_trace: float = 0.0
     success: bool = False
+    detection_rate: float | None = None  # fruit3d: final detected fruit voxels / fruit voxels
 
     def __len__(self) -> int:
         return len(self.action)
@@ -182,7 +237,9 @@ def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int, pool: Ta
     a CPU copy of the weights. Episodes come back in lane order; the same episodes for any
     split, up to the last bits of batched floating-point arithmetic."""
     numpy_rng, _ = round_generators(config.seed, round_index)
-    num_nodes = int(numpy_rng.integers(config.nodes_range[0], config.nodes_range[1] + 1))
+    num_nodes = None  # fruit3d graphs always have 80 action-nodes
+    if config.task == "light":  # one graph size per round
+        num_nodes = int(numpy_rng.integers(config.nodes_range[0], config.nodes_range[1] + 1))
     seeds = numpy_rng.integers(2**31 - 1, size=config.episodes_per_round)
     lanes = [(lane, int(seed)) for lane, seed in enumerate(seeds)]
     if pool is None or pool.size <= 1:
@@ -194,21 +251,30 @@ def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int, pool: Ta
 
 
 def _rollout_task(weights: dict[str, torch.Tensor], config_dict: dict[str, Any], round_index: int,
-                  num_nodes: int, lanes: list[tuple[int, int]]) -> list[Episode]:
+                  num_nodes: int | None, lanes: list[tuple[int, int]]) -> list[Episode]:
     """A group of lanes in a worker process (picklable task)."""
     torch.set_num_threads(1)
-    net = CatnippNet()
+    config = PPOConfig.from_dict(config_dict)
+    net = TASK_NETWORKS[config.task]()
     net.load_state_dict(weights)
-    return rollout_lanes(net, PPOConfig.from_dict(config_dict), round_index, num_nodes, lanes)
+    return rollout_lanes(net, config, round_index, num_nodes, lanes)
+
+
+def make_env(config: PPOConfig, num_nodes: int | None) -> LightIntensityEnv | Fruit3DEnv:
+    """A training environment of the config's task (a masked action raises: the policy
+    never takes one)."""
+    if config.task == "fruit3d":
+        return Fruit3DEnv(**config.fruit3d.env_kwargs(), invalid_action="raise")
+    return LightIntensityEnv(num_nodes=num_nodes, k=config.k, budget_range=tuple(config.budget_range),
+                             max_steps=config.max_steps, invalid_action="raise")
 
 
 @torch.no_grad()
-def rollout_lanes(net: CatnippNet, config: PPOConfig, round_index: int, num_nodes: int,
+def rollout_lanes(net: CatnippNet, config: PPOConfig, round_index: int, num_nodes: int | None,
                   lanes: list[tuple[int, int]]) -> list[Episode]:
     """Play episodes ``lanes`` ((lane index, instance seed) pairs) of a round in lock-step."""
     count = len(lanes)
-    envs = [LightIntensityEnv(num_nodes=num_nodes, k=config.k, budget_range=tuple(config.budget_range),
-                              max_steps=config.max_steps, invalid_action="raise") for _ in range(count)]
+    envs = [make_env(config, num_nodes) for _ in range(count)]
     observations = [env.reset(seed=seed)[0] for env, (_, seed) in zip(envs, lanes)]
     generators = [lane_generator(config.seed, round_index, lane) for lane, _ in lanes]
     hidden, cell = net.initial_state(count)
@@ -251,17 +317,19 @@ def rollout_lanes(net: CatnippNet, config: PPOConfig, round_index: int, num_node
         record = steps[i]
         values = torch.tensor([s["value"] for s in record])
         next_values = torch.cat([values[1:], torch.tensor([bootstrap[i]])])
+        pos_encoding = observations[i].get("pos_encoding")
         episodes.append(Episode(
             node_features=torch.stack([s["node_features"] for s in record]),
             budget_feature=torch.stack([s["budget_feature"] for s in record]),
-            pos_encoding=torch.as_tensor(observations[i]["pos_encoding"]),
+            pos_encoding=None if pos_encoding is None else torch.as_tensor(pos_encoding),
             current=torch.stack([s["current"] for s in record]),
             neighbor_slots=torch.stack([s["neighbor_slots"] for s in record]),
             action_mask=torch.stack([s["action_mask"] for s in record]),
             hidden=torch.stack([s["hidden"] for s in record]), cell=torch.stack([s["cell"] for s in record]),
             action=torch.tensor([s["action"] for s in record]), logp=torch.tensor([s["logp"] for s in record]),
             value=values, reward=torch.tensor([s["reward"] for s in record]), next_value=next_values,
-            final_cov_trace=float(final_info[i]["cov_trace"]), success=bool(final_info[i]["success"])))
+            final_cov_trace=float(final_info[i]["cov_trace"]), success=bool(final_info[i]["success"]),
+            detection_rate=final_info[i].get("detection_rate")))
     return episodes
 
 
@@ -294,14 +362,16 @@ def batch_input(episodes: list[Episode], rows: list[tuple[int, int]]) -> NetInpu
     sizes = [episodes[e].node_features.shape[1] for e, _ in rows]
     n = max(sizes)
     b = len(rows)
-    node_features = torch.zeros(b, n, 4)
+    first = episodes[rows[0][0]]
+    node_features = torch.zeros(b, n, first.node_features.shape[2])
     budget = torch.zeros(b, n, 1)
-    pos = torch.zeros(b, n, episodes[rows[0][0]].pos_encoding.shape[1])
+    pos = None if first.pos_encoding is None else torch.zeros(b, n, first.pos_encoding.shape[1])
     for j, (e, t) in enumerate(rows):
         size = sizes[j]
         node_features[j, :size] = episodes[e].node_features[t]
         budget[j, :size] = episodes[e].budget_feature[t]
-        pos[j, :size] = episodes[e].pos_encoding
+        if pos is not None:
+            pos[j, :size] = episodes[e].pos_encoding
     valid = None if min(sizes) == n else torch.arange(n)[None, :] < torch.tensor(sizes)[:, None]
     pick = lambda name: torch.stack([getattr(episodes[e], name)[t] for e, t in rows])  # noqa: E731
     return NetInput(node_features=node_features, pos_encoding=pos, budget_feature=budget,
@@ -361,10 +431,17 @@ def ppo_update(net: CatnippNet, optimizer: torch.optim.Optimizer, config: PPOCon
 LOG_COLUMNS = ["round", "episodes", "updates", "mean_final_cov_trace", "success_rate", "mean_return",
                "mean_length", "policy_loss", "value_loss", "entropy", "approx_kl", "lr", "transitions",
                "rollout_s", "update_s", "wall_s"]
+# fruit3d logs the round's mean final detection rate too; a light log keeps its columns.
+FRUIT3D_LOG_COLUMNS = LOG_COLUMNS[:4] + ["mean_detection_rate"] + LOG_COLUMNS[4:]
+
+
+def log_columns(task: str) -> list[str]:
+    """The ``log.csv`` columns of a run of ``task``."""
+    return FRUIT3D_LOG_COLUMNS if task == "fruit3d" else LOG_COLUMNS
 
 
 def _checkpoint_payload(net, optimizer, scheduler, config, state) -> dict[str, Any]:
-    return {"architecture": CatnippNet.architecture, "model": net.state_dict(),
+    return {"architecture": net.architecture, "model": net.state_dict(),
             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
             "config": config.to_dict(), "algo": "ppo", **state}
 
@@ -396,10 +473,10 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
 
     torch.manual_seed(config.seed)
     device = torch.device(config.device)
-    net = CatnippNet()
+    net = TASK_NETWORKS[config.task]()
     state = {"round": 0, "episodes": 0, "updates": 0, "wall_s": 0.0}
     if resume:
-        payload = load_checkpoint(last, CatnippNet.architecture)
+        payload = load_checkpoint(last, net.architecture)
         load_model_state(net, payload, last)
     net.to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
@@ -409,7 +486,8 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
         scheduler.load_state_dict(payload["scheduler"])
         state = {key: payload[key] for key in state}
     log_path = run / "log.csv"
-    _truncate_log(log_path, state["round"])
+    columns = log_columns(config.task)
+    _truncate_log(log_path, state["round"], columns)
 
     total_rounds = math.ceil(config.total_episodes / config.episodes_per_round)
     bar = tqdm(total=total_rounds * config.episodes_per_round, initial=state["episodes"], desc="ppo",
@@ -427,7 +505,9 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
             _, torch_rng = round_generators(config.seed + 1_000_003, round_index)
             order = torch.randperm(len(episodes), generator=torch_rng).tolist()
             rows, advantages, returns = [], [], []
-            per_episode = [advantages_and_returns(ep, config.gamma, config.gae_lambda) for ep in episodes]
+            scaled = episodes if config.reward_scale == 1.0 else [
+                replace(ep, reward=ep.reward * config.reward_scale) for ep in episodes]
+            per_episode = [advantages_and_returns(ep, config.gamma, config.gae_lambda) for ep in scaled]
             for e in order:
                 rows.extend((e, t) for t in range(len(episodes[e])))
                 advantages.append(per_episode[e][0])
@@ -450,9 +530,11 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
             state["round"] += 1
             state["episodes"] += len(episodes)
             state["wall_s"] += time.perf_counter() - started
-            _append_log(log_path, {
+            detection = ({"mean_detection_rate": float(np.mean([ep.detection_rate for ep in episodes]))}
+                         if config.task == "fruit3d" else {})
+            _append_log(log_path, columns, {
                 "round": state["round"], "episodes": state["episodes"], "updates": state["updates"],
-                "mean_final_cov_trace": float(np.mean([ep.final_cov_trace for ep in episodes])),
+                "mean_final_cov_trace": float(np.mean([ep.final_cov_trace for ep in episodes])), **detection,
                 "success_rate": float(np.mean([ep.success for ep in episodes])),
                 "mean_return": float(np.mean([float(ep.reward.sum()) for ep in episodes])),
                 "mean_length": float(np.mean([len(ep) for ep in episodes])),
@@ -462,13 +544,14 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
                 "rollout_s": rollout_s, "update_s": update_s, "wall_s": state["wall_s"]})
             payload = _checkpoint_payload(net, optimizer, scheduler, config, state)
             if state["episodes"] % config.snapshot_every == 0:
-                save_checkpoint({"architecture": CatnippNet.architecture, "model": net.state_dict(),
+                save_checkpoint({"architecture": net.architecture, "model": net.state_dict(),
                                  "config": config.to_dict(), "algo": "ppo", "episodes": state["episodes"],
                                  "wall_s": state["wall_s"]},
                                 run / "snapshots" / f"ep{state['episodes']:06d}.pt")
             save_checkpoint(payload, last)
             bar.update(len(episodes))
-            bar.set_postfix(trace=f"{np.mean([ep.final_cov_trace for ep in episodes]):.1f}")
+            bar.set_postfix(trace=f"{np.mean([ep.final_cov_trace for ep in episodes]):.1f}",
+                            **{"detected": f"{rate:.3f}" for rate in detection.values()})
             rounds_done += 1
     finally:
         bar.close()
@@ -477,17 +560,17 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
     return last
 
 
-def _append_log(path: Path, row: dict[str, Any]) -> None:
+def _append_log(path: Path, columns: list[str], row: dict[str, Any]) -> None:
     new = not path.exists()
     with path.open("a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=LOG_COLUMNS)
+        writer = csv.DictWriter(handle, fieldnames=columns)
         if new:
             writer.writeheader()
         writer.writerow(row)
         handle.flush()
 
 
-def _truncate_log(path: Path, rounds: int) -> None:
+def _truncate_log(path: Path, rounds: int, columns: list[str]) -> None:
     """Drop log rows past the checkpointed round (written by a run killed before its
     checkpoint), so a resumed run's log has each round exactly once."""
     if not path.exists():
@@ -497,6 +580,6 @@ def _truncate_log(path: Path, rounds: int) -> None:
     kept = [row for row in rows if int(row["round"]) <= rounds]
     if len(kept) != len(rows):
         with path.open("w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=LOG_COLUMNS)
+            writer = csv.DictWriter(handle, fieldnames=columns)
             writer.writeheader()
             writer.writerows(kept)

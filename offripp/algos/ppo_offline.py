@@ -65,6 +65,9 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
                       metadata: dict | None = None) -> Path:
     """PPO on dataset batches of about ``config.batch_size`` transitions; writes model.pt."""
     config.validate()
+    if config.task != "light" or config.reward_scale != 1.0:
+        raise ConfigError("ppo-offline trains the light network on the datasets' own rewards (PPOConfig.task "
+                          f"'light', reward_scale 1); got task {config.task!r}, reward_scale {config.reward_scale}")
     if config.old_logp != "learner":
         # The batches carry no behaviour log-probabilities (zeros are passed below).
         raise ConfigError("ppo-offline needs PPOConfig.old_logp = 'learner' (the dataset batches carry no "

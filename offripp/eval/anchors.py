@@ -1,11 +1,19 @@
-"""Published numbers to compare against (final Tr(P), mean +- std; lower is better).
+"""Published numbers to compare against.
 
-Sources: the OffRIPP paper's Table I (``offripp-paper``) and the CAtNIPP repository's
-result CSVs (``catnipp``; 50 instances for greedy N=400, 30 instances x 10 runs for RAOr;
-population std). Keys: (method, budget).
+Light task (final Tr(P), mean +- std; lower is better): the OffRIPP paper's Table I
+(``offripp-paper``) and the CAtNIPP repository's result CSVs (``catnipp``; 50 instances for
+greedy N=400, 30 instances x 10 runs for RAOr; population std). Keys: (method, budget).
+
+Fruit3d task (detection rate in percent; higher is better): the OffRIPP paper's Table
+"3D results" (``offripp-paper``, 50 instances at budgets 6, 8, 10) and the reference
+repository's own runs (``fruit3d-reference``, fruit3d-reference.md §8). Every fruit3d figure
+uses the reference's denominator N (the sampled fruit count), not our fruit-voxel count; for
+the paper this is inferred (it follows the reference's evaluation and does not state it).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 PUBLISHED: dict[str, dict[tuple[str, float], tuple[float, float]]] = {
     "offripp-paper": {
@@ -25,9 +33,79 @@ PUBLISHED: dict[str, dict[tuple[str, float], tuple[float, float]]] = {
 PUBLISHED_PLANNING_TIME_S = {"offripp": 0.64, "bc": 0.62, "raor": 6.11}
 
 
-def published(method: str, budget: float) -> list[str]:
-    """Formatted published values for a method spec's base name at a budget."""
+FRUIT3D_DENOMINATOR = "N, the sampled fruit count (the reference's metric)"
+
+
+@dataclass(frozen=True)
+class DetectionAnchor:
+    """One published fruit3d detection rate (percent, denominator N).
+
+    ``method`` is the offripp method spec base name it compares with (``greedy``,
+    ``random``), or a descriptive key for a model we do not have (``offripp-expert``);
+    ``std`` is the population std over ``protocol``'s instances or runs, None for a single run.
+    """
+
+    source: str
+    label: str
+    method: str
+    budget: float
+    mean: float
+    std: float | None
+    protocol: str
+
+    def value(self) -> str:
+        """``mean ± std`` (just the mean for a single run)."""
+        return f"{self.mean:.2f}" if self.std is None else f"{self.mean:.2f} ± {self.std:.2f}"
+
+    def text(self) -> str:
+        """The value with its source and protocol."""
+        return f"{self.value()} ({self.source}, {self.protocol})"
+
+
+def _paper_3d_rows() -> list[DetectionAnchor]:
+    # Table "3D results" of offripp-paper.tex, (budget 6, 8, 10) per row. The greedy
+    # dataset's behaviour policy is greedy planning itself, hence the key "greedy".
+    table = {
+        ("expert", "Behaviour policy (expert dataset)", "expert"): ((46.17, 6.94), (54.61, 6.41), (59.12, 7.82)),
+        ("expert", "3D RL-based IPP, offline-trained (expert dataset)", "rl-offline-expert"):
+            ((26.85, 9.86), (32.55, 10.75), (36.53, 12.40)),
+        ("expert", "BC (expert dataset)", "bc-expert"): ((45.98, 7.86), (53.87, 7.12), (59.69, 7.51)),
+        ("expert", "OffRIPP (expert dataset)", "offripp-expert"): ((46.60, 8.87), (55.57, 6.34), (61.48, 6.88)),
+        ("medium", "Behaviour policy (medium dataset)", "medium"): ((27.32, 13.31), (32.92, 15.73), (38.55, 18.09)),
+        ("medium", "3D RL-based IPP, offline-trained (medium dataset)", "rl-offline-medium"):
+            ((24.31, 10.96), (30.45, 8.80), (36.21, 12.23)),
+        ("medium", "BC (medium dataset)", "bc-medium"): ((16.00, 6.41), (19.86, 6.79), (20.31, 7.82)),
+        ("medium", "OffRIPP (medium dataset)", "offripp-medium"): ((29.27, 11.08), (32.33, 10.20), (36.37, 11.25)),
+        ("greedy", "Behaviour policy = greedy planning (greedy dataset)", "greedy"):
+            ((17.29, 13.09), (17.35, 14.10), (31.02, 13.82)),
+        ("greedy", "3D RL-based IPP, offline-trained (greedy dataset)", "rl-offline-greedy"):
+            ((24.40, 10.63), (29.43, 11.02), (29.41, 10.26)),
+        ("greedy", "BC (greedy dataset)", "bc-greedy"): ((7.64, 7.44), (11.39, 10.48), (8.72, 8.34)),
+        ("greedy", "OffRIPP (greedy dataset)", "offripp-greedy"): ((25.28, 11.31), (29.71, 9.20), (36.26, 10.82)),
+    }
+    return [DetectionAnchor("offripp-paper", label, method, budget, mean, std, "50 instances")
+            for (_, label, method), cells in table.items()
+            for budget, (mean, std) in zip((6.0, 8.0, 10.0), cells)]
+
+
+PUBLISHED_FRUIT3D: list[DetectionAnchor] = _paper_3d_rows() + [
+    # Spec §8: three sampled-policy runs of the reference's checkpoint on one instance (seed
+    # 101, random layout): 68.27, 62.25 and 63.45 % (170, 155, 158 of N = 249).
+    DetectionAnchor("fruit3d-reference", "Reference RL policy (sampled actions)", "reference-policy", 10.0,
+                    64.66, 2.60, "seed-101 instance, 3 runs: 68.27, 62.25, 63.45"),
+    # Spec §8: one uniformly random policy run on the same instance.
+    DetectionAnchor("fruit3d-reference", "Random policy", "random", 10.0, 47.8, None,
+                    "seed-101 instance, 1 run"),
+]
+
+
+def published(method: str, budget: float, task: str = "light") -> list[str]:
+    """Formatted published values for a method spec's base name at a budget on ``task``
+    (fruit3d: detection rate in percent with the reference's denominator N)."""
     base = method.split(":", 1)[0]
+    if task == "fruit3d":
+        return [anchor.text() for anchor in PUBLISHED_FRUIT3D
+                if anchor.method == base and anchor.budget == float(budget)]
     out = []
     for source, table in PUBLISHED.items():
         if (base, float(budget)) in table:

@@ -12,8 +12,9 @@ worker processes and threads without a display.
   only on ``figsize`` and ``dpi``, so frames of one episode always align in a GIF.
 * :func:`plot_episode` -- the same figure saved as a PNG.
 * :func:`save_gif` -- frames to an animated GIF (the last frame is held longer).
-* :func:`plot_quality_vs_time` -- mean final Tr(P) against mean planning time per
-  (method, budget), log time axis.
+* :func:`save_png` -- one frame (any env's ``render()``, e.g. fruit3d's) as a PNG.
+* :func:`plot_quality_vs_time` -- mean final Tr(P) (or another per-episode metric, e.g.
+  fruit3d's detection rate) against mean planning time per (method, budget), log time axis.
 
 Grid convention: the 30x30 evaluation grid is x-major (index = 30 i + j with x = axis[i],
 y = axis[j]), so ``values.reshape(30, 30)`` is indexed [x, y]; ``imshow`` with
@@ -35,7 +36,7 @@ from matplotlib.colors import ListedColormap, to_rgba
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-__all__ = ["render_frame", "episode_figure", "plot_episode", "save_gif", "plot_quality_vs_time"]
+__all__ = ["render_frame", "episode_figure", "plot_episode", "save_gif", "save_png", "plot_quality_vs_time"]
 
 FRAME_FIGSIZE = (13.5, 3.75)  # inches; with FRAME_DPI = 80 a frame is 1080 x 300 pixels
 FRAME_DPI = 80
@@ -226,6 +227,18 @@ def save_gif(frames: Sequence[np.ndarray], path: str | Path, fps: int = 4,
     return path
 
 
+def save_png(frame: np.ndarray, path: str | Path) -> Path:
+    """Write one (H, W, 3) or (H, W, 4) uint8 frame as a PNG; parent directories are created."""
+    from PIL import Image
+
+    frame = np.asarray(frame)
+    if frame.ndim != 3 or frame.shape[2] not in (3, 4) or frame.dtype != np.uint8:
+        raise ValueError(f"expected an (H, W, 3|4) uint8 frame, got {frame.shape} {frame.dtype}")
+    path = _output_path(path)
+    Image.fromarray(np.ascontiguousarray(frame[..., :3]), mode="RGB").save(path, format="PNG")
+    return path
+
+
 def _field(row: Any, key: str) -> Any:
     return row[key] if isinstance(row, Mapping) else getattr(row, key)
 
@@ -252,25 +265,30 @@ def _read_run_log(log_csv: str | Path) -> list[dict[str, str]]:
 
 
 def plot_quality_vs_time(rows: Iterable[Any], path: str | Path, title: str | None = None,
-                         min_time_s: float = 1e-6, error_bars: bool = True) -> Path:
-    """Mean final Tr(P) vs mean planning time per (method, budget); saves a PNG.
+                         min_time_s: float = 1e-6, error_bars: bool = True, metric: str = "cov_trace",
+                         ylabel: str = "mean final Tr(P)", scale: float = 1.0) -> Path:
+    """Mean final Tr(P) (or ``metric`` x ``scale``) vs mean planning time per (method,
+    budget); saves a PNG.
 
     ``rows``: mappings (or objects with attributes) with ``method``, ``budget``,
-    ``cov_trace`` and ``planning_time_s``, typically one per evaluation episode. Rows with a
-    non-finite Tr(P) or time are ignored; times are floored at ``min_time_s`` for the log
-    axis. Each method is one marker series (joined in budget order by a faint line), each
-    point annotated with its budget; ``error_bars`` adds one standard deviation of Tr(P)
-    across the group's rows. Returns the path.
+    ``metric`` and ``planning_time_s``, typically one per evaluation episode. Rows with a
+    missing or non-finite metric or time are ignored; times are floored at ``min_time_s``
+    for the log axis. Each method is one marker series (joined in budget order by a faint
+    line), each point annotated with its budget; ``error_bars`` adds one standard deviation
+    of the metric across the group's rows. Returns the path.
     """
     groups: dict[tuple[str, float], list[tuple[float, float]]] = defaultdict(list)
     for row in rows:
-        trace = float(_field(row, "cov_trace"))
+        value = _field(row, metric)
+        if value is None:
+            continue
+        trace = float(value) * scale
         seconds = float(_field(row, "planning_time_s"))
         if not (math.isfinite(trace) and math.isfinite(seconds)):
             continue
         groups[(str(_field(row, "method")), float(_field(row, "budget")))].append((trace, seconds))
     if not groups:
-        raise ValueError("plot_quality_vs_time needs at least one row with finite cov_trace and planning_time_s")
+        raise ValueError(f"plot_quality_vs_time needs at least one row with finite {metric} and planning_time_s")
 
     fig = Figure(figsize=(6.4, 4.6), dpi=PNG_DPI)
     FigureCanvasAgg(fig)
@@ -294,7 +312,7 @@ def plot_quality_vs_time(rows: Iterable[Any], path: str | Path, title: str | Non
     ax.set_xscale("log")
     ax.margins(x=0.12, y=0.08)
     ax.set_xlabel("mean planning time per episode [s]")
-    ax.set_ylabel("mean final Tr(P)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title or "Solution quality vs planning time", fontsize=11)
     ax.grid(True, which="major", alpha=0.3)
     ax.grid(True, which="minor", alpha=0.1)
@@ -303,11 +321,14 @@ def plot_quality_vs_time(rows: Iterable[Any], path: str | Path, title: str | Non
 
 
 def plot_learning_curve(log_csv: str | Path, path: str | Path, title: str | None = None) -> Path:
-    """Learning curve of a training run from its ``log.csv``: mean final Tr(P), mean return
-    and the losses against training episodes (one point per logged round)."""
+    """Learning curve of a training run from its ``log.csv``: the task's quality metric (mean
+    final Tr(P) for light; mean detection rate for fruit3d, whose log has that column), mean
+    return and the losses against training episodes (one point per logged round)."""
     rows = _read_run_log(log_csv)
     episodes = np.array([float(r["episodes"]) for r in rows])
-    panels = [("mean_final_cov_trace", "final Tr(P) (lower is better)"), ("mean_return", "episode return"),
+    quality = (("mean_detection_rate", "detection rate (higher is better)") if "mean_detection_rate" in rows[0]
+               else ("mean_final_cov_trace", "final Tr(P) (lower is better)"))
+    panels = [quality, ("mean_return", "episode return"),
               ("policy_loss", "policy loss"), ("value_loss", "value loss")]
     panels = [(key, label) for key, label in panels if key in rows[0]]
     fig = Figure(figsize=(3.4 * len(panels), 3.0), dpi=110)

@@ -1,13 +1,23 @@
 """Evaluation runs: every method on the same seeded instances, one task per episode.
 
-Protocol (CAtNIPP reference): start (0, 0), destination (1, 1), ``num_nodes`` PRM points,
-a fixed budget, instance ``i`` drawn with :func:`~offripp.envs.light.evaluation_seed`.
+Protocols (``EvalConfig.task``):
 
-Timing, identical for every method: ``planning_time_s`` is the wall time spent inside the
-planner's ``reset`` and ``act`` calls; ``env_time_s`` is the wall time of ``env.step`` (the
-real measurements, GP update, area and Tr(P)), reported separately and never counted as
-planning. Quality metrics do not depend on the executor: tasks are seeded per episode, so
-local processes, a single process and Ray give identical rows apart from the timings.
+* ``light`` (CAtNIPP reference): start (0, 0), destination (1, 1), ``num_nodes`` PRM
+  points, a fixed budget, instance ``i`` drawn with :func:`~offripp.envs.light.evaluation_seed`.
+* ``fruit3d``: instance ``i`` at budget B is
+  ``Fruit3DEnv(**fruit3d.env_kwargs()).reset(seed=evaluation_seed(seed, i), options={"budget": B})``.
+  The reset seed fixes the world (drawn before the budget, which the option skips), so
+  instance ``i`` is the same orchard for every method and budget; the graphs after the
+  first depend on the moves. Metrics: detection rate over the world's fruit voxels (ours)
+  and over the sampled fruit count N (the reference's), the GP trace T as ``cov_trace``,
+  the voxel-grid RMSE of the reference as ``rmse``.
+
+Timing, identical for every method and task: ``planning_time_s`` is the wall time spent
+inside the planner's ``reset`` and ``act`` calls; ``env_time_s`` is the wall time of
+``env.step`` (the real measurements, GP update, area and Tr(P)), reported separately and
+never counted as planning. Quality metrics do not depend on the executor: tasks are seeded
+per episode, so local processes, a single process and Ray give identical rows apart from
+the timings.
 """
 
 from __future__ import annotations
@@ -22,18 +32,30 @@ from typing import Any, Iterable
 import numpy as np
 from tqdm.auto import tqdm
 
-from offripp.config import EnvConfig, EvalConfig
+from offripp.config import EnvConfig, EvalConfig, Fruit3DConfig
+from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
 from offripp.parallel import run_tasks
-from offripp.planners import make_planner, validate_method
+from offripp.planners import Planner, make_planner, validate_method
 
 RESULT_COLUMNS = ["method", "budget", "episode", "seed", "cov_trace", "rmse", "success",
                   "planning_time_s", "steps"]
+# Columns only fruit3d rows fill; results.csv leaves them out when no row has them, so a
+# light results.csv keeps exactly the columns it had before fruit3d existed.
+FRUIT3D_COLUMNS = ["detection_rate", "detection_rate_reference", "fruits_detected", "fruit_voxels",
+                   "fruits_sampled"]
 
 
 @dataclass
 class EpisodeResult:
-    """One evaluation episode (the first nine fields are the results.csv contract)."""
+    """One evaluation episode (the first nine fields are the results.csv contract).
+
+    On fruit3d rows ``cov_trace`` is the env's GP trace T over the high-information lattice
+    and ``rmse`` the reference's voxel-grid RMSE; the last five fields are set there only
+    (None on light rows): ``detection_rate`` = ``fruits_detected / fruit_voxels`` (ours),
+    ``detection_rate_reference`` = ``fruits_detected / fruits_sampled`` (the reference's
+    denominator N), as fractions.
+    """
 
     method: str
     budget: float
@@ -49,10 +71,18 @@ class EpisodeResult:
     remaining_budget: float
     episode_return: float
     picture: str = ""
+    detection_rate: float | None = None
+    detection_rate_reference: float | None = None
+    fruits_detected: int | None = None
+    fruit_voxels: int | None = None
+    fruits_sampled: int | None = None
 
 
 @dataclass(frozen=True)
 class EvalTask:
+    """One episode to run; ``env`` is the task's env config as a dict (EnvConfig for light,
+    Fruit3DConfig for fruit3d)."""
+
     method: str
     budget: float
     episode: int
@@ -60,6 +90,7 @@ class EvalTask:
     env: dict[str, Any]
     picture_path: str = ""
     gif_path: str = ""
+    task: str = "light"
 
 
 def method_slug(method: str) -> str:
@@ -73,11 +104,23 @@ def evaluation_instance(env_config: EnvConfig, budget: float, episode: int, base
                            start=(0.0, 0.0), destination=(1.0, 1.0))
 
 
+def evaluation_fruit3d_env(config: Fruit3DConfig, budget: float, episode: int, base_seed: int,
+                           render_mode: str | None = None) -> tuple[Fruit3DEnv, dict[str, Any], dict[str, Any]]:
+    """The fruit3d protocol instance ``episode`` at ``budget``: a fresh env, reset; returns
+    (env, obs, info). The world depends on ``episode`` and ``base_seed`` only."""
+    env = Fruit3DEnv(invalid_action="raise", render_mode=render_mode, **config.env_kwargs())
+    obs, info = env.reset(seed=evaluation_seed(base_seed, episode), options={"budget": float(budget)})
+    return env, obs, info
+
+
 def run_episode(task: EvalTask) -> EpisodeResult:
     """Run one method on one instance (picklable entry point for worker processes)."""
+    seed = evaluation_seed(task.seed, task.episode)
+    planner = make_planner(task.method, seed=seed, task=task.task)
+    if task.task == "fruit3d":
+        return _run_fruit3d_episode(task, planner, seed)
     env_config = EnvConfig.from_dict(task.env)
     instance = evaluation_instance(env_config, task.budget, task.episode, task.seed)
-    planner = make_planner(task.method, seed=evaluation_seed(task.seed, task.episode))
     kwargs = env_config.env_kwargs()
     kwargs.pop("num_nodes")
     kwargs.pop("budget_range")
@@ -85,8 +128,58 @@ def run_episode(task: EvalTask) -> EpisodeResult:
         instance, invalid_action="raise",
         include_pos_encoding=getattr(planner, "uses_pos_encoding", True),
         render_mode="rgb_array" if task.gif_path else None, **kwargs)
-    obs, info = env.reset(seed=evaluation_seed(task.seed, task.episode))
-    frames = [env.render()] if task.gif_path else []
+    obs, info = env.reset(seed=seed)
+    info, planning, env_time, episode_return, frames = _play(planner, env, obs, bool(task.gif_path))
+    title = f"{task.method}  budget {task.budget:g}  instance {task.episode}"
+    if task.picture_path:
+        from offripp.eval.plots import plot_episode
+
+        plot_episode(env, task.picture_path, title=title)
+    if task.gif_path:
+        from offripp.eval.plots import save_gif
+
+        save_gif(frames, task.gif_path)
+    return EpisodeResult(
+        method=task.method, budget=float(task.budget), episode=task.episode,
+        seed=seed, cov_trace=float(info["cov_trace"]),
+        rmse=float(info["rmse"]), success=bool(info["success"]), planning_time_s=planning,
+        steps=int(info["steps"]), env_time_s=env_time, path_length=float(info["path_length"]),
+        remaining_budget=float(info["remaining_budget"]), episode_return=float(episode_return),
+        picture=task.picture_path)
+
+
+def _run_fruit3d_episode(task: EvalTask, planner: Planner, seed: int) -> EpisodeResult:
+    render = bool(task.picture_path or task.gif_path)
+    env, obs, _ = evaluation_fruit3d_env(Fruit3DConfig.from_dict(task.env), task.budget, task.episode, task.seed,
+                                         render_mode="rgb_array" if render else None)
+    info, planning, env_time, episode_return, frames = _play(planner, env, obs, bool(task.gif_path))
+    if task.picture_path:
+        from offripp.eval.plots import save_png
+
+        # The env's own picture: orchard, fruits seen / not seen, the flown path.
+        save_png(frames[-1] if frames else env.render(), task.picture_path)
+    if task.gif_path:
+        from offripp.eval.plots import save_gif
+
+        save_gif(frames, task.gif_path)
+    return EpisodeResult(
+        method=task.method, budget=float(task.budget), episode=task.episode, seed=seed,
+        cov_trace=float(info["cov_trace"]), rmse=float(info["rmse"]), success=bool(info["success"]),
+        planning_time_s=planning, steps=int(info["steps"]), env_time_s=env_time,
+        path_length=float(info["path_length"]), remaining_budget=float(info["remaining_budget"]),
+        episode_return=float(episode_return), picture=task.picture_path,
+        detection_rate=float(info["detection_rate"]),
+        detection_rate_reference=float(info["detection_rate_reference"]),
+        fruits_detected=int(info["fruits_detected"]), fruit_voxels=int(info["fruit_voxels"]),
+        fruits_sampled=int(info["fruits_sampled"]))
+
+
+def _play(planner: Planner, env: Any, obs: dict[str, Any],
+          record_frames: bool) -> tuple[dict[str, Any], float, float, float, list[np.ndarray]]:
+    """Play one episode from ``obs`` (just reset) to its end; returns (last info, planning
+    time, env time, return, frames). Frames (``env.render()`` before the first move and
+    after every move) only with ``record_frames``."""
+    frames = [env.render()] if record_frames else []
     planning = 0.0
     env_time = 0.0
     episode_return = 0.0
@@ -101,31 +194,16 @@ def run_episode(task: EvalTask) -> EpisodeResult:
         obs, reward, terminated, truncated, info = env.step(action)
         env_time += time.perf_counter() - start
         episode_return += reward
-        if task.gif_path:
+        if record_frames:
             frames.append(env.render())
         if terminated or truncated:
             break
-    title = f"{task.method}  budget {task.budget:g}  instance {task.episode}"
-    if task.picture_path:
-        from offripp.eval.plots import plot_episode
-
-        plot_episode(env, task.picture_path, title=title)
-    if task.gif_path:
-        from offripp.eval.plots import save_gif
-
-        save_gif(frames, task.gif_path)
-    return EpisodeResult(
-        method=task.method, budget=float(task.budget), episode=task.episode,
-        seed=evaluation_seed(task.seed, task.episode), cov_trace=float(info["cov_trace"]),
-        rmse=float(info["rmse"]), success=bool(info["success"]), planning_time_s=planning,
-        steps=int(info["steps"]), env_time_s=env_time, path_length=float(info["path_length"]),
-        remaining_budget=float(info["remaining_budget"]), episode_return=float(episode_return),
-        picture=task.picture_path)
+    return info, planning, env_time, episode_return, frames
 
 
 def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
     tasks = []
-    env = config.env.to_dict()
+    env = config.fruit3d.to_dict() if config.task == "fruit3d" else config.env.to_dict()
     for method in config.methods:
         for budget in config.budgets:
             for episode in range(config.episodes):
@@ -135,7 +213,8 @@ def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
                     # Not with_suffix: the stem itself may contain dots ("B3.5", "raor-x-2.5").
                     picture = f"{stem}.png" if config.pictures else ""
                     gif = f"{stem}.gif" if config.gif else ""
-                tasks.append(EvalTask(method, float(budget), episode, config.seed, env, picture, gif))
+                tasks.append(EvalTask(method, float(budget), episode, config.seed, env, picture, gif,
+                                      config.task))
     return tasks
 
 
@@ -147,7 +226,7 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
     """
     config.validate()
     for method in config.methods:
-        validate_method(method)  # fail before any worker starts
+        validate_method(method, config.task)  # fail before any worker starts
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -169,18 +248,28 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
         if config.pictures:
             from offripp.eval.plots import plot_quality_vs_time
 
-            plot_quality_vs_time(rows, out / "quality_vs_time.png",
-                                 title="final Tr(P) vs planning time per trajectory")
+            if config.task == "fruit3d":
+                plot_quality_vs_time(rows, out / "quality_vs_time.png", metric="detection_rate", scale=100.0,
+                                     ylabel="mean detection rate [% of fruit voxels]",
+                                     title="detection rate vs planning time per trajectory")
+            else:
+                plot_quality_vs_time(rows, out / "quality_vs_time.png",
+                                     title="final Tr(P) vs planning time per trajectory")
     return rows
 
 
 def write_results_csv(rows: list[EpisodeResult], path: Path) -> None:
-    """results.csv: the nine contract columns first, then the extra diagnostics."""
+    """results.csv: the nine contract columns first, then the extra diagnostics, then the
+    fruit3d columns if any row has them (a light run's file is as it always was)."""
     names = [f.name for f in fields(EpisodeResult)]
-    columns = RESULT_COLUMNS + [n for n in names if n not in RESULT_COLUMNS]
+    skip = set(RESULT_COLUMNS)
+    if all(getattr(row, name) is None for row in rows for name in FRUIT3D_COLUMNS):
+        skip |= set(FRUIT3D_COLUMNS)
+    columns = RESULT_COLUMNS + [n for n in names if n not in skip]
     tmp = path.with_suffix(".csv.tmp")
     with tmp.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=columns)
+        # "ignore": the only fields left out are the skipped fruit3d ones, None on every row.
+        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         for row in rows:
             writer.writerow(asdict(row))
@@ -188,7 +277,8 @@ def write_results_csv(rows: list[EpisodeResult], path: Path) -> None:
 
 
 def read_results_csv(path: str | Path) -> list[EpisodeResult]:
-    """Load rows written by :func:`write_results_csv`."""
+    """Load rows written by :func:`write_results_csv` (any version: columns a file lacks,
+    such as the fruit3d ones of a light run, take their defaults)."""
     casts = {f.name: f.type for f in fields(EpisodeResult)}
     rows = []
     with Path(path).open() as handle:
@@ -196,6 +286,11 @@ def read_results_csv(path: str | Path) -> list[EpisodeResult]:
             values: dict[str, Any] = {}
             for key, raw in record.items():
                 kind = casts[key]
+                if kind.endswith(" | None"):  # an optional (fruit3d) column: empty = not set
+                    if raw == "":
+                        values[key] = None
+                        continue
+                    kind = kind.removesuffix(" | None")
                 if kind in ("bool", bool):
                     values[key] = raw == "True"
                 elif kind in ("int", int):

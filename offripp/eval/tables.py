@@ -1,4 +1,8 @@
-"""Result tables: mean +- std per method and budget, as markdown and plain text."""
+"""Result tables: mean +- std per method and budget, as markdown and plain text.
+
+Light runs report final Tr(P) (lower is better); fruit3d runs the detection rate in percent
+(higher is better), over our denominator (fruit voxels) and the reference's (N).
+"""
 
 from __future__ import annotations
 
@@ -6,12 +10,15 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
-from offripp.eval.anchors import published
+from offripp.eval.anchors import FRUIT3D_DENOMINATOR, PUBLISHED_FRUIT3D, published
 from offripp.eval.runner import EpisodeResult, mean_std
+
+DETECTION_METRICS = ("detection_rate", "detection_rate_reference")
 
 
 def summarise(rows: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
-    """One dict per (method, budget) in first-seen order, with mean/std of each metric."""
+    """One dict per (method, budget) in first-seen order, with mean/std of each metric
+    (fruit3d groups also with the detection rates, as fractions)."""
     groups: "OrderedDict[tuple[str, float], list[EpisodeResult]]" = OrderedDict()
     for row in rows:
         groups.setdefault((row.method, row.budget), []).append(row)
@@ -20,6 +27,9 @@ def summarise(rows: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
         entry: dict[str, Any] = {"method": method, "budget": budget, "episodes": len(group)}
         for metric in ("cov_trace", "rmse", "planning_time_s", "env_time_s", "steps"):
             entry[metric] = mean_std(getattr(r, metric) for r in group)
+        for metric in DETECTION_METRICS:
+            if all(getattr(r, metric) is not None for r in group):
+                entry[metric] = mean_std(getattr(r, metric) for r in group)
         entry["success_rate"] = sum(r.success for r in group) / len(group)
         table.append(entry)
     return table
@@ -61,8 +71,18 @@ def _pm(pair: tuple[float, float], digits: int = 2) -> str:
     return f"{pair[0]:.{digits}f} ± {pair[1]:.{digits}f}"
 
 
+def _percent(pair: tuple[float, float]) -> str:
+    return _pm((100.0 * pair[0], 100.0 * pair[1]))
+
+
 def summary_markdown(rows: Sequence[EpisodeResult], config: Any = None) -> str:
-    """Markdown table of the run (final Tr(P) is the paper's metric; lower is better)."""
+    """Markdown table of the run: final Tr(P) for light (the paper's metric; lower is
+    better), detection rate for fruit3d (higher is better). The task is the config's, or
+    fruit3d when the rows carry detection rates."""
+    task = getattr(config, "task", None) or (
+        "fruit3d" if rows and rows[0].detection_rate is not None else "light")
+    if task == "fruit3d":
+        return _fruit3d_summary_markdown(rows, config)
     lines = []
     if config is not None:
         lines.append(f"Evaluation: {config.episodes} instances per budget, seed {config.seed}, "
@@ -82,3 +102,47 @@ def summary_markdown(rows: Sequence[EpisodeResult], config: Any = None) -> str:
                  "reset/act; the environment's GP updates are timed separately. A failed episode "
                  "(256-decision cap) keeps its Tr(P) at the cap in the mean and counts against success.")
     return "\n".join(lines) + "\n"
+
+
+def _fruit3d_summary_markdown(rows: Sequence[EpisodeResult], config: Any = None) -> str:
+    lines = []
+    if config is not None:
+        f3d = config.fruit3d
+        lines.append(f"Evaluation (fruit3d): {config.episodes} instances per budget, seed {config.seed}, "
+                     f"{f3d.layout} layout, GP lattice {f3d.lattice_size}^3 x 4 yaws, start (0,0,0) yaw 0, "
+                     "no destination; instance i is the same world for every method and budget.")
+        lines.append("")
+    lines.append("| method | budget | n | detection rate, % of fruit voxels | detection rate, % of N | success "
+                 "| planning time / traj. (s) | GP/env update time (s) | steps | published, % of N (not ours) |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
+    for entry in summarise(rows):
+        lines.append(
+            f"| {entry['method']} | {entry['budget']:g} | {entry['episodes']} | {_percent(entry['detection_rate'])} "
+            f"| {_percent(entry['detection_rate_reference'])} | {entry['success_rate']:.0%} "
+            f"| {_pm(entry['planning_time_s'], 3)} | {_pm(entry['env_time_s'], 3)} | {entry['steps'][0]:.1f} "
+            f"| {'; '.join(published(entry['method'], entry['budget'], 'fruit3d')) or '-'} |")
+    lines.append("")
+    lines.append("Mean ± population std over instances. Detection rate = distinct fruit voxels inside at least "
+                 "one view / fruit voxels in the world (ours, 100 % reachable); '% of N' divides the same count "
+                 "by the sampled fruit count N (the reference's metric, at most ~87-91 %). Planning time = wall "
+                 "time inside the planner's reset/act; the env's camera and GP updates are timed separately. "
+                 "Success = the budget was used up (not cut by the decision cap).")
+    lines.append("")
+    lines.extend(published_fruit3d_markdown())
+    return "\n".join(lines) + "\n"
+
+
+def published_fruit3d_markdown() -> list[str]:
+    """The published fruit3d figures as a markdown table (lines), apart from any measurement."""
+    budgets = sorted({anchor.budget for anchor in PUBLISHED_FRUIT3D})
+    rows: "OrderedDict[tuple[str, str, str], dict[float, str]]" = OrderedDict()
+    for anchor in PUBLISHED_FRUIT3D:
+        rows.setdefault((anchor.label, anchor.source, anchor.protocol), {})[anchor.budget] = anchor.value()
+    lines = [(f"Published figures (not measured here), detection rate in %, denominator {FRUIT3D_DENOMINATOR}; "
+              "the paper's rows are its Table \"3D results\" (the denominator is the reference's, inferred), the "
+              "reference's are from its repository history (sampled policy, one instance)."), "",
+             "| published model | source | protocol | " + " | ".join(f"budget {b:g}" for b in budgets) + " |",
+             "|---|---|---|" + "---|" * len(budgets)]
+    for (label, source, protocol), cells in rows.items():
+        lines.append(f"| {label} | {source} | {protocol} | " + " | ".join(cells.get(b, "-") for b in budgets) + " |")
+    return lines

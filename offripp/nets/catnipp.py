@@ -8,6 +8,18 @@ query from [LSTM output, destination embedding]; one pre-LayerNorm decoder layer
 cross-attends from the query to the current node's k neighbour-slot embeddings (masked by
 the action mask; the decoder's first LayerNorm normalises both query and memory).
 
+Two variants of the same trunk (``CatnippTrunk(node_dim, destination, pos_encoding)``):
+
+* light (:class:`CatnippNet`, architecture "catnipp-v1"): 4 node features [x, y, mean,
+  std], node 0 is the destination with its own embedding, the query sees it, the
+  positional encoding is added;
+* fruit3d (:class:`Catnipp3DNet`, "catnipp3d-v1"; fruit3d-reference.md section 6): 6
+  node features [x, y, z, yaw, mean, std], no destination (one ``node_embedding`` for all
+  80 action-nodes, the query is Linear(D -> D) of the LSTM output only) and no positional
+  encoding (the graph is complete, its Laplacian eigenspace degenerate). The graph is
+  resampled every step, which changes nothing here: every decision brings its own node
+  features and neighbour row.
+
 The trunk returns the *decision embedding* (B, D) and the *neighbour-slot embeddings*
 (B, k, D, un-normalised, as the pointer expects). Heads: :class:`PointerHead` (policy
 logits, tanh-clipped at 10), :class:`ValueHead` (state value) and, for OffRIPP,
@@ -121,14 +133,15 @@ class DecoderLayer(nn.Module):
 class NetInput:
     """A batch of observations as tensors (see :func:`offripp.nets.batch.observations_to_input`).
 
-    node_features (B, n, 4); pos_encoding (B, n, 32); budget_feature (B, n, 1);
+    node_features (B, n, F) (F = 4 light, 6 fruit3d); pos_encoding (B, n, 32), None for a
+    network without positional encoding (fruit3d); budget_feature (B, n, 1);
     current (B,) long; neighbor_slots (B, k) long: the current node's neighbour row;
     action_mask (B, k) bool (True = allowed); node_valid (B, n) bool or None (padding);
     hidden, cell (B, D): the LSTM state *before* this decision.
     """
 
     node_features: torch.Tensor
-    pos_encoding: torch.Tensor
+    pos_encoding: torch.Tensor | None
     budget_feature: torch.Tensor
     current: torch.Tensor
     neighbor_slots: torch.Tensor
@@ -151,35 +164,58 @@ class TrunkOutput:
 
 
 class CatnippTrunk(nn.Module):
-    """Everything of the CAtNIPP network except its final layers."""
+    """Everything of the CAtNIPP network except its final layers.
 
-    def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True) -> None:
+    Args:
+        node_dim: node features per node (4 light, 6 fruit3d).
+        destination: node 0 is the destination: its own embedding, and the query sees it
+            (light). False: one embedding for all nodes, query from the LSTM output only.
+        pos_encoding: add the embedded 32-d Laplacian positional encoding (light).
+
+    The defaults are the light network; its parameter names, shapes and creation order
+    (hence seeded initial weights) are those of every shipped light checkpoint.
+    """
+
+    def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True, node_dim: int = 4,
+                 destination: bool = True, pos_encoding: bool = True) -> None:
         super().__init__()
         self.dim = dim
-        self.destination_embedding = nn.Linear(4, dim)
-        self.node_embedding = nn.Linear(4, dim)
-        self.pos_embedding = nn.Linear(POS_ENCODING_DIM, dim)
+        self.node_dim = node_dim
+        self.destination_embedding = nn.Linear(node_dim, dim) if destination else None
+        self.node_embedding = nn.Linear(node_dim, dim)
+        self.pos_embedding = nn.Linear(POS_ENCODING_DIM, dim) if pos_encoding else None
         self.encoder = EncoderLayer(dim, heads, fused)
         self.budget_fusion = nn.Linear(dim + 2, dim)
         self.lstm = nn.LSTMCell(dim, dim)
-        self.query = nn.Linear(2 * dim, dim)
+        self.query = nn.Linear(2 * dim if destination else dim, dim)
         self.decoder = DecoderLayer(dim, heads, fused)
 
     def node_embeddings(self, x: NetInput) -> torch.Tensor:
-        """(B, n, D) context-aware node embeddings E: embeddings + positional encoding,
+        """(B, n, D) context-aware node embeddings E: embeddings (+ positional encoding),
         the encoder, and the fusion with the budget feature and the 0.4 channel."""
-        embedded = torch.cat([self.destination_embedding(x.node_features[:, :1]),
-                              self.node_embedding(x.node_features[:, 1:])], dim=1)
-        embedded = embedded + self.pos_embedding(x.pos_encoding)
+        features = x.node_features
+        if features.shape[-1] != self.node_dim:
+            raise ValueError(f"this network takes {self.node_dim} node features, the input has {features.shape[-1]} "
+                             "(a light network on fruit3d observations or vice versa?)")
+        if self.destination_embedding is not None:
+            embedded = torch.cat([self.destination_embedding(features[:, :1]),
+                                  self.node_embedding(features[:, 1:])], dim=1)
+        else:
+            embedded = self.node_embedding(features)
+        if self.pos_embedding is not None:
+            if x.pos_encoding is None:
+                raise ValueError("this network needs the positional encoding (observations with 'pos_encoding')")
+            embedded = embedded + self.pos_embedding(x.pos_encoding)
         encoded = self.encoder(embedded, x.node_valid)
         threshold = torch.full_like(x.budget_feature, ADAPTIVE_THRESHOLD)
         return self.budget_fusion(torch.cat([encoded, x.budget_feature, threshold], dim=-1))
 
     def _decide(self, nodes: torch.Tensor, hidden: torch.Tensor, slots: torch.Tensor,
                 action_mask: torch.Tensor) -> torch.Tensor:
-        """Decision embedding from the LSTM output, the destination embedding E[0] and the
-        neighbour-slot memory (decoder cross-attention)."""
-        query = self.query(torch.cat([hidden, nodes[:, 0]], dim=-1))[:, None, :]
+        """Decision embedding from the LSTM output (and the destination embedding E[0]) and
+        the neighbour-slot memory (decoder cross-attention)."""
+        context = torch.cat([hidden, nodes[:, 0]], dim=-1) if self.destination_embedding is not None else hidden
+        query = self.query(context)[:, None, :]
         return self.decoder(query, slots, action_mask)[:, 0]
 
     def forward(self, x: NetInput) -> TrunkOutput:
@@ -258,13 +294,22 @@ class QHead(nn.Module):
 
 
 class CatnippNet(nn.Module):
-    """CAtNIPP: trunk + pointer (policy) + value. Returns (log_probs (B, k), value (B,), trunk output)."""
+    """CAtNIPP: trunk + pointer (policy) + value. Returns (log_probs (B, k), value (B,), trunk output).
+
+    The light-task network; :class:`Catnipp3DNet` is the fruit3d variant. The class
+    attributes say which task, trunk and architecture name (stored in checkpoints) it is.
+    """
 
     architecture = "catnipp-v1"
+    task = "light"
+    node_dim = 4
+    destination = True
+    uses_pos_encoding = True
 
     def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True) -> None:
         super().__init__()
-        self.trunk = CatnippTrunk(dim, heads, fused)
+        self.trunk = CatnippTrunk(dim, heads, fused, node_dim=self.node_dim, destination=self.destination,
+                                  pos_encoding=self.uses_pos_encoding)
         self.pointer = PointerHead(dim)
         self.value = ValueHead(dim)
 
@@ -275,3 +320,19 @@ class CatnippNet(nn.Module):
     def initial_state(self, batch: int, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
         zeros = torch.zeros(batch, self.trunk.dim, device=device)
         return zeros, zeros.clone()
+
+
+class Catnipp3DNet(CatnippNet):
+    """The fruit3d variant (fruit3d-reference.md section 6): 6 node features, no destination
+    node, no positional encoding; 80 neighbour slots (the complete action graph)."""
+
+    architecture = "catnipp3d-v1"
+    task = "fruit3d"
+    node_dim = 6
+    destination = False
+    uses_pos_encoding = False
+
+
+# One network class per task and per checkpoint architecture name.
+TASK_NETWORKS: dict[str, type[CatnippNet]] = {net.task: net for net in (CatnippNet, Catnipp3DNet)}
+ARCHITECTURES: dict[str, type[CatnippNet]] = {net.architecture: net for net in (CatnippNet, Catnipp3DNet)}

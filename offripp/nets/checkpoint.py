@@ -39,8 +39,9 @@ def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, architecture: str | None = None) -> dict[str, Any]:
-    """Read a checkpoint; raise CheckpointError naming the file if it is unusable."""
+def load_checkpoint(path: str | Path, architecture: str | tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Read a checkpoint; raise CheckpointError naming the file if it is unusable or (given
+    ``architecture``: one name or a tuple of accepted names) of another architecture."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
@@ -50,9 +51,11 @@ def load_checkpoint(path: str | Path, architecture: str | None = None) -> dict[s
         raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?): {err}") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT or "model" not in payload:
         raise CheckpointError(f"{path}: not an offripp checkpoint")
-    if architecture is not None and payload.get("architecture") != architecture:
+    accepted = (architecture,) if isinstance(architecture, str) else architecture
+    if accepted is not None and payload.get("architecture") not in accepted:
+        expected = repr(accepted[0]) if len(accepted) == 1 else "one of " + ", ".join(map(repr, accepted))
         raise CheckpointError(f"{path}: checkpoint is for architecture {payload.get('architecture')!r}, "
-                              f"expected {architecture!r}")
+                              f"expected {expected}")
     return payload
 
 

@@ -10,7 +10,13 @@ Method specs (used by ``offripp evaluate --methods`` and later ``collect --behav
 * ``offripp:RUN`` (or ``offripp:path=RUN,tau=0.2``) and ``bc:RUN`` - offline-trained runs;
 * ``package.module:ClassName`` - any importable class implementing :class:`Planner`.
 
-Register more with :func:`register_planner`.
+Register more with :func:`register_planner`. Each registered planner names the evaluation
+tasks it supports (``light``, ``fruit3d``; default light only): greedy and random read
+only the observation conventions both envs share (action mask, neighbour rows, std in the
+last feature column); ``catnipp`` loads a light or a fruit3d network (and refuses one of
+the other task); RAOr and the offline-trained planners are built for the light env.
+``make_planner(spec, task=...)`` refuses a registered planner on a task it does not
+support; a ``module:Class`` spec is the user's responsibility and allowed on every task.
 """
 
 from __future__ import annotations
@@ -18,8 +24,9 @@ from __future__ import annotations
 import importlib
 import inspect
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
+from offripp.config import TASKS
 from offripp.planners.base import Planner
 from offripp.planners.greedy import GreedyPlanner
 from offripp.planners.random import RandomPlanner
@@ -27,19 +34,29 @@ from offripp.planners.raor import RAOrPlanner
 
 PlannerFactory = Callable[..., Planner]
 _REGISTRY: dict[str, PlannerFactory] = {}
+_TASKS: dict[str, tuple[str, ...]] = {}
 
 
 class UnknownMethodError(ValueError):
     """A method spec names no registered planner and no importable class."""
 
 
-def register_planner(name: str, factory: PlannerFactory) -> None:
-    """Make ``name`` (or ``name:args``) usable as a method spec."""
+class UnsupportedTaskError(UnknownMethodError):
+    """A registered planner does not support the requested evaluation task."""
+
+
+def register_planner(name: str, factory: PlannerFactory, tasks: Sequence[str] = ("light",)) -> None:
+    """Make ``name`` (or ``name:args``) usable as a method spec on the given tasks."""
+    unknown = set(tasks) - set(TASKS)
+    if not tasks or unknown:
+        raise ValueError(f"register_planner({name!r}): tasks must be a non-empty subset of {TASKS}, got {tasks}")
     _REGISTRY[name] = factory
+    _TASKS[name] = tuple(tasks)
 
 
-def available_planners() -> list[str]:
-    return sorted(_REGISTRY)
+def available_planners(task: str | None = None) -> list[str]:
+    """Registered planner names (those supporting ``task`` when given)."""
+    return sorted(name for name in _REGISTRY if task is None or task in _TASKS[name])
 
 
 def _parse_kwargs(text: str) -> dict[str, Any]:
@@ -61,10 +78,18 @@ def _parse_kwargs(text: str) -> dict[str, Any]:
     return kwargs
 
 
-def make_planner(spec: str, seed: int | None = None) -> Planner:
-    """Build a planner from a method spec; ``seed`` goes to factories that accept one."""
+def make_planner(spec: str, seed: int | None = None, task: str = "light") -> Planner:
+    """Build a planner from a method spec for ``task``; ``seed`` goes to factories that
+    accept one. Raises UnsupportedTaskError for a registered planner that does not support
+    ``task`` (before building it: a checkpoint is not even opened)."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
     name, _, arg = spec.partition(":")
     if name in _REGISTRY:
+        if task not in _TASKS[name]:
+            raise UnsupportedTaskError(
+                f"method {spec!r} does not support task {task!r} (it supports: {', '.join(_TASKS[name])}); "
+                f"methods for {task}: {', '.join(available_planners(task))}, or module:Class for your own planner")
         factory = _REGISTRY[name]
         kwargs = _parse_kwargs(arg) if "=" in arg or not arg else {"path": arg}
     elif arg and "." in name or (arg and arg[:1].isupper()):
@@ -84,6 +109,8 @@ def make_planner(spec: str, seed: int | None = None) -> Planner:
         params = {}
     if seed is not None and "seed" in params:
         kwargs["seed"] = seed
+    if "task" in params:  # planners that serve several tasks check their weights against it
+        kwargs["task"] = task
     try:
         planner = factory(**kwargs)
     except TypeError as err:
@@ -124,24 +151,27 @@ def weights_digests(spec: str) -> dict[str, str]:
     return {file.name: sha256_file(file) for file in files if file.is_file()}
 
 
-def validate_method(spec: str) -> None:
-    """Raise UnknownMethodError early (before workers start) for an unusable spec."""
-    make_planner(spec)
+def validate_method(spec: str, task: str = "light") -> None:
+    """Raise UnknownMethodError early (before workers start) for a spec unusable on ``task``."""
+    make_planner(spec, task=task)
 
 
-register_planner("greedy", GreedyPlanner)
+# Greedy and random only read what both envs' observations share (mask, neighbour rows,
+# std in the last feature column).
+register_planner("greedy", GreedyPlanner, tasks=TASKS)
 register_planner("raor", RAOrPlanner)
-register_planner("random", RandomPlanner)
+register_planner("random", RandomPlanner, tasks=TASKS)
 
 
-def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int | None = None, **options: Any) -> Planner:
+def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int | None = None, task: str | None = None,
+             **options: Any) -> Planner:
     # Imported lazily: torch is only needed when a learned planner is used.
     from offripp.planners.catnipp import CatnippPlanner
 
-    return CatnippPlanner(path, mode=mode, seed=seed, threads=threads, **options)
+    return CatnippPlanner(path, mode=mode, seed=seed, threads=threads, task=task, **options)
 
 
-register_planner("catnipp", _catnipp)
+register_planner("catnipp", _catnipp, tasks=TASKS)
 
 
 def _offripp(path: str, tau: float | None = None, threshold_rule: str | None = None) -> Planner:
@@ -163,5 +193,5 @@ register_planner("offripp", _offripp)
 register_planner("bc", _bc)
 
 __all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "RandomPlanner", "make_planner", "register_planner", "available_planners",
-           "UnknownMethodError", "validate_method", "weights_path",
+           "UnknownMethodError", "UnsupportedTaskError", "validate_method", "weights_path",
            "weights_digests"]

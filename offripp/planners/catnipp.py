@@ -1,11 +1,17 @@
 """A trained CAtNIPP checkpoint as a :class:`~offripp.planners.base.Planner`.
 
+The checkpoint may hold either network: the light one (architecture "catnipp-v1", acts on
+``LightIntensityEnv`` observations) or the fruit3d one ("catnipp3d-v1", ``Fruit3DEnv``);
+the planner checks the first observation of every episode against it and names the file
+when they do not match.
+
 Modes:
 
 * ``greedy`` (default): the arg-max slot, the paper's "greedy variant".
 * ``sample``: draw from the policy with the planner's own seeded generator.
 * ``ts``: trajectory sampling, the reference's second test-time variant (design notes,
   ``/work/shared/design/catnipp-reference.md`` section 7; see :class:`CatnippPlanner`).
+  Light only: its fantasy belief is the light env's GP and graph.
 
 The LSTM state starts at zero on ``reset`` and is carried across decisions.
 
@@ -64,19 +70,28 @@ from typing import Any
 import numpy as np
 import torch
 
+from offripp.config import TASKS
 from offripp.envs.light.measurements import place_measurements
-from offripp.nets import CatnippNet, observations_to_input
-from offripp.nets.checkpoint import load_checkpoint, load_model_state
+from offripp.nets import ARCHITECTURES, CatnippNet, observations_to_input
+from offripp.nets.checkpoint import CheckpointError, load_checkpoint, load_model_state
 
 MODES = ("greedy", "sample", "ts")
 CARRY_STATES = ("rollout_end", "executed")
 _BUDGET_FEATURE_SCALE = 10.0  # the env's constant (envs/light/env.py), repeated for the fantasy belief
 
 
-def load_catnipp(path: str | Path) -> CatnippNet:
-    """Load the policy network of any checkpoint with CAtNIPP weights (PPO last.pt or snapshot)."""
-    payload = load_checkpoint(path, CatnippNet.architecture)
-    net = CatnippNet()
+def load_catnipp(path: str | Path, task: str | None = None) -> CatnippNet:
+    """Load the policy network of any checkpoint with CAtNIPP weights (PPO last.pt or
+    snapshot), light or fruit3d (the class its architecture names); given ``task``, a
+    network of the other task raises CheckpointError naming the file."""
+    if task is not None and task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    payload = load_checkpoint(path, tuple(ARCHITECTURES))
+    network = ARCHITECTURES[payload["architecture"]]
+    if task is not None and network.task != task:
+        raise CheckpointError(f"{path}: holds a {network.task} network ({network.architecture}), "
+                              f"which cannot play the {task} task")
+    net = network()
     load_model_state(net, payload, path)
     net.eval()
     return net
@@ -187,24 +202,24 @@ class CatnippPlanner:
     """Acts with a CAtNIPP policy network loaded from ``path``.
 
     Args:
-        path: checkpoint with CAtNIPP weights.
-        mode: ``"greedy"``, ``"sample"`` or ``"ts"`` (module docstring).
+        path: checkpoint with CAtNIPP weights (light or fruit3d network).
+        mode: ``"greedy"``, ``"sample"`` or ``"ts"`` (module docstring; ts: light only).
         seed: seeds the sampling generator (reseeded on every ``reset``).
         threads: if set, ``torch.set_num_threads(threads)`` on ``reset``.
         plan_steps, num_samples, execute, carry_state: ts only; decisions per rollout,
             rollouts per planning iteration (1 greedy + num_samples - 1 sampled), moves
             executed per iteration, and which LSTM state to carry forward.
+        task: if given ("light" or "fruit3d"), a checkpoint of the other task's network
+            is refused at construction (``make_planner`` passes the evaluation's task).
 
     In ts mode ``reset`` needs the environment (the robot's belief); ``stats`` counts
     planning iterations, rollout decisions, network forwards and the planning wall time,
     and ``last_rollouts`` / ``last_choice`` keep the latest iteration's rollouts.
     """
 
-    uses_pos_encoding = True
-
     def __init__(self, path: str | Path, mode: str = "greedy", seed: int = 0, threads: int | None = None,
                  plan_steps: int = 15, num_samples: int = 4, execute: int = 3,
-                 carry_state: str = "rollout_end") -> None:
+                 carry_state: str = "rollout_end", task: str | None = None) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(map(repr, MODES))}, got {mode!r}")
         if carry_state not in CARRY_STATES:
@@ -212,7 +227,13 @@ class CatnippPlanner:
         if int(plan_steps) < 1 or int(num_samples) < 1 or int(execute) < 1:
             raise ValueError("plan_steps, num_samples and execute must be >= 1")
         self.path = Path(path)
-        self.net = load_catnipp(self.path)
+        self.net = load_catnipp(self.path, task)
+        if mode == "ts" and self.net.task != "light":
+            raise ValueError(f"{self.path}: trajectory sampling (mode='ts') is implemented for the light task "
+                             f"only, this is a {self.net.task} network ({self.net.architecture}); "
+                             "use mode='greedy' or 'sample'")
+        # Read by the light evaluation to build its env with or without the encoding.
+        self.uses_pos_encoding = self.net.uses_pos_encoding
         self.mode = mode
         self.seed = int(seed)
         self.threads = threads
@@ -232,7 +253,19 @@ class CatnippPlanner:
         self.stats = {"iterations": 0, "rollout_decisions": 0, "forwards": 0, "replans_invalid": 0,
                       "plan_time_s": 0.0}
 
+    def check_observation(self, obs: dict[str, Any]) -> None:
+        """Raise CheckpointError naming the file if ``obs`` is not from the network's env."""
+        net = self.net
+        features = np.shape(obs["node_features"])[-1]
+        if features != net.node_dim or (net.uses_pos_encoding and "pos_encoding" not in obs):
+            wanted = f"{net.node_dim} node features" + (" and 'pos_encoding'" if net.uses_pos_encoding else "")
+            raise CheckpointError(
+                f"{self.path}: holds a {net.task} network ({net.architecture}) that needs {wanted}; these "
+                f"observations have {features} node features{'' if 'pos_encoding' in obs else ' and no pos_encoding'} "
+                f"(an environment of another task?)")
+
     def reset(self, obs: dict[str, Any], env: Any = None) -> None:
+        self.check_observation(obs)
         # threads=None leaves torch's process-wide setting alone (evaluation workers are
         # spawned with one thread each already).
         if self.threads:
@@ -243,8 +276,6 @@ class CatnippPlanner:
         if self.mode == "ts":
             if env is None:
                 raise ValueError("CatnippPlanner(mode='ts') needs the environment (the robot's belief) at reset")
-            if "pos_encoding" not in obs:
-                raise ValueError("CatnippPlanner needs observations with 'pos_encoding'")
             self.env = env
             self._pos_encoding = obs["pos_encoding"]
 

@@ -1,0 +1,155 @@
+"""``offripp bench fruit3d``: the fruit3d belief update against a refit-every-step reference.
+
+The reference system refits a scikit-learn ``GaussianProcessRegressor`` on every measurement
+after every step and predicts mean and std on the whole pose lattice (500,000 points at the
+reference's 50^3 x 4) to find the high-information area and its trace T; the spec measures
+about 1.3 s per step for it. Ours (:class:`~offripp.envs.fruit3d.belief.UtilityBelief`)
+appends each measurement to a Cholesky factor and updates float32 lattice arrays in O(m T).
+
+A greedy episode is played once on :class:`~offripp.envs.fruit3d.Fruit3DEnv`; its
+measurement poses and utilities are recorded per step. Both beliefs are then fed the same
+per-step batches (the poses our GP holds, so exact duplicates, which ours skips, are left
+out of the reference as well) and timed on the belief work only: ours ``UtilityBelief.add``
+(update, area, T), the reference fit + lattice predict + area + T. The full ``env.step``
+(sensor, belief, graph resampling, observation) is timed for context. Agreement: the
+relative difference of T after every step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from offripp.envs.fruit3d.belief import ALPHA, BETA, LENGTH_SCALE, THRESHOLD, UtilityBelief, pose_lattice
+from offripp.envs.fruit3d.env import Fruit3DEnv
+from offripp.planners.greedy import GreedyPlanner
+
+
+def _blas_limit(threads: int | None):
+    if threads is None:
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=int(threads), user_api="blas")
+
+
+def _greedy_episode(lattice_size: int, budget: float, seed: int,
+                    max_steps: int | None) -> tuple[list[tuple[np.ndarray, np.ndarray]], float, int]:
+    """Per-step (poses, utilities) batches our GP received, seconds of env.step, steps."""
+    env = Fruit3DEnv(lattice_size=lattice_size, budget=budget, invalid_action="raise", blas_threads=None)
+    planner = GreedyPlanner()
+    obs, _ = env.reset(seed=seed)
+    planner.reset(obs, env)
+    batches = []
+    held = 0
+    step_seconds = 0.0
+    steps = 0
+    while max_steps is None or steps < max_steps:
+        action = planner.act(obs)
+        t0 = time.perf_counter()
+        obs, _, terminated, truncated, _ = env.step(action)
+        step_seconds += time.perf_counter() - t0
+        steps += 1
+        gp = env.belief.gp
+        batches.append((gp.points[held:].copy(), gp.values[held:].copy()))
+        held = gp.count
+        if terminated or truncated:
+            break
+    return batches, step_seconds, steps
+
+
+def _replay_ours(lattice_size: int, batches) -> tuple[float, list[float]]:
+    belief = UtilityBelief(lattice_size)
+    traces = [belief.trace]
+    elapsed = 0.0
+    for poses, utilities in batches:
+        t0 = time.perf_counter()
+        belief.add(poses, utilities)
+        elapsed += time.perf_counter() - t0
+        traces.append(belief.trace)
+    return elapsed, traces
+
+
+def _replay_reference(lattice_size: int, batches) -> tuple[float, list[float]]:
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import Matern
+
+    lattice = pose_lattice(lattice_size)
+    traces = [float(len(lattice))]  # prior: std 1 everywhere, every point high-information
+    poses = np.empty((0, 4))
+    utilities = np.empty(0)
+    elapsed = 0.0
+    for new_poses, new_utilities in batches:
+        t0 = time.perf_counter()
+        if len(new_poses):
+            poses = np.concatenate([poses, new_poses])
+            utilities = np.concatenate([utilities, new_utilities])
+        if len(poses):
+            gp = GaussianProcessRegressor(Matern(length_scale=LENGTH_SCALE, nu=1.5), alpha=ALPHA,
+                                          optimizer=None)
+            gp.fit(poses, utilities)
+            mean, std = gp.predict(lattice, return_std=True)
+            high = mean + BETA * std >= THRESHOLD
+            trace = float((std[high] ** 2).sum())
+        else:
+            trace = float(len(lattice))
+        elapsed += time.perf_counter() - t0
+        traces.append(trace)
+    return elapsed, traces
+
+
+def run_fruit3d_bench(lattice_size: int = 50, budget: float = 10.0, seed: int = 101,
+                      steps: int | None = 12, repeats: int = 2,
+                      blas_threads: int | None = 1) -> dict[str, Any]:
+    """Time the belief update of ``steps`` greedy steps (None: the whole episode), ours
+    against the scikit-learn refit; the fastest of ``repeats`` runs of each is kept."""
+    if lattice_size < 2:
+        raise ValueError(f"lattice_size must be >= 2, got {lattice_size}")
+    if repeats < 1 or (steps is not None and steps < 1):
+        raise ValueError("repeats and steps must be >= 1")
+    with _blas_limit(blas_threads):
+        batches, env_seconds, played = _greedy_episode(lattice_size, budget, seed, steps)
+        _replay_ours(lattice_size, batches[:1])  # warm-up
+        ours_s = ref_s = math.inf
+        ours_traces = ref_traces = []
+        for _ in range(repeats):
+            seconds, ours_traces = _replay_ours(lattice_size, batches)
+            ours_s = min(ours_s, seconds)
+            seconds, ref_traces = _replay_reference(lattice_size, batches)
+            ref_s = min(ref_s, seconds)
+    ours_arr, ref_arr = np.asarray(ours_traces), np.asarray(ref_traces)
+    rel = float(np.max(np.abs(ours_arr - ref_arr) / np.maximum(np.abs(ref_arr), 1e-12)))
+    measurements = int(sum(len(p) for p, _ in batches))
+    return {
+        "lattice_size": int(lattice_size),
+        "lattice_points": int(lattice_size) ** 3 * 4,
+        "budget": float(budget),
+        "seed": int(seed),
+        "steps": int(played),
+        "measurements": measurements,
+        "repeats": int(repeats),
+        "blas_threads": blas_threads,
+        "ours_ms_per_step": 1e3 * ours_s / played,
+        "ref_ms_per_step": 1e3 * ref_s / played,
+        "speedup": ref_s / ours_s if ours_s > 0 else math.inf,
+        "env_step_ms": 1e3 * env_seconds / played,
+        "max_rel_diff_trace": rel,
+    }
+
+
+def format_fruit3d_bench(result: dict[str, Any]) -> str:
+    """A short side-by-side table of a :func:`run_fruit3d_bench` result."""
+    return "\n".join([
+        f"fruit3d belief bench: lattice {result['lattice_size']}^3 x 4 = {result['lattice_points']:,} points, "
+        f"{result['steps']} greedy steps ({result['measurements']} measurements), budget {result['budget']:g}, "
+        f"seed {result['seed']}, best of {result['repeats']}, {result['blas_threads']} BLAS thread(s)",
+        f"  belief update, ours (incremental, float32 lattice): {result['ours_ms_per_step']:9.2f} ms/step",
+        f"  belief update, reference (sklearn refit + predict): {result['ref_ms_per_step']:9.2f} ms/step",
+        f"  speedup:                                            {result['speedup']:9.1f}x",
+        f"  full env.step, ours (sensor, belief, graph, obs):   {result['env_step_ms']:9.2f} ms/step",
+        f"  max relative difference of T over the steps:        {result['max_rel_diff_trace']:9.2e}",
+    ])

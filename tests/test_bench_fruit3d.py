@@ -1,0 +1,38 @@
+"""The fruit3d belief benchmark: ours against a scikit-learn refit (tiny lattice)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("sklearn")
+
+from offripp.bench.fruit3d_bench import format_fruit3d_bench, run_fruit3d_bench  # noqa: E402
+
+
+def test_bench_agrees_with_the_sklearn_refit():
+    result = run_fruit3d_bench(lattice_size=6, budget=3.0, seed=5, steps=5, repeats=1)
+    assert result["steps"] == 5 and result["lattice_points"] == 6 ** 3 * 4
+    assert result["measurements"] >= 1
+    # Both beliefs are the same posterior: T agrees after every step (float32 lattice arrays).
+    assert result["max_rel_diff_trace"] < 1e-5
+    assert result["ours_ms_per_step"] > 0 and result["ref_ms_per_step"] > 0
+    text = format_fruit3d_bench(result)
+    assert "speedup" in text and "6^3 x 4" in text
+
+
+def test_whole_episode_and_bad_arguments():
+    result = run_fruit3d_bench(lattice_size=4, budget=1.0, seed=1, steps=None, repeats=1)
+    assert result["steps"] >= 1
+    with pytest.raises(ValueError):
+        run_fruit3d_bench(lattice_size=1)
+    with pytest.raises(ValueError):
+        run_fruit3d_bench(lattice_size=4, steps=0)
+
+
+def test_cli_json():
+    out = subprocess.run([sys.executable, "-m", "offripp.cli", "bench", "fruit3d", "--lattice-size", "4",
+                          "--budget", "2", "--steps", "3", "--repeats", "1", "--json"],
+                         capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout)["steps"] == 3
