@@ -3,7 +3,7 @@
 # and keep the JSON results together with the machine they came from:
 #   bash benchmarks/run_all.sh [OUT_DIR]      (default benchmarks/results/<date>-<host>)
 # Pin to one thread per process so ratios do not depend on BLAS oversubscription; run on an
-# otherwise idle machine, or say in the report what else ran. Takes ~10 min on 2 CPU cores.
+# otherwise idle machine, or say in the report what else ran. Takes ~11 min on 2 CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OFFRIPP=${OFFRIPP:-.venv/bin/offripp}
@@ -29,4 +29,5 @@ run env
 run policy --threads 1
 run collect --episodes 100 --network-episodes 32 --workers 2
 run train --threads 1
+run fruit3d --steps 0 --repeats 1
 echo "all results in $OUT"
