@@ -33,7 +33,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                     "destination (1,1); reports mean ± std of final Tr(P), RMSE, success rate and planning "
                     "time. --task fruit3d: the 3-D orchard from (0,0,0), no destination; reports the fruit "
                     "detection rate (over fruit voxels, and over the reference's N), success and planning "
-                    "time, next to the published figures. Methods on fruit3d: greedy, random or module:Class.")
+                    "time, next to the published figures. Methods on fruit3d: greedy, random, catnipp:PATH, offripp:RUN, "
+                    "bc:RUN (fruit3d networks) or module:Class.")
     p.add_argument("--task", choices=["light", "fruit3d"],
                    help="evaluation task (default: the --config file's, else light)")
     p.add_argument("--preset", default="quick",
@@ -232,14 +233,20 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
         description="Collect episodes with a behaviour into DIR as crash-safe shards (see README, dataset "
                     "format). An interrupted collection (Ctrl-C, kill) resumed with the same command continues "
                     "and produces exactly the dataset an uninterrupted run would have.")
-    p.add_argument("--behaviour", help="greedy | raor | catnipp:PATH | medium | expert | module:Class (default greedy)")
-    p.add_argument("--preset", default="quick", help="quick (300 episodes, default) or paper (18,500)")
+    p.add_argument("--task", choices=["light", "fruit3d"], help="task (default: the --config file's, else light)")
+    p.add_argument("--behaviour", help="greedy | raor | catnipp:PATH | medium | expert | module:Class (default greedy); "
+                                       "fruit3d: greedy | random | catnipp:PATH | module:Class")
+    p.add_argument("--preset", default="quick", help="quick (default; light: 300 episodes, fruit3d: 100 episodes on "
+                                                     "lattice 15) or paper (18,500 episodes; fruit3d: lattice 50)")
     p.add_argument("--config", type=Path, help="CollectConfig JSON file (overrides --preset)")
     p.add_argument("--episodes", type=int, help="number of episodes")
     p.add_argument("--seed", type=int, help="base seed (default 0)")
     p.add_argument("--budget-range", nargs=2, type=float, metavar=("LOW", "HIGH"), help="budget range (default 6 8)")
     p.add_argument("--nodes", type=int, help="random PRM points per episode (default 400)")
     p.add_argument("--k", type=int, help="neighbour slots incl. the node itself (default 20)")
+    p.add_argument("--lattice-size", type=int,
+                   help="fruit3d: points per axis of the GP's high-information lattice (quick 15, paper 50)")
+    p.add_argument("--layout", choices=["random", "grid"], help="fruit3d: tree layout of the worlds (default random)")
     p.add_argument("--episodes-per-shard", type=int, help="episodes per shard (default 100; quick 50)")
     p.add_argument("--workers", type=int, help="local worker processes (0 = one per core, 1 = in-process)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster: 'auto', an address, or 'local'")
@@ -249,22 +256,34 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    from offripp.data.collect import COLLECT_PRESETS, CollectConfig, collect
+    from offripp.data.collect import CollectConfig, collect, collect_preset
 
     if args.config:
         config = CollectConfig.load(args.config)
+        if args.task is not None and args.task != config.task:
+            raise ValueError(f"--task {args.task}, but {args.config} is a {config.task} collection")
     else:
-        if args.preset not in COLLECT_PRESETS:
-            raise ValueError(f"unknown preset {args.preset!r}; choose from {', '.join(COLLECT_PRESETS)}")
-        config = CollectConfig.from_dict(COLLECT_PRESETS[args.preset].to_dict())
+        config = collect_preset(args.preset, args.task or "light")
+    # Flags of the other task would be silently ignored: refuse them instead.
+    other = {"light": (("--lattice-size", args.lattice_size), ("--layout", args.layout)),
+             "fruit3d": (("--nodes", args.nodes), ("--k", args.k))}[config.task]
+    given = [flag for flag, value in other if value is not None]
+    if given:
+        raise ValueError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --task {config.task}")
     changes = {name: value for name, value in (("behaviour", args.behaviour), ("episodes", args.episodes),
                                                ("seed", args.seed), ("workers", args.workers),
                                                ("episodes_per_shard", args.episodes_per_shard)) if value is not None}
-    env_changes = {name: value for name, value in (("num_nodes", args.nodes), ("k", args.k),
-                                                   ("budget_range", tuple(args.budget_range) if args.budget_range else None))
-                   if value is not None}
-    if env_changes:
-        changes["env"] = config.env.replace(**env_changes)
+    budgets = tuple(args.budget_range) if args.budget_range else None
+    if config.task == "light":
+        env_changes = {name: value for name, value in (("num_nodes", args.nodes), ("k", args.k),
+                                                       ("budget_range", budgets)) if value is not None}
+        if env_changes:
+            changes["env"] = config.env.replace(**env_changes)
+    else:
+        fruit3d_changes = {name: value for name, value in (("lattice_size", args.lattice_size), ("layout", args.layout),
+                                                           ("budget_range", budgets)) if value is not None}
+        if fruit3d_changes:
+            changes["fruit3d"] = config.fruit3d.replace(**fruit3d_changes)
     config = config.replace(**changes)
     manifest = collect(config, args.out, ray_address=args.ray, progress=not args.quiet)
     done = sum(e["episodes"][1] - e["episodes"][0] for e in manifest["shards"].values())
@@ -282,6 +301,8 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
     info.set_defaults(func=_cmd_dataset_info)
     validate = verbs.add_parser("validate", help="verify checksums and structure; non-zero exit on any problem")
     validate.add_argument("directory", type=Path)
+    validate.add_argument("--replay", action="store_true",
+                          help="also replay every episode and check it against the stored data (slow)")
     validate.set_defaults(func=_cmd_dataset_validate)
     cache = verbs.add_parser(
         "cache", help="write the state cache: ~10x faster training batches for ~5 kB per state on disk",
@@ -312,7 +333,7 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
 def _cmd_dataset_validate(args: argparse.Namespace) -> int:
     from offripp.data.reader import validate_dataset
 
-    problems = validate_dataset(args.directory)
+    problems = validate_dataset(args.directory, replay=args.replay)
     for problem in problems:
         print(f"offripp: {problem}", file=sys.stderr)
     if problems:
@@ -354,7 +375,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    help="training algorithm (default ppo)")
     p.add_argument("--task", choices=["light", "fruit3d"],
                    help="ppo: the task (default: the preset's or --config's; light for the default preset); "
-                        "must match the preset, the config file or the resumed run")
+                        "must match the preset, the config file or the resumed run. Offline algorithms: the "
+                        "dataset's task (from its manifest); if given, must match it")
     p.add_argument("--dataset", type=Path, help="dataset folder (offline algorithms)")
     p.add_argument("--preset", help="config preset. ppo: fast (default; 2 epochs of 256-transition minibatches, "
                                     "GAE 0.95: more policy per CPU hour), reference (the CAtNIPP recipe) or quick; "
@@ -385,20 +407,24 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     if args.algo == "ppo":
         return _train_online_ppo(args)
-    if args.task not in (None, "light"):
-        raise ValueError(f"--task {args.task}: only --algo ppo trains on it (offline datasets are light-task)")
     if args.dataset is None or args.out is None:
         raise ValueError(f"--algo {args.algo} needs --dataset DIR and --out RUN")
     from offripp.algos import offline_config, train_offline
+    from offripp.data.reader import OfflineDataset
 
+    dataset = OfflineDataset(args.dataset)
+    if args.task is not None and args.task != dataset.task:
+        raise ValueError(f"--task {args.task}, but {args.dataset} is a {dataset.task} dataset")
     common = {name: value for name, value in (("seed", args.seed), ("threads", args.threads)) if value is not None}
     config = offline_config(args.algo, args.preset, args.config)
+    if args.config is None:  # a preset trains on the dataset's task; a config file must name it (checked)
+        common["task"] = dataset.task
     if args.algo == "offripp":
         common.update({name: value for name, value in (("epochs", args.epochs), ("tau", args.tau),
                                                        ("threshold_rule", args.threshold_rule)) if value is not None})
     elif args.algo == "bc" and args.epochs is not None:
         common["epochs"] = args.epochs
-    path = train_offline(args.algo, args.dataset, args.out, config.replace(**common), progress=not args.quiet,
+    path = train_offline(args.algo, dataset, args.out, config.replace(**common), progress=not args.quiet,
                          ppo_passes=(args.epochs or 1.0) if args.algo == "ppo-offline" else 1.0,
                          overwrite=args.overwrite)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, also under torchrun

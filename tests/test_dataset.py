@@ -4,13 +4,8 @@ resume after kill -9, user planners as behaviours (offripp.data.reader / collect
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,11 +18,12 @@ from offripp.data.reader import (EpisodeData, OfflineDataset, dataset_info, form
                                  rebuild_observations, transition_input, validate_dataset)
 from offripp.envs.light import LightIntensityEnv
 
+from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
+
 TINY = CollectConfig(behaviour="greedy", episodes=12, episodes_per_shard=4,
                      env=EnvConfig(num_nodes=40, budget_range=(2.0, 3.0)), workers=1)
 NOISY = CollectConfig(behaviour="greedy", episodes=4, episodes_per_shard=2,
                       env=EnvConfig(num_nodes=40, budget_range=(2.0, 3.0), measurement_noise_std=0.05), workers=1)
-CHILD = Path(__file__).with_name("_collect_child.py")
 
 
 @pytest.fixture(scope="module")
@@ -358,24 +354,7 @@ KILL = CollectConfig(behaviour="greedy", episodes=200, episodes_per_shard=20, se
 
 def test_resume_after_kill_gives_the_uninterrupted_dataset(tmp_path):
     killed = tmp_path / "killed"
-    child = subprocess.Popen([sys.executable, str(CHILD), str(killed), json.dumps(KILL.to_dict())],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and child.poll() is None:
-            try:
-                if read_manifest(killed)["shards"]:
-                    break
-            except DatasetError:  # not written yet
-                pass
-            time.sleep(0.005)
-        assert child.poll() is None, child.communicate()
-        os.kill(child.pid, signal.SIGKILL)
-    finally:
-        if child.poll() is None:
-            child.kill()
-        child.communicate()
-    assert child.returncode == -signal.SIGKILL
+    kill_after_first_shard(killed, KILL)
     partial = read_manifest(killed)
     assert not partial["complete"] and 1 <= len(partial["shards"]) < KILL.num_shards
     assert OfflineDataset(killed, allow_incomplete=True).num_episodes == 20 * len(partial["shards"])

@@ -240,10 +240,11 @@ def test_gif(tmp_path):
 
 
 # ---------------------------------------------------------------- planners per task
-# catnipp is not here: it plays light and fruit3d checkpoints (and checks a checkpoint's task).
-@pytest.mark.parametrize("spec", ["raor", "raor:iterations=3", "bc:/nowhere", "offripp:/nowhere"])
+# catnipp, offripp and bc are not here: they play runs of either task and check a run's task
+# (tests/test_fruit3d_data.py).
+@pytest.mark.parametrize("spec", ["raor", "raor:iterations=3"])
 def test_light_only_planners_rejected_before_any_work(tmp_path, spec):
-    with pytest.raises(UnsupportedTaskError, match=r"does not support task 'fruit3d'.*greedy, random"):
+    with pytest.raises(UnsupportedTaskError, match=r"does not support task 'fruit3d'.*greedy, offripp, random"):
         evaluate(small_config(methods=["greedy", spec]), out_dir=tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()
     validate_method("raor")  # light-only planners still work on light
@@ -254,7 +255,7 @@ def test_cli_rejects_raor_on_fruit3d(tmp_path, capsys):
     out = tmp_path / "run"
     code = main(["evaluate", "--task", "fruit3d", "--methods", "greedy", "raor", "--quiet", "--out", str(out)])
     stdout, stderr = capsys.readouterr()
-    assert code == 2 and "does not support task 'fruit3d'" in stderr and "greedy, random" in stderr
+    assert code == 2 and "does not support task 'fruit3d'" in stderr and "greedy, offripp, random" in stderr
     assert "Traceback" not in stderr and stdout == "" and not out.exists()
 
 

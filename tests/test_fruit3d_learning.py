@@ -432,6 +432,7 @@ def test_cli_trains_fruit3d_and_plots(tmp_path, capsys, monkeypatch):
     assert main(["train", "--algo", "ppo", "--task", "light", "--preset", "fruit3d-quick",
                  "--out", str(tmp_path / "x")]) == 2
     assert "preset 'fruit3d-quick' is for task fruit3d" in capsys.readouterr().err
+    # Offline training takes its task from the dataset (tests/test_fruit3d_data.py); no dataset here.
     assert main(["train", "--algo", "bc", "--task", "fruit3d", "--dataset", str(tmp_path), "--out",
                  str(tmp_path / "y")]) == 2
-    assert "only --algo ppo" in capsys.readouterr().err
+    assert "not a dataset" in capsys.readouterr().err

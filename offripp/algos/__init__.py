@@ -58,19 +58,27 @@ def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: st
 
     A ``run_dir`` that already holds a finished model raises ValueError unless ``overwrite``;
     the epoch checkpoint of a killed OffRIPP training is simply trained over.
+
+    The task (light or fruit3d, which picks the network) is the dataset's, from its manifest:
+    the default config takes it; a given ``config`` whose ``task`` differs raises ConfigError.
+    Offline PPO is light-only (ConfigError on a fruit3d dataset).
     """
+    from offripp.config import ConfigError
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
     from offripp.nets.checkpoint import load_checkpoint, training_finished
 
-    config = offline_config(algo) if config is None else config
     model = Path(run_dir) / "model.pt"
     if not overwrite and model.exists() and training_finished(load_checkpoint(model)):
         raise ValueError(f"{run_dir} already holds a trained model ({model}); choose another run folder, "
                          "delete it, or overwrite it on purpose (--overwrite, overwrite=True)")
     data = dataset if isinstance(dataset, OfflineDataset) else OfflineDataset(dataset)
-    metadata = {"path": str(data.directory), "behaviour": data.behaviour, "episodes": data.num_episodes,
-                "transitions": data.num_transitions}
+    config = offline_config(algo).replace(task=data.task) if config is None else config
+    if config.task != data.task:
+        raise ConfigError(f"{data.directory} is a {data.task} dataset, but the {type(config).__name__} is for task "
+                          f"{config.task!r}; set its \"task\" to {data.task!r}")
+    metadata = {"path": str(data.directory), "task": data.task, "behaviour": data.behaviour,
+                "episodes": data.num_episodes, "transitions": data.num_transitions}
     seed = config.seed
 
     def episodes(epoch: int):

@@ -3,7 +3,8 @@ log-likelihood of the dataset's actions only.
 
 Whole episodes per batch, the LSTM state recomputed by the network from each episode's
 start, masked slots excluded by the network's own mask. The result is a CAtNIPP checkpoint
-(architecture "catnipp-v1"), so it deploys with ``catnipp:RUN/model.pt`` or ``bc:RUN``.
+of the config's task (``BCConfig.task``: architecture "catnipp-v1" for light, "catnipp3d-v1"
+for fruit3d), so it deploys with ``catnipp:RUN/model.pt`` or ``bc:RUN``.
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from typing import Any, Callable, Iterable
 import torch
 from tqdm.auto import tqdm
 
-from offripp.config import ConfigBase, ConfigError
+from offripp.config import TASKS, ConfigBase, ConfigError
 from offripp.data.sequences import EpisodeSequence, episode_batches
-from offripp.nets import CatnippNet
+from offripp.nets import TASK_NETWORKS, CatnippNet
 from offripp.nets.checkpoint import save_checkpoint
 
 
@@ -32,8 +33,12 @@ class BCConfig(ConfigBase):
     grad_clip: float = 10.0
     seed: int = 0
     threads: int = 0
+    # The dataset's task, which picks the network; config files written before it existed are light.
+    task: str = "light"
 
     def validate(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"BCConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if self.epochs <= 0 or self.batch_transitions < 1 or self.lr <= 0:
             raise ConfigError("BCConfig.epochs, batch_transitions and lr must be positive")
 
@@ -69,7 +74,7 @@ def train_bc(config: BCConfig, episodes_per_epoch: Callable[[int], Iterable[Epis
     run.mkdir(parents=True, exist_ok=True)
     config.save(run / "config.json")
     torch.manual_seed(config.seed)
-    net = CatnippNet()
+    net = TASK_NETWORKS[config.task]()
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     budget = int(math.ceil(config.epochs * num_transitions))
     seen = step = epoch = 0
@@ -95,7 +100,7 @@ def train_bc(config: BCConfig, episodes_per_epoch: Callable[[int], Iterable[Epis
                     if seen >= budget:
                         break
                 epoch += 1
-    return save_checkpoint({"architecture": CatnippNet.architecture, "model": net.state_dict(), "algo": "bc",
+    return save_checkpoint({"architecture": net.architecture, "model": net.state_dict(), "algo": "bc",
                             "config": config.to_dict(), "steps": step, "transitions": seen,
                             "wall_s": time.perf_counter() - started, "dataset": metadata or {}, "complete": True},
                            run / "model.pt")

@@ -25,6 +25,9 @@ that deploys the result.
 * LSTM state: computed by our own network over each episode from its start
   (``CatnippTrunk.forward_sequence``), never taken from the behaviour policy; training
   batches are whole episodes.
+* Tasks: ``OffRIPPConfig.task`` "light" trains :class:`OffRIPPNet` on the light trunk,
+  "fruit3d" :class:`OffRIPP3DNet` on the fruit3d trunk (6 node features, no destination,
+  no positional encoding, 80 slots); the loss, the rule and the loop are the same.
 * Data-parallel training: launched by ``torchrun`` (``WORLD_SIZE`` > 1), every process
   takes a disjoint share of each batch's episodes and DistributedDataParallel averages the
   gradients; the losses are normalised by the whole batch's transition count, so the
@@ -54,10 +57,11 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from offripp.config import ConfigBase, ConfigError
+from offripp.config import TASKS, ConfigBase, ConfigError
 from offripp.data.sequences import EpisodeSequence, SequenceBatch, episode_groups, make_sequence_batch
-from offripp.nets import CatnippTrunk, NetInput, PointerHead, QHead, observations_to_input
-from offripp.nets.checkpoint import load_checkpoint, load_model_state, save_checkpoint, training_finished
+from offripp.nets import TASK_NETWORKS, CatnippTrunk, NetInput, PointerHead, QHead, observations_to_input
+from offripp.nets.checkpoint import (CheckpointError, load_checkpoint, load_model_state, save_checkpoint,
+                                     training_finished)
 
 
 # ----------------------------------------------------------------------------- config
@@ -86,8 +90,12 @@ class OffRIPPConfig(ConfigBase):
     seed: int = 0
     threads: int = 0
     device: str = "cpu"  # "cpu" or "cuda" (under torchrun: the GPU of LOCAL_RANK)
+    # The dataset's task, which picks the network; config files written before it existed are light.
+    task: str = "light"
 
     def validate(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"OffRIPPConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"OffRIPPConfig.device must be 'cpu' or 'cuda', got {self.device!r}")
         if not 0.0 < self.tau < 1.0:
@@ -129,13 +137,19 @@ def offripp_preset(name: str) -> OffRIPPConfig:
 
 # ----------------------------------------------------------------------------- network
 class OffRIPPNet(nn.Module):
-    """Shared CAtNIPP trunk + behaviour pointer head (pi_beta) + Q head."""
+    """Shared CAtNIPP trunk + behaviour pointer head (pi_beta) + Q head (the light task;
+    :class:`OffRIPP3DNet` is the fruit3d variant)."""
 
     architecture = "offripp-v1"
+    task = "light"
 
     def __init__(self, dim: int = 128) -> None:
         super().__init__()
-        self.trunk = CatnippTrunk(dim)
+        # The trunk of the task's CAtNIPP network (light: the defaults, so the parameters and
+        # their seeded initial values are those of every earlier OffRIPP checkpoint).
+        network = TASK_NETWORKS[self.task]
+        self.trunk = CatnippTrunk(dim, node_dim=network.node_dim, destination=network.destination,
+                                  pos_encoding=network.uses_pos_encoding)
         self.behaviour = PointerHead(dim)
         self.q = QHead(dim)
 
@@ -156,6 +170,18 @@ class OffRIPPNet(nn.Module):
     def initial_state(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
         zeros = torch.zeros(batch, self.trunk.dim)
         return zeros, zeros.clone()
+
+
+class OffRIPP3DNet(OffRIPPNet):
+    """OffRIPP on the fruit3d trunk (that of :class:`~offripp.nets.Catnipp3DNet`)."""
+
+    architecture = "offripp3d-v1"
+    task = "fruit3d"
+
+
+# One OffRIPP network class per task and per checkpoint architecture name.
+OFFRIPP_NETWORKS: dict[str, type[OffRIPPNet]] = {net.task: net for net in (OffRIPPNet, OffRIPP3DNet)}
+OFFRIPP_ARCHITECTURES: dict[str, type[OffRIPPNet]] = {net.architecture: net for net in (OffRIPPNet, OffRIPP3DNet)}
 
 
 # ----------------------------------------------------------------------------- the rule
@@ -369,7 +395,7 @@ def _train(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Iterable[E
         run.mkdir(parents=True, exist_ok=True)
         config.save(run / "config.json")
     torch.manual_seed(config.seed)
-    net = OffRIPPNet().to(device)
+    net = OFFRIPP_NETWORKS[config.task]().to(device)
     target = copy.deepcopy(net)
     for p in target.parameters():
         p.requires_grad_(False)
@@ -437,26 +463,34 @@ def _log(path: Path, row: dict[str, Any]) -> None:
 def _save(net: OffRIPPNet, config: OffRIPPConfig, run: Path, step: int, seen: int, wall: float,
           metadata: dict[str, Any] | None, complete: bool) -> Path:
     state = {name: value.detach().cpu() for name, value in net.state_dict().items()}
-    return save_checkpoint({"architecture": OffRIPPNet.architecture, "model": state, "algo": "offripp",
+    return save_checkpoint({"architecture": net.architecture, "model": state, "algo": "offripp",
                             "config": config.to_dict(), "steps": step, "transitions": seen, "wall_s": wall,
                             "dataset": metadata or {}, "complete": complete}, run / "model.pt")
 
 
 # ----------------------------------------------------------------------------- deploy
 class OffRIPPPlanner:
-    """Acts by Eq. 5 with a trained OffRIPP network: argmax of Q over pi_beta-supported slots."""
+    """Acts by Eq. 5 with a trained OffRIPP network: argmax of Q over pi_beta-supported slots.
 
-    uses_pos_encoding = True
+    The checkpoint's architecture says its task (light or fruit3d); given ``task``, a
+    network of the other task is refused (CheckpointError naming the file)."""
 
-    def __init__(self, path: str | Path, tau: float | None = None, threshold_rule: str | None = None) -> None:
+    def __init__(self, path: str | Path, tau: float | None = None, threshold_rule: str | None = None,
+                 task: str | None = None) -> None:
         path = Path(path)
         if path.is_dir():
             path = path / "model.pt"
-        payload = load_checkpoint(path, OffRIPPNet.architecture)
+        payload = load_checkpoint(path, tuple(OFFRIPP_ARCHITECTURES))
+        network = OFFRIPP_ARCHITECTURES[payload["architecture"]]
+        if task is not None and network.task != task:
+            raise CheckpointError(f"{path}: holds a {network.task} OffRIPP network ({network.architecture}), "
+                                  f"which cannot play the {task} task")
         if not training_finished(payload):
             warnings.warn(f"{path} is the epoch checkpoint of an unfinished training ({payload.get('transitions')} "
                           "transitions seen); it is not the trained model", UserWarning, stacklevel=2)
-        self.net = OffRIPPNet()
+        self.net = network()
+        # Read by the light evaluation to build its env with or without the encoding.
+        self.uses_pos_encoding = TASK_NETWORKS[network.task].uses_pos_encoding
         load_model_state(self.net, payload, path)
         self.net.eval()
         trained = payload.get("config", {})

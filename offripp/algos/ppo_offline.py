@@ -65,6 +65,11 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
                       metadata: dict | None = None) -> Path:
     """PPO on dataset batches of about ``config.batch_size`` transitions; writes model.pt."""
     config.validate()
+    if config.task == "fruit3d":
+        # Not implemented: the fruit3d recipe scales rewards (reward_scale 0.01) and the
+        # rollout view of a batch (batch_as_rollout) assumes the light network's inputs.
+        raise ConfigError("ppo-offline is implemented for light datasets only; on fruit3d datasets train "
+                          "--algo offripp or --algo bc")
     if config.task != "light" or config.reward_scale != 1.0:
         raise ConfigError("ppo-offline trains the light network on the datasets' own rewards (PPOConfig.task "
                           f"'light', reward_scale 1); got task {config.task!r}, reward_scale {config.reward_scale}")

@@ -96,6 +96,9 @@ def build_cache(dataset: Any, workers: int = 1, rebuild: bool = False, progress:
     {"shards": built now, "bytes": total cache size, "states": states cached now}."""
     from offripp.parallel import run_tasks
 
+    if getattr(dataset, "task", "light") != "light":
+        raise DatasetError(f"{dataset.directory}: the state cache is for light datasets; a {dataset.task} dataset "
+                           "is replayed from its seeds (no cache)")
     todo = [entry for entry in dataset.shards if rebuild or not has_cache(dataset.directory, entry)]
     tasks = [(str(dataset.directory), entry, dataset.env_config.to_dict()) for entry in todo]
     states = 0

@@ -12,6 +12,15 @@ Behaviours: any method spec of :func:`offripp.planners.make_planner` (``greedy``
 ``medium`` (episodes spread round-robin over the shipped checkpoints trained for 256-512
 episodes). Network behaviours run all episodes of a shard in lock-step with one batched
 forward pass per decision and record the behaviour's action probabilities.
+
+Task fruit3d (``CollectConfig.task``, the env configured by ``CollectConfig.fruit3d``):
+episode e is ``Fruit3DEnv.reset(seed=episode_seed(seed, e))`` played by the behaviour; the
+shard stores the seed and the actions (the env is deterministic given both; see
+:mod:`offripp.data.format`). Behaviours: the method specs that support fruit3d (``greedy``,
+``random``, ``catnipp:PATH`` of a fruit3d network, ``module:Class``); every episode is
+played on its own, also for networks: a lock-step shard would hold one lattice GP per
+episode (~100-200 MB each at lattice 50). A planner's ``last_action_probs`` (the catnipp
+planner sets it) is recorded as for light.
 """
 
 from __future__ import annotations
@@ -27,9 +36,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from offripp import __version__
-from offripp.config import ConfigBase, ConfigError, EnvConfig
-from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, read_manifest, shard_name,
-                                 write_manifest, write_shard)
+from offripp.config import TASKS, ConfigBase, ConfigError, EnvConfig, Fruit3DConfig
+from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, manifest_task, read_manifest,
+                                 shard_name, write_manifest, write_shard)
+from offripp.data.fruit3d import replay_env
+from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
 from offripp.parallel import run_tasks
 from offripp.planners import make_planner, validate_method, weights_digests
@@ -39,7 +50,12 @@ MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "light"
 
 @dataclass
 class CollectConfig(ConfigBase):
-    """What to collect. ``workers`` does not change the data, everything else does."""
+    """What to collect. ``workers`` does not change the data, everything else does.
+
+    ``task`` "light" plays ``LightIntensityEnv`` configured by ``env``; "fruit3d" plays
+    ``Fruit3DEnv`` configured by ``fruit3d``. The other task's section is unused (and left
+    out of :meth:`identity`). Files written before ``task`` existed load as light configs.
+    """
 
     behaviour: str = "greedy"
     episodes: int = 18500
@@ -47,18 +63,34 @@ class CollectConfig(ConfigBase):
     env: EnvConfig = field(default_factory=EnvConfig)
     episodes_per_shard: int = 100
     workers: int = 0  # 0 = one per core
+    task: str = "light"
+    fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
 
     def validate(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"CollectConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if self.episodes < 1 or self.episodes_per_shard < 1:
             raise ConfigError("CollectConfig.episodes and episodes_per_shard must be >= 1")
         if self.workers < 0:
             raise ConfigError("CollectConfig.workers must be >= 0")
+        if self.task == "fruit3d" and self.behaviour in ("expert", "medium"):
+            raise ConfigError(f"behaviour {self.behaviour!r} plays the shipped light-task checkpoints; for "
+                              "fruit3d use greedy, random, catnipp:PATH (a fruit3d network) or module:Class")
         self.env.validate()
+        self.fruit3d.validate()
 
     def identity(self) -> dict[str, Any]:
-        """The fields that determine the data (compared on resume)."""
+        """The fields that determine the data (compared on resume, stored in the manifest).
+        A light identity is exactly what it was before fruit3d existed (no ``task``, no
+        ``fruit3d``), so light datasets resume and compare as before; a fruit3d one has
+        ``task`` and ``fruit3d`` and no ``env``."""
         data = self.to_dict()
         data.pop("workers")
+        if self.task == "light":
+            data.pop("task")
+            data.pop("fruit3d")
+        else:
+            data.pop("env")
         return data
 
     @property
@@ -72,6 +104,26 @@ COLLECT_PRESETS: dict[str, CollectConfig] = {
     # The paper's datasets: 18,500 episodes, 400 nodes, k = 20, budgets 6-8.
     "paper": CollectConfig(episodes=18500),
 }
+
+FRUIT3D_COLLECT_PRESETS: dict[str, CollectConfig] = {
+    # 100 episodes on a 15^3 x 4 lattice at the training budgets 7-9: seconds per shard on
+    # one core (~2 ms per step, against ~20-30 ms at lattice 50).
+    "quick": CollectConfig(task="fruit3d", episodes=100, episodes_per_shard=25,
+                           fruit3d=Fruit3DConfig(lattice_size=15)),
+    # The paper's fruit3d datasets: 18,500 trajectories each (Sec. IV-A), the reference's
+    # lattice 50 and training budgets 7-9 (the Fruit3DConfig defaults).
+    "paper": CollectConfig(task="fruit3d", episodes=18500),
+}
+
+
+def collect_preset(name: str, task: str = "light") -> CollectConfig:
+    """A fresh copy of the named collection preset ("quick" or "paper") of ``task``."""
+    if task not in TASKS:
+        raise ConfigError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    presets = COLLECT_PRESETS if task == "light" else FRUIT3D_COLLECT_PRESETS
+    if name not in presets:
+        raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(presets)}")
+    return CollectConfig.from_dict(presets[name].to_dict())
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -114,10 +166,14 @@ def behaviour_weights(spec: str) -> dict[str, str]:
 
 # ----------------------------------------------------------------------------- one shard
 class _EpisodeRecorder:
-    """Accumulates one episode's arrays while it is played."""
+    """Accumulates one episode's arrays while it is played (either task's env: ``k`` is its
+    number of action slots; measurements are counted for the light env only, fruit3d
+    datasets do not store them)."""
 
-    def __init__(self, env: LightIntensityEnv, index: int, seed: int) -> None:
+    def __init__(self, env: LightIntensityEnv | Fruit3DEnv, index: int, seed: int) -> None:
         self.env, self.index, self.seed = env, index, seed
+        self.k = int(env.action_space.n)
+        self.light = isinstance(env, LightIntensityEnv)
         self.actions: list[int] = []
         self.nodes: list[int] = []
         self.rewards: list[float] = []
@@ -131,37 +187,42 @@ class _EpisodeRecorder:
         self.nodes.append(env.current_node)
         self.rewards.append(reward)
         if probs is None:
-            probs = np.zeros(env.k)
+            probs = np.zeros(self.k)
         else:  # a copy: a planner may update its array in place at the next step
             probs = np.array(probs, dtype=np.float64)
-            if probs.shape != (env.k,):
-                raise ValueError(f"behaviour action probabilities must have shape ({env.k},), got {probs.shape}")
+            if probs.shape != (self.k,):
+                raise ValueError(f"behaviour action probabilities must have shape ({self.k},), got {probs.shape}")
         self.probs.append(probs)
-        self.measure_counts.append(env.gp.count - self.last_measurement)
-        self.last_measurement = env.gp.count
+        if self.light:
+            self.measure_counts.append(env.gp.count - self.last_measurement)
+            self.last_measurement = env.gp.count
+
+
+def _offsets(counts) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
 
 def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos: list[dict]) -> dict[str, np.ndarray]:
+    """The light shard (:data:`offripp.data.format.SHARD_KEYS`) of played episodes."""
     envs = [r.env for r in records]
     lengths = [len(r.actions) for r in records]
-    def offsets(counts): return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     return {
         "episode_index": np.array([r.index for r in records]),
         "episode_seed": np.array([r.seed for r in records]),
         "budget": np.array([e.total_budget for e in envs]),
-        "node_offsets": offsets([e.num_nodes for e in envs]),
+        "node_offsets": _offsets([e.num_nodes for e in envs]),
         "node_coords": np.concatenate([e.graph.coords for e in envs]),
         "pos_encoding": np.concatenate([e.graph.positional_encoding for e in envs]),
-        "field_offsets": offsets([len(e.instance.field_means) for e in envs]),
+        "field_offsets": _offsets([len(e.instance.field_means) for e in envs]),
         "field_means": np.concatenate([e.instance.field_means for e in envs]),
         "field_sigmas": np.concatenate([e.instance.field_sigmas for e in envs]),
-        "step_offsets": offsets(lengths),
+        "step_offsets": _offsets(lengths),
         "action": np.concatenate([r.actions for r in records]),
         "node": np.concatenate([r.nodes for r in records]),
         "reward": np.concatenate([r.rewards for r in records]),
         "behaviour_probs": np.concatenate([np.stack(r.probs) for r in records]),
         "has_probs": np.array(has_probs),
-        "measurement_offsets": offsets(np.concatenate([r.measure_counts for r in records])),
+        "measurement_offsets": _offsets(np.concatenate([r.measure_counts for r in records])),
         "measurement_points": np.concatenate([e.measurement_points for e in envs]),
         "measurement_values": np.concatenate([e.measurement_values for e in envs]),
         "terminated": np.array([bool(i["success"]) for i in infos]),
@@ -172,7 +233,34 @@ def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos:
     }
 
 
-def _make_env(config: CollectConfig) -> LightIntensityEnv:
+def _fruit3d_shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool],
+                          infos: list[dict]) -> dict[str, np.ndarray]:
+    """The fruit3d shard (:data:`offripp.data.format.FRUIT3D_SHARD_KEYS`): seeds, actions and
+    what the replay checks; everything else is rebuilt from the seed."""
+    return {
+        "episode_index": np.array([r.index for r in records]),
+        "episode_seed": np.array([r.seed for r in records]),
+        "budget": np.array([i["budget"] for i in infos]),
+        "step_offsets": _offsets([len(r.actions) for r in records]),
+        "action": np.concatenate([r.actions for r in records]),
+        "node": np.concatenate([r.nodes for r in records]),
+        "reward": np.concatenate([r.rewards for r in records]),
+        "behaviour_probs": np.concatenate([np.stack(r.probs) for r in records]),
+        "has_probs": np.array(has_probs),
+        # An episode ends one way or the other: no affordable move (success) or the step cap.
+        "terminated": np.array([bool(i["success"]) for i in infos]),
+        "truncated": np.array([not i["success"] for i in infos]),
+        "final_detection_rate": np.array([i["detection_rate"] for i in infos]),
+        "final_cov_trace": np.array([i["cov_trace"] for i in infos]),
+        "remaining_budget": np.array([i["remaining_budget"] for i in infos]),
+    }
+
+
+def make_collect_env(config: CollectConfig) -> LightIntensityEnv | Fruit3DEnv:
+    """The env a collection of ``config`` plays (masked actions raise); fruit3d: the env the
+    reader replays in (:func:`offripp.data.fruit3d.replay_env`)."""
+    if config.task == "fruit3d":
+        return replay_env(config.fruit3d)
     return LightIntensityEnv(invalid_action="raise", **config.env.env_kwargs())
 
 
@@ -185,7 +273,7 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> di
     seeds = [episode_seed(config.seed, e) for e in episodes]
     started = time.perf_counter()
     specs = [resolve_behaviour(config.behaviour, e) for e in episodes]
-    if all(spec.startswith("catnipp:") for spec in specs):
+    if config.task == "light" and all(spec.startswith("catnipp:") for spec in specs):
         records, has_probs, infos = _play_network_lockstep(config, episodes, seeds, specs)
     else:
         records, has_probs, infos = [], [], []
@@ -194,16 +282,16 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> di
             records.append(record)
             has_probs.append(probs_known)
             infos.append(info)
-    arrays = _shard_arrays(records, has_probs, infos)
+    arrays = (_fruit3d_shard_arrays if config.task == "fruit3d" else _shard_arrays)(records, has_probs, infos)
     name = shard_name(shard)
-    checksum, size = write_shard(Path(directory) / name, arrays)
+    checksum, size = write_shard(Path(directory) / name, arrays, config.task)
     return {"shard": shard, "file": name, "sha256": checksum, "bytes": size, "episodes": [start, stop],
             "transitions": int(arrays["step_offsets"][-1]), "seconds": time.perf_counter() - started}
 
 
 def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tuple[_EpisodeRecorder, bool, dict]:
-    env = _make_env(config)
-    planner = make_planner(spec, seed=seed)
+    env = make_collect_env(config)
+    planner = make_planner(spec, seed=seed, task=config.task)
     obs, info = env.reset(seed=seed)
     planner.reset(obs, env)
     record = _EpisodeRecorder(env, index, seed)
@@ -227,7 +315,7 @@ def _play_network_lockstep(config: CollectConfig, episodes: list[int], seeds: li
     from offripp.planners.catnipp import load_catnipp
 
     nets = {spec: load_catnipp(spec.split(":", 1)[1]) for spec in sorted(set(specs))}
-    envs = [_make_env(config) for _ in episodes]
+    envs = [make_collect_env(config) for _ in episodes]
     observations = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
     records = [_EpisodeRecorder(env, e, s) for env, e, s in zip(envs, episodes, seeds)]
     infos: list[dict] = [{} for _ in episodes]
@@ -263,12 +351,15 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
             progress: bool = True) -> dict[str, Any]:
     """Collect (or resume collecting) ``config`` into ``directory``; returns the manifest."""
     config.validate()
-    validate_method(resolve_behaviour(config.behaviour, 0))
+    validate_method(resolve_behaviour(config.behaviour, 0), task=config.task)
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     weights = behaviour_weights(config.behaviour)
     if (out / "manifest.json").exists():
         manifest = read_manifest(out)
+        if manifest_task(manifest) != config.task:
+            raise DatasetError(f"{out} holds a {manifest_task(manifest)} dataset, this collection is {config.task}; "
+                               "use another --out")
         # Compare in JSON form: the manifest holds lists where the config has tuples.
         if manifest.get("config") != json.loads(json.dumps(config.identity())):
             raise DatasetError(f"{out} holds a dataset collected with another configuration; "
@@ -276,7 +367,7 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
         _check_behaviour_weights(out, manifest, weights)
         manifest["shards"] = _verified_shards(out, manifest)
     else:
-        manifest = {"format": DATASET_FORMAT, "created_by": f"offripp {__version__}",
+        manifest = {"format": DATASET_FORMAT, "created_by": f"offripp {__version__}", "task": config.task,
                     "behaviour": config.behaviour, "behaviour_weights": weights, "config": config.identity(),
                     "num_shards": config.num_shards, "episodes": config.episodes, "shards": {},
                     "complete": False}
@@ -332,9 +423,10 @@ def _shard_size(config: CollectConfig, shard: int) -> int:
 def _verified_shards(directory: Path, manifest: dict[str, Any]) -> dict[str, Any]:
     """Manifest entries whose shard file is intact; a damaged one is dropped (recollected)."""
     kept = {}
+    task = manifest_task(manifest)
     for key, entry in manifest["shards"].items():
         try:
-            load_shard(directory, entry, verify=True)
+            load_shard(directory, entry, verify=True, task=task)
         except DatasetError:
             continue
         kept[key] = entry

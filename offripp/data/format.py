@@ -40,6 +40,29 @@ A transition t of an episode is (s_t, action[t], reward[t], s_{t+1}); s_0 is the
 state. Observations are rebuilt exactly by replaying the episode: the instance (nodes, field,
 budget) gives the roadmap and the prior, and each step applies the stored measurements.
 
+Task fruit3d (``manifest["task"] == "fruit3d"``; a manifest without ``task`` is light).
+:class:`~offripp.envs.fruit3d.Fruit3DEnv` is deterministic given its reset seed and the
+actions (world, budget and every per-step graph come from its seeded RNG), so a shard holds
+only what the replay needs and what training and the replay's checks use:
+
+========================  ==========  =============================================================
+key                       dtype       shape / meaning
+========================  ==========  =============================================================
+episode_index             int64       (E,) global episode number
+episode_seed              int64       (E,) the env's reset seed (and the behaviour's seed)
+budget                    float64     (E,) total budget (drawn by the env; checked on replay)
+step_offsets              int64       (E+1,) into the per-step arrays
+action                    int8        (T,) action-node slot chosen (of 80)
+node                      int8        (T,) action-node moved to (4 position slot + yaw)
+reward                    float64     (T,) reward received (checked bit for bit on replay)
+behaviour_probs           float16     (T, 80) the behaviour's action probabilities (zeros if none)
+has_probs                 bool        (E,) whether behaviour_probs is meaningful for the episode
+terminated, truncated     bool        (E,) how the episode ended (no affordable move / step cap)
+final_detection_rate      float64     (E,) detected fruit voxels / fruit voxels at the end
+final_cov_trace           float64     (E,) GP trace T over the high-information lattice at the end
+remaining_budget          float64     (E,) budget left at the end
+========================  ==========  =============================================================
+
 Crash safety: a shard is written to a temporary file, fsynced, renamed, and only then entered
 in the manifest (also written atomically) with its SHA-256 and size. A shard file that is not
 in the manifest, or whose checksum does not match, is not part of the dataset.
@@ -69,6 +92,25 @@ SHARD_KEYS = {
     "terminated": np.bool_, "truncated": np.bool_, "final_cov_trace": np.float64,
     "final_rmse": np.float64, "remaining_budget": np.float64,
 }
+
+FRUIT3D_SHARD_KEYS = {
+    "episode_index": np.int64, "episode_seed": np.int64, "budget": np.float64, "step_offsets": np.int64,
+    "action": np.int8, "node": np.int8, "reward": np.float64, "behaviour_probs": np.float16,
+    "has_probs": np.bool_, "terminated": np.bool_, "truncated": np.bool_, "final_detection_rate": np.float64,
+    "final_cov_trace": np.float64, "remaining_budget": np.float64,
+}
+
+# The arrays of a shard per task (the manifest's "task"; absent = light, every dataset
+# written before fruit3d existed).
+TASK_SHARD_KEYS: dict[str, dict[str, type]] = {"light": SHARD_KEYS, "fruit3d": FRUIT3D_SHARD_KEYS}
+
+
+def manifest_task(manifest: dict[str, Any]) -> str:
+    """The task of a dataset from its manifest ("light" when it names none)."""
+    task = manifest.get("task", "light")
+    if task not in TASK_SHARD_KEYS:
+        raise DatasetError(f"the manifest names an unknown task {task!r} (known: {', '.join(TASK_SHARD_KEYS)})")
+    return task
 
 
 class DatasetError(ValueError):
@@ -105,13 +147,14 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         pass
 
 
-def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> tuple[str, int]:
-    """Atomically write one shard; returns (sha256, bytes)."""
-    missing = set(SHARD_KEYS) - set(arrays)
+def write_shard(path: Path, arrays: dict[str, np.ndarray], task: str = "light") -> tuple[str, int]:
+    """Atomically write one shard of ``task``; returns (sha256, bytes)."""
+    keys = TASK_SHARD_KEYS[task]
+    missing = set(keys) - set(arrays)
     if missing:
         raise ValueError(f"shard is missing arrays: {sorted(missing)}")
     buffer = io.BytesIO()
-    np.savez(buffer, **{key: np.asarray(arrays[key], dtype=SHARD_KEYS[key]) for key in SHARD_KEYS})
+    np.savez(buffer, **{key: np.asarray(arrays[key], dtype=keys[key]) for key in keys})
     data = buffer.getvalue()
     atomic_write_bytes(path, data)
     return hashlib.sha256(data).hexdigest(), len(data)
@@ -134,9 +177,10 @@ def write_manifest(directory: Path, manifest: dict[str, Any]) -> None:
     atomic_write_bytes(Path(directory) / MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
 
 
-def load_shard(directory: Path, entry: dict[str, Any], verify: bool = True) -> dict[str, np.ndarray]:
-    """Read a shard listed in the manifest; with ``verify`` check size, checksum and structure.
-    Raises DatasetError naming the shard on any problem, never returns partial data."""
+def load_shard(directory: Path, entry: dict[str, Any], verify: bool = True,
+               task: str = "light") -> dict[str, np.ndarray]:
+    """Read a shard of ``task`` listed in the manifest; with ``verify`` check size, checksum
+    and structure. Raises DatasetError naming the shard on any problem, never returns partial data."""
     path = Path(directory) / entry["file"]
     if not path.is_file():
         raise DatasetError(f"{path}: shard listed in the manifest is missing")
@@ -151,25 +195,30 @@ def load_shard(directory: Path, entry: dict[str, Any], verify: bool = True) -> d
             arrays = {key: archive[key] for key in archive.files}
     except Exception as err:  # zipfile/numpy raise several types on damaged archives
         raise DatasetError(f"{path}: unreadable shard ({err})") from None
-    check_shard_structure(arrays, entry, path)
+    check_shard_structure(arrays, entry, path, task)
     return arrays
 
 
-def check_shard_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], path: Path) -> None:
+def check_shard_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], path: Path,
+                          task: str = "light") -> None:
     """Consistency of offsets, shapes and dtypes; raises DatasetError naming the shard."""
     def fail(message: str) -> None:
         raise DatasetError(f"{path}: {message}")
 
-    missing = set(SHARD_KEYS) - set(arrays)
+    keys = TASK_SHARD_KEYS[task]
+    missing = set(keys) - set(arrays)
     if missing:
         fail(f"missing arrays {sorted(missing)}")
-    for key, dtype in SHARD_KEYS.items():
+    for key, dtype in keys.items():
         if arrays[key].dtype != np.dtype(dtype):
             fail(f"array {key} has dtype {arrays[key].dtype}, expected {np.dtype(dtype)}")
     start, stop = entry["episodes"]
     count = stop - start
     if len(arrays["episode_index"]) != count or not np.array_equal(arrays["episode_index"], np.arange(start, stop)):
         fail(f"episode indices do not match the manifest range [{start}, {stop})")
+    if task == "fruit3d":
+        _check_fruit3d_structure(arrays, entry, count, fail)
+        return
     for offsets, rows in (("node_offsets", ["node_coords", "pos_encoding"]),
                           ("field_offsets", ["field_means", "field_sigmas"]),
                           ("step_offsets", ["action", "node", "reward", "behaviour_probs"])):
@@ -188,4 +237,20 @@ def check_shard_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], 
         if len(arrays[key]) != count:
             fail(f"{key} has {len(arrays[key])} entries, expected {count}")
     if int(arrays["step_offsets"][-1]) != entry.get("transitions", arrays["step_offsets"][-1]):
+        fail("transition count differs from the manifest")
+
+
+def _check_fruit3d_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], count: int, fail) -> None:
+    """The per-episode and per-step lengths of a fruit3d shard (see the module docstring)."""
+    o = arrays["step_offsets"]
+    if len(o) != count + 1 or o[0] != 0 or np.any(np.diff(o) < 0):
+        fail(f"step_offsets is not a valid offset array for {count} episodes")
+    for key in ("action", "node", "reward", "behaviour_probs"):
+        if len(arrays[key]) != o[-1]:
+            fail(f"{key} has {len(arrays[key])} rows, step_offsets says {o[-1]}")
+    for key in ("episode_seed", "budget", "has_probs", "terminated", "truncated", "final_detection_rate",
+                "final_cov_trace", "remaining_budget"):
+        if len(arrays[key]) != count:
+            fail(f"{key} has {len(arrays[key])} entries, expected {count}")
+    if int(o[-1]) != entry.get("transitions", o[-1]):
         fail("transition count differs from the manifest")

@@ -163,9 +163,11 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
     from minari.storage import get_dataset_path
 
     import offripp.envs  # noqa: F401  (registers offripp/LightIntensity-v0)
-    from offripp.data.reader import OfflineDataset
+    from offripp.data.reader import DatasetError, OfflineDataset
 
     data = OfflineDataset(directory)  # DatasetError if missing, incomplete or inconsistent
+    if data.task != "light":
+        raise DatasetError(f"{directory}: Minari export is implemented for light datasets, this is a {data.task} one")
     parse_dataset_id(dataset_id)  # ValueError on a malformed id, before any work
     with _datasets_path(minari_root):
         root = Path(get_dataset_path())

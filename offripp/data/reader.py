@@ -46,6 +46,13 @@ node (the budget feature), then the GP updates; stacking into batches is much ch
 ``workers`` > 1 rebuilds shards in worker processes ahead of the training loop (same batches
 for any ``workers``). A shard with a state cache (:mod:`offripp.data.cache`, written by
 ``offripp dataset cache DIR``) skips the replay: the same batches, ~6x faster.
+
+Fruit3d datasets (``OfflineDataset.task == "fruit3d"``): episodes are
+:class:`~offripp.data.fruit3d.Fruit3DEpisodeData`, rebuilt (and verified) by replaying
+``Fruit3DEnv`` from the stored seed and actions (:mod:`offripp.data.fruit3d`);
+:meth:`OfflineDataset.iter_episode_batches` and the offline trainers work on them, the
+flat transition batches (:meth:`OfflineDataset.iter_transitions`) and the state cache are
+light-only.
 """
 
 from __future__ import annotations
@@ -59,12 +66,14 @@ from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from offripp.config import ConfigError, EnvConfig
-from offripp.data.format import DATASET_FORMAT, MANIFEST, DatasetError, load_shard, read_manifest, shard_name
+from offripp.config import ConfigError, EnvConfig, Fruit3DConfig
+from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard, manifest_task, read_manifest,
+                                 shard_name)
+from offripp.data.fruit3d import Fruit3DEpisodeData, check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
 from offripp.envs.light import Instance, InstanceError, LightIntensityEnv
 from offripp.envs.light.graph import POS_ENCODING_DIM
 
-__all__ = ["OfflineDataset", "EpisodeData", "DatasetError", "rebuild_observations", "transition_input",
+__all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError", "rebuild_observations", "transition_input",
            "dataset_info", "format_dataset_info", "validate_dataset"]
 
 _SHARD_FILE = re.compile(r"shard-(\d{5})\.npz(\.tmp)?$")
@@ -254,6 +263,14 @@ def check_shard_shapes(arrays: dict[str, np.ndarray], k: int, path: Path) -> Non
         raise DatasetError(f"{path}: an episode has fewer than 2 nodes or no field component")
     if np.any(np.diff(arrays["step_offsets"]) < 1):
         raise DatasetError(f"{path}: an episode has no steps")
+
+
+def _check_shapes(arrays: dict[str, np.ndarray], task: str, config, path: Path) -> None:
+    """The shape checks of a loaded shard of ``task`` (``config``: the CollectConfig)."""
+    if task == "fruit3d":
+        check_fruit3d_shard_shapes(arrays, path)
+    else:
+        check_shard_shapes(arrays, config.env.k, path)
 
 
 # ----------------------------------------------------------------------------- batching helpers
@@ -446,10 +463,13 @@ class OfflineDataset:
         self.verify = verify
         self.manifest = read_manifest(self.directory)
         manifest_path = self.directory / MANIFEST
+        self.task = manifest_task(self.manifest)
         try:
             self.config = _collect_config(self.manifest)
         except (ConfigError, TypeError, KeyError) as err:
             raise DatasetError(f"{manifest_path}: invalid collection config ({err})") from None
+        if self.config.task != self.task:
+            raise DatasetError(f"{manifest_path}: the manifest says task {self.task!r}, its config {self.config.task!r}")
         if not self.manifest.get("complete"):
             if not allow_incomplete:
                 raise DatasetError(f"{self.directory}: the dataset is incomplete ({len(self.manifest.get('shards', {}))} "
@@ -469,8 +489,10 @@ class OfflineDataset:
         self.num_transitions = sum(int(e["transitions"]) for e in self.shards)
 
     @property
-    def env_config(self) -> EnvConfig:
-        return self.config.env
+    def env_config(self) -> EnvConfig | Fruit3DConfig:
+        """The configuration of the env the dataset was collected in (EnvConfig for light,
+        Fruit3DConfig for fruit3d)."""
+        return self.config.fruit3d if self.task == "fruit3d" else self.config.env
 
     def __len__(self) -> int:
         return self.num_episodes
@@ -496,24 +518,31 @@ class OfflineDataset:
         """The arrays of one shard (checked; DatasetError naming the file on any problem)."""
         entry = self._select([entry])[0]
         path = self.directory / entry["file"]
-        arrays = load_shard(self.directory, entry, verify=self.verify)
-        check_shard_shapes(arrays, self.config.env.k, path)
+        arrays = load_shard(self.directory, entry, verify=self.verify, task=self.task)
+        _check_shapes(arrays, self.task, self.config, path)
         return arrays
 
-    def iter_episodes(self, shards: Sequence[int | dict] | None = None) -> Iterator[EpisodeData]:
-        """Episodes in episode order (of ``shards``: shard numbers or manifest entries; default all)."""
-        for entry in self._select(shards):
-            arrays = self.load_shard(entry)
-            yield from episodes_of_shard(arrays, self.config.env, str(self.directory / entry["file"]))
+    def _episodes_of(self, arrays: dict[str, np.ndarray], entry: dict[str, Any],
+                     order: Iterable[int] | None = None) -> Iterator[EpisodeData | Fruit3DEpisodeData]:
+        source = str(self.directory / entry["file"])
+        if self.task == "fruit3d":
+            return fruit3d_episodes_of_shard(arrays, self.config.fruit3d, source, order)
+        return episodes_of_shard(arrays, self.config.env, source, order)
 
-    def episode(self, index: int) -> EpisodeData:
+    def iter_episodes(self, shards: Sequence[int | dict] | None = None) -> Iterator[EpisodeData | Fruit3DEpisodeData]:
+        """Episodes in episode order (of ``shards``: shard numbers or manifest entries; default
+        all): :class:`EpisodeData` (light) or :class:`~offripp.data.fruit3d.Fruit3DEpisodeData`."""
+        for entry in self._select(shards):
+            yield from self._episodes_of(self.load_shard(entry), entry)
+
+    def episode(self, index: int) -> EpisodeData | Fruit3DEpisodeData:
         """Episode ``index`` (loads its shard)."""
         shard = int(index) // self.config.episodes_per_shard
         for entry in self.shards:
             if entry["shard"] == shard:
                 arrays = self.load_shard(entry)
                 j = int(index) - entry["episodes"][0]
-                return next(episodes_of_shard(arrays, self.config.env, str(self.directory / entry["file"]), [j]))
+                return next(self._episodes_of(arrays, entry, [j]))
         raise IndexError(f"episode {index} is not in a finished shard of {self.directory}")
 
     def _rebuilt_pieces(self, shards, shuffle: bool, rng: np.random.Generator, verify_encoding: bool,
@@ -523,6 +552,10 @@ class OfflineDataset:
         ``workers``). ``workers`` > 1 rebuilds shards in that many processes, in order."""
         if workers < 0:
             raise ValueError("workers must be >= 0 (0 = one per core, 1 = in this process)")
+        if self.task != "light":
+            raise DatasetError(f"{self.directory}: flat transition batches are built for light datasets only; "
+                               f"this is a {self.task} dataset: use iter_episode_batches (whole episodes, what "
+                               "OffRIPP, BC and offline PPO train on) or iter_episodes")
         entries = self._select(shards)
         if shuffle:
             entries = [entries[i] for i in rng.permutation(len(entries))]
@@ -683,46 +716,54 @@ def _stats(values: Sequence[float] | np.ndarray) -> dict[str, float] | None:
 def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
     """Summary of a dataset (complete or not) as a JSON-serialisable dict: counts and sizes,
     budgets, returns (sum of rewards per episode), lengths, success rate and the behaviour's
-    performance (final Tr(P) and RMSE). Reads the shards one at a time; no replay."""
+    performance (final Tr(P) and RMSE; fruit3d: final trace T and detection rate). Reads the
+    shards one at a time; no replay."""
     data = OfflineDataset(directory, verify=verify, allow_incomplete=True)
-    budgets, returns, lengths, successes, traces, rmses, remaining, probs = [], [], [], [], [], [], [], []
+    fruit3d = data.task == "fruit3d"
+    # The per-episode arrays summarised; ``metric`` is the task's own performance measure.
+    metric = "final_detection_rate" if fruit3d else "final_rmse"
+    columns: dict[str, list[np.ndarray]] = {key: [] for key in ("budget", "return", "length", "terminated",
+                                                                 "final_cov_trace", metric, "remaining_budget",
+                                                                 "has_probs")}
     shard_bytes = 0
     for entry in data.shards:
         arrays = data.load_shard(entry)
         shard_bytes += (data.directory / entry["file"]).stat().st_size
         offsets = arrays["step_offsets"]
-        budgets.append(arrays["budget"])
-        returns.append(np.add.reduceat(arrays["reward"], offsets[:-1]))
-        lengths.append(np.diff(offsets))
-        successes.append(arrays["terminated"])
-        traces.append(arrays["final_cov_trace"])
-        rmses.append(arrays["final_rmse"])
-        remaining.append(arrays["remaining_budget"])
-        probs.append(arrays["has_probs"])
-    join = (lambda parts: np.concatenate(parts) if parts else np.empty(0))
+        columns["return"].append(np.add.reduceat(arrays["reward"], offsets[:-1]))
+        columns["length"].append(np.diff(offsets))
+        for key in ("budget", "terminated", "final_cov_trace", metric, "remaining_budget", "has_probs"):
+            columns[key].append(arrays[key])
+    joined = {key: np.concatenate(parts) if parts else np.empty(0) for key, parts in columns.items()}
     other_bytes = sum(p.stat().st_size for p in (data.directory / MANIFEST, data.directory / "collect_config.json")
                       if p.is_file())
     episodes = data.num_episodes
-    env = data.config.env
+    env = data.env_config
     from offripp.data.cache import cache_path
 
-    cached = [cache_path(data.directory, entry) for entry in data.shards]
+    cached = [] if fruit3d else [cache_path(data.directory, entry) for entry in data.shards]
     cached = [path for path in cached if path.is_file()]
+    if fruit3d:
+        task_info = {"lattice_size": env.lattice_size, "layout": env.layout,
+                     "final_detection_rate": _stats(joined[metric])}
+    else:
+        task_info = {"num_nodes": env.num_nodes + 2, "k": env.k, "measurement_noise_std": env.measurement_noise_std,
+                     "final_rmse": _stats(joined[metric])}
     return {
         "directory": str(data.directory), "format": data.manifest.get("format", DATASET_FORMAT),
-        "created_by": data.manifest.get("created_by"), "behaviour": data.behaviour, "complete": data.complete,
+        "task": data.task, "created_by": data.manifest.get("created_by"), "behaviour": data.behaviour,
+        "complete": data.complete,
         "episodes": episodes, "episodes_planned": data.config.episodes, "transitions": data.num_transitions,
         "shards": len(data.shards), "shards_planned": data.config.num_shards,
         "bytes_on_disk": shard_bytes + other_bytes, "shard_bytes": shard_bytes,
         "bytes_per_episode": shard_bytes / episodes if episodes else None,
         "bytes_per_transition": shard_bytes / data.num_transitions if data.num_transitions else None,
-        "seed": data.config.seed, "num_nodes": env.num_nodes + 2, "k": env.k,
-        "budget_range": list(env.budget_range), "measurement_noise_std": env.measurement_noise_std,
-        "budget": _stats(join(budgets)), "return": _stats(join(returns)), "length": _stats(join(lengths)),
-        "success_rate": float(join(successes).mean()) if episodes else None,
-        "has_probs_rate": float(join(probs).mean()) if episodes else None,
-        "final_cov_trace": _stats(join(traces)), "final_rmse": _stats(join(rmses)),
-        "remaining_budget": _stats(join(remaining)),
+        "seed": data.config.seed, "budget_range": list(env.budget_range), **task_info,
+        "budget": _stats(joined["budget"]), "return": _stats(joined["return"]), "length": _stats(joined["length"]),
+        "success_rate": float(joined["terminated"].mean()) if episodes else None,
+        "has_probs_rate": float(joined["has_probs"].mean()) if episodes else None,
+        "final_cov_trace": _stats(joined["final_cov_trace"]),
+        "remaining_budget": _stats(joined["remaining_budget"]),
         "cached_shards": len(cached), "cache_bytes": sum(path.stat().st_size for path in cached),
     }
 
@@ -748,23 +789,35 @@ def format_dataset_info(info: dict[str, Any]) -> str:
 
     status = "complete" if info["complete"] else f"INCOMPLETE ({info['episodes']} of {info['episodes_planned']} episodes)"
     rate = (lambda x: "-" if x is None else f"{100 * x:.1f}%")
+    fruit3d = info.get("task") == "fruit3d"
     lines = [
         f"dataset       {info['directory']} ({info['format']}, {status})",
         f"behaviour     {info['behaviour']}",
         f"episodes      {info['episodes']} in {info['shards']} shards, {info['transitions']} transitions",
         f"size          {_bytes(info['bytes_on_disk'])} on disk, {_bytes(info['bytes_per_episode'])} per episode, "
         f"{_bytes(info['bytes_per_transition'])} per transition",
-        f"state cache   {info['cached_shards']} of {info['shards']} shards, {_bytes(info['cache_bytes'])}"
-        + ("" if info["cached_shards"] else " (none: training replays; `offripp dataset cache DIR` writes it)"),
-        f"env           {info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
-        f"noise std {info['measurement_noise_std']}, seed {info['seed']}",
+    ]
+    if fruit3d:
+        lines.append(f"env           fruit3d, lattice {info['lattice_size']}^3 x 4, layout {info['layout']}, "
+                     f"budgets {tuple(info['budget_range'])}, seed {info['seed']} (observations replayed from seeds)")
+    else:
+        lines += [
+            f"state cache   {info['cached_shards']} of {info['shards']} shards, {_bytes(info['cache_bytes'])}"
+            + ("" if info["cached_shards"] else " (none: training replays; `offripp dataset cache DIR` writes it)"),
+            f"env           {info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
+            f"noise std {info['measurement_noise_std']}, seed {info['seed']}",
+        ]
+    lines += [
         f"budget        {stat('budget')}",
         f"length        {stat('length', 1)} steps",
         f"return        {stat('return')}",
         f"success rate  {rate(info['success_rate'])}   action probabilities: {rate(info['has_probs_rate'])} of episodes",
-        f"final Tr(P)   {stat('final_cov_trace', 2)}",
-        f"final RMSE    {stat('final_rmse', 4)}",
+        f"final {'trace' if fruit3d else 'Tr(P)'}   {stat('final_cov_trace', 2)}",
     ]
+    if fruit3d:
+        lines.append(f"detection     {stat('final_detection_rate', 4)} (final detection rate)")
+    else:
+        lines.append(f"final RMSE    {stat('final_rmse', 4)}")
     return "\n".join(lines)
 
 
@@ -774,7 +827,7 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
     dataset is valid. Checks the manifest (JSON, format, config, entries, completeness), that
     every listed shard exists with the manifest's size and SHA-256 and a consistent structure,
     that any state cache (:mod:`offripp.data.cache`) is readable and matches its shard, and that there are no shard files the manifest does not list. ``replay=True`` also replays
-    every episode against its instance (slow: a full rebuild)."""
+    every episode against its instance (slow: a full rebuild; fruit3d: from its seed)."""
     from offripp.data.cache import has_cache, load_cache
 
     directory = Path(directory)
@@ -785,9 +838,14 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
         return [str(err)]
     manifest_path = directory / MANIFEST
     try:
+        task = manifest_task(manifest)
         config = _collect_config(manifest)
+    except DatasetError as err:
+        return [f"{manifest_path}: {err}"]
     except (ConfigError, TypeError, KeyError) as err:
         return [f"{manifest_path}: invalid collection config ({err})"]
+    if config.task != task:
+        return [f"{manifest_path}: the manifest says task {task!r}, its config {config.task!r}"]
     shards = manifest.get("shards")
     if not isinstance(shards, dict):
         return [f"{manifest_path}: 'shards' is not an object"]
@@ -812,11 +870,14 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
         entry = entries[shard]
         path = directory / entry["file"]
         try:
-            arrays = load_shard(directory, entry, verify=True)
-            check_shard_shapes(arrays, config.env.k, path)
-            if has_cache(directory, entry):
+            arrays = load_shard(directory, entry, verify=True, task=task)
+            _check_shapes(arrays, task, config, path)
+            if task == "light" and has_cache(directory, entry):
                 load_cache(directory, entry, arrays, config.env.k)
-            if replay:
+            if replay and task == "fruit3d":
+                for episode in fruit3d_episodes_of_shard(arrays, config.fruit3d, str(path)):
+                    replay_fruit3d(episode, lambda obs: None)
+            elif replay:
                 for episode in episodes_of_shard(arrays, config.env, str(path)):
                     _replay(episode, lambda obs: None, verify_encoding=True)
         except DatasetError as err:

@@ -144,6 +144,9 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
     episode is rebuilt anyway, as it is yielded. The order and the rebuilt observations are
     the same either way.
 
+    Fruit3d datasets: the observations are replayed (and verified) from each episode's seed
+    and actions; there is no state cache.
+
     ``use_cache``: observations of a shard with a state cache (:mod:`offripp.data.cache`)
     come from the cache when None (default) or True (then a missing cache is an error), by
     replay when False; they are identical either way."""
@@ -164,10 +167,13 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
         order = rng.permutation(len(episodes)) if shuffle else range(len(episodes))
         for i in order:
             episode = episodes[i]
-            # The stored positional encoding, as the reader's training iterators use: no
-            # eigen-decomposition per episode, and no DatasetError on a machine whose LAPACK
-            # rounds an eigenvector differently from the collecting one.
-            rebuild = functools.partial(episode.observations, verify_encoding=False)
+            if getattr(dataset, "task", "light") == "fruit3d":
+                rebuild = episode.observations  # the verified replay from the stored seed and actions
+            else:
+                # The stored positional encoding, as the reader's training iterators use: no
+                # eigen-decomposition per episode, and no DatasetError on a machine whose LAPACK
+                # rounds an eigenvector differently from the collecting one.
+                rebuild = functools.partial(episode.observations, verify_encoding=False)
             yield EpisodeSequence(rebuild if lazy else rebuild(), episode.action.astype(np.int64), episode.reward,
                                   bool(episode.terminated))
 

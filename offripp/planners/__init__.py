@@ -14,7 +14,8 @@ Register more with :func:`register_planner`. Each registered planner names the e
 tasks it supports (``light``, ``fruit3d``; default light only): greedy and random read
 only the observation conventions both envs share (action mask, neighbour rows, std in the
 last feature column); ``catnipp`` loads a light or a fruit3d network (and refuses one of
-the other task); RAOr and the offline-trained planners are built for the light env.
+the other task); so do ``offripp`` and ``bc`` (a run trained on a light or a fruit3d
+dataset); RAOr is built for the light env.
 ``make_planner(spec, task=...)`` refuses a registered planner on a task it does not
 support; a ``module:Class`` spec is the user's responsibility and allowed on every task.
 """
@@ -174,23 +175,25 @@ def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int | None
 register_planner("catnipp", _catnipp, tasks=TASKS)
 
 
-def _offripp(path: str, tau: float | None = None, threshold_rule: str | None = None) -> Planner:
+def _offripp(path: str, tau: float | None = None, threshold_rule: str | None = None,
+             task: str | None = None) -> Planner:
     from offripp.algos.offripp import OffRIPPPlanner
 
-    return OffRIPPPlanner(path, tau=tau, threshold_rule=threshold_rule)
+    return OffRIPPPlanner(path, tau=tau, threshold_rule=threshold_rule, task=task)
 
 
-def _bc(path: str, mode: str = "greedy", seed: int = 0) -> Planner:
+def _bc(path: str, mode: str = "greedy", seed: int = 0, task: str | None = None) -> Planner:
     from offripp.planners.catnipp import CatnippPlanner
 
     model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
-    planner = CatnippPlanner(model, mode=mode, seed=seed)
+    planner = CatnippPlanner(model, mode=mode, seed=seed, task=task)
     planner.name = f"bc:{path}"
     return planner
 
 
-register_planner("offripp", _offripp)
-register_planner("bc", _bc)
+# Offline-trained runs of either task; the planner refuses a run of the other task.
+register_planner("offripp", _offripp, tasks=TASKS)
+register_planner("bc", _bc, tasks=TASKS)
 
 __all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "RandomPlanner", "make_planner", "register_planner", "available_planners",
            "UnknownMethodError", "UnsupportedTaskError", "validate_method", "weights_path",

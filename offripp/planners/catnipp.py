@@ -247,6 +247,8 @@ class CatnippPlanner:
         self._reset_ts_state()
 
     def _reset_ts_state(self) -> None:
+        # None in ts mode: a planned move has no single policy distribution behind it.
+        self.last_action_probs: np.ndarray | None = None
         self._queue: list[tuple[int, int, tuple[torch.Tensor, torch.Tensor]]] = []
         self.last_rollouts: list[Rollout] = []
         self.last_choice = -1
@@ -285,6 +287,8 @@ class CatnippPlanner:
             return self._act_ts(obs)
         log_probs, _, out = self.net(observations_to_input([obs], self.hidden, self.cell))
         self.hidden, self.cell = out.hidden, out.cell
+        # The policy this decision was drawn from, recorded by dataset collection.
+        self.last_action_probs = log_probs[0].exp().numpy()
         if self.mode == "greedy":
             return int(torch.argmax(log_probs[0]))
         return int(torch.multinomial(log_probs[0].exp(), 1, generator=self.generator))

@@ -1,0 +1,285 @@
+"""Fruit3d datasets: collection, verified replay, resume, tampering, offline training on them,
+and the task checks. Fast: lattice 8-10, budgets 1-3, a handful of episodes."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offripp.algos import offline_config, train_offline
+from offripp.cli import main
+from offripp.config import ConfigError, EnvConfig, Fruit3DConfig
+from offripp.data.collect import CollectConfig, collect, collect_preset
+from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
+from offripp.data.fruit3d import Fruit3DEpisodeData
+from offripp.data.reader import OfflineDataset, dataset_info, format_dataset_info, validate_dataset
+from offripp.envs.fruit3d import Fruit3DEnv
+from offripp.eval.runner import evaluation_fruit3d_env
+from offripp.nets.checkpoint import CheckpointError
+from offripp.planners import UnsupportedTaskError, make_planner
+
+from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
+
+F3D = Fruit3DConfig(lattice_size=8, budget_range=(1.0, 3.0))
+TINY = CollectConfig(task="fruit3d", behaviour="greedy", episodes=6, episodes_per_shard=3, fruit3d=F3D, workers=1)
+LIGHT = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2,
+                      env=EnvConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    directory = tmp_path_factory.mktemp("fruit3d-tiny")
+    collect(TINY, directory, progress=False)
+    return directory
+
+
+@pytest.fixture(scope="module")
+def runs(tiny, tmp_path_factory) -> dict[str, Path]:
+    """OffRIPP and BC trained a few steps on the tiny dataset (the dataset's task, from the defaults)."""
+    root = tmp_path_factory.mktemp("fruit3d-runs")
+    out = {}
+    for algo, changes in (("offripp", {"epochs": 1.0, "batch_transitions": 16, "pretrain_steps": 1}),
+                          ("bc", {"epochs": 1.0, "batch_transitions": 16})):
+        config = offline_config(algo, "quick").replace(task="fruit3d", threads=1, **changes)
+        train_offline(algo, tiny, root / algo, config, progress=False)
+        out[algo] = root / algo
+    return out
+
+
+def _live_episode(config: Fruit3DConfig, episode: Fruit3DEpisodeData):
+    """Play the stored actions from the stored seed in a fresh env, independently of the reader."""
+    env = Fruit3DEnv(invalid_action="raise", **config.env_kwargs())
+    obs, info = env.reset(seed=episode.seed)
+    observations, rewards = [obs], []
+    for action in episode.action:
+        obs, reward, terminated, truncated, info = env.step(int(action))
+        observations.append(obs)
+        rewards.append(reward)
+    return observations, np.array(rewards), (terminated, truncated), info
+
+
+def _assert_same_observations(expected, rebuilt) -> None:
+    assert len(expected) == len(rebuilt)
+    for t, (a, b) in enumerate(zip(expected, rebuilt)):
+        assert list(a) == list(b), t
+        for key in a:
+            assert type(a[key]) is type(b[key]), (t, key)
+            if isinstance(a[key], np.ndarray):
+                assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, (t, key)
+            assert np.array_equal(a[key], b[key]), (t, key)
+
+
+def _rewrite_shard(directory: Path, shard: int, change) -> None:
+    """Apply ``change(arrays)`` to a shard and enter the new file in the manifest with a
+    matching checksum: only the replay can tell."""
+    manifest = read_manifest(directory)
+    entry = manifest["shards"][f"{shard:05d}"]
+    arrays = load_shard(directory, entry, task="fruit3d")
+    change(arrays)
+    entry["sha256"], entry["bytes"] = write_shard(directory / entry["file"], arrays, task="fruit3d")
+    write_manifest(directory, manifest)
+
+
+# ----------------------------------------------------------------------------- collect, validate, replay
+def test_collect_validate_and_replay_equal_a_live_run(tiny):
+    assert validate_dataset(tiny) == [] and validate_dataset(tiny, replay=True) == []
+    manifest = read_manifest(tiny)
+    assert manifest["task"] == "fruit3d" and manifest["config"]["fruit3d"]["lattice_size"] == 8
+    assert "env" not in manifest["config"]  # the light section does not describe this data
+    data = OfflineDataset(tiny)
+    assert data.task == "fruit3d" and data.env_config == F3D and len(data) == 6
+    episodes = list(data.iter_episodes())
+    assert [e.index for e in episodes] == list(range(6))
+    for episode in episodes:
+        assert isinstance(episode, Fruit3DEpisodeData) and not episode.has_probs
+        expected, rewards, ended, info = _live_episode(F3D, episode)
+        _assert_same_observations(expected, episode.observations())
+        assert np.array_equal(rewards, episode.reward)
+        assert ended == (episode.terminated, episode.truncated)
+        assert info["detection_rate"] == episode.final_detection_rate and 1.0 <= episode.budget <= 3.0
+    assert data.episode(4).seed == episodes[4].seed
+    batches = list(data.iter_episode_batches(16, shuffle=False))
+    assert sum(b.num_transitions for b in batches) == data.num_transitions
+    assert batches[0].x.node_features.shape[1:] == (80, 6) and batches[0].x.pos_encoding is None
+    with pytest.raises(DatasetError, match="light datasets only"):
+        next(data.iter_transitions(8))
+
+
+def test_info_and_cli(tiny, capsys):
+    info = dataset_info(tiny)
+    json.dumps(info)
+    assert info["task"] == "fruit3d" and info["lattice_size"] == 8 and info["episodes"] == 6
+    assert 0 < info["final_detection_rate"]["mean"] <= 1
+    assert "detection" in format_dataset_info(info) and "lattice 8" in format_dataset_info(info)
+    assert main(["dataset", "validate", str(tiny), "--replay"]) == 0
+    assert main(["dataset", "info", str(tiny)]) == 0
+    assert "fruit3d" in capsys.readouterr().out
+
+
+def _cli_error(capsys, args: list[str]) -> str:
+    """The error line of a refused command (main reports errors and returns non-zero)."""
+    capsys.readouterr()
+    assert main(args) != 0
+    return capsys.readouterr().err
+
+
+def test_cli_collect_and_presets(tmp_path, capsys):
+    quick, paper = collect_preset("quick", "fruit3d"), collect_preset("paper", "fruit3d")
+    assert (quick.task, quick.episodes, quick.fruit3d.lattice_size) == ("fruit3d", 100, 15)
+    assert (paper.episodes, paper.fruit3d.lattice_size, tuple(paper.fruit3d.budget_range)) == (18500, 50, (7.0, 9.0))
+    out = tmp_path / "cli"
+    assert main(["collect", "--task", "fruit3d", "--behaviour", "random", "--episodes", "2", "--lattice-size", "8",
+                 "--budget-range", "1", "2", "--workers", "1", "--out", str(out), "--quiet"]) == 0
+    assert OfflineDataset(out).config.fruit3d.lattice_size == 8 and validate_dataset(out, replay=True) == []
+    assert "--nodes does not apply" in _cli_error(
+        capsys, ["collect", "--task", "fruit3d", "--nodes", "30", "--out", str(tmp_path / "x"), "--quiet"])
+    for behaviour in ("raor", "expert"):
+        with pytest.raises((ConfigError, ValueError)):
+            collect(TINY.replace(behaviour=behaviour), tmp_path / behaviour, progress=False)
+
+
+# ----------------------------------------------------------------------------- resume and refusals
+def test_resume_after_kill_gives_the_uninterrupted_dataset(tmp_path):
+    config = TINY.replace(episodes=48, episodes_per_shard=4, fruit3d=Fruit3DConfig(lattice_size=10,
+                                                                                   budget_range=(2.0, 3.0)))
+    killed = tmp_path / "killed"
+    kill_after_first_shard(killed, config)
+    partial = read_manifest(killed)
+    assert not partial["complete"] and 1 <= len(partial["shards"]) < config.num_shards
+    resumed = collect(config, killed, progress=False)
+    fresh = collect(config, tmp_path / "fresh", progress=False)
+    assert resumed["complete"] and fresh["complete"]
+    names = sorted(p.name for p in (tmp_path / "fresh").glob("shard-*"))
+    assert len(names) == config.num_shards and sorted(p.name for p in killed.glob("shard-*")) == names
+    for name in names:
+        assert (killed / name).read_bytes() == (tmp_path / "fresh" / name).read_bytes(), name
+    assert validate_dataset(killed) == []
+
+
+def test_another_config_or_task_into_the_same_folder_is_refused(tiny, tmp_path):
+    target = tmp_path / "copy"
+    shutil.copytree(tiny, target)
+    with pytest.raises(DatasetError, match="another configuration"):
+        collect(TINY.replace(fruit3d=F3D.replace(lattice_size=9)), target, progress=False)
+    with pytest.raises(DatasetError, match="another configuration"):
+        collect(TINY.replace(seed=1), target, progress=False)
+    with pytest.raises(DatasetError, match="holds a fruit3d dataset"):
+        collect(LIGHT, target, progress=False)
+    light = tmp_path / "light"
+    collect(LIGHT, light, progress=False)
+    with pytest.raises(DatasetError, match="holds a light dataset"):
+        collect(TINY, light, progress=False)
+    assert collect(TINY, target, progress=False)["complete"]  # the same config: nothing to do
+
+
+# ----------------------------------------------------------------------------- tampering
+def test_tampered_reward_or_action_is_detected_on_replay(tiny, tmp_path):
+    episode = next(OfflineDataset(tiny).iter_episodes())
+    with pytest.raises(DatasetError, match=r"episode 0, step 0: replayed reward"):
+        Fruit3DEpisodeData(**{**vars(episode), "reward": episode.reward + 1e-12}).observations()
+
+    for name, change, message in (
+            ("reward", lambda a: a["reward"].__setitem__(-1, np.nextafter(a["reward"][-1], np.inf)), "replayed reward"),
+            # another allowed slot with the node it leads to: caught by the rewards that follow
+            ("action", None, "replayed reward|leads to node|not allowed")):
+        target = tmp_path / name
+        shutil.copytree(tiny, target)
+        if change is None:
+            obs = episode.observations()[0]
+            allowed = np.flatnonzero(obs["action_mask"])
+            other = int(next(a for a in allowed if a != episode.action[0]))
+            node = int(obs["neighbors"][obs["current_node"], other])
+
+            def change(arrays, other=other, node=node):
+                arrays["action"][0], arrays["node"][0] = other, node
+        _rewrite_shard(target, 0, change)
+        assert validate_dataset(target) == []  # checksums and structure are fine ...
+        problems = validate_dataset(target, replay=True)  # ... the replay is not
+        assert len(problems) == 1 and "shard-00000.npz: episode" in problems[0], problems
+        assert any(part in problems[0] for part in message.split("|")), problems
+        with pytest.raises(DatasetError, match="shard-00000.npz: episode"):
+            for sequence in OfflineDataset(target).iter_episode_batches(1000, shuffle=False):
+                pass
+
+
+def test_a_changed_env_configuration_is_detected(tiny, tmp_path):
+    episode = next(OfflineDataset(tiny).iter_episodes())
+    changed = Fruit3DEpisodeData(**{**vars(episode), "config": F3D.replace(exploitation_weight=0.02)})
+    with pytest.raises(DatasetError, match="episode 0"):
+        changed.observations()
+
+
+# ----------------------------------------------------------------------------- light unchanged
+def test_light_datasets_and_old_manifests_load_as_before(tmp_path):
+    light = tmp_path / "light"
+    collect(LIGHT, light, progress=False)
+    manifest = read_manifest(light)
+    assert set(manifest["config"]) == {"behaviour", "episodes", "seed", "env", "episodes_per_shard"}
+    del manifest["task"]  # written before fruit3d existed
+    write_manifest(light, manifest)
+    data = OfflineDataset(light)
+    assert data.task == "light" and data.env_config == LIGHT.env and validate_dataset(light, replay=True) == []
+    assert collect(LIGHT, light, progress=False)["complete"]  # resumes (nothing to do)
+    assert CollectConfig.from_dict(manifest["config"]).task == "light"
+
+
+# ----------------------------------------------------------------------------- offline training
+def _play(planner, lattice: int = 8, budget: float = 2.0) -> dict:
+    env, obs, info = evaluation_fruit3d_env(Fruit3DConfig(lattice_size=lattice), budget, 0, 0)
+    planner.reset(obs, env)
+    while True:
+        obs, _, terminated, truncated, info = env.step(planner.act(obs))
+        if terminated or truncated:
+            return info
+
+
+def test_offripp_and_bc_train_on_fruit3d_and_their_planners_play_it(runs, tmp_path):
+    from offripp.nets.checkpoint import load_checkpoint
+
+    assert load_checkpoint(runs["offripp"] / "model.pt")["architecture"] == "offripp3d-v1"
+    assert load_checkpoint(runs["bc"] / "model.pt")["architecture"] == "catnipp3d-v1"
+    assert load_checkpoint(runs["bc"] / "model.pt")["dataset"]["task"] == "fruit3d"
+    for spec in (f"offripp:{runs['offripp']}", f"bc:{runs['bc']}", f"catnipp:{runs['bc'] / 'model.pt'}"):
+        info = _play(make_planner(spec, seed=0, task="fruit3d"))
+        assert info["success"] and 0 <= info["detection_rate"] <= 1
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--task", "fruit3d", "--methods", f"offripp:{runs['offripp']}", f"bc:{runs['bc']}",
+                 "--budgets", "1", "--episodes", "1", "--lattice-size", "8", "--workers", "1", "--no-pictures",
+                 "--out", str(out)]) == 0
+    assert (out / "results.csv").read_text().count("\n") == 3
+
+
+def test_a_fruit3d_network_behaviour_records_its_probabilities(runs, tmp_path):
+    spec = f"catnipp:{runs['bc'] / 'model.pt'}"
+    out = tmp_path / "net"
+    collect(TINY.replace(behaviour=spec, episodes=2, episodes_per_shard=2), out, progress=False)
+    episode = next(OfflineDataset(out).iter_episodes())
+    assert episode.has_probs and episode.behaviour_probs.shape == (len(episode), 80)
+    assert np.allclose(episode.behaviour_probs.astype(np.float64).sum(axis=1), 1.0, atol=1e-2)
+    assert np.array_equal(episode.action, episode.behaviour_probs.argmax(axis=1))  # the greedy variant
+    assert validate_dataset(out, replay=True) == []
+
+
+def test_task_mismatches_are_refused(tiny, runs, tmp_path, capsys):
+    light_config = offline_config("offripp", "quick")  # task light (also what an old config file loads as)
+    with pytest.raises(ConfigError, match="is a fruit3d dataset"):
+        train_offline("offripp", tiny, tmp_path / "x", light_config, progress=False)
+    with pytest.raises(ConfigError, match="light datasets only"):
+        train_offline("ppo-offline", tiny, tmp_path / "ppo", progress=False)
+    assert "is a fruit3d dataset" in _cli_error(
+        capsys, ["train", "--algo", "bc", "--task", "light", "--dataset", str(tiny), "--out", str(tmp_path / "y")])
+    saved = light_config.save(tmp_path / "light.json")
+    assert "is a fruit3d dataset" in _cli_error(
+        capsys, ["train", "--algo", "offripp", "--config", str(saved), "--dataset", str(tiny), "--out", str(tmp_path / "z")])
+    assert "light datasets only" in _cli_error(
+        capsys, ["train", "--algo", "ppo-offline", "--dataset", str(tiny), "--out", str(tmp_path / "p"), "--quiet"])
+    for spec in (f"offripp:{runs['offripp']}", f"bc:{runs['bc']}"):
+        with pytest.raises(CheckpointError, match="cannot play the light task"):
+            make_planner(spec, task="light")
+    with pytest.raises(UnsupportedTaskError):
+        make_planner("raor", task="fruit3d")
+    assert "state cache is for light" in _cli_error(capsys, ["dataset", "cache", str(tiny), "--quiet"])
