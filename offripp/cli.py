@@ -33,8 +33,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                     "destination (1,1); reports mean ± std of final Tr(P), RMSE, success rate and planning "
                     "time. --task fruit3d: the 3-D orchard from (0,0,0), no destination; reports the fruit "
                     "detection rate (over fruit voxels, and over the reference's N), success and planning "
-                    "time, next to the published figures. Methods on fruit3d: greedy, random, catnipp:PATH, offripp:RUN, "
-                    "bc:RUN (fruit3d networks) or module:Class.")
+                    "time, next to the published figures. Methods on fruit3d: greedy, random, "
+                    "catnipp:PATH, offripp:RUN, bc:RUN (fruit3d networks) or module:Class.")
     p.add_argument("--task", choices=["light", "fruit3d"],
                    help="evaluation task (default: the --config file's, else light)")
     p.add_argument("--preset", default="quick",
@@ -42,7 +42,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                         "at budgets 6 8 10); default methods greedy raor (light) or greedy random (fruit3d)")
     p.add_argument("--config", type=Path, help="EvalConfig JSON file (overrides --preset)")
     p.add_argument("--methods", nargs="+",
-                   help="method specs, e.g. greedy raor raor:iterations=50 module:Class (fruit3d: greedy random)")
+                   help="method specs, e.g. greedy raor raor:iterations=50 module:Class (fruit3d: greedy, "
+                        "random, catnipp:PATH, offripp:RUN, bc:RUN, module:Class)")
     p.add_argument("--budgets", nargs="+", type=float, help="budgets (default 6 8 10)")
     p.add_argument("--episodes", type=int, help="instances per budget (quick: 4, paper: 50)")
     p.add_argument("--seed", type=int, help="base seed of the instances (default 0)")

@@ -109,7 +109,7 @@ def test_rebuild_detects_a_dataset_that_does_not_match_its_instance(tiny):
     with pytest.raises(DatasetError, match="leads to node"):
         EpisodeData(**{**vars(episode), "node": wrong_node}).observations()
     with pytest.raises(DatasetError, match="reward"):
-        EpisodeData(**{**vars(episode), "reward": episode.reward + 1e-12}).observations()
+        EpisodeData(**{**vars(episode), "reward": episode.reward + 1e-6}).observations()
 
 
 # ----------------------------------------------------------------------------- batches

@@ -180,10 +180,10 @@ def test_another_config_or_task_into_the_same_folder_is_refused(tiny, tmp_path):
 def test_tampered_reward_or_action_is_detected_on_replay(tiny, tmp_path):
     episode = next(OfflineDataset(tiny).iter_episodes())
     with pytest.raises(DatasetError, match=r"episode 0, step 0: replayed reward"):
-        Fruit3DEpisodeData(**{**vars(episode), "reward": episode.reward + 1e-12}).observations()
+        Fruit3DEpisodeData(**{**vars(episode), "reward": episode.reward + 1e-3}).observations()
 
     for name, change, message in (
-            ("reward", lambda a: a["reward"].__setitem__(-1, np.nextafter(a["reward"][-1], np.inf)), "replayed reward"),
+            ("reward", lambda a: a["reward"].__setitem__(-1, a["reward"][-1] + 1.0), "replayed reward"),
             # another allowed slot with the node it leads to: caught by the rewards that follow
             ("action", None, "replayed reward|leads to node|not allowed")):
         target = tmp_path / name
@@ -283,3 +283,16 @@ def test_task_mismatches_are_refused(tiny, runs, tmp_path, capsys):
     with pytest.raises(UnsupportedTaskError):
         make_planner("raor", task="fruit3d")
     assert "state cache is for light" in _cli_error(capsys, ["dataset", "cache", str(tiny), "--quiet"])
+
+
+def test_replay_tolerance_admits_rounding_not_changes():
+    """Another machine's BLAS may round differently: a few ulps pass, a real change does not."""
+    from offripp.data.format import replay_matches
+
+    value = -0.123456789
+    assert replay_matches(np.nextafter(value, 0.0), value, "light")
+    assert replay_matches(value + 1e-7, value, "fruit3d")
+    assert not replay_matches(value + 1e-5, value, "fruit3d")
+    assert not replay_matches(value + 1e-6, value, "light")
+    assert not replay_matches(value + 1e-3, value, "fruit3d")
+    assert not replay_matches(250_000.0 * (1 + 1e-4), 250_000.0, "fruit3d")  # relative to the value

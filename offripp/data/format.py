@@ -117,6 +117,20 @@ class DatasetError(ValueError):
     """A dataset folder, manifest or shard is missing, corrupt or inconsistent."""
 
 
+# How closely a replayed reward or final metric must match the stored one. Not bit for bit:
+# a dataset collected on one machine must replay on another, whose BLAS may round its
+# kernels differently (the light GP is float64; fruit3d's lattice arrays are float32, and
+# its trace ratio amplifies their rounding to ~1e-7). File damage is caught by the SHA-256
+# of every shard; these checks catch a different env (code or configuration).
+REPLAY_TOLERANCE = {"light": 1e-9, "fruit3d": 1e-6}
+
+
+def replay_matches(replayed: float, stored: float, task: str) -> bool:
+    """Whether a replayed value equals the stored one within the task's tolerance, relative
+    to max(|stored|, 1)."""
+    return abs(float(replayed) - float(stored)) <= REPLAY_TOLERANCE[task] * max(abs(float(stored)), 1.0)
+
+
 def shard_name(index: int) -> str:
     return f"shard-{index:05d}.npz"
 

@@ -10,8 +10,9 @@ called).
 
 Every replay is verified, because a changed env (code, numerics) or a damaged file must
 never silently yield wrong data: the drawn budget, every action's feasibility and target
-node, every reward **bit for bit**, how the episode ended, and the final detection rate,
-trace and remaining budget. Any mismatch is a :class:`~offripp.data.format.DatasetError`
+node, every reward (to :data:`~offripp.data.format.REPLAY_TOLERANCE`, so that a dataset from
+another machine's BLAS replays), how the episode ended, and the final detection rate, trace and
+remaining budget. Any mismatch is a :class:`~offripp.data.format.DatasetError`
 naming the shard, the episode and the step.
 
 Cost: the replay is the env's cost (one GP update over the lattice per measurement, ~20-30 ms
@@ -27,7 +28,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from offripp.config import Fruit3DConfig
-from offripp.data.format import DatasetError
+from offripp.data.format import DatasetError, replay_matches
 from offripp.envs.fruit3d import NUM_ACTION_NODES, Fruit3DEnv
 
 __all__ = ["Fruit3DEpisodeData", "replay_env", "replay_fruit3d", "fruit3d_episodes_of_shard",
@@ -113,7 +114,7 @@ def replay_fruit3d(episode: Fruit3DEpisodeData, visit: Callable[[dict[str, Any]]
             raise DatasetError(f"{where}, step {t}: slot {action} of node {current} leads to node {target}, "
                                f"the dataset says {node}")
         obs, reward, terminated, truncated, info = env.step(action)
-        if reward != episode.reward[t]:  # bit for bit: any drift means the env or the file changed
+        if not replay_matches(reward, episode.reward[t], "fruit3d"):
             raise DatasetError(f"{where}, step {t}: replayed reward {reward!r} differs from the stored "
                                f"{float(episode.reward[t])!r}")
         visit(obs)
@@ -123,7 +124,7 @@ def replay_fruit3d(episode: Fruit3DEpisodeData, visit: Callable[[dict[str, Any]]
     for name, replayed, stored in (("detection rate", info["detection_rate"], episode.final_detection_rate),
                                    ("trace", info["cov_trace"], episode.final_cov_trace),
                                    ("remaining budget", info["remaining_budget"], episode.remaining_budget)):
-        if replayed != stored:
+        if not replay_matches(replayed, stored, "fruit3d"):
             raise DatasetError(f"{where}: replayed final {name} {replayed!r} differs from the stored {stored!r}")
 
 

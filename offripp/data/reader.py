@@ -68,7 +68,7 @@ import numpy as np
 
 from offripp.config import ConfigError, EnvConfig, Fruit3DConfig
 from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard, manifest_task, read_manifest,
-                                 shard_name)
+                                 replay_matches, shard_name)
 from offripp.data.fruit3d import Fruit3DEpisodeData, check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
 from offripp.envs.light import Instance, InstanceError, LightIntensityEnv
 from offripp.envs.light.graph import POS_ENCODING_DIM
@@ -197,7 +197,7 @@ def _replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:
             reward = env.move_to(node, measured_values=episode.measurement_values[offsets[t]:offsets[t + 1]])
         except ValueError as err:
             raise DatasetError(f"{where}, step {t}: the dataset does not match its instance ({err})") from None
-        if reward != episode.reward[t]:
+        if not replay_matches(reward, episode.reward[t], "light"):
             raise DatasetError(f"{where}, step {t}: replayed reward {reward!r} differs from the stored "
                                f"{float(episode.reward[t])!r}")
         obs = env._observation()  # what env.step would have returned
@@ -215,7 +215,7 @@ def _replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:
     for name, replayed, stored in (("Tr(P)", env.cov_trace, episode.final_cov_trace),
                                    ("RMSE", env.rmse, episode.final_rmse),
                                    ("remaining budget", env.remaining_budget, episode.remaining_budget)):
-        if replayed != stored:
+        if not replay_matches(replayed, stored, "light"):
             raise DatasetError(f"{where}: replayed final {name} {replayed!r} differs from the stored {stored!r}")
 
 
