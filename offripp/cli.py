@@ -63,6 +63,15 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_evaluate)
 
 
+def _refuse_other_task_flags(args: argparse.Namespace, task: str) -> None:
+    """Flags of the other task would be silently ignored: refuse them instead."""
+    other = {"light": (("--layout", args.layout), ("--lattice-size", args.lattice_size)),
+             "fruit3d": (("--nodes", args.nodes), ("--k", args.k))}[task]
+    given = [flag for flag, value in other if value is not None]
+    if given:
+        raise ValueError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --task {task}")
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from offripp.config import EvalConfig, eval_preset
     from offripp.eval.runner import evaluate
@@ -70,16 +79,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     if args.config:
         config = EvalConfig.load(args.config)
-        if args.task is not None:
-            config = config.replace(task=args.task)
+        if args.task is not None and args.task != config.task:
+            raise ValueError(f"--task {args.task}, but {args.config} is a {config.task} evaluation")
     else:
         config = eval_preset(args.preset, args.task or "light")
-    # Flags of the other task would be silently ignored: refuse them instead.
-    foreign = {"light": (("--layout", args.layout), ("--lattice-size", args.lattice_size)),
-               "fruit3d": (("--nodes", args.nodes), ("--k", args.k))}[config.task]
-    given = [flag for flag, value in foreign if value is not None]
-    if given:
-        raise ValueError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --task {config.task}")
+    _refuse_other_task_flags(args, config.task)
     changes = {name: getattr(args, name) for name in ("methods", "budgets", "episodes", "seed", "workers")
                if getattr(args, name) is not None}
     env_changes = {key: value for key, value in (("num_nodes", args.nodes), ("k", args.k)) if value is not None}
@@ -265,12 +269,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             raise ValueError(f"--task {args.task}, but {args.config} is a {config.task} collection")
     else:
         config = collect_preset(args.preset, args.task or "light")
-    # Flags of the other task would be silently ignored: refuse them instead.
-    other = {"light": (("--lattice-size", args.lattice_size), ("--layout", args.layout)),
-             "fruit3d": (("--nodes", args.nodes), ("--k", args.k))}[config.task]
-    given = [flag for flag, value in other if value is not None]
-    if given:
-        raise ValueError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --task {config.task}")
+    _refuse_other_task_flags(args, config.task)
     changes = {name: value for name, value in (("behaviour", args.behaviour), ("episodes", args.episodes),
                                                ("seed", args.seed), ("workers", args.workers),
                                                ("episodes_per_shard", args.episodes_per_shard)) if value is not None}

@@ -267,6 +267,14 @@ def test_cli_refuses_the_other_tasks_flags(tmp_path, capsys, flags):
     assert not (tmp_path / "run").exists()
 
 
+def test_cli_refuses_a_task_that_contradicts_the_config_file(tmp_path, capsys):
+    config = tmp_path / "light.json"
+    EvalConfig(methods=["greedy"], episodes=1).save(config)
+    code = main(["evaluate", "--config", str(config), "--task", "fruit3d", "--quiet", "--out", str(tmp_path / "run")])
+    assert code == 2 and "is a light evaluation" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
 # ---------------------------------------------------------------- configs
 OLD_LIGHT_CONFIG = {  # an EvalConfig written before `task` and `fruit3d` existed (paper preset)
     "kind": "EvalConfig", "methods": ["greedy", "raor"], "budgets": [6.0, 8.0, 10.0], "episodes": 50, "seed": 0,
