@@ -1,4 +1,5 @@
-"""The README's offline-pipeline quickstart runs as written (collect, train, deploy)."""
+"""The README's Python examples run as written: the offline-pipeline quickstart (collect,
+train, deploy) and the fruit3d greedy episode."""
 
 from __future__ import annotations
 
@@ -26,3 +27,11 @@ def test_the_offline_quickstart_runs(tmp_path, monkeypatch, capsys):
     # running it again refuses to overwrite the finished model, and loses nothing
     with pytest.raises(ValueError, match="already holds a trained model"):
         exec(compile(blocks[0], "README.md (offline quickstart)", "exec"), {"__name__": "readme"})
+
+
+def test_the_fruit3d_example_runs(capsys):
+    blocks = [block for block in _python_blocks() if "offripp/Fruit3D-v0" in block and "env.step" in block]
+    assert len(blocks) == 1, "the README should hold one fruit3d example"
+    exec(compile(blocks[0], "README.md (fruit3d example)", "exec"), {"__name__": "readme"})
+    rate, remaining_budget, steps = capsys.readouterr().out.split()
+    assert 0 < float(rate) <= 1 and 0 <= float(remaining_budget) < 0.05 and int(steps) > 0
