@@ -22,6 +22,7 @@ import torch
 
 from offripp.algos.ppo import (FRUIT3D_LOG_COLUMNS, PPOConfig, batch_input, make_env, ppo_preset, round_generators,
                                rollout_round, train_ppo)
+from _walks import random_walk  # tests/ is on sys.path under pytest
 from offripp.cli import main
 from offripp.config import ConfigError, Fruit3DConfig
 from offripp.envs.fruit3d import Fruit3DEnv
@@ -64,16 +65,7 @@ def same_weights(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool
 
 def walk(seed: int, steps: int, budget: float) -> list[dict]:
     """Observations along a random feasible walk of a fruit3d episode."""
-    env = Fruit3DEnv(lattice_size=4, budget=budget, invalid_action="raise")
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    out = [obs]
-    for _ in range(steps):
-        obs, _, terminated, truncated, _ = env.step(int(rng.choice(np.flatnonzero(obs["action_mask"]))))
-        if terminated or truncated:
-            break
-        out.append(obs)
-    return out
+    return random_walk(Fruit3DEnv(lattice_size=4, budget=budget, invalid_action="raise"), seed, steps)
 
 
 @pytest.fixture(scope="module")

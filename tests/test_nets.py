@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 
+from _walks import random_walk  # tests/ is on sys.path under pytest
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import CatnippNet, MultiHeadAttention, QHead, observations_to_input
 from offripp.nets.catnipp import LOGIT_CLIP
@@ -32,15 +33,7 @@ def _episode_observations(num_nodes: int, seed: int, steps: int, budget: float |
     """Observations along a random feasible walk (each one a different decision)."""
     kwargs = {"budget": budget, "start": (0.0, 0.0), "destination": (1.0, 1.0)} if budget else {}
     env = LightIntensityEnv(num_nodes=num_nodes, k=K, budget_range=(2.0, 3.0), invalid_action="raise", **kwargs)
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    out = [obs]
-    for _ in range(steps):
-        obs, _, terminated, truncated, _ = env.step(int(rng.choice(np.flatnonzero(obs["action_mask"]))))
-        if terminated or truncated:
-            break
-        out.append(obs)
-    return out
+    return random_walk(env, seed, steps)
 
 
 @pytest.fixture(scope="module")
