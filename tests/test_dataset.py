@@ -19,6 +19,7 @@ from offripp.data.reader import (EpisodeData, OfflineDataset, dataset_info, form
 from offripp.envs.light import LightIntensityEnv
 
 from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
+from _helpers import assert_same_observations
 
 TINY = CollectConfig(behaviour="greedy", episodes=12, episodes_per_shard=4,
                      env=EnvConfig(num_nodes=40, budget_range=(2.0, 3.0)), workers=1)
@@ -54,15 +55,6 @@ def _env_episode(config: CollectConfig, episode: EpisodeData):
     return observations, rewards
 
 
-def _assert_same_observations(expected, rebuilt):
-    assert len(expected) == len(rebuilt)
-    for t, (a, b) in enumerate(zip(expected, rebuilt)):
-        assert list(a) == list(b), t
-        for key in a:
-            assert type(a[key]) is type(b[key]), (t, key)
-            if isinstance(a[key], np.ndarray):
-                assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, (t, key)
-            assert np.array_equal(a[key], b[key]), (t, key)
 
 
 @pytest.mark.parametrize("config", [TINY, NOISY], ids=["noiseless", "noisy"])
@@ -76,11 +68,11 @@ def test_rebuild_is_bit_identical_to_the_env(config, tiny, tmp_path):
     for episode in episodes:
         expected, rewards = _env_episode(config, episode)
         rebuilt = episode.observations()
-        _assert_same_observations(expected, rebuilt)
+        assert_same_observations(expected, rebuilt)
         assert np.array_equal(np.array(rewards), episode.reward)
         # Stored float16 encoding = the env's; skipping the env's recomputation changes nothing.
         assert np.array_equal(episode.pos_encoding.astype(np.float32), expected[0]["pos_encoding"])
-        _assert_same_observations(expected, rebuild_observations(episode, verify_encoding=False))
+        assert_same_observations(expected, rebuild_observations(episode, verify_encoding=False))
         assert episode.instance.num_nodes == config.env.num_nodes + 2
         assert len(episode.measurement_offsets) == len(episode) + 1
         assert episode.final_cov_trace > 0 and episode.remaining_budget >= 0

@@ -23,6 +23,7 @@ from offripp.nets.checkpoint import CheckpointError
 from offripp.planners import UnsupportedTaskError, make_planner
 
 from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
+from _helpers import assert_same_observations
 
 F3D = Fruit3DConfig(lattice_size=8, budget_range=(1.0, 3.0))
 TINY = CollectConfig(task="fruit3d", behaviour="greedy", episodes=6, episodes_per_shard=3, fruit3d=F3D, workers=1)
@@ -62,15 +63,6 @@ def _live_episode(config: Fruit3DConfig, episode: Fruit3DEpisodeData):
     return observations, np.array(rewards), (terminated, truncated), info
 
 
-def _assert_same_observations(expected, rebuilt) -> None:
-    assert len(expected) == len(rebuilt)
-    for t, (a, b) in enumerate(zip(expected, rebuilt)):
-        assert list(a) == list(b), t
-        for key in a:
-            assert type(a[key]) is type(b[key]), (t, key)
-            if isinstance(a[key], np.ndarray):
-                assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, (t, key)
-            assert np.array_equal(a[key], b[key]), (t, key)
 
 
 def _rewrite_shard(directory: Path, shard: int, change) -> None:
@@ -97,7 +89,7 @@ def test_collect_validate_and_replay_equal_a_live_run(tiny):
     for episode in episodes:
         assert isinstance(episode, Fruit3DEpisodeData) and not episode.has_probs
         expected, rewards, ended, info = _live_episode(F3D, episode)
-        _assert_same_observations(expected, episode.observations())
+        assert_same_observations(expected, episode.observations())
         assert np.array_equal(rewards, episode.reward)
         assert ended == (episode.terminated, episode.truncated)
         assert info["detection_rate"] == episode.final_detection_rate and 1.0 <= episode.budget <= 3.0

@@ -22,7 +22,7 @@ import torch
 
 from offripp.algos.ppo import (FRUIT3D_LOG_COLUMNS, PPOConfig, batch_input, make_env, ppo_preset, round_generators,
                                rollout_round, train_ppo)
-from _walks import random_walk  # tests/ is on sys.path under pytest
+from _helpers import lstm_states, perturb_layer_norms, random_walk  # tests/ is on sys.path under pytest
 from offripp.cli import main
 from offripp.config import ConfigError, Fruit3DConfig
 from offripp.envs.fruit3d import Fruit3DEnv
@@ -81,18 +81,11 @@ def observations() -> list[dict]:
 def net() -> Catnipp3DNet:
     """A fruit3d network with LayerNorms away from their identical defaults."""
     torch.manual_seed(0)
-    model = Catnipp3DNet().eval()
-    with torch.no_grad():
-        for module in model.modules():
-            if isinstance(module, torch.nn.LayerNorm):
-                module.weight.uniform_(0.5, 1.5)
-                module.bias.normal_(0.0, 0.1)
-    return model
+    return perturb_layer_norms(Catnipp3DNet().eval())
 
 
 def _states(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    return 0.3 * torch.randn(batch, D, generator=g), 0.3 * torch.randn(batch, D, generator=g)
+    return lstm_states(batch, D, seed)
 
 
 # ---------------------------------------------------------------- network

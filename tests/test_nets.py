@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from _walks import random_walk  # tests/ is on sys.path under pytest
+from _helpers import lstm_states, perturb_layer_norms, random_walk  # tests/ is on sys.path under pytest
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import CatnippNet, MultiHeadAttention, QHead, observations_to_input
 from offripp.nets.catnipp import LOGIT_CLIP
@@ -53,18 +53,11 @@ def net() -> CatnippNet:
     """A network whose LayerNorms are not at their (identical) defaults, so that swapping
     one for another would show."""
     torch.manual_seed(0)
-    model = CatnippNet().eval()
-    with torch.no_grad():
-        for module in model.modules():
-            if isinstance(module, torch.nn.LayerNorm):
-                module.weight.uniform_(0.5, 1.5)
-                module.bias.normal_(0.0, 0.1)
-    return model
+    return perturb_layer_norms(CatnippNet().eval())
 
 
 def _states(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    return 0.3 * torch.randn(batch, D, generator=g), 0.3 * torch.randn(batch, D, generator=g)
+    return lstm_states(batch, D, seed)
 
 
 # ---------------------------------------------------------------- policy outputs
