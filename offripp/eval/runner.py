@@ -139,13 +139,7 @@ def run_episode(task: EvalTask) -> EpisodeResult:
         from offripp.eval.plots import save_gif
 
         save_gif(frames, task.gif_path)
-    return EpisodeResult(
-        method=task.method, budget=float(task.budget), episode=task.episode,
-        seed=seed, cov_trace=float(info["cov_trace"]),
-        rmse=float(info["rmse"]), success=bool(info["success"]), planning_time_s=planning,
-        steps=int(info["steps"]), env_time_s=env_time, path_length=float(info["path_length"]),
-        remaining_budget=float(info["remaining_budget"]), episode_return=float(episode_return),
-        picture=task.picture_path)
+    return _episode_result(task, seed, info, planning, env_time, episode_return)
 
 
 def _run_fruit3d_episode(task: EvalTask, planner: Planner, seed: int) -> EpisodeResult:
@@ -162,16 +156,24 @@ def _run_fruit3d_episode(task: EvalTask, planner: Planner, seed: int) -> Episode
         from offripp.eval.plots import save_gif
 
         save_gif(frames, task.gif_path)
+    return _episode_result(
+        task, seed, info, planning, env_time, episode_return,
+        detection_rate=float(info["detection_rate"]),
+        detection_rate_reference=float(info["detection_rate_reference"]),
+        fruits_detected=int(info["fruits_detected"]), fruit_voxels=int(info["fruit_voxels"]),
+        fruits_sampled=int(info["fruits_sampled"]))
+
+
+def _episode_result(task: EvalTask, seed: int, info: dict[str, Any], planning: float, env_time: float,
+                    episode_return: float, **task_fields: Any) -> EpisodeResult:
+    """The row of a finished episode from its last ``info`` (both tasks' envs report the
+    common fields); ``task_fields`` are the task-specific ones."""
     return EpisodeResult(
         method=task.method, budget=float(task.budget), episode=task.episode, seed=seed,
         cov_trace=float(info["cov_trace"]), rmse=float(info["rmse"]), success=bool(info["success"]),
         planning_time_s=planning, steps=int(info["steps"]), env_time_s=env_time,
         path_length=float(info["path_length"]), remaining_budget=float(info["remaining_budget"]),
-        episode_return=float(episode_return), picture=task.picture_path,
-        detection_rate=float(info["detection_rate"]),
-        detection_rate_reference=float(info["detection_rate_reference"]),
-        fruits_detected=int(info["fruits_detected"]), fruit_voxels=int(info["fruit_voxels"]),
-        fruits_sampled=int(info["fruits_sampled"]))
+        episode_return=float(episode_return), picture=task.picture_path, **task_fields)
 
 
 def _play(planner: Planner, env: Any, obs: dict[str, Any],
