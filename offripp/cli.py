@@ -395,6 +395,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="offline algorithms: replace the finished model in --out RUN (refused without it)")
     p.add_argument("--resume", type=Path, metavar="RUN", help="continue the PPO run in RUN where it stopped")
+    p.add_argument("--init-from", metavar="CHECKPOINT",
+                   help="ppo, new run: start from this checkpoint's weights (fine-tuning; optimizer and schedule "
+                        "start afresh), e.g. models/light/catnipp-expert.pt")
     p.add_argument("--max-rounds", type=int, help="stop after this many rounds (ppo; resume later)")
     p.add_argument("--workers", type=int, default=1,
                    help="ppo: worker processes playing each round's rollouts (0 = one per core; default 1 = "
@@ -436,6 +439,8 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
     from offripp.algos.ppo import PPOConfig, ppo_preset, train_ppo
 
     if args.resume:
+        if args.init_from:
+            raise ValueError("--init-from starts a new run; a resumed run keeps its own weights")
         saved = args.resume / "config.json"
         run_task = PPOConfig.load(saved).task if args.task and saved.exists() else args.task
         if run_task != args.task:
@@ -451,7 +456,8 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
             source = str(args.config) if args.config else f"preset {preset!r}"
             raise ValueError(f"--task {args.task}, but {source} is for task {config.task}")
         changes = {name: value for name, value in (("total_episodes", args.episodes), ("seed", args.seed),
-                                                   ("threads", args.threads)) if value is not None}
+                                                   ("threads", args.threads), ("init_from", args.init_from))
+                   if value is not None}
         config = config.replace(**changes)
         last = train_ppo(config, args.out, progress=not args.quiet, max_rounds=args.max_rounds,
                          workers=args.workers, ray_address=args.ray)

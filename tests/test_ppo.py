@@ -271,6 +271,33 @@ def test_resume_of_finished_run_is_a_no_op(runs, tmp_path):
     assert len(read_log(run / "log.csv")) == 2
 
 
+def test_init_from_starts_a_new_run_from_the_checkpoints_weights(runs, tmp_path):
+    """Fine-tuning: round 1 of a run initialised from a checkpoint is played by that checkpoint's
+    network (its logged Tr(P) equals a rollout computed here); lr 0 keeps the weights exactly."""
+    start = runs.after_one / "snapshots" / "ep000008.pt"
+    config = RUN_CONFIG.replace(init_from=str(start), lr=0.0, total_episodes=8)
+    train_ppo(config, tmp_path / "tuned", progress=False)
+    net = CatnippNet()
+    net.load_state_dict(model_state(start))
+    episodes = rollout_round(net, config, 0)
+    first = read_log(tmp_path / "tuned" / "log.csv")[0]
+    assert float(first["mean_final_cov_trace"]) == pytest.approx(np.mean([e.final_cov_trace for e in episodes]))
+    fresh = read_log(runs.straight / "log.csv")[0]  # the same instances played by the seeded initial network
+    assert first["mean_final_cov_trace"] != fresh["mean_final_cov_trace"]
+    assert same_weights(model_state(tmp_path / "tuned" / "last.pt"), model_state(start))
+    assert PPOConfig.load(tmp_path / "tuned" / "config.json").init_from == str(start)
+
+
+def test_init_from_another_architecture_is_refused_naming_the_file(tmp_path):
+    from offripp.nets import Catnipp3DNet
+    from offripp.nets.checkpoint import CheckpointError, save_checkpoint
+
+    foreign = tmp_path / "fruit3d.pt"
+    save_checkpoint({"architecture": Catnipp3DNet.architecture, "model": Catnipp3DNet().state_dict()}, foreign)
+    with pytest.raises(CheckpointError, match="fruit3d.pt.*architecture"):
+        train_ppo(tiny(init_from=str(foreign)), tmp_path / "run", progress=False)
+
+
 # ---------------------------------------------------------------- divergence
 def test_nan_loss_raises_and_keeps_previous_checkpoint(runs, tmp_path, monkeypatch):
     run = fresh_copy(runs.after_one, tmp_path)

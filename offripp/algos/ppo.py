@@ -109,6 +109,10 @@ class PPOConfig(ConfigBase):
     seed: int = 0
     threads: int = 0  # torch intra-op threads (0 = leave torch's default)
     device: str = "cpu"  # learner and rollout forward passes ("cuda" on a GPU; exact resume is CPU-only)
+    # A checkpoint of this task's network whose weights start a new run (fine-tuning, e.g. a
+    # learning-rate restart from a shipped expert); the optimizer and schedule start afresh.
+    # A resumed run keeps its own state and does not read it again.
+    init_from: str | None = None
 
     def validate(self) -> None:
         if self.total_episodes < 1 or self.episodes_per_round < 1:
@@ -478,6 +482,8 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
     if resume:
         payload = load_checkpoint(last, net.architecture)
         load_model_state(net, payload, last)
+    elif config.init_from:
+        load_model_state(net, load_checkpoint(config.init_from, net.architecture), config.init_from)
     net.to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay)
