@@ -383,7 +383,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                                     "ppo --task fruit3d: fruit3d (default; the reference recipe, lattice 50, budgets "
                                     "7-9) or fruit3d-quick (lattice 10, budgets 2-3: minutes on one core); "
                                     "offripp and bc: paper (default) or quick (datasets of a few hundred episodes); "
-                                    "ppo-offline: the PPO presets (default reference)")
+                                    "ppo-offline: the PPO presets (default reference; fruit3d datasets: fruit3d)")
     p.add_argument("--config", type=Path, help="config JSON file of the algorithm (PPOConfig, OffRIPPConfig, BCConfig)")
     p.add_argument("--episodes", type=int, help="total training episodes (ppo)")
     p.add_argument("--epochs", type=float, help="passes over the dataset (offline algorithms; default 1)")
@@ -419,7 +419,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.task is not None and args.task != dataset.task:
         raise ValueError(f"--task {args.task}, but {args.dataset} is a {dataset.task} dataset")
     common = {name: value for name, value in (("seed", args.seed), ("threads", args.threads)) if value is not None}
-    config = offline_config(args.algo, args.preset, args.config)
+    config = offline_config(args.algo, args.preset, args.config, task=dataset.task)
     if args.config is None:  # a preset trains on the dataset's task; a config file must name it (checked)
         common["task"] = dataset.task
     if args.algo == "offripp":

@@ -40,7 +40,8 @@ def tiny(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def runs(tiny, tmp_path_factory) -> dict[str, Path]:
-    """OffRIPP and BC trained a few steps on the tiny dataset (the dataset's task, from the defaults)."""
+    """OffRIPP, BC and offline PPO trained a few steps on the tiny dataset (the dataset's task,
+    from the defaults; offline PPO with its fruit3d default, the ``fruit3d`` PPO preset)."""
     root = tmp_path_factory.mktemp("fruit3d-runs")
     out = {}
     for algo, changes in (("offripp", {"epochs": 1.0, "batch_transitions": 16, "pretrain_steps": 1}),
@@ -48,6 +49,8 @@ def runs(tiny, tmp_path_factory) -> dict[str, Path]:
         config = offline_config(algo, "quick").replace(task="fruit3d", threads=1, **changes)
         train_offline(algo, tiny, root / algo, config, progress=False)
         out[algo] = root / algo
+    train_offline("ppo-offline", tiny, root / "ppo-offline", progress=False)
+    out["ppo-offline"] = root / "ppo-offline"
     return out
 
 
@@ -229,13 +232,17 @@ def _play(planner, lattice: int = 8, budget: float = 2.0) -> dict:
             return info
 
 
-def test_offripp_and_bc_train_on_fruit3d_and_their_planners_play_it(runs, tmp_path):
+def test_offline_algorithms_train_on_fruit3d_and_their_planners_play_it(tiny, runs, tmp_path):
     from offripp.nets.checkpoint import load_checkpoint
 
     assert load_checkpoint(runs["offripp"] / "model.pt")["architecture"] == "offripp3d-v1"
     assert load_checkpoint(runs["bc"] / "model.pt")["architecture"] == "catnipp3d-v1"
     assert load_checkpoint(runs["bc"] / "model.pt")["dataset"]["task"] == "fruit3d"
-    for spec in (f"offripp:{runs['offripp']}", f"bc:{runs['bc']}", f"catnipp:{runs['bc'] / 'model.pt'}"):
+    ppo = load_checkpoint(runs["ppo-offline"] / "model.pt")
+    assert ppo["architecture"] == "catnipp3d-v1" and ppo["algo"] == "ppo-offline"
+    assert ppo["config"]["reward_scale"] == 0.01 and ppo["transitions"] >= OfflineDataset(tiny).num_transitions
+    for spec in (f"offripp:{runs['offripp']}", f"bc:{runs['bc']}", f"catnipp:{runs['bc'] / 'model.pt'}",
+                 f"catnipp:{runs['ppo-offline'] / 'model.pt'}"):
         info = _play(make_planner(spec, seed=0, task="fruit3d"))
         assert info["success"] and 0 <= info["detection_rate"] <= 1
     out = tmp_path / "eval"
@@ -260,15 +267,15 @@ def test_task_mismatches_are_refused(tiny, runs, tmp_path, capsys):
     light_config = offline_config("offripp", "quick")  # task light (also what an old config file loads as)
     with pytest.raises(ConfigError, match="is a fruit3d dataset"):
         train_offline("offripp", tiny, tmp_path / "x", light_config, progress=False)
-    with pytest.raises(ConfigError, match="light datasets only"):
-        train_offline("ppo-offline", tiny, tmp_path / "ppo", progress=False)
+    with pytest.raises(ConfigError, match="is a fruit3d dataset"):
+        train_offline("ppo-offline", tiny, tmp_path / "ppo", offline_config("ppo-offline"), progress=False)
     assert "is a fruit3d dataset" in _cli_error(
         capsys, ["train", "--algo", "bc", "--task", "light", "--dataset", str(tiny), "--out", str(tmp_path / "y")])
     saved = light_config.save(tmp_path / "light.json")
     assert "is a fruit3d dataset" in _cli_error(
         capsys, ["train", "--algo", "offripp", "--config", str(saved), "--dataset", str(tiny), "--out", str(tmp_path / "z")])
-    assert "light datasets only" in _cli_error(
-        capsys, ["train", "--algo", "ppo-offline", "--dataset", str(tiny), "--out", str(tmp_path / "p"), "--quiet"])
+    assert "is a fruit3d dataset" in _cli_error(
+        capsys, ["train", "--algo", "ppo-offline", "--task", "light", "--dataset", str(tiny), "--out", str(tmp_path / "p")])
     for spec in (f"offripp:{runs['offripp']}", f"bc:{runs['bc']}"):
         with pytest.raises(CheckpointError, match="cannot play the light task"):
             make_planner(spec, task="light")

@@ -48,20 +48,20 @@ def _step_by_step(net: CatnippNet, observations):
 
 
 # ----------------------------------------------------------------------------- ppo-offline
-@pytest.mark.parametrize("gamma", [1.0, 0.9])
-def test_batch_as_rollout_by_hand(episodes, gamma):
+@pytest.mark.parametrize("gamma, reward_scale", [(1.0, 1.0), (0.9, 1.0), (1.0, 0.01)])
+def test_batch_as_rollout_by_hand(episodes, gamma, reward_scale):
     chosen = [episodes[1], _prefix(episodes[6], 4), episodes[7]]  # terminated, truncated, terminated
     batch = make_sequence_batch(chosen)
     torch.manual_seed(3)
     net = CatnippNet()
     with torch.no_grad():
         net.value.bias.fill_(0.7)  # values clearly away from 0: a missing bootstrap would show
-    x, actions, advantages, returns = batch_as_rollout(net, batch, gamma)
+    x, actions, advantages, returns = batch_as_rollout(net, batch, gamma, reward_scale)
     row = 0
     for episode in chosen:
         values, hiddens, cells, _ = _step_by_step(net, episode.observations)
         T = len(episode.actions)
-        rewards = [float(r) for r in torch.as_tensor(episode.rewards, dtype=torch.float32)]
+        rewards = [reward_scale * float(r) for r in torch.as_tensor(episode.rewards, dtype=torch.float32)]
         for t in range(T):
             last = t == T - 1
             next_value = 0.0 if last and episode.terminated else values[t + 1]

@@ -23,10 +23,11 @@ if TYPE_CHECKING:
 OFFLINE_ALGOS = ("offripp", "bc", "ppo-offline")
 
 
-def offline_config(algo: str, preset: str | None = None, path: str | Path | None = None) -> "ConfigBase":
+def offline_config(algo: str, preset: str | None = None, path: str | Path | None = None,
+                   task: str = "light") -> "ConfigBase":
     """The training config of an offline algorithm: loaded from ``path`` (a saved config
     file), else the named ``preset``, else the default preset ("paper" for OffRIPP and BC;
-    for offline PPO "reference", the PPO recipe the paper ran on the dataset)."""
+    for offline PPO the PPO recipe of the ``task``: "reference" on light, "fruit3d" on fruit3d)."""
     if algo == "offripp":
         from offripp.algos.offripp import OffRIPPConfig as config_class, offripp_preset as named
         default = "paper"
@@ -35,7 +36,7 @@ def offline_config(algo: str, preset: str | None = None, path: str | Path | None
         default = "paper"
     elif algo == "ppo-offline":
         from offripp.algos.ppo import PPOConfig as config_class, ppo_preset as named
-        default = "reference"
+        default = "fruit3d" if task == "fruit3d" else "reference"
     else:
         raise ValueError(f"unknown offline algorithm {algo!r}; choose one of {', '.join(OFFLINE_ALGOS)}")
     if path is not None:
@@ -61,7 +62,6 @@ def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: st
 
     The task (light or fruit3d, which picks the network) is the dataset's, from its manifest:
     the default config takes it; a given ``config`` whose ``task`` differs raises ConfigError.
-    Offline PPO is light-only (ConfigError on a fruit3d dataset).
     """
     from offripp.config import ConfigError
     from offripp.data.reader import OfflineDataset
@@ -73,7 +73,7 @@ def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: st
         raise ValueError(f"{run_dir} already holds a trained model ({model}); choose another run folder, "
                          "delete it, or overwrite it on purpose (--overwrite, overwrite=True)")
     data = dataset if isinstance(dataset, OfflineDataset) else OfflineDataset(dataset)
-    config = offline_config(algo).replace(task=data.task) if config is None else config
+    config = offline_config(algo, task=data.task).replace(task=data.task) if config is None else config
     if config.task != data.task:
         raise ConfigError(f"{data.directory} is a {data.task} dataset, but the {type(config).__name__} is for task "
                           f"{config.task!r}; set its \"task\" to {data.task!r}")

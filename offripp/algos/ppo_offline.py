@@ -9,6 +9,10 @@ fixed inputs, as in online PPO), its values V(s_t) and V(s_{t+1}); advantages ar
 reference's one-step TD r + gamma V(s') - V(s), value targets the return-to-go; "old"
 log-probabilities are the learner's own (the reference's choice), so the importance ratio
 never sees the behaviour policy. Then the clipped PPO epochs of ``ppo_update``.
+
+Both tasks: the network is the config's task's (``CatnippNet`` on light,
+``Catnipp3DNet`` on fruit3d), and the update sees the rewards x ``reward_scale`` as online
+PPO's does (the fruit3d preset's 0.01, without which its value loss saturates the pointer).
 """
 
 from __future__ import annotations
@@ -25,13 +29,15 @@ from tqdm.auto import tqdm
 from offripp.algos.ppo import PPOConfig, ppo_update
 from offripp.config import ConfigError
 from offripp.data.sequences import EpisodeSequence, SequenceBatch, episode_batches
-from offripp.nets import CatnippNet, NetInput
+from offripp.nets import TASK_NETWORKS, CatnippNet, NetInput
 from offripp.nets.checkpoint import save_checkpoint
 
 
-def batch_as_rollout(net: CatnippNet, batch: SequenceBatch, gamma: float):
-    """(NetInput of the real decisions with pre-step LSTM states, actions, advantages, returns)."""
+def batch_as_rollout(net: CatnippNet, batch: SequenceBatch, gamma: float, reward_scale: float = 1.0):
+    """(NetInput of the real decisions with pre-step LSTM states, actions, advantages, returns);
+    the advantages and returns are of the rewards x ``reward_scale`` (as online PPO's update)."""
     x, steps = batch.x, batch.steps
+    rewards = batch.rewards * reward_scale
     with torch.no_grad():
         out = net.trunk.forward_sequence(x, steps)
         values = net.value(out.decision).view(-1, steps)
@@ -44,15 +50,16 @@ def batch_as_rollout(net: CatnippNet, batch: SequenceBatch, gamma: float):
     last = torch.arange(steps)[None, :] == (batch.lengths[:, None] - 1)
     next_values = torch.cat([values[:, 1:], values[:, -1:]], dim=1)
     next_values = torch.where(last & batch.terminated[:, None], torch.zeros_like(next_values), next_values)
-    advantages = batch.rewards + gamma * next_values - values
+    advantages = rewards + gamma * next_values - values
     returns = torch.zeros_like(values)
     running = torch.where(batch.terminated, torch.zeros(len(values)),
                           values.gather(1, batch.lengths[:, None].clamp(max=steps - 1))[:, 0])
     for t in range(steps - 1, -1, -1):
-        running = torch.where(valid[:, t], batch.rewards[:, t] + gamma * running, running)
+        running = torch.where(valid[:, t], rewards[:, t] + gamma * running, running)
         returns[:, t] = running
     rows = valid.reshape(-1)
-    picked = NetInput(node_features=x.node_features[rows], pos_encoding=x.pos_encoding[rows],
+    picked = NetInput(node_features=x.node_features[rows],
+                      pos_encoding=None if x.pos_encoding is None else x.pos_encoding[rows],
                       budget_feature=x.budget_feature[rows], current=x.current[rows],
                       neighbor_slots=x.neighbor_slots[rows], action_mask=x.action_mask[rows],
                       hidden=pre_hidden[rows], cell=pre_cell[rows],
@@ -65,14 +72,6 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
                       metadata: dict | None = None) -> Path:
     """PPO on dataset batches of about ``config.batch_size`` transitions; writes model.pt."""
     config.validate()
-    if config.task == "fruit3d":
-        # Not implemented: the fruit3d recipe scales rewards (reward_scale 0.01) and the
-        # rollout view of a batch (batch_as_rollout) assumes the light network's inputs.
-        raise ConfigError("ppo-offline is implemented for light datasets only; on fruit3d datasets train "
-                          "--algo offripp or --algo bc")
-    if config.task != "light" or config.reward_scale != 1.0:
-        raise ConfigError("ppo-offline trains the light network on the datasets' own rewards (PPOConfig.task "
-                          f"'light', reward_scale 1); got task {config.task!r}, reward_scale {config.reward_scale}")
     if config.old_logp != "learner":
         # The batches carry no behaviour log-probabilities (zeros are passed below).
         raise ConfigError("ppo-offline needs PPOConfig.old_logp = 'learner' (the dataset batches carry no "
@@ -83,7 +82,7 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
     run.mkdir(parents=True, exist_ok=True)
     config.save(run / "config.json")
     torch.manual_seed(config.seed)
-    net = CatnippNet()
+    net = TASK_NETWORKS[config.task]()
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay)
     generator = torch.Generator().manual_seed(config.seed)
@@ -96,7 +95,7 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
         with tqdm(total=budget, desc="ppo-offline", unit="tr", disable=not progress) as bar:
             while seen < budget:
                 for batch in episode_batches(episodes_per_epoch(epoch), config.batch_size):
-                    x, actions, advantages, returns = batch_as_rollout(net, batch, config.gamma)
+                    x, actions, advantages, returns = batch_as_rollout(net, batch, config.gamma, config.reward_scale)
                     losses = ppo_update(net, optimizer, config, x, actions, torch.zeros_like(advantages),
                                         advantages, returns, generator)
                     scheduler.step()
@@ -109,7 +108,7 @@ def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Ite
                     if seen >= budget:
                         break
                 epoch += 1
-    return save_checkpoint({"architecture": CatnippNet.architecture, "model": net.state_dict(),
+    return save_checkpoint({"architecture": net.architecture, "model": net.state_dict(),
                             "algo": "ppo-offline", "config": config.to_dict(), "updates": updates,
                             "transitions": seen, "wall_s": time.perf_counter() - started,
                             "dataset": metadata or {}, "complete": True}, run / "model.pt")
