@@ -240,7 +240,8 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
                     "and produces exactly the dataset an uninterrupted run would have.")
     p.add_argument("--task", choices=["light", "fruit3d"], help="task (default: the --config file's, else light)")
     p.add_argument("--behaviour", help="greedy | raor | catnipp:PATH | medium | expert | module:Class (default greedy); "
-                                       "fruit3d: greedy | random | catnipp:PATH | module:Class")
+                                       "fruit3d: greedy | random | catnipp:PATH | medium | expert | module:Class (medium, "
+                                       "expert: the shipped fruit3d PPO snapshots, sampling)")
     p.add_argument("--preset", default="quick", help="quick (default; light: 300 episodes, fruit3d: 100 episodes on "
                                                      "lattice 15) or paper (18,500 episodes; fruit3d: lattice 50)")
     p.add_argument("--config", type=Path, help="CollectConfig JSON file (overrides --preset)")
@@ -515,24 +516,30 @@ def _cmd_bench_policy(args: argparse.Namespace) -> int:
 
 
 def _add_reproduce(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reproduce", help="reproduce Table I, the planning-time comparison and the dataset-size study")
+    p = sub.add_parser("reproduce", help="reproduce Tables I and II, the planning-time comparison and the dataset-size study")
     what = p.add_subparsers(dest="what", required=True, metavar="WHAT")
-    table = what.add_parser(
-        "table1", help="datasets -> OffRIPP, BC, offline PPO -> one evaluation with greedy and RAOr",
-        description="Collect (or reuse) a dataset per behaviour, train OffRIPP, BC and offline PPO on each, "
-                    "evaluate all of them, the behaviours, greedy planning and RAOr on the same instances, and "
-                    "write DIR/table1.md and DIR/table1.csv. A killed run continues where it stopped.")
-    table.add_argument("--preset", default="quick", help="quick (default, 2 CPU cores) or paper")
-    table.add_argument("--config", type=Path, help="ReproduceConfig JSON file (overrides --preset)")
-    table.add_argument("--behaviours", nargs="+", help="datasets to use (default: the preset's)")
-    table.add_argument("--algos", nargs="+", choices=["offripp", "bc", "ppo-offline"],
-                       help="offline algorithms to train (default: all three)")
-    table.add_argument("--seeds", nargs="+", type=int,
-                       help="training seeds of the learned rows: one model per seed, cells pool them and show "
-                            "the range of the per-seed means (default: the config's seed)")
-    table.add_argument("--out", type=Path, default=Path("runs/table1"), help="output folder")
-    table.add_argument("--quiet", action="store_true", help="no progress bars")
-    table.set_defaults(func=_cmd_reproduce_table1)
+    for name, task, help_text, description in (
+            ("table1", "light", "datasets -> OffRIPP, BC, offline PPO -> one evaluation with greedy and RAOr",
+             "Collect (or reuse) a dataset per behaviour, train OffRIPP, BC and offline PPO on each, evaluate all "
+             "of them, the behaviours, greedy planning and RAOr on the same instances, and write DIR/table1.md "
+             "and DIR/table1.csv (final Tr(P)). A killed run continues where it stopped."),
+            ("table2", "fruit3d", "the same on the 3D fruit task: detection rates of OffRIPP, BC, offline PPO",
+             "Table II: collect (or reuse) a fruit3d dataset per behaviour (expert, medium: the shipped fruit3d "
+             "PPO snapshots, sampling; greedy planning), train OffRIPP, BC and offline PPO on each, evaluate them "
+             "and the behaviours on the same instances, and write DIR/table2.md and DIR/table2.csv (detection "
+             "rate in % of the fruit voxels and in % of N). A killed run continues where it stopped.")):
+        table = what.add_parser(name, help=help_text, description=description)
+        table.add_argument("--preset", default="quick", help="quick (default, 2 CPU cores) or paper")
+        table.add_argument("--config", type=Path, help="ReproduceConfig JSON file (overrides --preset)")
+        table.add_argument("--behaviours", nargs="+", help="datasets to use (default: the preset's)")
+        table.add_argument("--algos", nargs="+", choices=["offripp", "bc", "ppo-offline"],
+                           help="offline algorithms to train (default: all three)")
+        table.add_argument("--seeds", nargs="+", type=int,
+                           help="training seeds of the learned rows: one model per seed, cells pool them and show "
+                                "the range of the per-seed means (default: the config's seed)")
+        table.add_argument("--out", type=Path, default=Path(f"runs/{name}"), help=f"output folder (default runs/{name})")
+        table.add_argument("--quiet", action="store_true", help="no progress bars")
+        table.set_defaults(func=_cmd_reproduce_table, task=task)
     timing = what.add_parser(
         "planning-time", help="planning time per trajectory of OffRIPP, BC and RAOr in one run",
         description="Evaluate the given trained runs and RAOr on the same instances in one process and report "
@@ -563,17 +570,20 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     size.set_defaults(func=_cmd_reproduce_datasize)
 
 
-def _cmd_reproduce_table1(args: argparse.Namespace) -> int:
-    from offripp.eval.reproduce import ReproduceConfig, reproduce_preset, reproduce_table1
+def _cmd_reproduce_table(args: argparse.Namespace) -> int:
+    from offripp.eval.reproduce import ReproduceConfig, reproduce_preset, reproduce_table
 
-    config = ReproduceConfig.load(args.config) if args.config else reproduce_preset(args.preset)
+    config = ReproduceConfig.load(args.config) if args.config else reproduce_preset(args.preset, args.task)
+    if config.task != args.task:
+        other = "table2" if config.task == "fruit3d" else "table1"
+        raise ValueError(f"{args.config} is a {config.task} reproduction; run it with 'offripp reproduce {other}'")
     if args.behaviours:
         config = config.replace(behaviours=list(args.behaviours))
     if args.algos:
         config = config.replace(algos=list(args.algos))
     if args.seeds:
         config = config.replace(training_seeds=list(args.seeds))
-    path = reproduce_table1(config, args.out, progress=not args.quiet)
+    path = reproduce_table(config, args.out, progress=not args.quiet)
     print(path.read_text())
     print(f"wrote {path} and {path.with_suffix('.csv')}")
     return 0

@@ -132,9 +132,27 @@ def test_cli_collect_and_presets(tmp_path, capsys):
     assert OfflineDataset(out).config.fruit3d.lattice_size == 8 and validate_dataset(out, replay=True) == []
     assert "--nodes does not apply" in _cli_error(
         capsys, ["collect", "--task", "fruit3d", "--nodes", "30", "--out", str(tmp_path / "x"), "--quiet"])
-    for behaviour in ("raor", "expert"):
-        with pytest.raises((ConfigError, ValueError)):
-            collect(TINY.replace(behaviour=behaviour), tmp_path / behaviour, progress=False)
+    with pytest.raises((ConfigError, ValueError)):
+        collect(TINY.replace(behaviour="raor"), tmp_path / "raor", progress=False)
+
+
+@pytest.mark.parametrize("behaviour, weights_file", [("medium", "ppo-ep000384.pt"), ("expert", "ppo-ep001440.pt")])
+def test_expert_and_medium_are_the_shipped_fruit3d_snapshots_sampling(behaviour, weights_file, tmp_path):
+    import hashlib
+
+    from offripp.data.collect import FRUIT3D_MODELS_DIR
+
+    out = tmp_path / behaviour
+    collect(TINY.replace(behaviour=behaviour, episodes=2, episodes_per_shard=2), out, progress=False)
+    digest = hashlib.sha256((FRUIT3D_MODELS_DIR / weights_file).read_bytes()).hexdigest()
+    assert read_manifest(out)["behaviour_weights"] == {weights_file: digest}
+    episodes = list(OfflineDataset(out).iter_episodes())
+    assert all(e.has_probs for e in episodes)
+    # sampled: every action has positive probability, and not every one is the arg-max
+    probs = np.concatenate([e.behaviour_probs[np.arange(len(e)), e.action] for e in episodes])
+    argmax = np.concatenate([e.action == e.behaviour_probs.argmax(axis=1) for e in episodes])
+    assert (probs > 0).all() and not argmax.all()
+    assert validate_dataset(out, replay=True) == []
 
 
 # ----------------------------------------------------------------------------- resume and refusals

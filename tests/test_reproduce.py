@@ -8,7 +8,7 @@ import pytest
 
 from offripp.cli import main
 from offripp.config import EnvConfig
-from offripp.eval.reproduce import ReproduceConfig, reproduce_datasize, reproduce_table1
+from offripp.eval.reproduce import ReproduceConfig, reproduce_datasize, reproduce_table
 
 TINY = ReproduceConfig(behaviours=["greedy"], dataset_episodes=8, episodes_per_shard=4, env=EnvConfig(num_nodes=30),
                        eval_episodes=2, budgets=[2.5, 3.0], raor="raor:iterations=1", workers=1)
@@ -17,7 +17,7 @@ TINY = ReproduceConfig(behaviours=["greedy"], dataset_episodes=8, episodes_per_s
 @pytest.fixture(scope="module")
 def table(tmp_path_factory):
     out = tmp_path_factory.mktemp("table1")
-    return out, reproduce_table1(TINY, out, progress=False)
+    return out, reproduce_table(TINY, out, progress=False)
 
 
 def test_table1_has_the_paper_layout(table):
@@ -44,7 +44,7 @@ def test_table1_rerun_reuses_every_artifact(table):
     model = out / "runs" / "greedy" / "offripp" / "model.pt"
     before = model.stat().st_mtime_ns
     started = time.perf_counter()
-    reproduce_table1(TINY, out, progress=False)
+    reproduce_table(TINY, out, progress=False)
     assert model.stat().st_mtime_ns == before
     assert time.perf_counter() - started < 30
 
@@ -133,11 +133,11 @@ def test_a_rerun_with_another_training_config_is_refused(table):
     out, _ = table
     changed = TINY.replace(offripp=TINY.offripp.replace(lr=TINY.offripp.lr * 2))
     with pytest.raises(ConfigError, match="different config.*lr"):
-        reproduce_table1(changed, out, progress=False)
+        reproduce_table(changed, out, progress=False)
     # Threads and workers change speed, not results: the same artifacts are reused.
     model = out / "runs" / "greedy" / "offripp" / "model.pt"
     written = model.stat().st_mtime_ns
-    reproduce_table1(TINY.replace(threads=2, workers=1), out, progress=False)
+    reproduce_table(TINY.replace(threads=2, workers=1), out, progress=False)
     assert model.stat().st_mtime_ns == written
 
 
@@ -147,7 +147,7 @@ def test_algos_select_the_trained_rows(tmp_path):
     with pytest.raises(ConfigError, match="algos"):
         TINY.replace(algos=["offripp", "cql"]).validate()
     config = TINY.replace(algos=["bc"], budgets=[3.0], eval_episodes=1)
-    text = reproduce_table1(config, tmp_path, progress=False).read_text()
+    text = reproduce_table(config, tmp_path, progress=False).read_text()
     assert "| BC |" in text and "| OffRIPP |" not in text and "Offline Trained" not in text
     assert not (tmp_path / "runs" / "greedy" / "offripp").exists()
 
@@ -159,7 +159,7 @@ def test_trainings_in_worker_processes_give_the_same_models(table, tmp_path):
 
     out, _ = table
     parallel = tmp_path / "parallel"
-    reproduce_table1(TINY.replace(workers=2), parallel, progress=False)
+    reproduce_table(TINY.replace(workers=2), parallel, progress=False)
     for algo in ("offripp", "bc", "ppo-offline"):
         here = load_checkpoint(out / "runs" / "greedy" / algo / "model.pt")["model"]
         there = load_checkpoint(parallel / "runs" / "greedy" / algo / "model.pt")["model"]
@@ -176,11 +176,11 @@ def test_several_training_seeds_pool_into_one_cell(tmp_path):
 
     seeded = tmp_path / "seeded"
     single = TINY.replace(algos=["offripp"], budgets=[3.0])
-    reproduce_table1(single, seeded, progress=False)
+    reproduce_table(single, seeded, progress=False)
     model = seeded / "runs" / "greedy" / "offripp" / "model.pt"
     before = model.stat().st_mtime_ns
     config = single.replace(training_seeds=[0, 1])
-    text = reproduce_table1(config, seeded, progress=False).read_text()
+    text = reproduce_table(config, seeded, progress=False).read_text()
     assert model.stat().st_mtime_ns == before
     assert (seeded / "runs" / "greedy" / "offripp_seed1" / "model.pt").is_file()
     assert "2 training seeds (0, 1)" in text
@@ -210,13 +210,13 @@ def test_evaluations_follow_the_weights_not_the_paths(tmp_path):
 
     config = TINY.replace(algos=["offripp"], budgets=[3.0], training_seeds=[0, 1])
     first = tmp_path / "first"
-    reproduce_table1(config, first, progress=False)
+    reproduce_table(config, first, progress=False)
     moved = tmp_path / "moved"
     shutil.move(first, moved)
     results = moved / "eval" / "greedy__offripp" / "results.csv"
     before = results.stat().st_mtime_ns
     seed1_rows = read_results_csv(moved / "eval" / "greedy__offripp_seed1" / "results.csv")
-    reproduce_table1(config, moved, progress=False)
+    reproduce_table(config, moved, progress=False)
     assert results.stat().st_mtime_ns == before  # reused after the move
 
     runs = moved / "runs" / "greedy"
@@ -227,7 +227,7 @@ def test_evaluations_follow_the_weights_not_the_paths(tmp_path):
     retrained["config"] = load_checkpoint(runs / "offripp" / "model.pt")["config"]
     save_checkpoint(retrained, runs / "offripp" / "model.pt")
     with pytest.warns(UserWarning, match="changed since it was evaluated"):
-        reproduce_table1(config, moved, progress=False)
+        reproduce_table(config, moved, progress=False)
     again = read_results_csv(results)
     assert results.stat().st_mtime_ns != before
     # seed 0's row now plays seed 1's weights: the same results as seed 1's own evaluation
@@ -239,7 +239,7 @@ def test_evaluations_follow_the_weights_not_the_paths(tmp_path):
     raor = moved / "eval" / "solver__raor"
     shutil.copytree(moved / "eval" / "solver__greedy", raor, dirs_exist_ok=True)
     with pytest.raises(ConfigError, match="differs in: methods"):
-        reproduce_table1(config, moved, progress=False)
+        reproduce_table(config, moved, progress=False)
 
 
 def test_an_unfinished_model_is_trained_again_not_reused(table, tmp_path):
@@ -258,7 +258,54 @@ def test_an_unfinished_model_is_trained_again_not_reused(table, tmp_path):
     unfinished = {**finished, "complete": False,
                   "model": {name: torch.zeros_like(value) for name, value in finished["model"].items()}}
     save_checkpoint(unfinished, model)
-    reproduce_table1(TINY, out, progress=False)
+    reproduce_table(TINY, out, progress=False)
     again = load_checkpoint(model)
     assert again["complete"] is True
     assert all(torch.equal(again["model"][name], finished["model"][name]) for name in finished["model"])
+
+
+# ----------------------------------------------------------------------------- Table II (fruit3d)
+def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, capsys):
+    """The fruit3d pipeline end to end on a tiny lattice: the paper's Table II rows (no solver
+    rows), detection rates in % of the fruit voxels and of N, the greedy dataset's behaviour
+    row equal to an independent evaluation of greedy planning, and the medium dataset
+    collected by the shipped fruit3d snapshot."""
+    import hashlib
+
+    from offripp.algos.bc import bc_preset
+    from offripp.algos.offripp import offripp_preset
+    from offripp.config import EvalConfig, Fruit3DConfig
+    from offripp.data.collect import FRUIT3D_MODELS_DIR
+    from offripp.data.format import read_manifest
+    from offripp.eval.runner import evaluate
+
+    config = ReproduceConfig(task="fruit3d", behaviours=["greedy", "medium"], dataset_episodes=4, episodes_per_shard=2,
+                             fruit3d=Fruit3DConfig(lattice_size=8, budget_range=(1.0, 3.0)), eval_episodes=2,
+                             budgets=[1.5, 2.0], workers=1,
+                             offripp=offripp_preset("quick").replace(batch_transitions=16, pretrain_steps=1),
+                             bc=bc_preset("quick").replace(batch_transitions=16))
+    out = tmp_path / "table2"
+    path = reproduce_table(config, out, progress=False)
+    assert path == out / "table2.md"
+    text = path.read_text()
+    for row in ("Greedy dataset", "Medium dataset", "Behavior Policy (Dataset)", "3D RL-based IPP (Offline Trained)",
+                "| BC |", "| OffRIPP |", "% of the fruit voxels", "% of N"):
+        assert row in text
+    assert "RAOr" not in text and "Greedy Planning" not in text
+    with (out / "table2.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 2 * 4 * 2  # datasets x rows x budgets
+    assert all(0 <= float(r["mean_detection_rate"]) <= 100 and 0 <= float(r["mean_detection_rate_of_n"]) <= 100
+               for r in rows)
+    greedy = evaluate(EvalConfig(methods=["greedy"], budgets=[1.5, 2.0], episodes=2, seed=0, task="fruit3d",
+                                 fruit3d=config.fruit3d, workers=1, pictures=False), progress=False)
+    for budget in (1.5, 2.0):
+        row = next(r for r in rows if r["dataset"] == "greedy" and r["model"] == "Behavior Policy (Dataset)"
+                   and float(r["budget"]) == budget)
+        expected = [100 * r.detection_rate for r in greedy if r.budget == budget]
+        assert float(row["mean_detection_rate"]) == pytest.approx(sum(expected) / len(expected))
+    digest = hashlib.sha256((FRUIT3D_MODELS_DIR / "ppo-ep000384.pt").read_bytes()).hexdigest()
+    assert read_manifest(out / "datasets" / "medium")["behaviour_weights"] == {"ppo-ep000384.pt": digest}
+    saved = out / "reproduce_config.json"
+    assert main(["reproduce", "table1", "--config", str(saved), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert "run it with 'offripp reproduce table2'" in capsys.readouterr().err

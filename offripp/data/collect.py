@@ -17,7 +17,9 @@ Task fruit3d (``CollectConfig.task``, the env configured by ``CollectConfig.frui
 episode e is ``Fruit3DEnv.reset(seed=episode_seed(seed, e))`` played by the behaviour; the
 shard stores the seed and the actions (the env is deterministic given both; see
 :mod:`offripp.data.format`). Behaviours: the method specs that support fruit3d (``greedy``,
-``random``, ``catnipp:PATH`` of a fruit3d network, ``module:Class``); every episode is
+``random``, ``catnipp:PATH`` of a fruit3d network, ``module:Class``), plus ``expert`` and
+``medium``: the shipped fruit3d PPO snapshots (1,440 and 384 episodes) sampling their
+actions (:data:`FRUIT3D_BEHAVIOURS`); every episode is
 played on its own, also for networks: a lock-step shard would hold one lattice GP per
 episode (~100-200 MB each at lattice 50). A planner's ``last_action_probs`` (the catnipp
 planner sets it) is recorded as for light.
@@ -46,6 +48,11 @@ from offripp.parallel import run_tasks
 from offripp.planners import make_planner, validate_method, weights_digests
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "light"
+FRUIT3D_MODELS_DIR = MODELS_DIR.parent / "fruit3d"
+# The fruit3d behaviours (models/fruit3d/README.md): snapshots of one PPO run, played sampling
+# as the reference tests them; the "medium" is from the paper's 256-512-episode window (its
+# arg-max mostly turns on the spot: 18% detection, below random moves).
+FRUIT3D_BEHAVIOURS = {"expert": "ppo-ep001440.pt", "medium": "ppo-ep000384.pt"}
 
 
 @dataclass
@@ -73,9 +80,6 @@ class CollectConfig(ConfigBase):
             raise ConfigError("CollectConfig.episodes and episodes_per_shard must be >= 1")
         if self.workers < 0:
             raise ConfigError("CollectConfig.workers must be >= 0")
-        if self.task == "fruit3d" and self.behaviour in ("expert", "medium"):
-            raise ConfigError(f"behaviour {self.behaviour!r} plays the shipped light-task checkpoints; for "
-                              "fruit3d use greedy, random, catnipp:PATH (a fruit3d network) or module:Class")
         self.env.validate()
         self.fruit3d.validate()
 
@@ -139,8 +143,14 @@ def medium_checkpoints() -> list[Path]:
     return paths
 
 
-def resolve_behaviour(spec: str, episode: int) -> str:
-    """Method spec used for ``episode`` (expands 'expert' and 'medium')."""
+def resolve_behaviour(spec: str, episode: int, task: str = "light") -> str:
+    """Method spec used for ``episode`` (expands 'expert' and 'medium': on light the shipped
+    expert and the medium checkpoints in turn, on fruit3d the shipped snapshots, sampling)."""
+    if task == "fruit3d" and spec in FRUIT3D_BEHAVIOURS:
+        path = FRUIT3D_MODELS_DIR / FRUIT3D_BEHAVIOURS[spec]
+        if not path.exists():
+            raise ConfigError(f"the fruit3d {spec} policy {path} is not shipped")
+        return f"catnipp:path={path},mode=sample"
     if spec == "expert":
         path = MODELS_DIR / "catnipp-expert.pt"
         if not path.exists():
@@ -152,15 +162,15 @@ def resolve_behaviour(spec: str, episode: int) -> str:
     return spec
 
 
-def behaviour_weights(spec: str) -> dict[str, str]:
+def behaviour_weights(spec: str, task: str = "light") -> dict[str, str]:
     """SHA-256 of every weights file the behaviour ``spec`` plays, by file name; empty for a
     planner without weights files (greedy, RAOr, a user class).
 
     The manifest keeps it so that resuming or reusing a dataset after the weights behind a
     name changed (a new shipped expert, a retrained run) is refused instead of silently
     mixing two policies in one dataset."""
-    specs = ([f"catnipp:{path}" for path in medium_checkpoints()] if spec == "medium"
-             else [resolve_behaviour(spec, 0)])
+    specs = ([f"catnipp:{path}" for path in medium_checkpoints()] if spec == "medium" and task == "light"
+             else [resolve_behaviour(spec, 0, task)])
     return {name: digest for one in specs for name, digest in weights_digests(one).items()}
 
 
@@ -272,7 +282,7 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> di
     episodes = list(range(start, stop))
     seeds = [episode_seed(config.seed, e) for e in episodes]
     started = time.perf_counter()
-    specs = [resolve_behaviour(config.behaviour, e) for e in episodes]
+    specs = [resolve_behaviour(config.behaviour, e, config.task) for e in episodes]
     if config.task == "light" and all(spec.startswith("catnipp:") for spec in specs):
         records, has_probs, infos = _play_network_lockstep(config, episodes, seeds, specs)
     else:
@@ -351,10 +361,10 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
             progress: bool = True) -> dict[str, Any]:
     """Collect (or resume collecting) ``config`` into ``directory``; returns the manifest."""
     config.validate()
-    validate_method(resolve_behaviour(config.behaviour, 0), task=config.task)
+    validate_method(resolve_behaviour(config.behaviour, 0, config.task), task=config.task)
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    weights = behaviour_weights(config.behaviour)
+    weights = behaviour_weights(config.behaviour, config.task)
     if (out / "manifest.json").exists():
         manifest = read_manifest(out)
         if manifest_task(manifest) != config.task:

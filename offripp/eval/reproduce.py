@@ -1,6 +1,8 @@
-"""Reproduce the paper's Table I pipeline: datasets -> offline training -> one evaluation.
+"""Reproduce the paper's Tables I and II: datasets -> offline training -> one evaluation.
 
-``offripp reproduce table1 --preset quick|paper --out DIR``:
+``offripp reproduce table1 --preset quick|paper --out DIR`` (light intensity, final Tr(P));
+``offripp reproduce table2 ...`` the same pipeline on the 3D fruit task (``ReproduceConfig.task``
+"fruit3d"; detection rate, higher is better; no solver rows, as in the paper's Table II):
 
 1. collect (or reuse) one dataset per behaviour into ``DIR/datasets/<behaviour>``;
 2. train OffRIPP, BC and offline PPO on each into ``DIR/runs/<behaviour>/<algo>`` (with
@@ -8,7 +10,8 @@
 3. evaluate every trained model, the behaviour itself, greedy planning and RAOr on the same
    seeded instances at every budget (``DIR/eval``);
 4. write ``DIR/table1.md`` and ``DIR/table1.csv`` in the paper's layout (mean ± std of final
-   Tr(P)).
+   Tr(P)); for fruit3d ``DIR/table2.md`` / ``.csv`` (detection rate in % of the fruit voxels,
+   and in % of N, the paper's denominator).
 
 Every step is skipped when its artifact is complete, so a killed reproduction continues
 where it stopped (collection itself resumes shard by shard). Each artifact's config is saved
@@ -28,20 +31,24 @@ from tqdm.auto import tqdm
 
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
-from offripp.config import ConfigBase, ConfigError, EnvConfig, EvalConfig
+from offripp.config import TASKS, ConfigBase, ConfigError, EnvConfig, EvalConfig, Fruit3DConfig
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint, training_finished
 from offripp.parallel import blas_controller
 
 ALGOS = ("offripp", "bc", "ppo-offline")
 ROW_NAMES = {"behaviour": "Behavior Policy (Dataset)", "ppo-offline": "CAtNIPP (Offline Trained)",
              "bc": "BC", "offripp": "OffRIPP"}
+FRUIT3D_ROW_NAMES = {**ROW_NAMES, "ppo-offline": "3D RL-based IPP (Offline Trained)"}
 
 
 @dataclass
 class ReproduceConfig(ConfigBase):
-    """Scale of a Table I reproduction. ``offripp`` and ``bc`` are the training configs of
-    the two (their ``seed`` and ``threads`` are replaced by this config's); offline PPO uses
-    the reference PPO recipe, one pass."""
+    """Scale of a Table I (``task`` "light") or Table II ("fruit3d") reproduction. ``offripp``
+    and ``bc`` are the training configs of the two (their ``seed``, ``threads`` and ``task``
+    are replaced by this config's); offline PPO uses the task's PPO recipe ("reference" on
+    light, "fruit3d" on fruit3d), one pass. ``env`` configures light datasets and evaluation,
+    ``fruit3d`` fruit3d ones (datasets at its training budgets, evaluation at ``budgets``);
+    ``raor`` is a light-only row."""
 
     behaviours: list[str] = field(default_factory=lambda: ["expert", "medium", "greedy"])
     algos: list[str] = field(default_factory=lambda: list(ALGOS))  # rows to train: offripp, bc, ppo-offline
@@ -59,8 +66,12 @@ class ReproduceConfig(ConfigBase):
     training_seeds: list[int] = field(default_factory=list)
     threads: int = 1
     workers: int = 0
+    task: str = "light"
+    fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
 
     def validate(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"ReproduceConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if len(set(self.training_seeds)) != len(self.training_seeds):
             raise ConfigError(f"ReproduceConfig.training_seeds has duplicates: {self.training_seeds}")
         if not self.behaviours:
@@ -72,8 +83,20 @@ class ReproduceConfig(ConfigBase):
         if self.dataset_episodes < 1 or self.eval_episodes < 1:
             raise ConfigError("ReproduceConfig.dataset_episodes and eval_episodes must be >= 1")
         self.env.validate()
+        self.fruit3d.validate()
         self.offripp.validate()
         self.bc.validate()
+
+    @property
+    def table_name(self) -> str:
+        """The paper's table this reproduces: "table1" (light) or "table2" (fruit3d)."""
+        return "table2" if self.task == "fruit3d" else "table1"
+
+    def eval_config(self, methods: list[str], **changes: Any) -> EvalConfig:
+        """The evaluation of ``methods`` on this reproduction's instances (its task's env)."""
+        return EvalConfig(methods=methods, budgets=list(self.budgets), episodes=self.eval_episodes, seed=self.seed,
+                          env=self.env, workers=self.workers, pictures=False, task=self.task,
+                          fruit3d=self.fruit3d).replace(**changes)
 
     def seeds(self) -> list[int]:
         """The training seeds of the learned rows."""
@@ -94,11 +117,11 @@ class ReproduceConfig(ConfigBase):
         return algo, int(seed) if seed else self.seed
 
     def offripp_config(self, **changes: Any) -> OffRIPPConfig:
-        """The OffRIPP training config with this reproduction's seed and threads."""
-        return self.offripp.replace(seed=self.seed, threads=self.threads, **changes)
+        """The OffRIPP training config with this reproduction's seed, threads and task."""
+        return self.offripp.replace(seed=self.seed, threads=self.threads, task=self.task, **changes)
 
     def bc_config(self, **changes: Any) -> BCConfig:
-        return self.bc.replace(seed=self.seed, threads=self.threads, **changes)
+        return self.bc.replace(seed=self.seed, threads=self.threads, task=self.task, **changes)
 
 
 REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
@@ -110,11 +133,24 @@ REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
     "paper": ReproduceConfig(),
 }
 
+TABLE2_PRESETS: dict[str, ReproduceConfig] = {
+    # 2 CPU cores: the 15^3 x 4 lattice for datasets and evaluation, 100-episode datasets, 10
+    # instances per budget.
+    "quick": ReproduceConfig(task="fruit3d", dataset_episodes=100, episodes_per_shard=25,
+                             fruit3d=Fruit3DConfig(lattice_size=15), offripp=offripp_preset("quick"),
+                             bc=bc_preset("quick"), eval_episodes=10),
+    # The paper: 18,500-episode datasets on the reference's lattice 50, 50 instances per budget.
+    "paper": ReproduceConfig(task="fruit3d"),
+}
 
-def reproduce_preset(name: str) -> ReproduceConfig:
-    if name not in REPRODUCE_PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(REPRODUCE_PRESETS)}")
-    return ReproduceConfig.from_dict(REPRODUCE_PRESETS[name].to_dict())
+
+def reproduce_preset(name: str, task: str = "light") -> ReproduceConfig:
+    """A fresh copy of the named reproduction preset ("quick" or "paper") of Table I (task
+    "light") or Table II ("fruit3d")."""
+    presets = TABLE2_PRESETS if task == "fruit3d" else REPRODUCE_PRESETS
+    if name not in presets:
+        raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(presets)}")
+    return ReproduceConfig.from_dict(presets[name].to_dict())
 
 
 # Fields that change how fast an artifact is made, not what it is.
@@ -228,8 +264,8 @@ def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
         return config.offripp_config()
     if algo == "bc":
         return config.bc_config()
-    # offline PPO: its default (the reference recipe), one pass, every batch already used for 8 epochs
-    return offline_config(algo).replace(seed=config.seed, threads=config.threads)
+    # offline PPO: the task's default recipe, one pass, every batch already used for 8 epochs
+    return offline_config(algo, task=config.task).replace(seed=config.seed, threads=config.threads, task=config.task)
 
 
 def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:
@@ -271,8 +307,9 @@ def _method_spec(algo: str, run_dir: Path) -> str:
     return {"offripp": f"offripp:{run_dir}", "bc": f"bc:{run_dir}", "ppo-offline": f"catnipp:{run_dir / 'model.pt'}"}[algo]
 
 
-def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
-    """Run (or resume) the whole Table I pipeline; returns the path of table1.md."""
+def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
+    """Run (or resume) the whole Table I pipeline (Table II for a fruit3d config); returns the
+    path of table1.md (table2.md)."""
     from offripp.data.collect import CollectConfig, collect, resolve_behaviour
 
     config.validate()
@@ -280,7 +317,7 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
     out.mkdir(parents=True, exist_ok=True)
     config.save(out / "reproduce_config.json")
     for behaviour in config.behaviours:
-        resolve_behaviour(behaviour, 0)  # fail early if a behaviour policy is not shipped
+        resolve_behaviour(behaviour, 0, config.task)  # fail early if a behaviour policy is not shipped
 
     methods: dict[str, str] = {}  # table row key -> method spec
     trainings = []
@@ -288,7 +325,8 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
         dataset_dir = out / "datasets" / behaviour
         collect(CollectConfig(behaviour=behaviour, episodes=config.dataset_episodes, seed=config.seed,
                               env=config.env, episodes_per_shard=config.episodes_per_shard,
-                              workers=config.workers), dataset_dir, progress=progress)
+                              workers=config.workers, task=config.task, fruit3d=config.fruit3d),
+                dataset_dir, progress=progress)
         for algo in config.algos:
             for seed in config.seeds():
                 name = config.run_name(algo, seed)
@@ -297,28 +335,40 @@ def reproduce_table1(config: ReproduceConfig, out: str | Path, progress: bool = 
                 methods[f"{behaviour}/{name}"] = _method_spec(algo, run_dir)
     _train_all(trainings, config.workers, progress)
     for behaviour in config.behaviours:
-        if behaviour == "medium":
+        if behaviour == "medium" and config.task == "light":
             # The medium behaviour mixes checkpoints: its row pools each of them on the instances.
             from offripp.data.collect import medium_checkpoints
 
             for path in medium_checkpoints():
                 methods[f"medium/behaviour/{path.stem}"] = f"catnipp:{path}"
         else:
-            methods[f"{behaviour}/behaviour"] = resolve_behaviour(behaviour, 0)
-    methods["solver/greedy"] = "greedy"
-    methods["solver/raor"] = config.raor
+            methods[f"{behaviour}/behaviour"] = resolve_behaviour(behaviour, 0, config.task)
+    if config.task == "light":  # the paper's Table II has no solver rows
+        methods["solver/greedy"] = "greedy"
+        methods["solver/raor"] = config.raor
 
     rows = []
     for key, spec in methods.items():
         eval_dir = out / "eval" / key.replace("/", "__")
-        eval_config = EvalConfig(methods=[spec], budgets=list(config.budgets), episodes=config.eval_episodes,
-                                 seed=config.seed, env=config.env, workers=config.workers, pictures=False)
-        rows.extend((key, row) for row in _evaluate_once(eval_config, eval_dir, progress))
-    return write_table1(rows, config, out)
+        rows.extend((key, row) for row in _evaluate_once(config.eval_config([spec]), eval_dir, progress))
+    return write_table(rows, config, out)
 
 
-def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path) -> Path:
-    """table1.md and table1.csv in the paper's layout (dataset blocks, then solvers).
+# (row attribute, scale, CSV column stem, what the table says it is) of each table's cells
+_TABLE_METRICS = {
+    "light": [("cov_trace", 1.0, "cov_trace", "Final Tr(P), mean ± std over {n} instances per budget (lower is better)")],
+    "fruit3d": [("detection_rate", 100.0, "detection_rate",
+                 "Fruit detection rate in % of the fruit voxels, mean ± std over {n} instances per budget "
+                 "(higher is better)"),
+                ("detection_rate_reference", 100.0, "detection_rate_of_n",
+                 "The same episodes in % of N, the sampled fruit count (the paper's denominator)")],
+}
+
+
+def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path) -> Path:
+    """table1.md and table1.csv in the paper's layout (dataset blocks, then solvers); for a
+    fruit3d config table2.md / .csv (dataset blocks; detection rate over the fruit voxels,
+    then the same table over N).
 
     A learned row with several training seeds pools the instances of all its models (mean ±
     std over them, as a single-seed cell) and adds the range of the per-seed means in
@@ -326,56 +376,69 @@ def write_table1(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path
     from offripp.eval.runner import mean_std
     from offripp.eval.tables import pool_seeds
 
-    # (block, row, budget) -> training seed (None: not a trained model) -> Tr(P) per instance
-    cells_by_seed: dict[tuple[str, str, float], dict[int | None, list[float]]] = {}
-    for key, row in rows:
-        parts = key.split("/")
-        block, name = parts[0], parts[1]
-        name, seed = config.split_run_name(name)
-        cells_by_seed.setdefault((block, name, row.budget), {}).setdefault(seed, []).append(row.cov_trace)
+    names = FRUIT3D_ROW_NAMES if config.task == "fruit3d" else ROW_NAMES
     budgets = list(config.budgets)
-    lines = ["| Model | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |",
-             "|---|" + "---|" * len(budgets)]
-    csv_rows = []
+    scale = (f"datasets of {config.dataset_episodes} episodes on the {config.fruit3d.lattice_size}^3 x 4 lattice"
+             if config.task == "fruit3d" else f"datasets of {config.dataset_episodes} episodes on "
+             f"{config.env.num_nodes}-node graphs")
+    parts_md: list[str] = []
+    csv_rows: list[dict[str, Any]] = []
+    for metric_index, (attribute, factor, column, title) in enumerate(_TABLE_METRICS[config.task]):
+        # (block, row, budget) -> training seed (None: not a trained model) -> values per instance
+        cells_by_seed: dict[tuple[str, str, float], dict[int | None, list[float]]] = {}
+        for key, row in rows:
+            block, name = key.split("/")[:2]
+            name, seed = config.split_run_name(name)
+            cells_by_seed.setdefault((block, name, row.budget), {}).setdefault(seed, []).append(
+                factor * float(getattr(row, attribute)))
+        lines = ["| Model | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |", "|---|" + "---|" * len(budgets)]
 
-    def add(block: str, name: str, label: str) -> None:
-        cells = []
-        for budget in budgets:
-            by_seed = cells_by_seed.get((block, name, float(budget)))
-            if not by_seed:
-                cells.append("-")
-                continue
-            trained = None not in by_seed
-            cell = pool_seeds({seed if trained else 0: traces for seed, traces in by_seed.items()})
-            seed_means = cell.seed_means if trained else {}
-            cells.append(cell.markdown())
-            csv_rows.append({"dataset": block, "model": label, "budget": budget, "mean_cov_trace": cell.mean,
-                             "std_cov_trace": cell.std, "instances": cell.instances, "seeds": len(seed_means) or "",
-                             "seed_means": cell.seed_means_text() if trained else "",
-                             "std_of_seed_means": mean_std(seed_means.values())[1] if seed_means else ""})
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        def add(block: str, name: str, label: str) -> None:
+            cells = []
+            for budget in budgets:
+                by_seed = cells_by_seed.get((block, name, float(budget)))
+                if not by_seed:
+                    cells.append("-")
+                    continue
+                trained = None not in by_seed
+                cell = pool_seeds({seed if trained else 0: values for seed, values in by_seed.items()})
+                seed_means = cell.seed_means if trained else {}
+                cells.append(cell.markdown())
+                if metric_index == 0:
+                    csv_rows.append({"dataset": block, "model": label, "budget": budget})
+                record = next(r for r in csv_rows if (r["dataset"], r["model"], r["budget"]) == (block, label, budget))
+                suffix = "" if metric_index == 0 else f"_{column}"  # the first metric's names predate the others
+                record.update({f"mean_{column}": cell.mean, f"std_{column}": cell.std, "instances": cell.instances,
+                               "seeds": len(seed_means) or "",
+                               f"seed_means{suffix}": cell.seed_means_text() if trained else "",
+                               f"std_of_seed_means{suffix}": mean_std(seed_means.values())[1] if seed_means else ""})
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
 
-    for behaviour in config.behaviours:
-        lines.append(f"| **{behaviour.capitalize()} dataset** |" + " |" * len(budgets))
-        add(behaviour, "behaviour", ROW_NAMES["behaviour"])
-        for algo in ("ppo-offline", "bc", "offripp"):
-            if algo in config.algos:
-                add(behaviour, algo, ROW_NAMES[algo])
-    lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
-    add("solver", "greedy", "Greedy Planning")
-    add("solver", "raor", f"RAOr ({config.raor})")
-    header = (f"Final Tr(P), mean ± std over {config.eval_episodes} instances per budget (lower is better); "
-              f"datasets of {config.dataset_episodes} episodes on {config.env.num_nodes}-node graphs.")
-    if len(config.seeds()) > 1:
-        header += (f" Learned rows pool {len(config.seeds())} training seeds ({', '.join(map(str, config.seeds()))}): "
-                   "mean ± std over all their instances, [lowest-highest per-seed mean].")
-    header += "\n\n"
-    (out / "table1.md").write_text(header + "\n".join(lines) + "\n")
-    _write_records(out / "table1.csv", csv_rows,
-                   ["dataset", "model", "budget", "mean_cov_trace", "std_cov_trace", "instances", "seeds",
-                    "seed_means", "std_of_seed_means"])
-    (out / "table1.json").write_text(json.dumps(csv_rows, indent=1))
-    return out / "table1.md"
+        for behaviour in config.behaviours:
+            lines.append(f"| **{behaviour.capitalize()} dataset** |" + " |" * len(budgets))
+            add(behaviour, "behaviour", names["behaviour"])
+            for algo in ("ppo-offline", "bc", "offripp"):
+                if algo in config.algos:
+                    add(behaviour, algo, names[algo])
+        if config.task == "light":
+            lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
+            add("solver", "greedy", "Greedy Planning")
+            add("solver", "raor", f"RAOr ({config.raor})")
+        header = title.format(n=config.eval_episodes) + (f"; {scale}." if metric_index == 0 else ".")
+        if len(config.seeds()) > 1 and metric_index == 0:
+            header += (f" Learned rows pool {len(config.seeds())} training seeds ({', '.join(map(str, config.seeds()))}): "
+                       "mean ± std over all their instances, [lowest-highest per-seed mean].")
+        parts_md.append(header + "\n\n" + "\n".join(lines) + "\n")
+    table = out / f"{config.table_name}.md"
+    table.write_text("\n".join(parts_md))
+    first, *others = [column for _, _, column, _ in _TABLE_METRICS[config.task]]
+    columns = ["dataset", "model", "budget", f"mean_{first}", f"std_{first}", "instances", "seeds", "seed_means",
+               "std_of_seed_means"]
+    for column in others:
+        columns += [f"mean_{column}", f"std_{column}", f"seed_means_{column}", f"std_of_seed_means_{column}"]
+    _write_records(table.with_suffix(".csv"), csv_rows, columns)
+    table.with_suffix(".json").write_text(json.dumps(csv_rows, indent=1))
+    return table
 
 
 # ----------------------------------------------------------------------------- planning time
