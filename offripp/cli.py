@@ -213,6 +213,16 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     fruit.add_argument("--repeats", type=int, default=2, help="timed passes, best taken (default 2)")
     fruit.add_argument("--json", action="store_true", help="print one JSON object")
     fruit.set_defaults(func=_cmd_bench_fruit3d)
+    fruit_data = bench.add_parser(
+        "fruit3d-data", help="fruit3d training batches: env replay vs the state cache",
+        description="Collect a few greedy fruit3d episodes, then time one pass of the training batches by "
+                    "replaying the env from the stored seeds and from the state cache (offripp dataset cache), "
+                    "side by side on one core; print both rates, the cache's size per state and the projection "
+                    "to an 18,500-episode dataset.")
+    fruit_data.add_argument("--episodes", type=int, default=8, help="greedy episodes (default 8)")
+    fruit_data.add_argument("--lattice-size", type=int, default=50, help="lattice points per axis (default 50)")
+    fruit_data.add_argument("--json", action="store_true", help="print one JSON object")
+    fruit_data.set_defaults(func=_cmd_bench_fruit3d_data)
 
 
 def _cmd_bench_fruit3d(args: argparse.Namespace) -> int:
@@ -221,6 +231,14 @@ def _cmd_bench_fruit3d(args: argparse.Namespace) -> int:
     result = run_fruit3d_bench(lattice_size=args.lattice_size, budget=args.budget, seed=args.seed,
                                steps=args.steps or None, repeats=args.repeats)
     print(json.dumps(result) if args.json else format_fruit3d_bench(result))
+    return 0
+
+
+def _cmd_bench_fruit3d_data(args: argparse.Namespace) -> int:
+    from offripp.bench.fruit3d_bench import format_fruit3d_data_bench, run_fruit3d_data_bench
+
+    result = run_fruit3d_data_bench(episodes=args.episodes, lattice_size=args.lattice_size)
+    print(json.dumps(result) if args.json else format_fruit3d_data_bench(result))
     return 0
 
 

@@ -299,7 +299,53 @@ def test_task_mismatches_are_refused(tiny, runs, tmp_path, capsys):
             make_planner(spec, task="light")
     with pytest.raises(UnsupportedTaskError):
         make_planner("raor", task="fruit3d")
-    assert "state cache is for light" in _cli_error(capsys, ["dataset", "cache", str(tiny), "--quiet"])
+
+
+# ----------------------------------------------------------------------------- state cache
+def test_state_cache_rebuilds_the_replayed_observations_exactly(tiny, tmp_path):
+    from offripp.data.cache import cache_path, fruit3d_cached_observations, load_fruit3d_cache
+    from offripp.data.sequences import dataset_sequences
+
+    data_dir = tmp_path / "data"
+    shutil.copytree(tiny, data_dir)
+    assert main(["dataset", "cache", str(data_dir), "--quiet"]) == 0
+    data = OfflineDataset(data_dir)
+    for entry in data.shards:
+        assert cache_path(data_dir, entry).is_file()
+        cache = load_fruit3d_cache(data_dir, entry, data.load_shard(entry))
+        for j, episode in enumerate(data.iter_episodes(shards=[entry["shard"]])):
+            assert_same_observations(episode.observations(), fruit3d_cached_observations(cache, j))
+    cached = list(dataset_sequences(data, 1, seed=3))
+    replayed = list(dataset_sequences(data, 1, seed=3, use_cache=False))
+    assert len(cached) == len(replayed) == 6
+    for a, b in zip(cached, replayed):
+        assert np.array_equal(a.actions, b.actions) and np.array_equal(a.rewards, b.rewards)
+        assert a.terminated == b.terminated
+        assert_same_observations(b.observations, a.observations)
+
+
+def test_a_damaged_or_foreign_state_cache_is_refused_naming_the_file(tiny, tmp_path):
+    from offripp.data.cache import build_cache, cache_path, load_fruit3d_cache
+
+    data_dir = tmp_path / "data"
+    shutil.copytree(tiny, data_dir)
+    data = OfflineDataset(data_dir)
+    build_cache(data, progress=False)
+    entry = data.shards[0]
+    path = cache_path(data_dir, entry)
+    arrays = data.load_shard(entry)
+    good = dict(np.load(path))
+    for change, message in ((lambda c: c.update(source_sha256=np.array("0" * 64)), "other data"),
+                            (lambda c: c.update(position_order=c["position_order"] + 20), "out of range"),
+                            (lambda c: c.update(gp_features=c["gp_features"][:-1]), "inconsistent")):
+        damaged = dict(good)
+        change(damaged)
+        np.savez(path, **damaged)
+        with pytest.raises(DatasetError, match=f"{path.name}.*{message}"):
+            load_fruit3d_cache(data_dir, entry, arrays)
+    path.write_bytes(path.read_bytes()[:100])  # truncated
+    with pytest.raises(DatasetError, match=f"{path.name}.*unreadable"):
+        next(iter(OfflineDataset(data_dir).iter_episode_batches(16)))
 
 
 def test_replay_tolerance_admits_rounding_not_changes():
@@ -313,3 +359,14 @@ def test_replay_tolerance_admits_rounding_not_changes():
     assert not replay_matches(value + 1e-6, value, "light")
     assert not replay_matches(value + 1e-3, value, "fruit3d")
     assert not replay_matches(250_000.0 * (1 + 1e-4), 250_000.0, "fruit3d")  # relative to the value
+
+
+def test_data_bench_times_replay_and_cache_over_the_same_transitions(capsys):
+    from offripp.bench.fruit3d_bench import run_fruit3d_data_bench
+
+    result = run_fruit3d_data_bench(episodes=2, lattice_size=8)
+    assert result["transitions"] >= 2 and result["episodes"] == 2
+    assert result["speedup"] == pytest.approx(result["cached_transitions_per_s"] / result["replay_transitions_per_s"])
+    assert 1000 < result["cache_bytes_per_state"] < 3000  # ~1.7 kB: the keys documented in offripp.data.cache
+    assert main(["bench", "fruit3d-data", "--episodes", "1", "--lattice-size", "6", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 1

@@ -153,3 +153,67 @@ def format_fruit3d_bench(result: dict[str, Any]) -> str:
         f"  full env.step, ours (sensor, belief, graph, obs):   {result['env_step_ms']:9.2f} ms/step",
         f"  max relative difference of T over the steps:        {result['max_rel_diff_trace']:9.2e}",
     ])
+
+
+# ----------------------------------------------------------------------------- dataset loading
+def run_fruit3d_data_bench(episodes: int = 8, lattice_size: int = 50, seed: int = 0) -> dict[str, Any]:
+    """Collect ``episodes`` greedy fruit3d episodes at budgets 7-9, then time one full pass of
+    the training batches (:meth:`~offripp.data.reader.OfflineDataset.iter_episode_batches`)
+    by replay (the verified env replay from the stored seeds) and from the state cache, on
+    one core, side by side; with the cache's build rate and size per state."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    import torch
+
+    from offripp.config import Fruit3DConfig
+    from offripp.data.cache import build_cache
+    from offripp.data.collect import CollectConfig, collect
+    from offripp.data.reader import OfflineDataset
+    from offripp.data.sequences import dataset_sequences, episode_batches
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    work = Path(tempfile.mkdtemp(prefix="offripp-bench-fruit3d-data-"))
+    try:
+        config = CollectConfig(task="fruit3d", behaviour="greedy", episodes=episodes, seed=seed, workers=1,
+                               episodes_per_shard=max(1, episodes // 2), fruit3d=Fruit3DConfig(lattice_size=lattice_size))
+        collect(config, work, progress=False)
+        dataset = OfflineDataset(work)
+
+        def one_pass(use_cache: bool) -> tuple[int, float]:
+            started = time.perf_counter()
+            count = sum(batch.num_transitions for batch in
+                        episode_batches(dataset_sequences(dataset, 0, seed, use_cache=use_cache), 256))
+            return count, time.perf_counter() - started
+
+        with _blas_limit(1):
+            transitions, replay_s = one_pass(False)
+            started = time.perf_counter()
+            cache = build_cache(dataset, progress=False)
+            build_s = time.perf_counter() - started
+            cached, cached_s = one_pass(True)
+    finally:
+        torch.set_num_threads(threads)
+        shutil.rmtree(work, ignore_errors=True)
+    assert cached == transitions
+    return {"lattice_size": lattice_size, "episodes": episodes, "transitions": transitions,
+            "replay_transitions_per_s": transitions / replay_s, "cached_transitions_per_s": transitions / cached_s,
+            "speedup": replay_s / cached_s, "cache_build_states_per_s": cache["states"] / build_s,
+            "cache_bytes_per_state": cache["bytes"] / cache["states"],
+            "paper_cache_gb": cache["bytes"] / episodes * 18500 / 1e9,
+            "paper_epoch_replay_hours": transitions / episodes * 18500 / (transitions / replay_s) / 3600,
+            "paper_epoch_cached_minutes": transitions / episodes * 18500 / (transitions / cached_s) / 60}
+
+
+def format_fruit3d_data_bench(result: dict[str, Any]) -> str:
+    return "\n".join([
+        f"fruit3d dataset loading, {result['episodes']} greedy episodes ({result['transitions']} transitions), "
+        f"lattice {result['lattice_size']}, one core, 256-transition episode batches:",
+        f"  replay : {result['replay_transitions_per_s']:.0f} transitions/s (the verified env replay)",
+        f"  cache  : {result['cached_transitions_per_s']:.0f} transitions/s ({result['speedup']:.1f}x), "
+        f"built at {result['cache_build_states_per_s']:.0f} states/s, {result['cache_bytes_per_state'] / 1e3:.2f} kB/state",
+        f"  18,500 episodes: cache {result['paper_cache_gb']:.2f} GB; one epoch's loading "
+        f"{result['paper_epoch_replay_hours']:.1f} h by replay, {result['paper_epoch_cached_minutes']:.1f} min cached",
+    ])

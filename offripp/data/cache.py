@@ -26,6 +26,26 @@ several times faster (``offripp bench collect`` measures both). The training ite
 a shard's cache when it exists and was built from that exact shard (same SHA-256); a cache
 built from other data, or a damaged cache file, is a :class:`DatasetError` naming the file,
 never silently wrong data. Delete ``DIR/cache`` to go back to rebuilding.
+
+Fruit3d datasets (one GP update over the lattice per replayed step: ~20-30 ms at lattice 50,
+~60 transitions/s per core) have a cache of their own keys, everything an observation holds:
+
+==================  ========  ==================================================================
+key                 dtype     shape / meaning
+==================  ========  ==================================================================
+source_sha256       str       () as above
+state_offsets       int64     (E+1,) as above
+positions           float32   (S, 20, 3) the action graph's positions (node_features[::4, :3])
+position_order      int8      (S, 20, 20) each position's positions by distance (the neighbour
+                              table is this order expanded to the 4 yaws, ``neighbors[::4, ::4] // 4``)
+current_node        int16     (S,) the current action-node
+gp_features         float32   (S, 80, 2) GP mean and std at the action-nodes
+budget_feature      float32   (S, 80) the budget feature
+action_mask         bool      (S, 80) the action mask
+==================  ========  ==================================================================
+
+about 1.7 kB per state (~1.1 GB for an 18,500-episode dataset); the observations rebuilt from
+it are bit-identical to the replay's (tested).
 """
 
 from __future__ import annotations
@@ -40,9 +60,12 @@ from tqdm.auto import tqdm
 
 from offripp.config import EnvConfig
 from offripp.data.format import DatasetError, atomic_write_bytes, load_shard
+from offripp.envs.fruit3d.graph import NUM_ACTION_NODES, NUM_POSITIONS, NUM_YAWS
 
 CACHE_DIR = "cache"
 CACHE_KEYS = ("source_sha256", "state_offsets", "gp_features", "budget_feature", "neighbor_slots", "action_mask")
+FRUIT3D_CACHE_KEYS = ("source_sha256", "state_offsets", "positions", "position_order", "current_node", "gp_features",
+                      "budget_feature", "action_mask")
 
 
 def cache_path(directory: str | Path, entry: dict[str, Any]) -> Path:
@@ -82,6 +105,10 @@ def build_shard_cache(directory: str, entry: dict[str, Any], env_config: dict[st
         "neighbor_slots": np.concatenate([p["neighbor_slots"] for p in pieces]).astype(np.int16),
         "action_mask": np.concatenate([p["action_mask"] for p in pieces]),
     }
+    return _write_cache(directory, entry, cache, states)
+
+
+def _write_cache(directory: str, entry: dict[str, Any], cache: dict[str, np.ndarray], states: int) -> dict[str, Any]:
     buffer = io.BytesIO()
     np.savez(buffer, **cache)
     path = cache_path(directory, entry)
@@ -90,20 +117,49 @@ def build_shard_cache(directory: str, entry: dict[str, Any], env_config: dict[st
     return {"shard": entry["shard"], "bytes": buffer.tell(), "states": states}
 
 
+def build_fruit3d_shard_cache(directory: str, entry: dict[str, Any], env_config: dict[str, Any]) -> dict[str, Any]:
+    """Replay fruit3d shard ``entry`` (every check of :func:`~offripp.data.fruit3d.replay_fruit3d`,
+    checksum verified) and write its state cache atomically; as :func:`build_shard_cache`."""
+    from offripp.config import Fruit3DConfig
+    from offripp.data.fruit3d import check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
+
+    config = Fruit3DConfig.from_dict(env_config)
+    shard_file = Path(directory) / entry["file"]
+    arrays = load_shard(Path(directory), entry, verify=True, task="fruit3d")
+    check_fruit3d_shard_shapes(arrays, shard_file)
+    observations: list[dict[str, Any]] = []
+    lengths = []
+    for episode in fruit3d_episodes_of_shard(arrays, config, str(shard_file)):
+        before = len(observations)
+        replay_fruit3d(episode, observations.append)
+        lengths.append(len(observations) - before)
+    features = np.stack([obs["node_features"] for obs in observations])
+    neighbors = np.stack([obs["neighbors"] for obs in observations])
+    cache = {
+        "source_sha256": np.array(entry["sha256"]),
+        "state_offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+        "positions": np.ascontiguousarray(features[:, ::NUM_YAWS, :3]),
+        "position_order": (neighbors[:, ::NUM_YAWS, ::NUM_YAWS] // NUM_YAWS).astype(np.int8),
+        "current_node": np.array([obs["current_node"] for obs in observations], np.int16),
+        "gp_features": np.ascontiguousarray(features[:, :, 4:]),
+        "budget_feature": np.stack([obs["budget_feature"][:, 0] for obs in observations]),
+        "action_mask": np.stack([obs["action_mask"] for obs in observations]).astype(np.bool_),
+    }
+    return _write_cache(directory, entry, cache, len(observations))
+
+
 def build_cache(dataset: Any, workers: int = 1, rebuild: bool = False, progress: bool = True) -> dict[str, Any]:
     """Write the state cache of every shard of ``dataset`` (an OfflineDataset) that has none
     (all of them with ``rebuild``); resumable: finished shard caches are kept. Returns
     {"shards": built now, "bytes": total cache size, "states": states cached now}."""
     from offripp.parallel import run_tasks
 
-    if getattr(dataset, "task", "light") != "light":
-        raise DatasetError(f"{dataset.directory}: the state cache is for light datasets; a {dataset.task} dataset "
-                           "is replayed from its seeds (no cache)")
+    build = build_fruit3d_shard_cache if getattr(dataset, "task", "light") == "fruit3d" else build_shard_cache
     todo = [entry for entry in dataset.shards if rebuild or not has_cache(dataset.directory, entry)]
     tasks = [(str(dataset.directory), entry, dataset.env_config.to_dict()) for entry in todo]
     states = 0
     with tqdm(total=len(tasks), desc="cache states", unit="shard", disable=not progress) as bar:
-        for result in run_tasks(build_shard_cache, tasks, workers):
+        for result in run_tasks(build, tasks, workers):
             states += result["states"]
             bar.update(1)
     total = sum(cache_path(dataset.directory, e).stat().st_size for e in dataset.shards
@@ -111,20 +167,66 @@ def build_cache(dataset: Any, workers: int = 1, rebuild: bool = False, progress:
     return {"shards": len(tasks), "bytes": total, "states": states}
 
 
-def load_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
-    """The state cache of shard ``entry`` (whose loaded ``arrays`` it must describe); raises
-    DatasetError naming the file if it is unreadable, built from other data or inconsistent."""
+def _read_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray],
+                keys: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray, str]:
+    """(the cache's arrays, the state offsets the shard implies, advice for errors); raises
+    DatasetError if the file is unreadable or built from other data."""
     path = cache_path(directory, entry)
     advice = f"delete it or rebuild it with `offripp dataset cache {Path(directory)} --rebuild`"
     try:
         with np.load(path, allow_pickle=False) as archive:
-            cache = {key: archive[key] for key in CACHE_KEYS}
+            cache = {key: archive[key] for key in keys}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
         raise DatasetError(f"{path}: unreadable state cache ({err}); {advice}") from None
     if str(cache["source_sha256"]) != entry["sha256"]:
         raise DatasetError(f"{path}: state cache built from other data than {entry['file']}; {advice}")
     lengths = np.diff(arrays["step_offsets"]) + 1
-    expected = np.concatenate([[0], np.cumsum(lengths)])
+    return cache, np.concatenate([[0], np.cumsum(lengths)]), advice
+
+
+def load_fruit3d_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The state cache of fruit3d shard ``entry``; as :func:`load_cache`."""
+    cache, expected, advice = _read_cache(directory, entry, arrays, FRUIT3D_CACHE_KEYS)
+    states = int(expected[-1])
+    shapes = {"positions": ((states, NUM_POSITIONS, 3), np.float32),
+              "position_order": ((states, NUM_POSITIONS, NUM_POSITIONS), np.int8),
+              "current_node": ((states,), np.int16), "gp_features": ((states, NUM_ACTION_NODES, 2), np.float32),
+              "budget_feature": ((states, NUM_ACTION_NODES), np.float32),
+              "action_mask": ((states, NUM_ACTION_NODES), np.bool_)}
+    if not np.array_equal(cache["state_offsets"], expected) or any(
+            cache[key].shape != shape or cache[key].dtype != dtype for key, (shape, dtype) in shapes.items()):
+        raise DatasetError(f"{cache_path(directory, entry)}: state cache inconsistent with {entry['file']}; {advice}")
+    if states and (cache["position_order"].min() < 0 or cache["position_order"].max() >= NUM_POSITIONS
+                   or cache["current_node"].min() < 0 or cache["current_node"].max() >= NUM_ACTION_NODES):
+        raise DatasetError(f"{cache_path(directory, entry)}: state cache has node indices out of range; {advice}")
+    return cache
+
+
+def fruit3d_cached_observations(cache: dict[str, np.ndarray], j: int) -> list[dict[str, Any]]:
+    """The observations s_0 ... s_T of episode ``j`` of a shard from its state cache: the keys,
+    dtypes and values of :class:`~offripp.envs.fruit3d.Fruit3DEnv`'s observations."""
+    r0, r1 = cache["state_offsets"][j], cache["state_offsets"][j + 1]
+    yaws = np.arange(NUM_YAWS)
+    observations = []
+    for r in range(r0, r1):
+        node_features = np.empty((NUM_ACTION_NODES, 6), np.float32)
+        node_features[:, :3] = np.repeat(cache["positions"][r], NUM_YAWS, axis=0)
+        node_features[:, 3] = np.tile(yaws, NUM_POSITIONS)
+        node_features[:, 4:] = cache["gp_features"][r]
+        order = cache["position_order"][r].astype(np.int64)
+        slot_rows = (NUM_YAWS * order[:, :, None] + yaws[None, None, :]).reshape(NUM_POSITIONS, -1)
+        observations.append({"node_features": node_features, "neighbors": np.repeat(slot_rows, NUM_YAWS, axis=0),
+                             "budget_feature": cache["budget_feature"][r][:, None].copy(),
+                             "current_node": int(cache["current_node"][r]),
+                             "action_mask": cache["action_mask"][r].astype(np.int8)})
+    return observations
+
+
+def load_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
+    """The state cache of shard ``entry`` (whose loaded ``arrays`` it must describe); raises
+    DatasetError naming the file if it is unreadable, built from other data or inconsistent."""
+    cache, expected, advice = _read_cache(directory, entry, arrays, CACHE_KEYS)
+    path = cache_path(directory, entry)
     states = int(expected[-1])
     nodes = int(np.diff(arrays["node_offsets"]).max())
     if (not np.array_equal(cache["state_offsets"], expected)

@@ -50,9 +50,9 @@ for any ``workers``). A shard with a state cache (:mod:`offripp.data.cache`, wri
 Fruit3d datasets (``OfflineDataset.task == "fruit3d"``): episodes are
 :class:`~offripp.data.fruit3d.Fruit3DEpisodeData`, rebuilt (and verified) by replaying
 ``Fruit3DEnv`` from the stored seed and actions (:mod:`offripp.data.fruit3d`);
-:meth:`OfflineDataset.iter_episode_batches` and the offline trainers work on them, the
-flat transition batches (:meth:`OfflineDataset.iter_transitions`) and the state cache are
-light-only.
+:meth:`OfflineDataset.iter_episode_batches` and the offline trainers work on them (from the
+shard's state cache when it has one, :mod:`offripp.data.cache`); the flat transition
+batches (:meth:`OfflineDataset.iter_transitions`) are light-only.
 """
 
 from __future__ import annotations

@@ -145,7 +145,7 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
     the same either way.
 
     Fruit3d datasets: the observations are replayed (and verified) from each episode's seed
-    and actions; there is no state cache.
+    and actions, or come from the shard's state cache (its fruit3d keys) as for light.
 
     ``use_cache``: observations of a shard with a state cache (:mod:`offripp.data.cache`)
     come from the cache when None (default) or True (then a missing cache is an error), by
@@ -181,14 +181,17 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
 def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Generator, shuffle: bool,
                       lazy: bool) -> Iterator[EpisodeSequence]:
     """The episodes of one shard from its state cache, in the same order as the replay path."""
-    from offripp.data.cache import load_cache
+    from offripp.data.cache import fruit3d_cached_observations, load_cache, load_fruit3d_cache
 
     arrays = dataset.load_shard(entry)
-    cache = load_cache(dataset.directory, entry, arrays, dataset.env_config.k)
+    fruit3d = getattr(dataset, "task", "light") == "fruit3d"
+    cache = (load_fruit3d_cache(dataset.directory, entry, arrays) if fruit3d
+             else load_cache(dataset.directory, entry, arrays, dataset.env_config.k))
     count = len(arrays["episode_index"])
     order = rng.permutation(count) if shuffle else range(count)
     for j in order:
-        rebuild = functools.partial(_cached_observations, arrays, cache, int(j), dataset.env_config.k)
+        rebuild = (functools.partial(fruit3d_cached_observations, cache, int(j)) if fruit3d
+                   else functools.partial(_cached_observations, arrays, cache, int(j), dataset.env_config.k))
         s0, s1 = arrays["step_offsets"][j], arrays["step_offsets"][j + 1]
         yield EpisodeSequence(rebuild if lazy else rebuild(), arrays["action"][s0:s1].astype(np.int64),
                               arrays["reward"][s0:s1].copy(), bool(arrays["terminated"][j]))
