@@ -8,7 +8,7 @@ Sub-commands:
   dataset    info, validate, cache or export-minari an offline dataset
   train      train a policy: online PPO (resumable with --resume RUN) or offline from a dataset
   plot       learning curve of a training run
-  reproduce  Table I (datasets, offline training, one evaluation), planning time, dataset size; resumable
+  reproduce  Tables I and II (datasets, offline training, one evaluation), planning time, dataset size; resumable
   sweep      OffRIPP threshold sweep: tau x rule on one dataset, one evaluation
   bench      speed benchmarks against straightforward reference implementations
 """

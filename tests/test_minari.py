@@ -169,3 +169,36 @@ def test_missing_minari_is_a_clear_error(monkeypatch, offripp_dataset, tmp_path)
     monkeypatch.setattr(builtins, "__import__", no_minari)
     with pytest.raises(RuntimeError, match=r"pip install 'offripp\[minari\]'"):
         export_minari(offripp_dataset[0], "offripp/x-v0", minari_root=tmp_path)
+
+
+def test_fruit3d_export_round_trip_and_recovered_env_replays_it(tmp_path, monkeypatch):
+    """A fruit3d dataset exports with the verified replay's observations; the recovered env,
+    reset with an episode's metadata seed and fed its actions, plays the same episode."""
+    _need_backend("hdf5")
+    from offripp.config import Fruit3DConfig
+    from offripp.data.reader import OfflineDataset
+
+    directory = tmp_path / "fruit3d"
+    collect(CollectConfig(task="fruit3d", behaviour="random", episodes=2, episodes_per_shard=2, workers=1,
+                          fruit3d=Fruit3DConfig(lattice_size=6, budget_range=(1.0, 1.5))), directory, progress=False)
+    root = tmp_path / "minari"
+    export_minari(directory, "offripp/fruit3d-random-test-v0", minari_root=root)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    dataset = minari.load_dataset("offripp/fruit3d-random-test-v0")
+    assert dataset.total_episodes == 2 and "3D fruit identification" in dataset.storage.metadata["description"]
+    stored = list(OfflineDataset(directory).iter_episodes())
+    env = dataset.recover_environment()
+    for episode, meta, source in zip(dataset.iterate_episodes(), dataset.storage.get_episode_metadata(range(2)),
+                                     stored):
+        replayed = source.observations()
+        np.testing.assert_array_equal(episode.actions, source.action)
+        np.testing.assert_array_equal(episode.rewards, source.reward)
+        for key in ("node_features", "neighbors", "budget_feature", "action_mask"):
+            np.testing.assert_array_equal(episode.observations[key], np.stack([o[key] for o in replayed]))
+        assert episode.infos["behaviour_probs"].shape == (len(source) + 1, 80)
+        assert meta["final_detection_rate"] == source.final_detection_rate and meta["seed"] == source.seed
+        obs, _ = env.reset(seed=int(meta["seed"]))
+        np.testing.assert_array_equal(obs["node_features"], episode.observations["node_features"][0])
+        for t, action in enumerate(episode.actions):
+            obs, reward, *_ = env.step(int(action))
+            assert reward == pytest.approx(float(episode.rewards[t]), rel=1e-6, abs=1e-9)

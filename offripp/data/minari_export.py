@@ -43,6 +43,16 @@ a hidden staging folder of the root and moved into place when complete, so a fai
 interrupted export leaves no partial dataset (and ``overwrite=True`` keeps the old one
 until the new one is complete).
 
+Fruit3d datasets export the same way, with ``gymnasium.make("offripp/Fruit3D-v0", **Fruit3DConfig
+kwargs of the collection)`` as the env: observations ``node_features`` (80, 6) float32,
+``neighbors`` (80, 80) int64, ``budget_feature`` (80, 1) float32, ``current_node`` int64,
+``action_mask`` (80,) int8, rebuilt by the verified replay from the stored seed and actions
+(:mod:`offripp.data.fruit3d`); infos ``behaviour_probs`` (T + 1, 80) only (no measurement
+counts); episode metadata ``seed`` = the env's reset seed (``recover_environment().reset(seed=seed)``
+replays the episode's world and budget), ``offripp_episode``, ``budget``, ``has_probs``,
+``final_detection_rate``, ``final_cov_trace``, ``final_remaining_budget``. ~52 kB per step
+uncompressed (the neighbour table), against ~160 B in the offripp shard.
+
 Size: Minari stores the full observation of every step, which repeats the (n, k) int64
 neighbour table and the (n, 32) encoding, so an export is far larger than the offripp
 shards. Measured on 10 greedy episodes (839 steps) at the paper's setting (402 nodes,
@@ -66,6 +76,7 @@ from offripp import __version__
 
 MINARI_MISSING = "Minari is not installed: pip install 'offripp[minari]' (or pip install 'minari[hdf5]')"
 LIGHT_INTENSITY_ID = "offripp/LightIntensity-v0"
+FRUIT3D_ID = "offripp/Fruit3D-v0"
 
 
 def _import_minari():
@@ -111,9 +122,10 @@ def _buffer(episode, observations: list[dict[str, Any]], include_infos: bool, k:
         probs = np.zeros((steps + 1, k), dtype=np.float32)
         if episode.has_probs:
             probs[:steps] = episode.behaviour_probs
-        # 1-D infos as lists: Minari 0.5.4's arrow/parquet reader cannot decode 1-D arrays.
-        infos = {"behaviour_probs": probs,
-                 "num_measurements": np.asarray(episode.measurement_offsets, dtype=np.int64).tolist()}
+        infos = {"behaviour_probs": probs}
+        if hasattr(episode, "measurement_offsets"):  # light only
+            # 1-D infos as lists: Minari 0.5.4's arrow/parquet reader cannot decode 1-D arrays.
+            infos["num_measurements"] = np.asarray(episode.measurement_offsets, dtype=np.int64).tolist()
     return EpisodeBuffer(seed=int(episode.seed), observations=obs,
                          actions=np.asarray(episode.action, dtype=np.int64),
                          rewards=np.asarray(episode.reward, dtype=np.float64),
@@ -121,9 +133,11 @@ def _buffer(episode, observations: list[dict[str, Any]], include_infos: bool, k:
 
 
 def _episode_metadata(episode) -> dict[str, Any]:
+    quality = ({"final_detection_rate": float(episode.final_detection_rate)} if hasattr(episode, "final_detection_rate")
+               else {"final_rmse": float(episode.final_rmse)})
     return {"offripp_episode": int(episode.index), "budget": float(episode.budget),
             "has_probs": bool(episode.has_probs), "final_cov_trace": float(episode.final_cov_trace),
-            "final_rmse": float(episode.final_rmse), "final_remaining_budget": float(episode.remaining_budget)}
+            **quality, "final_remaining_budget": float(episode.remaining_budget)}
 
 
 # ----------------------------------------------------------------------------- export
@@ -144,7 +158,7 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
         include_pos_encoding: keep ``pos_encoding`` in the observations (constant within an
             episode, ~40% of the uncompressed size); False also records
             ``include_pos_encoding=False`` in the env spec, so the recovered env's
-            observations match the dataset's.
+            observations match the dataset's. Light only (fruit3d observations have none).
         overwrite: replace an existing Minari dataset with the same id (else ValueError).
 
     Returns:
@@ -162,12 +176,10 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
     from minari.namespace import create_namespace, list_local_namespaces
     from minari.storage import get_dataset_path
 
-    import offripp.envs  # noqa: F401  (registers offripp/LightIntensity-v0)
-    from offripp.data.reader import DatasetError, OfflineDataset
+    import offripp.envs  # noqa: F401  (registers offripp/LightIntensity-v0 and offripp/Fruit3D-v0)
+    from offripp.data.reader import OfflineDataset
 
     data = OfflineDataset(directory)  # DatasetError if missing, incomplete or inconsistent
-    if data.task != "light":
-        raise DatasetError(f"{directory}: Minari export is implemented for light datasets, this is a {data.task} one")
     parse_dataset_id(dataset_id)  # ValueError on a malformed id, before any work
     with _datasets_path(minari_root):
         root = Path(get_dataset_path())
@@ -178,8 +190,8 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
     # Minari skips hidden folders, so a staging root inside the root is invisible to it and
     # on the same file system (the final move is a rename).
     staging = Path(tempfile.mkdtemp(prefix=".offripp-export-", dir=root))
-    env = gym.make(LIGHT_INTENSITY_ID, **data.env_config.env_kwargs(),
-                   include_pos_encoding=bool(include_pos_encoding))
+    env = (gym.make(FRUIT3D_ID, **data.env_config.env_kwargs()) if data.task == "fruit3d" else
+           gym.make(LIGHT_INTENSITY_ID, **data.env_config.env_kwargs(), include_pos_encoding=bool(include_pos_encoding)))
     try:
         with _datasets_path(staging):
             _write(minari, env, data, dataset_id, data_format, include_infos)
@@ -205,12 +217,18 @@ def _write(minari, env, data, dataset_id: str, data_format: str, include_infos: 
     from offripp.data.format import DatasetError
 
     env_config = data.env_config
-    n, k = env_config.num_nodes + 2, env_config.k
+    fruit3d = data.task == "fruit3d"
+    k = int(env.action_space.n)
     include_pos = "pos_encoding" in env.observation_space.spaces
     metadatas: list[dict[str, Any]] = []
 
     def buffers():
         for episode in data.iter_episodes():  # one shard in memory at a time
+            if fruit3d:
+                metadatas.append(_episode_metadata(episode))
+                yield _buffer(episode, episode.observations(), include_infos, k)  # the verified replay
+                continue
+            n = env_config.num_nodes + 2
             if episode.num_nodes != n:
                 raise DatasetError(f"{episode.where()}: {episode.num_nodes} nodes, the dataset's env has {n}")
             observations = episode.observations(verify_encoding=include_pos)
@@ -221,13 +239,16 @@ def _write(minari, env, data, dataset_id: str, data_format: str, include_infos: 
             yield _buffer(episode, observations, include_infos, k)
 
     manifest = data.manifest
+    setting = (f"3D fruit identification on the {env_config.lattice_size}^3 x 4 pose lattice, {env_config.layout} "
+               f"layout, 80 action-nodes" if fruit3d else
+               f"light intensity, {env_config.num_nodes} PRM nodes + start and destination, k = {k}")
     description = (
-        f"offripp light-intensity informative path planning dataset exported from {data.directory.resolve()}: "
+        f"offripp informative path planning dataset exported from {data.directory.resolve()}: "
         f"{data.num_episodes} episodes, {data.num_transitions} transitions of behaviour {data.behaviour!r} "
-        f"(collection seed {data.config.seed}); {env_config.num_nodes} PRM nodes + start and destination, "
-        f"k = {k}, budgets {tuple(env_config.budget_range)}; {manifest.get('created_by', 'offripp')}. "
-        "Observations are the env's Dict observations rebuilt by exact replay; the episode metadata "
-        "'seed' reproduces the instance with recover_environment().reset(seed=seed)."
+        f"(collection seed {data.config.seed}); {setting}, budgets {tuple(env_config.budget_range)}; "
+        f"{manifest.get('created_by', 'offripp')}. Observations are the env's Dict observations rebuilt by "
+        "exact replay; the episode metadata 'seed' reproduces the instance with "
+        "recover_environment().reset(seed=seed)."
     )
     with warnings.catch_warnings():
         # Minari warns about every unset optional field (email, permalink, ...).
