@@ -30,4 +30,5 @@ run policy --threads 1
 run collect --episodes 100 --network-episodes 32 --workers 2
 run train --threads 1
 run fruit3d --steps 0 --repeats 1
+run fruit3d-data --episodes 8
 echo "all results in $OUT"

@@ -310,6 +310,7 @@ def test_state_cache_rebuilds_the_replayed_observations_exactly(tiny, tmp_path):
     shutil.copytree(tiny, data_dir)
     assert main(["dataset", "cache", str(data_dir), "--quiet"]) == 0
     data = OfflineDataset(data_dir)
+    assert dataset_info(data_dir)["cached_shards"] == 2 and validate_dataset(data_dir) == []
     for entry in data.shards:
         assert cache_path(data_dir, entry).is_file()
         cache = load_fruit3d_cache(data_dir, entry, data.load_shard(entry))
@@ -346,6 +347,7 @@ def test_a_damaged_or_foreign_state_cache_is_refused_naming_the_file(tiny, tmp_p
     path.write_bytes(path.read_bytes()[:100])  # truncated
     with pytest.raises(DatasetError, match=f"{path.name}.*unreadable"):
         next(iter(OfflineDataset(data_dir).iter_episode_batches(16)))
+    assert any(path.name in problem for problem in validate_dataset(data_dir))
 
 
 def test_replay_tolerance_admits_rounding_not_changes():

@@ -741,8 +741,7 @@ def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
     env = data.env_config
     from offripp.data.cache import cache_path
 
-    cached = [] if fruit3d else [cache_path(data.directory, entry) for entry in data.shards]
-    cached = [path for path in cached if path.is_file()]
+    cached = [path for path in (cache_path(data.directory, entry) for entry in data.shards) if path.is_file()]
     if fruit3d:
         task_info = {"lattice_size": env.lattice_size, "layout": env.layout,
                      "final_detection_rate": _stats(joined[metric])}
@@ -828,7 +827,7 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
     every listed shard exists with the manifest's size and SHA-256 and a consistent structure,
     that any state cache (:mod:`offripp.data.cache`) is readable and matches its shard, and that there are no shard files the manifest does not list. ``replay=True`` also replays
     every episode against its instance (slow: a full rebuild; fruit3d: from its seed)."""
-    from offripp.data.cache import has_cache, load_cache
+    from offripp.data.cache import has_cache, load_cache, load_fruit3d_cache
 
     directory = Path(directory)
     problems: list[str] = []
@@ -872,8 +871,11 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
         try:
             arrays = load_shard(directory, entry, verify=True, task=task)
             _check_shapes(arrays, task, config, path)
-            if task == "light" and has_cache(directory, entry):
-                load_cache(directory, entry, arrays, config.env.k)
+            if has_cache(directory, entry):
+                if task == "fruit3d":
+                    load_fruit3d_cache(directory, entry, arrays)
+                else:
+                    load_cache(directory, entry, arrays, config.env.k)
             if replay and task == "fruit3d":
                 for episode in fruit3d_episodes_of_shard(arrays, config.fruit3d, str(path)):
                     replay_fruit3d(episode, lambda obs: None)
