@@ -299,6 +299,12 @@ def test_task_mismatches_are_refused(tiny, runs, tmp_path, capsys):
             make_planner(spec, task="light")
     with pytest.raises(UnsupportedTaskError):
         make_planner("raor", task="fruit3d")
+    from offripp.eval.reproduce import reproduce_datasize, sweep_tau
+
+    with pytest.raises(ConfigError, match="tau sweep is implemented for light"):
+        sweep_tau(tiny, [0.3], ["absolute"], tmp_path / "sweep", progress=False)
+    with pytest.raises(ConfigError, match="dataset-size study is implemented for light"):
+        reproduce_datasize(tiny, [2], tmp_path / "size", progress=False)
 
 
 # ----------------------------------------------------------------------------- state cache

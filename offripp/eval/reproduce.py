@@ -500,6 +500,7 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
     seeds = sorted(set(seeds)) if seeds else [config.seed]
     out = Path(out)
     dataset = OfflineDataset(dataset_dir)
+    _require_light(dataset, "the dataset-size study")
     env = dataset.config.env
     models = []  # (size, seed, method spec)
     for size in sorted(set(sizes)):
@@ -545,6 +546,14 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
     return png
 
 
+def _require_light(dataset: Any, what: str) -> None:
+    """The paper's dataset-size figure and our tau sweep are light-task studies (final Tr(P),
+    RAOr as the line): a fruit3d dataset gets a clear error instead of a light evaluation."""
+    if dataset.task != "light":
+        raise ConfigError(f"{dataset.directory} is a {dataset.task} dataset; {what} is implemented for light "
+                          "datasets (train and evaluate fruit3d runs with offripp train / evaluate --task fruit3d)")
+
+
 def _first(iterable, count: int):
     for i, item in enumerate(iterable):
         if i >= count:
@@ -572,6 +581,7 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
     out = Path(out)
     dataset_dir = Path(dataset_dir)
     dataset = OfflineDataset(dataset_dir)
+    _require_light(dataset, "the tau sweep")
     runs: dict[tuple[str, float], dict[int, Path]] = {}
     trainings = []
     for rule in rules:
