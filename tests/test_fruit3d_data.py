@@ -317,6 +317,7 @@ def test_state_cache_rebuilds_the_replayed_observations_exactly(tiny, tmp_path):
     assert main(["dataset", "cache", str(data_dir), "--quiet"]) == 0
     data = OfflineDataset(data_dir)
     assert dataset_info(data_dir)["cached_shards"] == 2 and validate_dataset(data_dir) == []
+    assert "state cache   2 of 2 shards" in format_dataset_info(dataset_info(data_dir))
     for entry in data.shards:
         assert cache_path(data_dir, entry).is_file()
         cache = load_fruit3d_cache(data_dir, entry, data.load_shard(entry))

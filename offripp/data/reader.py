@@ -796,16 +796,14 @@ def format_dataset_info(info: dict[str, Any]) -> str:
         f"size          {_bytes(info['bytes_on_disk'])} on disk, {_bytes(info['bytes_per_episode'])} per episode, "
         f"{_bytes(info['bytes_per_transition'])} per transition",
     ]
+    lines.append(f"state cache   {info['cached_shards']} of {info['shards']} shards, {_bytes(info['cache_bytes'])}"
+                 + ("" if info["cached_shards"] else " (none: training replays; `offripp dataset cache DIR` writes it)"))
     if fruit3d:
         lines.append(f"env           fruit3d, lattice {info['lattice_size']}^3 x 4, layout {info['layout']}, "
-                     f"budgets {tuple(info['budget_range'])}, seed {info['seed']} (observations replayed from seeds)")
+                     f"budgets {tuple(info['budget_range'])}, seed {info['seed']} (the env replays from seeds)")
     else:
-        lines += [
-            f"state cache   {info['cached_shards']} of {info['shards']} shards, {_bytes(info['cache_bytes'])}"
-            + ("" if info["cached_shards"] else " (none: training replays; `offripp dataset cache DIR` writes it)"),
-            f"env           {info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
-            f"noise std {info['measurement_noise_std']}, seed {info['seed']}",
-        ]
+        lines.append(f"env           {info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
+                     f"noise std {info['measurement_noise_std']}, seed {info['seed']}")
     lines += [
         f"budget        {stat('budget')}",
         f"length        {stat('length', 1)} steps",
