@@ -136,16 +136,21 @@ def test_cli_collect_and_presets(tmp_path, capsys):
         collect(TINY.replace(behaviour="raor"), tmp_path / "raor", progress=False)
 
 
-@pytest.mark.parametrize("behaviour, weights_file", [("medium", "ppo-ep000384.pt"), ("expert", "ppo-ep001440.pt")])
-def test_expert_and_medium_are_the_shipped_fruit3d_snapshots_sampling(behaviour, weights_file, tmp_path):
+@pytest.mark.parametrize("behaviour, weights_files", [
+    ("medium", ("ppo-ep000288.pt", "ppo-ep000384.pt", "ppo-ep000480.pt")), ("expert", ("ppo-ep001440.pt",))])
+def test_expert_and_medium_are_the_shipped_fruit3d_snapshots_sampling(behaviour, weights_files, tmp_path):
     import hashlib
 
-    from offripp.data.collect import FRUIT3D_MODELS_DIR
+    from offripp.data.collect import FRUIT3D_MODELS_DIR, resolve_behaviour
 
     out = tmp_path / behaviour
     collect(TINY.replace(behaviour=behaviour, episodes=2, episodes_per_shard=2), out, progress=False)
-    digest = hashlib.sha256((FRUIT3D_MODELS_DIR / weights_file).read_bytes()).hexdigest()
-    assert read_manifest(out)["behaviour_weights"] == {weights_file: digest}
+    digests = {name: hashlib.sha256((FRUIT3D_MODELS_DIR / name).read_bytes()).hexdigest() for name in weights_files}
+    assert read_manifest(out)["behaviour_weights"] == digests
+    # episode e plays checkpoint e mod (number of checkpoints), sampling
+    for e in range(4):
+        expected = FRUIT3D_MODELS_DIR / weights_files[e % len(weights_files)]
+        assert resolve_behaviour(behaviour, e, "fruit3d") == f"catnipp:path={expected},mode=sample"
     episodes = list(OfflineDataset(out).iter_episodes())
     assert all(e.has_probs for e in episodes)
     # sampled: every action has positive probability, and not every one is the arg-max

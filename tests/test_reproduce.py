@@ -3,6 +3,7 @@ every artifact is written, a rerun reuses them (resumable), and the table has th
 
 import csv
 import time
+from pathlib import Path
 
 import pytest
 
@@ -304,8 +305,11 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
                    and float(r["budget"]) == budget)
         expected = [100 * r.detection_rate for r in greedy if r.budget == budget]
         assert float(row["mean_detection_rate"]) == pytest.approx(sum(expected) / len(expected))
-    digest = hashlib.sha256((FRUIT3D_MODELS_DIR / "ppo-ep000384.pt").read_bytes()).hexdigest()
-    assert read_manifest(out / "datasets" / "medium")["behaviour_weights"] == {"ppo-ep000384.pt": digest}
+    medium = ("ppo-ep000288.pt", "ppo-ep000384.pt", "ppo-ep000480.pt")
+    assert read_manifest(out / "datasets" / "medium")["behaviour_weights"] == {
+        name: hashlib.sha256((FRUIT3D_MODELS_DIR / name).read_bytes()).hexdigest() for name in medium}
+    assert sorted(p.name for p in (out / "eval").iterdir() if p.name.startswith("medium__behaviour")) == [
+        f"medium__behaviour__{Path(name).stem}" for name in medium]  # the medium row pools its checkpoints
     saved = out / "reproduce_config.json"
     assert main(["reproduce", "table1", "--config", str(saved), "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert "run it with 'offripp reproduce table2'" in capsys.readouterr().err

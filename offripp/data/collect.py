@@ -18,8 +18,8 @@ episode e is ``Fruit3DEnv.reset(seed=episode_seed(seed, e))`` played by the beha
 shard stores the seed and the actions (the env is deterministic given both; see
 :mod:`offripp.data.format`). Behaviours: the method specs that support fruit3d (``greedy``,
 ``random``, ``catnipp:PATH`` of a fruit3d network, ``module:Class``), plus ``expert`` and
-``medium``: the shipped fruit3d PPO snapshots (1,440 and 384 episodes) sampling their
-actions (:data:`FRUIT3D_BEHAVIOURS`); every episode is
+``medium``: the shipped fruit3d PPO snapshots (1,440 episodes; 288, 384 and 480 in turn)
+sampling their actions (:data:`FRUIT3D_BEHAVIOURS`); every episode is
 played on its own, also for networks: a lock-step shard would hold one lattice GP per
 episode (~100-200 MB each at lattice 50). A planner's ``last_action_probs`` (the catnipp
 planner sets it) is recorded as for light.
@@ -50,9 +50,10 @@ from offripp.planners import make_planner, validate_method, weights_digests
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "light"
 FRUIT3D_MODELS_DIR = MODELS_DIR.parent / "fruit3d"
 # The fruit3d behaviours (models/fruit3d/README.md): snapshots of one PPO run, played sampling
-# as the reference tests them; the "medium" is from the paper's 256-512-episode window (its
-# arg-max mostly turns on the spot: 18% detection, below random moves).
-FRUIT3D_BEHAVIOURS = {"expert": "ppo-ep001440.pt", "medium": "ppo-ep000384.pt"}
+# as the reference tests them; "medium" takes the paper's 256-512-episode window in turn, one
+# checkpoint per episode as on light (their arg-max mostly turns on the spot).
+FRUIT3D_BEHAVIOURS = {"expert": ("ppo-ep001440.pt",),
+                      "medium": ("ppo-ep000288.pt", "ppo-ep000384.pt", "ppo-ep000480.pt")}
 
 
 @dataclass
@@ -147,7 +148,8 @@ def resolve_behaviour(spec: str, episode: int, task: str = "light") -> str:
     """Method spec used for ``episode`` (expands 'expert' and 'medium': on light the shipped
     expert and the medium checkpoints in turn, on fruit3d the shipped snapshots, sampling)."""
     if task == "fruit3d" and spec in FRUIT3D_BEHAVIOURS:
-        path = FRUIT3D_MODELS_DIR / FRUIT3D_BEHAVIOURS[spec]
+        files = FRUIT3D_BEHAVIOURS[spec]
+        path = FRUIT3D_MODELS_DIR / files[episode % len(files)]
         if not path.exists():
             raise ConfigError(f"the fruit3d {spec} policy {path} is not shipped")
         return f"catnipp:path={path},mode=sample"
@@ -169,9 +171,17 @@ def behaviour_weights(spec: str, task: str = "light") -> dict[str, str]:
     The manifest keeps it so that resuming or reusing a dataset after the weights behind a
     name changed (a new shipped expert, a retrained run) is refused instead of silently
     mixing two policies in one dataset."""
-    specs = ([f"catnipp:{path}" for path in medium_checkpoints()] if spec == "medium" and task == "light"
-             else [resolve_behaviour(spec, 0, task)])
-    return {name: digest for one in specs for name, digest in weights_digests(one).items()}
+    return {name: digest for one in behaviour_specs(spec, task) for name, digest in weights_digests(one).items()}
+
+
+def behaviour_specs(spec: str, task: str = "light") -> list[str]:
+    """Every method spec the behaviour ``spec`` plays (the checkpoints a "medium" takes in
+    turn; one spec otherwise)."""
+    if spec == "medium" and task == "light":
+        return [f"catnipp:{path}" for path in medium_checkpoints()]
+    if task == "fruit3d" and spec in FRUIT3D_BEHAVIOURS:
+        return [resolve_behaviour(spec, e, task) for e in range(len(FRUIT3D_BEHAVIOURS[spec]))]
+    return [resolve_behaviour(spec, 0, task)]
 
 
 # ----------------------------------------------------------------------------- one shard

@@ -310,7 +310,8 @@ def _method_spec(algo: str, run_dir: Path) -> str:
 def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
     """Run (or resume) the whole Table I pipeline (Table II for a fruit3d config); returns the
     path of table1.md (table2.md)."""
-    from offripp.data.collect import CollectConfig, collect, resolve_behaviour
+    from offripp.data.collect import CollectConfig, behaviour_specs, collect, resolve_behaviour
+    from offripp.planners import weights_path
 
     config.validate()
     out = Path(out)
@@ -335,14 +336,13 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
                 methods[f"{behaviour}/{name}"] = _method_spec(algo, run_dir)
     _train_all(trainings, config.workers, progress)
     for behaviour in config.behaviours:
-        if behaviour == "medium" and config.task == "light":
-            # The medium behaviour mixes checkpoints: its row pools each of them on the instances.
-            from offripp.data.collect import medium_checkpoints
-
-            for path in medium_checkpoints():
-                methods[f"medium/behaviour/{path.stem}"] = f"catnipp:{path}"
+        specs = behaviour_specs(behaviour, config.task)
+        if len(specs) > 1:
+            # A medium behaviour mixes checkpoints: its row pools each of them on the instances.
+            for spec in specs:
+                methods[f"{behaviour}/behaviour/{weights_path(spec).stem}"] = spec
         else:
-            methods[f"{behaviour}/behaviour"] = resolve_behaviour(behaviour, 0, config.task)
+            methods[f"{behaviour}/behaviour"] = specs[0]
     if config.task == "light":  # the paper's Table II has no solver rows
         methods["solver/greedy"] = "greedy"
         methods["solver/raor"] = config.raor
