@@ -222,9 +222,13 @@ def fruit3d_cached_observations(cache: dict[str, np.ndarray], j: int) -> list[di
     return observations
 
 
-def load_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
-    """The state cache of shard ``entry`` (whose loaded ``arrays`` it must describe); raises
-    DatasetError naming the file if it is unreadable, built from other data or inconsistent."""
+def load_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray], k: int | None = None,
+               task: str = "light") -> dict[str, np.ndarray]:
+    """The state cache of shard ``entry`` (whose loaded ``arrays`` it must describe) of a
+    ``task`` dataset (light needs its ``k``); raises DatasetError naming the file if it is
+    unreadable, built from other data or inconsistent."""
+    if task == "fruit3d":
+        return load_fruit3d_cache(directory, entry, arrays)
     cache, expected, advice = _read_cache(directory, entry, arrays, CACHE_KEYS)
     path = cache_path(directory, entry)
     states = int(expected[-1])

@@ -825,7 +825,7 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
     every listed shard exists with the manifest's size and SHA-256 and a consistent structure,
     that any state cache (:mod:`offripp.data.cache`) is readable and matches its shard, and that there are no shard files the manifest does not list. ``replay=True`` also replays
     every episode against its instance (slow: a full rebuild; fruit3d: from its seed)."""
-    from offripp.data.cache import has_cache, load_cache, load_fruit3d_cache
+    from offripp.data.cache import has_cache, load_cache
 
     directory = Path(directory)
     problems: list[str] = []
@@ -870,10 +870,7 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
             arrays = load_shard(directory, entry, verify=True, task=task)
             _check_shapes(arrays, task, config, path)
             if has_cache(directory, entry):
-                if task == "fruit3d":
-                    load_fruit3d_cache(directory, entry, arrays)
-                else:
-                    load_cache(directory, entry, arrays, config.env.k)
+                load_cache(directory, entry, arrays, config.env.k, task=task)
             if replay and task == "fruit3d":
                 for episode in fruit3d_episodes_of_shard(arrays, config.fruit3d, str(path)):
                     replay_fruit3d(episode, lambda obs: None)

@@ -181,12 +181,12 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
 def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Generator, shuffle: bool,
                       lazy: bool) -> Iterator[EpisodeSequence]:
     """The episodes of one shard from its state cache, in the same order as the replay path."""
-    from offripp.data.cache import fruit3d_cached_observations, load_cache, load_fruit3d_cache
+    from offripp.data.cache import fruit3d_cached_observations, load_cache
 
     arrays = dataset.load_shard(entry)
     fruit3d = getattr(dataset, "task", "light") == "fruit3d"
-    cache = (load_fruit3d_cache(dataset.directory, entry, arrays) if fruit3d
-             else load_cache(dataset.directory, entry, arrays, dataset.env_config.k))
+    cache = load_cache(dataset.directory, entry, arrays, None if fruit3d else dataset.env_config.k,
+                       task="fruit3d" if fruit3d else "light")
     count = len(arrays["episode_index"])
     order = rng.permutation(count) if shuffle else range(count)
     for j in order:
