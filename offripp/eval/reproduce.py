@@ -382,7 +382,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
              if config.task == "fruit3d" else f"datasets of {config.dataset_episodes} episodes on "
              f"{config.env.num_nodes}-node graphs")
     parts_md: list[str] = []
-    csv_rows: list[dict[str, Any]] = []
+    records: dict[tuple[str, str, float], dict[str, Any]] = {}  # (block, label, budget) -> CSV row, all metrics
     for metric_index, (attribute, factor, column, title) in enumerate(_TABLE_METRICS[config.task]):
         # (block, row, budget) -> training seed (None: not a trained model) -> values per instance
         cells_by_seed: dict[tuple[str, str, float], dict[int | None, list[float]]] = {}
@@ -404,9 +404,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
                 cell = pool_seeds({seed if trained else 0: values for seed, values in by_seed.items()})
                 seed_means = cell.seed_means if trained else {}
                 cells.append(cell.markdown())
-                if metric_index == 0:
-                    csv_rows.append({"dataset": block, "model": label, "budget": budget})
-                record = next(r for r in csv_rows if (r["dataset"], r["model"], r["budget"]) == (block, label, budget))
+                record = records.setdefault((block, label, budget), {"dataset": block, "model": label, "budget": budget})
                 suffix = "" if metric_index == 0 else f"_{column}"  # the first metric's names predate the others
                 record.update({f"mean_{column}": cell.mean, f"std_{column}": cell.std, "instances": cell.instances,
                                "seeds": len(seed_means) or "",
@@ -436,6 +434,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
                "std_of_seed_means"]
     for column in others:
         columns += [f"mean_{column}", f"std_{column}", f"seed_means_{column}", f"std_of_seed_means_{column}"]
+    csv_rows = list(records.values())
     _write_records(table.with_suffix(".csv"), csv_rows, columns)
     table.with_suffix(".json").write_text(json.dumps(csv_rows, indent=1))
     return table
