@@ -49,6 +49,10 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="base seed of the instances (default 0)")
     p.add_argument("--nodes", type=int, help="light: random PRM points per instance (default 400)")
     p.add_argument("--k", type=int, help="light: neighbour slots per node incl. itself (default 20)")
+    p.add_argument("--field-order", choices=["interleaved", "blocked"],
+                   help="light: draw order of the instances' fields from their seeds: interleaved (default: the "
+                        "reference's own test instances, paired with its published per-instance results) or "
+                        "blocked (the instances offripp used before issue 20)")
     p.add_argument("--layout", choices=["random", "grid"], help="fruit3d: tree layout of the worlds (default random)")
     p.add_argument("--lattice-size", type=int, metavar="N",
                    help="fruit3d: points per axis of the GP's high-information lattice, N^3 x 4 poses (default 50, "
@@ -66,7 +70,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 def _refuse_other_task_flags(args: argparse.Namespace, task: str) -> None:
     """Flags of the other task would be silently ignored: refuse them instead."""
     other = {"light": (("--layout", args.layout), ("--lattice-size", args.lattice_size)),
-             "fruit3d": (("--nodes", args.nodes), ("--k", args.k))}[task]
+             "fruit3d": (("--nodes", args.nodes), ("--k", args.k),
+                         ("--field-order", getattr(args, "field_order", None)))}[task]
     given = [flag for flag, value in other if value is not None]
     if given:
         raise ValueError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --task {task}")
@@ -86,7 +91,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     _refuse_other_task_flags(args, config.task)
     changes = {name: getattr(args, name) for name in ("methods", "budgets", "episodes", "seed", "workers")
                if getattr(args, name) is not None}
-    env_changes = {key: value for key, value in (("num_nodes", args.nodes), ("k", args.k)) if value is not None}
+    env_changes = {key: value for key, value in (("num_nodes", args.nodes), ("k", args.k),
+                                                 ("field_order", args.field_order)) if value is not None}
     if env_changes:
         changes["env"] = config.env.replace(**env_changes)
     fruit3d_changes = {key: value for key, value in (("layout", args.layout), ("lattice_size", args.lattice_size))
@@ -133,6 +139,9 @@ def _add_instance(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--budget", type=float, default=8.0, help="budget (default 8)")
     p.add_argument("--nodes", type=int, default=400, help="random PRM points (default 400)")
+    p.add_argument("--field-order", choices=["interleaved", "blocked"], default="interleaved",
+                   help="draw order of the field from the seed: interleaved (default, the reference's instance) "
+                        "or blocked (offripp's before issue 20); recorded in the file")
     p.add_argument("--out", type=Path, required=True, help="output JSON file")
     p.set_defaults(func=_cmd_instance)
 
@@ -141,7 +150,8 @@ def _cmd_instance(args: argparse.Namespace) -> int:
     from offripp.config import EnvConfig
     from offripp.eval.runner import evaluation_instance
 
-    instance = evaluation_instance(EnvConfig(num_nodes=args.nodes), args.budget, args.episode, args.seed)
+    instance = evaluation_instance(EnvConfig(num_nodes=args.nodes, field_order=args.field_order), args.budget,
+                                   args.episode, args.seed)
     instance.to_json(args.out)
     print(f"wrote {args.out} ({instance.num_nodes} nodes, budget {instance.budget:g})")
     return 0
@@ -268,6 +278,10 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--budget-range", nargs=2, type=float, metavar=("LOW", "HIGH"), help="budget range (default 6 8)")
     p.add_argument("--nodes", type=int, help="random PRM points per episode (default 400)")
     p.add_argument("--k", type=int, help="neighbour slots incl. the node itself (default 20)")
+    p.add_argument("--field-order", choices=["interleaved", "blocked"],
+                   help="light: draw order of each episode's field from its seed: interleaved (default for a new "
+                        "dataset, the reference's order) or blocked (offripp's before issue 20: resumes or rebuilds "
+                        "a dataset collected then; a folder is never continued in the other order)")
     p.add_argument("--lattice-size", type=int,
                    help="fruit3d: points per axis of the GP's high-information lattice (quick 15, paper 50)")
     p.add_argument("--layout", choices=["random", "grid"], help="fruit3d: tree layout of the worlds (default random)")
@@ -295,7 +309,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     budgets = tuple(args.budget_range) if args.budget_range else None
     if config.task == "light":
         env_changes = {name: value for name, value in (("num_nodes", args.nodes), ("k", args.k),
-                                                       ("budget_range", budgets)) if value is not None}
+                                                       ("budget_range", budgets), ("field_order", args.field_order))
+                       if value is not None}
         if env_changes:
             changes["env"] = config.env.replace(**env_changes)
     else:

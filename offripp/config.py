@@ -17,6 +17,11 @@ from typing import Any, TypeVar
 
 T = TypeVar("T", bound="ConfigBase")
 
+# The light field's draw orders (offripp.envs.light.field; repeated here so that the config
+# module imports nothing heavy). A config that names none was written with the legacy one.
+FIELD_ORDERS = ("interleaved", "blocked")
+LEGACY_FIELD_ORDER = "blocked"
+
 
 class ConfigError(ValueError):
     """A configuration file or value is invalid."""
@@ -106,7 +111,15 @@ def _coerce(owner: str, key: str, hint: Any, value: Any) -> Any:
 
 @dataclass
 class EnvConfig(ConfigBase):
-    """The light-intensity task (defaults: the paper's data-collection setting)."""
+    """The light-intensity task (defaults: the paper's data-collection setting).
+
+    ``field_order`` is the draw order of each instance's light field from its seed (the
+    version of the instances, :mod:`offripp.envs.light.field`): "interleaved", the reference's
+    (the default of a new config), or "blocked", offripp's order before issue 20. A saved
+    config without the key (every dataset manifest, collection, evaluation and training config
+    written before the version existed) loads as "blocked", so it goes on drawing the same
+    instances it always did.
+    """
 
     num_nodes: int = 400
     k: int = 20
@@ -118,8 +131,19 @@ class EnvConfig(ConfigBase):
     threshold: float = 0.4
     beta: float = 1.0
     measurement_noise_std: float = 0.0
+    field_order: str = "interleaved"
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "EnvConfig":
+        if isinstance(data, dict) and "field_order" not in data:
+            data = {**data, "field_order": LEGACY_FIELD_ORDER}  # written before the version existed
+        return super().from_dict(data)
 
     def validate(self) -> None:
+        if self.field_order not in FIELD_ORDERS:
+            raise ConfigError(f"EnvConfig.field_order must be one of {', '.join(FIELD_ORDERS)} "
+                              f"(interleaved: the reference's instances; blocked: before issue 20), "
+                              f"got {self.field_order!r}")
         if self.num_nodes < 1:
             raise ConfigError(f"EnvConfig.num_nodes must be >= 1, got {self.num_nodes}")
         if not 2 <= self.k <= self.num_nodes + 2:
@@ -136,6 +160,7 @@ class EnvConfig(ConfigBase):
             "sample_length": self.sample_length, "max_steps": self.max_steps,
             "length_scale": self.length_scale, "alpha": self.alpha, "threshold": self.threshold,
             "beta": self.beta, "measurement_noise_std": self.measurement_noise_std,
+            "field_order": self.field_order,
         }
 
 

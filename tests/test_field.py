@@ -85,6 +85,33 @@ def test_sample_mixture_ranges():
         assert np.all((sigmas**2 >= 5e-5) & (sigmas**2 <= 2e-4))
 
 
+@pytest.mark.parametrize("order", ["interleaved", "blocked"])
+def test_sample_mixture_orders_share_the_count_and_the_distribution(order):
+    """Both draw orders take the count first from the same stream (so it agrees) and keep the
+    reference's ranges; they differ only in which stream positions feed which parameter."""
+    for seed in range(20):
+        means, sigmas = sample_mixture(np.random.RandomState(seed), order)
+        assert len(means) == np.random.RandomState(seed).randint(8, 13)
+        assert np.all((means >= 0) & (means < 1))
+        assert np.all((sigmas**2 >= 5e-5) & (sigmas**2 <= 2e-4))
+
+
+def test_sample_mixture_interleaved_is_the_reference_seed_101():
+    """Seed 101 (the reference's test instance 1): 11 Gaussians, means (0.5707, 0.0285),
+    (0.8339, 0.3070), (0.1899, 0.5542) first, as the public reference environment draws them
+    (issue 20). The interleaved order is the default."""
+    means, _ = sample_mixture(np.random.RandomState(101))
+    assert len(means) == 11
+    np.testing.assert_allclose(means[:3], [[0.5707, 0.0285], [0.8339, 0.3070], [0.1899, 0.5542]], atol=5e-5)
+    again, _ = sample_mixture(np.random.RandomState(101), "interleaved")
+    np.testing.assert_array_equal(means, again)
+
+
+def test_sample_mixture_rejects_an_unknown_order():
+    with pytest.raises(ValueError, match="field order"):
+        sample_mixture(np.random.RandomState(0), "random")
+
+
 def test_invalid_field_parameters():
     with pytest.raises(ValueError):
         GaussianMixtureField([[0.5, 0.5]], [[0.0, 0.01]])

@@ -30,8 +30,10 @@ def test_json_round_trip(tmp_path, instance):
     np.testing.assert_array_equal(back.field_sigmas, instance.field_sigmas)
     assert back.budget == instance.budget == 7.5
     assert back.num_nodes == 32
-    # and the file is plain JSON with the documented keys
-    assert set(json.loads(path.read_text())) == {"node_coords", "field_means", "field_sigmas", "budget"}
+    assert back.field_order == instance.field_order == "interleaved"
+    # and the file is plain JSON with the documented keys, the draw order (version) included
+    assert set(json.loads(path.read_text())) == {"node_coords", "field_means", "field_sigmas", "budget", "field_order"}
+    assert json.loads(path.read_text())["field_order"] == "interleaved"
 
 
 def test_dict_round_trip(instance):
@@ -120,10 +122,15 @@ def test_sample_is_deterministic():
     assert not np.array_equal(a.node_coords, c.node_coords)
 
 
-def test_sample_call_order_matches_reference():
-    # seed -> budget; seed -> destination, start, points; seed -> field (8-12 blobs).
+@pytest.mark.parametrize("order", ["interleaved", "blocked"])
+def test_sample_call_order_matches_reference(order):
+    """Each part of an instance comes from its own fresh stream of the seed: budget; then
+    destination, start and points; then the field, drawn in ``order``. Checked against draws
+    written out here: interleaved = count, then per Gaussian mean (2) and variances (2), the
+    reference's order; blocked = count, all means, all variances (offripp's before issue 20)."""
     seed = 5
-    inst = Instance.sample(seed, num_nodes=20)
+    inst = Instance.sample(seed, num_nodes=20, field_order=order)
+    assert inst.field_order == order
     assert inst.budget == np.random.RandomState(seed).uniform(6.0, 8.0)
     rng = np.random.RandomState(seed)
     np.testing.assert_array_equal(inst.node_coords[0], rng.rand(2))
@@ -131,7 +138,69 @@ def test_sample_call_order_matches_reference():
     np.testing.assert_array_equal(inst.node_coords[2:], rng.rand(20, 2))
     rng = np.random.RandomState(seed)
     count = rng.randint(8, 13)
-    np.testing.assert_array_equal(inst.field_means, rng.rand(count, 2))
+    if order == "blocked":
+        means, variances = rng.rand(count, 2), rng.uniform(5e-5, 2e-4, size=(count, 2))
+    else:
+        draws = [(rng.rand(2), rng.uniform(5e-5, 2e-4, size=2)) for _ in range(count)]
+        means, variances = np.array([d[0] for d in draws]), np.array([d[1] for d in draws])
+    np.testing.assert_array_equal(inst.field_means, means)
+    np.testing.assert_array_equal(inst.field_sigmas, np.sqrt(variances))
+
+
+def test_sample_default_is_the_reference_order_and_the_roadmap_does_not_depend_on_it():
+    """The default order is the reference's; the two orders share roadmap, budget and count
+    (only the per-Gaussian parameters move), and the first Gaussian's mean is the same."""
+    new = Instance.sample(101, num_nodes=50, budget=8.0, start=(0, 0), destination=(1, 1))
+    old = Instance.sample(101, num_nodes=50, budget=8.0, start=(0, 0), destination=(1, 1), field_order="blocked")
+    assert new.field_order == "interleaved" and old.field_order == "blocked"
+    np.testing.assert_array_equal(new.node_coords, old.node_coords)
+    assert new.budget == old.budget
+    assert len(new.field_means) == len(old.field_means)
+    np.testing.assert_array_equal(new.field_means[0], old.field_means[0])
+    assert not np.array_equal(new.field_means, old.field_means)
+
+
+def test_reference_seed_101_mixture():
+    """The reference's own test instance 1 (seed 101) has 11 Gaussians with these first
+    three means (read off the public reference environment, issue 20); the blocked order
+    drew (0.1715, 0.6853) as the second mean instead."""
+    inst = Instance.sample(101, num_nodes=400, budget=8.0, start=(0, 0), destination=(1, 1))
+    assert len(inst.field_means) == 11
+    np.testing.assert_allclose(inst.field_means[:3], [[0.5707, 0.0285], [0.8339, 0.3070], [0.1899, 0.5542]],
+                               atol=5e-5)
+    old = Instance.sample(101, num_nodes=400, budget=8.0, start=(0, 0), destination=(1, 1), field_order="blocked")
+    np.testing.assert_allclose(old.field_means[:3], [[0.5707, 0.0285], [0.1715, 0.6853], [0.8339, 0.3070]],
+                               atol=5e-5)
+
+
+def test_file_without_field_order_is_blocked(tmp_path, instance):
+    """An instance file written before the version existed has no ``field_order``: it was
+    drawn in the blocked order, and says so when read back; an unknown order is refused."""
+    data = instance.to_dict()
+    del data["field_order"]
+    assert Instance.from_json(write(tmp_path, data)).field_order == "blocked"
+    data["field_order"] = "shuffled"
+    with pytest.raises(InstanceError, match="field_order"):
+        Instance.from_json(write(tmp_path, data))
+    with pytest.raises(InstanceError, match="field order"):
+        Instance.sample(1, num_nodes=10, field_order="shuffled")
+
+
+@pytest.mark.parametrize("order", ["interleaved", "blocked"])
+def test_held_out_instances_stay_disjoint_from_the_protocol(order):
+    """The held-out instances (base seed 50, the tau sweep's and snapshot selection's) never
+    share a seed, a roadmap or a field with the 50 protocol instances (base seed 0), in
+    either order: their seeds are 51 mod 100 against 1 mod 100."""
+    protocol = {evaluation_seed(0, i) for i in range(50)}
+    held_out = {evaluation_seed(50, i) for i in range(50)}
+    assert not protocol & held_out
+    assert {s % 100 for s in protocol} == {1} and {s % 100 for s in held_out} == {51}
+    fields, roadmaps = set(), set()
+    for seed in sorted(protocol | held_out):
+        inst = Instance.sample(seed, num_nodes=5, budget=8.0, start=(0, 0), destination=(1, 1), field_order=order)
+        fields.add(tuple(inst.field_means.ravel()))
+        roadmaps.add(tuple(inst.node_coords[2:].ravel()))
+    assert len(fields) == len(roadmaps) == 100  # 100 different fields and roadmaps
 
 
 def test_sample_fixed_endpoints_and_budget():

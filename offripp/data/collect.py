@@ -39,8 +39,8 @@ from tqdm.auto import tqdm
 
 from offripp import __version__
 from offripp.config import TASKS, ConfigBase, ConfigError, EnvConfig, Fruit3DConfig
-from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, manifest_task, read_manifest,
-                                 shard_name, write_manifest, write_shard)
+from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, manifest_field_order, manifest_task,
+                                 read_manifest, shard_name, write_manifest, write_shard)
 from offripp.data.fruit3d import replay_env
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
@@ -380,8 +380,11 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
         if manifest_task(manifest) != config.task:
             raise DatasetError(f"{out} holds a {manifest_task(manifest)} dataset, this collection is {config.task}; "
                                "use another --out")
+        saved_config = manifest.get("config")
+        if config.task == "light":
+            saved_config = _check_field_order(out, manifest, config)
         # Compare in JSON form: the manifest holds lists where the config has tuples.
-        if manifest.get("config") != json.loads(json.dumps(config.identity())):
+        if saved_config != json.loads(json.dumps(config.identity())):
             raise DatasetError(f"{out} holds a dataset collected with another configuration; "
                                "use the same options to resume, or another --out")
         _check_behaviour_weights(out, manifest, weights)
@@ -391,6 +394,8 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
                     "behaviour": config.behaviour, "behaviour_weights": weights, "config": config.identity(),
                     "num_shards": config.num_shards, "episodes": config.episodes, "shards": {},
                     "complete": False}
+        if config.task == "light":
+            manifest["field_order"] = config.env.field_order  # the instances' version, also in config.env
     write_manifest(out, manifest)
     config.save(out / "collect_config.json")
     todo = [i for i in range(config.num_shards) if f"{i:05d}" not in manifest["shards"]]
@@ -418,6 +423,25 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
     manifest["complete"] = len(manifest["shards"]) == config.num_shards
     write_manifest(out, manifest)
     return manifest
+
+
+def _check_field_order(directory: Path, manifest: dict[str, Any], config: CollectConfig) -> Any:
+    """Refuse to resume a light dataset whose instances were drawn in another field order
+    than ``config``'s (one dataset, one version); returns the manifest's config with the
+    order filled in (a manifest written before the version existed holds "blocked" ones)."""
+    saved_order = manifest_field_order(manifest)
+    wanted = config.env.field_order
+    if saved_order != wanted:
+        raise DatasetError(
+            f"{directory} holds a dataset whose light fields were drawn in the {saved_order!r} order"
+            f"{' (written before offripp recorded the order)' if 'field_order' not in manifest else ''}, "
+            f"this collection draws them in the {wanted!r} order; resuming would mix two versions of the "
+            f"instances in one dataset. Resume it with --field-order {saved_order} (or env.field_order in the "
+            "config), or collect into another --out")
+    saved = manifest.get("config")
+    if isinstance(saved, dict) and isinstance(saved.get("env"), dict) and "field_order" not in saved["env"]:
+        saved = {**saved, "env": {**saved["env"], "field_order": saved_order}}
+    return saved
 
 
 def _check_behaviour_weights(directory: Path, manifest: dict[str, Any], weights: dict[str, str]) -> None:

@@ -40,6 +40,13 @@ A transition t of an episode is (s_t, action[t], reward[t], s_{t+1}); s_0 is the
 state. Observations are rebuilt exactly by replaying the episode: the instance (nodes, field,
 budget) gives the roadmap and the prior, and each step applies the stored measurements.
 
+Instance version (light): the manifest's ``field_order`` (and its ``config.env.field_order``)
+says in which order the episodes' light fields were drawn from their seeds, "interleaved" (the
+reference's, the default since issue 20) or "blocked" (before). A manifest without it was
+written before the version existed: "blocked". The shards hold the fields themselves, so a
+dataset of either order loads and replays the same; the order matters when a collection is
+resumed (a folder of one order is never continued in the other) and for what the data is.
+
 Task fruit3d (``manifest["task"] == "fruit3d"``; a manifest without ``task`` is light).
 :class:`~offripp.envs.fruit3d.Fruit3DEnv` is deterministic given its reset seed and the
 actions (world, budget and every per-step graph come from its seeded RNG), so a shard holds
@@ -111,6 +118,20 @@ def manifest_task(manifest: dict[str, Any]) -> str:
     if task not in TASK_SHARD_KEYS:
         raise DatasetError(f"the manifest names an unknown task {task!r} (known: {', '.join(TASK_SHARD_KEYS)})")
     return task
+
+
+def manifest_field_order(manifest: dict[str, Any]) -> str:
+    """The draw order of a light dataset's fields (the instances' version,
+    :mod:`offripp.envs.light.field`): the manifest's ``field_order``, else its config's
+    ``env.field_order``, else "blocked" (every dataset collected before the version existed)."""
+    order = manifest.get("field_order")
+    if order is None:
+        config = manifest.get("config")
+        env = config.get("env") if isinstance(config, dict) else None
+        order = env.get("field_order", "blocked") if isinstance(env, dict) else "blocked"
+    if order not in ("interleaved", "blocked"):
+        raise DatasetError(f"the manifest names an unknown field order {order!r} (known: interleaved, blocked)")
+    return order
 
 
 class DatasetError(ValueError):

@@ -67,8 +67,8 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 
 from offripp.config import ConfigError, EnvConfig, Fruit3DConfig
-from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard, manifest_task, read_manifest,
-                                 replay_matches, shard_name)
+from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard, manifest_field_order,
+                                 manifest_task, read_manifest, replay_matches, shard_name)
 from offripp.data.fruit3d import Fruit3DEpisodeData, check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
 from offripp.envs.light import Instance, InstanceError, LightIntensityEnv
 from offripp.envs.light.graph import POS_ENCODING_DIM
@@ -232,7 +232,8 @@ def episodes_of_shard(arrays: dict[str, np.ndarray], env_config: EnvConfig, sour
         index = int(arrays["episode_index"][j])
         try:
             instance = Instance(arrays["node_coords"][n0:n1].copy(), arrays["field_means"][f0:f1].copy(),
-                                arrays["field_sigmas"][f0:f1].copy(), float(arrays["budget"][j]))
+                                arrays["field_sigmas"][f0:f1].copy(), float(arrays["budget"][j]),
+                                env_config.field_order)
         except InstanceError as err:
             raise DatasetError(f"{source}: episode {index}: invalid instance ({err})") from None
         yield EpisodeData(
@@ -470,6 +471,9 @@ class OfflineDataset:
             raise DatasetError(f"{manifest_path}: invalid collection config ({err})") from None
         if self.config.task != self.task:
             raise DatasetError(f"{manifest_path}: the manifest says task {self.task!r}, its config {self.config.task!r}")
+        if self.task == "light" and manifest_field_order(self.manifest) != self.config.env.field_order:
+            raise DatasetError(f"{manifest_path}: the manifest says field order {manifest_field_order(self.manifest)!r}, "
+                               f"its config {self.config.env.field_order!r}")
         if not self.manifest.get("complete"):
             if not allow_incomplete:
                 raise DatasetError(f"{self.directory}: the dataset is incomplete ({len(self.manifest.get('shards', {}))} "
@@ -493,6 +497,12 @@ class OfflineDataset:
         """The configuration of the env the dataset was collected in (EnvConfig for light,
         Fruit3DConfig for fruit3d)."""
         return self.config.fruit3d if self.task == "fruit3d" else self.config.env
+
+    @property
+    def field_order(self) -> str | None:
+        """The draw order of a light dataset's fields (the instances' version, see
+        :mod:`offripp.data.format`); None for fruit3d."""
+        return None if self.task == "fruit3d" else self.config.env.field_order
 
     def __len__(self) -> int:
         return self.num_episodes
@@ -747,7 +757,7 @@ def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
                      "final_detection_rate": _stats(joined[metric])}
     else:
         task_info = {"num_nodes": env.num_nodes + 2, "k": env.k, "measurement_noise_std": env.measurement_noise_std,
-                     "final_rmse": _stats(joined[metric])}
+                     "field_order": env.field_order, "final_rmse": _stats(joined[metric])}
     return {
         "directory": str(data.directory), "format": data.manifest.get("format", DATASET_FORMAT),
         "task": data.task, "created_by": data.manifest.get("created_by"), "behaviour": data.behaviour,
@@ -803,7 +813,8 @@ def format_dataset_info(info: dict[str, Any]) -> str:
                      f"budgets {tuple(info['budget_range'])}, seed {info['seed']} (the env replays from seeds)")
     else:
         lines.append(f"env           {info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
-                     f"noise std {info['measurement_noise_std']}, seed {info['seed']}")
+                     f"noise std {info['measurement_noise_std']}, seed {info['seed']}"
+                     + (f", field order {info['field_order']}" if "field_order" in info else ""))
     lines += [
         f"budget        {stat('budget')}",
         f"length        {stat('length', 1)} steps",

@@ -3,7 +3,11 @@
 Protocols (``EvalConfig.task``):
 
 * ``light`` (CAtNIPP reference): start (0, 0), destination (1, 1), ``num_nodes`` PRM
-  points, a fixed budget, instance ``i`` drawn with :func:`~offripp.envs.light.evaluation_seed`.
+  points, a fixed budget, instance ``i`` drawn with :func:`~offripp.envs.light.evaluation_seed`
+  and the config's ``env.field_order``. With the default "interleaved" order, seed 0 and 400
+  nodes, instance ``i`` is the reference's own test instance ``i + 1`` (seed 1 + 100 (i + 1)),
+  roadmap and field, so its published per-instance results pair with ours
+  (:mod:`offripp.eval.published`); "blocked" gives the instances used before issue 20.
 * ``fruit3d``: instance ``i`` at budget B is
   ``Fruit3DEnv(**fruit3d.env_kwargs()).reset(seed=evaluation_seed(seed, i), options={"budget": B})``.
   The reset seed fixes the world (drawn before the budget, which the option skips), so
@@ -101,7 +105,7 @@ def method_slug(method: str) -> str:
 def evaluation_instance(env_config: EnvConfig, budget: float, episode: int, base_seed: int) -> Instance:
     """The protocol instance ``episode`` at ``budget``."""
     return Instance.sample(evaluation_seed(base_seed, episode), env_config.num_nodes, budget=budget,
-                           start=(0.0, 0.0), destination=(1.0, 1.0))
+                           start=(0.0, 0.0), destination=(1.0, 1.0), field_order=env_config.field_order)
 
 
 def evaluation_fruit3d_env(config: Fruit3DConfig, budget: float, episode: int, base_seed: int,

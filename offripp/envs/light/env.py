@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from offripp.envs.light.field import GaussianMixtureField, evaluation_grid
+from offripp.envs.light.field import REFERENCE_FIELD_ORDER, GaussianMixtureField, check_field_order, evaluation_grid
 from offripp.envs.light.gp import ALPHA, LENGTH_SCALE, IncrementalGP
 from offripp.envs.light.graph import POS_ENCODING_DIM, UNREACHABLE, PRMGraph
 from offripp.envs.light.instance import Instance, InstanceError
@@ -57,6 +57,10 @@ class LightIntensityEnv(gym.Env):
         include_pos_encoding: put the 32-d Laplacian encoding in the observation (one
             eigen-decomposition per episode).
         instance: if given, every reset replays this instance (see :meth:`from_instance`).
+        field_order: how a sampled instance's mixture is drawn from its seed: "interleaved"
+            (default, the reference's order) or "blocked" (the order before issue 20, which
+            datasets collected then record); see :mod:`offripp.envs.light.field`. Unused
+            when an instance is given.
         all_pairs_shortest_paths: build all-pairs shortest paths at reset, or (default) only
             the rows of visited nodes, one single-source Dijkstra each (~0.1 ms per step at
             402 nodes, against 25 ms for all pairs at reset: cheaper for any episode under
@@ -81,7 +85,8 @@ class LightIntensityEnv(gym.Env):
                  threshold: float = 0.4, beta: float = 1.0,
                  invalid_action: str = "penalize", invalid_action_penalty: float = -1.0,
                  include_pos_encoding: bool = True, render_mode: str | None = None,
-                 instance: Instance | None = None, all_pairs_shortest_paths: bool = False) -> None:
+                 instance: Instance | None = None, all_pairs_shortest_paths: bool = False,
+                 field_order: str = REFERENCE_FIELD_ORDER) -> None:
         if instance is not None:
             num_nodes = instance.num_nodes - 2
         if not isinstance(num_nodes, (int, np.integer)) or num_nodes < 0:
@@ -97,6 +102,7 @@ class LightIntensityEnv(gym.Env):
             raise ValueError("invalid_action must be 'penalize' or 'raise'")
         if sample_length <= 0 or max_steps < 1:
             raise ValueError("sample_length must be positive and max_steps >= 1")
+        self.field_order = check_field_order(field_order)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unsupported render_mode {render_mode!r}")
         self.num_nodes = int(num_nodes) + 2
@@ -144,7 +150,7 @@ class LightIntensityEnv(gym.Env):
         seed = int(self.np_random.integers(2**31 - 1))
         return Instance.sample(seed, self.num_nodes - 2, budget=self.fixed_budget,
                                budget_range=self.budget_range, start=self.fixed_start,
-                               destination=self.fixed_destination)
+                               destination=self.fixed_destination, field_order=self.field_order)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode. ``options={"instance": Instance}`` plays that instance;

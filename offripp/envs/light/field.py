@@ -57,10 +57,46 @@ class GaussianMixtureField:
         return self._unnormalised(points) / self.normaliser
 
 
-def sample_mixture(rng: np.random.RandomState) -> tuple[np.ndarray, np.ndarray]:
-    """Draw mixture parameters as the reference does: 8-12 blobs, means in [0,1)^2,
-    per-axis variances uniform in [5e-5, 2e-4]; returns (means, sigmas = sqrt(variances))."""
+# How the mixture parameters are drawn from the seeded stream (the "field order"), recorded
+# as a version in instance JSON, dataset manifests and evaluation configs:
+#
+# * "interleaved" (the reference's order, the default since issue 20): the count first, then
+#   for each Gaussian in turn its mean (2 numbers) and then its two variances (2 numbers).
+#   ``Instance.sample(1 + 100 i, ...)`` then gives exactly the reference's test field i.
+# * "blocked" (offripp's order before issue 20): the count, then all the means in one block,
+#   then all the variances. The same distribution, different fields for the same seed.
+#
+# Anything that does not say which order made it (a manifest, instance file or config written
+# before the version existed) was made with "blocked".
+FIELD_ORDERS = ("interleaved", "blocked")
+REFERENCE_FIELD_ORDER = "interleaved"
+LEGACY_FIELD_ORDER = "blocked"
+
+VARIANCE_RANGE = (5e-5, 2e-4)
+
+
+def check_field_order(order: str) -> str:
+    """``order`` if it is a known field order, else ValueError naming the known ones."""
+    if order not in FIELD_ORDERS:
+        raise ValueError(f"unknown field order {order!r}; choose from {', '.join(FIELD_ORDERS)}")
+    return order
+
+
+def sample_mixture(rng: np.random.RandomState,
+                   order: str = REFERENCE_FIELD_ORDER) -> tuple[np.ndarray, np.ndarray]:
+    """Draw mixture parameters: 8-12 blobs, means in [0,1)^2, per-axis variances uniform in
+    [5e-5, 2e-4]; returns (means, sigmas = sqrt(variances)). ``order`` is the draw order
+    (see :data:`FIELD_ORDERS`): "interleaved" draws as the reference does, mean then variances
+    per Gaussian; "blocked" is offripp's order before issue 20 (all means, then all variances)."""
+    check_field_order(order)
     count = int(rng.randint(8, 13))
-    means = rng.rand(count, 2)
-    variances = rng.uniform(5e-5, 2e-4, size=(count, 2))
+    if order == LEGACY_FIELD_ORDER:
+        means = rng.rand(count, 2)
+        variances = rng.uniform(*VARIANCE_RANGE, size=(count, 2))
+    else:
+        means = np.empty((count, 2))
+        variances = np.empty((count, 2))
+        for g in range(count):
+            means[g] = rng.rand(2)
+            variances[g] = rng.uniform(*VARIANCE_RANGE, size=2)
     return means, np.sqrt(variances)

@@ -9,7 +9,15 @@ JSON schema (``Instance.to_json`` / ``Instance.from_json``)::
     {"node_coords": [[x, y], ...],   # n >= 2 rows; row 0 destination, row 1 start
      "field_means": [[x, y], ...],   # G >= 1 rows
      "field_sigmas": [[sx, sy], ...],# G rows, all > 0
-     "budget": 8.0}                  # > 0
+     "budget": 8.0,                  # > 0
+     "field_order": "interleaved"}   # optional: the draw order of a sampled mixture
+
+``field_order`` records how a sampled mixture was drawn from the seed (see
+:data:`~offripp.envs.light.field.FIELD_ORDERS`): "interleaved" is the reference's order (and
+:meth:`Instance.sample`'s default), "blocked" offripp's order before issue 20. A file without
+the key was written before the version existed, i.e. with "blocked". The key is provenance:
+the field itself is fully given by ``field_means`` and ``field_sigmas``, so any instance
+replays the same whatever its order says.
 """
 
 from __future__ import annotations
@@ -21,7 +29,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from offripp.envs.light.field import sample_mixture
+from offripp.envs.light.field import (FIELD_ORDERS, LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, check_field_order,
+                                      sample_mixture)
 
 
 class InstanceError(ValueError):
@@ -36,12 +45,17 @@ def evaluation_seed(base_seed: int, episode: int) -> int:
 
 @dataclass
 class Instance:
-    """One light-intensity problem: roadmap nodes, ground-truth mixture and budget."""
+    """One light-intensity problem: roadmap nodes, ground-truth mixture and budget.
+
+    ``field_order`` is the draw order the mixture was sampled with (provenance, see the
+    module docstring); an instance built from explicit arrays without one is taken as
+    "blocked", like a file without the key."""
 
     node_coords: np.ndarray
     field_means: np.ndarray
     field_sigmas: np.ndarray
     budget: float
+    field_order: str = LEGACY_FIELD_ORDER
 
     def __post_init__(self) -> None:
         self.node_coords = _as_points(self.node_coords, "node_coords")
@@ -61,6 +75,8 @@ class Instance:
             raise InstanceError(f"budget must be a number, got {self.budget!r}") from None
         if not np.isfinite(self.budget) or self.budget <= 0:
             raise InstanceError(f"budget must be positive and finite, got {self.budget}")
+        if self.field_order not in FIELD_ORDERS:
+            raise InstanceError(f"field_order must be one of {', '.join(FIELD_ORDERS)}, got {self.field_order!r}")
 
     @property
     def num_nodes(self) -> int:
@@ -70,24 +86,32 @@ class Instance:
     def sample(cls, seed: int, num_nodes: int = 400, budget: float | None = None,
                budget_range: tuple[float, float] = (6.0, 8.0),
                start: Sequence[float] | None = None,
-               destination: Sequence[float] | None = None) -> "Instance":
+               destination: Sequence[float] | None = None,
+               field_order: str = REFERENCE_FIELD_ORDER) -> "Instance":
         """Draw an instance from ``seed`` with numpy's legacy MT19937 generator.
 
         Call order (as the reference): seed -> budget draw; seed -> start, destination
-        (if random) and PRM points; seed -> field. ``num_nodes`` counts the random PRM points;
-        the graph has num_nodes + 2 nodes. A fixed ``budget`` overrides ``budget_range``.
+        (if random) and PRM points; seed -> field, drawn in ``field_order`` (default the
+        reference's "interleaved": count, then mean and variances per Gaussian; "blocked":
+        the order of datasets collected before issue 20). ``num_nodes`` counts the random PRM
+        points; the graph has num_nodes + 2 nodes. A fixed ``budget`` overrides ``budget_range``.
+        The roadmap and the budget do not depend on ``field_order``.
         """
         if num_nodes < 1:
             raise InstanceError(f"num_nodes must be >= 1, got {num_nodes}")
+        try:
+            check_field_order(field_order)
+        except ValueError as err:
+            raise InstanceError(str(err)) from None
         rng = np.random.RandomState(seed)
         drawn_budget = rng.uniform(*budget_range) if budget is None else budget
         rng = np.random.RandomState(seed)
         dest = np.asarray(destination, dtype=np.float64) if destination is not None else rng.rand(2)
         begin = np.asarray(start, dtype=np.float64) if start is not None else rng.rand(2)
         points = rng.rand(num_nodes, 2)
-        means, sigmas = sample_mixture(np.random.RandomState(seed))
+        means, sigmas = sample_mixture(np.random.RandomState(seed), field_order)
         coords = np.concatenate([dest[None, :], begin[None, :], points])
-        return cls(coords, means, sigmas, drawn_budget)
+        return cls(coords, means, sigmas, drawn_budget, field_order)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -95,6 +119,7 @@ class Instance:
             "field_means": self.field_means.tolist(),
             "field_sigmas": self.field_sigmas.tolist(),
             "budget": self.budget,
+            "field_order": self.field_order,
         }
 
     @classmethod
@@ -104,7 +129,10 @@ class Instance:
         missing = {"node_coords", "field_means", "field_sigmas", "budget"} - set(data)
         if missing:
             raise InstanceError(f"instance is missing the key(s): {', '.join(sorted(missing))}")
-        return cls(data["node_coords"], data["field_means"], data["field_sigmas"], data["budget"])
+        order = data.get("field_order", LEGACY_FIELD_ORDER)  # written before the version: blocked
+        if not isinstance(order, str) or order not in FIELD_ORDERS:
+            raise InstanceError(f"field_order must be one of {', '.join(FIELD_ORDERS)}, got {order!r}")
+        return cls(data["node_coords"], data["field_means"], data["field_sigmas"], data["budget"], order)
 
     def to_json(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict()))
