@@ -72,12 +72,19 @@ def test_instance_command(case, capsys, tmp_path):
     instance = case["instance"]
     assert instance.num_nodes == 42 and instance.budget == BUDGET
     assert instance.node_coords[0].tolist() == [1.0, 1.0] and instance.node_coords[1].tolist() == [0.0, 0.0]
-    assert set(case["data"]) == {"node_coords", "field_means", "field_sigmas", "budget"}
+    # the file records the draw order of its field (the instances' version): the reference's by default
+    assert set(case["data"]) == {"node_coords", "field_means", "field_sigmas", "budget", "field_order"}
+    assert case["data"]["field_order"] == "interleaved"
     code, out, err = cli(capsys, "instance", "--out", tmp_path / "again.json", "--nodes", 40, "--budget", BUDGET)
     assert code == 0 and "42 nodes" in out and err == ""
     assert json.loads((tmp_path / "again.json").read_text()) == case["data"]  # seeded
     cli(capsys, "instance", "--out", tmp_path / "ep1.json", "--nodes", 40, "--episode", 1)
     assert json.loads((tmp_path / "ep1.json").read_text())["node_coords"] != case["data"]["node_coords"]
+    # --field-order blocked: the instance of before issue 20, the same roadmap, another field
+    cli(capsys, "instance", "--out", tmp_path / "old.json", "--nodes", 40, "--budget", BUDGET, "--field-order", "blocked")
+    old = json.loads((tmp_path / "old.json").read_text())
+    assert old["field_order"] == "blocked" and old["node_coords"] == case["data"]["node_coords"]
+    assert old["field_means"] != case["data"]["field_means"]
 
 
 def test_replay_matches_the_env(case, capsys):
