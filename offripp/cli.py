@@ -11,6 +11,9 @@ Sub-commands:
   reproduce  Tables I and II (datasets, offline training, one evaluation), planning time, dataset size; resumable
   sweep      OffRIPP threshold sweep: tau x rule on one dataset, one evaluation
   bench      speed benchmarks against straightforward reference implementations
+  export     export a trained network to ONNX (runs without torch on onnxruntime)
+  serve      HTTP planning service for robots (missions, tokens, SQLite log; docs/deploy.md)
+  sim-robot  robot-in-the-loop simulation: unicycle, noisy odometry and readings; noise sweep
 """
 
 from __future__ import annotations
@@ -233,6 +236,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     fruit_data.add_argument("--lattice-size", type=int, default=50, help="lattice points per axis (default 50)")
     fruit_data.add_argument("--json", action="store_true", help="print one JSON object")
     fruit_data.set_defaults(func=_cmd_bench_fruit3d_data)
+    from offripp.deploy.commands import add_bench_command  # argparse only; handlers import the rest
+
+    add_bench_command(bench)
 
 
 def _cmd_bench_fruit3d(args: argparse.Namespace) -> int:
@@ -700,6 +706,9 @@ def build_parser() -> argparse.ArgumentParser:
     for add in (_add_evaluate, _add_replay, _add_instance, _add_collect, _add_dataset, _add_train, _add_plot,
                 _add_reproduce, _add_sweep, _add_bench):
         add(sub)
+    from offripp.deploy.commands import add_commands  # export, serve, sim-robot (argparse only)
+
+    add_commands(sub)
     return parser
 
 

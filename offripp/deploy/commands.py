@@ -1,0 +1,123 @@
+"""The deploy sub-commands of the ``offripp`` CLI: ``export``, ``serve``, ``sim-robot`` and
+``bench deploy``. Only argparse at import time, so ``offripp --help`` stays fast; each
+handler imports what it runs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+DEFAULT_MODEL = "catnipp:models/light/catnipp-expert.pt"
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``export``, ``serve`` and ``sim-robot`` to the CLI's sub-command parsers."""
+    p = sub.add_parser(
+        "export", help="export a trained network's per-decision forward pass (ONNX)",
+        description="Write the per-decision network of a checkpoint (catnipp .pt) or a run folder (bc, offripp) "
+                    "as ONNX: inputs are one observation and the LSTM state, outputs the log-probabilities, the "
+                    "value (policy networks) or Q (OffRIPP runs) and the next LSTM state. Run it without torch "
+                    "with OnlinePlanner.from_spec('onnx:MODEL.onnx') (pip install 'offripp[deploy]').")
+    p.add_argument("path", type=Path, metavar="RUN_OR_CHECKPOINT", help="a .pt checkpoint or a run folder")
+    p.add_argument("--format", choices=["onnx"], default="onnx", help="export format (default onnx)")
+    p.add_argument("--out", type=Path, required=True, help="file to write, e.g. model.onnx")
+    p.add_argument("--check", action="store_true",
+                   help="also play one evaluation episode with PyTorch and onnxruntime and compare the decisions")
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser(
+        "serve", help="planning service for a robot stack (HTTP, FastAPI + uvicorn)",
+        description="Serve online planning missions over HTTP (OpenAPI document at /openapi.json; docs/deploy.md). "
+                    "Missions choose their planner among the --planner specs (the first is the default), are "
+                    "owned by a bearer token, and are logged to SQLite under --state-dir: a restarted service "
+                    "(even after kill -9) continues every open mission exactly.")
+    p.add_argument("--planner", action="append", metavar="SPEC",
+                   help=f"a planner missions may use (repeatable; first = default; default {DEFAULT_MODEL})")
+    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="TCP port (default 8080)")
+    p.add_argument("--state-dir", type=Path, default=Path("runs/serve"), help="SQLite mission log (default runs/serve)")
+    p.add_argument("--alpha", type=float, help="GP reading noise variance, normalised units (default 1e-4)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="threads deciding concurrently (default 2: one slow mission does not block others)")
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser(
+        "sim-robot", help="robot-in-the-loop simulation: a unicycle drives the planner's waypoints",
+        description="A simulated robot (unicycle with speed and turn-rate limits, noisy odometry, noisy readings "
+                    "at a fixed rate) on a seeded light field scaled to the arena drives to each waypoint, in "
+                    "process or through a running `offripp serve` (--server). Sweeps reading noise x odometry "
+                    "drift; reports final Tr(P) and RMSE against the ground truth, and a plot.")
+    p.add_argument("--server", help="URL of an `offripp serve` service (default: plan in-process)")
+    p.add_argument("--planner", default=DEFAULT_MODEL, help=f"planner spec (default {DEFAULT_MODEL})")
+    p.add_argument("--arena", type=float, default=1.5, help="side of the square arena, metres (default 1.5)")
+    p.add_argument("--budget", type=float, default=12.0, help="mission budget, metres (default 12 = 8 units at 1.5 m)")
+    p.add_argument("--nodes", type=int, default=400, help="roadmap points (default 400)")
+    p.add_argument("--episodes", type=int, default=1, help="seeded instances per sweep cell (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the instances (default 0)")
+    p.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.05, 0.1],
+                   help="reading noise std, fraction of the value range (default 0 0.05 0.1)")
+    p.add_argument("--drift", type=float, nargs="+", default=[0.0, 0.02, 0.05],
+                   help="odometry drift: std of the heading error per metre, rad (default 0 0.02 0.05)")
+    p.add_argument("--speed", type=float, default=0.2, help="top speed, m/s (default 0.2)")
+    p.add_argument("--turn-rate", type=float, default=2.0, help="top turn rate, rad/s (default 2)")
+    p.add_argument("--reading-rate", type=float, default=5.0, help="readings per second (default 5)")
+    p.add_argument("--out", type=Path, default=Path("runs/sim-robot"), help="folder for sweep.csv, sweep.png")
+    p.add_argument("--gif", action="store_true", help="also write a GIF of the first run")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_sim_robot)
+
+
+def add_bench_command(bench: argparse._SubParsersAction) -> None:
+    """Add ``bench deploy`` to the ``bench`` targets."""
+    p = bench.add_parser(
+        "deploy", help="per-decision latency on one core: belief, observation, network onnxruntime vs PyTorch, HTTP",
+        description="On one CPU core at batch 1: the GP belief update, the observation and the network's decision "
+                    "with onnxruntime and with PyTorch, side by side in one run, over the decisions of one "
+                    "mission; the core's dense float32 matmul GFLOP/s and the network's achieved GFLOP/s; and the "
+                    "HTTP round trip of `offripp serve` on loopback on top of the decision.")
+    p.add_argument("--checkpoint", default="models/light/catnipp-expert.pt", help="network (default the shipped expert)")
+    p.add_argument("--nodes", type=int, default=400, help="roadmap points (default 400 = 402 nodes)")
+    p.add_argument("--repeats", type=int, default=3, help="timed passes over the decisions, best taken (default 3)")
+    p.add_argument("--no-http", action="store_true", help="skip the HTTP round trip")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_bench_deploy)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from offripp.deploy.export import check_export, export_onnx
+
+    out = export_onnx(args.path, args.out)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    if args.check:
+        print(json.dumps(check_export(args.path, out)))
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from offripp.deploy.service import ServiceConfig, run_service
+
+    config = ServiceConfig(planners=tuple(args.planner or [DEFAULT_MODEL]), state_dir=str(args.state_dir),
+                           workers=args.workers, **({"alpha": args.alpha} if args.alpha is not None else {}))
+    run_service(config, host=args.host, port=args.port)
+    return 0
+
+
+def _cmd_sim_robot(args: argparse.Namespace) -> int:
+    from offripp.deploy.sim_robot import RobotConfig, SweepConfig, run_sweep
+
+    robot = RobotConfig(speed=args.speed, turn_rate=args.turn_rate, reading_rate=args.reading_rate)
+    sweep = SweepConfig(planner=args.planner, arena=args.arena, budget=args.budget, num_nodes=args.nodes,
+                        episodes=args.episodes, seed=args.seed, noise=tuple(args.noise), drift=tuple(args.drift),
+                        server=args.server)
+    table = run_sweep(sweep, robot, args.out, gif=args.gif, progress=not args.quiet)
+    print(table)
+    return 0
+
+
+def _cmd_bench_deploy(args: argparse.Namespace) -> int:
+    from offripp.bench.deploy_bench import format_deploy_bench, run_deploy_bench
+
+    result = run_deploy_bench(args.checkpoint, num_nodes=args.nodes, repeats=args.repeats, http=not args.no_http)
+    print(json.dumps(result) if args.json else format_deploy_bench(result))
+    return 0

@@ -1,0 +1,178 @@
+"""Export a trained light-task network's per-decision forward pass to ONNX (needs torch).
+
+One ONNX graph = one decision at batch 1 (the batch axis and the node count are dynamic):
+
+Inputs (names as in :class:`~offripp.nets.NetInput`): ``node_features`` (B, n, 4) float32,
+``pos_encoding`` (B, n, 32) float32, ``budget_feature`` (B, n, 1) float32, ``current`` (B,)
+int64, ``neighbor_slots`` (B, k) int64 (the current node's neighbour row), ``action_mask``
+(B, k) bool, ``hidden`` and ``cell`` (B, 128) float32: the LSTM state before the decision.
+
+Outputs: a CAtNIPP policy (``catnipp:`` checkpoints and ``bc:`` runs) gives ``log_probs``
+(B, k) and ``value`` (B,); an OffRIPP run gives ``log_probs`` (the behaviour model
+pi_beta) and ``q`` (B, k; -inf at masked slots). Both end with ``hidden_out`` and
+``cell_out``, the LSTM state after the decision.
+
+Metadata (``metadata_props``): ``offripp_kind`` ("policy" or "offripp"), ``architecture``,
+``source`` and ``source_sha256`` of the checkpoint, and for OffRIPP the deployed rule's
+``tau`` and ``threshold_rule``. :class:`~offripp.deploy.onnx_runtime.OnnxPlanner` reads them.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from offripp.algos.offripp import OFFRIPP_ARCHITECTURES, OffRIPPPlanner
+from offripp.data.format import sha256_file
+from offripp.nets import ARCHITECTURES, NetInput
+from offripp.nets.checkpoint import CheckpointError, load_checkpoint
+from offripp.planners.catnipp import load_catnipp
+
+INPUT_NAMES = ["node_features", "pos_encoding", "budget_feature", "current", "neighbor_slots", "action_mask",
+               "hidden", "cell"]
+OPSET = 18
+
+
+class DecisionGraph(nn.Module):
+    """The network's decision as a function of plain tensors (what ONNX exports)."""
+
+    def __init__(self, net: nn.Module, kind: str) -> None:
+        super().__init__()
+        self.net = net
+        self.kind = kind
+
+    def forward(self, node_features: torch.Tensor, pos_encoding: torch.Tensor, budget_feature: torch.Tensor,
+                current: torch.Tensor, neighbor_slots: torch.Tensor, action_mask: torch.Tensor,
+                hidden: torch.Tensor, cell: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        x = NetInput(node_features, pos_encoding, budget_feature, current, neighbor_slots, action_mask, hidden, cell)
+        log_probs, second, out = self.net(x)
+        return log_probs, second, out.hidden, out.cell
+
+
+def checkpoint_file(path: str | Path) -> Path:
+    """The weights file of a run folder (``model.pt``) or a checkpoint file."""
+    path = Path(path)
+    return path / "model.pt" if path.is_dir() else path
+
+
+def load_for_export(path: str | Path) -> tuple[nn.Module, str, dict[str, str]]:
+    """(network, kind, metadata) of a light checkpoint or run: "offripp" for an OffRIPP run,
+    "policy" for a CAtNIPP checkpoint or a BC run. fruit3d networks are refused (the
+    deploy API plans the light task)."""
+    file = checkpoint_file(path)
+    payload = load_checkpoint(file, tuple(ARCHITECTURES) + tuple(OFFRIPP_ARCHITECTURES))
+    architecture = payload["architecture"]
+    metadata = {"architecture": architecture, "source": str(path), "source_sha256": sha256_file(file)}
+    if architecture in OFFRIPP_ARCHITECTURES:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an unfinished run still exports; the planner warned at training
+            planner = OffRIPPPlanner(file, task="light")
+        metadata.update(tau=repr(planner.tau), threshold_rule=planner.rule)
+        return planner.net, "offripp", metadata
+    return load_catnipp(file, task="light"), "policy", metadata
+
+
+def example_inputs(num_nodes: int = 402, k: int = 20, dim: int = 128, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """A valid decision input at batch 1 (random features, a random neighbour row)."""
+    generator = torch.Generator().manual_seed(seed)
+    mask = torch.ones(1, k, dtype=torch.bool)
+    mask[0, 0] = False
+    return (torch.rand(1, num_nodes, 4, generator=generator), torch.rand(1, num_nodes, 32, generator=generator) - 0.5,
+            torch.rand(1, num_nodes, 1, generator=generator), torch.tensor([1]),
+            torch.randint(0, num_nodes, (1, k), generator=generator), mask,
+            torch.zeros(1, dim), torch.zeros(1, dim))
+
+
+def export_onnx(path: str | Path, out: str | Path) -> Path:
+    """Write the per-decision network of checkpoint or run ``path`` to ``out`` (ONNX)."""
+    import onnx  # the export needs the onnx package; running the model needs only onnxruntime
+
+    net, kind, metadata = load_for_export(path)
+    net.eval()
+    graph = DecisionGraph(net, kind).eval()
+    second = "q" if kind == "offripp" else "value"
+    output_names = ["log_probs", second, "hidden_out", "cell_out"]
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dynamic = {"node_features": {0: "batch", 1: "nodes"}, "pos_encoding": {0: "batch", 1: "nodes"},
+               "budget_feature": {0: "batch", 1: "nodes"}, "current": {0: "batch"},
+               "neighbor_slots": {0: "batch"}, "action_mask": {0: "batch"}, "hidden": {0: "batch"},
+               "cell": {0: "batch"}}
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exporter's tracer warnings are about Python control flow we do not have
+        torch.onnx.export(graph, example_inputs(), str(out), input_names=INPUT_NAMES, output_names=output_names,
+                          dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
+    model = onnx.load(str(out))
+    for key, value in {"offripp_kind": kind, **metadata, "outputs": json.dumps(output_names)}.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.checker.check_model(model)
+    onnx.save(model, str(out))
+    return out
+
+
+def check_export(path: str | Path, onnx_path: str | Path, episodes: int = 1, budget: float = 8.0,
+                 num_nodes: int = 400) -> dict[str, float]:
+    """Play ``episodes`` evaluation episodes with the PyTorch network of ``path`` and feed
+    every observation to the ONNX model too (each with its own carried LSTM state).
+
+    Returns the decision count, how many actions differ (0 for a faithful export) and the
+    largest differences: ``max_rel_log_prob`` over allowed slots with probability above
+    1e-6, relative to max(1, |log p|); ``max_rel_second`` likewise for Q (OffRIPP) or the
+    value (policy networks)."""
+    import numpy as np
+
+    from offripp.algos.offripp import allowed_slots, constrained_argmax
+    from offripp.config import EnvConfig
+    from offripp.deploy.onnx_runtime import OnnxPlanner
+    from offripp.envs.light import LightIntensityEnv
+    from offripp.eval.runner import evaluation_instance
+    from offripp.nets import observations_to_input
+
+    net, kind, _ = load_for_export(path)
+    net.eval()
+    onnx_planner = OnnxPlanner(onnx_path)
+    second_name = "q" if kind == "offripp" else "value"
+    stats = {"decisions": 0, "different_actions": 0, "max_rel_log_prob": 0.0, "max_rel_second": 0.0}
+    env_config = EnvConfig(num_nodes=num_nodes)
+    for episode in range(episodes):
+        env = LightIntensityEnv.from_instance(evaluation_instance(env_config, budget, episode, 0), invalid_action="raise")
+        obs, _ = env.reset(seed=episode)
+        hidden, cell = net.initial_state(1)
+        onnx_planner.reset(obs)
+        done = False
+        while not done:
+            x = observations_to_input([obs], hidden, cell)
+            with torch.no_grad():
+                log_probs, second, out = net(x)
+            hidden, cell = out.hidden, out.cell
+            if kind == "offripp":
+                action = int(constrained_argmax(second, allowed_slots(log_probs, x.action_mask, onnx_planner.tau,
+                                                                       onnx_planner.rule))[0])
+            else:
+                action = int(torch.argmax(log_probs[0]))
+            onnx_action = onnx_planner.act(obs)
+            reference, exported = log_probs.numpy()[0], onnx_planner.last["log_probs"][0]
+            keep = x.action_mask.numpy()[0] & (np.exp(reference) > 1e-6)
+            scale = np.maximum(1.0, np.abs(reference[keep]))
+            stats["max_rel_log_prob"] = max(stats["max_rel_log_prob"],
+                                            float(np.max(np.abs(exported[keep] - reference[keep]) / scale, initial=0)))
+            ref2, exp2 = second.numpy()[0], onnx_planner.last[second_name][0]
+            if kind == "offripp":
+                allowed = x.action_mask.numpy()[0]
+                ref2, exp2 = ref2[allowed], exp2[allowed]
+            diff2 = np.abs(np.asarray(exp2) - np.asarray(ref2)) / np.maximum(1.0, np.abs(ref2))
+            stats["max_rel_second"] = max(stats["max_rel_second"], float(np.max(diff2, initial=0)))
+            stats["decisions"] += 1
+            stats["different_actions"] += int(action != onnx_action)
+            obs, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+    return stats
+
+
+__all__ = ["CheckpointError", "check_export", "DecisionGraph", "INPUT_NAMES", "checkpoint_file", "example_inputs", "export_onnx",
+           "load_for_export"]

@@ -1,0 +1,111 @@
+"""An exported network (:mod:`offripp.deploy.export`) as a planner on onnxruntime: numpy
+and onnxruntime only, no torch (``pip install 'offripp[deploy]'``).
+
+The decision rule is that of the planner the network came from: a policy network
+(``catnipp:`` / ``bc:``) takes the arg-max slot (``mode="greedy"``) or samples from its
+own seeded generator (``mode="sample"``); an OffRIPP network applies the BCQ rule (Eq. 5)
+with the ``tau`` and ``threshold_rule`` stored in the model, exactly as
+:func:`offripp.algos.offripp.allowed_slots` and ``constrained_argmax`` do (tested equal).
+Ties go to the first slot, as ``torch.argmax``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MODES = ("greedy", "sample")
+
+
+def bcq_allowed(log_beta: np.ndarray, mask: np.ndarray, tau: float, rule: str) -> np.ndarray:
+    """(B, k) bool: feasible slots supported by pi_beta (Eq. 5), else pi_beta's arg-max."""
+    beta = np.exp(log_beta) * mask
+    if rule == "absolute":
+        allowed = beta > np.float32(tau)
+    else:
+        allowed = beta > np.float32(tau) * beta.max(axis=-1, keepdims=True)
+    allowed &= mask
+    fallback = np.zeros_like(allowed)
+    fallback[np.arange(len(beta)), beta.argmax(axis=-1)] = True
+    fallback &= mask
+    none = ~allowed.any(axis=-1, keepdims=True)
+    return np.where(none, fallback, allowed)
+
+
+class OnnxPlanner:
+    """A light-task :class:`~offripp.planners.base.Planner` running an ONNX decision graph.
+
+    Args:
+        path: the ``.onnx`` file written by ``offripp export``.
+        mode: ``"greedy"`` or ``"sample"`` (policy networks; OffRIPP always uses its rule).
+        seed: seeds sampling (reseeded on every ``reset``).
+        threads: onnxruntime intra-op threads (default 1: a robot's planner shares its CPU).
+    """
+
+    uses_pos_encoding = True
+
+    def __init__(self, path: str | Path, mode: str = "greedy", seed: int = 0, threads: int = 1) -> None:
+        import onnxruntime as ort  # the optional deploy dependency
+
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"ONNX model not found: {self.path}")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = int(threads)
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.kind = meta.get("offripp_kind")
+        if self.kind not in ("policy", "offripp"):
+            raise ValueError(f"{self.path}: not an offripp export (no offripp_kind metadata); "
+                             "write it with `offripp export`")
+        self.metadata = dict(meta)
+        self.tau = float(meta.get("tau", "0.3"))
+        self.rule = meta.get("threshold_rule", "relative")
+        self.mode = mode
+        self.seed = int(seed)
+        self.dim = int(self.session.get_inputs()[-1].shape[-1])
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        self.name = f"onnx:{self.path}"
+        self.last: dict[str, np.ndarray] = {}
+        self.reset({})
+
+    def reset(self, obs: dict[str, Any], env: Any = None) -> None:
+        self.hidden = np.zeros((1, self.dim), np.float32)
+        self.cell = np.zeros((1, self.dim), np.float32)
+        self.rng = np.random.default_rng(self.seed)
+
+    def forward(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Run one decision on ``obs`` with the carried LSTM state (not advanced)."""
+        current = int(obs["current_node"])
+        feeds = {
+            "node_features": np.asarray(obs["node_features"], np.float32)[None],
+            "pos_encoding": np.asarray(obs["pos_encoding"], np.float32)[None],
+            "budget_feature": np.asarray(obs["budget_feature"], np.float32)[None],
+            "current": np.array([current], np.int64),
+            "neighbor_slots": np.asarray(obs["neighbors"], np.int64)[current][None],
+            "action_mask": (np.asarray(obs["action_mask"]) > 0)[None],
+            "hidden": self.hidden, "cell": self.cell,
+        }
+        return dict(zip(self.output_names, self.session.run(None, feeds)))
+
+    def act(self, obs: dict[str, Any]) -> int:
+        out = self.forward(obs)
+        self.hidden, self.cell = out["hidden_out"], out["cell_out"]
+        self.last = out
+        log_probs = out["log_probs"]
+        if self.kind == "offripp":
+            allowed = bcq_allowed(log_probs, (np.asarray(obs["action_mask"]) > 0)[None], self.tau, self.rule)
+            return int(np.argmax(np.where(allowed, out["q"], -np.inf)[0]))
+        if self.mode == "greedy":
+            return int(np.argmax(log_probs[0]))
+        probs = np.exp(log_probs[0].astype(np.float64))
+        return int(self.rng.choice(len(probs), p=probs / probs.sum()))
+
+
+__all__ = ["MODES", "OnnxPlanner", "bcq_allowed"]
