@@ -7,7 +7,7 @@ Protocols (``EvalConfig.task``):
   and the config's ``env.field_order``. With the default "interleaved" order, seed 0 and 400
   nodes, instance ``i`` is the reference's own test instance ``i + 1`` (seed 1 + 100 (i + 1)),
   roadmap and field, so its published per-instance results pair with ours
-  (:mod:`offripp.eval.published`); "blocked" gives the instances used before issue 20.
+  (:mod:`offripp.eval.paired`); "blocked" gives the instances used before issue 20.
 * ``fruit3d``: instance ``i`` at budget B is
   ``Fruit3DEnv(**fruit3d.env_kwargs()).reset(seed=evaluation_seed(seed, i), options={"budget": B})``.
   The reset seed fixes the world (drawn before the budget, which the option skips), so
@@ -228,7 +228,9 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
              progress: bool = True) -> list[EpisodeResult]:
     """Run ``config`` and return the rows sorted by (method order, budget, episode).
 
-    With ``out_dir``, writes ``config.json``, ``results.csv``, ``summary.md`` and pictures.
+    With ``out_dir``, writes ``config.json``, ``results.csv``, ``summary.md`` and pictures, and
+    ``paired.csv`` when some method has published per-instance results on these instances
+    (:mod:`offripp.eval.paired`: ours, theirs, difference and won per instance).
     """
     config.validate()
     for method in config.methods:
@@ -248,7 +250,14 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
     rows.sort(key=lambda r: (order[r.method], r.budget, r.episode))
     if out is not None:
         write_results_csv(rows, out / "results.csv")
+        from offripp.eval.paired import paired_rows, write_paired_csv
         from offripp.eval.tables import summary_markdown
+
+        pairs = paired_rows(rows, config)
+        if pairs:
+            write_paired_csv(pairs, out / "paired.csv")
+        else:  # a rerun into the same folder must not leave another run's pairs behind
+            (out / "paired.csv").unlink(missing_ok=True)
 
         (out / "summary.md").write_text(summary_markdown(rows, config))
         if config.pictures:

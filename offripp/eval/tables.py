@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 from offripp.eval.anchors import FRUIT3D_DENOMINATOR, PUBLISHED_FRUIT3D, published
+from offripp.eval.paired import (PairedRow, paired_markdown, paired_rows, pairing_problem, reference_variant,
+                                 summarise_pairs)
 from offripp.eval.runner import EpisodeResult, mean_std
 
 DETECTION_METRICS = ("detection_rate", "detection_rate_reference")
@@ -84,23 +86,39 @@ def summary_markdown(rows: Sequence[EpisodeResult], config: Any = None) -> str:
     if task == "fruit3d":
         return _fruit3d_summary_markdown(rows, config)
     lines = []
+    pairs: list[PairedRow] = []
+    problem = None
     if config is not None:
+        order = getattr(config.env, "field_order", "blocked")
+        which = ("the reference's own test instances" if order == "interleaved"
+                 else "offripp's instances of before issue 20, not the reference's")
         lines.append(f"Evaluation: {config.episodes} instances per budget, seed {config.seed}, "
-                     f"{config.env.num_nodes} PRM nodes, k = {config.env.k}, start (0,0), destination (1,1).")
+                     f"{config.env.num_nodes} PRM nodes, k = {config.env.k}, start (0,0), destination (1,1), "
+                     f"fields drawn in the {order} order ({which}).")
         lines.append("")
+        problem = pairing_problem(config)
+        pairs = paired_rows(rows, config)
+    paired = {(s.method, s.budget): s for s in summarise_pairs(pairs)}
     lines.append("| method | budget | n | final Tr(P) | RMSE | success | planning time / traj. (s) "
-                 "| GP/env update time (s) | steps | published Tr(P) |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|")
+                 "| GP/env update time (s) | steps | published Tr(P) | paired vs published: difference ± SE (won) |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for entry in summarise(rows):
+        pair = paired.get((entry["method"], entry["budget"]))
         lines.append(
             f"| {entry['method']} | {entry['budget']:g} | {entry['episodes']} | {_pm(entry['cov_trace'])} "
             f"| {_pm(entry['rmse'], 4)} | {entry['success_rate']:.0%} | {_pm(entry['planning_time_s'], 3)} "
             f"| {_pm(entry['env_time_s'], 3)} | {entry['steps'][0]:.1f} "
-            f"| {'; '.join(published(entry['method'], entry['budget'])) or '-'} |")
+            f"| {'; '.join(published(entry['method'], entry['budget'])) or '-'} "
+            f"| {pair.cell() + ' vs ' + pair.label if pair else '-'} |")
     lines.append("")
     lines.append("Mean ± population std over instances. Planning time = wall time inside the planner's "
                  "reset/act; the environment's GP updates are timed separately. A failed episode "
                  "(256-decision cap) keeps its Tr(P) at the cap in the mean and counts against success.")
+    paired_lines = paired_markdown(list(paired.values()), problem if config is not None and problem and
+                                   any(reference_variant(m) for m in config.methods) else None)
+    if paired_lines:
+        lines.append("")
+        lines.extend(paired_lines)
     return "\n".join(lines) + "\n"
 
 
