@@ -34,7 +34,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         description="Run every method on the same seeded instances at each budget and write DIR/results.csv, "
                     "DIR/summary.md, DIR/config.json and pictures. --task light (default): start (0,0), "
                     "destination (1,1); reports mean ± std of final Tr(P), RMSE, success rate and planning "
-                    "time. --task fruit3d: the 3-D orchard from (0,0,0), no destination; reports the fruit "
+                    "time, and, for a method with published per-instance results (catnipp:PATH arg-max or "
+                    "trajectory sampling, raor), the paired comparison on the same instances (DIR/paired.csv). "
+                    "--task fruit3d: the 3-D orchard from (0,0,0), no destination; reports the fruit "
                     "detection rate (over fruit voxels, and over the reference's N), success and planning "
                     "time, next to the published figures. Methods on fruit3d: greedy, random, "
                     "catnipp:PATH, offripp:RUN, bc:RUN (fruit3d networks) or module:Class.")
@@ -110,6 +112,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     rows = evaluate(config, out_dir=args.out, ray_address=args.ray, progress=not args.quiet)
     print(summary_markdown(rows, config))
     print(f"wrote {args.out / 'results.csv'}, {args.out / 'summary.md'}, {args.out / 'config.json'}"
+          + (f", {args.out / 'paired.csv'}" if (args.out / "paired.csv").is_file() else "")
           + (f", {args.out / 'quality_vs_time.png'} and pictures in {args.out / 'pictures'}" if config.pictures else ""))
     return 0
 
