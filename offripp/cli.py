@@ -437,7 +437,19 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="run folder for a new run")
     p.add_argument("--overwrite", action="store_true",
                    help="offline algorithms: replace the finished model in --out RUN (refused without it)")
-    p.add_argument("--resume", type=Path, metavar="RUN", help="continue the PPO run in RUN where it stopped")
+    p.add_argument("--resume", type=Path, metavar="RUN",
+                   help="continue the run in RUN where its last checkpoint stood (ppo, or an offline run: its "
+                        "algorithm, config and dataset path come from RUN/model.pt; --dataset DIR if it moved)")
+    p.add_argument("--checkpoint-every", type=float, metavar="MINUTES", default=10.0,
+                   help="offline algorithms: write a resumable checkpoint at least this often (default 10); "
+                        "running the same command again on an unfinished RUN continues it exactly")
+    p.add_argument("--checkpoint-every-steps", type=int, metavar="N",
+                   help="offline algorithms: also checkpoint after every N updates")
+    p.add_argument("--in-progress", type=Path, metavar="DIR",
+                   help="offline algorithms: also copy every checkpoint (with config and log) to DIR, e.g. "
+                        "models/in-progress/NAME, to commit; resumes from it when RUN is gone; removed at the end")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="offline algorithms: also log to RUN/tensorboard (needs the tensorboard package)")
     p.add_argument("--init-from", metavar="CHECKPOINT",
                    help="ppo, new run: start from this checkpoint's weights (fine-tuning; optimizer and schedule "
                         "start afresh), e.g. models/light/catnipp-expert.pt")
@@ -451,31 +463,58 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    if args.algo == "ppo":
+    resumed = _offline_checkpoint(args.resume, args.in_progress) if args.resume else None
+    if args.algo == "ppo" and resumed is None:
         return _train_online_ppo(args)
-    if args.dataset is None or args.out is None:
-        raise ValueError(f"--algo {args.algo} needs --dataset DIR and --out RUN")
-    from offripp.algos import offline_config, train_offline
+    from offripp.algos import OFFLINE_ALGOS, offline_config, train_offline
+    from offripp.algos.trainer import FitOptions
     from offripp.data.reader import OfflineDataset
 
+    if resumed is not None:  # an offline run: everything but speed settings comes from its checkpoint
+        if resumed.get("algo") not in OFFLINE_ALGOS:
+            raise ValueError(f"{args.resume}/model.pt is not an offline training checkpoint")
+        if args.algo != "ppo" and args.algo != resumed["algo"]:
+            raise ValueError(f"--algo {args.algo}, but {args.resume} is a {resumed['algo']} run")
+        args.algo, args.out = resumed["algo"], args.resume
+        args.dataset = args.dataset or Path(resumed.get("dataset", {}).get("path", ""))
+    if args.dataset is None or args.out is None:
+        raise ValueError(f"--algo {args.algo} needs --dataset DIR and --out RUN")
     dataset = OfflineDataset(args.dataset)
     if args.task is not None and args.task != dataset.task:
         raise ValueError(f"--task {args.task}, but {args.dataset} is a {dataset.task} dataset")
     common = {name: value for name, value in (("seed", args.seed), ("threads", args.threads)) if value is not None}
     config = offline_config(args.algo, args.preset, args.config, task=dataset.task)
-    if args.config is None:  # a preset trains on the dataset's task; a config file must name it (checked)
+    if resumed is not None:
+        config = type(config).from_dict(resumed["config"])
+    elif args.config is None:  # a preset trains on the dataset's task; a config file must name it (checked)
         common["task"] = dataset.task
     if args.algo == "offripp":
         common.update({name: value for name, value in (("epochs", args.epochs), ("tau", args.tau),
                                                        ("threshold_rule", args.threshold_rule)) if value is not None})
     elif args.algo == "bc" and args.epochs is not None:
         common["epochs"] = args.epochs
-    path = train_offline(args.algo, dataset, args.out, config.replace(**common), progress=not args.quiet,
-                         ppo_passes=(args.epochs or 1.0) if args.algo == "ppo-offline" else 1.0,
-                         overwrite=args.overwrite)
+    options = FitOptions(checkpoint_every_s=60.0 * args.checkpoint_every,
+                         checkpoint_every_steps=args.checkpoint_every_steps, progress=not args.quiet,
+                         overwrite=args.overwrite, in_progress_dir=args.in_progress, tensorboard=args.tensorboard)
+    # offline PPO's passes over the data (its config's epochs are PPO epochs per batch)
+    passes = float(resumed["passes"]) if resumed is not None and "passes" in resumed else (args.epochs or 1.0)
+    path = train_offline(args.algo, dataset, args.out, config.replace(**common),
+                         ppo_passes=passes if args.algo == "ppo-offline" else 1.0, options=options)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, also under torchrun
         print(f"model: {path}")
     return 0
+
+
+def _offline_checkpoint(run: Path, in_progress: Path | None) -> dict | None:
+    """The checkpoint of the offline training in ``run`` (or, if ``run`` is gone, in its
+    in-progress copy), or None when ``run`` is no offline training (an online PPO run)."""
+    from offripp.nets.checkpoint import load_checkpoint
+
+    for folder in (run, in_progress):
+        if folder is not None and (folder / "model.pt").is_file():
+            payload = load_checkpoint(folder / "model.pt")
+            return payload if payload.get("algo") not in (None, "ppo") else None
+    return None
 
 
 def _train_online_ppo(args: argparse.Namespace) -> int:

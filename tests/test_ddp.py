@@ -17,7 +17,8 @@ import pytest
 import torch
 import torch.distributed as dist
 
-from offripp.algos.offripp import (OffRIPPConfig, OffRIPPNet, offripp_losses, rank_share)
+from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
+from offripp.algos.trainer import rank_share
 from offripp.data.sequences import episode_groups
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch

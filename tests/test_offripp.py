@@ -17,6 +17,7 @@ import torch
 import offripp.algos.offripp as offripp_module
 from offripp.algos.offripp import (LOG_COLUMNS, OffRIPPConfig, OffRIPPNet, OffRIPPPlanner, allowed_slots,
                                    constrained_argmax, offripp_losses, td_targets, train_offripp)
+from offripp.algos.trainer import ResumeError
 from offripp.cli import main
 from offripp.data.format import DatasetError
 from offripp.data.reader import OfflineDataset
@@ -273,10 +274,10 @@ def test_target_network_is_refreshed_exactly_every_target_update_every_steps(epi
     seen: list[bool] = []
     real = offripp_module.offripp_losses
 
-    def spy(net, target, config, batch, policy_learning):
+    def spy(net, target, config, batch, policy_learning, normalizer=None):
         # called before gradient step len(seen) + 1, i.e. right after step len(seen)
         seen.append(_states_equal(net.state_dict(), target.state_dict()))
-        return real(net, target, config, batch, policy_learning)
+        return real(net, target, config, batch, policy_learning, normalizer)
 
     monkeypatch.setattr(offripp_module, "offripp_losses", spy)
     config = OffRIPPConfig(epochs=2.0, batch_transitions=1, lr=1e-3, pretrain_steps=2, target_update_every=3)
@@ -482,8 +483,16 @@ def test_training_into_a_finished_run_is_refused_unless_overwrite(dataset_dir, t
     assert "already holds a trained model" in capsys.readouterr().err
     assert (run / "model.pt").read_bytes() == trained and (run / "config.json").read_bytes() == config_file
     assert main([*args, "--overwrite"]) == 0
-    # the epoch checkpoint of a killed run is no finished model: training over it is allowed
+    # the epoch checkpoint of a killed run is no finished model: the same config resumes it,
+    # another config is refused naming the field, and overwrite starts it afresh
     killed = tmp_path / "killed"
     _killed_after_first_epoch(dataset_dir, killed)
-    config = OffRIPPConfig(pretrain_steps=1, batch_transitions=10, epochs=1)
-    assert load_checkpoint(train_offline("offripp", dataset_dir, killed, config, progress=False))["complete"]
+    other = OffRIPPConfig(pretrain_steps=1, batch_transitions=10, epochs=1)
+    with pytest.raises(ResumeError, match="differs in epochs"):
+        train_offline("offripp", dataset_dir, killed, other, progress=False)
+    same = other.replace(epochs=2.0)
+    payload = load_checkpoint(train_offline("offripp", dataset_dir, killed, same, progress=False))
+    assert payload["complete"] and "training" not in payload
+    assert payload["transitions"] == 2 * OfflineDataset(dataset_dir).num_transitions
+    assert load_checkpoint(train_offline("offripp", dataset_dir, killed, other, progress=False,
+                                         overwrite=True))["complete"]

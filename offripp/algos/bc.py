@@ -9,20 +9,18 @@ for fruit3d), so it deploys with ``catnipp:RUN/model.pt`` or ``bc:RUN``.
 
 from __future__ import annotations
 
-import csv
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import torch
-from tqdm.auto import tqdm
+from torch import nn
 
+from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import TASKS, ConfigBase, ConfigError
-from offripp.data.sequences import EpisodeSequence, episode_batches
+from offripp.data.sequences import SequenceBatch
 from offripp.nets import TASK_NETWORKS, CatnippNet
-from offripp.nets.checkpoint import save_checkpoint
 
 
 @dataclass
@@ -33,12 +31,15 @@ class BCConfig(ConfigBase):
     grad_clip: float = 10.0
     seed: int = 0
     threads: int = 0
+    device: str = "cpu"  # "cpu" or "cuda" (under torchrun: the GPU of LOCAL_RANK)
     # The dataset's task, which picks the network; config files written before it existed are light.
     task: str = "light"
 
     def validate(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"BCConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        if self.device not in ("cpu", "cuda"):
+            raise ConfigError(f"BCConfig.device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.epochs <= 0 or self.batch_transitions < 1 or self.lr <= 0:
             raise ConfigError("BCConfig.epochs, batch_transitions and lr must be positive")
 
@@ -56,51 +57,66 @@ def bc_preset(name: str) -> BCConfig:
     return BCConfig.from_dict(BC_PRESETS[name].to_dict())
 
 
-def bc_loss(net: CatnippNet, batch) -> torch.Tensor:
-    """Mean NLL of the dataset actions over the batch's real decisions."""
+def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None) -> torch.Tensor:
+    """NLL of the dataset actions over the batch's real decisions: their mean, or (given
+    ``normalizer``, as data-parallel processes do, see :func:`~offripp.algos.trainer.rank_share`)
+    their sum divided by it."""
     out = net.trunk.forward_sequence(batch.x, batch.steps)
     log_probs = net.pointer(out.decision, out.slots, batch.x.action_mask)
-    taken = log_probs.gather(1, batch.actions.reshape(-1, 1))[:, 0]
-    return -taken[batch.step_valid.reshape(-1)].mean()
+    taken = log_probs.gather(1, batch.actions.reshape(-1, 1))[:, 0][batch.step_valid.reshape(-1)]
+    return -taken.mean() if normalizer is None else -taken.sum() / normalizer
 
 
-def train_bc(config: BCConfig, episodes_per_epoch: Callable[[int], Iterable[EpisodeSequence]], run_dir: str | Path,
-             num_transitions: int, progress: bool = True, metadata: dict[str, Any] | None = None) -> Path:
-    """Train BC; writes ``run_dir/config.json``, ``log.csv`` and ``model.pt``."""
-    config.validate()
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
-    config.save(run / "config.json")
-    torch.manual_seed(config.seed)
-    net = TASK_NETWORKS[config.task]()
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
-    budget = int(math.ceil(config.epochs * num_transitions))
-    seen = step = epoch = 0
-    started = time.perf_counter()
-    with (run / "log.csv").open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["step", "epoch", "nll", "transitions", "wall_s"])
-        with tqdm(total=budget, desc="bc", unit="tr", disable=not progress) as bar:
-            while seen < budget:
-                for batch in episode_batches(episodes_per_epoch(epoch), config.batch_transitions):
-                    loss = bc_loss(net, batch)
-                    if not torch.isfinite(loss):
-                        raise RuntimeError(f"BC loss became {loss.item()} at step {step}")
-                    optimizer.zero_grad()
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
-                    optimizer.step()
-                    step += 1
-                    seen += batch.num_transitions
-                    bar.update(batch.num_transitions)
-                    writer.writerow([step, epoch, loss.item(), seen, time.perf_counter() - started])
-                    handle.flush()  # the log is readable while training runs
-                    if seen >= budget:
-                        break
-                epoch += 1
-    return save_checkpoint({"architecture": net.architecture, "model": net.state_dict(), "algo": "bc",
-                            "config": config.to_dict(), "steps": step, "transitions": seen,
-                            "wall_s": time.perf_counter() - started, "dataset": metadata or {}, "complete": True},
-                           run / "model.pt")
+class _BCLoss(nn.Module):
+    """:func:`bc_loss` as a module, so that DistributedDataParallel's hooks see it."""
+
+    def __init__(self, net: CatnippNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, batch: SequenceBatch, normalizer: float | None) -> torch.Tensor:
+        return bc_loss(self.net, batch, normalizer)
+
+
+class BC(OfflineAlgorithm):
+    """BC for the shared fit loop (:func:`offripp.algos.trainer.fit`): the task's CAtNIPP
+    network, Adam, one update = NLL, gradient clipping, step."""
+
+    name = "bc"
+    metrics = ("nll",)
+
+    def build(self, parallel: Parallel) -> None:
+        self.parallel = parallel
+        self.net = TASK_NETWORKS[self.config.task]().to(parallel.device)
+        self.loss = parallel.wrap(_BCLoss(self.net))
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
+
+    def network(self) -> CatnippNet:
+        return self.net
+
+    def update(self, batch: SequenceBatch, normalizer: float | None, progress: Progress) -> dict[str, Any]:
+        loss = self.loss(batch, normalizer)
+        nll = self.parallel.mean({"nll": loss})["nll"]  # the whole batch's, before backward
+        if not math.isfinite(nll):
+            raise RuntimeError(f"BC loss became {nll} at step {progress.step}")
+        self.optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+        return {"nll": nll}
+
+    def training_state(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+def train_bc(config: BCConfig, episodes_per_epoch: EpisodeSource, run_dir: str | Path, num_transitions: int,
+             progress: bool = True, metadata: dict[str, Any] | None = None,
+             options: FitOptions | None = None) -> Path:
+    """Train BC for ``config.epochs`` passes with the shared fit loop (run folder
+    ``config.json``, ``log.csv``, ``model.pt``; resumable checkpoints; DDP); returns the
+    model path."""
+    options = options or FitOptions(progress=progress)
+    return fit(BC(config), episodes_per_epoch, run_dir, num_transitions, config.epochs, metadata, options)

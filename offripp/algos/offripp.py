@@ -1,8 +1,9 @@
 """OffRIPP: batch-constrained Q-learning on the CAtNIPP network (paper Sec. III-B).
 
 Reads top to bottom: config, network (shared trunk + behaviour pointer head + Q head), the
-threshold rule, the TD target, the losses and update, the training loop, and the planner
-that deploys the result.
+threshold rule, the TD target, the losses, the update (:class:`OffRIPP`: what the shared fit
+loop of :mod:`offripp.algos.trainer` runs, with checkpoints, resume, logging and DDP), and
+the planner that deploys the result.
 
 * Behaviour policy approximator pi_beta(a|s): the CAtNIPP pointer head on the shared trunk,
   trained by negative log-likelihood on the dataset's actions (masked slots excluded), and
@@ -32,7 +33,7 @@ that deploys the result.
   takes a disjoint share of each batch's episodes and DistributedDataParallel averages the
   gradients; the losses are normalised by the whole batch's transition count, so the
   result is that of one process up to floating-point reduction order (see
-  :func:`train_offripp`).
+  :func:`offripp.algos.trainer.fit`).
 
 Choices the paper leaves open, all in :class:`OffRIPPConfig`: discount (default 1, as the
 reference, on finite episodes), Huber or squared TD loss, reward as logged, whether TD
@@ -43,25 +44,21 @@ network picks the next action in the TD target (Eq. 6 as written, or double Q).
 from __future__ import annotations
 
 import copy
-import csv
 import math
-import os
-import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-from tqdm.auto import tqdm
 
+from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import TASKS, ConfigBase, ConfigError
-from offripp.data.sequences import EpisodeSequence, SequenceBatch, episode_groups, make_sequence_batch
+from offripp.data.sequences import SequenceBatch
 from offripp.nets import TASK_NETWORKS, CatnippTrunk, NetInput, PointerHead, QHead, observations_to_input
-from offripp.nets.checkpoint import (CheckpointError, load_checkpoint, load_model_state, save_checkpoint,
-                                     training_finished)
+from offripp.nets.checkpoint import CheckpointError, load_checkpoint, load_model_state, training_finished
 
 
 # ----------------------------------------------------------------------------- config
@@ -283,189 +280,72 @@ class OffRIPPLoss(nn.Module):
 
     def forward(self, batch: SequenceBatch, policy_learning: bool,
                 normalizer: float | None = None) -> dict[str, torch.Tensor]:
-        if normalizer is None:
-            return offripp_losses(self.net, self.target, self.config, batch, policy_learning)
         return offripp_losses(self.net, self.target, self.config, batch, policy_learning, normalizer)
 
 
+class OffRIPP(OfflineAlgorithm):
+    """OffRIPP for the shared fit loop (:func:`offripp.algos.trainer.fit`): the network and
+    its target copy, Adam, and one update = pre-training (NLL) or policy learning (NLL + TD),
+    gradient clipping, and the target refresh every ``target_update_every`` updates."""
+
+    name = "offripp"
+    metrics = ("phase", "nll", "td", "q_mean")
+
+    def build(self, parallel: Parallel) -> None:
+        config = self.config
+        self.parallel = parallel
+        self.net = OFFRIPP_NETWORKS[config.task]().to(parallel.device)
+        self.target = copy.deepcopy(self.net)
+        for p in self.target.parameters():
+            p.requires_grad_(False)
+        self.loss = parallel.wrap(OffRIPPLoss(self.net, self.target, config))
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr)
+
+    def network(self) -> OffRIPPNet:
+        return self.net
+
+    def update(self, batch: SequenceBatch, normalizer: float | None, progress: Progress) -> dict[str, Any]:
+        config = self.config
+        policy_learning = (progress.step >= config.pretrain_steps if config.pretrain_steps is not None
+                           else progress.seen >= config.pretrain_fraction * progress.budget)
+        losses = self.loss(batch, policy_learning, normalizer)
+        # The whole batch's values (all processes), before backward: every process raises together.
+        stats = self.parallel.mean({name: losses.get(name, math.nan) for name in ("loss", "nll", "td", "q_mean")})
+        if not math.isfinite(stats["loss"]):
+            raise RuntimeError(f"OffRIPP loss became {stats['loss']} at step {progress.step}")
+        self.optimizer.zero_grad()
+        losses["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), config.grad_clip)
+        self.optimizer.step()
+        if (progress.step + 1) % config.target_update_every == 0:
+            self.target.load_state_dict(self.net.state_dict())
+        return {"phase": "policy" if policy_learning else "pretrain", "nll": stats["nll"], "td": stats["td"],
+                "q_mean": stats["q_mean"]}
+
+    def training_state(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict(),
+                "target": {name: value.detach().cpu() for name, value in self.target.state_dict().items()}}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.target.load_state_dict(state["target"])
+
+
 # ----------------------------------------------------------------------------- training
-LOG_COLUMNS = ["step", "epoch", "phase", "nll", "td", "q_mean", "transitions", "wall_s"]
+LOG_COLUMNS = ["step", "epoch", *OffRIPP.metrics, "transitions", "wall_s"]
 
 
-def rank_share(group: Sequence[EpisodeSequence], rank: int, world: int) -> tuple[list[EpisodeSequence], float]:
-    """The episodes of ``group`` that process ``rank`` of ``world`` trains on
-    (``group[rank::world]``) and the ``normalizer`` of its losses (see
-    :func:`offripp_losses`). A process left without an episode (fewer episodes than
-    processes) takes the group's shortest one with normalizer ``inf``: zero losses and
-    gradients, but the same parameters used as its peers'. Only the returned episodes need
-    rebuilding."""
-    share = list(group[rank::world])
-    if not share:
-        return [min(group, key=lambda episode: len(episode.actions))], math.inf
-    return share, sum(len(episode.actions) for episode in group) / world
-
-
-@dataclass
-class _Parallel:
-    """Where this process stands: its rank among ``world`` processes and its device."""
-
-    world: int
-    rank: int
-    device: torch.device
-    owns_group: bool  # the process group was initialised here (destroyed at the end)
-
-
-def _start_parallel(config: OffRIPPConfig) -> _Parallel:
-    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
-    if config.device == "cuda":
-        if not torch.cuda.is_available():
-            raise RuntimeError("OffRIPPConfig.device is 'cuda' but CUDA is not available")
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0") or 0))
-        torch.cuda.set_device(device)
-    else:
-        device = torch.device("cpu")
-    import torch.distributed as dist
-
-    initialised = dist.is_available() and dist.is_initialized()
-    if world <= 1 and not (initialised and dist.get_world_size() > 1):
-        return _Parallel(1, 0, device, False)
-    if not dist.is_available():
-        raise RuntimeError(f"WORLD_SIZE={world} but this torch build has no torch.distributed")
-    if not initialised:
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return _Parallel(dist.get_world_size(), dist.get_rank(), device, not initialised)
-
-
-def _global_stats(losses: dict[str, torch.Tensor], world: int) -> dict[str, float]:
-    """loss, nll, td, q_mean of the whole batch (NaN where not computed): under DDP the sum
-    over processes of their normalised values, divided by the world size."""
-    nan = torch.tensor(float("nan"), device=losses["loss"].device)
-    names = ("loss", "nll", "td", "q_mean")
-    values = torch.stack([losses.get(name, nan).detach().float() for name in names])
-    if world > 1:
-        import torch.distributed as dist
-
-        dist.all_reduce(values)
-        values = values / world
-    return dict(zip(names, values.tolist()))
-
-
-def train_offripp(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Iterable[EpisodeSequence]],
-                  run_dir: str | Path, num_transitions: int, progress: bool = True,
-                  metadata: dict[str, Any] | None = None) -> Path:
-    """Train OffRIPP from ``episodes_per_epoch(epoch) -> iterable of EpisodeSequence``.
-
-    Writes ``run_dir/config.json``, ``log.csv`` and ``model.pt`` (atomically, at the end and
-    after every epoch; an epoch checkpoint carries ``complete: False``, so the model of a
-    killed run is not taken for a finished one, see ``offripp.eval.reproduce``).
-    ``num_transitions`` (dataset size) drives the progress bar and the fractional-epoch budget.
-
-    Launched as several processes (``torchrun``: ``WORLD_SIZE`` > 1, or with a process group
-    already initialised), every process iterates the same episodes and groups them into the
-    same batches (by length alone: lazy sequences, see
-    :func:`~offripp.data.sequences.dataset_sequences`, are rebuilt only by the process that
-    trains on them), trains on its share (:func:`rank_share`) through
-    DistributedDataParallel (backend "nccl" with ``device="cuda"``, else "gloo"), and the
-    result equals one process's up to floating-point reduction order. Rank 0 alone writes
-    the run folder; the other processes return the same model path once it is written.
-    """
-    config.validate()
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    parallel = _start_parallel(config)
-    try:
-        path = _train(config, episodes_per_epoch, Path(run_dir), num_transitions, progress, metadata, parallel)
-        if parallel.world > 1:
-            import torch.distributed as dist
-
-            dist.barrier()
-        return path
-    finally:
-        if parallel.owns_group:
-            import torch.distributed as dist
-
-            dist.destroy_process_group()
-
-
-def _train(config: OffRIPPConfig, episodes_per_epoch: Callable[[int], Iterable[EpisodeSequence]], run: Path,
-           num_transitions: int, progress: bool, metadata: dict[str, Any] | None, parallel: _Parallel) -> Path:
-    writer = parallel.rank == 0
-    device = parallel.device
-    if writer:
-        run.mkdir(parents=True, exist_ok=True)
-        config.save(run / "config.json")
-    torch.manual_seed(config.seed)
-    net = OFFRIPP_NETWORKS[config.task]().to(device)
-    target = copy.deepcopy(net)
-    for p in target.parameters():
-        p.requires_grad_(False)
-    model: nn.Module = OffRIPPLoss(net, target, config)
-    if parallel.world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
-        # find_unused_parameters: while pre-training the Q head gets no gradient.
-        model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                        find_unused_parameters=True)
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
-    budget = int(math.ceil(config.epochs * num_transitions))
-    seen = step = 0
-    started = time.perf_counter()
-    log_path = run / "log.csv"
-    if writer:
-        with log_path.open("w", newline="") as handle:
-            csv.DictWriter(handle, fieldnames=LOG_COLUMNS).writeheader()
-    bar = tqdm(total=budget, desc="offripp", unit="tr", disable=not (progress and writer))
-    epoch = 0
-    try:
-        while seen < budget:
-            for group in episode_groups(episodes_per_epoch(epoch), config.batch_transitions):
-                policy_learning = (step >= config.pretrain_steps if config.pretrain_steps is not None
-                                   else seen >= config.pretrain_fraction * budget)
-                transitions = sum(len(episode.actions) for episode in group)
-                if parallel.world > 1:
-                    share, normalizer = rank_share(group, parallel.rank, parallel.world)
-                    losses = model(make_sequence_batch(share).to(device), policy_learning, normalizer)
-                else:
-                    losses = model(make_sequence_batch(group).to(device), policy_learning)
-                stats = _global_stats(losses, parallel.world)
-                if not math.isfinite(stats["loss"]):
-                    raise RuntimeError(f"OffRIPP loss became {stats['loss']} at step {step}")
-                optimizer.zero_grad()
-                losses["loss"].backward()
-                torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
-                optimizer.step()
-                step += 1
-                if step % config.target_update_every == 0:
-                    target.load_state_dict(net.state_dict())
-                seen += transitions
-                bar.update(transitions)
-                if writer:
-                    _log(log_path, {"step": step, "epoch": epoch, "phase": "policy" if policy_learning else "pretrain",
-                                    "nll": stats["nll"], "td": stats["td"], "q_mean": stats["q_mean"],
-                                    "transitions": seen, "wall_s": time.perf_counter() - started})
-                if seen >= budget:
-                    break
-            epoch += 1
-            if writer:  # an epoch checkpoint, marked unfinished: a killed run must not pass for a trained one
-                _save(net, config, run, step, seen, time.perf_counter() - started, metadata, complete=False)
-    finally:
-        bar.close()
-    if not writer:
-        return run / "model.pt"
-    return _save(net, config, run, step, seen, time.perf_counter() - started, metadata, complete=True)
-
-
-def _log(path: Path, row: dict[str, Any]) -> None:
-    with path.open("a", newline="") as handle:
-        csv.DictWriter(handle, fieldnames=LOG_COLUMNS).writerow(row)
-
-
-def _save(net: OffRIPPNet, config: OffRIPPConfig, run: Path, step: int, seen: int, wall: float,
-          metadata: dict[str, Any] | None, complete: bool) -> Path:
-    state = {name: value.detach().cpu() for name, value in net.state_dict().items()}
-    return save_checkpoint({"architecture": net.architecture, "model": state, "algo": "offripp",
-                            "config": config.to_dict(), "steps": step, "transitions": seen, "wall_s": wall,
-                            "dataset": metadata or {}, "complete": complete}, run / "model.pt")
+def train_offripp(config: OffRIPPConfig, episodes_per_epoch: EpisodeSource, run_dir: str | Path,
+                  num_transitions: int, progress: bool = True, metadata: dict[str, Any] | None = None,
+                  options: FitOptions | None = None) -> Path:
+    """Train OffRIPP for ``config.epochs`` passes over ``num_transitions`` transitions of
+    ``episodes_per_epoch(epoch) -> iterable of EpisodeSequence`` with the shared fit loop
+    (:func:`offripp.algos.trainer.fit`: run folder ``config.json``, ``log.csv``,
+    ``model.pt``; periodic resumable checkpoints; DDP under ``torchrun``; a killed run
+    continues when trained again into the same ``run_dir``). Returns the model path.
+    ``progress`` is the progress bar (``options.progress`` when ``options`` is given)."""
+    options = options or FitOptions(progress=progress)
+    return fit(OffRIPP(config), episodes_per_epoch, run_dir, num_transitions, config.epochs, metadata, options)
 
 
 # ----------------------------------------------------------------------------- deploy

@@ -17,20 +17,16 @@ PPO's does (the fruit3d preset's 0.01, without which its value loss saturates th
 
 from __future__ import annotations
 
-import csv
-import math
-import time
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
 from offripp.algos.ppo import PPOConfig, ppo_update
+from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import ConfigError
-from offripp.data.sequences import EpisodeSequence, SequenceBatch, episode_batches
+from offripp.data.sequences import SequenceBatch
 from offripp.nets import TASK_NETWORKS, CatnippNet, NetInput
-from offripp.nets.checkpoint import save_checkpoint
 
 
 def batch_as_rollout(net: CatnippNet, batch: SequenceBatch, gamma: float, reward_scale: float = 1.0):
@@ -67,48 +63,59 @@ def batch_as_rollout(net: CatnippNet, batch: SequenceBatch, gamma: float, reward
     return picked, batch.actions.reshape(-1)[rows], advantages.reshape(-1)[rows], returns.reshape(-1)[rows]
 
 
-def train_ppo_offline(config: PPOConfig, episodes_per_epoch: Callable[[int], Iterable[EpisodeSequence]],
-                      run_dir: str | Path, num_transitions: int, epochs: float = 1.0, progress: bool = True,
-                      metadata: dict | None = None) -> Path:
-    """PPO on dataset batches of about ``config.batch_size`` transitions; writes model.pt."""
-    config.validate()
-    if config.old_logp != "learner":
-        # The batches carry no behaviour log-probabilities (zeros are passed below).
-        raise ConfigError("ppo-offline needs PPOConfig.old_logp = 'learner' (the dataset batches carry no "
-                          "behaviour log-probabilities)")
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
-    config.save(run / "config.json")
-    torch.manual_seed(config.seed)
-    net = TASK_NETWORKS[config.task]()
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay)
-    generator = torch.Generator().manual_seed(config.seed)
-    budget = int(math.ceil(epochs * num_transitions))
-    seen = updates = epoch = 0
-    started = time.perf_counter()
-    with (run / "log.csv").open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["update", "epoch", "policy_loss", "value_loss", "entropy", "transitions", "wall_s"])
-        with tqdm(total=budget, desc="ppo-offline", unit="tr", disable=not progress) as bar:
-            while seen < budget:
-                for batch in episode_batches(episodes_per_epoch(epoch), config.batch_size):
-                    x, actions, advantages, returns = batch_as_rollout(net, batch, config.gamma, config.reward_scale)
-                    losses = ppo_update(net, optimizer, config, x, actions, torch.zeros_like(advantages),
-                                        advantages, returns, generator)
-                    scheduler.step()
-                    updates += 1
-                    seen += len(actions)
-                    bar.update(len(actions))
-                    writer.writerow([updates, epoch, losses["policy_loss"], losses["value_loss"], losses["entropy"],
-                                     seen, time.perf_counter() - started])
-                    handle.flush()  # the log is readable while training runs
-                    if seen >= budget:
-                        break
-                epoch += 1
-    return save_checkpoint({"architecture": net.architecture, "model": net.state_dict(),
-                            "algo": "ppo-offline", "config": config.to_dict(), "updates": updates,
-                            "transitions": seen, "wall_s": time.perf_counter() - started,
-                            "dataset": metadata or {}, "complete": True}, run / "model.pt")
+class PPOOffline(OfflineAlgorithm):
+    """Offline PPO for the shared fit loop (:func:`offripp.algos.trainer.fit`): each batch
+    of whole episodes becomes a rollout (:func:`batch_as_rollout`) for ``ppo_update``'s
+    clipped PPO epochs, then the learning-rate schedule steps. One process only: the
+    minibatch passes of ``ppo_update`` are not split among processes."""
+
+    name = "ppo-offline"
+    counter_column = "update"
+    metrics = ("policy_loss", "value_loss", "entropy")
+    supports_ddp = False
+
+    @property
+    def batch_transitions(self) -> int:
+        return int(self.config.batch_size)
+
+    def build(self, parallel: Parallel) -> None:
+        config = self.config
+        if config.old_logp != "learner":
+            # The batches carry no behaviour log-probabilities (zeros are passed below).
+            raise ConfigError("ppo-offline needs PPOConfig.old_logp = 'learner' (the dataset batches carry no "
+                              "behaviour log-probabilities)")
+        self.net = TASK_NETWORKS[config.task]().to(parallel.device)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=config.lr_decay_every,
+                                                         gamma=config.lr_decay)
+        self.generator = torch.Generator().manual_seed(config.seed)  # minibatch order
+
+    def network(self) -> CatnippNet:
+        return self.net
+
+    def update(self, batch: SequenceBatch, normalizer: float | None, progress: Progress) -> dict[str, Any]:
+        config = self.config
+        x, actions, advantages, returns = batch_as_rollout(self.net, batch, config.gamma, config.reward_scale)
+        losses = ppo_update(self.net, self.optimizer, config, x, actions, torch.zeros_like(advantages), advantages,
+                            returns, self.generator)
+        self.scheduler.step()
+        return {name: losses[name] for name in self.metrics}
+
+    def training_state(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "generator": self.generator.get_state()}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.generator.set_state(state["generator"])
+
+
+def train_ppo_offline(config: PPOConfig, episodes_per_epoch: EpisodeSource, run_dir: str | Path,
+                      num_transitions: int, epochs: float = 1.0, progress: bool = True,
+                      metadata: dict[str, Any] | None = None, options: FitOptions | None = None) -> Path:
+    """PPO on dataset batches of about ``config.batch_size`` transitions for ``epochs`` passes
+    over the data (``config.epochs`` are PPO epochs per batch), with the shared fit loop;
+    returns the model path."""
+    options = options or FitOptions(progress=progress)
+    return fit(PPOOffline(config), episodes_per_epoch, run_dir, num_transitions, epochs, metadata, options)

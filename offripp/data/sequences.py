@@ -10,6 +10,7 @@ zero LSTM state at each episode's start.
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 from dataclasses import dataclass, fields, is_dataclass, replace
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -129,6 +130,17 @@ def episode_batches(episodes: Iterable[EpisodeSequence], batch_transitions: int)
     """Group episodes into batches of about ``batch_transitions`` decisions."""
     for group in episode_groups(episodes, batch_transitions):
         yield make_sequence_batch(group)
+
+
+def dataset_sha256(dataset: Any) -> str:
+    """The SHA-256 that identifies an :class:`~offripp.data.reader.OfflineDataset`'s content:
+    of its shards' SHA-256s (from the manifest, which the reader verifies against the files)
+    in shard order. A dataset rebuilt by its collection command has byte-identical shards
+    and so the same value; training checkpoints record it and a resume checks it."""
+    digest = hashlib.sha256()
+    for entry in dataset.shards:
+        digest.update(f"{entry['file']} {entry['sha256']}\n".encode())
+    return digest.hexdigest()
 
 
 def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = True,

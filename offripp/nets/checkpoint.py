@@ -7,11 +7,12 @@ the optimizer, schedule, RNG states, counters and the config.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from offripp.io import atomic_write
 
 CHECKPOINT_FORMAT = "offripp-checkpoint-v1"
 
@@ -21,22 +22,10 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
-    """Write ``payload`` atomically: temporary file, fsync, rename. A crash mid-write leaves
-    the previous file intact; a failed write removes its temporary file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write ``payload`` atomically (:func:`offripp.io.atomic_write`: temporary file, fsync,
+    rename, fsync of the folder). A crash mid-write leaves the previous file intact."""
     payload = {"format": CHECKPOINT_FORMAT, **payload}
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
 def load_checkpoint(path: str | Path, architecture: str | tuple[str, ...] | None = None) -> dict[str, Any]:
