@@ -38,8 +38,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8080, help="TCP port (default 8080)")
     p.add_argument("--state-dir", type=Path, default=Path("runs/serve"), help="SQLite mission log (default runs/serve)")
     p.add_argument("--alpha", type=float, help="GP reading noise variance, normalised units (default 1e-4)")
-    p.add_argument("--workers", type=int, default=2,
-                   help="threads deciding concurrently (default 2: one slow mission does not block others)")
+    p.add_argument("--workers", type=int, default=4,
+                   help="decisions computed at once, each in its own thread (default 4): a slow mission's "
+                        "decision does not block the others' answers")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser(

@@ -192,6 +192,7 @@ class OnlinePlanner:
         self.total_budget = budget_m
         self.travelled = 0.0  # metres charged so far
         self.position = start_m
+        self.reported_path: list[tuple[float, float]] = [tuple(float(v) for v in start_m)]
         self._since_reading = 0.0  # planner units of path since the last reading the belief took
         self._since_decision = 0.0  # metres of reported path since the last decision
         self._pending: list[_Reading] = []
@@ -252,6 +253,7 @@ class OnlinePlanner:
         self._since_decision += step
         self._since_reading += step / self.arena.side
         self.position = point
+        self.reported_path.append((float(point[0]), float(point[1])))
 
     def _decide(self, point: np.ndarray, travelled: float | None) -> Decision:
         belief = self.belief

@@ -1,0 +1,68 @@
+"""A real ``offripp serve`` process on 127.0.0.1 for the service tests."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERT_SPEC = "catnipp:models/light/catnipp-expert.pt"
+ARENA = [0.0, 0.0, 1.5, 1.5]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class ServerProcess:
+    """``python -m offripp.cli serve`` in a subprocess; ``client`` talks to it over HTTP."""
+
+    def __init__(self, state_dir: Path, planners: list[str], port: int | None = None) -> None:
+        self.state_dir, self.planners = state_dir, planners
+        self.port = port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.process: subprocess.Popen | None = None
+
+    def start(self, timeout: float = 90.0) -> "ServerProcess":
+        command = [sys.executable, "-m", "offripp.cli", "serve", "--port", str(self.port),
+                   "--state-dir", str(self.state_dir)]
+        for spec in self.planners:
+            command += ["--planner", spec]
+        self.log = open(self.state_dir.parent / f"serve-{self.port}.log", "ab")
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+        self.process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"offripp serve exited with {self.process.returncode}; see {self.log.name}")
+            try:
+                if httpx.get(self.url + "/v1/health", timeout=1.0).status_code == 200:
+                    self.client = httpx.Client(base_url=self.url, timeout=60.0)
+                    return self
+            except httpx.TransportError:
+                time.sleep(0.2)
+        raise RuntimeError(f"offripp serve did not answer within {timeout} s")
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(sig)
+            self.process.wait(timeout=30)
+        self.log.close()
+
+    def create(self, **overrides) -> tuple[dict, dict]:
+        """A mission; returns (answer, auth headers)."""
+        body = {"arena": ARENA, "start": [0.0, 0.0], "destination": [1.5, 1.5], "budget": 12.0,
+                "num_nodes": 100, "seed": 3, **overrides}
+        answer = self.client.post("/v1/missions", json=body)
+        assert answer.status_code == 201, answer.text
+        data = answer.json()
+        return data, {"Authorization": f"Bearer {data['token']}"}
