@@ -154,6 +154,14 @@ def test_algos_select_the_trained_rows(tmp_path):
 
 
 def test_trainings_in_worker_processes_give_the_same_models(table, tmp_path):
+    """Trainings run in worker processes give bit-identical models and the same table as in
+    this process (each training is one whole job in one process, one thread).
+
+    Guarantee checked: bit-identity across processes of this machine. Both sides run the same code
+    with the same CPU kernels (the child inherits ATEN_CPU_CAPABILITY) and one thread each, so their
+    float arithmetic is the same sequence of operations on any CPU; nothing recorded on another
+    machine is compared.
+    """
     import torch
 
     from offripp.nets.checkpoint import load_checkpoint
@@ -313,3 +321,27 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
     saved = out / "reproduce_config.json"
     assert main(["reproduce", "table1", "--config", str(saved), "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert "run it with 'offripp reproduce table2'" in capsys.readouterr().err
+
+
+def test_evaluation_instances_have_their_own_version(table, tmp_path):
+    """The datasets' field order (``env.field_order``) and the evaluation instances'
+    (``eval_field_order``) are separate: data collected before issue 20 (blocked) can be
+    evaluated on the reference's instances (interleaved, the default); a saved config from
+    before the version evaluated on blocked ones, and an evaluation folder made on the other
+    instances is refused, never mixed into the table."""
+    from offripp.config import ConfigError
+    from offripp.eval.reproduce import _reusable, reproduce_preset
+
+    assert reproduce_preset("paper").eval_field_order == "interleaved"
+    assert reproduce_preset("paper").eval_config(["greedy"]).env.field_order == "interleaved"
+    old_data = TINY.replace(env=TINY.env.replace(field_order="blocked"))
+    assert old_data.eval_config(["greedy"]).env.field_order == "interleaved"
+    assert old_data.eval_config(["greedy"]).env.num_nodes == 30
+    legacy = ReproduceConfig.from_dict({key: value for key, value in TINY.to_dict().items() if key != "eval_field_order"})
+    assert legacy.eval_field_order == "blocked"
+    out, path = table
+    assert "Instances: the reference's own test instances" in path.read_text()
+    results = out / "eval" / "solver__greedy" / "results.csv"
+    assert _reusable(results, TINY.eval_config(["greedy"]))
+    with pytest.raises(ConfigError, match="differs in: env"):
+        _reusable(results, TINY.replace(eval_field_order="blocked").eval_config(["greedy"]))

@@ -48,13 +48,21 @@ class ReproduceConfig(ConfigBase):
     are replaced by this config's); offline PPO uses the task's PPO recipe ("reference" on
     light, "fruit3d" on fruit3d), one pass. ``env`` configures light datasets and evaluation,
     ``fruit3d`` fruit3d ones (datasets at its training budgets, evaluation at ``budgets``);
-    ``raor`` is a light-only row."""
+    ``raor`` is a light-only row.
+
+    Light instance versions: ``env.field_order`` is the draw order of the datasets' fields,
+    ``eval_field_order`` that of the evaluation instances ("interleaved", the default of both:
+    the reference's own test instances, paired with its published per-instance results).
+    They may differ, e.g. training data collected before issue 20 ("blocked") evaluated on
+    the reference's instances. A saved config without ``eval_field_order`` predates it and
+    evaluated on blocked instances."""
 
     behaviours: list[str] = field(default_factory=lambda: ["expert", "medium", "greedy"])
     algos: list[str] = field(default_factory=lambda: list(ALGOS))  # rows to train: offripp, bc, ppo-offline
     dataset_episodes: int = 18500
     episodes_per_shard: int = 100
     env: EnvConfig = field(default_factory=EnvConfig)
+    eval_field_order: str = "interleaved"
     offripp: OffRIPPConfig = field(default_factory=OffRIPPConfig)
     bc: BCConfig = field(default_factory=BCConfig)
     eval_episodes: int = 50
@@ -69,9 +77,18 @@ class ReproduceConfig(ConfigBase):
     task: str = "light"
     fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ReproduceConfig":
+        if isinstance(data, dict) and "eval_field_order" not in data:
+            data = {**data, "eval_field_order": "blocked"}  # written before the version existed
+        return super().from_dict(data)
+
     def validate(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"ReproduceConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        if self.eval_field_order not in ("interleaved", "blocked"):
+            raise ConfigError("ReproduceConfig.eval_field_order must be 'interleaved' or 'blocked', "
+                              f"got {self.eval_field_order!r}")
         if len(set(self.training_seeds)) != len(self.training_seeds):
             raise ConfigError(f"ReproduceConfig.training_seeds has duplicates: {self.training_seeds}")
         if not self.behaviours:
@@ -95,8 +112,13 @@ class ReproduceConfig(ConfigBase):
     def eval_config(self, methods: list[str], **changes: Any) -> EvalConfig:
         """The evaluation of ``methods`` on this reproduction's instances (its task's env)."""
         return EvalConfig(methods=methods, budgets=list(self.budgets), episodes=self.eval_episodes, seed=self.seed,
-                          env=self.env, workers=self.workers, pictures=False, task=self.task,
+                          env=self.eval_env(), workers=self.workers, pictures=False, task=self.task,
                           fruit3d=self.fruit3d).replace(**changes)
+
+    def eval_env(self, env: EnvConfig | None = None) -> EnvConfig:
+        """The light env of the evaluations: ``env`` (default the datasets' env) with the
+        evaluation instances' field order."""
+        return (env or self.env).replace(field_order=self.eval_field_order)
 
     def seeds(self) -> list[int]:
         """The training seeds of the learned rows."""
@@ -423,6 +445,10 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             add("solver", "greedy", "Greedy Planning")
             add("solver", "raor", f"RAOr ({config.raor})")
         header = title.format(n=config.eval_episodes) + (f"; {scale}." if metric_index == 0 else ".")
+        if config.task == "light" and metric_index == 0:
+            header += (" Instances: the reference's own test instances (fields in the interleaved order)."
+                       if config.eval_field_order == "interleaved" else
+                       " Instances: offripp's of before issue 20 (fields in the blocked order), not the reference's.")
         if len(config.seeds()) > 1 and metric_index == 0:
             header += (f" Learned rows pool {len(config.seeds())} training seeds ({', '.join(map(str, config.seeds()))}): "
                        "mean ± std over all their instances, [lowest-highest per-seed mean].")
@@ -500,7 +526,7 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
     out = Path(out)
     dataset = OfflineDataset(dataset_dir)
     _require_light(dataset, "the dataset-size study")
-    env = dataset.config.env
+    env = config.eval_env(dataset.config.env)
     models = []  # (size, seed, method spec)
     for size in sorted(set(sizes)):
         if size > dataset.num_episodes:
@@ -594,7 +620,7 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
 
     def evaluated(run: Path) -> list[Any]:
         eval_config = EvalConfig(methods=[f"offripp:{run}"], budgets=budgets, episodes=episodes, seed=config.seed,
-                                 env=dataset.config.env, workers=config.workers, pictures=False)
+                                 env=config.eval_env(dataset.config.env), workers=config.workers, pictures=False)
         return _evaluate_once(eval_config, out / "eval" / run.name, progress)
 
     rows = {run: evaluated(run) for by_seed in runs.values() for run in by_seed.values()}
