@@ -61,7 +61,7 @@ def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = No
     """NLL of the dataset actions over the batch's real decisions: their mean, or (given
     ``normalizer``, as data-parallel processes do, see :func:`~offripp.algos.trainer.rank_share`)
     their sum divided by it."""
-    out = net.trunk.forward_sequence(batch.x, batch.steps)
+    out = net.trunk.forward_sequence(batch.x, batch.steps, batch.encoded_rows, batch.encoded_index)
     log_probs = net.pointer(out.decision, out.slots, batch.x.action_mask)
     taken = log_probs.gather(1, batch.actions.reshape(-1, 1))[:, 0][batch.step_valid.reshape(-1)]
     return -taken.mean() if normalizer is None else -taken.sum() / normalizer

@@ -156,8 +156,11 @@ class OffRIPPNet(nn.Module):
         log_beta = self.behaviour(decision, slots, mask)
         if detach_q:
             decision, slots = decision.detach(), slots.detach()
-        q = self.q(decision, slots).masked_fill(~mask, float("-inf"))
-        return log_beta, q
+        return log_beta, self.q_values(decision, slots, mask)
+
+    def q_values(self, decision: torch.Tensor, slots: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Q (N, k); masked slots are -inf."""
+        return self.q(decision, slots).masked_fill(~mask, float("-inf"))
 
     def forward(self, x: NetInput):
         out = self.trunk(x)
@@ -236,7 +239,7 @@ def offripp_losses(net: OffRIPPNet, target: OffRIPPNet, config: OffRIPPConfig, b
         return values.mean() if normalizer is None else values.sum() / normalizer
 
     x, steps = batch.x, batch.steps
-    out = net.trunk.forward_sequence(x, steps)
+    out = net.trunk.forward_sequence(x, steps, batch.encoded_rows, batch.encoded_index)
     log_beta, q = net.heads(out.decision, out.slots, x.action_mask, detach_q=not config.td_through_trunk)
     valid = batch.step_valid.reshape(-1)
     actions = batch.actions.reshape(-1)
@@ -246,8 +249,9 @@ def offripp_losses(net: OffRIPPNet, target: OffRIPPNet, config: OffRIPPConfig, b
         losses["loss"] = config.bc_weight * nll
         return losses
     with torch.no_grad():
-        target_out = target.trunk.forward_sequence(x, steps)
-        _, q_target = target.heads(target_out.decision, target_out.slots, x.action_mask)
+        target_out = target.trunk.forward_sequence(x, steps, batch.encoded_rows, batch.encoded_index)
+        # Only the target's Q is used (the constraint at s' is the online pi_beta's).
+        q_target = target.q_values(target_out.decision, target_out.slots, x.action_mask)
         allowed = allowed_slots(log_beta.detach(), x.action_mask, config.tau, config.threshold_rule)
         # s_{t+1} of row (b, t) is row (b, t + 1); the padding repeats s_T, so the shift is safe.
         next_index = torch.arange(len(valid), device=valid.device).view(-1, steps)

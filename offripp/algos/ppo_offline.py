@@ -35,7 +35,7 @@ def batch_as_rollout(net: CatnippNet, batch: SequenceBatch, gamma: float, reward
     x, steps = batch.x, batch.steps
     rewards = batch.rewards * reward_scale
     with torch.no_grad():
-        out = net.trunk.forward_sequence(x, steps)
+        out = net.trunk.forward_sequence(x, steps, batch.encoded_rows, batch.encoded_index)
         values = net.value(out.decision).view(-1, steps)
         hidden = out.hidden.view(-1, steps, out.hidden.shape[-1])
         cell = out.cell.view(-1, steps, out.cell.shape[-1])

@@ -70,6 +70,11 @@ class SequenceBatch:
     step_valid: torch.Tensor  # (B, L) bool: a real decision
     terminated: torch.Tensor  # (B,) bool
     lengths: torch.Tensor  # (B,) T per episode
+    # Packing (see CatnippTrunk.forward_sequence): the rows of x that are real observations
+    # (t <= T_b; the rest repeat s_T), and for each of the B * L rows its position among them.
+    # None: the encoder runs on every row.
+    encoded_rows: torch.Tensor | None = None
+    encoded_index: torch.Tensor | None = None
 
     @property
     def num_transitions(self) -> int:
@@ -89,7 +94,10 @@ def _to_device(value: Any, device: torch.device) -> Any:
     return value
 
 
-def make_sequence_batch(episodes: Sequence[EpisodeSequence], dim: int = 128) -> SequenceBatch:
+def make_sequence_batch(episodes: Sequence[EpisodeSequence], dim: int = 128, pack: bool = True) -> SequenceBatch:
+    """Whole episodes as one batch (see the module docs). ``pack``: record which rows are
+    real observations, so that the encoder skips the padding (22-27% of the rows at 256
+    decisions per batch; the losses agree to float32 rounding, tested)."""
     lengths = [len(ep.actions) for ep in episodes]
     steps = max(lengths) + 1
     flat: list[dict[str, Any]] = []
@@ -104,10 +112,20 @@ def make_sequence_batch(episodes: Sequence[EpisodeSequence], dim: int = 128) -> 
         rewards[b, : lengths[b]] = ep.rewards
     zeros = torch.zeros(len(episodes), dim)
     x = observations_to_input(flat, zeros, zeros.clone())
-    valid = torch.arange(steps)[None, :] < torch.tensor(lengths)[:, None]
+    length = torch.tensor(lengths)
+    valid = torch.arange(steps)[None, :] < length[:, None]
+    encoded_rows = encoded_index = None
+    if pack:
+        # Episode b's observations s_0..s_T are rows b * L + t, t <= T_b; padding row (b, t)
+        # repeats s_T and so takes encoded row offset_b + T_b.
+        t = torch.arange(steps)[None, :]
+        observed = t <= length[:, None]
+        encoded_rows = torch.nonzero(observed.reshape(-1))[:, 0]
+        offsets = torch.cumsum(length + 1, 0) - (length + 1)
+        encoded_index = (offsets[:, None] + torch.minimum(t, length[:, None])).reshape(-1)
     return SequenceBatch(x=x, steps=steps, actions=torch.as_tensor(actions), rewards=torch.as_tensor(rewards),
                          step_valid=valid, terminated=torch.tensor([ep.terminated for ep in episodes]),
-                         lengths=torch.tensor(lengths))
+                         lengths=length, encoded_rows=encoded_rows, encoded_index=encoded_index)
 
 
 def episode_groups(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[list[EpisodeSequence]]:

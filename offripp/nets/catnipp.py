@@ -210,11 +210,11 @@ class CatnippTrunk(nn.Module):
         threshold = torch.full_like(x.budget_feature, ADAPTIVE_THRESHOLD)
         return self.budget_fusion(torch.cat([encoded, x.budget_feature, threshold], dim=-1))
 
-    def _decide(self, nodes: torch.Tensor, hidden: torch.Tensor, slots: torch.Tensor,
+    def _decide(self, destination: torch.Tensor, hidden: torch.Tensor, slots: torch.Tensor,
                 action_mask: torch.Tensor) -> torch.Tensor:
         """Decision embedding from the LSTM output (and the destination embedding E[0]) and
         the neighbour-slot memory (decoder cross-attention)."""
-        context = torch.cat([hidden, nodes[:, 0]], dim=-1) if self.destination_embedding is not None else hidden
+        context = torch.cat([hidden, destination], dim=-1) if self.destination_embedding is not None else hidden
         query = self.query(context)[:, None, :]
         return self.decoder(query, slots, action_mask)[:, 0]
 
@@ -223,24 +223,36 @@ class CatnippTrunk(nn.Module):
         rows = torch.arange(len(nodes), device=nodes.device)
         slots = nodes[rows[:, None], x.neighbor_slots]  # (B, k, D)
         hidden, cell = self.lstm(nodes[rows, x.current], (x.hidden, x.cell))
-        return TrunkOutput(self._decide(nodes, hidden, slots, x.action_mask), slots, hidden, cell)
+        return TrunkOutput(self._decide(nodes[:, 0], hidden, slots, x.action_mask), slots, hidden, cell)
 
-
-    def forward_sequence(self, x: NetInput, steps: int) -> TrunkOutput:
+    def forward_sequence(self, x: NetInput, steps: int, encoded_rows: torch.Tensor | None = None,
+                         encoded_index: torch.Tensor | None = None) -> TrunkOutput:
         """Run whole sequences: ``x`` holds B*T decisions laid out (B, T) row-major, and
         ``x.hidden``/``x.cell`` (B, D) are the states before each sequence's first step.
 
-        The encoder and decoder run on all B*T decisions at once; only the LSTM runs step by
+        The encoder and decoder run on all decisions at once; only the LSTM runs step by
         step, so the state at every step is computed by this network from the sequence
         itself (no stored behaviour state). Equals calling ``forward`` step by step.
         Returns per-decision outputs (B*T rows; ``hidden``/``cell`` after each step).
+
+        Packing (``encoded_rows`` and ``encoded_index``, as
+        :func:`~offripp.data.sequences.make_sequence_batch` builds them): the encoder, which
+        needs no time order and is nearly all of the cost, runs only on the rows
+        ``encoded_rows`` of ``x`` (each episode's real observations, not the padding that
+        repeats its last one), and row i of the layout takes the node embeddings of encoded
+        row ``encoded_index[i]``. The result is that of the unpacked call up to float32
+        rounding: a padding row is a copy of its episode's last observation, so it gets that
+        observation's embeddings.
         """
-        nodes = self.node_embeddings(x)
-        total = len(nodes)
+        total = len(x.current)
         batch = total // steps
-        rows = torch.arange(total, device=nodes.device)
-        slots = nodes[rows[:, None], x.neighbor_slots]
-        lstm_input = nodes[rows, x.current].view(batch, steps, -1)
+        rows = torch.arange(total, device=x.current.device)
+        if encoded_rows is None:
+            nodes, source = self.node_embeddings(x), rows
+        else:
+            nodes, source = self.node_embeddings(_select_rows(x, encoded_rows)), encoded_index
+        slots = nodes[source[:, None], x.neighbor_slots]
+        lstm_input = nodes[source, x.current].view(batch, steps, -1)
         hidden, cell = x.hidden, x.cell
         hiddens, cells = [], []
         for t in range(steps):
@@ -249,7 +261,19 @@ class CatnippTrunk(nn.Module):
             cells.append(cell)
         hidden_all = torch.stack(hiddens, dim=1).reshape(total, -1)
         cell_all = torch.stack(cells, dim=1).reshape(total, -1)
-        return TrunkOutput(self._decide(nodes, hidden_all, slots, x.action_mask), slots, hidden_all, cell_all)
+        return TrunkOutput(self._decide(nodes[source, 0], hidden_all, slots, x.action_mask), slots, hidden_all,
+                           cell_all)
+
+
+def _select_rows(x: NetInput, rows: torch.Tensor) -> NetInput:
+    """The observations ``rows`` of ``x`` (the LSTM states, one per sequence, are kept)."""
+    def pick(value: torch.Tensor | None) -> torch.Tensor | None:
+        return None if value is None else value[rows]
+
+    return NetInput(node_features=x.node_features[rows], pos_encoding=pick(x.pos_encoding),
+                    budget_feature=x.budget_feature[rows], current=x.current[rows],
+                    neighbor_slots=x.neighbor_slots[rows], action_mask=x.action_mask[rows], hidden=x.hidden,
+                    cell=x.cell, node_valid=pick(x.node_valid))
 
 
 class PointerHead(nn.Module):
