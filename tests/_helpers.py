@@ -2,10 +2,69 @@
 
 from __future__ import annotations
 
+import importlib
+import os
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
+import pytest
 import torch
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+# float32 machine epsilon: the unit of every cross-CPU tolerance below.
+FLOAT32_EPS = float(torch.finfo(torch.float32).eps)
+
+
+def in_ci() -> bool:
+    """True under CI (``CI=true``), where a missing prerequisite is a failure, not a skip."""
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def shared_file(relative: str) -> Path:
+    """A file of the project's shared folder (``shared/`` beside the checkout, i.e.
+    ``REPO_ROOT/../shared``; ``OFFRIPP_SHARED_DIR`` overrides it). Missing, it fails the test
+    in CI with a message naming the path, and skips it elsewhere (a user's clone has no
+    shared folder)."""
+    root = Path(os.environ.get("OFFRIPP_SHARED_DIR", REPO_ROOT.parent / "shared"))
+    path = root / relative
+    if not path.is_file():
+        message = f"{path} is missing (the shared folder is looked for at {root}; set OFFRIPP_SHARED_DIR)"
+        if in_ci():
+            pytest.fail(message)
+        pytest.skip(message, allow_module_level=True)
+    return path
+
+
+def require_module(name: str) -> ModuleType:
+    """``pytest.importorskip`` that fails instead of skipping in CI, which installs every
+    optional extra the suite tests (scripts/install.sh installs ``.[dev]``)."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as err:
+        if in_ci():
+            pytest.fail(f"{name} is not installed ({err}); CI installs it with the dev extra")
+        pytest.skip(f"{name} is not installed", allow_module_level=True)
+
+
+def assert_float32_close(actual: torch.Tensor, expected: torch.Tensor, ulps: float, what: str = "") -> None:
+    """``actual`` equals ``expected`` up to float32 rounding: max |actual - expected| is at
+    most ``ulps`` float32 epsilons times max |expected| (an infinity-norm relative error).
+
+    Norm-relative rather than element-relative so that entries near zero (LSTM states,
+    centred features) get the tensor's scale instead of a zero one, and rather than an
+    absolute tolerance so that the test means the same on outputs of magnitude 0.1 and 1e4.
+    Size ``ulps`` from the depth of the computation: each float32 stage rounds by about one
+    epsilon and another CPU kernel (default / AVX2 / AVX-512) may order its sums differently.
+    """
+    actual, expected = torch.as_tensor(actual), torch.as_tensor(expected)
+    assert actual.shape == expected.shape, f"{what}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
+    scale = float(expected.abs().max()) if expected.numel() else 0.0
+    error = float((actual.double() - expected.double()).abs().max()) if expected.numel() else 0.0
+    bound = ulps * FLOAT32_EPS * max(scale, np.finfo(np.float32).tiny)
+    assert error <= bound, (f"{what}: max error {error:.3g} exceeds {ulps:g} float32 epsilons x max |expected| "
+                            f"{scale:.3g} = {bound:.3g} (relative error {error / max(scale, 1e-300):.3g})")
 
 
 def random_walk(env: Any, seed: int, steps: int) -> list[dict]:

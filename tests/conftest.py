@@ -1,5 +1,6 @@
 """Shared test helpers: slow, straightforward reference implementations (written
-independently of the package) that the tests compare against."""
+independently of the package) that the tests compare against; the suite-wide fixtures; and
+the one list of numerics-sensitive tests (:data:`NUMERICS_TESTS`)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,35 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+
+# ---------------------------------------------------------------- the "numerics" marker
+# Tests whose float results depend on the CPU kernels PyTorch picks (ATEN_CPU_CAPABILITY:
+# default, avx2, avx512) or on BLAS rounding: the networks, OffRIPP and BC losses, the GP,
+# PPO resume and worker-process equality, dataset and state-cache rebuilds. scripts/test.sh
+# runs them again under ATEN_CPU_CAPABILITY=default and avx2 (``pytest -m numerics``), so
+# that a developer on an AVX-512 machine sees what an AVX2 or older machine computes. Listed
+# here, in one place, by file: None marks the whole file, a tuple the tests whose names start
+# with one of its prefixes.
+NUMERICS_TESTS: dict[str, tuple[str, ...] | None] = {
+    "test_nets.py": None,
+    "test_gp.py": None,
+    "test_offripp.py": ("test_losses_", "test_td_", "test_target_network_"),
+    "test_offline_baselines.py": ("test_batch_as_rollout_by_hand", "test_bc_loss_matches"),
+    "test_ppo.py": ("test_exact_resume", "test_rollout_matches_replayed", "test_rollouts_split_among_worker",
+                    "test_training_with_rollout_workers"),
+    "test_dataset.py": ("test_rebuild_", "test_iter_episode_batches"),
+    "test_cache.py": ("test_cached_",),
+    "test_fruit3d_data.py": ("test_collect_validate_and_replay", "test_state_cache_rebuilds", "test_replay_tolerance"),
+    "test_fruit3d_learning.py": ("test_fused_and_plain", "test_light_expert_outputs", "test_fruit3d_training_resumes"),
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Attach the ``numerics`` marker to the tests :data:`NUMERICS_TESTS` lists."""
+    for item in items:
+        prefixes = NUMERICS_TESTS.get(item.path.name, ())
+        if prefixes is None or (prefixes and item.name.startswith(prefixes)):
+            item.add_marker(pytest.mark.numerics)
 
 
 

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-pytest.importorskip("sklearn")
+from _helpers import require_module  # tests/ is on sys.path under pytest
+require_module("sklearn")
 
 from offripp.bench.env_bench import format_env_bench, run_env_bench  # noqa: E402
 from offripp.bench.reference_env import ReferenceGraph, ReferenceLightEnv  # noqa: E402

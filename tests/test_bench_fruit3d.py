@@ -6,7 +6,8 @@ import sys
 
 import pytest
 
-pytest.importorskip("sklearn")
+from _helpers import require_module  # tests/ is on sys.path under pytest
+require_module("sklearn")
 
 from offripp.bench.fruit3d_bench import format_fruit3d_bench, run_fruit3d_bench  # noqa: E402
 

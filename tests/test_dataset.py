@@ -345,6 +345,14 @@ KILL = CollectConfig(behaviour="greedy", episodes=200, episodes_per_shard=20, se
 
 
 def test_resume_after_kill_gives_the_uninterrupted_dataset(tmp_path):
+    """A collection killed after its first shard and resumed writes byte-identical shards to
+    an uninterrupted one.
+
+    Guarantee checked: bit-identity across processes of this machine. Both sides run the same code
+    with the same CPU kernels (the child inherits ATEN_CPU_CAPABILITY) and one thread each, so their
+    float arithmetic is the same sequence of operations on any CPU; nothing recorded on another
+    machine is compared.
+    """
     killed = tmp_path / "killed"
     kill_after_first_shard(killed, KILL)
     partial = read_manifest(killed)

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from _helpers import shared_file  # tests/ is on sys.path under pytest
 from offripp.cli import main
 from offripp.config import ConfigError, EvalConfig, Fruit3DConfig, eval_preset
 from offripp.eval.anchors import PUBLISHED_FRUIT3D, published
@@ -33,7 +34,6 @@ from offripp.planners import GreedyPlanner, UnsupportedTaskError, validate_metho
 
 TIMING_FIELDS = {"planning_time_s", "env_time_s"}
 SMALL = Fruit3DConfig(lattice_size=8)
-PAPER_TEX = Path("/work/shared/seed/offripp-paper.tex")
 
 
 def quality(row: EpisodeResult) -> dict:
@@ -210,9 +210,10 @@ def test_published_anchors():
     assert (reference.mean, reference.std) == (round(runs.mean(), 2), round(runs.std(), 2))
 
 
-@pytest.mark.skipif(not PAPER_TEX.exists(), reason="paper source not available")
 def test_paper_anchors_match_the_tex():
-    tex = PAPER_TEX.read_text()
+    """The fruit3d anchors equal the paper's Table II as printed in its source (the shared
+    folder beside the checkout; a failure in CI if it is missing, a skip in a user's clone)."""
+    tex = shared_file("seed/offripp-paper.tex").read_text()
     block = tex[tex.index(r"\label{tab:3D_results}"):]
     block = block[:block.index(r"\end{tabular}")].replace(r"\textbf{", "").replace("}", "")
     numbers = [(float(m), float(s)) for m, s in re.findall(r"(\d+\.\d+) ± (\d+\.\d+)", block)]

@@ -162,6 +162,14 @@ def test_expert_and_medium_are_the_shipped_fruit3d_snapshots_sampling(behaviour,
 
 # ----------------------------------------------------------------------------- resume and refusals
 def test_resume_after_kill_gives_the_uninterrupted_dataset(tmp_path):
+    """A fruit3d collection killed mid-way and resumed equals an uninterrupted one, byte for
+    byte.
+
+    Guarantee checked: bit-identity across processes of this machine. Both sides run the same code
+    with the same CPU kernels (the child inherits ATEN_CPU_CAPABILITY) and one thread each, so their
+    float arithmetic is the same sequence of operations on any CPU; nothing recorded on another
+    machine is compared.
+    """
     config = TINY.replace(episodes=48, episodes_per_shard=4, fruit3d=Fruit3DConfig(lattice_size=10,
                                                                                    budget_range=(2.0, 3.0)))
     killed = tmp_path / "killed"

@@ -22,7 +22,7 @@ import torch
 
 from offripp.algos.ppo import (FRUIT3D_LOG_COLUMNS, PPOConfig, batch_input, make_env, ppo_preset, round_generators,
                                rollout_round, train_ppo)
-from _helpers import lstm_states, perturb_layer_norms, random_walk  # tests/ is on sys.path under pytest
+from _helpers import assert_float32_close, lstm_states, perturb_layer_norms, random_walk  # tests/ is on sys.path under pytest
 from offripp.cli import main
 from offripp.config import ConfigError, Fruit3DConfig
 from offripp.envs.fruit3d import Fruit3DEnv
@@ -140,16 +140,14 @@ def test_fused_and_plain_fruit3d_network_agree(net, observations):
     torch.testing.assert_close(a[2].decision, b[2].decision, atol=1e-5, rtol=0)
 
 
-def test_light_expert_outputs_are_unchanged():
-    """tests/data/light_expert_reference.pt holds a padded batch of six light decisions and
-    the expert's outputs on it, recorded with the code before the trunk was generalised.
-    Bit-identical on the recording's CPU kind and torch version; elsewhere BLAS kernels
-    may round differently, so only closeness is asserted there."""
-    if not LIGHT_EXPERT.exists():
-        pytest.skip(f"{LIGHT_EXPERT} is not in this checkout")
-    reference = torch.load(LIGHT_REFERENCE, weights_only=True)
-    net = load_catnipp(LIGHT_EXPERT)
-    assert type(net) is CatnippNet
+# 3 float32 epsilons per sequential stage of the light network (node embedding, encoder
+# attention, encoder feed-forward, budget fusion, LSTM, query, decoder, pointer + log-softmax).
+LIGHT_NETWORK_ULPS = 3 * 8
+
+
+def _light_expert_outputs(net: CatnippNet, reference: dict) -> dict[str, torch.Tensor]:
+    """The expert's outputs on the recorded batch, log-probabilities split into the allowed
+    slots (magnitude ~20) and the masked ones (~-1e4), so each is compared on its own scale."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as recorded
     try:
@@ -157,15 +155,42 @@ def test_light_expert_outputs_are_unchanged():
             log_probs, value, out = net(NetInput(**reference["input"]))
     finally:
         torch.set_num_threads(threads)
-    pairs = [(log_probs, reference["log_probs"]), (value, reference["value"]), (out.hidden, reference["hidden"]),
-             (out.cell, reference["cell"]), (out.decision, reference["decision"])]
-    same_platform = (reference["torch"] == torch.__version__
-                     and reference["cpu_capability"] == torch.backends.cpu.get_cpu_capability())
-    for ours, recorded in pairs:
-        if same_platform:
-            assert torch.equal(ours, recorded)
-        else:
-            torch.testing.assert_close(ours, recorded, atol=1e-5, rtol=0)
+    mask = reference["input"]["action_mask"]
+    return {"allowed log-probs": log_probs[mask], "masked log-probs": log_probs[~mask], "value": value,
+            "hidden": out.hidden, "cell": out.cell, "decision": out.decision}
+
+
+def _assert_matches_recording(ours: dict[str, torch.Tensor], reference: dict) -> None:
+    mask = reference["input"]["action_mask"]
+    recorded = {"allowed log-probs": reference["log_probs"][mask], "masked log-probs": reference["log_probs"][~mask],
+                "value": reference["value"], "hidden": reference["hidden"], "cell": reference["cell"],
+                "decision": reference["decision"]}
+    for name, value in recorded.items():
+        assert_float32_close(ours[name], value, LIGHT_NETWORK_ULPS, what=name)
+
+
+def test_light_expert_outputs_are_unchanged():
+    """tests/data/light_expert_reference.pt holds a padded batch of six light decisions and
+    the expert's outputs on it, recorded (on an AVX-512 CPU) with the code before the trunk
+    was generalised.
+
+    Guarantee checked: the same network up to float32 rounding, on any x86-64 CPU. Another
+    CPU kernel (``ATEN_CPU_CAPABILITY`` default / avx2 / avx512) or BLAS vendor may sum in
+    another order, so bit-identity is not guaranteed across machines; every output must lie
+    within LIGHT_NETWORK_ULPS (24) float32 epsilons of its tensor's largest magnitude.
+    Measured between kernels: at most 7.3 epsilons (AVX2 and default against the AVX-512
+    recording). Why it still catches a real change: moving one weight by 1e-3 moves the
+    outputs by more than 24 epsilons for 90% of 210 randomly drawn weights (98% of those
+    that change the outputs on this batch at all; the rest feed ReLUs that are off here), and
+    the second half of this test checks one such broken weight is rejected."""
+    reference = torch.load(LIGHT_REFERENCE, weights_only=True)
+    net = load_catnipp(LIGHT_EXPERT)
+    assert type(net) is CatnippNet
+    _assert_matches_recording(_light_expert_outputs(net, reference), reference)
+    with torch.no_grad():
+        net.trunk.node_embedding.weight[0, 0] += 1e-3  # a deliberately broken weight
+    with pytest.raises(AssertionError, match="exceeds 24 float32 epsilons"):
+        _assert_matches_recording(_light_expert_outputs(net, reference), reference)
 
 
 def test_light_network_parameters_unchanged():
@@ -330,6 +355,10 @@ def test_rollout_stores_per_step_graphs_and_matches_the_env():
 
 
 def test_fruit3d_rollouts_split_among_worker_processes_play_the_same_episodes():
+    """As the light test in test_ppo.py: actions, observations, rewards and detection rates
+    bit-identical across processes (per-lane float64 env arithmetic, the same code and
+    kernels in both); log-probs up to float32 rounding (16 epsilons of their magnitude), since
+    batches of other sizes take other kernel paths."""
     from offripp.parallel import TaskPool
 
     config = tiny(episodes_per_round=3, snapshot_every=3)
@@ -342,7 +371,7 @@ def test_fruit3d_rollouts_split_among_worker_processes_play_the_same_episodes():
     for a, b in zip(here, split):
         assert a.action.tolist() == b.action.tolist() and a.detection_rate == b.detection_rate
         assert torch.equal(a.node_features, b.node_features) and torch.equal(a.reward, b.reward)
-        torch.testing.assert_close(a.logp, b.logp, rtol=0, atol=1e-5)
+        assert_float32_close(b.logp, a.logp, 16, what="log-probs")
 
 
 # ---------------------------------------------------------------- PPO: training and resume
@@ -359,6 +388,8 @@ def runs(tmp_path_factory) -> SimpleNamespace:
 
 
 def test_fruit3d_training_resumes_exactly(runs):
+    """Guarantee checked: bit-identity between one process's uninterrupted run and its own
+    stop-and-resume (same machine, same kernels, one thread), on any CPU."""
     straight, resumed = load_checkpoint(runs.straight / "last.pt"), load_checkpoint(runs.resumed / "last.pt")
     assert straight["architecture"] == resumed["architecture"] == Catnipp3DNet.architecture
     assert same_weights(straight["model"], resumed["model"])

@@ -3,6 +3,7 @@ import copy
 import numpy as np
 import pytest
 
+from _helpers import require_module  # tests/ is on sys.path under pytest
 from offripp.envs.light import GaussianMixtureField, IncrementalGP, PRMGraph, evaluation_grid, matern15
 from offripp.envs.light.field import sample_mixture
 
@@ -78,7 +79,7 @@ def test_batch_add_equals_sequential_add(field, targets):
 
 
 def test_matches_sklearn(field, targets):
-    sk = pytest.importorskip("sklearn.gaussian_process")
+    sk = require_module("sklearn.gaussian_process")
     from sklearn.gaussian_process.kernels import Matern
 
     X = walk_points(4, steps=80)

@@ -7,7 +7,8 @@ import importlib.util
 import numpy as np
 import pytest
 
-minari = pytest.importorskip("minari")
+from _helpers import require_module  # tests/ is on sys.path under pytest
+minari = require_module("minari")
 
 from offripp.config import EnvConfig  # noqa: E402
 from offripp.data.collect import CollectConfig, collect  # noqa: E402

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import offripp.algos.ppo as ppo
+from _helpers import assert_float32_close  # tests/ is on sys.path under pytest
 from offripp.algos.ppo import (LOG_COLUMNS, Episode, PPOConfig, TrainingDiverged, advantages_and_returns,
                                batch_input, ppo_preset, ppo_update, round_generators, rollout_round, train_ppo)
 from offripp.config import ConfigError
@@ -211,6 +212,9 @@ def test_log_records_round_statistics(runs):
 
 # ---------------------------------------------------------------- run folder and resume
 def test_exact_resume(runs):
+    """Guarantee checked: bit-identity between an uninterrupted run and a stopped-and-resumed
+    one made in this process (same kernels, one thread): weights, Adam moments, counters and
+    the log. It holds on any CPU because nothing recorded elsewhere is compared."""
     straight, resumed = load_checkpoint(runs.straight / "last.pt"), load_checkpoint(runs.resumed / "last.pt")
     assert same_weights(straight["model"], resumed["model"])
     assert not same_weights(straight["model"], model_state(runs.after_one / "last.pt")), "round 2 trained nothing"
@@ -363,6 +367,14 @@ def test_presets_keep_the_reference_recipe_reachable():
 
 
 def test_rollouts_split_among_worker_processes_play_the_same_episodes():
+    """Lanes played in two worker processes are the episodes played here in one lock-step
+    batch.
+
+    Guarantees checked: actions, rewards, observations and final Tr(P) bit-identical (the
+    environments' float64 arithmetic is per lane and the same code on the same machine in
+    both processes; the actions are arg-max/sampled decisions far from ties); log-probs and
+    values only up to float32 rounding (16 epsilons of their magnitude), because a batch of
+    3 or 2 lanes and one of 5 take different kernel paths (blocking, vector remainders)."""
     from offripp.parallel import TaskPool
 
     config = tiny(episodes_per_round=5, snapshot_every=5)
@@ -377,12 +389,16 @@ def test_rollouts_split_among_worker_processes_play_the_same_episodes():
         assert a.action.tolist() == b.action.tolist()
         assert torch.equal(a.reward, b.reward) and a.final_cov_trace == b.final_cov_trace
         assert torch.equal(a.node_features, b.node_features) and torch.equal(a.action_mask, b.action_mask)
-        # Batched float arithmetic may differ in the last bits between batch compositions.
-        torch.testing.assert_close(a.logp, b.logp, rtol=0, atol=1e-5)
-        torch.testing.assert_close(a.value, b.value, rtol=0, atol=1e-5)
+        assert_float32_close(b.logp, a.logp, 16, what="log-probs")
+        assert_float32_close(b.value, a.value, 16, what="values")
 
 
 def test_training_with_rollout_workers_matches_the_in_process_run(runs, tmp_path):
+    """Two rounds of PPO with rollouts in worker processes train the same network as with
+    rollouts here: episodes and Tr(P) as above; the weights after the updates agree to an
+    absolute 1e-4. Absolute on purpose: the last-bit differences of the rollouts' log-probs
+    pass through Adam, whose normalised steps move each weight by about lr = 1e-4 at most,
+    whatever its magnitude (a bias that starts at 0 has no scale of its own)."""
     train_ppo(RUN_CONFIG, tmp_path / "workers", progress=False, workers=2)
     here, there = read_log(runs.straight / "log.csv"), read_log(tmp_path / "workers" / "log.csv")
     assert len(here) == len(there) == 2
@@ -393,4 +409,4 @@ def test_training_with_rollout_workers_matches_the_in_process_run(runs, tmp_path
     straight = load_checkpoint(runs.straight / "last.pt")["model"]
     workers = load_checkpoint(tmp_path / "workers" / "last.pt")["model"]
     for key in straight:
-        torch.testing.assert_close(straight[key], workers[key], rtol=0, atol=1e-4)
+        torch.testing.assert_close(workers[key], straight[key], rtol=0, atol=1e-4)

@@ -1,11 +1,14 @@
-"""Ray execution gives the same results as local processes (skipped when Ray is not installed)."""
+"""Ray execution gives the same results as local processes (skipped when Ray is not installed,
+a failure in CI, whose dev extra installs it)."""
 
 import dataclasses
 import filecmp
 
 import pytest
 
-ray = pytest.importorskip("ray")
+from _helpers import require_module  # tests/ is on sys.path under pytest
+
+ray = require_module("ray")
 
 from offripp.config import EnvConfig, EvalConfig  # noqa: E402
 from offripp.data.collect import CollectConfig, collect  # noqa: E402

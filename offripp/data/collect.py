@@ -46,8 +46,9 @@ from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
 from offripp.parallel import run_tasks
 from offripp.planners import make_planner, validate_method, weights_digests
+from offripp.shipped import models_dir
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "light"
+MODELS_DIR = models_dir() / "light"  # the checkout's models/ or the wheel's (offripp/shipped.py)
 FRUIT3D_MODELS_DIR = MODELS_DIR.parent / "fruit3d"
 # The fruit3d behaviours (models/fruit3d/README.md): snapshots of one PPO run, played sampling
 # as the reference tests them; "medium" takes the paper's 256-512-episode window in turn, one
@@ -156,7 +157,8 @@ def resolve_behaviour(spec: str, episode: int, task: str = "light") -> str:
     if spec == "expert":
         path = MODELS_DIR / "catnipp-expert.pt"
         if not path.exists():
-            raise ConfigError(f"the expert policy {path} is not shipped yet")
+            raise ConfigError(f"the expert policy is not at {path}: {MODELS_DIR.parent} holds no light/catnipp-expert.pt "
+                              "(set OFFRIPP_MODELS_DIR to a folder laid out like the repository's models/)")
         return f"catnipp:{path}"
     if spec == "medium":
         paths = medium_checkpoints()

@@ -29,6 +29,7 @@ from typing import Any, Callable, Sequence
 
 from offripp.config import TASKS
 from offripp.planners.base import Planner
+from offripp.shipped import resolve_model_path
 from offripp.planners.greedy import GreedyPlanner
 from offripp.planners.random import RandomPlanner
 from offripp.planners.raor import RAOrPlanner
@@ -93,6 +94,8 @@ def make_planner(spec: str, seed: int | None = None, task: str = "light") -> Pla
                 f"methods for {task}: {', '.join(available_planners(task))}, or module:Class for your own planner")
         factory = _REGISTRY[name]
         kwargs = _parse_kwargs(arg) if "=" in arg or not arg else {"path": arg}
+        if name in _WEIGHTS_METHODS and "path" in kwargs:  # a shipped policy from any folder
+            kwargs["path"] = str(resolve_model_path(str(kwargs["path"])))
     elif arg and "." in name or (arg and arg[:1].isupper()):
         try:
             module = importlib.import_module(name)
@@ -136,7 +139,7 @@ def weights_path(spec: str) -> Path | None:
     if name not in _WEIGHTS_METHODS or not arg:
         return None
     path = _parse_kwargs(arg).get("path") if "=" in arg else arg
-    return Path(str(path)) if path else None
+    return resolve_model_path(str(path)) if path else None
 
 
 def weights_digests(spec: str) -> dict[str, str]:

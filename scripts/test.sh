@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# The test command: installs offripp with its test extras into .venv, checks the installed
+# wheel, runs the whole suite, then the numerics-sensitive tests (marker "numerics": the
+# networks, OffRIPP losses, GP, PPO resume, dataset rebuilds) again under PyTorch's portable
+# and AVX2 CPU kernels, so a machine with AVX-512 also sees what the others compute.
+# Usage: bash scripts/test.sh [extra pytest arguments for the full run]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/install.sh
+bash scripts/check_wheel.sh
+.venv/bin/python -m pytest "$@"
+for capability in default avx2; do
+  echo "== numerics-sensitive tests under ATEN_CPU_CAPABILITY=$capability"
+  ATEN_CPU_CAPABILITY=$capability .venv/bin/python -m pytest -m numerics -q -p no:cacheprovider
+done
