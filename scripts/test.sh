@@ -9,7 +9,10 @@ cd "$(dirname "$0")/.."
 bash scripts/install.sh
 bash scripts/check_wheel.sh
 .venv/bin/python -m pytest "$@"
+# Only the files that hold numerics tests are collected (tests/conftest.py lists them).
+NUMERICS_FILES=$(cd tests && ../.venv/bin/python -c "from conftest import NUMERICS_TESTS; print(' '.join('tests/' + f for f in NUMERICS_TESTS))")
 for capability in default avx2; do
   echo "== numerics-sensitive tests under ATEN_CPU_CAPABILITY=$capability"
-  ATEN_CPU_CAPABILITY=$capability .venv/bin/python -m pytest -m numerics -q -p no:cacheprovider
+  # shellcheck disable=SC2086
+  ATEN_CPU_CAPABILITY=$capability .venv/bin/python -m pytest -m numerics -q -p no:cacheprovider $NUMERICS_FILES
 done

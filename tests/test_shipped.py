@@ -1,0 +1,49 @@
+"""Shipped policies are found by name and by their documented models/ paths from any folder,
+in the checkout and through OFFRIPP_MODELS_DIR (the wheel's own copy is exercised by
+scripts/check_wheel.sh, which installs it outside the checkout)."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from offripp.planners import make_planner, weights_digests
+from offripp.shipped import (CHECKOUT_MODELS, DEPLOYABLE, MODELS_ENV_VAR, NAMED_POLICIES, ShippedModelError,
+                             models_dir, resolve_model_path, shipped_model)
+
+
+def test_every_named_policy_and_deployable_pattern_exists_in_the_checkout():
+    assert models_dir() == CHECKOUT_MODELS
+    for relative in NAMED_POLICIES.values():
+        assert shipped_model(relative).is_file()
+    # Each pattern for the light and fruit3d policies matches files (the offline-run folders
+    # are matched once such runs are shipped).
+    for pattern in DEPLOYABLE:
+        if pattern.startswith(("light/", "fruit3d/")):
+            assert list(CHECKOUT_MODELS.glob(pattern)), pattern
+
+
+def test_names_and_models_paths_resolve_from_another_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no models/ here
+    assert resolve_model_path("expert") == CHECKOUT_MODELS / "light" / "catnipp-expert.pt"
+    assert resolve_model_path("models/light/medium/ep000256.pt") == CHECKOUT_MODELS / "light/medium/ep000256.pt"
+    assert str(resolve_model_path("elsewhere/x.pt")) == "elsewhere/x.pt"  # left for the loader to report
+    planner = make_planner("catnipp:expert")
+    assert planner.name.endswith("models/light/catnipp-expert.pt")  # the file it plays
+    assert weights_digests("catnipp:expert") == weights_digests(f"catnipp:{CHECKOUT_MODELS}/light/catnipp-expert.pt")
+
+
+def test_a_models_folder_named_by_the_setting_is_used(tmp_path, monkeypatch):
+    copy = tmp_path / "robot-models"
+    (copy / "light").mkdir(parents=True)
+    shutil.copy(CHECKOUT_MODELS / "light" / "catnipp-expert.pt", copy / "light" / "catnipp-expert.pt")
+    monkeypatch.setenv(MODELS_ENV_VAR, str(copy))
+    monkeypatch.chdir(tmp_path)
+    assert models_dir() == copy
+    assert resolve_model_path("expert") == copy / "light" / "catnipp-expert.pt"
+    with pytest.raises(ShippedModelError, match=f"not found in {copy}.*{MODELS_ENV_VAR}"):
+        resolve_model_path("medium")
+    monkeypatch.setenv(MODELS_ENV_VAR, str(tmp_path / "missing"))
+    with pytest.raises(ShippedModelError, match="is not a folder"):
+        models_dir()
