@@ -201,10 +201,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     coll.add_argument("--json", action="store_true")
     coll.set_defaults(func=_cmd_bench_collect)
     train = bench.add_parser(
-        "train", help="offline training transitions/s: data, BC, OffRIPP, vs one-episode batches",
+        "train", help="offline training transitions/s and GFLOP/s against the same core's matmul (roofline)",
         description="Collect a few episodes, then time the data pipeline (replay + whole-episode batches) and "
-                    "the gradient steps of BC and OffRIPP (pre-training and policy phase) on them, side by side "
-                    "with the OffRIPP step fed one episode per batch; project one epoch over 18,500 episodes.")
+                    "the gradient steps of BC and OffRIPP (pre-training and policy phase) on them, packed (what "
+                    "training runs) and side by side padded and fed one episode per batch; count each step's FLOPs "
+                    "(FlopCounterMode) and report its GFLOP/s against a dense float32 matmul measured in the same "
+                    "run (the roofline ratio); project one epoch over 18,500 episodes.")
     train.add_argument("--nodes", type=int, default=400, help="random PRM points (default 400)")
     train.add_argument("--episodes", type=int, default=12, help="episodes to collect and train on (default 12)")
     train.add_argument("--behaviour", default="greedy", help="behaviour that collects them (default greedy)")

@@ -3,19 +3,31 @@
 import json
 import math
 
-from offripp.bench.train_bench import format_train_bench, run_train_bench
+import torch
+
+from offripp.bench.train_bench import format_train_bench, matmul_gflops, run_train_bench, step_flops
+
+STEPS = ("bc", "bc_padded", "offripp_pretrain", "offripp_policy", "offripp_policy_padded",
+         "offripp_one_episode_batches")
 
 
 def test_train_bench_reports_consistent_figures():
-    result = run_train_bench(num_nodes=30, episodes=3, batch_transitions=16, paper_episodes=100)
+    # batches of two or more episodes: some padding
+    result = run_train_bench(num_nodes=30, episodes=3, batch_transitions=30, paper_episodes=100)
     assert result["num_nodes"] == 32 and result["episodes"] == 3
     assert result["transitions"] >= 3
     assert math.isclose(result["mean_episode_length"], result["transitions"] / 3)
     assert result["batches"] >= 1
-    rates = [result[key] for key in ("data_transitions_per_s", "bc_transitions_per_s",
-                                     "offripp_pretrain_transitions_per_s", "offripp_policy_transitions_per_s",
-                                     "offripp_one_episode_batches_transitions_per_s")]
+    rates = [result["data_transitions_per_s"]] + [result[f"{name}_transitions_per_s"] for name in STEPS]
     assert all(math.isfinite(rate) and rate > 0 for rate in rates)
+    for name in STEPS:
+        gflops = result[f"{name}_transitions_per_s"] * result[f"{name}_mflop_per_transition"] / 1e3
+        assert math.isclose(result[f"{name}_gflops"], gflops)
+        assert math.isclose(result[f"{name}_roofline"], gflops / result["matmul_gflops"])
+    # the policy step adds the TD loss and the target forward to the pre-training step's work
+    assert result["offripp_policy_mflop_per_transition"] > result["offripp_pretrain_mflop_per_transition"]
+    assert result["padding_share"] > 0  # packing skips the padding rows' encoder work
+    assert result["bc_mflop_per_transition"] < result["bc_padded_mflop_per_transition"]
     # Data and steps in sequence are slower than either alone.
     assert result["end_to_end_transitions_per_s"] < min(result["data_transitions_per_s"],
                                                         result["offripp_policy_transitions_per_s"])
@@ -25,4 +37,14 @@ def test_train_bench_reports_consistent_figures():
     assert math.isclose(result["paper_epoch_minutes"], expected_minutes)
     json.dumps(result)
     text = format_train_bench(result)
-    assert "OffRIPP policy step" in text and "one episode per batch" in text
+    assert "OffRIPP policy step" in text and "one episode per batch" in text and "% of matmul" in text
+
+
+def test_flop_count_of_a_known_step_and_the_matmul_rate():
+    a, b = torch.randn(8, 16), torch.randn(16, 4)
+    assert step_flops(lambda batch: a @ b, [None, None]) == 2 * (2 * 8 * 16 * 4)
+    # attention through the CPU flash kernel is counted: QK^T and AV, 2 * 2 * L * S * d per head
+    q = torch.randn(1, 2, 5, 8)
+    assert step_flops(lambda batch: torch.nn.functional.scaled_dot_product_attention(q, q, q), [None]) \
+        == 2 * 2 * 2 * 5 * 5 * 8
+    assert matmul_gflops(size=64, repeats=2) > 0

@@ -1,4 +1,5 @@
-"""``offripp bench train``: offline training throughput (transitions per second).
+"""``offripp bench train``: offline training throughput (transitions per second) and how
+close the gradient step comes to the machine's own limit.
 
 Measured in one run, on the same freshly collected episodes (greedy behaviour by default):
 
@@ -6,9 +7,15 @@ Measured in one run, on the same freshly collected episodes (greedy behaviour by
   them into whole-episode batches, as training consumes them;
 * gradient steps of BC (NLL), OffRIPP's pre-training phase (NLL) and its policy phase
   (NLL + TD with the target network's extra forward pass), on batches of about
-  ``batch_transitions`` decisions of whole episodes (the LSTM runs over each episode);
+  ``batch_transitions`` decisions of whole episodes (the LSTM runs over each episode), each
+  with the encoder *packed* (only the real observations, what training does) and, side by
+  side, *padded* (every row of the (episodes x longest episode) layout, the earlier loop);
 * the same OffRIPP policy step fed one episode per batch, the straightforward loop, as the
-  side-by-side baseline of batching;
+  baseline of batching;
+* the roofline ratio: each step's floating-point operations, counted once with
+  ``torch.utils.flop_counter.FlopCounterMode`` (plus the CPU flash-attention kernels, which
+  it does not know), times its measured rate, against the GFLOP/s of a dense float32
+  square matmul (:func:`matmul_gflops`) measured in the same run with the same threads;
 * the projected time of one epoch over a dataset of ``paper_episodes`` episodes of the
   measured mean length, data and OffRIPP policy steps in sequence on one process.
 """
@@ -23,17 +30,59 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 from offripp.algos.bc import bc_loss
 from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
-from offripp.config import EnvConfig
 from offripp.bench.timing import best_seconds
+from offripp.config import EnvConfig
 from offripp.data.collect import CollectConfig, collect
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import SequenceBatch, dataset_sequences, episode_groups, make_sequence_batch
 from offripp.nets import CatnippNet
 
 PAPER_EPISODES = 18500
+MATMUL_SIZE = 1024
+
+
+def _cpu_flash_forward(query, key, value, *args, **kwargs) -> int:
+    return sdpa_flop_count(query, key, value)
+
+
+def _cpu_flash_backward(grad_out, query, key, value, *args, **kwargs) -> int:
+    return sdpa_backward_flop_count(grad_out, query, key, value)
+
+
+# The CPU flash-attention kernels (what scaled_dot_product_attention runs on a CPU) are missing
+# from torch's FLOP registry; they do the same matmuls as the GPU kernels it knows.
+_CPU_ATTENTION_FLOPS = {
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_flash_forward,
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_flash_backward,
+}
+
+
+def step_flops(step: Callable[[SequenceBatch], None], batches: list[SequenceBatch]) -> int:
+    """Floating-point operations of one ``step`` over every batch (matmuls and attention:
+    what FlopCounterMode counts; elementwise work is not counted)."""
+    counter = FlopCounterMode(display=False, custom_mapping=_CPU_ATTENTION_FLOPS)
+    with counter:
+        for batch in batches:
+            step(batch)
+    return int(counter.get_total_flops())
+
+
+def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu") -> float:
+    """GFLOP/s of a dense float32 (size x size) @ (size x size) matmul with the current torch
+    threads: the practical compute limit of the core(s) that the steps run on."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    a @ b  # warm-up
+
+    def product() -> None:
+        for _ in range(4):
+            a @ b
+
+    return 4 * 2 * size ** 3 / best_seconds(product, repeats, device) / 1e9
 
 
 def _steps_rate(step: Callable[[SequenceBatch], None], batches: list[SequenceBatch], repeats: int,
@@ -67,7 +116,10 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
         groups = list(episode_groups(sequences, batch_transitions))
         batches = [make_sequence_batch(group).to(device) for group in groups]
         data_s = time.perf_counter() - started
+        padded = [make_sequence_batch(group, pack=False).to(device) for group in groups]
         transitions = sum(len(sequence.actions) for sequence in sequences)
+        rows = sum(len(batch.x.current) for batch in padded)
+        observations = sum(len(batch.encoded_rows) for batch in batches)  # real ones: T + 1 per episode
         singles = [make_sequence_batch([sequence]).to(device) for sequence in sequences]
 
         torch.manual_seed(seed)
@@ -93,41 +145,70 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
                 opt.step()
             return step
 
-        bc_rate = _steps_rate(bc_step, batches, repeats, device)
-        pretrain_rate = _steps_rate(offripp_step(False), batches, repeats, device)
-        policy_rate = _steps_rate(offripp_step(True), batches, repeats, device)
-        single_rate = _steps_rate(offripp_step(True), singles, repeats, device)
+        steps = {"bc": (bc_step, batches), "bc_padded": (bc_step, padded),
+                 "offripp_pretrain": (offripp_step(False), batches),
+                 "offripp_policy": (offripp_step(True), batches),
+                 "offripp_policy_padded": (offripp_step(True), padded),
+                 "offripp_one_episode_batches": (offripp_step(True), singles)}
+        peak = matmul_gflops(device=device)
+        measured: dict[str, dict[str, float]] = {}
+        for name, (step, inputs) in steps.items():
+            rate = _steps_rate(step, inputs, repeats, device)
+            flops = step_flops(step, inputs) / transitions
+            measured[name] = {"transitions_per_s": rate, "mflop_per_transition": flops / 1e6,
+                              "gflops": rate * flops / 1e9, "roofline": rate * flops / 1e9 / peak}
+        peak = max(peak, matmul_gflops(device=device))  # again after the steps: the best of both
+        for values in measured.values():
+            values["roofline"] = values["gflops"] / peak
     finally:
         torch.set_num_threads(previous_threads)
         shutil.rmtree(work, ignore_errors=True)
     data_rate = transitions / data_s
     mean_length = transitions / episodes
+    policy_rate = measured["offripp_policy"]["transitions_per_s"]
     # Data and gradient steps in sequence on one process (no prefetching worker).
     end_to_end = 1.0 / (1.0 / data_rate + 1.0 / policy_rate)
-    return {
+    result: dict[str, Any] = {
         "device": device, "threads": threads or previous_threads, "num_nodes": num_nodes + 2,
         "behaviour": behaviour, "episodes": episodes, "transitions": transitions, "mean_episode_length": mean_length,
-        "batch_transitions": batch_transitions, "batches": len(batches),
-        "data_transitions_per_s": data_rate, "bc_transitions_per_s": bc_rate,
-        "offripp_pretrain_transitions_per_s": pretrain_rate, "offripp_policy_transitions_per_s": policy_rate,
-        "offripp_one_episode_batches_transitions_per_s": single_rate, "batching_speedup": policy_rate / single_rate,
+        "batch_transitions": batch_transitions, "batches": len(batches), "padding_share": 1 - observations / rows,
+        "matmul_gflops": peak, "data_transitions_per_s": data_rate,
+    }
+    for name, values in measured.items():
+        result[f"{name}_transitions_per_s"] = values["transitions_per_s"]
+        result[f"{name}_mflop_per_transition"] = values["mflop_per_transition"]
+        result[f"{name}_gflops"] = values["gflops"]
+        result[f"{name}_roofline"] = values["roofline"]
+    result.update({
+        "batching_speedup": policy_rate / measured["offripp_one_episode_batches"]["transitions_per_s"],
+        "packing_speedup": policy_rate / measured["offripp_policy_padded"]["transitions_per_s"],
         "end_to_end_transitions_per_s": end_to_end, "paper_episodes": paper_episodes,
         "paper_epoch_minutes": paper_episodes * mean_length / end_to_end / 60,
-    }
+    })
+    return result
 
 
 def format_train_bench(result: dict[str, Any]) -> str:
+    def line(label: str, name: str, note: str = "") -> str:
+        return (f"  {label:<34}: {result[f'{name}_transitions_per_s']:9.1f} transitions/s  "
+                f"{result[f'{name}_mflop_per_transition']:6.0f} MFLOP/tr  {result[f'{name}_gflops']:6.1f} GFLOP/s "
+                f"= {100 * result[f'{name}_roofline']:4.1f}% of matmul{note}")
+
     return "\n".join([
         f"train bench: {result['device']}, {result['threads']} torch thread(s), {result['num_nodes']} nodes, "
         f"{result['episodes']} {result['behaviour']} episodes ({result['transitions']} transitions, "
-        f"mean length {result['mean_episode_length']:.1f})",
-        f"  data (replay + batching)          : {result['data_transitions_per_s']:9.0f} transitions/s",
-        f"  BC step                           : {result['bc_transitions_per_s']:9.0f} transitions/s",
-        f"  OffRIPP pre-training step         : {result['offripp_pretrain_transitions_per_s']:9.0f} transitions/s",
-        f"  OffRIPP policy step (NLL + TD)    : {result['offripp_policy_transitions_per_s']:9.0f} transitions/s "
-        f"(batches of ~{result['batch_transitions']} decisions)",
-        f"  same step, one episode per batch  : {result['offripp_one_episode_batches_transitions_per_s']:9.0f} "
-        f"transitions/s   (batching {result['batching_speedup']:.1f}x)",
+        f"mean length {result['mean_episode_length']:.1f}), batches of ~{result['batch_transitions']} decisions, "
+        f"{100 * result['padding_share']:.0f}% of their rows padding",
+        f"  dense float32 matmul ({MATMUL_SIZE}^2)     : {result['matmul_gflops']:9.1f} GFLOP/s (the roofline)",
+        f"  data (replay + batching)          : {result['data_transitions_per_s']:9.1f} transitions/s",
+        line("BC step", "bc"),
+        line("BC step, padded encoder", "bc_padded"),
+        line("OffRIPP pre-training step", "offripp_pretrain"),
+        line("OffRIPP policy step (NLL + TD)", "offripp_policy"),
+        line("OffRIPP policy step, padded", "offripp_policy_padded",
+             f"   (packing {result['packing_speedup']:.2f}x)"),
+        line("same step, one episode per batch", "offripp_one_episode_batches",
+             f"   (batching {result['batching_speedup']:.1f}x)"),
         f"  one epoch over {result['paper_episodes']} episodes of this length: "
         f"{result['paper_epoch_minutes']:.0f} min (data + policy steps, one process)",
     ])
