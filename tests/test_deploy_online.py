@@ -159,7 +159,7 @@ def test_drifted_robot_gets_valid_waypoints_that_keep_the_destination_reachable(
     rng = np.random.default_rng(3)
     nodes = online.node_positions()
     home = online.belief.graph.to_destination * SIDE
-    steps = 0
+    steps = arrivals = 0
     assert decision.planned and decision.destination_reachable
     while not decision.done:
         target = np.asarray(decision.waypoint)
@@ -168,10 +168,14 @@ def test_drifted_robot_gets_valid_waypoints_that_keep_the_destination_reachable(
         reached = here + rng.uniform(0.1, 1.0) * (target - here) if steps % 3 == 0 else target
         reached = np.clip(reached + rng.normal(0.0, 0.02, 2), 0.0, SIDE)
         decision = online.next_waypoint(reached)
-        # The snapped node is the nearest one; the snap offset is its distance.
+        # The snapped node is the waypoint if the robot is within 3 cm of it (0.02 units),
+        # else the nearest node; the snap offset is its distance.
         offsets = np.hypot(*(nodes - reached).T)
-        assert decision.snapped_node == int(np.argmin(offsets))
-        assert decision.snap_offset == pytest.approx(offsets.min(), abs=1e-9)
+        arrived = np.hypot(*(target - reached)) <= 0.02 * SIDE
+        expected = online.decisions[-2].node if arrived else int(np.argmin(offsets))
+        assert decision.snapped_node == expected
+        assert decision.snap_offset == pytest.approx(offsets[expected], abs=1e-9)
+        arrivals += arrived
         if decision.planned:
             # Allowed move: a neighbour of the snapped node, and driving straight there
             # and home on the roadmap fits in the budget left.
@@ -189,6 +193,7 @@ def test_drifted_robot_gets_valid_waypoints_that_keep_the_destination_reachable(
         steps += 1
         assert steps < 200
     assert decision.waypoint == pytest.approx((1.4, 1.4))
+    assert 0 < arrivals < steps  # both rules were exercised
 
 
 def test_spent_budget_sends_the_robot_home_and_says_the_destination_is_out_of_reach() -> None:

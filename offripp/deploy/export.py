@@ -23,12 +23,15 @@ import json
 import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
-from offripp.algos.offripp import OFFRIPP_ARCHITECTURES, OffRIPPPlanner
+from offripp.algos.offripp import OFFRIPP_ARCHITECTURES, OffRIPPPlanner, allowed_slots, constrained_argmax
 from offripp.data.format import sha256_file
-from offripp.nets import ARCHITECTURES, NetInput
+from offripp.deploy.onnx_runtime import OnnxPlanner
+from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
+from offripp.nets import ARCHITECTURES, NetInput, observations_to_input
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 from offripp.planners.catnipp import load_catnipp
 
@@ -124,23 +127,16 @@ def check_export(path: str | Path, onnx_path: str | Path, episodes: int = 1, bud
     largest differences: ``max_rel_log_prob`` over allowed slots with probability above
     1e-6, relative to max(1, |log p|); ``max_rel_second`` likewise for Q (OffRIPP) or the
     value (policy networks)."""
-    import numpy as np
-
-    from offripp.algos.offripp import allowed_slots, constrained_argmax
-    from offripp.config import EnvConfig
-    from offripp.deploy.onnx_runtime import OnnxPlanner
-    from offripp.envs.light import LightIntensityEnv
-    from offripp.eval.runner import evaluation_instance
-    from offripp.nets import observations_to_input
-
     net, kind, _ = load_for_export(path)
     net.eval()
     onnx_planner = OnnxPlanner(onnx_path)
     second_name = "q" if kind == "offripp" else "value"
     stats = {"decisions": 0, "different_actions": 0, "max_rel_log_prob": 0.0, "max_rel_second": 0.0}
-    env_config = EnvConfig(num_nodes=num_nodes)
     for episode in range(episodes):
-        env = LightIntensityEnv.from_instance(evaluation_instance(env_config, budget, episode, 0), invalid_action="raise")
+        # The evaluation protocol's instance (start (0, 0), destination (1, 1), base seed 0).
+        instance = Instance.sample(evaluation_seed(0, episode), num_nodes, budget=budget, start=(0.0, 0.0),
+                                   destination=(1.0, 1.0))
+        env = LightIntensityEnv.from_instance(instance, invalid_action="raise")
         obs, _ = env.reset(seed=episode)
         hidden, cell = net.initial_state(1)
         onnx_planner.reset(obs)

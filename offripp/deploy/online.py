@@ -23,12 +23,16 @@ Rules (what a robot integrator needs to know):
 * **Budget** is charged by the distance the robot reported travelling: the polyline
   through every reported position (readings and waypoint requests, in order), or the
   odometer distance passed as ``travelled`` to :meth:`next_waypoint` instead.
-* **Snapping**: the planner decides from the roadmap node nearest to the reported
-  position (ties: the lower index). The snap offset d (reported position to that node)
-  is charged in advance: the planner plans with ``remaining - d``. Any move it allows
-  then costs at most d + edge length when driven straight from the real position, so the
-  destination stays reachable. A robot that stopped short or drifted gets a valid
-  waypoint the same way; offsets below ``snap_tolerance`` count as zero.
+* **Snapping**: the planner decides from one roadmap node, the *snapped node*: the
+  waypoint the robot was sent to if it reports a position within ``arrival_tolerance``
+  of it (it arrived, as a goal tolerance says), otherwise the node nearest to the
+  reported position (ties: the lower index). Without the first rule a robot parked a
+  centimetre off its waypoint could snap to a neighbouring node and be sent back and
+  forth. The snap offset d (reported position to the snapped node) is charged in
+  advance: the planner plans with ``remaining - d``. Any move it allows then costs at
+  most d + edge length when driven straight from the real position, so the destination
+  stays reachable. A robot that stopped short or drifted gets a valid waypoint the same
+  way; offsets below ``snap_tolerance`` count as zero.
 * **Reachability**: ``Decision.destination_reachable`` says whether the shortest roadmap
   path from the snapped node to the destination fits in ``remaining - d``. When the
   planner has no allowed move (the budget is tight) the waypoint is the next node on that
@@ -74,6 +78,7 @@ class MissionConfig(ConfigBase):
     reading_policy: str = "spacing"
     max_decisions: int = 256
     snap_tolerance: float = 1e-9
+    arrival_tolerance: float = 0.02  # reported within this of the waypoint = arrived (3 cm at 1.5 m)
     arena_margin: float = 0.0  # metres outside the arena still accepted (clipped)
 
     def validate(self) -> None:
@@ -82,8 +87,10 @@ class MissionConfig(ConfigBase):
                               f"got {self.reading_policy!r}")
         if not self.alpha > 0 or not self.sample_length > 0 or not self.length_scale > 0:
             raise ConfigError("MissionConfig.alpha, sample_length and length_scale must be > 0")
-        if self.k < 2 or self.max_decisions < 1 or self.snap_tolerance < 0 or self.arena_margin < 0:
-            raise ConfigError("MissionConfig: k >= 2, max_decisions >= 1, snap_tolerance >= 0, arena_margin >= 0")
+        if (self.k < 2 or self.max_decisions < 1 or self.snap_tolerance < 0 or self.arena_margin < 0
+                or self.arrival_tolerance < 0):
+            raise ConfigError("MissionConfig: k >= 2, max_decisions >= 1, and snap_tolerance, arrival_tolerance, "
+                              "arena_margin >= 0")
 
 
 @dataclass
@@ -270,6 +277,8 @@ class OnlinePlanner:
         unit_point = self.arena.to_unit(point)
         offsets = np.hypot(*(belief.graph.coords - unit_point).T)
         node = int(np.argmin(offsets))
+        if self.decisions and offsets[self.decisions[-1].node] <= config.arrival_tolerance:
+            node = self.decisions[-1].node  # arrived at the waypoint it was sent to
         offset = float(offsets[node]) if offsets[node] > config.snap_tolerance else 0.0
         remaining = self.remaining_budget / scale - offset
         belief.set_state(node, remaining, min(self._since_reading, config.sample_length))

@@ -7,7 +7,9 @@ Contract (the OpenAPI document is served at ``/openapi.json``; docs/deploy.md ha
 * ``POST /v1/missions/{id}/measurements`` ``{position, samples: [{position, value}, ...],
   travelled?}`` -> ``200 {waypoint, remaining_budget, done, cov_trace, decision_ms, ...}``.
 * ``GET /v1/missions`` (the caller's own missions), ``GET /v1/missions/{id}`` (status and
-  path), ``GET /v1/missions/{id}/belief.png``, ``DELETE /v1/missions/{id}``, ``GET /v1/health``.
+  path), ``GET /v1/missions/{id}/belief.png`` (picture) and ``belief.json`` (GP mean and std
+  on the 30 x 30 grid, metres and reading units), ``DELETE /v1/missions/{id}``,
+  ``GET /v1/health``.
 
 Every mission call needs ``Authorization: Bearer TOKEN`` with the token its creation
 returned (401 without one; another mission's token gets 404, as an unknown mission does).
@@ -310,6 +312,16 @@ class PlanningService:
         with mission.lock:
             return render_belief(mission.online, mission.waypoints[-1])
 
+    def belief(self, mission_id: str, token: str) -> dict[str, Any]:
+        mission = self.mission(mission_id, token)
+        with mission.lock:
+            online = mission.online
+            low, high = online.value_range
+            return {"grid": online.arena.to_metres(online.belief.grid).tolist(),
+                    "mean": (online.belief.grid_mean * (high - low) + low).tolist(),
+                    "std": (np.sqrt(online.belief.grid_var) * (high - low)).tolist(),
+                    "cov_trace": float(online.belief.cov_trace)}
+
     def delete(self, mission_id: str, token: str) -> dict[str, Any]:
         mission = self.mission(mission_id, token)
         with mission.lock:
@@ -420,6 +432,11 @@ def create_app(config: ServiceConfig) -> FastAPI:
              responses={200: {"content": {"image/png": {}}}})
     def belief_png(mission_id: str, auth: str = Depends(token)) -> Response:
         return Response(service.belief_png(mission_id, auth), media_type="image/png")
+
+    @app.get("/v1/missions/{mission_id}/belief.json")
+    def belief_json(mission_id: str, auth: str = Depends(token)) -> dict[str, Any]:
+        """The GP belief on the 30 x 30 evaluation grid in metres: mean and std in reading units."""
+        return service.belief(mission_id, auth)
 
     @app.delete("/v1/missions/{mission_id}")
     def end_mission(mission_id: str, auth: str = Depends(token)) -> dict[str, Any]:
