@@ -164,6 +164,11 @@ class EnvConfig(ConfigBase):
         }
 
 
+# The fruit3d step-cost rules (STEP_COST_RULES of offripp/envs/fruit3d/graph.py, repeated
+# here because config is the lowest layer and imports no env; a test keeps them equal).
+FRUIT3D_STEP_COSTS = ("yaw_change", "graph", "always")
+
+
 @dataclass
 class Fruit3DConfig(ConfigBase):
     """The 3D fruit-identification task (defaults: the reference's training setting; see
@@ -176,6 +181,8 @@ class Fruit3DConfig(ConfigBase):
     sample_length: float = 0.2
     max_steps: int = 256
     yaw_cost: float = 0.05
+    step_cost: str = "yaw_change"  # or the reference's "graph" / "always" rule (Fruit3DEnv, decision 1)
+    turn_measures: bool = True  # a yaw-only turn takes a picture (Fruit3DEnv, decision 2)
     length_scale: float = 0.5
     alpha: float = 1e-10
     threshold: float = 0.4
@@ -199,6 +206,9 @@ class Fruit3DConfig(ConfigBase):
             raise ConfigError("Fruit3DConfig.sample_length must be > 0, max_steps >= 1 and yaw_cost >= 0")
         if self.length_scale <= 0 or self.alpha <= 0:
             raise ConfigError("Fruit3DConfig.length_scale and alpha must be > 0")
+        if self.step_cost not in FRUIT3D_STEP_COSTS:
+            raise ConfigError(f"Fruit3DConfig.step_cost must be one of {', '.join(FRUIT3D_STEP_COSTS)}, "
+                              f"got {self.step_cost!r}")
 
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for :class:`~offripp.envs.fruit3d.Fruit3DEnv`."""

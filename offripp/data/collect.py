@@ -385,8 +385,12 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
         saved_config = manifest.get("config")
         if config.task == "light":
             saved_config = _check_field_order(out, manifest, config)
+        try:  # fields added since the manifest was written take their defaults, which keep its meaning
+            saved_config = CollectConfig.from_dict(saved_config).identity()
+        except ConfigError as err:
+            raise DatasetError(f"{out}/manifest.json: its collection config is unreadable: {err}") from None
         # Compare in JSON form: the manifest holds lists where the config has tuples.
-        if saved_config != json.loads(json.dumps(config.identity())):
+        if json.loads(json.dumps(saved_config)) != json.loads(json.dumps(config.identity())):
             raise DatasetError(f"{out} holds a dataset collected with another configuration; "
                                "use the same options to resume, or another --out")
         _check_behaviour_weights(out, manifest, weights)

@@ -12,14 +12,24 @@ of a graph resampled around its position; it flies the straight segment, photogr
 
 Deliberate decisions where the reference is inconsistent or buggy (spec §9):
 
-1. Step cost = 3-D Euclidean distance + ``yaw_cost`` (0.05) only when the yaw changes, the
-   intended rule (§9.1). Staying on the current action-node is masked; slot 0 is not
-   special (§9.2).
-2. A yaw-only turn takes one measurement at the current position with the new yaw, so
-   turning to look is useful (§9.3). Moves measure every ``sample_length`` of travelled
-   path with the reference's residual carry-over, from interpolated points, with the
-   destination's yaw. Turns leave the residual alone: move measurements stay at the
-   multiples of ``sample_length`` of the path length.
+1. Step cost: ``step_cost`` picks one of three rules (``yaw_cost`` = 0.05; see
+   :mod:`offripp.envs.fruit3d.graph`): ``"yaw_change"`` (default) = 3-D distance +
+   ``yaw_cost`` when the yaw changes; ``"graph"`` = the reference's action-graph edge
+   weights (``yaw_cost`` for a turn on the spot, the distance for any move); ``"always"`` =
+   distance + ``yaw_cost`` on every step, the reference's executed code (§9.1). The
+   reference is inconsistent between its graph and its step code; the default stays the
+   rule every shipped fruit3d model and dataset was made with. Staying on the current
+   action-node is masked; slot 0 is not special (§9.2).
+2. ``turn_measures`` (default True): a yaw-only turn takes one measurement at the current
+   position with the new yaw, so turning to look is useful (§9.3). The reference takes no
+   picture on a turn (``turn_measures=False``); there, all prior stds tie at the start and
+   an arg-max-std planner that breaks ties by slot order turns on the spot forever without
+   measuring, which is why greedy planning has a seeded random tie-break option
+   (``greedy:tie_break=random``). With True a 0.05-cost turn is the cheapest measurement
+   there is, which early PPO snapshots exploit by turning on the spot. Moves measure every
+   ``sample_length`` of travelled path with the reference's residual carry-over, from
+   interpolated points, with the destination's yaw. Turns leave the residual alone: move
+   measurements stay at the multiples of ``sample_length`` of the path length.
 3. The camera sees voxel indices 0..49 (§9.4). Kept from the reference and documented:
    no occlusion, no collision checks (the UAV may fly through trees, nodes may lie inside
    them, z may be 0), no sensor noise (§9.5).
@@ -65,7 +75,7 @@ import numpy as np
 from gymnasium import spaces
 
 from offripp.envs.fruit3d.belief import ALPHA, BETA, LENGTH_SCALE, THRESHOLD, UtilityBelief
-from offripp.envs.fruit3d.graph import NUM_ACTION_NODES, NUM_YAWS, YAW_COST, ActionGraph
+from offripp.envs.fruit3d.graph import NUM_ACTION_NODES, NUM_YAWS, STEP_COST_RULES, YAW_COST, ActionGraph
 from offripp.envs.fruit3d.sensor import FruitSensor
 from offripp.envs.fruit3d.world import LAYOUTS, FruitWorld
 from offripp.envs.light.measurements import place_measurements
@@ -91,7 +101,10 @@ class Fruit3DEnv(gym.Env):
         lattice_dtype: float type of the lattice-side GP arrays ("float32" or "float64").
         sample_length: path length between measurements.
         max_steps: decision cap; reaching it truncates the episode.
-        yaw_cost: extra cost of a move that changes the yaw.
+        yaw_cost: the yaw term of the step cost.
+        step_cost: the step-cost rule, "yaw_change" (default), "graph" or "always"
+            (module docstring, decision 1).
+        turn_measures: whether a yaw-only turn takes a picture (decision 2).
         length_scale, alpha: GP hyper-parameters (fixed, never fitted).
         threshold, beta: high-information area is mean + beta * std >= threshold.
         exploration_weight: weight of the relative trace drop (T_prev - T) / T_prev.
@@ -122,6 +135,7 @@ class Fruit3DEnv(gym.Env):
     def __init__(self, layout: str = "random", budget_range: tuple[float, float] = (7.0, 9.0),
                  budget: float | None = None, lattice_size: int = 50, lattice_dtype: str = "float32",
                  sample_length: float = 0.2, max_steps: int = 256, yaw_cost: float = YAW_COST,
+                 step_cost: str = "yaw_change", turn_measures: bool = True,
                  length_scale: float = LENGTH_SCALE, alpha: float = ALPHA,
                  threshold: float = THRESHOLD, beta: float = BETA,
                  exploration_weight: float = 1.0, exploitation_weight: float = 0.01,
@@ -133,6 +147,8 @@ class Fruit3DEnv(gym.Env):
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
         if not np.isfinite(yaw_cost) or yaw_cost < 0:
             raise ValueError(f"yaw_cost must be a non-negative number, got {yaw_cost}")
+        if step_cost not in STEP_COST_RULES:
+            raise ValueError(f"step_cost must be one of {', '.join(STEP_COST_RULES)}, got {step_cost!r}")
         # A turn on the spot (cost yaw_cost) must be affordable at the start, otherwise the
         # episode would be over before it began.
         if budget is not None and not (budget > 0 and budget >= yaw_cost):
@@ -167,6 +183,8 @@ class Fruit3DEnv(gym.Env):
         self.sample_length = float(sample_length)
         self.max_steps = int(max_steps)
         self.yaw_cost = float(yaw_cost)
+        self.step_cost = step_cost
+        self.turn_measures = bool(turn_measures)
         self.exploration_weight = float(exploration_weight)
         self.exploitation_weight = float(exploitation_weight)
         self.terminal_trace_weight = float(terminal_trace_weight)
@@ -231,7 +249,7 @@ class Fruit3DEnv(gym.Env):
         self._measurement_poses: list[np.ndarray] = []
         self._measurement_utilities: list[float] = []
         start = np.array(START_POSITION)
-        self.graph = ActionGraph.sample(self.np_random, start, 0, self.yaw_cost)
+        self.graph = ActionGraph.sample(self.np_random, start, 0, self.yaw_cost, step_cost=self.step_cost)
         self.current_node = START_YAW  # slot 0, yaw 0
         self.trajectory = [self.pose.copy()]
         self._terminated = False
@@ -373,8 +391,8 @@ class Fruit3DEnv(gym.Env):
         start, end = graph.positions[current_slot], graph.positions[slot]
         cost = graph.cost(self.current_node, node)
         if slot == current_slot:
-            # Yaw-only turn (decision 2): one look from here with the new yaw.
-            points = start[None, :].copy()
+            # Yaw-only turn (decision 2): one look from here with the new yaw, or none.
+            points = start[None, :].copy() if self.turn_measures else np.empty((0, 3))
         else:
             points, self.residual = place_measurements(start, end, self.residual, self.sample_length)
         new = 0
@@ -400,7 +418,7 @@ class Fruit3DEnv(gym.Env):
         exploitation = self.exploitation_weight * new
         self._reward_terms = (exploration, exploitation, 0.0)
         self.last_new_fruit_voxels = new
-        self.graph = ActionGraph.sample(self.np_random, end, slot, self.yaw_cost)
+        self.graph = ActionGraph.sample(self.np_random, end, slot, self.yaw_cost, step_cost=self.step_cost)
         self.current_node = int(node)
         self.steps += 1
         self.trajectory.append(self.pose.copy())

@@ -9,10 +9,19 @@ table is just a distance order: row i lists the positions sorted by distance fro
 position (i's own first), each expanded to yaws 0, 1, 2, 3; entry j = 4 m + o is the m-th
 nearest position with yaw o.
 
-Move cost between action-nodes: 3-D Euclidean distance of the positions plus ``yaw_cost``
-when the yaw changes (spec §9.1, the intended rule). It is the sum of two metrics, hence a
-metric, so on a complete graph the direct edge is always a shortest path and no Dijkstra
-is needed.
+Move cost between action-nodes, one of three rules (:data:`STEP_COST_RULES`, the env's
+``step_cost``), with d the 3-D Euclidean distance of the two positions:
+
+* ``"yaw_change"``: d, plus ``yaw_cost`` when the yaw changes (offripp's first rule; the
+  default, so existing datasets and models keep their meaning);
+* ``"graph"``: the reference's action-graph edge weights: ``yaw_cost`` to the same position
+  with another yaw, 0 to the node itself, d to any other position whatever the yaw (what the
+  reference's budget mask and its published result files use; largest step cost 0.300);
+* ``"always"``: d + ``yaw_cost`` on every step, turn or move (what the reference's executed
+  step code charges at its latest version; largest step cost 0.35).
+
+Each rule satisfies the triangle inequality, so on a complete graph the direct edge is
+always a shortest path and no Dijkstra is needed.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ NUM_YAWS = 4
 NUM_ACTION_NODES = NUM_POSITIONS * NUM_YAWS
 SHELL = (0.1, 0.3)
 YAW_COST = 0.05
+STEP_COST_RULES = ("yaw_change", "graph", "always")
 _BATCH = 64
 
 
@@ -56,7 +66,8 @@ class ActionGraph:
     Args:
         positions: (20, 3) positions; ``positions[current_slot]`` is the robot's position.
         current_slot: slot of the robot's position.
-        yaw_cost: extra cost of a move that changes the yaw.
+        yaw_cost: the yaw term of the cost rule.
+        step_cost: the cost rule, one of :data:`STEP_COST_RULES` (module docstring).
 
     Attributes:
         poses: (80, 4) float64 [x, y, z, yaw index] of the action-nodes.
@@ -64,7 +75,10 @@ class ActionGraph:
         distances: (20, 20) Euclidean distances between positions.
     """
 
-    def __init__(self, positions: np.ndarray, current_slot: int, yaw_cost: float = YAW_COST) -> None:
+    def __init__(self, positions: np.ndarray, current_slot: int, yaw_cost: float = YAW_COST,
+                 step_cost: str = "yaw_change") -> None:
+        if step_cost not in STEP_COST_RULES:
+            raise ValueError(f"step_cost must be one of {', '.join(STEP_COST_RULES)}, got {step_cost!r}")
         positions = np.asarray(positions, dtype=np.float64)
         if positions.shape != (NUM_POSITIONS, 3):
             raise ValueError(f"positions must have shape ({NUM_POSITIONS}, 3), got {positions.shape}")
@@ -73,6 +87,7 @@ class ActionGraph:
         self.positions = positions
         self.current_slot = int(current_slot)
         self.yaw_cost = float(yaw_cost)
+        self.step_cost = step_cost
         self.poses = np.column_stack([np.repeat(positions, NUM_YAWS, axis=0),
                                       np.tile(np.arange(NUM_YAWS, dtype=np.float64), NUM_POSITIONS)])
         diff = positions[:, None, :] - positions[None, :, :]
@@ -89,11 +104,12 @@ class ActionGraph:
 
     @classmethod
     def sample(cls, rng: np.random.Generator, center: np.ndarray, current_slot: int,
-               yaw_cost: float = YAW_COST, shell: tuple[float, float] = SHELL) -> ActionGraph:
+               yaw_cost: float = YAW_COST, shell: tuple[float, float] = SHELL,
+               step_cost: str = "yaw_change") -> ActionGraph:
         """Draw 20 shell samples around ``center`` and overwrite ``current_slot`` with it."""
         positions = sample_shell(rng, center, NUM_POSITIONS, shell)
         positions[current_slot] = center
-        return cls(positions, current_slot, yaw_cost)
+        return cls(positions, current_slot, yaw_cost, step_cost)
 
     def cost(self, source: int, target: int) -> float:
         """Cost of moving from action-node ``source`` to ``target``."""
@@ -103,5 +119,10 @@ class ActionGraph:
         """(80,) cost from action-node ``source`` to every action-node."""
         slot, yaw = divmod(int(source), NUM_YAWS)
         distance = np.repeat(self.distances[slot], NUM_YAWS)
+        if self.step_cost == "always":
+            return distance + self.yaw_cost
         turned = np.tile(np.arange(NUM_YAWS), NUM_POSITIONS) != yaw
+        if self.step_cost == "graph":
+            same_position = np.repeat(np.arange(NUM_POSITIONS) == slot, NUM_YAWS)
+            return np.where(same_position, self.yaw_cost * turned, distance)
         return distance + self.yaw_cost * turned
