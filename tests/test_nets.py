@@ -3,7 +3,7 @@
 Network: shapes and the policy distribution on real observations of two graph sizes (the
 padding path), padding never leaking into a sample's output, fused vs plain attention, a
 loop-over-heads reference attention, the tanh clip of the pointer, the LSTM state, the Q
-head and the parameter count of the design notes (section 5).
+head and the parameter count of docs/design/catnipp-reference.md §5.
 
 Checkpoints: round trip, clear ``CheckpointError`` (naming the file) for every kind of bad
 file, atomic writes.

@@ -353,7 +353,7 @@ def test_non_finite_gradient_raises_before_the_step():
 
 def test_presets_keep_the_reference_recipe_reachable():
     reference, fast = ppo_preset("reference"), ppo_preset("fast")
-    # The CAtNIPP recipe, field by field (design notes section 6).
+    # The CAtNIPP recipe, field by field (docs/design/catnipp-reference.md §6).
     assert (reference.lr, reference.lr_decay, reference.lr_decay_every, reference.gamma, reference.batch_size,
             reference.epochs, reference.clip, reference.value_coef, reference.entropy_coef, reference.grad_clip,
             reference.minibatch_size, reference.gae_lambda) == (1e-4, 0.96, 32, 1.0, 1024, 8, 0.2, 0.5, 0.0, 10.0,

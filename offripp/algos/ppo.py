@@ -23,17 +23,17 @@ Both store the same per-step data (node features, the current node's neighbour r
 budget feature), which is what fruit3d's per-step resampled graph needs; only the light
 positional encoding is static per episode (stored once; none on fruit3d).
 
-fruit3d recipe (preset ``fruit3d``; fruit3d-reference.md section 7), kept from the
+fruit3d recipe (preset ``fruit3d``; docs/design/fruit3d-reference.md §7), kept from the
 reference: 12 episodes per round (its 12 workers), Adam lr 1e-4 x0.96 every 32 updates of
 one 64-transition batch, 8 epochs per batch, clip 0.2, value coefficient 0.5, entropy 0,
 gradient norm 10, gamma 1, one-step TD advantages (not normalised), return-to-go targets,
 learner-recomputed old log-probabilities, episode-order shuffle, leftover transitions
 dropped, budgets 7-9 on the 50^3 x 4 lattice with the reference rewards. Changed: the
 update is our working PPO (every 64-transition batch takes its 8 Adam steps; the
-reference's gradient accumulation over 1024 trains only a round's last minibatch, spec
-section 9.11); the update sees the rewards x 0.01 (``reward_scale``; the env's rewards and the
+reference's gradient accumulation over 1024 trains only a round's last minibatch,
+fruit3d-reference §9.11); the update sees the rewards x 0.01 (``reward_scale``; the env's rewards and the
 logged returns stay the reference's): with value targets of order -100 (the terminal
-"-missed fruit voxels", spec section 9.10) the value loss of ~1e4 grows the shared decision
+"-missed fruit voxels", fruit3d-reference §9.10) the value loss of ~1e4 grows the shared decision
 embedding until the pointer's tanh saturates, a uniform policy with no gradient (measured
 on ``fruit3d-quick`` without the scale: raw logits 53-64 after 256 episodes, approx_kl
 exactly 0 from round 6 on); with gamma 1 a constant scale leaves the optimal policy as it

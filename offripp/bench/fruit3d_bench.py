@@ -2,8 +2,9 @@
 
 The reference system refits a scikit-learn ``GaussianProcessRegressor`` on every measurement
 after every step and predicts mean and std on the whole pose lattice (500,000 points at the
-reference's 50^3 x 4) to find the high-information area and its trace T; the spec measures
-about 1.3 s per step for it. Ours (:class:`~offripp.envs.fruit3d.belief.UtilityBelief`)
+reference's 50^3 x 4) to find the high-information area and its trace T; about 1.3 s per
+step for it (docs/design/fruit3d-reference.md §7).
+Ours (:class:`~offripp.envs.fruit3d.belief.UtilityBelief`)
 appends each measurement to a Cholesky factor and updates float32 lattice arrays in O(m T).
 
 A greedy episode is played once on :class:`~offripp.envs.fruit3d.Fruit3DEnv`; its

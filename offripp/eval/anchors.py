@@ -6,7 +6,7 @@ greedy N=400, 30 instances x 10 runs for RAOr; population std). Keys: (method, b
 
 Fruit3d task (detection rate in percent; higher is better): the OffRIPP paper's Table
 "3D results" (``offripp-paper``, 50 instances at budgets 6, 8, 10) and the reference
-repository's own runs (``fruit3d-reference``, fruit3d-reference.md §8). Every fruit3d figure
+repository's own runs (``fruit3d-reference``, docs/design/fruit3d-reference.md §8). Every fruit3d figure
 uses the reference's denominator N (the sampled fruit count), not our fruit-voxel count; for
 the paper this is inferred (it follows the reference's evaluation and does not state it).
 """
@@ -89,11 +89,11 @@ def _paper_3d_rows() -> list[DetectionAnchor]:
 
 
 PUBLISHED_FRUIT3D: list[DetectionAnchor] = _paper_3d_rows() + [
-    # Spec §8: three sampled-policy runs of the reference's checkpoint on one instance (seed
+    # fruit3d-reference §8: three sampled-policy runs of the reference's checkpoint on one instance (seed
     # 101, random layout): 68.27, 62.25 and 63.45 % (170, 155, 158 of N = 249).
     DetectionAnchor("fruit3d-reference", "Reference RL policy (sampled actions)", "reference-policy", 10.0,
                     64.66, 2.60, "seed-101 instance, 3 runs: 68.27, 62.25, 63.45"),
-    # Spec §8: one uniformly random policy run on the same instance.
+    # fruit3d-reference §8: one uniformly random policy run on the same instance.
     DetectionAnchor("fruit3d-reference", "Random policy", "random", 10.0, 47.8, None,
                     "seed-101 instance, 1 run"),
 ]

@@ -1,6 +1,6 @@
 """The CAtNIPP attention network as a shared trunk plus small heads.
 
-Trunk (design notes, section 5): node and destination embeddings plus the Laplacian
+Trunk (docs/design/catnipp-reference.md §5): node and destination embeddings plus the Laplacian
 positional encoding; one pre-LayerNorm encoder layer (4 heads, full attention over all
 nodes, padded nodes masked out); per-node fusion with the budget feature and the constant
 0.4 (the adaptive-threshold channel); an LSTM step over the current node's embedding; a
@@ -13,7 +13,7 @@ Two variants of the same trunk (``CatnippTrunk(node_dim, destination, pos_encodi
 * light (:class:`CatnippNet`, architecture "catnipp-v1"): 4 node features [x, y, mean,
   std], node 0 is the destination with its own embedding, the query sees it, the
   positional encoding is added;
-* fruit3d (:class:`Catnipp3DNet`, "catnipp3d-v1"; fruit3d-reference.md section 6): 6
+* fruit3d (:class:`Catnipp3DNet`, "catnipp3d-v1"; docs/design/fruit3d-reference.md §6): 6
   node features [x, y, z, yaw, mean, std], no destination (one ``node_embedding`` for all
   80 action-nodes, the query is Linear(D -> D) of the LSTM output only) and no positional
   encoding (the graph is complete, its Laplacian eigenspace degenerate). The graph is
@@ -347,7 +347,7 @@ class CatnippNet(nn.Module):
 
 
 class Catnipp3DNet(CatnippNet):
-    """The fruit3d variant (fruit3d-reference.md section 6): 6 node features, no destination
+    """The fruit3d variant (docs/design/fruit3d-reference.md §6): 6 node features, no destination
     node, no positional encoding; 80 neighbour slots (the complete action graph)."""
 
     architecture = "catnipp3d-v1"

@@ -9,8 +9,8 @@ Modes:
 
 * ``greedy`` (default): the arg-max slot, the paper's "greedy variant".
 * ``sample``: draw from the policy with the planner's own seeded generator.
-* ``ts``: trajectory sampling, the reference's second test-time variant (design notes,
-  ``../shared/design/catnipp-reference.md`` section 7; see :class:`CatnippPlanner`).
+* ``ts``: trajectory sampling, the reference's second test-time variant
+  (``docs/design/catnipp-reference.md`` §7; see :class:`CatnippPlanner`).
   Light only: its fantasy belief is the light env's GP and graph.
 
 The LSTM state starts at zero on ``reset`` and is carried across decisions.

@@ -1,7 +1,7 @@
 """RAOr: randomised anytime orienteering (after Arora & Scherer, ICRA 2017), receding horizon
 on the PRM roadmap, scored by the GP's fantasised Tr(P).
 
-Written from the paper's idea (see ``../shared/design/catnipp-reference.md`` section 8.2),
+Written from the paper's idea (see ``docs/design/catnipp-reference.md`` §8.2),
 not from any published code. Every choice below is ours.
 
 Problem per decision

@@ -1,4 +1,4 @@
-"""GP belief of the 3D fruit task over 4-D poses (spec §4).
+"""GP belief of the 3D fruit task over 4-D poses (docs/design/fruit3d-reference.md §4).
 
 What is modelled: the utility of a pose, (fruit voxels in view) / (fruit voxels in the
 world), as a function of (x, y, z, yaw index) with the raw yaw index used as a fourth

@@ -1,7 +1,7 @@
 """The 3D fruit-identification informative path planning task as a Gymnasium environment.
 
 A clean-room re-implementation of the environment of Vashisth et al. (RA-L 2024) from the
-project's specification (``fruit3d-reference.md``; § numbers below refer to it).
+project's specification (``docs/design/fruit3d-reference.md``; § numbers below refer to it).
 
 An episode: an orchard of 25 trees with 200-249 fruits in a 50^3 voxel cube (unknown to the
 agent), a UAV starting at (0, 0, 0) with yaw 0, a travel budget, and a GP belief over poses

@@ -1,4 +1,4 @@
-"""The per-step dynamic action graph of the 3D fruit task (spec §2).
+"""The per-step dynamic action graph of the 3D fruit task (docs/design/fruit3d-reference.md §2).
 
 After every step (and at reset) 20 positions are drawn around the current position c: the
 current position keeps its slot s, the other 19 are uniform samples of the spherical shell

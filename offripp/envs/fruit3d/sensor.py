@@ -1,4 +1,4 @@
-"""The camera of the 3D fruit task: an axis-aligned pyramid of voxels (spec §3).
+"""The camera of the 3D fruit task: an axis-aligned pyramid of voxels (docs/design/fruit3d-reference.md §3).
 
 The camera sits in voxel ``floor(50 p)`` of its position p and looks along one of four
 horizontal directions (the yaw index): 0 = +y, 1 = -y, 2 = -x, 3 = +x. It never pitches.

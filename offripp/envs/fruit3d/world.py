@@ -5,7 +5,7 @@ continuous coordinate c falls in voxel ``floor(50 c)`` on each axis. Voxel value
 1 tree, 2 fruit (a fruit overwrites a tree voxel). The grid is stored here as
 ``grid[ix, iy, iz]`` (the reference stores [z][x][y]; only the storage order differs).
 
-Sampling rules (spec §1), quirks included on purpose:
+Sampling rules (docs/design/fruit3d-reference.md §1), quirks included on purpose:
 
 * Always 25 trees. A tree is an axis-aligned square footprint of side 0.06 whose
   **lower-left corner** is the tree's anchor point, snapped to the lattice of pitch
