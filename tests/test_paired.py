@@ -22,8 +22,8 @@ EXPERT = str(Path(__file__).resolve().parents[1] / "models" / "light" / "catnipp
 
 
 def test_published_files_hold_the_published_means():
-    """The stored files are the reference's: their means are the figures of the design notes
-    (catnipp-reference.md 9.1/9.2, computed there from the repository's CSVs) and of
+    """The stored files are the reference's: their means are the figures of
+    docs/design/catnipp-reference.md (§9.1/9.2, computed from the repository's CSVs) and of
     offripp.eval.anchors, with 50 instances x 1 run (generalization) or 30 x 10 (comparison)."""
     expected = {(GENERALIZATION, "greedy_400_20"): (24.75, 8.47, 4.67, 3.10),
                 (GENERALIZATION, "ts_15_4_400_20"): (20.90, 7.86, 4.05, 2.72),
@@ -36,7 +36,7 @@ def test_published_files_hold_the_published_means():
             assert published.values.mean() == pytest.approx(mean, abs=0.005), (variant, budget)
             runs = 10 if variant == "RAOr" else 1
             assert published.values.shape == ((runs, 30) if study == COMPARISON else (1, 50))
-    assert load_published(COMPARISON, 12.0, "RIG_tree").runs == 8  # design notes: 8 runs at B = 12
+    assert load_published(COMPARISON, 12.0, "RIG_tree").runs == 8  # catnipp-reference §9.1: 8 runs at B = 12
     for budget in (6.0, 8.0, 10.0):
         mean, std = PUBLISHED["catnipp"][("catnipp-greedy-400", budget)]
         values = load_published(GENERALIZATION, budget, "greedy_400_20").values
