@@ -20,6 +20,7 @@ Metadata (``metadata_props``): ``offripp_kind`` ("policy" or "offripp"), ``archi
 from __future__ import annotations
 
 import json
+import math
 import warnings
 from pathlib import Path
 
@@ -31,7 +32,8 @@ from offripp.algos.offripp import OFFRIPP_ARCHITECTURES, OffRIPPPlanner, allowed
 from offripp.data.format import sha256_file
 from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
-from offripp.nets import ARCHITECTURES, NetInput, observations_to_input
+from offripp.nets import ARCHITECTURES, MultiHeadAttention, NetInput, observations_to_input
+from offripp.nets.catnipp import ADAPTIVE_THRESHOLD
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 from offripp.planners.catnipp import load_catnipp
 
@@ -40,20 +42,102 @@ INPUT_NAMES = ["node_features", "pos_encoding", "budget_feature", "current", "ne
 OPSET = 18
 
 
-class DecisionGraph(nn.Module):
-    """The network's decision as a function of plain tensors (what ONNX exports)."""
+class MatmulAttention(nn.Module):
+    """The same attention as a :class:`~offripp.nets.MultiHeadAttention` (its weights, the
+    plain softmax path's masking), written as one (D, 3 H d) projection matmul and
+    reshapes instead of per-head einsums: onnxruntime runs Einsum ~4x slower than the
+    equivalent MatMul. Export only; the parity tests check the decisions are the same."""
 
-    def __init__(self, net: nn.Module, kind: str) -> None:
+    def __init__(self, attention: MultiHeadAttention) -> None:
+        super().__init__()
+        heads, dim, head_dim = attention.heads, attention.dim, attention.head_dim
+        self.heads, self.head_dim = heads, head_dim
+        with torch.no_grad():
+            # (H, D, d) -> (D, H d): column block h is head h's projection.
+            def flat(weight: torch.Tensor) -> torch.Tensor:
+                return weight.permute(1, 0, 2).reshape(dim, heads * head_dim).contiguous()
+
+            self.register_buffer("w_query", flat(attention.w_query))
+            self.register_buffer("w_key_value", torch.cat([flat(attention.w_key), flat(attention.w_value)], dim=1))
+            self.register_buffer("w_out", attention.w_out.reshape(heads * head_dim, dim).contiguous())
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:
+        batch, length, _ = x.shape
+        return x.reshape(batch, length, self.heads, self.head_dim).transpose(1, 2)
+
+    def forward(self, query: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        q = self._split(query @ self.w_query)
+        k, v = (memory @ self.w_key_value).chunk(2, dim=-1)
+        k, v = self._split(k), self._split(v)
+        scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(self.head_dim)
+        if key_mask is not None:
+            mask = key_mask[:, None, None, :] if key_mask.dim() == 2 else key_mask[:, None, :, :]
+            scores = scores.masked_fill(~mask, float("-inf"))
+            weights = torch.nan_to_num(torch.softmax(scores, dim=-1), nan=0.0).masked_fill(~mask, 0.0)
+        else:
+            weights = torch.softmax(scores, dim=-1)
+        attended = torch.matmul(weights, v).transpose(1, 2)  # (B, L, H, d)
+        return attended.reshape(attended.shape[0], attended.shape[1], -1) @ self.w_out
+
+
+def with_matmul_attention(net: nn.Module) -> nn.Module:
+    """``net`` with every MultiHeadAttention replaced by its :class:`MatmulAttention` (in place)."""
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, MultiHeadAttention):
+                setattr(parent, name, MatmulAttention(child))
+    return net
+
+
+class DecisionGraph(nn.Module):
+    """The network's decision as a function of plain tensors (what ONNX exports).
+
+    ``rows_needed=True`` (the export default) computes exactly the same outputs with less
+    work: a decision reads the node embeddings of only 2 + k nodes (the destination, the
+    current node and its k neighbour slots), and everything in the trunk after the
+    encoder's keys and values is row-wise (LayerNorms, feed-forward, budget fusion) or
+    per query row (attention). So keys and values are computed for all n nodes, and the
+    attention queries, the feed-forward and the fusion only for those 2 + k rows: at 402
+    nodes about 6x fewer FLOPs. ``False`` runs the network's own forward.
+    """
+
+    def __init__(self, net: nn.Module, kind: str, rows_needed: bool = True) -> None:
         super().__init__()
         self.net = net
         self.kind = kind
+        self.rows_needed = rows_needed
 
     def forward(self, node_features: torch.Tensor, pos_encoding: torch.Tensor, budget_feature: torch.Tensor,
                 current: torch.Tensor, neighbor_slots: torch.Tensor, action_mask: torch.Tensor,
                 hidden: torch.Tensor, cell: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        x = NetInput(node_features, pos_encoding, budget_feature, current, neighbor_slots, action_mask, hidden, cell)
-        log_probs, second, out = self.net(x)
-        return log_probs, second, out.hidden, out.cell
+        if not self.rows_needed:
+            x = NetInput(node_features, pos_encoding, budget_feature, current, neighbor_slots, action_mask, hidden,
+                         cell)
+            log_probs, second, out = self.net(x)
+            return log_probs, second, out.hidden, out.cell
+        trunk = self.net.trunk
+        embedded = torch.cat([trunk.destination_embedding(node_features[:, :1]),
+                              trunk.node_embedding(node_features[:, 1:])], dim=1)
+        embedded = embedded + trunk.pos_embedding(pos_encoding)
+        # Rows the decision reads: destination, current node, neighbour slots.
+        rows = torch.cat([torch.zeros_like(current)[:, None], current[:, None], neighbor_slots], dim=1)
+        index = rows[:, :, None].expand(-1, -1, embedded.shape[-1])
+        encoder = trunk.encoder
+        normed = encoder.norm1(embedded)
+        selected = torch.gather(embedded, 1, index)
+        h = selected + encoder.attention(torch.gather(normed, 1, index), normed)
+        encoded = h + encoder.feed_forward(encoder.norm2(h))
+        budget = torch.gather(budget_feature, 1, rows[:, :, None])
+        nodes = trunk.budget_fusion(torch.cat([encoded, budget, torch.full_like(budget, ADAPTIVE_THRESHOLD)], dim=-1))
+        slots = nodes[:, 2:]
+        hidden, cell = trunk.lstm(nodes[:, 1], (hidden, cell))
+        query = trunk.query(torch.cat([hidden, nodes[:, 0]], dim=-1))[:, None, :]  # LSTM output + destination
+        decision = trunk.decoder(query, slots, action_mask)[:, 0]
+        if self.kind == "offripp":
+            log_probs, second = self.net.heads(decision, slots, action_mask)
+        else:
+            log_probs, second = self.net.pointer(decision, slots, action_mask), self.net.value(decision)
+        return log_probs, second, hidden, cell
 
 
 def checkpoint_file(path: str | Path) -> Path:
@@ -95,8 +179,7 @@ def export_onnx(path: str | Path, out: str | Path) -> Path:
     import onnx  # the export needs the onnx package; running the model needs only onnxruntime
 
     net, kind, metadata = load_for_export(path)
-    net.eval()
-    graph = DecisionGraph(net, kind).eval()
+    graph = DecisionGraph(with_matmul_attention(net), kind).eval()
     second = "q" if kind == "offripp" else "value"
     output_names = ["log_probs", second, "hidden_out", "cell_out"]
     out = Path(out)

@@ -1,0 +1,279 @@
+"""``offripp bench deploy``: what one decision of a robot's planner costs, on one CPU core.
+
+Side by side in one run, pinned to one core (``os.sched_setaffinity``, one torch thread,
+one onnxruntime thread, one BLAS thread), batch 1, 402 nodes:
+
+1. A mission of the shipped expert through :class:`~offripp.deploy.OnlinePlanner` on the
+   evaluation instance 0 at budget 8 (1.5 m arena), the readings taken where the simulator
+   measures. Per decision: the GP belief update, the observation (snapping, budget
+   feature, mask), the planner.
+2. The network alone on the mission's recorded decisions (each with its recorded LSTM
+   state): PyTorch's network as the planners run it (``observations_to_input`` +
+   forward), the exported graph (:class:`~offripp.deploy.export.DecisionGraph`, the same
+   outputs from the 2 + k node rows a decision reads) in PyTorch, and in onnxruntime
+   (feeds + ``session.run``); interleaved, best of ``repeats`` per decision, averaged.
+3. The same core's dense float32 matmul rate (1024 x 1024, the best of numpy and torch),
+   the FLOPs per decision of the network and of the exported graph
+   (``torch.utils.flop_counter``: matmuls, 2 per multiply-add) and the rates achieved.
+4. The HTTP round trip of ``offripp serve`` on loopback (server and client on the same
+   core): client wall time of a ``measurements`` request minus the decision time the
+   server reports, with the greedy planner so that the decision itself is small.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import platform
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from offripp.bench.timing import best_seconds
+from offripp.deploy import MissionConfig, OnlinePlanner
+from offripp.deploy.export import DecisionGraph, export_onnx, load_for_export, with_matmul_attention
+from offripp.deploy.onnx_runtime import OnnxPlanner
+from offripp.envs.light import GaussianMixtureField, Instance, evaluation_seed
+from offripp.envs.light.measurements import place_measurements
+from offripp.nets import observations_to_input
+from offripp.parallel import blas_controller
+
+SIDE = 1.5
+
+
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo (Linux), else platform.processor()."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def cpu_flags() -> list[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                return [f for f in ("avx2", "avx512f", "fma", "neon") if f in flags]
+    except OSError:
+        pass
+    return []
+
+
+def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
+    """Dense float32 matmul GFLOP/s of this thread (best of torch and numpy)."""
+    a = torch.rand(size, size)
+    b = torch.rand(size, size)
+    torch.mm(a, b)
+    torch_s = best_seconds(lambda: torch.mm(a, b), repeats)
+    an, bn = a.numpy(), b.numpy()
+    an @ bn
+    numpy_s = best_seconds(lambda: an @ bn, repeats)
+    return 2.0 * size**3 / min(torch_s, numpy_s) / 1e9
+
+
+def record_mission(model: str, onnx_path: Path, num_nodes: int) -> tuple[OnlinePlanner, list[dict[str, Any]],
+                                                                           list[np.ndarray]]:
+    """The expert's mission on evaluation instance 0 (budget 8 = 12 m), in the online API
+    with the ONNX planner; returns the planner, the observations it decided on and the
+    LSTM state before each decision."""
+    seed = evaluation_seed(0, 0)
+    instance = Instance.sample(seed, num_nodes, budget=8.0, start=(0.0, 0.0), destination=(1.0, 1.0))
+    field = GaussianMixtureField(instance.field_means, instance.field_sigmas)
+    online = OnlinePlanner.from_spec(f"onnx:{onnx_path}", config=MissionConfig(alpha=1e-10))
+    planner: OnnxPlanner = online.planner
+    observations: list[dict[str, Any]] = []
+    states: list[np.ndarray] = []
+    act = planner.act
+
+    def recording_act(obs: dict[str, Any]) -> int:
+        observations.append(obs)
+        states.append(np.concatenate([planner.hidden, planner.cell]))
+        return act(obs)
+
+    planner.act = recording_act
+    decision = online.start(arena=(0, 0, SIDE, SIDE), start=(0, 0), destination=(SIDE, SIDE), budget=8.0 * SIDE,
+                            num_nodes=num_nodes, seed=seed)
+    coords, current, residual = instance.node_coords, 1, 0.0
+    while not decision.done:
+        points, residual = place_measurements(coords[current], coords[decision.node], residual, 0.2)
+        for point, value in zip(points, field(points)):
+            online.observe(point * SIDE, value)
+        current = decision.node
+        decision = online.next_waypoint(coords[current] * SIDE)
+    planner.act = act
+    return online, observations, states
+
+
+def time_networks(model: str, onnx_path: Path, observations: list[dict[str, Any]], states: list[np.ndarray],
+                  repeats: int) -> dict[str, float]:
+    """Mean over decisions of the best-of-``repeats`` wall time: PyTorch's network as the
+    planners run it, the exported graph in PyTorch, and the exported graph in onnxruntime;
+    and the FLOPs of the network and of the exported graph."""
+    net, kind, _ = load_for_export(model)
+    net.eval()
+    exported = DecisionGraph(net, kind).eval()
+    planner = OnnxPlanner(onnx_path, threads=1)
+    best = {name: [float("inf")] * len(observations) for name in ("torch", "torch_graph", "onnx")}
+    with torch.no_grad():
+        for _ in range(max(1, repeats)):
+            for i, (obs, state) in enumerate(zip(observations, states)):
+                hidden, cell = torch.from_numpy(state[:1].copy()), torch.from_numpy(state[1:].copy())
+                started = time.perf_counter()
+                net(observations_to_input([obs], hidden, cell))
+                best["torch"][i] = min(best["torch"][i], time.perf_counter() - started)
+                started = time.perf_counter()
+                x = observations_to_input([obs], hidden, cell)
+                exported(x.node_features, x.pos_encoding, x.budget_feature, x.current, x.neighbor_slots,
+                         x.action_mask, x.hidden, x.cell)
+                best["torch_graph"][i] = min(best["torch_graph"][i], time.perf_counter() - started)
+                planner.hidden, planner.cell = state[:1], state[1:]
+                started = time.perf_counter()
+                planner.forward(obs)
+                best["onnx"][i] = min(best["onnx"][i], time.perf_counter() - started)
+    x = observations_to_input([observations[0]], *net.initial_state(1))
+    inputs = (x.node_features, x.pos_encoding, x.budget_feature, x.current, x.neighbor_slots, x.action_mask, x.hidden,
+              x.cell)
+    times = {f"{name}_ms": 1e3 * statistics.fmean(values) for name, values in best.items()}
+    return {**times, "flops": network_flops(net, kind, inputs, rows_needed=False),
+            "graph_flops": network_flops(net, kind, inputs, rows_needed=True)}
+
+
+def network_flops(net: torch.nn.Module, kind: str, inputs: tuple[torch.Tensor, ...], rows_needed: bool) -> float:
+    """FLOPs of one decision (2 per multiply-add of every matmul), the whole network
+    (``rows_needed=False``) or the exported graph. Counted on a copy whose attention is
+    written as matmuls: ``FlopCounterMode`` does not see inside the fused CPU attention
+    kernel the network itself uses, which would leave out the n x n attention products."""
+    graph = DecisionGraph(with_matmul_attention(copy.deepcopy(net)), kind, rows_needed=rows_needed).eval()
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        graph(*inputs)
+    return float(counter.get_total_flops())
+
+
+def http_round_trip(requests: int = 40) -> dict[str, float]:
+    """Loopback round trip of ``offripp serve`` minus the server's decision time (greedy)."""
+    import httpx
+    import uvicorn
+
+    from offripp.deploy.service import ServiceConfig, create_app
+
+    with tempfile.TemporaryDirectory() as state:
+        app = create_app(ServiceConfig(planners=("greedy",), state_dir=state))
+        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", access_log=False))
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        while not server.started:
+            time.sleep(0.01)
+        port = server.servers[0].sockets[0].getsockname()[1]
+        overheads, totals = [], []
+        try:
+            with httpx.Client(base_url=f"http://127.0.0.1:{port}") as client:
+                body = {"arena": [0, 0, SIDE, SIDE], "start": [0, 0], "destination": [SIDE, SIDE], "budget": 1e3,
+                        "num_nodes": 400, "seed": 1}
+                created = client.post("/v1/missions", json=body).json()
+                headers = {"Authorization": f"Bearer {created['token']}"}
+                url = f"/v1/missions/{created['mission_id']}/measurements"
+                waypoint = created["waypoint"]
+                for i in range(requests):
+                    sample = {"position": waypoint, "value": 0.5}
+                    started = time.perf_counter()
+                    answer = client.post(url, headers=headers, json={"position": waypoint, "samples": [sample]})
+                    total = 1e3 * (time.perf_counter() - started)
+                    data = answer.json()
+                    if i >= 5:  # warm connection and code paths
+                        totals.append(total)
+                        overheads.append(total - data["decision_ms"])
+                    waypoint = data["waypoint"]
+        finally:
+            server.should_exit = True
+            thread.join(timeout=10)
+    return {"http_overhead_ms": statistics.median(overheads), "http_total_ms": statistics.median(totals)}
+
+
+def run_deploy_bench(checkpoint: str = "models/light/catnipp-expert.pt", num_nodes: int = 400, repeats: int = 3,
+                     http: bool = True, core: int | None = None) -> dict[str, Any]:
+    """Every measurement of the module docstring; returns a dict. The process runs pinned
+    to ``core`` (default: the last one it may use) and with one torch thread while it
+    measures; both are restored afterwards."""
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    threads = torch.get_num_threads()
+    if affinity is not None:
+        core = sorted(affinity)[-1] if core is None else core
+        os.sched_setaffinity(0, {core})
+    torch.set_num_threads(1)
+    try:
+        return _measure(checkpoint, num_nodes, repeats, http, core)
+    finally:
+        torch.set_num_threads(threads)
+        if affinity is not None:
+            os.sched_setaffinity(0, affinity)
+
+
+def _measure(checkpoint: str, num_nodes: int, repeats: int, http: bool, core: int | None) -> dict[str, Any]:
+    with blas_controller().limit(limits=1, user_api="blas"), tempfile.TemporaryDirectory() as folder:
+        onnx_path = export_onnx(checkpoint, Path(folder) / "model.onnx")
+        online, observations, states = record_mission(checkpoint, onnx_path, num_nodes)
+        decisions = online.decisions
+        network = time_networks(checkpoint, onnx_path, observations, states, repeats)
+        gflops = matmul_gflops()
+        result: dict[str, Any] = {
+            "cpu": cpu_name(), "cpu_flags": cpu_flags(), "core": core, "nodes": num_nodes + 2,
+            "decisions": len(observations), "torch": torch.__version__,
+            "onnxruntime": __import__("onnxruntime").__version__,
+            "belief_ms": statistics.fmean(d.belief_ms for d in decisions),
+            "observation_ms": statistics.fmean(d.observation_ms for d in decisions),
+            "network_torch_ms": network["torch_ms"], "network_onnx_ms": network["onnx_ms"],
+            "exported_graph_torch_ms": network["torch_graph_ms"],
+            "network_gflop": network["flops"] / 1e9, "exported_graph_gflop": network["graph_flops"] / 1e9,
+            "matmul_gflops": gflops,
+        }
+        result["speedup_onnx"] = result["network_torch_ms"] / result["network_onnx_ms"]
+        result["torch_gflops"] = network["flops"] / 1e6 / result["network_torch_ms"]
+        result["exported_graph_torch_gflops"] = network["graph_flops"] / 1e6 / result["exported_graph_torch_ms"]
+        result["onnx_gflops"] = network["graph_flops"] / 1e6 / result["network_onnx_ms"]
+        result["decision_onnx_ms"] = result["belief_ms"] + result["observation_ms"] + result["network_onnx_ms"]
+        result["decision_torch_ms"] = result["belief_ms"] + result["observation_ms"] + result["network_torch_ms"]
+        if http:
+            result.update(http_round_trip())
+    return result
+
+
+def format_deploy_bench(result: dict[str, Any]) -> str:
+    """The Markdown table of docs/deploy.md."""
+    rows = [
+        ("GP belief update", f"{result['belief_ms']:.2f}", f"{result['belief_ms']:.2f}"),
+        ("observation (snap, budget feature, mask)", f"{result['observation_ms']:.2f}",
+         f"{result['observation_ms']:.2f}"),
+        ("network", f"{result['network_torch_ms']:.2f}", f"{result['network_onnx_ms']:.2f}"),
+        ("**whole decision**", f"**{result['decision_torch_ms']:.2f}**", f"**{result['decision_onnx_ms']:.2f}**"),
+    ]
+    if "http_overhead_ms" in result:
+        rows.append(("HTTP round trip on top (loopback)", "", f"{result['http_overhead_ms']:.2f}"))
+    lines = [f"CPU: {result['cpu']} ({', '.join(result['cpu_flags']) or 'no AVX flags'}), one core (#{result['core']}), "
+             f"batch 1, {result['nodes']} nodes, {result['decisions']} decisions; torch {result['torch']}, "
+             f"onnxruntime {result['onnxruntime']}", "",
+             "| per decision (ms) | PyTorch | onnxruntime |", "|---|---:|---:|"]
+    lines += [f"| {name} | {a} | {b} |" for name, a, b in rows]
+    matmul = result["matmul_gflops"]
+    lines += ["", f"onnxruntime runs the network {result['speedup_onnx']:.2f}x faster than PyTorch. This core's dense "
+              f"float32 matmul: {matmul:.1f} GFLOP/s. The network as the planners run it: "
+              f"{result['network_gflop']:.3f} GFLOP per decision, {result['torch_gflops']:.1f} GFLOP/s in PyTorch "
+              f"({100 * result['torch_gflops'] / matmul:.0f}%). The exported graph computes the same outputs from "
+              f"the 2 + k rows a decision reads: {result['exported_graph_gflop']:.3f} GFLOP, "
+              f"{result['onnx_gflops']:.1f} GFLOP/s in onnxruntime ({100 * result['onnx_gflops'] / matmul:.0f}%), "
+              f"{result['exported_graph_torch_ms']:.2f} ms and {result['exported_graph_torch_gflops']:.1f} GFLOP/s "
+              "in PyTorch."]
+    return "\n".join(lines)
+
+
+__all__ = ["cpu_name", "format_deploy_bench", "http_round_trip", "matmul_gflops", "network_flops", "run_deploy_bench"]

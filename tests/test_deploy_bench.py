@@ -1,0 +1,47 @@
+"""``offripp bench deploy``: the FLOP count against a hand count, and a small run's report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from offripp.bench.deploy_bench import format_deploy_bench, network_flops, run_deploy_bench
+from offripp.deploy.export import example_inputs, load_for_export
+
+pytest.importorskip("onnxruntime")
+EXPERT = Path(__file__).resolve().parents[1] / "models/light/catnipp-expert.pt"
+
+
+def hand_count(n: int, rows: int | None = None, k: int = 20, d: int = 128, hidden: int = 512) -> int:
+    """2 x multiply-adds of one light decision at n nodes; ``rows``: the encoder's queries,
+    feed-forward and fusion on that many rows only (the exported graph)."""
+    m = n if rows is None else rows
+    mac = 4 * d + (n - 1) * 4 * d + n * 32 * d  # destination, node and positional embeddings
+    mac += m * d * d + 2 * n * d * d + 2 * m * n * d + m * d * d  # encoder attention: Q, K and V, scores and sum, out
+    mac += 2 * m * d * hidden + m * (d + 2) * d  # encoder feed-forward, budget fusion
+    mac += 2 * d * 4 * d + 2 * d * d  # LSTM cell, query
+    mac += d * d + 2 * k * d * d + 2 * k * d + d * d + 2 * d * hidden  # decoder layer over the k slots
+    mac += d * d + k * d * d + k * d + d  # pointer and value heads
+    return 2 * mac
+
+
+@pytest.mark.parametrize("n", [52, 402])
+def test_flop_count_matches_a_hand_count(n: int) -> None:
+    net, kind, _ = load_for_export(EXPERT)
+    inputs = example_inputs(n)
+    assert network_flops(net, kind, inputs, rows_needed=False) == hand_count(n)
+    assert network_flops(net, kind, inputs, rows_needed=True) == hand_count(n, rows=22)
+
+
+def test_small_bench_run_reports_every_number() -> None:
+    result = run_deploy_bench(str(EXPERT), num_nodes=60, repeats=1, http=True)
+    for key in ("belief_ms", "observation_ms", "network_torch_ms", "network_onnx_ms", "exported_graph_torch_ms",
+                "matmul_gflops", "http_overhead_ms", "http_total_ms"):
+        assert result[key] > 0, key
+    assert result["decisions"] > 3 and result["nodes"] == 62
+    assert result["decision_onnx_ms"] == pytest.approx(result["belief_ms"] + result["observation_ms"]
+                                                       + result["network_onnx_ms"])
+    assert result["network_gflop"] * 1e9 == pytest.approx(hand_count(62))
+    table = format_deploy_bench(result)
+    assert "| network |" in table and "GFLOP/s" in table
