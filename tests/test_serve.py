@@ -219,3 +219,19 @@ def test_kill_9_and_restart_continue_every_open_mission_exactly(tmp_path: Path) 
 def test_openapi_document_is_json_and_names_the_bearer_scheme(server: ServerProcess) -> None:
     schema = json.loads(server.client.get("/openapi.json").text)
     assert "HTTPBearer" in json.dumps(schema["components"]["securitySchemes"])
+
+
+def test_chunked_bodies_are_limited_too(server: ServerProcess) -> None:
+    mission, headers = server.create()
+    url = f"/v1/missions/{mission['mission_id']}/measurements"
+    headers = {**headers, "content-type": "application/json"}
+
+    def chunks(*parts: bytes):
+        yield from parts  # no Content-Length: sent chunked
+
+    big = server.client.post(url, headers=headers, content=chunks(b'{"position": [0.1, 0.1], "pad": "',
+                                                                   b"x" * 3_000_000, b'"}'))
+    assert big.status_code == 413
+    body = json.dumps({"position": mission["waypoint"]}).encode()
+    small = server.client.post(url, headers=headers, content=chunks(body[:5], body[5:]))
+    assert small.status_code == 200, small.text

@@ -358,6 +358,53 @@ def render_belief(online: OnlinePlanner, waypoint: tuple[float, float]) -> bytes
 
 
 # ----------------------------------------------------------------------------- the app
+class BodyLimit:
+    """ASGI middleware: 413 for a request body over ``limit`` bytes, by its
+    Content-Length or, for a chunked body, by reading it (then replayed to the app). Plain
+    ASGI rather than an ``@app.middleware`` function, which wraps every request in an
+    extra task and stream."""
+
+    def __init__(self, app: Any, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def _refuse(self, send: Any) -> None:
+        body = json.dumps(_detail(["body"], f"request body over {self.limit} bytes", "too_large")).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = dict(scope["headers"]).get(b"content-length")
+        if length is not None:
+            if not length.isdigit() or int(length) > self.limit:
+                return await self._refuse(send)
+            return await self.app(scope, receive, send)
+        if scope["method"] not in ("POST", "PUT", "PATCH"):
+            return await self.app(scope, receive, send)
+        chunks, size, more = [], 0, True
+        while more:
+            message = await receive()
+            if message["type"] != "http.request":
+                return  # the client went away
+            chunks.append(message.get("body", b""))
+            size += len(chunks[-1])
+            more = message.get("more_body", False)
+            if size > self.limit:
+                return await self._refuse(send)
+        replayed = False
+
+        async def replay() -> dict[str, Any]:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        return await self.app(scope, replay, send)
+
+
 def create_app(config: ServiceConfig) -> FastAPI:
     """The FastAPI application of ``offripp serve``."""
     service = PlanningService(config)
@@ -394,18 +441,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
                 errors = [{"loc": ["body"], "msg": f"body: not valid JSON ({problem})", "type": "json_invalid"}]
         return JSONResponse({"detail": errors}, status_code=422)
 
-    @app.middleware("http")
-    async def _limit_body(request: Request, call_next: Any) -> Response:
-        length = request.headers.get("content-length")
-        too_big = JSONResponse(_detail(["body"], f"request body over {config.max_body_bytes} bytes", "too_large"),
-                               status_code=413)
-        if length is not None:
-            if not length.isdigit() or int(length) > config.max_body_bytes:
-                return too_big
-        elif request.method in ("POST", "PUT", "PATCH"):
-            if len(await request.body()) > config.max_body_bytes:
-                return too_big
-        return await call_next(request)
+    app.add_middleware(BodyLimit, limit=config.max_body_bytes)
 
     @app.get("/v1/health")
     def health() -> dict[str, Any]:
