@@ -214,6 +214,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     train.add_argument("--device", default="cpu", help="torch device (default cpu; e.g. cuda)")
     train.add_argument("--repeats", type=int, default=1, help="timed passes, best taken (default 1)")
+    train.add_argument("--clock", choices=["cpu", "wall"],
+                       help="time in CPU seconds of this process (default with 1 thread on the CPU: rates of the "
+                            "core while this process ran, on a machine shared with other work) or wall seconds")
     train.add_argument("--json", action="store_true", help="print one JSON object")
     train.set_defaults(func=_cmd_bench_train)
     fruit = bench.add_parser(
@@ -584,7 +587,7 @@ def _cmd_bench_train(args: argparse.Namespace) -> int:
 
     result = run_train_bench(num_nodes=args.nodes, episodes=args.episodes, batch_transitions=args.batch_transitions,
                              behaviour=args.behaviour, threads=args.threads, device=args.device,
-                             repeats=args.repeats)
+                             repeats=args.repeats, clock=args.clock)
     print(json.dumps(result) if args.json else format_train_bench(result))
     return 0
 

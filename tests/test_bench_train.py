@@ -5,16 +5,13 @@ import math
 
 import torch
 
-from offripp.bench.train_bench import format_train_bench, matmul_gflops, run_train_bench, step_flops
-
-STEPS = ("bc", "bc_padded", "offripp_pretrain", "offripp_policy", "offripp_policy_padded",
-         "offripp_one_episode_batches")
+from offripp.bench.train_bench import STEPS, format_train_bench, matmul_gflops, run_train_bench, step_flops
 
 
 def test_train_bench_reports_consistent_figures():
     # batches of two or more episodes: some padding
     result = run_train_bench(num_nodes=30, episodes=3, batch_transitions=30, paper_episodes=100)
-    assert result["num_nodes"] == 32 and result["episodes"] == 3
+    assert result["num_nodes"] == 32 and result["episodes"] == 3 and result["clock"] == "cpu"
     assert result["transitions"] >= 3
     assert math.isclose(result["mean_episode_length"], result["transitions"] / 3)
     assert result["batches"] >= 1
@@ -47,4 +44,4 @@ def test_flop_count_of_a_known_step_and_the_matmul_rate():
     q = torch.randn(1, 2, 5, 8)
     assert step_flops(lambda batch: torch.nn.functional.scaled_dot_product_attention(q, q, q), [None]) \
         == 2 * 2 * 2 * 5 * 5 * 8
-    assert matmul_gflops(size=64, repeats=2) > 0
+    assert matmul_gflops(size=64, repeats=2) > 0 and matmul_gflops(size=64, repeats=2, clock="wall") > 0

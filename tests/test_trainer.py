@@ -191,3 +191,35 @@ def test_cli_resume_takes_algorithm_config_and_dataset_from_the_checkpoint(tiny_
     _assert_same_weights(straight, run / "model.pt")
     assert main(["train", "--algo", "bc", "--resume", str(run), "--quiet"]) == 2
     assert "is a offripp run" in capsys.readouterr().err
+
+
+def test_sigterm_writes_a_checkpoint_at_the_next_update_and_the_run_resumes(tiny_greedy_dataset, tmp_path):
+    handed = 0
+
+    def terminated_midway(epoch: int):
+        nonlocal handed
+        for episode in real_dataset_sequences(OfflineDataset(tiny_greedy_dataset), epoch, 0, lazy=True):
+            handed += 1
+            if handed == 5:  # as a machine's scheduler stops a process
+                os.kill(os.getpid(), signal.SIGTERM)
+            yield episode
+
+    from offripp.algos.offripp import train_offripp
+    from offripp.algos.trainer import TrainingStopped
+
+    data = OfflineDataset(tiny_greedy_dataset)
+    options = FitOptions(progress=False)  # no periodic checkpoint would come before the end
+    previous = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(TrainingStopped) as stopped:
+        train_offripp(SMALL["offripp"], terminated_midway, tmp_path / "run", data.num_transitions, options=options)
+    assert stopped.value.code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is previous
+    checkpoint = load_checkpoint(tmp_path / "run" / "model.pt")
+    assert checkpoint["complete"] is False and 0 < checkpoint["training"]["episodes_done"] < 8
+
+    def source(epoch: int):
+        return real_dataset_sequences(data, epoch, 0, lazy=True)
+
+    resumed = train_offripp(SMALL["offripp"], source, tmp_path / "run", data.num_transitions, options=options)
+    straight = train_offripp(SMALL["offripp"], source, tmp_path / "straight", data.num_transitions, options=options)
+    _assert_same_weights(straight, resumed)

@@ -314,6 +314,10 @@ def fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run_dir:
 def _fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run: Path, num_transitions: int,
          passes: float, metadata: dict[str, Any], options: FitOptions, parallel: Parallel) -> Path:
     config = algorithm.config
+    if parallel.writer and options.in_progress_dir is not None:
+        restore_in_progress(Path(options.in_progress_dir), run)
+    if parallel.world > 1:
+        dist.barrier()  # every process reads the restored checkpoint
     saved = _resumable_checkpoint(algorithm, run, passes, metadata, options)
     seed_everything(config.seed)
     algorithm.build(parallel)
@@ -422,6 +426,17 @@ def _save(algorithm: OfflineAlgorithm, run: Path, passes: float, metadata: dict[
     return path
 
 
+def restore_in_progress(folder: Path, run: Path) -> bool:
+    """Copy an in-progress copy back into ``run`` when the run folder has no model (it is
+    gone: another machine, a clean checkout); returns whether it did."""
+    if (run / "model.pt").exists() or not (folder / "model.pt").is_file():
+        return False
+    for name in RUN_FILES:
+        if (folder / name).is_file():
+            atomic_write_bytes(run / name, (folder / name).read_bytes())
+    return True
+
+
 def remove_in_progress(folder: Path) -> None:
     """Remove an in-progress copy (only the files this module writes there, then the folder
     if that leaves it empty)."""
@@ -452,12 +467,6 @@ def _resumable_checkpoint(algorithm: OfflineAlgorithm, run: Path, passes: float,
     the run folder holds a finished model (without ``overwrite``) or a checkpoint that does
     not fit this training."""
     model = run / "model.pt"
-    in_progress = Path(options.in_progress_dir) if options.in_progress_dir is not None else None
-    if not model.exists() and in_progress is not None and (in_progress / "model.pt").is_file():
-        # The run folder is gone (another machine, a clean checkout): continue from the copy.
-        for name in RUN_FILES:
-            if (in_progress / name).is_file():
-                atomic_write_bytes(run / name, (in_progress / name).read_bytes())
     if not model.exists():
         return None
     try:

@@ -19,13 +19,25 @@ def synchronize(device: torch.device | str) -> None:
         torch.cuda.synchronize(device)
 
 
-def best_seconds(fn: Callable[[], object], repeats: int, device: torch.device | str = "cpu") -> float:
-    """Shortest wall time of ``repeats`` calls of ``fn``, each bracketed by a synchronisation."""
+CLOCKS: dict[str, Callable[[], float]] = {
+    "wall": time.perf_counter,
+    # CPU seconds of this process (all its threads): on a machine shared with other work the
+    # time this process waited for a core is not counted, so a 1-thread rate stays that of
+    # the core. Not for GPU work, whose time is spent outside the process.
+    "cpu": time.process_time,
+}
+
+
+def best_seconds(fn: Callable[[], object], repeats: int, device: torch.device | str = "cpu",
+                 clock: str = "wall") -> float:
+    """Shortest time of ``repeats`` calls of ``fn``, each bracketed by a synchronisation, on
+    ``clock`` ("wall", or "cpu": see :data:`CLOCKS`)."""
+    now = CLOCKS[clock]
     best = float("inf")
     for _ in range(max(1, repeats)):
         synchronize(device)
-        started = time.perf_counter()
+        started = now()
         fn()
         synchronize(device)
-        best = min(best, time.perf_counter() - started)
+        best = min(best, now() - started)
     return best

@@ -25,7 +25,6 @@ from __future__ import annotations
 import copy
 import shutil
 import tempfile
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -34,7 +33,7 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, 
 
 from offripp.algos.bc import bc_loss
 from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
-from offripp.bench.timing import best_seconds
+from offripp.bench.timing import CLOCKS, best_seconds
 from offripp.config import EnvConfig
 from offripp.data.collect import CollectConfig, collect
 from offripp.data.reader import OfflineDataset
@@ -43,6 +42,8 @@ from offripp.nets import CatnippNet
 
 PAPER_EPISODES = 18500
 MATMUL_SIZE = 1024
+STEPS = ("bc", "bc_padded", "offripp_pretrain", "offripp_policy", "offripp_policy_padded",
+         "offripp_one_episode_batches")
 
 
 def _cpu_flash_forward(query, key, value, *args, **kwargs) -> int:
@@ -71,7 +72,7 @@ def step_flops(step: Callable[[SequenceBatch], None], batches: list[SequenceBatc
     return int(counter.get_total_flops())
 
 
-def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu") -> float:
+def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu", clock: str = "wall") -> float:
     """GFLOP/s of a dense float32 (size x size) @ (size x size) matmul with the current torch
     threads: the practical compute limit of the core(s) that the steps run on."""
     a = torch.randn(size, size, device=device)
@@ -82,11 +83,11 @@ def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu"
         for _ in range(4):
             a @ b
 
-    return 4 * 2 * size ** 3 / best_seconds(product, repeats, device) / 1e9
+    return 4 * 2 * size ** 3 / best_seconds(product, repeats, device, clock) / 1e9
 
 
 def _steps_rate(step: Callable[[SequenceBatch], None], batches: list[SequenceBatch], repeats: int,
-                device: str) -> float:
+                device: str, clock: str) -> float:
     """Transitions per second of ``step`` over ``batches`` (best of ``repeats`` passes)."""
     transitions = sum(int(batch.step_valid.sum()) for batch in batches)
     step(batches[0])  # warm-up
@@ -95,13 +96,19 @@ def _steps_rate(step: Callable[[SequenceBatch], None], batches: list[SequenceBat
         for batch in batches:
             step(batch)
 
-    return transitions / best_seconds(one_pass, repeats, device)
+    return transitions / best_seconds(one_pass, repeats, device, clock)
 
 
 def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions: int = 256,
                     behaviour: str = "greedy", threads: int | None = 1, device: str = "cpu", repeats: int = 1,
-                    seed: int = 0, paper_episodes: int = PAPER_EPISODES) -> dict[str, Any]:
-    """Offline training throughput on ``episodes`` collected episodes; returns a dict."""
+                    seed: int = 0, paper_episodes: int = PAPER_EPISODES, clock: str | None = None) -> dict[str, Any]:
+    """Offline training throughput on ``episodes`` collected episodes; returns a dict.
+
+    ``clock``: "cpu" times the steps and the matmul in CPU seconds of this process, so that
+    on a machine shared with other work the rates are those of the core(s) while this
+    process ran; "wall" in wall seconds. Default: "cpu" on the CPU with one thread, else
+    "wall"."""
+    clock = clock or ("cpu" if device == "cpu" and threads == 1 else "wall")
     previous_threads = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
@@ -111,11 +118,12 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
                               episodes_per_shard=episodes, workers=1), work / "data", progress=False)
         dataset = OfflineDataset(work / "data")
 
-        started = time.perf_counter()
+        now = CLOCKS[clock]
+        started = now()
         sequences = list(dataset_sequences(dataset, epoch=0, seed=seed))
         groups = list(episode_groups(sequences, batch_transitions))
         batches = [make_sequence_batch(group).to(device) for group in groups]
-        data_s = time.perf_counter() - started
+        data_s = now() - started
         padded = [make_sequence_batch(group, pack=False).to(device) for group in groups]
         transitions = sum(len(sequence.actions) for sequence in sequences)
         rows = sum(len(batch.x.current) for batch in padded)
@@ -145,19 +153,20 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
                 opt.step()
             return step
 
-        steps = {"bc": (bc_step, batches), "bc_padded": (bc_step, padded),
-                 "offripp_pretrain": (offripp_step(False), batches),
-                 "offripp_policy": (offripp_step(True), batches),
-                 "offripp_policy_padded": (offripp_step(True), padded),
-                 "offripp_one_episode_batches": (offripp_step(True), singles)}
-        peak = matmul_gflops(device=device)
+        variants = {"bc": (bc_step, batches), "bc_padded": (bc_step, padded),
+                    "offripp_pretrain": (offripp_step(False), batches),
+                    "offripp_policy": (offripp_step(True), batches),
+                    "offripp_policy_padded": (offripp_step(True), padded),
+                    "offripp_one_episode_batches": (offripp_step(True), singles)}
+        peak = matmul_gflops(device=device, clock=clock)
         measured: dict[str, dict[str, float]] = {}
-        for name, (step, inputs) in steps.items():
-            rate = _steps_rate(step, inputs, repeats, device)
+        for name in STEPS:
+            step, inputs = variants[name]
+            rate = _steps_rate(step, inputs, repeats, device, clock)
             flops = step_flops(step, inputs) / transitions
             measured[name] = {"transitions_per_s": rate, "mflop_per_transition": flops / 1e6,
                               "gflops": rate * flops / 1e9, "roofline": rate * flops / 1e9 / peak}
-        peak = max(peak, matmul_gflops(device=device))  # again after the steps: the best of both
+        peak = max(peak, matmul_gflops(device=device, clock=clock))  # again after the steps: the best of both
         for values in measured.values():
             values["roofline"] = values["gflops"] / peak
     finally:
@@ -169,7 +178,7 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
     # Data and gradient steps in sequence on one process (no prefetching worker).
     end_to_end = 1.0 / (1.0 / data_rate + 1.0 / policy_rate)
     result: dict[str, Any] = {
-        "device": device, "threads": threads or previous_threads, "num_nodes": num_nodes + 2,
+        "device": device, "threads": threads or previous_threads, "clock": clock, "num_nodes": num_nodes + 2,
         "behaviour": behaviour, "episodes": episodes, "transitions": transitions, "mean_episode_length": mean_length,
         "batch_transitions": batch_transitions, "batches": len(batches), "padding_share": 1 - observations / rows,
         "matmul_gflops": peak, "data_transitions_per_s": data_rate,
@@ -195,7 +204,8 @@ def format_train_bench(result: dict[str, Any]) -> str:
                 f"= {100 * result[f'{name}_roofline']:4.1f}% of matmul{note}")
 
     return "\n".join([
-        f"train bench: {result['device']}, {result['threads']} torch thread(s), {result['num_nodes']} nodes, "
+        f"train bench: {result['device']}, {result['threads']} torch thread(s), {result['clock']} clock, "
+        f"{result['num_nodes']} nodes, "
         f"{result['episodes']} {result['behaviour']} episodes ({result['transitions']} transitions, "
         f"mean length {result['mean_episode_length']:.1f}), batches of ~{result['batch_transitions']} decisions, "
         f"{100 * result['padding_share']:.0f}% of their rows padding",
