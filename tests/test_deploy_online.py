@@ -234,6 +234,7 @@ def test_arena_margin_clips_small_drift_at_the_wall() -> None:
 
 
 @pytest.mark.parametrize("spec", ["greedy", "random", "raor:iterations=2", f"catnipp:{EXPERT}",
+                                  f"catnipp:path={EXPERT},mode=ts,plan_steps=4,num_samples=2",
                                   "offripp.planners.greedy:GreedyPlanner"])
 def test_every_planner_kind_plans_a_whole_mission(spec: str) -> None:
     online, decision = start_mission(spec)

@@ -149,3 +149,21 @@ def test_onnx_planner_in_online_planner_matches_pytorch_planner(expert_onnx: Pat
             decision = online.next_waypoint(decision.waypoint)
         routes.append(online.route)
     assert routes[0] == routes[1] and len(routes[0]) > 5
+
+
+def test_offripp_and_bc_runs_plan_online_from_their_specs(tmp_path: Path) -> None:
+    from offripp.deploy import OnlinePlanner
+
+    bc = tmp_path / "bc-run"
+    bc.mkdir()
+    (bc / "model.pt").write_bytes(EXPERT.read_bytes())
+    for spec in (f"offripp:{offripp_run(tmp_path / 'run')}", f"bc:{bc}"):
+        online = OnlinePlanner.from_spec(spec)
+        decision = online.start(arena=(0, 0, 1.5, 1.5), start=(0, 0), destination=(1.5, 1.5), budget=9.0,
+                                num_nodes=60, seed=2)
+        steps = 0
+        while not decision.done:
+            decision = online.next_waypoint(decision.waypoint)
+            steps += 1
+            assert steps < 256
+        assert decision.destination_reachable, spec

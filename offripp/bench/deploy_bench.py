@@ -197,7 +197,8 @@ def http_round_trip(requests: int = 40) -> dict[str, float]:
         finally:
             server.should_exit = True
             thread.join(timeout=10)
-    return {"http_overhead_ms": statistics.median(overheads), "http_total_ms": statistics.median(totals)}
+    return {"http_overhead_ms": statistics.median(overheads), "http_overhead_min_ms": min(overheads),
+            "http_total_ms": statistics.median(totals)}
 
 
 def run_deploy_bench(checkpoint: str = "models/light/catnipp-expert.pt", num_nodes: int = 400, repeats: int = 3,
@@ -258,7 +259,8 @@ def format_deploy_bench(result: dict[str, Any]) -> str:
         ("**whole decision**", f"**{result['decision_torch_ms']:.2f}**", f"**{result['decision_onnx_ms']:.2f}**"),
     ]
     if "http_overhead_ms" in result:
-        rows.append(("HTTP round trip on top (loopback)", "", f"{result['http_overhead_ms']:.2f}"))
+        rows.append(("HTTP round trip on top (loopback), median (min)", "",
+                     f"{result['http_overhead_ms']:.2f} ({result['http_overhead_min_ms']:.2f})"))
     lines = [f"CPU: {result['cpu']} ({', '.join(result['cpu_flags']) or 'no AVX flags'}), one core (#{result['core']}), "
              f"batch 1, {result['nodes']} nodes, {result['decisions']} decisions; torch {result['torch']}, "
              f"onnxruntime {result['onnxruntime']}", "",
