@@ -27,6 +27,8 @@ assert folder == shipped.PACKAGE_MODELS, folder
 for name, relative in shipped.NAMED_POLICIES.items():
     assert (folder / relative).is_file(), (name, folder / relative)
 print(f"wheel: {len(list(folder.rglob('*.pt')))} policies in {folder}")
+from offripp.eval.paired import PUBLISHED_DIR, load_published
+assert repo not in PUBLISHED_DIR.parents and load_published("generalization_analysis", 8.0, "greedy_400_20") is not None
 PY
 "$WORK/venv/bin/offripp" evaluate --methods catnipp:expert catnipp:models/light/catnipp-medium.pt --budgets 4 \
   --episodes 1 --nodes 100 --no-pictures --quiet --out "$WORK/eval"
