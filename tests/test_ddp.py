@@ -18,7 +18,7 @@ import torch
 import torch.distributed as dist
 
 from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
-from offripp.algos.trainer import rank_share
+from offripp.algos.trainer import rank_share, rank_shares
 from offripp.data.sequences import episode_groups
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
@@ -94,12 +94,25 @@ def test_each_rank_rebuilds_only_its_share(episodes):
         for group in groups:
             share, normalizer = rank_share(group, rank, world)
             make_sequence_batch(share)
-            owned = group[rank::world]
+            owned = rank_shares(group, world)[rank]
             if owned:
                 assert share == owned and normalizer == sum(len(s.actions) for s in group) / world
             else:  # borrows the shortest episode, at zero weight
                 assert share == [min(group, key=lambda s: len(s.actions))] and normalizer == float("inf")
             assert [seq.built for seq in group] == [any(seq is s for s in share) for seq in group]
+
+
+def test_shares_split_each_group_longest_first_into_balanced_disjoint_parts():
+    def episode(steps: int) -> EpisodeSequence:
+        return EpisodeSequence([{}] * (steps + 1), np.zeros(steps, np.int64), np.zeros(steps, np.float32), True)
+
+    group = [episode(n) for n in (100, 95, 90, 10, 5)]
+    shares = rank_shares(group, 2)
+    # longest first to the lighter process: 100 -> 0, 95 -> 1, 90 -> 1, 10 -> 0, 5 -> 0: 115 and 185
+    # decisions, where the round-robin split group[rank::2] gave 195 and 105
+    assert [[len(e.actions) for e in share] for share in shares] == [[100, 10, 5], [95, 90]]
+    assert sorted(map(id, shares[0] + shares[1])) == sorted(map(id, group))
+    assert rank_shares(group[:1], 2) == [[group[0]], []]
 
 
 # ----------------------------------------------------------------------------- normalised losses

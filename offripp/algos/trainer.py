@@ -153,15 +153,31 @@ class Parallel:
         return dict(zip(names, stacked.tolist()))
 
 
+def rank_shares(group: Sequence[EpisodeSequence], world: int) -> list[list[EpisodeSequence]]:
+    """The episodes of ``group`` split among ``world`` processes, longest first, each to the
+    process with the fewest decisions so far (ties: the lower rank), so that every process
+    does about the same work per update (greedy longest-processing-time scheduling; the
+    round-robin split ``group[rank::world]`` can leave one process with far more decisions
+    than its peer, which then waits for it at every update). Each share keeps the
+    group's order. Only the lengths are used: lazy sequences are not rebuilt."""
+    loads = [0] * world
+    owner = [0] * len(group)
+    for i in sorted(range(len(group)), key=lambda i: -len(group[i].actions)):  # stable: ties in group order
+        rank = loads.index(min(loads))
+        owner[i] = rank
+        loads[rank] += len(group[i].actions)
+    return [[episode for episode, r in zip(group, owner) if r == rank] for rank in range(world)]
+
+
 def rank_share(group: Sequence[EpisodeSequence], rank: int, world: int) -> tuple[list[EpisodeSequence], float]:
-    """The episodes of ``group`` that process ``rank`` of ``world`` trains on
-    (``group[rank::world]``) and the ``normalizer`` of its losses: (real decisions of the
-    whole group) / world, so that the average DDP takes of the processes' gradients is the
+    """The episodes of ``group`` that process ``rank`` of ``world`` trains on (see
+    :func:`rank_shares`) and the ``normalizer`` of its losses: (real decisions of the whole
+    group) / world, so that the average DDP takes of the processes' gradients is the
     gradient of the whole batch's mean. A process left without an episode (fewer episodes
     than processes) takes the group's shortest one with normalizer ``inf``: zero losses and
     gradients, but the same parameters used as its peers'. Only the returned episodes need
     rebuilding."""
-    share = list(group[rank::world])
+    share = rank_shares(group, world)[rank]
     if not share:
         return [min(group, key=lambda episode: len(episode.actions))], math.inf
     return share, sum(len(episode.actions) for episode in group) / world
