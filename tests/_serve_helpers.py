@@ -10,7 +10,9 @@ import sys
 import time
 from pathlib import Path
 
-import httpx
+import pytest
+
+httpx = pytest.importorskip("httpx")  # the serve extra; tests that need a server skip without it
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERT_SPEC = "catnipp:models/light/catnipp-expert.pt"

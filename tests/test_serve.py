@@ -8,15 +8,15 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
-from _serve_helpers import ARENA, EXPERT_SPEC, ServerProcess
-from offripp.deploy import MissionConfig, OnlinePlanner
-
 pytest.importorskip("fastapi")
 pytest.importorskip("uvicorn")
+httpx = pytest.importorskip("httpx")
+
+from _serve_helpers import ARENA, EXPERT_SPEC, ServerProcess  # noqa: E402
+from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402
 
 SLOW_RAOR = "raor:iterations=800"  # ~3 s per decision on one core
 

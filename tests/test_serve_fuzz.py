@@ -9,13 +9,12 @@ import math
 
 import pytest
 
-from _serve_helpers import ServerProcess
-
 hypothesis = pytest.importorskip("hypothesis")
+pytest.importorskip("fastapi")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-pytest.importorskip("fastapi")
+from _serve_helpers import ServerProcess  # noqa: E402
 
 EXAMPLES = 60  # per test; the whole file stays under a minute on one core
 TOKEN_CHARS = st.characters(min_codepoint=33, max_codepoint=126)  # what an HTTP header can carry

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _serve_helpers import ServerProcess
 from offripp.cli import main
 from offripp.deploy.sim_robot import (VALUE_RANGE, LocalLink, RobotConfig, SimulatedRobot, SweepConfig, run_mission,
                                       run_sweep)
@@ -74,10 +73,11 @@ def test_cli_sim_robot(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
 def test_through_the_service_the_mission_is_the_in_process_one(tmp_path: Path) -> None:
     sweep = SweepConfig(planner="greedy", num_nodes=80)
     local = run_mission(LocalLink("greedy", seed=0), sweep, RobotConfig(), 0.05, 0.02, 0)
+    from _serve_helpers import ServerProcess  # skips without the serve extra
+    from offripp.deploy.sim_robot import ServerLink
+
     server = ServerProcess(tmp_path / "state", ["greedy"]).start()
     try:
-        from offripp.deploy.sim_robot import ServerLink
-
         remote = run_mission(ServerLink(server.url, "greedy"), sweep, RobotConfig(), 0.05, 0.02, 0)
     finally:
         server.kill()

@@ -63,6 +63,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=0.2, help="top speed, m/s (default 0.2)")
     p.add_argument("--turn-rate", type=float, default=2.0, help="top turn rate, rad/s (default 2)")
     p.add_argument("--reading-rate", type=float, default=5.0, help="readings per second (default 5)")
+    p.add_argument("--alpha", type=float, default=1e-4,
+                   help="GP reading noise variance, normalised units, of in-process missions (default 1e-4; "
+                        "e.g. the noise std squared; a service uses its own --alpha)")
     p.add_argument("--out", type=Path, default=Path("runs/sim-robot"), help="folder for sweep.csv, sweep.png")
     p.add_argument("--gif", action="store_true", help="also write a GIF of the first run")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -110,7 +113,7 @@ def _cmd_sim_robot(args: argparse.Namespace) -> int:
     robot = RobotConfig(speed=args.speed, turn_rate=args.turn_rate, reading_rate=args.reading_rate)
     sweep = SweepConfig(planner=args.planner, arena=args.arena, budget=args.budget, num_nodes=args.nodes,
                         episodes=args.episodes, seed=args.seed, noise=tuple(args.noise), drift=tuple(args.drift),
-                        server=args.server)
+                        server=args.server, alpha=args.alpha)
     table = run_sweep(sweep, robot, args.out, gif=args.gif, progress=not args.quiet)
     print(table)
     return 0

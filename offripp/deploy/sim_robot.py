@@ -74,8 +74,11 @@ class SweepConfig(ConfigBase):
     noise: tuple[float, ...] = (0.0, 0.05, 0.1)  # reading noise std, fraction of the value range
     drift: tuple[float, ...] = (0.0, 0.02, 0.05)  # rad / sqrt(m) heading random walk (and relative distance error)
     server: str | None = None
+    alpha: float = 1e-4  # GP reading noise variance of in-process missions (a service uses its own)
 
     def validate(self) -> None:
+        if self.alpha <= 0:
+            raise ConfigError("SweepConfig.alpha must be > 0")
         if self.arena <= 0 or self.budget <= 0 or self.episodes < 1:
             raise ConfigError("SweepConfig: arena, budget and episodes must be positive")
         if any(v < 0 for v in self.noise + self.drift):
@@ -302,7 +305,7 @@ def run_sweep(sweep: SweepConfig, robot: RobotConfig, out: str | Path, gif: bool
     for index, (noise, drift, episode) in enumerate(tqdm(cells, desc="sim-robot", disable=not progress)):
         seed = evaluation_seed(sweep.seed, episode)
         link: PlannerLink = (ServerLink(sweep.server, sweep.planner if sweep.planner else None) if sweep.server
-                             else LocalLink(sweep.planner, seed=seed))
+                             else LocalLink(sweep.planner, seed=seed, config=MissionConfig(alpha=sweep.alpha)))
         try:
             results.append(run_mission(link, sweep, robot, noise, drift, episode,
                                        frames if gif and index == 0 else None))
