@@ -247,3 +247,31 @@ def test_every_planner_kind_plans_a_whole_mission(spec: str) -> None:
     assert decision.cov_trace == 900.0  # no readings: the prior's trace
     timings = (decision.belief_ms, decision.observation_ms, decision.planner_ms)
     assert all(t >= 0 for t in timings) and decision.decision_ms == pytest.approx(sum(timings))
+
+
+def test_a_robot_parked_next_to_its_waypoint_is_at_it() -> None:
+    # A waypoint with another node closer than 3 cm: parked between them, nearer the other
+    # node, the robot is still taken to be at its waypoint (no back-and-forth).
+    online = OnlinePlanner.from_spec("greedy", config=MissionConfig(reading_policy="all"))
+    decision = online.start(arena=(0.0, 0.0, SIDE, SIDE), start=(0.1, 0.1), destination=(1.4, 1.4), budget=12.0,
+                            num_nodes=600, seed=7)
+    nodes = online.node_positions()
+    for _ in range(100):
+        target = np.asarray(decision.waypoint)
+        gaps = np.hypot(*(nodes - target).T)
+        gaps[decision.node] = np.inf
+        other = int(np.argmin(gaps))
+        if gaps[other] < 0.02 * SIDE:
+            break
+        online.observe(target, 0.5)  # a reading moves greedy planning on
+        decision = online.next_waypoint(target)
+    else:
+        pytest.skip("no waypoint with a close neighbour on this roadmap")
+    parked = target + 0.6 * (nodes[other] - target)  # nearer the other node, within 3 cm of the waypoint
+    answer = online.next_waypoint(parked)
+    assert answer.snapped_node == decision.node != other
+    assert answer.snap_offset == pytest.approx(np.hypot(*(parked - target)))
+    # Beyond 3 cm of the waypoint the nearest node counts.
+    far = parked + np.array([0.0, 0.05])
+    answer = online.next_waypoint(far)
+    assert answer.snapped_node == int(np.argmin(np.hypot(*(nodes - far).T)))
