@@ -413,7 +413,9 @@ def create_app(config: ServiceConfig) -> FastAPI:
     app.state.service = service
     bearer = HTTPBearer(auto_error=False)
 
-    def token(credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> str:
+    # async: a plain function dependency would be run in the thread pool, one more thread
+    # hop per request (about a millisecond on a busy core) for a string comparison.
+    async def token(credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> str:
         if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
             raise ServiceError(401, "Authorization", "send the mission's token as 'Authorization: Bearer TOKEN'")
         return credentials.credentials
