@@ -10,9 +10,9 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
+from _helpers import require_module
 
-httpx = pytest.importorskip("httpx")  # the serve extra; tests that need a server skip without it
+httpx = require_module("httpx")  # the serve extra; tests that need a server skip without it
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERT_SPEC = "catnipp:models/light/catnipp-expert.pt"

@@ -6,11 +6,12 @@ from pathlib import Path
 
 import pytest
 
+from _helpers import require_module
 from offripp.bench.deploy_bench import format_deploy_bench, network_flops, run_deploy_bench
 from offripp.deploy.export import example_inputs, load_for_export
 
-pytest.importorskip("onnxruntime")
-pytest.importorskip("onnx")
+require_module("onnxruntime")
+require_module("onnx")
 EXPERT = Path(__file__).resolve().parents[1] / "models/light/catnipp-expert.pt"
 
 
@@ -36,8 +37,8 @@ def test_flop_count_matches_a_hand_count(n: int) -> None:
 
 
 def test_small_bench_run_reports_every_number() -> None:
-    pytest.importorskip("fastapi")
-    pytest.importorskip("httpx")
+    require_module("fastapi")
+    require_module("httpx")
     result = run_deploy_bench(str(EXPERT), num_nodes=60, repeats=1, http=True)
     for key in ("belief_ms", "observation_ms", "network_torch_ms", "network_onnx_ms", "exported_graph_torch_ms",
                 "matmul_gflops", "http_overhead_ms", "http_total_ms"):

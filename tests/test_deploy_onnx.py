@@ -13,14 +13,15 @@ import numpy as np
 import pytest
 import torch
 
+from _helpers import require_module
 from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, allowed_slots
 from offripp.cli import main
 from offripp.deploy.export import check_export, export_onnx
 from offripp.deploy.onnx_runtime import OnnxPlanner, bcq_allowed
 from offripp.nets.checkpoint import CheckpointError, save_checkpoint
 
-pytest.importorskip("onnxruntime")
-pytest.importorskip("onnx")
+require_module("onnxruntime")
+require_module("onnx")
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERT = ROOT / "models/light/catnipp-expert.pt"

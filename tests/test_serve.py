@@ -11,9 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("fastapi")
-pytest.importorskip("uvicorn")
-httpx = pytest.importorskip("httpx")
+from _helpers import require_module
+
+require_module("fastapi")
+require_module("uvicorn")
+httpx = require_module("httpx")
 
 from _serve_helpers import ARENA, EXPERT_SPEC, ServerProcess  # noqa: E402
 from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402

@@ -9,8 +9,10 @@ import math
 
 import pytest
 
-hypothesis = pytest.importorskip("hypothesis")
-pytest.importorskip("fastapi")
+from _helpers import require_module
+
+hypothesis = require_module("hypothesis")
+require_module("fastapi")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
