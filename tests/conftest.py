@@ -32,6 +32,8 @@ NUMERICS_TESTS: dict[str, tuple[str, ...] | None] = {
     "test_cache.py": ("test_cached_",),
     "test_fruit3d_data.py": ("test_collect_validate_and_replay", "test_state_cache_rebuilds", "test_replay_tolerance"),
     "test_fruit3d_learning.py": ("test_fused_and_plain", "test_light_expert_outputs", "test_fruit3d_training_resumes"),
+    "test_deploy_onnx.py": ("test_exported_", "test_onnx_planner_in_online"),
+    "test_deploy_online.py": ("test_online_planner_reproduces", "test_parity_"),
 }
 
 
