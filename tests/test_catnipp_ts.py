@@ -167,7 +167,7 @@ def test_fantasy_belief_freezes_means_and_lowers_stds(checkpoint):
         real.step(slot)
         measured += belief.gp.count - count
         fantasy = belief.observation()
-        real_obs = real._observation()
+        real_obs = real.observation()
         # Means frozen at the real values at planning time; stds never rise.
         np.testing.assert_array_equal(fantasy["node_features"][:, 2], obs["node_features"][:, 2])
         assert np.all(belief.node_std <= std + 1e-12)

@@ -9,13 +9,8 @@ import pytest
 from PIL import Image
 
 from offripp.envs.light import Instance, LightIntensityEnv
-from offripp.eval.plots import (
-    _grid_image,
-    plot_episode,
-    plot_quality_vs_time,
-    render_frame,
-    save_gif,
-)
+from offripp.envs.light.render import grid_image, render_frame
+from offripp.eval.plots import plot_episode, plot_quality_vs_time, save_gif
 from offripp.planners.greedy import GreedyPlanner
 
 
@@ -77,7 +72,7 @@ def test_grid_image_orientation():
     side = 30
     i, j = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
     values = (10 * i + j).ravel().astype(float)  # x dominates
-    image = _grid_image(values)
+    image = grid_image(values)
     assert image.shape == (side, side)
     assert image[0, side - 1] == 10 * (side - 1)  # bottom row (y = 0), right column (x = 1)
     assert image[side - 1, 0] == side - 1  # top row (y = 1), left column (x = 0)

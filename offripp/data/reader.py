@@ -200,7 +200,7 @@ def _replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:
         if not replay_matches(reward, episode.reward[t], "light"):
             raise DatasetError(f"{where}, step {t}: replayed reward {reward!r} differs from the stored "
                                f"{float(episode.reward[t])!r}")
-        obs = env._observation()  # what env.step would have returned
+        obs = env.observation()  # what env.step would have returned
         if not verify_encoding:
             obs["pos_encoding"] = stored_encoding.copy()
         visit(obs)

@@ -15,8 +15,6 @@ All coordinates here are planner units (the unit square; see :mod:`offripp.deplo
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from offripp.envs.light import Instance, LightIntensityEnv
@@ -45,7 +43,7 @@ class RobotBelief(LightIntensityEnv):
         super().__init__(k=k, instance=instance, sample_length=sample_length, length_scale=length_scale,
                          alpha=alpha, threshold=threshold, beta=beta, invalid_action="raise",
                          include_pos_encoding=include_pos_encoding)
-        self._load(instance)  # raises InstanceError if the destination is unreachable or the budget too small
+        self.reset(options={"instance": instance})  # InstanceError: destination unreachable, budget too small
         self.field = None
 
     @property
@@ -56,15 +54,7 @@ class RobotBelief(LightIntensityEnv):
     def add_readings(self, points: np.ndarray, values: np.ndarray) -> None:
         """Condition the GP on (M, 2) ``points`` (planner units) with normalised ``values``,
         and refresh the belief summaries (node mean/std, high-information area, Tr(P))."""
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        values = np.asarray(values, dtype=np.float64).reshape(-1)
-        if not len(points):
-            return
-        self.gp.add(points, values)
-        self.measurement_points = np.concatenate([self.measurement_points, points])
-        self.measurement_values = np.concatenate([self.measurement_values, values])
-        self._update_belief_summary()
-        self.cov_trace = self._trace()
+        self.add_measurements(points, values)
 
     def set_state(self, node: int, remaining_budget: float, residual: float) -> None:
         """Place the robot at roadmap ``node`` with ``remaining_budget`` (planner units) and
@@ -75,7 +65,3 @@ class RobotBelief(LightIntensityEnv):
         self.current_node = int(node)
         self.remaining_budget = max(float(remaining_budget), 0.0)
         self.residual = float(residual)
-
-    def observation(self) -> dict[str, Any]:
-        """The planners' observation of the current state (the env's, same keys and dtypes)."""
-        return self._observation()

@@ -254,7 +254,7 @@ class Fruit3DEnv(gym.Env):
         self.trajectory = [self.pose.copy()]
         self._terminated = False
         with self._blas_limit():
-            obs = self._observation()
+            obs = self.observation()
         return obs, self._info()
 
     # ------------------------------------------------------------------ state summaries
@@ -305,7 +305,9 @@ class Fruit3DEnv(gym.Env):
         row = self.graph.neighbors[self.current_node]
         return ((feature[row] >= 0) & (row != self.current_node)).astype(np.int8)
 
-    def _observation(self) -> dict[str, Any]:
+    def observation(self) -> dict[str, Any]:
+        """The observation of the current state, as ``reset`` and ``step`` return it (fresh
+        arrays); after :meth:`move_to` it is what ``step`` would have returned."""
         feature = self.budget_feature()
         mean, std = self.belief.predict(self.graph.poses)
         node_features = np.empty((NUM_ACTION_NODES, NODE_FEATURE_DIM), dtype=np.float32)
@@ -366,11 +368,11 @@ class Fruit3DEnv(gym.Env):
             self._reward_terms = (0.0, 0.0, 0.0)
             truncated = self.steps >= self.max_steps
             with self._blas_limit():
-                obs = self._observation()
+                obs = self.observation()
             return obs, self.invalid_action_penalty, False, truncated, self._info(invalid=True)
         with self._blas_limit():
             reward = self.move_to(int(self.graph.neighbors[self.current_node, action]))
-            obs = self._observation()
+            obs = self.observation()
         terminated = not self._mask.any()
         if terminated:
             self._terminated = True

@@ -172,7 +172,7 @@ class LightIntensityEnv(gym.Env):
                     continue
             else:
                 raise RuntimeError("could not draw a feasible instance in 100 attempts")
-        return self._observation(), self._info()
+        return self.observation(), self._info()
 
     def _load(self, instance: Instance) -> None:
         graph = PRMGraph(instance.node_coords, self.k, all_pairs=self.all_pairs_shortest_paths)
@@ -218,6 +218,23 @@ class LightIntensityEnv(gym.Env):
     def _trace(self) -> float:
         return float(self.grid_var[self.high_info].sum())
 
+    def add_measurements(self, points: np.ndarray, values: np.ndarray) -> None:
+        """Condition the belief on measurements ``values`` (M,) at ``points`` (M, 2), in the
+        order given: the GP, the node and grid summaries, the high-information area and
+        ``cov_trace``. :meth:`move_to` measures through it; a robot's readings enter the same
+        way (``offripp.deploy``), so its belief is the simulator's."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        values = np.asarray(values, dtype=np.float64).reshape(-1)
+        if len(points) != len(values):
+            raise ValueError(f"{len(points)} measurement point(s) but {len(values)} value(s)")
+        if not len(points):
+            return
+        self.gp.add(points, values)
+        self.measurement_points = np.concatenate([self.measurement_points, points])
+        self.measurement_values = np.concatenate([self.measurement_values, values])
+        self._update_belief_summary()
+        self.cov_trace = self._trace()
+
     @property
     def rmse(self) -> float:
         """RMSE of the GP mean against the ground truth on the 30x30 grid."""
@@ -237,7 +254,10 @@ class LightIntensityEnv(gym.Env):
             mask[:] = 0  # the episode is over at the destination: nothing is allowed
         return mask
 
-    def _observation(self) -> dict[str, Any]:
+    def observation(self) -> dict[str, Any]:
+        """The observation of the current state, as ``reset`` and ``step`` return it (fresh
+        arrays). After :meth:`move_to` (a dataset replay, a robot's reported move) it is what
+        ``step`` would have returned."""
         feature = self.budget_feature()
         node_features = np.empty((self.num_nodes, 4), dtype=np.float32)
         node_features[:, :2] = self.graph.coords
@@ -283,11 +303,11 @@ class LightIntensityEnv(gym.Env):
                     f"(allowed slots: {np.flatnonzero(self._mask).tolist()})")
             self.steps += 1
             truncated = self.steps >= self.max_steps
-            return self._observation(), self.invalid_action_penalty, False, truncated, self._info(invalid=True)
+            return self.observation(), self.invalid_action_penalty, False, truncated, self._info(invalid=True)
         reward = self.move_to(int(self.graph.neighbors[self.current_node, action]))
         terminated = self.current_node == 0
         truncated = not terminated and self.steps >= self.max_steps
-        return self._observation(), reward, terminated, truncated, self._info()
+        return self.observation(), reward, terminated, truncated, self._info()
 
     def move_to(self, node: int, measured_values: np.ndarray | None = None) -> float:
         """Drive the edge to ``node``, measure, update the belief; returns the reward.
@@ -301,6 +321,7 @@ class LightIntensityEnv(gym.Env):
         if measured_values is not None and len(measured_values) != len(points):
             raise ValueError(f"move {self.current_node} -> {node} takes {len(points)} measurement(s), "
                              f"{len(measured_values)} value(s) were given")
+        previous_trace = self.cov_trace
         if len(points):
             if measured_values is not None:
                 values = np.asarray(measured_values, dtype=np.float64)
@@ -308,17 +329,12 @@ class LightIntensityEnv(gym.Env):
                 values = self.field(points)
                 if self.measurement_noise_std > 0:
                     values = values + self.np_random.normal(0.0, self.measurement_noise_std, len(values))
-            self.gp.add(points, values)
-            self.measurement_points = np.concatenate([self.measurement_points, points])
-            self.measurement_values = np.concatenate([self.measurement_values, values])
-            self._update_belief_summary()
+            self.add_measurements(points, values)
         length = float(np.hypot(*(end - start)))
         # Rounding can leave a -1e-16 remainder on the tightest feasible move; the mask
         # guarantees the true remainder is non-negative.
         self.remaining_budget = max(self.remaining_budget - length, 0.0)
         self.path_length += length
-        previous_trace = self.cov_trace
-        self.cov_trace = self._trace()
         if node in self.visited[-2:]:
             reward = REVISIT_PENALTY
         elif self.cov_trace < previous_trace:
@@ -336,6 +352,7 @@ class LightIntensityEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from offripp.eval.plots import render_frame
+        # Imported here: matplotlib is only needed when a picture is asked for.
+        from offripp.envs.light.render import render_frame
 
         return render_frame(self)
