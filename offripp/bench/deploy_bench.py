@@ -15,9 +15,10 @@ one onnxruntime thread, one BLAS thread), batch 1, 402 nodes:
 3. The same core's dense float32 matmul rate (1024 x 1024, the best of numpy and torch),
    the FLOPs per decision of the network and of the exported graph
    (``torch.utils.flop_counter``: matmuls, 2 per multiply-add) and the rates achieved.
-4. The HTTP round trip of ``offripp serve`` on loopback (server and client on the same
-   core): client wall time of a ``measurements`` request minus the decision time the
-   server reports, with the greedy planner so that the decision itself is small.
+4. The HTTP round trip of ``offripp serve`` on loopback (the service in its own process,
+   pinned to the same core as the client): client wall time of a ``measurements``
+   request minus the decision time the server reports, with the greedy planner so that
+   the decision itself is small.
 """
 
 from __future__ import annotations
@@ -25,9 +26,11 @@ from __future__ import annotations
 import copy
 import os
 import platform
+import socket
 import statistics
+import subprocess
+import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -161,23 +164,32 @@ def network_flops(net: torch.nn.Module, kind: str, inputs: tuple[torch.Tensor, .
 
 
 def http_round_trip(requests: int = 40) -> dict[str, float]:
-    """Loopback round trip of ``offripp serve`` minus the server's decision time (greedy)."""
+    """Loopback round trip of ``offripp serve`` minus the server's decision time (greedy).
+
+    The service runs as users run it, ``offripp serve`` in its own process (on the same
+    core as this client when the bench is pinned); a server thread inside the client's
+    process would share its interpreter lock and measure that contention instead."""
     import httpx
-    import uvicorn
 
-    from offripp.deploy.service import ServiceConfig, create_app
-
+    with socket.socket() as probe:  # a free loopback port for the service
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
     with tempfile.TemporaryDirectory() as state:
-        app = create_app(ServiceConfig(planners=("greedy",), state_dir=state))
-        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", access_log=False))
-        thread = threading.Thread(target=server.run, daemon=True)
-        thread.start()
-        while not server.started:
-            time.sleep(0.01)
-        port = server.servers[0].sockets[0].getsockname()[1]
+        server = subprocess.Popen([sys.executable, "-m", "offripp.cli", "serve", "--planner", "greedy", "--host",
+                                   "127.0.0.1", "--port", str(port), "--state-dir", state],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         overheads, totals = [], []
         try:
-            with httpx.Client(base_url=f"http://127.0.0.1:{port}") as client:
+            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30.0) as client:
+                deadline = time.monotonic() + 60
+                while True:
+                    try:
+                        client.get("/v1/health").raise_for_status()
+                        break
+                    except httpx.TransportError:
+                        if server.poll() is not None or time.monotonic() > deadline:
+                            raise RuntimeError(f"offripp serve did not start: {server.stderr.read()}") from None
+                        time.sleep(0.05)
                 body = {"arena": [0, 0, SIDE, SIDE], "start": [0, 0], "destination": [SIDE, SIDE], "budget": 1e3,
                         "num_nodes": 400, "seed": 1}
                 created = client.post("/v1/missions", json=body).json()
@@ -195,8 +207,8 @@ def http_round_trip(requests: int = 40) -> dict[str, float]:
                         overheads.append(total - data["decision_ms"])
                     waypoint = data["waypoint"]
         finally:
-            server.should_exit = True
-            thread.join(timeout=10)
+            server.terminate()
+            server.wait(timeout=30)
     return {"http_overhead_ms": statistics.median(overheads), "http_overhead_min_ms": min(overheads),
             "http_total_ms": statistics.median(totals)}
 
