@@ -197,12 +197,13 @@ def test_summary_has_the_fruit3d_columns(run):
     assert f"| greedy | 2 | 2 | {mean:.2f} ± {std:.2f} |" in summary  # percent, population std
     # The published figures sit in their own table, with their denominator.
     assert "Published figures (not measured here)" in summary and "denominator N" in summary
-    assert "64.66 ± 2.60" in summary and "47.80" in summary and "61.48 ± 6.88" in summary
+    assert "64.66 ± 2.60" in summary and "61.48 ± 6.88" in summary
+    assert "47.80" not in summary  # our own run of the reference's code is no published figure
 
 
 def test_published_anchors():
     assert published("greedy", 10.0, task="fruit3d") == ["31.02 ± 13.82 (offripp-paper, 50 instances)"]
-    assert published("random", 10, task="fruit3d") == ["47.80 (fruit3d-reference, seed-101 instance, 1 run)"]
+    assert published("random", 10, task="fruit3d") == []  # nothing published for random moves
     assert published("random", 8.0, task="fruit3d") == []
     assert published("greedy", 8.0) == ["65.00 ± 102.84 (offripp-paper)"]  # light unchanged
     reference = next(a for a in PUBLISHED_FRUIT3D if a.method == "reference-policy")

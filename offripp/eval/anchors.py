@@ -93,9 +93,9 @@ PUBLISHED_FRUIT3D: list[DetectionAnchor] = _paper_3d_rows() + [
     # 101, random layout): 68.27, 62.25 and 63.45 % (170, 155, 158 of N = 249).
     DetectionAnchor("fruit3d-reference", "Reference RL policy (sampled actions)", "reference-policy", 10.0,
                     64.66, 2.60, "seed-101 instance, 3 runs: 68.27, 62.25, 63.45"),
-    # fruit3d-reference §8: one uniformly random policy run on the same instance.
-    DetectionAnchor("fruit3d-reference", "Random policy", "random", 10.0, 47.8, None,
-                    "seed-101 instance, 1 run"),
+    # Not here: the 47.8 % of a uniformly random policy on the same instance
+    # (fruit3d-reference §8) is a run we made of the reference's code, not a figure the
+    # reference records, so it is no published anchor.
 ]
 
 

@@ -17,8 +17,11 @@ Deliberate decisions where the reference is inconsistent or buggy (spec §9):
    ``yaw_cost`` when the yaw changes; ``"graph"`` = the reference's action-graph edge
    weights (``yaw_cost`` for a turn on the spot, the distance for any move); ``"always"`` =
    distance + ``yaw_cost`` on every step, the reference's executed code (§9.1). The
-   reference is inconsistent between its graph and its step code; the default stays the
-   rule every shipped fruit3d model and dataset was made with. Staying on the current
+   reference is inconsistent between its graph and its step code. The default stays the
+   rule every shipped fruit3d model and dataset was made with: measured on the 50-instance
+   protocol, greedy planning is as close to the paper's greedy row under it as under any
+   variant, while the ``graph`` rule's cheaper steps lift every planner by 2-7 points
+   (docs/fruit3d.md, "Step cost and turn rules"). Staying on the current
    action-node is masked; slot 0 is not special (§9.2).
 2. ``turn_measures`` (default True): a yaw-only turn takes one measurement at the current
    position with the new yaw, so turning to look is useful (§9.3). The reference takes no
