@@ -453,6 +453,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--in-progress", type=Path, metavar="DIR",
                    help="offline algorithms: also copy every checkpoint (with config and log) to DIR, e.g. "
                         "models/in-progress/NAME, to commit; resumes from it when RUN is gone; removed at the end")
+    p.add_argument("--micro-batch-transitions", type=int, default=1, metavar="N",
+                   help="offline OffRIPP and BC: accumulate each update's gradient over micro-batches of whole "
+                        "episodes of about N decisions (default 1: one episode each, fastest on CPUs; 0: the whole "
+                        "batch at once); the gradient is the same up to float32 rounding")
     p.add_argument("--tensorboard", action="store_true",
                    help="offline algorithms: also log to RUN/tensorboard (needs the tensorboard package)")
     p.add_argument("--init-from", metavar="CHECKPOINT",
@@ -500,7 +504,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         common["epochs"] = args.epochs
     options = FitOptions(checkpoint_every_s=60.0 * args.checkpoint_every,
                          checkpoint_every_steps=args.checkpoint_every_steps, progress=not args.quiet,
-                         overwrite=args.overwrite, in_progress_dir=args.in_progress, tensorboard=args.tensorboard)
+                         overwrite=args.overwrite, in_progress_dir=args.in_progress, tensorboard=args.tensorboard,
+                         micro_batch_transitions=args.micro_batch_transitions or None)
     # offline PPO's passes over the data (its config's epochs are PPO epochs per batch)
     passes = float(resumed["passes"]) if resumed is not None and "passes" in resumed else (args.epochs or 1.0)
     path = train_offline(args.algo, dataset, args.out, config.replace(**common),

@@ -74,3 +74,31 @@ def test_bc_loss_and_ppo_rollout_match_the_padded_batch(episodes):
     assert _close(x_a.hidden, x_b.hidden) and _close(x_a.cell, x_b.cell)
     for a, b in zip(rest_a, rest_b):
         assert _close(a, b)
+
+
+@pytest.mark.parametrize("algo", ["offripp", "bc"])
+def test_micro_batches_accumulate_the_whole_batch_gradient_and_losses(episodes, algo):
+    from offripp.algos.bc import BC, BCConfig
+    from offripp.algos.offripp import OffRIPP
+    from offripp.algos.trainer import Parallel, Progress
+
+    parallel = Parallel(1, 0, torch.device("cpu"), False)
+    results = []
+    for micro in (None, 1):
+        # lr 0 and no clipping: the update leaves its accumulated gradient in .grad
+        algorithm = (OffRIPP(OffRIPPConfig(lr=0.0, grad_clip=1e9, pretrain_steps=0)) if algo == "offripp"
+                     else BC(BCConfig(lr=0.0, grad_clip=1e9)))
+        torch.manual_seed(0)
+        algorithm.build(parallel)
+        batches, normalizer = parallel.batches(episodes, micro)
+        assert len(batches) == (1 if micro is None else len(episodes))
+        values = algorithm.update(batches, normalizer, Progress(step=1, seen=0, budget=1, epoch=0))
+        grads = {n: p.grad.clone() for n, p in algorithm.network().named_parameters() if p.grad is not None}
+        results.append((values, grads))
+    (whole, grads_whole), (micro, grads_micro) = results
+    for name in whole:
+        if name != "phase":
+            assert micro[name] == pytest.approx(whole[name], rel=RTOL), name
+    assert grads_whole.keys() == grads_micro.keys()
+    for name in grads_whole:
+        assert _close(grads_whole[name], grads_micro[name]), name

@@ -94,13 +94,17 @@ class BC(OfflineAlgorithm):
     def network(self) -> CatnippNet:
         return self.net
 
-    def update(self, batch: SequenceBatch, normalizer: float | None, progress: Progress) -> dict[str, Any]:
-        loss = self.loss(batch, normalizer)
-        nll = self.parallel.mean({"nll": loss})["nll"]  # the whole batch's, before backward
+    def update(self, batches: list[SequenceBatch], normalizer: float | None, progress: Progress) -> dict[str, Any]:
+        self.optimizer.zero_grad()
+        total: torch.Tensor | float = 0.0
+        for index, batch in enumerate(batches):  # micro-batches: their normalised losses add up
+            with self.parallel.accumulate(self.loss, len(batches), index):
+                loss = self.loss(batch, normalizer)
+                loss.backward()
+            total = total + loss.detach()
+        nll = self.parallel.mean({"nll": total})["nll"]  # the whole batch's, before the step
         if not math.isfinite(nll):
             raise RuntimeError(f"BC loss became {nll} at step {progress.step}")
-        self.optimizer.zero_grad()
-        loss.backward()
         torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.config.grad_clip)
         self.optimizer.step()
         return {"nll": nll}

@@ -308,17 +308,22 @@ class OffRIPP(OfflineAlgorithm):
     def network(self) -> OffRIPPNet:
         return self.net
 
-    def update(self, batch: SequenceBatch, normalizer: float | None, progress: Progress) -> dict[str, Any]:
+    def update(self, batches: list[SequenceBatch], normalizer: float | None, progress: Progress) -> dict[str, Any]:
         config = self.config
         policy_learning = (progress.step >= config.pretrain_steps if config.pretrain_steps is not None
                            else progress.seen >= config.pretrain_fraction * progress.budget)
-        losses = self.loss(batch, policy_learning, normalizer)
-        # The whole batch's values (all processes), before backward: every process raises together.
-        stats = self.parallel.mean({name: losses.get(name, math.nan) for name in ("loss", "nll", "td", "q_mean")})
+        self.optimizer.zero_grad()
+        totals: dict[str, torch.Tensor | float] = {}
+        for index, batch in enumerate(batches):  # micro-batches: their normalised losses add up
+            with self.parallel.accumulate(self.loss, len(batches), index):
+                losses = self.loss(batch, policy_learning, normalizer)
+                losses["loss"].backward()
+            for name in ("loss", "nll", "td", "q_mean"):
+                totals[name] = totals.get(name, 0.0) + losses.get(name, torch.tensor(math.nan)).detach()
+        # The whole batch's values (all processes), before the step: every process raises together.
+        stats = self.parallel.mean(totals)
         if not math.isfinite(stats["loss"]):
             raise RuntimeError(f"OffRIPP loss became {stats['loss']} at step {progress.step}")
-        self.optimizer.zero_grad()
-        losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(self.net.parameters(), config.grad_clip)
         self.optimizer.step()
         if (progress.step + 1) % config.target_update_every == 0:

@@ -73,6 +73,7 @@ class PPOOffline(OfflineAlgorithm):
     counter_column = "update"
     metrics = ("policy_loss", "value_loss", "entropy")
     supports_ddp = False
+    micro_batches = False  # ppo_update makes its own minibatch passes over the whole batch
 
     @property
     def batch_transitions(self) -> int:
@@ -93,8 +94,9 @@ class PPOOffline(OfflineAlgorithm):
     def network(self) -> CatnippNet:
         return self.net
 
-    def update(self, batch: SequenceBatch, normalizer: float | None, progress: Progress) -> dict[str, Any]:
+    def update(self, batches: list[SequenceBatch], normalizer: float | None, progress: Progress) -> dict[str, Any]:
         config = self.config
+        (batch,) = batches
         x, actions, advantages, returns = batch_as_rollout(self.net, batch, config.gamma, config.reward_scale)
         losses = ppo_update(self.net, self.optimizer, config, x, actions, torch.zeros_like(advantages), advantages,
                             returns, self.generator)

@@ -43,6 +43,7 @@ copy is removed when the training finishes.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -95,6 +96,12 @@ class FitOptions:
     overwrite: bool = False  # replace a finished model (or start an unfinished run afresh)
     in_progress_dir: Path | None = None  # also copy every checkpoint here (see the module docs)
     tensorboard: bool = False  # also log to RUN/tensorboard (needs the tensorboard package)
+    # Accumulate each update's gradient over micro-batches of whole episodes of about this many
+    # decisions (1: one episode each; None or 0: the whole batch at once). The same gradient up
+    # to float32 rounding, but an episode's activations (~85 rows x 402 nodes x 128) stay in
+    # the CPU's caches where a whole 256-decision batch's do not: 1.3-1.4x the transitions/s of
+    # BC and OffRIPP steps on an AVX2 EPYC core (docs/algorithms.md, "Speed").
+    micro_batch_transitions: int | None = 1
 
 
 @dataclass
@@ -122,14 +129,31 @@ class Parallel:
         """Rank 0 alone writes the run folder."""
         return self.rank == 0
 
-    def batch(self, group: Sequence[EpisodeSequence]) -> tuple[SequenceBatch, float | None]:
-        """This process's share of a group of episodes as a batch on its device, and the
-        normalizer of its losses (None in a single process: plain means; see
-        :func:`rank_share`)."""
+    def batches(self, group: Sequence[EpisodeSequence],
+                micro_transitions: int | None = None) -> tuple[list[SequenceBatch], float | None]:
+        """This process's share of a group of episodes (see :func:`rank_share`) as batches on
+        its device, and the normalizer of their losses.
+
+        ``micro_transitions``: the share is cut into micro-batches of whole episodes of about
+        this many decisions (see :attr:`FitOptions.micro_batch_transitions`), whose
+        gradients the update accumulates; the normalizer is then the group's decision count
+        (divided by the world size), so the accumulated gradient is that of the group's mean
+        loss. One process with one batch: normalizer None (plain means)."""
         if self.world == 1:
-            return make_sequence_batch(group).to(self.device), None
-        share, normalizer = rank_share(group, self.rank, self.world)
-        return make_sequence_batch(share).to(self.device), normalizer
+            share, normalizer = list(group), None
+        else:
+            share, normalizer = rank_share(group, self.rank, self.world)
+        parts = list(episode_groups(share, micro_transitions)) if micro_transitions else [share]
+        if len(parts) > 1 and normalizer is None:
+            normalizer = float(sum(len(episode.actions) for episode in group))
+        return [make_sequence_batch(part).to(self.device) for part in parts], normalizer
+
+    def accumulate(self, model: nn.Module, count: int, index: int):
+        """The context for backward ``index`` of ``count`` accumulated ones: under DDP all but
+        the last skip the gradient all-reduce (``no_sync``), so it runs once per update."""
+        if self.world > 1 and index < count - 1:
+            return model.no_sync()
+        return contextlib.nullcontext()
 
     def wrap(self, module: nn.Module) -> nn.Module:
         """``module`` under DistributedDataParallel when there are several processes."""
@@ -213,6 +237,7 @@ class OfflineAlgorithm:
     counter_column: str = "step"  # the log column (and checkpoint key) counting updates
     metrics: tuple[str, ...] = ()  # log columns of the values ``update`` returns
     supports_ddp: bool = True
+    micro_batches: bool = True  # whether update accumulates gradients over micro-batches
 
     def __init__(self, config: ConfigBase) -> None:
         self.config = config
@@ -235,9 +260,10 @@ class OfflineAlgorithm:
         ``architecture`` attribute the checkpoint's architecture."""
         raise NotImplementedError
 
-    def update(self, batch: SequenceBatch, normalizer: float | None, progress: Progress) -> dict[str, Any]:
-        """One update on ``batch`` (this process's share of the episodes); returns the log
-        values of :attr:`metrics` for the whole batch."""
+    def update(self, batches: list[SequenceBatch], normalizer: float | None, progress: Progress) -> dict[str, Any]:
+        """One update on ``batches`` (this process's share of the episodes, in micro-batches
+        unless :attr:`micro_batches` is False); returns the log values of :attr:`metrics` for
+        the whole batch."""
         raise NotImplementedError
 
     def training_state(self) -> dict[str, Any]:
@@ -314,9 +340,9 @@ def fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run_dir:
     if config.threads:
         torch.set_num_threads(config.threads)
     parallel = start_parallel(algorithm.device)
-    if parallel.world > 1 and not algorithm.supports_ddp:
-        raise RuntimeError(f"{algorithm.name} does not support data-parallel training (WORLD_SIZE > 1)")
     try:
+        if parallel.world > 1 and not algorithm.supports_ddp:
+            raise RuntimeError(f"{algorithm.name} does not support data-parallel training (WORLD_SIZE > 1)")
         path = _fit(algorithm, episodes_per_epoch, Path(run_dir), num_transitions, passes, metadata or {}, options,
                     parallel)
         if parallel.world > 1:
@@ -371,8 +397,9 @@ def _fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run: Pa
             while position.seen < budget:
                 episodes = _skip(iter(episodes_per_epoch(position.epoch)), position.episodes_done, position.epoch)
                 for group in episode_groups(episodes, algorithm.batch_transitions):
-                    batch, normalizer = parallel.batch(group)
-                    values = algorithm.update(batch, normalizer,
+                    batches, normalizer = parallel.batches(
+                        group, options.micro_batch_transitions if algorithm.micro_batches else None)
+                    values = algorithm.update(batches, normalizer,
                                               Progress(position.step, position.seen, budget, position.epoch))
                     transitions = sum(len(episode.actions) for episode in group)
                     position.step += 1
