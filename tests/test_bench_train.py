@@ -24,7 +24,9 @@ def test_train_bench_reports_consistent_figures():
     # the policy step adds the TD loss and the target forward to the pre-training step's work
     assert result["offripp_policy_mflop_per_transition"] > result["offripp_pretrain_mflop_per_transition"]
     assert result["padding_share"] > 0  # packing skips the padding rows' encoder work
-    assert result["bc_mflop_per_transition"] < result["bc_padded_mflop_per_transition"]
+    assert result["bc_whole_batch_mflop_per_transition"] < result["bc_padded_mflop_per_transition"]
+    # one-episode micro-batches have no padding at all
+    assert result["bc_mflop_per_transition"] <= result["bc_whole_batch_mflop_per_transition"]
     # Data and steps in sequence are slower than either alone.
     assert result["end_to_end_transitions_per_s"] < min(result["data_transitions_per_s"],
                                                         result["offripp_policy_transitions_per_s"])
@@ -34,7 +36,7 @@ def test_train_bench_reports_consistent_figures():
     assert math.isclose(result["paper_epoch_minutes"], expected_minutes)
     json.dumps(result)
     text = format_train_bench(result)
-    assert "OffRIPP policy step" in text and "one episode per batch" in text and "% of matmul" in text
+    assert "OffRIPP policy step" in text and "one episode per update" in text and "% of matmul" in text
 
 
 def test_flop_count_of_a_known_step_and_the_matmul_rate():

@@ -7,9 +7,11 @@ Measured in one run, on the same freshly collected episodes (greedy behaviour by
   them into whole-episode batches, as training consumes them;
 * gradient steps of BC (NLL), OffRIPP's pre-training phase (NLL) and its policy phase
   (NLL + TD with the target network's extra forward pass), on batches of about
-  ``batch_transitions`` decisions of whole episodes (the LSTM runs over each episode), each
-  with the encoder *packed* (only the real observations, what training does) and, side by
-  side, *padded* (every row of the (episodes x longest episode) layout, the earlier loop);
+  ``batch_transitions`` decisions of whole episodes (the LSTM runs over each episode), as
+  training runs them (gradients accumulated over one-episode micro-batches, see
+  ``FitOptions.micro_batch_transitions``) and, side by side, the whole batch at once with
+  the encoder packed (only the real observations) and padded (every row of the (episodes x
+  longest episode) layout: the earlier loop);
 * the same OffRIPP policy step fed one episode per batch, the straightforward loop, as the
   baseline of batching;
 * the roofline ratio: each step's floating-point operations, counted once with
@@ -42,8 +44,8 @@ from offripp.nets import CatnippNet
 
 PAPER_EPISODES = 18500
 MATMUL_SIZE = 1024
-STEPS = ("bc", "bc_padded", "offripp_pretrain", "offripp_policy", "offripp_policy_padded",
-         "offripp_one_episode_batches")
+STEPS = ("bc", "bc_whole_batch", "bc_padded", "offripp_pretrain", "offripp_policy", "offripp_policy_whole_batch",
+         "offripp_policy_padded", "offripp_one_episode_batches")
 
 
 def _cpu_flash_forward(query, key, value, *args, **kwargs) -> int:
@@ -86,10 +88,15 @@ def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu"
     return 4 * 2 * size ** 3 / best_seconds(product, repeats, device, clock) / 1e9
 
 
-def _steps_rate(step: Callable[[SequenceBatch], None], batches: list[SequenceBatch], repeats: int,
-                device: str, clock: str) -> float:
-    """Transitions per second of ``step`` over ``batches`` (best of ``repeats`` passes)."""
-    transitions = sum(int(batch.step_valid.sum()) for batch in batches)
+def _transitions(batch: SequenceBatch | list[SequenceBatch]) -> int:
+    parts = batch if isinstance(batch, list) else [batch]
+    return sum(int(part.step_valid.sum()) for part in parts)
+
+
+def _steps_rate(step: Callable[[Any], None], batches: list[Any], repeats: int, device: str, clock: str) -> float:
+    """Transitions per second of ``step`` over ``batches`` (best of ``repeats`` passes); a
+    batch is a SequenceBatch or a list of micro-batches that one update accumulates."""
+    transitions = sum(_transitions(batch) for batch in batches)
     step(batches[0])  # warm-up
 
     def one_pass() -> None:
@@ -138,24 +145,34 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
         bc_opt = torch.optim.Adam(bc_net.parameters(), lr=1e-6)
         opt = torch.optim.Adam(net.parameters(), lr=1e-6)
 
-        def bc_step(batch: SequenceBatch) -> None:
-            loss = bc_loss(bc_net, batch)
+        # What training runs (FitOptions.micro_batch_transitions = 1): each update accumulates
+        # one-episode micro-batches, normalised by the batch's decision count.
+        micro = [[make_sequence_batch([episode]).to(device) for episode in group] for group in groups]
+
+        def parts(item: SequenceBatch | list[SequenceBatch]) -> tuple[list[SequenceBatch], float | None]:
+            return (item, float(_transitions(item))) if isinstance(item, list) else ([item], None)
+
+        def bc_step(item: SequenceBatch | list[SequenceBatch]) -> None:
             bc_opt.zero_grad()
-            loss.backward()
+            micro_batches, normalizer = parts(item)
+            for batch in micro_batches:
+                bc_loss(bc_net, batch, normalizer).backward()
             bc_opt.step()
 
-        def offripp_step(policy_learning: bool) -> Callable[[SequenceBatch], None]:
-            def step(batch: SequenceBatch) -> None:
-                loss = offripp_losses(net, target, config, batch, policy_learning)["loss"]
+        def offripp_step(policy_learning: bool) -> Callable[[SequenceBatch | list[SequenceBatch]], None]:
+            def step(item: SequenceBatch | list[SequenceBatch]) -> None:
                 opt.zero_grad()
-                loss.backward()
+                micro_batches, normalizer = parts(item)
+                for batch in micro_batches:
+                    offripp_losses(net, target, config, batch, policy_learning, normalizer)["loss"].backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
                 opt.step()
             return step
 
-        variants = {"bc": (bc_step, batches), "bc_padded": (bc_step, padded),
-                    "offripp_pretrain": (offripp_step(False), batches),
-                    "offripp_policy": (offripp_step(True), batches),
+        variants = {"bc": (bc_step, micro), "bc_whole_batch": (bc_step, batches), "bc_padded": (bc_step, padded),
+                    "offripp_pretrain": (offripp_step(False), micro),
+                    "offripp_policy": (offripp_step(True), micro),
+                    "offripp_policy_whole_batch": (offripp_step(True), batches),
                     "offripp_policy_padded": (offripp_step(True), padded),
                     "offripp_one_episode_batches": (offripp_step(True), singles)}
         peak = matmul_gflops(device=device, clock=clock)
@@ -190,7 +207,10 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
         result[f"{name}_roofline"] = values["roofline"]
     result.update({
         "batching_speedup": policy_rate / measured["offripp_one_episode_batches"]["transitions_per_s"],
-        "packing_speedup": policy_rate / measured["offripp_policy_padded"]["transitions_per_s"],
+        "packing_speedup": (measured["offripp_policy_whole_batch"]["transitions_per_s"]
+                            / measured["offripp_policy_padded"]["transitions_per_s"]),
+        "micro_batch_speedup": policy_rate / measured["offripp_policy_whole_batch"]["transitions_per_s"],
+        "speedup": policy_rate / measured["offripp_policy_padded"]["transitions_per_s"],
         "end_to_end_transitions_per_s": end_to_end, "paper_episodes": paper_episodes,
         "paper_epoch_minutes": paper_episodes * mean_length / end_to_end / 60,
     })
@@ -212,12 +232,16 @@ def format_train_bench(result: dict[str, Any]) -> str:
         f"  dense float32 matmul ({MATMUL_SIZE}^2)     : {result['matmul_gflops']:9.1f} GFLOP/s (the roofline)",
         f"  data (replay + batching)          : {result['data_transitions_per_s']:9.1f} transitions/s",
         line("BC step", "bc"),
-        line("BC step, padded encoder", "bc_padded"),
+        line("BC step, whole batch at once", "bc_whole_batch"),
+        line("BC step, whole batch, padded", "bc_padded"),
         line("OffRIPP pre-training step", "offripp_pretrain"),
-        line("OffRIPP policy step (NLL + TD)", "offripp_policy"),
-        line("OffRIPP policy step, padded", "offripp_policy_padded",
+        line("OffRIPP policy step (NLL + TD)", "offripp_policy",
+             f"   ({result['speedup']:.2f}x the padded whole batch)"),
+        line("OffRIPP policy, whole batch", "offripp_policy_whole_batch",
+             f"   (micro-batches {result['micro_batch_speedup']:.2f}x)"),
+        line("OffRIPP policy, whole batch, padded", "offripp_policy_padded",
              f"   (packing {result['packing_speedup']:.2f}x)"),
-        line("same step, one episode per batch", "offripp_one_episode_batches",
+        line("policy step, one episode per update", "offripp_one_episode_batches",
              f"   (batching {result['batching_speedup']:.1f}x)"),
         f"  one epoch over {result['paper_episodes']} episodes of this length: "
         f"{result['paper_epoch_minutes']:.0f} min (data + policy steps, one process)",
