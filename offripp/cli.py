@@ -754,6 +754,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="offripp", description="Offline RL for informative path planning (OffRIPP).",
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n", 1)[1])
     parser.add_argument("--version", action="version", version=f"offripp {__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the full traceback of an error instead of its one-line message")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_evaluate, _add_replay, _add_instance, _add_collect, _add_dataset, _add_train, _add_plot,
                 _add_reproduce, _add_sweep, _add_bench):
@@ -773,9 +775,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("offripp: interrupted", file=sys.stderr)
         return 130
     except (ValueError, RuntimeError, OSError) as err:
-        # Our own errors (bad config, instance, route, method) are ValueErrors with a message
-        # meant for the user; show it without a traceback.
-        print(f"offripp: error: {err}", file=sys.stderr)
+        # Our own errors (bad config, instance, route, method, dataset, checkpoint) are
+        # ValueErrors with a message meant for the user; missing files are OSErrors, and
+        # RuntimeErrors name an unusable setting (no CUDA, a missing extra, a diverged
+        # training). Show the message without a traceback; --debug shows it in full, since a
+        # RuntimeError or OSError can also be a bug.
+        if args.debug:
+            raise
+        hint = "" if isinstance(err, ValueError) else " (offripp --debug ... shows the traceback)"
+        print(f"offripp: error: {err}{hint}", file=sys.stderr)
         return 2
 
 

@@ -180,3 +180,15 @@ def test_cli_bad_overrides(tmp_path, capsys):
     _assert_cli_error(capsys, base + ["--budgets", "-1"], "budgets must be positive")
     _assert_cli_error(capsys, base + ["--episodes", "0"], "episodes must be >= 1")
     assert not (tmp_path / "out").exists()
+
+
+def test_cli_debug_shows_the_traceback_instead_of_the_message(tmp_path, capsys):
+    """A user error is one line and exit code 2; with --debug the exception propagates, so a
+    real bug behind a RuntimeError or OSError can be traced."""
+    from offripp.cli import main
+
+    missing = str(tmp_path / "missing.json")
+    assert main(["evaluate", "--config", missing]) == 2
+    assert capsys.readouterr().err.strip() == f"offripp: error: config file not found: {missing}"
+    with pytest.raises(ConfigError, match="config file not found"):
+        main(["--debug", "evaluate", "--config", missing])
