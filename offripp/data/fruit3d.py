@@ -72,10 +72,6 @@ class Fruit3DEpisodeData:
         return len(self.action)
 
     @property
-    def length(self) -> int:
-        return len(self.action)
-
-    @property
     def episode_return(self) -> float:
         return float(self.reward.sum())
 

@@ -116,10 +116,6 @@ class EpisodeData:
         return len(self.action)
 
     @property
-    def length(self) -> int:
-        return len(self.action)
-
-    @property
     def budget(self) -> float:
         return self.instance.budget
 
