@@ -410,3 +410,16 @@ def test_training_with_rollout_workers_matches_the_in_process_run(runs, tmp_path
     workers = load_checkpoint(tmp_path / "workers" / "last.pt")["model"]
     for key in straight:
         torch.testing.assert_close(workers[key], straight[key], rtol=0, atol=1e-4)
+
+
+def test_training_instances_keep_the_field_order_of_their_config(tmp_path):
+    """A PPO config written before the field order was recorded trained on blocked-order
+    instances and resumes on them; new configs draw the reference's (interleaved) order."""
+    assert ppo_preset("quick").field_order == "interleaved"
+    legacy = {key: value for key, value in ppo_preset("quick").to_dict().items() if key != "field_order"}
+    old = PPOConfig.from_dict(legacy)
+    assert old.field_order == "blocked"
+    assert ppo.make_env(old, 40).field_order == "blocked"
+    assert ppo.make_env(ppo_preset("quick"), 40).field_order == "interleaved"
+    with pytest.raises(ConfigError, match="field_order must be one of"):
+        ppo_preset("quick").replace(field_order="random")

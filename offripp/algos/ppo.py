@@ -65,7 +65,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from offripp.config import TASKS, ConfigBase, ConfigError, Fruit3DConfig
+from offripp.config import FIELD_ORDERS, LEGACY_FIELD_ORDER, TASKS, ConfigBase, ConfigError, Fruit3DConfig
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import TASK_NETWORKS, CatnippNet, NetInput, observations_to_input
@@ -89,6 +89,9 @@ class PPOConfig(ConfigBase):
     budget_range: tuple[float, ...] = (6.0, 8.0)
     k: int = 20
     max_steps: int = 256
+    # Draw order of the light training instances' fields (EnvConfig.field_order); a config
+    # written before the order was recorded trained on "blocked" ones and resumes on them.
+    field_order: str = "interleaved"
     task: str = "light"  # "light" or "fruit3d"
     fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
     lr: float = 1e-4
@@ -114,9 +117,18 @@ class PPOConfig(ConfigBase):
     # A resumed run keeps its own state and does not read it again.
     init_from: str | None = None
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PPOConfig":
+        if isinstance(data, dict) and "field_order" not in data:
+            data = {**data, "field_order": LEGACY_FIELD_ORDER}  # written before the version existed
+        return super().from_dict(data)
+
     def validate(self) -> None:
         if self.total_episodes < 1 or self.episodes_per_round < 1:
             raise ConfigError("PPOConfig.total_episodes and episodes_per_round must be >= 1")
+        if self.field_order not in FIELD_ORDERS:
+            raise ConfigError(f"PPOConfig.field_order must be one of {', '.join(FIELD_ORDERS)}, "
+                              f"got {self.field_order!r}")
         if self.task not in TASKS:
             raise ConfigError(f"PPOConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if self.task == "light":
@@ -270,7 +282,7 @@ def make_env(config: PPOConfig, num_nodes: int | None) -> LightIntensityEnv | Fr
     if config.task == "fruit3d":
         return Fruit3DEnv(**config.fruit3d.env_kwargs(), invalid_action="raise")
     return LightIntensityEnv(num_nodes=num_nodes, k=config.k, budget_range=tuple(config.budget_range),
-                             max_steps=config.max_steps, invalid_action="raise")
+                             max_steps=config.max_steps, field_order=config.field_order, invalid_action="raise")
 
 
 @torch.no_grad()
