@@ -57,7 +57,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--field-order", choices=["interleaved", "blocked"],
                    help="light: draw order of the instances' fields from their seeds: interleaved (default: the "
                         "reference's own test instances, paired with its published per-instance results) or "
-                        "blocked (the instances offripp used before issue 20)")
+                        "blocked (the instances offripp used earlier)")
     p.add_argument("--layout", choices=["random", "grid"], help="fruit3d: tree layout of the worlds (default random)")
     p.add_argument("--lattice-size", type=int, metavar="N",
                    help="fruit3d: points per axis of the GP's high-information lattice, N^3 x 4 poses (default 50, "
@@ -147,7 +147,7 @@ def _add_instance(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--nodes", type=int, default=400, help="random PRM points (default 400)")
     p.add_argument("--field-order", choices=["interleaved", "blocked"], default="interleaved",
                    help="draw order of the field from the seed: interleaved (default, the reference's instance) "
-                        "or blocked (offripp's before issue 20); recorded in the file")
+                        "or blocked (offripp's earlier order); recorded in the file")
     p.add_argument("--out", type=Path, required=True, help="output JSON file")
     p.set_defaults(func=_cmd_instance)
 
@@ -294,7 +294,7 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--k", type=int, help="neighbour slots incl. the node itself (default 20)")
     p.add_argument("--field-order", choices=["interleaved", "blocked"],
                    help="light: draw order of each episode's field from its seed: interleaved (default for a new "
-                        "dataset, the reference's order) or blocked (offripp's before issue 20: resumes or rebuilds "
+                        "dataset, the reference's order) or blocked (offripp's earlier order: resumes or rebuilds "
                         "a dataset collected then; a folder is never continued in the other order)")
     p.add_argument("--lattice-size", type=int,
                    help="fruit3d: points per axis of the GP's high-information lattice (quick 15, paper 50)")

@@ -115,7 +115,7 @@ class EnvConfig(ConfigBase):
 
     ``field_order`` is the draw order of each instance's light field from its seed (the
     version of the instances, :mod:`offripp.envs.light.field`): "interleaved", the reference's
-    (the default of a new config), or "blocked", offripp's order before issue 20. A saved
+    (the default of a new config), or "blocked", offripp's earlier order. A saved
     config without the key (every dataset manifest, collection, evaluation and training config
     written before the version existed) loads as "blocked", so it goes on drawing the same
     instances it always did.
@@ -142,7 +142,7 @@ class EnvConfig(ConfigBase):
     def validate(self) -> None:
         if self.field_order not in FIELD_ORDERS:
             raise ConfigError(f"EnvConfig.field_order must be one of {', '.join(FIELD_ORDERS)} "
-                              f"(interleaved: the reference's instances; blocked: before issue 20), "
+                              f"(interleaved: the reference's instances; blocked: offripp's earlier order), "
                               f"got {self.field_order!r}")
         if self.num_nodes < 1:
             raise ConfigError(f"EnvConfig.num_nodes must be >= 1, got {self.num_nodes}")

@@ -99,7 +99,7 @@ def test_sample_mixture_orders_share_the_count_and_the_distribution(order):
 def test_sample_mixture_interleaved_is_the_reference_seed_101():
     """Seed 101 (the reference's test instance 1): 11 Gaussians, means (0.5707, 0.0285),
     (0.8339, 0.3070), (0.1899, 0.5542) first, as the public reference environment draws them
-    (issue 20). The interleaved order is the default."""
+   . The interleaved order is the default."""
     means, _ = sample_mixture(np.random.RandomState(101))
     assert len(means) == 11
     np.testing.assert_allclose(means[:3], [[0.5707, 0.0285], [0.8339, 0.3070], [0.1899, 0.5542]], atol=5e-5)

@@ -1,4 +1,4 @@
-"""The light instances' version (the field's draw order, issue 20) in configs, envs, datasets
+"""The light instances' version (the field's draw order) in configs, envs, datasets
 and evaluations: new work draws in the reference's "interleaved" order and records it;
 anything that does not record an order is the old "blocked" order and keeps drawing,
 loading, replaying and resuming exactly as before; the two are never mixed in one folder."""
@@ -110,7 +110,7 @@ def test_new_dataset_records_the_order(tmp_path):
 
 
 def test_blocked_collection_draws_the_old_fields(blocked_dataset):
-    """``field_order="blocked"`` collects the fields the code before issue 20 drew: every
+    """``field_order="blocked"`` collects the fields the earlier code drew: every
     episode's means are the block draw of its instance seed (written out independently here)."""
     data = OfflineDataset(blocked_dataset)
     assert data.field_order == "blocked"
@@ -120,7 +120,7 @@ def test_blocked_collection_draws_the_old_fields(blocked_dataset):
 
 
 def _as_legacy(directory, drop_last_shard: bool) -> dict:
-    """Turn a blocked dataset into what the code before issue 20 wrote: no order anywhere in
+    """Turn a blocked dataset into what the earlier code wrote: no order anywhere in
     the manifest (and, for an interrupted one, the last shard not finished)."""
     manifest = read_manifest(directory)
     del manifest["field_order"]
@@ -134,7 +134,7 @@ def _as_legacy(directory, drop_last_shard: bool) -> dict:
 
 
 def test_legacy_dataset_loads_replays_and_resumes_byte_identically(blocked_dataset, tmp_path):
-    """A dataset whose manifest names no order (every dataset collected before issue 20) is
+    """A dataset whose manifest names no order (every dataset collected before the order was recorded) is
     read as blocked, replays, and resumes only in the blocked order, into exactly the shards
     an uninterrupted blocked collection writes; its manifest's config is left as it was."""
     legacy = tmp_path / "legacy"

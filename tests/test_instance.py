@@ -127,7 +127,7 @@ def test_sample_call_order_matches_reference(order):
     """Each part of an instance comes from its own fresh stream of the seed: budget; then
     destination, start and points; then the field, drawn in ``order``. Checked against draws
     written out here: interleaved = count, then per Gaussian mean (2) and variances (2), the
-    reference's order; blocked = count, all means, all variances (offripp's before issue 20)."""
+    reference's order; blocked = count, all means, all variances (offripp's earlier order)."""
     seed = 5
     inst = Instance.sample(seed, num_nodes=20, field_order=order)
     assert inst.field_order == order
@@ -162,7 +162,7 @@ def test_sample_default_is_the_reference_order_and_the_roadmap_does_not_depend_o
 
 def test_reference_seed_101_mixture():
     """The reference's own test instance 1 (seed 101) has 11 Gaussians with these first
-    three means (read off the public reference environment, issue 20); the blocked order
+    three means (read off the public reference environment); the blocked order
     drew (0.1715, 0.6853) as the second mean instead."""
     inst = Instance.sample(101, num_nodes=400, budget=8.0, start=(0, 0), destination=(1, 1))
     assert len(inst.field_means) == 11

@@ -114,7 +114,7 @@ def test_summary_has_the_paired_column_and_table():
     assert "-1.00 ± 0.00 (3/3 won) vs CAtNIPP greedy variant, 400 nodes" in text
     assert "| catnipp:x.pt | 6 | CAtNIPP greedy variant, 400 nodes | 3 |" in text
     old = summary_markdown(rows, config.replace(env=EnvConfig(field_order="blocked")))
-    assert "blocked order (offripp's instances of before issue 20, not the reference's)" in old
+    assert "blocked order (offripp's earlier instances, not the reference's)" in old
     assert "No instance-by-instance comparison with the published results" in old
     assert "(3/3 won)" not in old
 

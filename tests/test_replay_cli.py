@@ -80,7 +80,7 @@ def test_instance_command(case, capsys, tmp_path):
     assert json.loads((tmp_path / "again.json").read_text()) == case["data"]  # seeded
     cli(capsys, "instance", "--out", tmp_path / "ep1.json", "--nodes", 40, "--episode", 1)
     assert json.loads((tmp_path / "ep1.json").read_text())["node_coords"] != case["data"]["node_coords"]
-    # --field-order blocked: the instance of before issue 20, the same roadmap, another field
+    # --field-order blocked: offripp's earlier instance, the same roadmap, another field
     cli(capsys, "instance", "--out", tmp_path / "old.json", "--nodes", 40, "--budget", BUDGET, "--field-order", "blocked")
     old = json.loads((tmp_path / "old.json").read_text())
     assert old["field_order"] == "blocked" and old["node_coords"] == case["data"]["node_coords"]

@@ -325,7 +325,7 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
 
 def test_evaluation_instances_have_their_own_version(table, tmp_path):
     """The datasets' field order (``env.field_order``) and the evaluation instances'
-    (``eval_field_order``) are separate: data collected before issue 20 (blocked) can be
+    (``eval_field_order``) are separate: data collected in the earlier order (blocked) can be
     evaluated on the reference's instances (interleaved, the default); a saved config from
     before the version evaluated on blocked ones, and an evaluation folder made on the other
     instances is refused, never mixed into the table."""

@@ -42,7 +42,7 @@ budget) gives the roadmap and the prior, and each step applies the stored measur
 
 Instance version (light): the manifest's ``field_order`` (and its ``config.env.field_order``)
 says in which order the episodes' light fields were drawn from their seeds, "interleaved" (the
-reference's, the default since issue 20) or "blocked" (before). A manifest without it was
+reference's, the default) or "blocked" (offripp's earlier order). A manifest without it was
 written before the version existed: "blocked". The shards hold the fields themselves, so a
 dataset of either order loads and replays the same; the order matters when a collection is
 resumed (a folder of one order is never continued in the other) and for what the data is.

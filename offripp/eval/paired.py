@@ -151,7 +151,7 @@ def pairing_problem(config: Any) -> str | None:
     env = config.env
     if env.field_order != "interleaved":
         return (f"the fields are drawn in the {env.field_order!r} order, not the reference's 'interleaved' "
-                "(the instances offripp used before issue 20)")
+                "(the instances offripp used earlier)")
     if config.seed != 0:
         return f"base seed {config.seed}: the reference's test instances are base seed 0"
     for key, value in _REFERENCE_ENV.items():

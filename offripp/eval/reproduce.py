@@ -53,7 +53,7 @@ class ReproduceConfig(ConfigBase):
     Light instance versions: ``env.field_order`` is the draw order of the datasets' fields,
     ``eval_field_order`` that of the evaluation instances ("interleaved", the default of both:
     the reference's own test instances, paired with its published per-instance results).
-    They may differ, e.g. training data collected before issue 20 ("blocked") evaluated on
+    They may differ, e.g. training data collected in offripp's earlier order ("blocked") evaluated on
     the reference's instances. A saved config without ``eval_field_order`` predates it and
     evaluated on blocked instances."""
 
@@ -448,7 +448,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
         if config.task == "light" and metric_index == 0:
             header += (" Instances: the reference's own test instances (fields in the interleaved order)."
                        if config.eval_field_order == "interleaved" else
-                       " Instances: offripp's of before issue 20 (fields in the blocked order), not the reference's.")
+                       " Instances: offripp's earlier ones (fields in the blocked order), not the reference's.")
         if len(config.seeds()) > 1 and metric_index == 0:
             header += (f" Learned rows pool {len(config.seeds())} training seeds ({', '.join(map(str, config.seeds()))}): "
                        "mean ± std over all their instances, [lowest-highest per-seed mean].")

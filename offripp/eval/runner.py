@@ -7,7 +7,7 @@ Protocols (``EvalConfig.task``):
   and the config's ``env.field_order``. With the default "interleaved" order, seed 0 and 400
   nodes, instance ``i`` is the reference's own test instance ``i + 1`` (seed 1 + 100 (i + 1)),
   roadmap and field, so its published per-instance results pair with ours
-  (:mod:`offripp.eval.paired`); "blocked" gives the instances used before issue 20.
+  (:mod:`offripp.eval.paired`); "blocked" gives the instances offripp used earlier.
 * ``fruit3d``: instance ``i`` at budget B is
   ``Fruit3DEnv(**fruit3d.env_kwargs()).reset(seed=evaluation_seed(seed, i), options={"budget": B})``.
   The reset seed fixes the world (drawn before the budget, which the option skips), so

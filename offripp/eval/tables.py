@@ -91,7 +91,7 @@ def summary_markdown(rows: Sequence[EpisodeResult], config: Any = None) -> str:
     if config is not None:
         order = getattr(config.env, "field_order", "blocked")
         which = ("the reference's own test instances" if order == "interleaved"
-                 else "offripp's instances of before issue 20, not the reference's")
+                 else "offripp's earlier instances, not the reference's")
         lines.append(f"Evaluation: {config.episodes} instances per budget, seed {config.seed}, "
                      f"{config.env.num_nodes} PRM nodes, k = {config.env.k}, start (0,0), destination (1,1), "
                      f"fields drawn in the {order} order ({which}).")

@@ -81,7 +81,8 @@ Planning cost
 Defaults and measured trade-off
     ``iterations=8, bias="info", bias_power=1, perturb_prob=0.8, removal_fraction=0.3``,
     whole-route scoring. On 400-node instances ``Instance.sample(1 + 100 i, 400, budget=B,
-    start=(0, 0), destination=(1, 1))``, i = 0..7, one CPU core, mean final Tr(P) / mean
+    start=(0, 0), destination=(1, 1), field_order="blocked")`` (the instances before the
+    reference's draw order was adopted), i = 0..7, one CPU core, mean final Tr(P) / mean
     ``act`` wall time per episode:
 
     ===========  ==============  ==============  ==============

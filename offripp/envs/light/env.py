@@ -58,7 +58,7 @@ class LightIntensityEnv(gym.Env):
             eigen-decomposition per episode).
         instance: if given, every reset replays this instance (see :meth:`from_instance`).
         field_order: how a sampled instance's mixture is drawn from its seed: "interleaved"
-            (default, the reference's order) or "blocked" (the order before issue 20, which
+            (default, the reference's order) or "blocked" (offripp's earlier order, which
             datasets collected then record); see :mod:`offripp.envs.light.field`. Unused
             when an instance is given.
         all_pairs_shortest_paths: build all-pairs shortest paths at reset, or (default) only

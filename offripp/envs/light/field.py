@@ -60,10 +60,10 @@ class GaussianMixtureField:
 # How the mixture parameters are drawn from the seeded stream (the "field order"), recorded
 # as a version in instance JSON, dataset manifests and evaluation configs:
 #
-# * "interleaved" (the reference's order, the default since issue 20): the count first, then
+# * "interleaved" (the reference's order, the default since offripp adopted it): the count first, then
 #   for each Gaussian in turn its mean (2 numbers) and then its two variances (2 numbers).
 #   ``Instance.sample(1 + 100 i, ...)`` then gives exactly the reference's test field i.
-# * "blocked" (offripp's order before issue 20): the count, then all the means in one block,
+# * "blocked" (offripp's earlier order): the count, then all the means in one block,
 #   then all the variances. The same distribution, different fields for the same seed.
 #
 # Anything that does not say which order made it (a manifest, instance file or config written
@@ -87,7 +87,7 @@ def sample_mixture(rng: np.random.RandomState,
     """Draw mixture parameters: 8-12 blobs, means in [0,1)^2, per-axis variances uniform in
     [5e-5, 2e-4]; returns (means, sigmas = sqrt(variances)). ``order`` is the draw order
     (see :data:`FIELD_ORDERS`): "interleaved" draws as the reference does, mean then variances
-    per Gaussian; "blocked" is offripp's order before issue 20 (all means, then all variances)."""
+    per Gaussian; "blocked" is offripp's earlier order (all means, then all variances)."""
     check_field_order(order)
     count = int(rng.randint(8, 13))
     if order == LEGACY_FIELD_ORDER:

@@ -14,7 +14,7 @@ JSON schema (``Instance.to_json`` / ``Instance.from_json``)::
 
 ``field_order`` records how a sampled mixture was drawn from the seed (see
 :data:`~offripp.envs.light.field.FIELD_ORDERS`): "interleaved" is the reference's order (and
-:meth:`Instance.sample`'s default), "blocked" offripp's order before issue 20. A file without
+:meth:`Instance.sample`'s default), "blocked" offripp's earlier order. A file without
 the key was written before the version existed, i.e. with "blocked". The key is provenance:
 the field itself is fully given by ``field_means`` and ``field_sigmas``, so any instance
 replays the same whatever its order says.
@@ -93,7 +93,7 @@ class Instance:
         Call order (as the reference): seed -> budget draw; seed -> start, destination
         (if random) and PRM points; seed -> field, drawn in ``field_order`` (default the
         reference's "interleaved": count, then mean and variances per Gaussian; "blocked":
-        the order of datasets collected before issue 20). ``num_nodes`` counts the random PRM
+        the order of datasets collected earlier). ``num_nodes`` counts the random PRM
         points; the graph has num_nodes + 2 nodes. A fixed ``budget`` overrides ``budget_range``.
         The roadmap and the budget do not depend on ``field_order``.
         """
