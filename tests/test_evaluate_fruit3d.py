@@ -287,11 +287,15 @@ OLD_LIGHT_CONFIG = {  # an EvalConfig written before `task` and `fruit3d` existe
 
 
 def test_old_light_config_loads(tmp_path):
+    """An evaluation config from before ``task`` and the field order were recorded loads as
+    the paper preset of the light task on the instances it was made with (blocked order)."""
     path = tmp_path / "config.json"
     path.write_text(json.dumps(OLD_LIGHT_CONFIG, indent=2))
     config = EvalConfig.load(path)
     assert config.task == "light" and config.fruit3d == Fruit3DConfig()
-    assert config == eval_preset("paper")
+    paper = eval_preset("paper")
+    assert config.env.field_order == "blocked" and paper.env.field_order == "interleaved"
+    assert config == paper.replace(env=paper.env.replace(field_order="blocked"))
 
 
 def test_config_task_validation(tmp_path):

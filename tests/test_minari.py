@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 
 import numpy as np
 import pytest
@@ -22,8 +21,8 @@ SMALL_ENV = dict(num_nodes=30, budget_range=(2.0, 2.5))
 
 
 def _need_backend(data_format: str) -> None:
-    if importlib.util.find_spec(BACKENDS[data_format]) is None:
-        pytest.skip(f"Minari's {data_format} storage needs {BACKENDS[data_format]}")
+    """Minari's storage backend for ``data_format`` (a skip without it; CI installs both)."""
+    require_module(BACKENDS[data_format])
 
 
 @pytest.fixture(scope="module")

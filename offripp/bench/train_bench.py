@@ -35,7 +35,7 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, 
 
 from offripp.algos.bc import bc_loss
 from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
-from offripp.bench.timing import CLOCKS, best_seconds
+from offripp.bench.timing import best_seconds, clock_function
 from offripp.config import EnvConfig
 from offripp.data.collect import CollectConfig, collect
 from offripp.data.reader import OfflineDataset
@@ -125,7 +125,7 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
                               episodes_per_shard=episodes, workers=1), work / "data", progress=False)
         dataset = OfflineDataset(work / "data")
 
-        now = CLOCKS[clock]
+        now = clock_function(clock)
         started = now()
         sequences = list(dataset_sequences(dataset, epoch=0, seed=seed))
         groups = list(episode_groups(sequences, batch_transitions))
