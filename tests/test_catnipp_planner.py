@@ -15,7 +15,7 @@ from PIL import Image
 from offripp.algos.ppo import ppo_preset, train_ppo
 from offripp.cli import main
 from offripp.envs.light import LightIntensityEnv
-from offripp.eval.runner import read_results_csv
+from offripp.eval.results import read_results_csv
 from offripp.nets import observations_to_input
 from offripp.nets.checkpoint import CheckpointError
 from offripp.planners import make_planner

@@ -11,13 +11,8 @@ from PIL import Image
 
 from offripp.cli import main
 from offripp.config import EnvConfig, EvalConfig
-from offripp.eval.runner import (
-    RESULT_COLUMNS,
-    EpisodeResult,
-    evaluate,
-    method_slug,
-    read_results_csv,
-)
+from offripp.eval.results import RESULT_COLUMNS, EpisodeResult, read_results_csv
+from offripp.eval.runner import evaluate, method_slug
 
 TIMING_FIELDS = {"planning_time_s", "env_time_s"}
 HEADER = "method,budget,episode,seed,cov_trace,rmse,success,planning_time_s,steps"

@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,15 +19,11 @@ from _helpers import shared_file  # tests/ is on sys.path under pytest
 from offripp.cli import main
 from offripp.config import ConfigError, EvalConfig, Fruit3DConfig, eval_preset
 from offripp.eval.anchors import PUBLISHED_FRUIT3D, published
+from offripp.eval.results import FRUIT3D_COLUMNS, RESULT_COLUMNS, EpisodeResult, read_results_csv, write_results_csv
 from offripp.eval.runner import (
-    FRUIT3D_COLUMNS,
-    RESULT_COLUMNS,
-    EpisodeResult,
     evaluate,
     evaluation_fruit3d_env,
     method_slug,
-    read_results_csv,
-    write_results_csv,
 )
 from offripp.planners import GreedyPlanner, UnsupportedTaskError, validate_method
 

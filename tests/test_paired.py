@@ -15,7 +15,8 @@ from offripp.config import EnvConfig, EvalConfig
 from offripp.eval.anchors import PUBLISHED
 from offripp.eval.paired import (COMPARISON, GENERALIZATION, PUBLISHED_DIR, load_published, paired_rows,
                                  pairing_problem, reference_variant, summarise_pairs)
-from offripp.eval.runner import EpisodeResult, evaluate
+from offripp.eval.results import EpisodeResult
+from offripp.eval.runner import evaluate
 from offripp.eval.tables import summary_markdown
 
 EXPERT = str(Path(__file__).resolve().parents[1] / "models" / "light" / "catnipp-expert.pt")

@@ -79,7 +79,7 @@ def test_datasize_and_sweep_and_planning_time(table, tmp_path, capsys):
     assert "| relative | 0.2 |" in (sweep / "sweep.md").read_text()
     # A second training seed: seed 0's model is reused, seed 1 trains its own, the cell pools
     # both models' instances (checked against their own evaluations).
-    from offripp.eval.runner import mean_std, read_results_csv
+    from offripp.eval.results import mean_std, read_results_csv
 
     model = sweep / "relative_tau0.2" / "model.pt"
     before = model.stat().st_mtime_ns
@@ -181,7 +181,7 @@ def test_trainings_in_worker_processes_give_the_same_models(table, tmp_path):
 def test_several_training_seeds_pool_into_one_cell(tmp_path):
     """Seed 0 reuses the single-seed models; seed 1 trains its own; the cell pools both
     models' instances and reports each seed's mean (checked against the per-model results)."""
-    from offripp.eval.runner import mean_std, read_results_csv
+    from offripp.eval.results import mean_std, read_results_csv
 
     seeded = tmp_path / "seeded"
     single = TINY.replace(algos=["offripp"], budgets=[3.0])
@@ -215,7 +215,7 @@ def test_evaluations_follow_the_weights_not_the_paths(tmp_path):
     weights changed under the same path is evaluated again, never served stale rows."""
     import shutil
 
-    from offripp.eval.runner import read_results_csv
+    from offripp.eval.results import read_results_csv
 
     config = TINY.replace(algos=["offripp"], budgets=[3.0], training_seeds=[0, 1])
     first = tmp_path / "first"

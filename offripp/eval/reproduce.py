@@ -243,7 +243,8 @@ def _evaluate_once(config: EvalConfig, eval_dir: Path, progress: bool) -> list[A
     import warnings
 
     from offripp.data.format import atomic_write_bytes
-    from offripp.eval.runner import evaluate, read_results_csv
+    from offripp.eval.results import read_results_csv
+    from offripp.eval.runner import evaluate
     from offripp.planners import weights_digests, weights_path
 
     results, record = eval_dir / "results.csv", eval_dir / _WEIGHTS_RECORD
@@ -395,7 +396,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     A learned row with several training seeds pools the instances of all its models (mean ±
     std over them, as a single-seed cell) and adds the range of the per-seed means in
     brackets; the CSV has each seed's mean."""
-    from offripp.eval.runner import mean_std
+    from offripp.eval.results import mean_std
     from offripp.eval.tables import pool_seeds
 
     names = FRUIT3D_ROW_NAMES if config.task == "fruit3d" else ROW_NAMES
@@ -473,7 +474,8 @@ def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: fl
     same way for all in one run on the same instances, one process (no worker contention).
     Writes ``planning_time.md`` / ``.csv``; paper: OffRIPP 0.64 s, BC 0.62 s, RAOr 6.11 s."""
     from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S
-    from offripp.eval.runner import evaluate, mean_std
+    from offripp.eval.results import mean_std
+    from offripp.eval.runner import evaluate
 
     import torch
 
@@ -519,7 +521,7 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
     points, ``DIR/datasize_runs.csv`` every model's own mean and std."""
     from offripp.data.reader import OfflineDataset
     from offripp.data.sequences import dataset_sequences
-    from offripp.eval.runner import mean_std
+    from offripp.eval.results import mean_std
 
     config = config or ReproduceConfig()
     seeds = sorted(set(seeds)) if seeds else [config.seed]

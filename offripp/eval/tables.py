@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence
 from offripp.eval.anchors import FRUIT3D_DENOMINATOR, PUBLISHED_FRUIT3D, published
 from offripp.eval.paired import (PairedRow, paired_markdown, paired_rows, pairing_problem, reference_variant,
                                  summarise_pairs)
-from offripp.eval.runner import EpisodeResult, mean_std
+from offripp.eval.results import EpisodeResult, mean_std
 
 DETECTION_METRICS = ("detection_rate", "detection_rate_reference")
 
