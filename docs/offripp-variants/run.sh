@@ -25,7 +25,7 @@ done
 import re
 from collections import defaultdict
 
-from offripp.eval.runner import read_results_csv
+from offripp.eval.results import read_results_csv
 from offripp.eval.tables import pool_seeds
 
 print("| dataset | model | B = 6 | B = 8 | B = 10 |\n|---|---|---|---|---|")
