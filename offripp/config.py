@@ -13,13 +13,17 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
+
+from offripp.io import atomic_write_bytes
 
 T = TypeVar("T", bound="ConfigBase")
 
-# The light field's draw orders (offripp.envs.light.field; repeated here so that the config
-# module imports nothing heavy). A config that names none was written with the legacy one.
+# The light field's draw orders (offripp/envs/light/field.py draws them; defined here, the
+# lowest layer, so that configs and envs share one definition): "interleaved" is the
+# reference's, "blocked" offripp's earlier one. A config that names none was written with it.
 FIELD_ORDERS = ("interleaved", "blocked")
+REFERENCE_FIELD_ORDER = "interleaved"
 LEGACY_FIELD_ORDER = "blocked"
 
 
@@ -31,22 +35,23 @@ class ConfigError(ValueError):
 class ConfigBase:
     """JSON round-trip and validation shared by every config."""
 
+    # The value a key takes when a saved file lacks it because it was written before the
+    # field existed, where that differs from a new config's default (e.g. the field order:
+    # new configs draw the reference's, old files were made with the legacy one).
+    LEGACY_VALUES: ClassVar[dict[str, Any]] = {}
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps({"kind": type(self).__name__, **self.to_dict()}, indent=2) + "\n")
-        tmp.replace(path)
-        return path
+        text = json.dumps({"kind": type(self).__name__, **self.to_dict()}, indent=2) + "\n"
+        return atomic_write_bytes(path, text.encode())
 
     @classmethod
     def from_dict(cls: type[T], data: dict[str, Any]) -> T:
         if not isinstance(data, dict):
             raise ConfigError(f"{cls.__name__}: expected a JSON object")
-        data = dict(data)
+        data = {**cls.LEGACY_VALUES, **data}
         kind = data.pop("kind", cls.__name__)
         if kind != cls.__name__:
             raise ConfigError(f"expected a {cls.__name__} config, the file holds a {kind}")
@@ -131,13 +136,9 @@ class EnvConfig(ConfigBase):
     threshold: float = 0.4
     beta: float = 1.0
     measurement_noise_std: float = 0.0
-    field_order: str = "interleaved"
+    field_order: str = REFERENCE_FIELD_ORDER
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "EnvConfig":
-        if isinstance(data, dict) and "field_order" not in data:
-            data = {**data, "field_order": LEGACY_FIELD_ORDER}  # written before the version existed
-        return super().from_dict(data)
+    LEGACY_VALUES: ClassVar[dict[str, Any]] = {"field_order": LEGACY_FIELD_ORDER}
 
     def validate(self) -> None:
         if self.field_order not in FIELD_ORDERS:
@@ -164,8 +165,8 @@ class EnvConfig(ConfigBase):
         }
 
 
-# The fruit3d step-cost rules (STEP_COST_RULES of offripp/envs/fruit3d/graph.py, repeated
-# here because config is the lowest layer and imports no env; a test keeps them equal).
+# The fruit3d step-cost rules (offripp/envs/fruit3d/graph.py charges them; defined here, the
+# lowest layer, so that the config's validation and the env share one definition).
 FRUIT3D_STEP_COSTS = ("yaw_change", "graph", "always")
 
 

@@ -59,13 +59,14 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from offripp.config import FIELD_ORDERS, LEGACY_FIELD_ORDER, TASKS, ConfigBase, ConfigError, Fruit3DConfig
+from offripp.config import (FIELD_ORDERS, LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, ConfigBase, ConfigError,
+                            Fruit3DConfig)
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import TASK_NETWORKS, CatnippNet, NetInput, observations_to_input
@@ -91,7 +92,7 @@ class PPOConfig(ConfigBase):
     max_steps: int = 256
     # Draw order of the light training instances' fields (EnvConfig.field_order); a config
     # written before the order was recorded trained on "blocked" ones and resumes on them.
-    field_order: str = "interleaved"
+    field_order: str = REFERENCE_FIELD_ORDER
     task: str = "light"  # "light" or "fruit3d"
     fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
     lr: float = 1e-4
@@ -117,11 +118,7 @@ class PPOConfig(ConfigBase):
     # A resumed run keeps its own state and does not read it again.
     init_from: str | None = None
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "PPOConfig":
-        if isinstance(data, dict) and "field_order" not in data:
-            data = {**data, "field_order": LEGACY_FIELD_ORDER}  # written before the version existed
-        return super().from_dict(data)
+    LEGACY_VALUES: ClassVar[dict[str, Any]] = {"field_order": LEGACY_FIELD_ORDER}
 
     def validate(self) -> None:
         if self.total_episodes < 1 or self.episodes_per_round < 1:

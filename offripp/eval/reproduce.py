@@ -25,13 +25,14 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from tqdm.auto import tqdm
 
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
-from offripp.config import TASKS, ConfigBase, ConfigError, EnvConfig, EvalConfig, Fruit3DConfig
+from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, ConfigBase, ConfigError, EnvConfig,
+                            EvalConfig, Fruit3DConfig)
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint, training_finished
 from offripp.parallel import blas_controller
 
@@ -62,7 +63,7 @@ class ReproduceConfig(ConfigBase):
     dataset_episodes: int = 18500
     episodes_per_shard: int = 100
     env: EnvConfig = field(default_factory=EnvConfig)
-    eval_field_order: str = "interleaved"
+    eval_field_order: str = REFERENCE_FIELD_ORDER
     offripp: OffRIPPConfig = field(default_factory=OffRIPPConfig)
     bc: BCConfig = field(default_factory=BCConfig)
     eval_episodes: int = 50
@@ -77,11 +78,7 @@ class ReproduceConfig(ConfigBase):
     task: str = "light"
     fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ReproduceConfig":
-        if isinstance(data, dict) and "eval_field_order" not in data:
-            data = {**data, "eval_field_order": "blocked"}  # written before the version existed
-        return super().from_dict(data)
+    LEGACY_VALUES: ClassVar[dict[str, Any]] = {"eval_field_order": LEGACY_FIELD_ORDER}
 
     def validate(self) -> None:
         if self.task not in TASKS:

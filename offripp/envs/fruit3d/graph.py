@@ -28,12 +28,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from offripp.config import FRUIT3D_STEP_COSTS
+
 NUM_POSITIONS = 20
 NUM_YAWS = 4
 NUM_ACTION_NODES = NUM_POSITIONS * NUM_YAWS
 SHELL = (0.1, 0.3)
 YAW_COST = 0.05
-STEP_COST_RULES = ("yaw_change", "graph", "always")
+STEP_COST_RULES = FRUIT3D_STEP_COSTS  # defined in offripp.config, which validates configs with it
 _BATCH = 64
 
 

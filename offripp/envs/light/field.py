@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from offripp.config import FIELD_ORDERS, LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER
+
 GRID_SIZE = 30
 
 
@@ -67,10 +69,7 @@ class GaussianMixtureField:
 #   then all the variances. The same distribution, different fields for the same seed.
 #
 # Anything that does not say which order made it (a manifest, instance file or config written
-# before the version existed) was made with "blocked".
-FIELD_ORDERS = ("interleaved", "blocked")
-REFERENCE_FIELD_ORDER = "interleaved"
-LEGACY_FIELD_ORDER = "blocked"
+# before the version existed) was made with "blocked". The names are defined in offripp.config.
 
 VARIANCE_RANGE = (5e-5, 2e-4)
 
