@@ -38,6 +38,7 @@ two share).
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -45,6 +46,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+
+from offripp.io import atomic_write_bytes
 
 PUBLISHED_DIR = Path(__file__).resolve().with_name("published")
 GENERALIZATION = "generalization_analysis"
@@ -248,14 +251,13 @@ PAIRED_COLUMNS = ["method", "budget", "episode", "seed", "ours", "theirs", "diff
 
 def write_paired_csv(pairs: Sequence[PairedRow], path: Path) -> None:
     """paired.csv: one row per paired instance (ours, theirs, difference = ours - theirs, won)."""
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(PAIRED_COLUMNS)
-        for p in pairs:
-            writer.writerow([p.method, p.budget, p.episode, p.seed, repr(p.ours), repr(p.theirs), repr(p.difference),
-                             p.won, p.published_runs, p.source])
-    tmp.replace(path)
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(PAIRED_COLUMNS)
+    for p in pairs:
+        writer.writerow([p.method, p.budget, p.episode, p.seed, repr(p.ours), repr(p.theirs), repr(p.difference),
+                         p.won, p.published_runs, p.source])
+    atomic_write_bytes(path, text.getvalue().encode())
 
 
 def paired_markdown(summaries: Sequence[PairedSummary], problem: str | None = None) -> list[str]:

@@ -8,11 +8,14 @@ comparison and the reproduction read them.
 from __future__ import annotations
 
 import csv
+import io
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+
+from offripp.io import atomic_write_bytes
 
 RESULT_COLUMNS = ["method", "budget", "episode", "seed", "cov_trace", "rmse", "success",
                   "planning_time_s", "steps"]
@@ -62,14 +65,13 @@ def write_results_csv(rows: list[EpisodeResult], path: Path) -> None:
     if all(getattr(row, name) is None for row in rows for name in FRUIT3D_COLUMNS):
         skip |= set(FRUIT3D_COLUMNS)
     columns = RESULT_COLUMNS + [n for n in names if n not in skip]
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as handle:
-        # "ignore": the only fields left out are the skipped fruit3d ones, None on every row.
-        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow(asdict(row))
-    tmp.replace(path)
+    text = io.StringIO(newline="")
+    # "ignore": the only fields left out are the skipped fruit3d ones, None on every row.
+    writer = csv.DictWriter(text, fieldnames=columns, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow(asdict(row))
+    atomic_write_bytes(path, text.getvalue().encode())
 
 
 def read_results_csv(path: str | Path) -> list[EpisodeResult]:
