@@ -273,11 +273,14 @@ def run_mission(link: PlannerLink, sweep: SweepConfig, robot: RobotConfig, noise
 
 
 def _frame(sim: SimulatedRobot, mean: np.ndarray, answer: dict[str, Any], side: float) -> np.ndarray:
+    # Imported here: matplotlib is only needed when a GIF is asked for.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    from offripp.envs.light.render import figure_to_array
+
     figure = Figure(figsize=(4, 4), dpi=72)
-    canvas = FigureCanvasAgg(figure)
+    FigureCanvasAgg(figure)
     axis = figure.subplots()
     size = int(round(math.sqrt(len(mean))))
     axis.imshow(mean.reshape(size, size).T, origin="lower", extent=(0, side, 0, side), cmap="viridis", vmin=0, vmax=1)
@@ -287,8 +290,7 @@ def _frame(sim: SimulatedRobot, mean: np.ndarray, answer: dict[str, Any], side: 
     axis.plot(*answer["waypoint"], "r*", ms=10)
     axis.set_title(f"Tr(P) {answer['cov_trace']:.1f}", fontsize=9)
     axis.legend(loc="upper left", fontsize=7)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    return figure_to_array(figure)
 
 
 def run_sweep(sweep: SweepConfig, robot: RobotConfig, out: str | Path, gif: bool = False,

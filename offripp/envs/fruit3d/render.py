@@ -15,6 +15,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from offripp.envs.fruit3d.world import GRID_SIZE, TREE_SIDE, VOXEL_SIZE
+from offripp.envs.light.render import figure_to_array
 
 FRAME_FIGSIZE = (6.0, 6.0)
 FRAME_DPI = 80
@@ -25,7 +26,7 @@ _HEADINGS = np.array([[0, 1, 0], [0, -1, 0], [-1, 0, 0], [1, 0, 0]], dtype=np.fl
 def render_frame(env: Any) -> np.ndarray:
     """(H, W, 3) uint8 RGB image of ``env``'s current state (480 x 480 at the defaults)."""
     fig = Figure(figsize=FRAME_FIGSIZE, dpi=FRAME_DPI)
-    canvas = FigureCanvasAgg(fig)
+    FigureCanvasAgg(fig)
     ax = fig.add_subplot(projection="3d")
     world = env.world
     centres = np.minimum(world.tree_corners + TREE_SIDE / 2, 1.0)
@@ -51,5 +52,4 @@ def render_frame(env: Any) -> np.ndarray:
     ax.set_title(f"budget left {env.remaining_budget:.2f} / {env.total_budget:.2f}, "
                  f"detected {100 * env.detection_rate:.1f} %", fontsize=10)
     ax.legend(loc="upper left", fontsize=7)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    return figure_to_array(fig)
