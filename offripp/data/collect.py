@@ -382,10 +382,10 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
         if manifest_task(manifest) != config.task:
             raise DatasetError(f"{out} holds a {manifest_task(manifest)} dataset, this collection is {config.task}; "
                                "use another --out")
-        saved_config = manifest.get("config")
         if config.task == "light":
-            saved_config = _check_field_order(out, manifest, config)
-        try:  # fields added since the manifest was written take their defaults, which keep its meaning
+            _check_field_order(out, manifest, config)
+        saved_config = manifest.get("config")
+        try:  # fields added since the manifest was written take their legacy values, which keep its meaning
             saved_config = CollectConfig.from_dict(saved_config).identity()
         except ConfigError as err:
             raise DatasetError(f"{out}/manifest.json: its collection config is unreadable: {err}") from None
@@ -431,10 +431,10 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
     return manifest
 
 
-def _check_field_order(directory: Path, manifest: dict[str, Any], config: CollectConfig) -> Any:
+def _check_field_order(directory: Path, manifest: dict[str, Any], config: CollectConfig) -> None:
     """Refuse to resume a light dataset whose instances were drawn in another field order
-    than ``config``'s (one dataset, one version); returns the manifest's config with the
-    order filled in (a manifest written before the version existed holds "blocked" ones)."""
+    than ``config``'s (one dataset, one version), with a message naming the flag; a manifest
+    written before the version existed holds "blocked" ones (EnvConfig's legacy value)."""
     saved_order = manifest_field_order(manifest)
     wanted = config.env.field_order
     if saved_order != wanted:
@@ -444,10 +444,6 @@ def _check_field_order(directory: Path, manifest: dict[str, Any], config: Collec
             f"this collection draws them in the {wanted!r} order; resuming would mix two versions of the "
             f"instances in one dataset. Resume it with --field-order {saved_order} (or env.field_order in the "
             "config), or collect into another --out")
-    saved = manifest.get("config")
-    if isinstance(saved, dict) and isinstance(saved.get("env"), dict) and "field_order" not in saved["env"]:
-        saved = {**saved, "env": {**saved["env"], "field_order": saved_order}}
-    return saved
 
 
 def _check_behaviour_weights(directory: Path, manifest: dict[str, Any], weights: dict[str, str]) -> None:
