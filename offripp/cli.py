@@ -435,7 +435,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, help="config JSON file of the algorithm (PPOConfig, OffRIPPConfig, BCConfig)")
     p.add_argument("--episodes", type=int, help="total training episodes (ppo)")
     p.add_argument("--epochs", type=float, help="passes over the dataset (offline algorithms; default 1)")
-    p.add_argument("--tau", type=float, help="OffRIPP threshold in (0, 1)")
+    p.add_argument("--threshold", "--tau", dest="threshold", type=float,
+                   help="OffRIPP threshold tau of Eq. 5, in (0, 1) (--tau: its former name)")
     p.add_argument("--threshold-rule", choices=["absolute", "relative"], help="OffRIPP threshold rule")
     p.add_argument("--seed", type=int, help="training seed")
     p.add_argument("--threads", type=int, help="torch threads (1 is fastest on a shared machine)")
@@ -498,7 +499,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     elif args.config is None:  # a preset trains on the dataset's task; a config file must name it (checked)
         common["task"] = dataset.task
     if args.algo == "offripp":
-        common.update({name: value for name, value in (("epochs", args.epochs), ("tau", args.tau),
+        common.update({name: value for name, value in (("epochs", args.epochs), ("threshold", args.threshold),
                                                        ("threshold_rule", args.threshold_rule)) if value is not None})
     elif args.algo == "bc" and args.epochs is not None:
         common["epochs"] = args.epochs

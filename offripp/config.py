@@ -39,6 +39,11 @@ class ConfigBase:
     # field existed, where that differs from a new config's default (e.g. the field order:
     # new configs draw the reference's, old files were made with the legacy one).
     LEGACY_VALUES: ClassVar[dict[str, Any]] = {}
+    # Keys renamed since files were saved, old name -> new name: a saved file may use the
+    # old one (not both), so existing runs and shipped models keep loading.
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {}
+    # Class names this config was saved under before a rename (the "kind" of old files).
+    FORMER_NAMES: ClassVar[tuple[str, ...]] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -51,9 +56,9 @@ class ConfigBase:
     def from_dict(cls: type[T], data: dict[str, Any]) -> T:
         if not isinstance(data, dict):
             raise ConfigError(f"{cls.__name__}: expected a JSON object")
-        data = {**cls.LEGACY_VALUES, **data}
+        data = {**cls.LEGACY_VALUES, **cls.current_keys(data)}
         kind = data.pop("kind", cls.__name__)
-        if kind != cls.__name__:
+        if kind != cls.__name__ and kind not in cls.FORMER_NAMES:
             raise ConfigError(f"expected a {cls.__name__} config, the file holds a {kind}")
         hints = typing.get_type_hints(cls)
         names = {f.name for f in dataclasses.fields(cls)}
@@ -65,6 +70,17 @@ class ConfigBase:
         config = cls(**values)
         config.validate()
         return config
+
+    @classmethod
+    def current_keys(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """``data`` (a saved config's dict) with renamed keys under their current names."""
+        out = dict(data)
+        for old, new in cls.RENAMED_KEYS.items():
+            if old in out:
+                if new in out:
+                    raise ConfigError(f"{cls.__name__}: give {new!r} or its former name {old!r}, not both")
+                out[new] = out.pop(old)
+        return out
 
     @classmethod
     def load(cls: type[T], path: str | Path) -> T:

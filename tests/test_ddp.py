@@ -17,7 +17,8 @@ import pytest
 import torch
 import torch.distributed as dist
 
-from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
+from offripp.algos.offripp import OffRIPPConfig, offripp_losses
+from offripp.nets.offripp import OffRIPPNet
 from offripp.algos.trainer import rank_share, rank_shares
 from offripp.data.sequences import episode_groups
 from offripp.data.reader import OfflineDataset

@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from _helpers import require_module
-from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, allowed_slots
+from offripp.algos.offripp import OffRIPPConfig
+from offripp.nets.offripp import OffRIPPNet, allowed_slots
 from offripp.cli import main
 from offripp.deploy.export import check_export, export_onnx
 from offripp.deploy.onnx_runtime import OnnxPlanner, bcq_allowed
@@ -42,7 +43,7 @@ def offripp_run(folder: Path, tau: float = 0.3, rule: str = "relative") -> Path:
     with torch.no_grad():
         for parameter in net.q.parameters():
             parameter.mul_(5.0)  # spread Q so that the rule, not a tie, picks the slot
-    config = OffRIPPConfig(tau=tau, threshold_rule=rule)
+    config = OffRIPPConfig(threshold=tau, threshold_rule=rule)
     save_checkpoint({"architecture": net.architecture, "model": net.state_dict(), "algo": "offripp",
                      "config": config.to_dict(), "steps": 1, "transitions": 1, "wall_s": 0.0, "dataset": {},
                      "complete": True}, folder / "model.pt")
@@ -63,7 +64,7 @@ def test_exported_offripp_run_has_q_and_behaviour_heads_and_the_same_decisions(t
     run = offripp_run(tmp_path / "run", tau=tau, rule=rule)
     model = export_onnx(run, tmp_path / "offripp.onnx")
     planner = OnnxPlanner(model)
-    assert planner.kind == "offripp" and planner.rule == rule and planner.tau == tau
+    assert planner.kind == "offripp" and planner.rule == rule and planner.threshold == tau
     assert [o.name for o in planner.session.get_outputs()] == ["log_probs", "q", "hidden_out", "cell_out"]
     stats = check_export(run, model, episodes=1, budget=6.0, num_nodes=120)
     assert stats["decisions"] > 5 and stats["different_actions"] == 0

@@ -15,8 +15,9 @@ import pytest
 import torch
 
 import offripp.algos.offripp as offripp_module
-from offripp.algos.offripp import (LOG_COLUMNS, OffRIPPConfig, OffRIPPNet, OffRIPPPlanner, allowed_slots,
-                                   constrained_argmax, offripp_losses, td_targets, train_offripp)
+from offripp.algos.offripp import LOG_COLUMNS, OffRIPPConfig, offripp_losses, td_targets, train_offripp
+from offripp.nets.offripp import OffRIPPNet, allowed_slots, constrained_argmax
+from offripp.planners.offripp import OffRIPPPlanner
 from offripp.algos.trainer import ResumeError
 from offripp.cli import main
 from offripp.data.format import DatasetError
@@ -52,7 +53,7 @@ def test_absolute_rule_keeps_slots_above_tau_and_never_masked_ones():
              [0.05, 0.45, 0.35, 0.10, 0.05]]
     mask = torch.tensor([[False, True, True, True, True],
                          [True, True, True, True, False]])
-    allowed = allowed_slots(_log(probs), mask, tau=0.12, rule="absolute")
+    allowed = allowed_slots(_log(probs), mask, threshold=0.12, rule="absolute")
     assert allowed.tolist() == [[False, True, True, False, False],
                                 [False, True, True, False, False]]
 
@@ -62,10 +63,10 @@ def test_relative_rule_compares_with_the_most_likely_feasible_slot():
              [0.60, 0.20, 0.10, 0.07, 0.03]]  # slot 0 masked: the max is 0.20, ratios 1, .5, .35, .15
     mask = torch.tensor([[True, True, True, True, False],
                          [False, True, True, True, True]])
-    allowed = allowed_slots(_log(probs), mask, tau=0.3, rule="relative")
+    allowed = allowed_slots(_log(probs), mask, threshold=0.3, rule="relative")
     assert allowed.tolist() == [[True, True, True, False, False],
                                 [False, True, True, True, False]]
-    allowed = allowed_slots(_log(probs), mask, tau=0.4, rule="relative")
+    allowed = allowed_slots(_log(probs), mask, threshold=0.4, rule="relative")
     assert allowed.tolist() == [[True, True, False, False, False],
                                 [False, True, True, False, False]]
     # a masked slot is never allowed, whatever its probability and tau
@@ -78,12 +79,12 @@ def test_fallback_is_the_most_likely_feasible_slot_when_nothing_passes():
     flat = [[0.2] * 5, [0.1, 0.1, 0.3, 0.3, 0.2]]
     mask = torch.tensor([[False, True, True, True, True],
                          [True, True, False, True, True]])
-    allowed = allowed_slots(_log(flat), mask, tau=0.9, rule="absolute")
+    allowed = allowed_slots(_log(flat), mask, threshold=0.9, rule="absolute")
     # exactly one slot per row: the arg-max of pi_beta among the feasible slots
     assert allowed.tolist() == [[False, True, False, False, False],
                                 [False, False, False, True, False]]
     # relative: the arg-max always passes (ratio 1 > tau), so there is no fallback needed
-    relative = allowed_slots(_log(flat), mask, tau=0.9, rule="relative")
+    relative = allowed_slots(_log(flat), mask, threshold=0.9, rule="relative")
     assert relative.tolist() == [[False, True, True, True, True],
                                  [False, False, False, True, False]]
 
@@ -184,7 +185,7 @@ def _reference_losses(net, target, config, episodes, terminated):
             else:
                 mask = [bool(m) for m in episode.observations[t + 1]["action_mask"]]
                 probs = [float(p) for p in log_betas[t + 1].detach().exp()]
-                allowed = _reference_allowed(probs, mask, config.tau, config.threshold_rule)
+                allowed = _reference_allowed(probs, mask, config.threshold, config.threshold_rule)
                 values = [float(target_qs[t + 1][j]) for j in range(len(mask)) if allowed[j]]
                 if config.target_action == "online":
                     online = {j: float(qs[t + 1][j]) for j in range(len(mask)) if allowed[j]}
@@ -229,7 +230,7 @@ def test_losses_match_a_step_by_step_reference(episodes, rule, tau, gamma, td_lo
     terminated = [True, False, True]
     batch = make_sequence_batch(chosen)
     assert batch.terminated.tolist() == terminated
-    config = OffRIPPConfig(tau=tau, threshold_rule=rule, gamma=gamma, td_loss=td_loss, target_action=target_action)
+    config = OffRIPPConfig(threshold=tau, threshold_rule=rule, gamma=gamma, td_loss=td_loss, target_action=target_action)
     net, target = _nets()
     losses = offripp_losses(net, target, config, batch, policy_learning=True)
     nll, td = (value.item() for value in _reference_losses(net, target, config, chosen, terminated))
@@ -310,7 +311,7 @@ def test_planner_never_returns_a_masked_slot(episodes, tmp_path):
     run = tmp_path / "run"
     train_offripp(config, lambda epoch: episodes, run, sum(len(e.actions) for e in episodes), progress=False)
     for tau, rule in ((None, None), (0.9, "absolute"), (0.01, "absolute"), (0.01, "relative"), (0.99, "relative")):
-        planner = OffRIPPPlanner(run, tau=tau, threshold_rule=rule)
+        planner = OffRIPPPlanner(run, threshold=tau, threshold_rule=rule)
         real_heads = planner.net.heads
 
         def adversarial(decision, slots, mask, detach_q=False):

@@ -116,7 +116,7 @@ def test_reproduce_config_nests_the_training_configs(tmp_path):
     loaded = ReproduceConfig.load(path)
     assert loaded == quick.replace(seed=7, threads=1)
     assert loaded.offripp_config().seed == 7 and loaded.bc_config().threads == 1
-    assert loaded.offripp_config(tau=0.6).tau == 0.6
+    assert loaded.offripp_config(threshold=0.6).threshold == 0.6
 
 
 def test_each_run_saves_the_training_config_it_used(table):

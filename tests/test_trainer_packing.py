@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from offripp.algos.bc import bc_loss
-from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
+from offripp.algos.offripp import OffRIPPConfig, offripp_losses
+from offripp.nets.offripp import OffRIPPNet
 from offripp.algos.ppo_offline import batch_as_rollout
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences, make_sequence_batch

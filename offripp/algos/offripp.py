@@ -1,9 +1,11 @@
 """OffRIPP: batch-constrained Q-learning on the CAtNIPP network (paper Sec. III-B).
 
-Reads top to bottom: config, network (shared trunk + behaviour pointer head + Q head), the
-threshold rule, the TD target, the losses, the update (:class:`OffRIPP`: what the shared fit
-loop of :mod:`offripp.algos.trainer` runs, with checkpoints, resume, logging and DDP), and
-the planner that deploys the result.
+Reads top to bottom: config, the TD target, the losses, the update (:class:`OffRIPP`: what
+the shared fit loop of :mod:`offripp.algos.trainer` runs, with checkpoints, resume, logging
+and DDP). The network (shared trunk + behaviour pointer head + Q head) and the threshold
+rule of Eq. 5 (:func:`~offripp.nets.offripp.allowed_slots`, ``constrained_argmax``) are in
+:mod:`offripp.nets.offripp`, because the planner that deploys the result
+(:class:`offripp.planners.offripp.OffRIPPPlanner`) and the ONNX export act with them too.
 
 * Behaviour policy approximator pi_beta(a|s): the CAtNIPP pointer head on the shared trunk,
   trained by negative log-likelihood on the dataset's actions (masked slots excluded), and
@@ -14,7 +16,9 @@ the planner that deploys the result.
 * Policy (Eq. 5): pi(s) = argmax over {a : allowed(a, s)} of Q(s, a), where with
   ``threshold_rule="absolute"`` (the paper's Eq. 5 as written) allowed means
   pi_beta(a|s) > tau, and with ``"relative"`` (discrete BCQ of Fujimoto et al.)
-  pi_beta(a|s) / max_a' pi_beta(a'|s) > tau. Under both rules tau -> 0 admits every slot the
+  pi_beta(a|s) / max_a' pi_beta(a'|s) > tau, where tau is ``OffRIPPConfig.threshold`` (the
+  paper's symbol; the field was called ``tau`` before, and saved configs with that key still
+  load). Under both rules tau -> 0 admits every slot the
   behaviour model gives any mass (greedy Q-learning) and tau -> 1 admits only the
   behaviour's most likely slot (imitation): the reverse of what the paper's prose says.
   Masked slots are never allowed; if no slot passes, the arg-max of pi_beta is taken.
@@ -26,8 +30,8 @@ the planner that deploys the result.
 * LSTM state: computed by our own network over each episode from its start
   (``CatnippTrunk.forward_sequence``), never taken from the behaviour policy; training
   batches are whole episodes.
-* Tasks: ``OffRIPPConfig.task`` "light" trains :class:`OffRIPPNet` on the light trunk,
-  "fruit3d" :class:`OffRIPP3DNet` on the fruit3d trunk (6 node features, no destination,
+* Tasks: ``OffRIPPConfig.task`` "light" trains ``OffRIPPNet`` on the light trunk,
+  "fruit3d" ``OffRIPP3DNet`` on the fruit3d trunk (6 node features, no destination,
   no positional encoding, 80 slots); the loss, the rule and the loop are the same.
 * Data-parallel training: launched by ``torchrun`` (``WORLD_SIZE`` > 1), every process
   takes a disjoint share of each batch's episodes and DistributedDataParallel averages the
@@ -45,7 +49,6 @@ from __future__ import annotations
 
 import copy
 import math
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -57,8 +60,7 @@ from torch import nn
 from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import TASKS, ConfigBase, ConfigError
 from offripp.data.sequences import SequenceBatch
-from offripp.nets import TASK_NETWORKS, CatnippTrunk, NetInput, PointerHead, QHead, observations_to_input
-from offripp.nets.checkpoint import CheckpointError, load_checkpoint, load_model_state, training_finished
+from offripp.nets.offripp import OFFRIPP_NETWORKS, OffRIPPNet, allowed_slots, constrained_argmax
 
 
 # ----------------------------------------------------------------------------- config
@@ -67,13 +69,15 @@ class OffRIPPConfig(ConfigBase):
     """OffRIPP training (defaults: the paper's Adam, ~256-transition batches, target update
     every 100 steps, one epoch)."""
 
+    RENAMED_KEYS = {"tau": "threshold"}
+
     epochs: float = 1.0
     batch_transitions: int = 256  # episodes are added to a batch until it holds this many
     lr: float = 1e-4
     pretrain_fraction: float = 0.1  # share of the training transitions spent on pi_beta alone
     pretrain_steps: int | None = None  # exact number of pre-training steps (overrides the fraction)
     target_update_every: int = 100
-    tau: float = 0.3
+    threshold: float = 0.3  # tau of Eq. 5, the BCQ threshold (saved configs before the rename: "tau")
     threshold_rule: str = "relative"  # "absolute" (Eq. 5 as written) or "relative" (discrete BCQ)
     gamma: float = 1.0
     td_loss: str = "huber"  # "huber" or "mse"
@@ -95,8 +99,8 @@ class OffRIPPConfig(ConfigBase):
             raise ConfigError(f"OffRIPPConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"OffRIPPConfig.device must be 'cpu' or 'cuda', got {self.device!r}")
-        if not 0.0 < self.tau < 1.0:
-            raise ConfigError(f"OffRIPPConfig.tau must lie in (0, 1), got {self.tau}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ConfigError(f"OffRIPPConfig.threshold must lie in (0, 1), got {self.threshold}")
         if self.threshold_rule not in ("absolute", "relative"):
             raise ConfigError("OffRIPPConfig.threshold_rule must be 'absolute' or 'relative'")
         if self.target_action not in ("target", "online"):
@@ -122,7 +126,7 @@ OFFRIPP_PRESETS: dict[str, OffRIPPConfig] = {
     # seeds, greedy data 32 / 19 / 15 against 40 / 24 / 33, medium 30 / 14 / 9 against
     # 32 / 15 / 10, expert 25 / 12 / 7.4 against 24 / 11 / 7.0 (README, "tau sweep").
     "quick": OffRIPPConfig(epochs=3.0, batch_transitions=64, lr=3e-4, target_update_every=20,
-                           td_through_trunk=False, tau=0.05, threshold_rule="absolute"),
+                           td_through_trunk=False, threshold=0.05, threshold_rule="absolute"),
 }
 
 
@@ -132,78 +136,7 @@ def offripp_preset(name: str) -> OffRIPPConfig:
     return OffRIPPConfig.from_dict(OFFRIPP_PRESETS[name].to_dict())
 
 
-# ----------------------------------------------------------------------------- network
-class OffRIPPNet(nn.Module):
-    """Shared CAtNIPP trunk + behaviour pointer head (pi_beta) + Q head (the light task;
-    :class:`OffRIPP3DNet` is the fruit3d variant)."""
-
-    architecture = "offripp-v1"
-    task = "light"
-
-    def __init__(self, dim: int = 128) -> None:
-        super().__init__()
-        # The trunk of the task's CAtNIPP network (light: the defaults, so the parameters and
-        # their seeded initial values are those of every earlier OffRIPP checkpoint).
-        network = TASK_NETWORKS[self.task]
-        self.trunk = CatnippTrunk(dim, node_dim=network.node_dim, destination=network.destination,
-                                  pos_encoding=network.uses_pos_encoding)
-        self.behaviour = PointerHead(dim)
-        self.q = QHead(dim)
-
-    def heads(self, decision: torch.Tensor, slots: torch.Tensor, mask: torch.Tensor,
-              detach_q: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """(log pi_beta (N, k), Q (N, k)); masked slots of Q are -inf."""
-        log_beta = self.behaviour(decision, slots, mask)
-        if detach_q:
-            decision, slots = decision.detach(), slots.detach()
-        return log_beta, self.q_values(decision, slots, mask)
-
-    def q_values(self, decision: torch.Tensor, slots: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Q (N, k); masked slots are -inf."""
-        return self.q(decision, slots).masked_fill(~mask, float("-inf"))
-
-    def forward(self, x: NetInput):
-        out = self.trunk(x)
-        log_beta, q = self.heads(out.decision, out.slots, x.action_mask)
-        return log_beta, q, out
-
-    def initial_state(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
-        zeros = torch.zeros(batch, self.trunk.dim)
-        return zeros, zeros.clone()
-
-
-class OffRIPP3DNet(OffRIPPNet):
-    """OffRIPP on the fruit3d trunk (that of :class:`~offripp.nets.Catnipp3DNet`)."""
-
-    architecture = "offripp3d-v1"
-    task = "fruit3d"
-
-
-# One OffRIPP network class per task and per checkpoint architecture name.
-OFFRIPP_NETWORKS: dict[str, type[OffRIPPNet]] = {net.task: net for net in (OffRIPPNet, OffRIPP3DNet)}
-OFFRIPP_ARCHITECTURES: dict[str, type[OffRIPPNet]] = {net.architecture: net for net in (OffRIPPNet, OffRIPP3DNet)}
-
-
-# ----------------------------------------------------------------------------- the rule
-def allowed_slots(log_beta: torch.Tensor, mask: torch.Tensor, tau: float, rule: str) -> torch.Tensor:
-    """Slots the policy may pick: feasible and supported by pi_beta (Eq. 5); if none passes
-    the threshold, the arg-max of pi_beta alone (fallback)."""
-    beta = log_beta.exp() * mask
-    if rule == "absolute":
-        allowed = beta > tau
-    else:
-        allowed = beta > tau * beta.max(dim=-1, keepdim=True).values
-    allowed &= mask
-    fallback = F.one_hot(beta.argmax(dim=-1), beta.shape[-1]).bool() & mask
-    none = ~allowed.any(dim=-1, keepdim=True)
-    return torch.where(none, fallback, allowed)
-
-
-def constrained_argmax(q: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
-    """argmax_a Q(s, a) over allowed slots (Eq. 5)."""
-    return q.masked_fill(~allowed, float("-inf")).argmax(dim=-1)
-
-
+# ----------------------------------------------------------------------------- TD target
 def td_targets(rewards: torch.Tensor, next_q_target: torch.Tensor, next_allowed: torch.Tensor,
                last_step: torch.Tensor, terminated: torch.Tensor, gamma: float,
                next_q_online: torch.Tensor | None = None) -> torch.Tensor:
@@ -252,7 +185,7 @@ def offripp_losses(net: OffRIPPNet, target: OffRIPPNet, config: OffRIPPConfig, b
         target_out = target.trunk.forward_sequence(x, steps, batch.encoded_rows, batch.encoded_index)
         # Only the target's Q is used (the constraint at s' is the online pi_beta's).
         q_target = target.q_values(target_out.decision, target_out.slots, x.action_mask)
-        allowed = allowed_slots(log_beta.detach(), x.action_mask, config.tau, config.threshold_rule)
+        allowed = allowed_slots(log_beta.detach(), x.action_mask, config.threshold, config.threshold_rule)
         # s_{t+1} of row (b, t) is row (b, t + 1); the padding repeats s_T, so the shift is safe.
         next_index = torch.arange(len(valid), device=valid.device).view(-1, steps)
         next_index = torch.cat([next_index[:, 1:], next_index[:, -1:]], dim=1).reshape(-1)
@@ -355,45 +288,3 @@ def train_offripp(config: OffRIPPConfig, episodes_per_epoch: EpisodeSource, run_
     ``progress`` is the progress bar (``options.progress`` when ``options`` is given)."""
     options = options or FitOptions(progress=progress)
     return fit(OffRIPP(config), episodes_per_epoch, run_dir, num_transitions, config.epochs, metadata, options)
-
-
-# ----------------------------------------------------------------------------- deploy
-class OffRIPPPlanner:
-    """Acts by Eq. 5 with a trained OffRIPP network: argmax of Q over pi_beta-supported slots.
-
-    The checkpoint's architecture says its task (light or fruit3d); given ``task``, a
-    network of the other task is refused (CheckpointError naming the file)."""
-
-    def __init__(self, path: str | Path, tau: float | None = None, threshold_rule: str | None = None,
-                 task: str | None = None) -> None:
-        path = Path(path)
-        if path.is_dir():
-            path = path / "model.pt"
-        payload = load_checkpoint(path, tuple(OFFRIPP_ARCHITECTURES))
-        network = OFFRIPP_ARCHITECTURES[payload["architecture"]]
-        if task is not None and network.task != task:
-            raise CheckpointError(f"{path}: holds a {network.task} OffRIPP network ({network.architecture}), "
-                                  f"which cannot play the {task} task")
-        if not training_finished(payload):
-            warnings.warn(f"{path} is the epoch checkpoint of an unfinished training ({payload.get('transitions')} "
-                          "transitions seen); it is not the trained model", UserWarning, stacklevel=2)
-        self.net = network()
-        # Read by the light evaluation to build its env with or without the encoding.
-        self.uses_pos_encoding = TASK_NETWORKS[network.task].uses_pos_encoding
-        load_model_state(self.net, payload, path)
-        self.net.eval()
-        trained = payload.get("config", {})
-        self.tau = float(tau if tau is not None else trained.get("tau", 0.3))
-        self.rule = threshold_rule or trained.get("threshold_rule", "relative")
-        self.name = f"offripp:{path}"
-
-    def reset(self, obs: dict[str, Any], env: Any = None) -> None:
-        self.hidden, self.cell = self.net.initial_state(1)
-
-    @torch.no_grad()
-    def act(self, obs: dict[str, Any]) -> int:
-        x = observations_to_input([obs], self.hidden, self.cell)
-        log_beta, q, out = self.net(x)
-        self.hidden, self.cell = out.hidden, out.cell
-        allowed = allowed_slots(log_beta, x.action_mask, self.tau, self.rule)
-        return int(constrained_argmax(q, allowed)[0])

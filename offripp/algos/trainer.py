@@ -496,6 +496,7 @@ def differing_fields(saved: dict[str, Any], config: ConfigBase) -> list[str]:
     that only change speed (a saved config lacking a newer field counts its default)."""
     current = config.to_dict()
     defaults = type(config)().to_dict()
+    saved = type(config).current_keys(saved)
     return sorted(name for name, value in current.items()
                   if name not in SPEED_ONLY_FIELDS and _plain(saved.get(name, defaults[name])) != _plain(value))
 

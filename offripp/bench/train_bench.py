@@ -34,7 +34,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 from offripp.algos.bc import bc_loss
-from offripp.algos.offripp import OffRIPPConfig, OffRIPPNet, offripp_losses
+from offripp.algos.offripp import OffRIPPConfig, offripp_losses
+from offripp.nets.offripp import OffRIPPNet
 from offripp.bench.timing import best_seconds, clock_function
 from offripp.config import EnvConfig
 from offripp.data.collect import CollectConfig, collect

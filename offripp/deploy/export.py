@@ -14,7 +14,7 @@ pi_beta) and ``q`` (B, k; -inf at masked slots). Both end with ``hidden_out`` an
 
 Metadata (``metadata_props``): ``offripp_kind`` ("policy" or "offripp"), ``architecture``,
 ``source`` and ``source_sha256`` of the checkpoint, and for OffRIPP the deployed rule's
-``tau`` and ``threshold_rule``. :class:`~offripp.deploy.onnx_runtime.OnnxPlanner` reads them.
+``threshold`` and ``threshold_rule``. :class:`~offripp.deploy.onnx_runtime.OnnxPlanner` reads them.
 """
 
 from __future__ import annotations
@@ -28,14 +28,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from offripp.algos.offripp import OFFRIPP_ARCHITECTURES, OffRIPPPlanner, allowed_slots, constrained_argmax
 from offripp.data.format import sha256_file
 from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
 from offripp.nets import ARCHITECTURES, MultiHeadAttention, NetInput, observations_to_input
 from offripp.nets.catnipp import ADAPTIVE_THRESHOLD
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint
+from offripp.nets.offripp import OFFRIPP_ARCHITECTURES, allowed_slots, constrained_argmax
 from offripp.planners.catnipp import load_catnipp
+from offripp.planners.offripp import OffRIPPPlanner
 
 INPUT_NAMES = ["node_features", "pos_encoding", "budget_feature", "current", "neighbor_slots", "action_mask",
                "hidden", "cell"]
@@ -158,7 +159,7 @@ def load_for_export(path: str | Path) -> tuple[nn.Module, str, dict[str, str]]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # an unfinished run still exports; the planner warned at training
             planner = OffRIPPPlanner(file, task="light")
-        metadata.update(tau=repr(planner.tau), threshold_rule=planner.rule)
+        metadata.update(threshold=repr(planner.threshold), threshold_rule=planner.rule)
         return planner.net, "offripp", metadata
     return load_catnipp(file, task="light"), "policy", metadata
 
@@ -230,7 +231,7 @@ def check_export(path: str | Path, onnx_path: str | Path, episodes: int = 1, bud
                 log_probs, second, out = net(x)
             hidden, cell = out.hidden, out.cell
             if kind == "offripp":
-                action = int(constrained_argmax(second, allowed_slots(log_probs, x.action_mask, onnx_planner.tau,
+                action = int(constrained_argmax(second, allowed_slots(log_probs, x.action_mask, onnx_planner.threshold,
                                                                        onnx_planner.rule))[0])
             else:
                 action = int(torch.argmax(log_probs[0]))

@@ -4,7 +4,7 @@ and onnxruntime only, no torch (``pip install 'offripp[deploy]'``).
 The decision rule is that of the planner the network came from: a policy network
 (``catnipp:`` / ``bc:``) takes the arg-max slot (``mode="greedy"``) or samples from its
 own seeded generator (``mode="sample"``); an OffRIPP network applies the BCQ rule (Eq. 5)
-with the ``tau`` and ``threshold_rule`` stored in the model, exactly as
+with the ``threshold`` and ``threshold_rule`` stored in the model, exactly as
 :func:`offripp.algos.offripp.allowed_slots` and ``constrained_argmax`` do (tested equal).
 Ties go to the first slot, as ``torch.argmax``.
 """
@@ -19,13 +19,13 @@ import numpy as np
 MODES = ("greedy", "sample")
 
 
-def bcq_allowed(log_beta: np.ndarray, mask: np.ndarray, tau: float, rule: str) -> np.ndarray:
+def bcq_allowed(log_beta: np.ndarray, mask: np.ndarray, threshold: float, rule: str) -> np.ndarray:
     """(B, k) bool: feasible slots supported by pi_beta (Eq. 5), else pi_beta's arg-max."""
     beta = np.exp(log_beta) * mask
     if rule == "absolute":
-        allowed = beta > np.float32(tau)
+        allowed = beta > np.float32(threshold)
     else:
-        allowed = beta > np.float32(tau) * beta.max(axis=-1, keepdims=True)
+        allowed = beta > np.float32(threshold) * beta.max(axis=-1, keepdims=True)
     allowed &= mask
     fallback = np.zeros_like(allowed)
     fallback[np.arange(len(beta)), beta.argmax(axis=-1)] = True
@@ -65,7 +65,8 @@ class OnnxPlanner:
             raise ValueError(f"{self.path}: not an offripp export (no offripp_kind metadata); "
                              "write it with `offripp export`")
         self.metadata = dict(meta)
-        self.tau = float(meta.get("tau", "0.3"))
+        # Models exported before the rename store the threshold as "tau".
+        self.threshold = float(meta.get("threshold", meta.get("tau", "0.3")))
         self.rule = meta.get("threshold_rule", "relative")
         self.mode = mode
         self.seed = int(seed)
@@ -100,7 +101,7 @@ class OnnxPlanner:
         self.last = out
         log_probs = out["log_probs"]
         if self.kind == "offripp":
-            allowed = bcq_allowed(log_probs, (np.asarray(obs["action_mask"]) > 0)[None], self.tau, self.rule)
+            allowed = bcq_allowed(log_probs, (np.asarray(obs["action_mask"]) > 0)[None], self.threshold, self.rule)
             return int(np.argmax(np.where(allowed, out["q"], -np.inf)[0]))
         if self.mode == "greedy":
             return int(np.argmax(log_probs[0]))

@@ -610,7 +610,7 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
     trainings = []
     for rule in rules:
         for tau in taus:
-            variant = config.replace(offripp=config.offripp.replace(tau=tau, threshold_rule=rule))
+            variant = config.replace(offripp=config.offripp.replace(threshold=tau, threshold_rule=rule))
             for seed in seeds:
                 run = out / config.run_name(f"{rule}_tau{tau:g}", seed)
                 trainings.append(("offripp", dataset_dir, run, variant.replace(seed=seed)))

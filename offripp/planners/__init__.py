@@ -7,7 +7,8 @@ Method specs (used by ``offripp evaluate --methods`` and later ``collect --behav
 * ``raor`` or ``raor:iterations=200,horizon=...`` - randomised anytime orienteering with
   keyword overrides;
 * ``catnipp:PATH`` or ``catnipp:path=PATH,mode=sample`` - a trained CAtNIPP checkpoint;
-* ``offripp:RUN`` (or ``offripp:path=RUN,tau=0.2``) and ``bc:RUN`` - offline-trained runs;
+* ``offripp:RUN`` (or ``offripp:path=RUN,threshold=0.2``; ``tau=`` is its former name) and
+  ``bc:RUN`` - offline-trained runs;
 * ``package.module:ClassName`` - any importable class implementing :class:`Planner`.
 
 Register more with :func:`register_planner`. Each registered planner names the evaluation
@@ -178,11 +179,12 @@ def _catnipp(path: str, mode: str = "greedy", seed: int = 0, threads: int | None
 register_planner("catnipp", _catnipp, tasks=TASKS)
 
 
-def _offripp(path: str, tau: float | None = None, threshold_rule: str | None = None,
-             task: str | None = None) -> Planner:
-    from offripp.algos.offripp import OffRIPPPlanner
+def _offripp(path: str, threshold: float | None = None, threshold_rule: str | None = None,
+             task: str | None = None, tau: float | None = None) -> Planner:
+    # Imported lazily, as catnipp: torch is only needed when a learned planner is used.
+    from offripp.planners.offripp import OffRIPPPlanner
 
-    return OffRIPPPlanner(path, tau=tau, threshold_rule=threshold_rule, task=task)
+    return OffRIPPPlanner(path, threshold=threshold, threshold_rule=threshold_rule, task=task, tau=tau)
 
 
 def _bc(path: str, mode: str = "greedy", seed: int = 0, task: str | None = None) -> Planner:
