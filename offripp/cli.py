@@ -308,7 +308,8 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    from offripp.data.collect import CollectConfig, collect, collect_preset
+    from offripp.config import CollectConfig, collect_preset
+    from offripp.collect import collect
 
     if args.config:
         config = CollectConfig.load(args.config)

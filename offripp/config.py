@@ -302,3 +302,79 @@ def eval_preset(name: str, task: str = "light") -> EvalConfig:
     if task == config.task:
         return config
     return config.replace(task=task, methods=list(PRESET_METHODS[task]))
+
+
+# ----------------------------------------------------------------------------- collection
+@dataclass
+class CollectConfig(ConfigBase):
+    """What to collect. ``workers`` does not change the data, everything else does.
+
+    ``task`` "light" plays ``LightIntensityEnv`` configured by ``env``; "fruit3d" plays
+    ``Fruit3DEnv`` configured by ``fruit3d``. The other task's section is unused (and left
+    out of :meth:`identity`). Files written before ``task`` existed load as light configs.
+    """
+
+    behaviour: str = "greedy"
+    episodes: int = 18500
+    seed: int = 0
+    env: EnvConfig = field(default_factory=EnvConfig)
+    episodes_per_shard: int = 100
+    workers: int = 0  # 0 = one per core
+    task: str = "light"
+    fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
+
+    def validate(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"CollectConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        if self.episodes < 1 or self.episodes_per_shard < 1:
+            raise ConfigError("CollectConfig.episodes and episodes_per_shard must be >= 1")
+        if self.workers < 0:
+            raise ConfigError("CollectConfig.workers must be >= 0")
+        self.env.validate()
+        self.fruit3d.validate()
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that determine the data (compared on resume, stored in the manifest).
+        A light identity is exactly what it was before fruit3d existed (no ``task``, no
+        ``fruit3d``), so light datasets resume and compare as before; a fruit3d one has
+        ``task`` and ``fruit3d`` and no ``env``."""
+        data = self.to_dict()
+        data.pop("workers")
+        if self.task == "light":
+            data.pop("task")
+            data.pop("fruit3d")
+        else:
+            data.pop("env")
+        return data
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.episodes // self.episodes_per_shard)
+
+
+COLLECT_PRESETS: dict[str, CollectConfig] = {
+    # Embedded default: a few hundred episodes, minutes on 2 cores.
+    "quick": CollectConfig(episodes=300, episodes_per_shard=50),
+    # The paper's datasets: 18,500 episodes, 400 nodes, k = 20, budgets 6-8.
+    "paper": CollectConfig(episodes=18500),
+}
+
+FRUIT3D_COLLECT_PRESETS: dict[str, CollectConfig] = {
+    # 100 episodes on a 15^3 x 4 lattice at the training budgets 7-9: seconds per shard on
+    # one core (~2 ms per step, against ~20-30 ms at lattice 50).
+    "quick": CollectConfig(task="fruit3d", episodes=100, episodes_per_shard=25,
+                           fruit3d=Fruit3DConfig(lattice_size=15)),
+    # The paper's fruit3d datasets: 18,500 trajectories each (Sec. IV-A), the reference's
+    # lattice 50 and training budgets 7-9 (the Fruit3DConfig defaults).
+    "paper": CollectConfig(task="fruit3d", episodes=18500),
+}
+
+
+def collect_preset(name: str, task: str = "light") -> CollectConfig:
+    """A fresh copy of the named collection preset ("quick" or "paper") of ``task``."""
+    if task not in TASKS:
+        raise ConfigError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    presets = COLLECT_PRESETS if task == "light" else FRUIT3D_COLLECT_PRESETS
+    if name not in presets:
+        raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(presets)}")
+    return CollectConfig.from_dict(presets[name].to_dict())

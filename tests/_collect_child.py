@@ -16,7 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-from offripp.data.collect import CollectConfig, collect
+from offripp.config import CollectConfig
+from offripp.collect import collect
 
 
 def kill_after_first_shard(directory: Path, config: CollectConfig, timeout: float = 60.0) -> None:

@@ -10,7 +10,8 @@ import torch
 from offripp.cli import main
 from offripp.data.cache import build_cache, cache_path
 from offripp.data.reader import DatasetError, OfflineDataset, validate_dataset
-from offripp.data.sequences import dataset_sequences, episode_batches
+from offripp.data.sequences import dataset_sequences
+from offripp.nets.batch import episode_batches
 
 
 @pytest.fixture
@@ -37,7 +38,7 @@ def assert_batches_equal(first, second):
 @pytest.mark.parametrize("batch_size, buffer, seed", [(7, 3, 0), (64, None, 1), (5, 1, 2)])
 def test_cached_transition_batches_equal_the_replayed_ones(cached_copy, batch_size, buffer, seed):
     def batches(use_cache):
-        return list(cached_copy.iter_transitions(batch_size, seed=seed, buffer_episodes=buffer, as_torch=False,
+        return list(cached_copy.iter_transitions(batch_size, seed=seed, buffer_episodes=buffer,
                                                  use_cache=use_cache))
 
     assert_batches_equal(batches(False), batches(True))
@@ -72,7 +73,7 @@ def test_a_damaged_cache_is_an_error_naming_the_file(cached_copy):
     data[len(data) // 2] ^= 0xFF  # one flipped byte inside an array: the zip CRC catches it
     path.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match=path.name):
-        list(cached_copy.iter_transitions(16, as_torch=False))
+        list(cached_copy.iter_transitions(16))
     problems = validate_dataset(cached_copy.directory)
     assert len(problems) == 1 and path.name in problems[0]
     # Replaying still works and gives the data: the shards themselves are intact.
@@ -90,7 +91,7 @@ def test_a_cache_built_from_other_data_is_refused(cached_copy):
     first, second = (cache_path(cached_copy.directory, e) for e in cached_copy.shards[:2])
     shutil.copyfile(second, first)
     with pytest.raises(DatasetError, match="built from other data"):
-        list(cached_copy.iter_transitions(16, as_torch=False))
+        list(cached_copy.iter_transitions(16))
 
 
 def test_requiring_a_missing_cache_is_an_error(tiny_greedy_dataset):

@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offripp.config import EnvConfig
-from offripp.data.collect import CollectConfig, collect
+from offripp.config import CollectConfig, EnvConfig
+from offripp.collect import collect
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
+from offripp.nets.batch import episode_batches, transition_input
 from offripp.data.reader import (EpisodeData, OfflineDataset, dataset_info, format_dataset_info,
-                                 rebuild_observations, transition_input, validate_dataset)
+                                 rebuild_observations, validate_dataset)
 from offripp.envs.light import LightIntensityEnv
 
 from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
@@ -128,14 +129,14 @@ def test_iter_transitions_covers_every_transition_once_with_the_right_states(tin
         B = len(batch["action"])
         for prefix in ("", "next_"):
             assert batch[prefix + "node_features"].shape == (B, n, 4)
-            assert batch[prefix + "node_features"].dtype == torch.float32
+            assert batch[prefix + "node_features"].dtype == np.float32
             assert batch[prefix + "pos_encoding"].shape == (B, n, 32)
             assert batch[prefix + "budget_feature"].shape == (B, n, 1)
-            assert batch[prefix + "current"].shape == (B,) and batch[prefix + "current"].dtype == torch.int64
+            assert batch[prefix + "current"].shape == (B,) and batch[prefix + "current"].dtype == np.int64
             assert batch[prefix + "neighbor_slots"].shape == (B, k)
-            assert batch[prefix + "action_mask"].shape == (B, k) and batch[prefix + "action_mask"].dtype == torch.bool
+            assert batch[prefix + "action_mask"].shape == (B, k) and batch[prefix + "action_mask"].dtype == np.bool_
             assert batch[prefix + "node_valid"] is None
-        assert batch["behaviour_probs"].shape == (B, k) and batch["action"].dtype == torch.int64
+        assert batch["behaviour_probs"].shape == (B, k) and batch["action"].dtype == np.int64
         for j in range(B):
             e, t = int(batch["episode_index"][j]), int(batch["step"][j])
             episode, obs = episodes[e], observations[e]
@@ -144,18 +145,18 @@ def test_iter_transitions_covers_every_transition_once_with_the_right_states(tin
             assert int(batch["action"][j]) == episode.action[t]
             assert float(batch["reward"][j]) == np.float32(episode.reward[t])
             for prefix, o in (("", obs[t]), ("next_", obs[t + 1])):
-                assert np.array_equal(batch[prefix + "node_features"][j].numpy(), o["node_features"])
-                assert np.array_equal(batch[prefix + "budget_feature"][j].numpy(), o["budget_feature"])
-                assert np.array_equal(batch[prefix + "pos_encoding"][j].numpy(), o["pos_encoding"])
+                assert np.array_equal(batch[prefix + "node_features"][j], o["node_features"])
+                assert np.array_equal(batch[prefix + "budget_feature"][j], o["budget_feature"])
+                assert np.array_equal(batch[prefix + "pos_encoding"][j], o["pos_encoding"])
                 assert int(batch[prefix + "current"][j]) == o["current_node"]
-                assert np.array_equal(batch[prefix + "neighbor_slots"][j].numpy(), o["neighbors"][o["current_node"]])
-                assert np.array_equal(batch[prefix + "action_mask"][j].numpy(), o["action_mask"] > 0)
+                assert np.array_equal(batch[prefix + "neighbor_slots"][j], o["neighbors"][o["current_node"]])
+                assert np.array_equal(batch[prefix + "action_mask"][j], o["action_mask"] > 0)
             if last and episode.terminated:
                 assert int(batch["next_current"][j]) == 0 and not batch["next_action_mask"][j].any()
     # deterministic for a seed, different for another; unshuffled = episode order
     again = list(data.iter_transitions(16, seed=3, buffer_episodes=3))
     assert _pairs(again) == pairs
-    assert all(torch.equal(a["next_node_features"], b["next_node_features"]) for a, b in zip(batches, again))
+    assert all(np.array_equal(a["next_node_features"], b["next_node_features"]) for a, b in zip(batches, again))
     assert _pairs(data.iter_transitions(16, seed=4, buffer_episodes=3)) != pairs
     ordered = _pairs(data.iter_transitions(7, shuffle=False, buffer_episodes=5))
     assert ordered == sorted(pairs)
@@ -165,7 +166,7 @@ def test_iter_transitions_covers_every_transition_once_with_the_right_states(tin
     # rebuilding in worker processes gives the same batches
     parallel = list(data.iter_transitions(16, seed=3, buffer_episodes=3, workers=2))
     assert _pairs(parallel) == pairs
-    assert all(torch.equal(a["node_features"], b["node_features"]) for a, b in zip(batches, parallel))
+    assert all(np.array_equal(a["node_features"], b["node_features"]) for a, b in zip(batches, parallel))
 
     # the batch feeds the network as is
     from offripp.nets import CatnippNet
@@ -187,7 +188,7 @@ def test_iter_episode_batches_hold_whole_rebuilt_episodes(tiny):
     by_actions = {tuple(e.action.tolist()): e for e in episodes.values()}
     assert len(by_actions) == len(episodes)  # the test identifies episodes by their actions
     seen = []
-    batches = list(data.iter_episode_batches(10, epoch=1, seed=1))
+    batches = list(episode_batches(data.iter_episode_sequences(epoch=1, seed=1), 10))
     # Episodes are added until a batch holds 10 decisions; only the last may hold fewer.
     assert all(batch.num_transitions >= 10 for batch in batches[:-1])
     for batch in batches:
@@ -208,7 +209,7 @@ def test_iter_episode_batches_hold_whole_rebuilt_episodes(tiny):
             assert torch.equal(batch.x.current[rows], expected.current)
     assert sorted(seen) == list(range(12)) and seen != sorted(seen)
     # One pass per (seed, epoch), reproducible.
-    again = list(data.iter_episode_batches(10, epoch=1, seed=1))
+    again = list(episode_batches(data.iter_episode_sequences(epoch=1, seed=1), 10))
     assert len(again) == len(batches) and all(torch.equal(x.actions, y.actions) for x, y in zip(again, batches))
 
 
@@ -314,7 +315,7 @@ def test_bad_and_incomplete_manifest(tiny_copy):
 def test_resume_refuses_a_behaviour_whose_weights_changed(tmp_path):
     """A dataset names its behaviour by path; if the file behind the path changes (a new
     shipped expert), resuming must not mix the two policies' episodes."""
-    from offripp.data.collect import MODELS_DIR, behaviour_weights
+    from offripp.collect import MODELS_DIR, behaviour_weights
 
     first, second = sorted((MODELS_DIR / "medium").glob("*.pt"))[:2]
     weights = tmp_path / "policy.pt"
@@ -438,13 +439,14 @@ def test_user_planner_behaviour(tmp_path, monkeypatch):
     assert stored.dtype == np.float16 and np.array_equal(stored, np.stack(module.LOG).astype(np.float16))
     batch = next(OfflineDataset(tmp_path / "uniform").iter_transitions(64, shuffle=False))
     assert batch["has_probs"].all()
-    assert np.array_equal(batch["behaviour_probs"].numpy(), stored.astype(np.float32)[: len(batch["action"])])
+    assert np.array_equal(batch["behaviour_probs"], stored.astype(np.float32)[: len(batch["action"])])
     assert validate_dataset(tmp_path / "uniform", replay=True) == []
 
 
 def test_mixed_graph_sizes_are_padded_with_node_valid(tiny, tmp_path):
     from offripp.data.reader import _carry_piece, _concat_pieces, _gather, episode_arrays
-    from offripp.data.sequences import EpisodeSequence, make_sequence_batch
+    from offripp.data.sequences import EpisodeSequence
+    from offripp.nets.batch import make_sequence_batch
 
     small = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2,
                           env=EnvConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)

@@ -20,9 +20,9 @@ import torch.distributed as dist
 from offripp.algos.offripp import OffRIPPConfig, offripp_losses
 from offripp.nets.offripp import OffRIPPNet
 from offripp.algos.trainer import rank_share, rank_shares
-from offripp.data.sequences import episode_groups
 from offripp.data.reader import OfflineDataset
-from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
+from offripp.data.sequences import EpisodeSequence, dataset_sequences
+from offripp.nets.batch import episode_groups, make_sequence_batch
 
 # Small batches (1 to 3 episodes, so a process is sometimes left without an episode of its
 # own), both phases and target refreshes within the 9 steps of two epochs; the default lr.

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from gymnasium.utils import seeding
 
-from offripp.config import ConfigError, EnvConfig, EvalConfig, eval_preset
-from offripp.data.collect import CollectConfig, collect, collect_preset, episode_seed
+from offripp.config import CollectConfig, ConfigError, EnvConfig, EvalConfig, collect_preset, eval_preset
+from offripp.collect import collect, episode_seed
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest
 from offripp.data.reader import OfflineDataset, dataset_info
 from offripp.envs.light import Instance, LightIntensityEnv

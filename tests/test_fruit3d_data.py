@@ -13,9 +13,11 @@ import pytest
 from offripp.algos import offline_config, train_offline
 from offripp.cli import main
 from offripp.config import ConfigError, EnvConfig, Fruit3DConfig
-from offripp.data.collect import CollectConfig, collect, collect_preset
+from offripp.config import CollectConfig, collect_preset
+from offripp.collect import collect
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
 from offripp.data.fruit3d import Fruit3DEpisodeData
+from offripp.nets.batch import episode_batches
 from offripp.data.reader import OfflineDataset, dataset_info, format_dataset_info, validate_dataset
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.eval.runner import evaluation_fruit3d_env
@@ -97,7 +99,7 @@ def test_collect_validate_and_replay_equal_a_live_run(tiny):
         assert ended == (episode.terminated, episode.truncated)
         assert info["detection_rate"] == episode.final_detection_rate and 1.0 <= episode.budget <= 3.0
     assert data.episode(4).seed == episodes[4].seed
-    batches = list(data.iter_episode_batches(16, shuffle=False))
+    batches = list(episode_batches(data.iter_episode_sequences(shuffle=False), 16))
     assert sum(b.num_transitions for b in batches) == data.num_transitions
     assert batches[0].x.node_features.shape[1:] == (80, 6) and batches[0].x.pos_encoding is None
     with pytest.raises(DatasetError, match="light datasets only"):
@@ -141,7 +143,7 @@ def test_cli_collect_and_presets(tmp_path, capsys):
 def test_expert_and_medium_are_the_shipped_fruit3d_snapshots_sampling(behaviour, weights_files, tmp_path):
     import hashlib
 
-    from offripp.data.collect import FRUIT3D_MODELS_DIR, resolve_behaviour
+    from offripp.collect import FRUIT3D_MODELS_DIR, resolve_behaviour
 
     out = tmp_path / behaviour
     collect(TINY.replace(behaviour=behaviour, episodes=2, episodes_per_shard=2), out, progress=False)
@@ -228,7 +230,7 @@ def test_tampered_reward_or_action_is_detected_on_replay(tiny, tmp_path):
         assert len(problems) == 1 and "shard-00000.npz: episode" in problems[0], problems
         assert any(part in problems[0] for part in message.split("|")), problems
         with pytest.raises(DatasetError, match="shard-00000.npz: episode"):
-            for sequence in OfflineDataset(target).iter_episode_batches(1000, shuffle=False):
+            for sequence in episode_batches(OfflineDataset(target).iter_episode_sequences(shuffle=False), 1000):
                 pass
 
 
@@ -366,7 +368,7 @@ def test_a_damaged_or_foreign_state_cache_is_refused_naming_the_file(tiny, tmp_p
             load_fruit3d_cache(data_dir, entry, arrays)
     path.write_bytes(path.read_bytes()[:100])  # truncated
     with pytest.raises(DatasetError, match=f"{path.name}.*unreadable"):
-        next(iter(OfflineDataset(data_dir).iter_episode_batches(16)))
+        next(episode_batches(OfflineDataset(data_dir).iter_episode_sequences(), 16))
     assert any(path.name in problem for problem in validate_dataset(data_dir))
 
 

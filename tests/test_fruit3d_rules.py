@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from offripp.config import FRUIT3D_STEP_COSTS, ConfigError, Fruit3DConfig
-from offripp.data.collect import CollectConfig, collect
+from offripp.config import CollectConfig
+from offripp.collect import collect
 from offripp.data.format import DatasetError, read_manifest, write_manifest
 from offripp.data.reader import OfflineDataset
 from offripp.envs.fruit3d import ActionGraph, Fruit3DEnv

@@ -8,8 +8,8 @@ import pytest
 from _helpers import require_module  # tests/ is on sys.path under pytest
 minari = require_module("minari")
 
-from offripp.config import EnvConfig  # noqa: E402
-from offripp.data.collect import CollectConfig, collect  # noqa: E402
+from offripp.config import CollectConfig, EnvConfig  # noqa: E402
+from offripp.collect import collect  # noqa: E402
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest  # noqa: E402
 from offripp.data.minari_export import export_minari  # noqa: E402
 from offripp.envs.light import LightIntensityEnv  # noqa: E402

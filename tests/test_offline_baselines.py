@@ -16,7 +16,8 @@ from offripp.algos.ppo import PPOConfig, ppo_preset
 from offripp.algos.ppo_offline import batch_as_rollout, train_ppo_offline
 from offripp.config import ConfigError
 from offripp.data.reader import OfflineDataset
-from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
+from offripp.data.sequences import EpisodeSequence, dataset_sequences
+from offripp.nets.batch import make_sequence_batch
 from offripp.nets import CatnippNet, observations_to_input
 from offripp.nets.checkpoint import load_checkpoint, load_model_state
 

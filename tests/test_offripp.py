@@ -22,7 +22,8 @@ from offripp.algos.trainer import ResumeError
 from offripp.cli import main
 from offripp.data.format import DatasetError
 from offripp.data.reader import OfflineDataset
-from offripp.data.sequences import EpisodeSequence, dataset_sequences, make_sequence_batch
+from offripp.data.sequences import EpisodeSequence, dataset_sequences
+from offripp.nets.batch import make_sequence_batch
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import CatnippNet, observations_to_input
 from offripp.nets.checkpoint import load_checkpoint, load_model_state

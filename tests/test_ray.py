@@ -10,8 +10,8 @@ from _helpers import require_module  # tests/ is on sys.path under pytest
 
 ray = require_module("ray")
 
-from offripp.config import EnvConfig, EvalConfig  # noqa: E402
-from offripp.data.collect import CollectConfig, collect  # noqa: E402
+from offripp.config import CollectConfig, EnvConfig, EvalConfig  # noqa: E402
+from offripp.collect import collect  # noqa: E402
 from offripp.eval.runner import evaluate  # noqa: E402
 
 

@@ -284,7 +284,7 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
     from offripp.algos.bc import bc_preset
     from offripp.algos.offripp import offripp_preset
     from offripp.config import EvalConfig, Fruit3DConfig
-    from offripp.data.collect import FRUIT3D_MODELS_DIR
+    from offripp.collect import FRUIT3D_MODELS_DIR
     from offripp.data.format import read_manifest
     from offripp.eval.runner import evaluate
 

@@ -14,7 +14,8 @@ from offripp.algos.offripp import OffRIPPConfig, offripp_losses
 from offripp.nets.offripp import OffRIPPNet
 from offripp.algos.ppo_offline import batch_as_rollout
 from offripp.data.reader import OfflineDataset
-from offripp.data.sequences import dataset_sequences, make_sequence_batch
+from offripp.data.sequences import dataset_sequences
+from offripp.nets.batch import make_sequence_batch
 from offripp.nets import CatnippNet
 
 RTOL = 1e-5

@@ -19,8 +19,8 @@ from torch import nn
 
 from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import TASKS, ConfigBase, ConfigError
-from offripp.data.sequences import SequenceBatch
 from offripp.nets import TASK_NETWORKS, CatnippNet
+from offripp.nets.batch import SequenceBatch
 
 
 @dataclass

@@ -59,7 +59,7 @@ from torch import nn
 
 from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import TASKS, ConfigBase, ConfigError
-from offripp.data.sequences import SequenceBatch
+from offripp.nets.batch import SequenceBatch
 from offripp.nets.offripp import OFFRIPP_NETWORKS, OffRIPPNet, allowed_slots, constrained_argmax
 
 

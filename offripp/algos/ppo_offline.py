@@ -25,8 +25,8 @@ import torch
 from offripp.algos.ppo import PPOConfig, ppo_update
 from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import ConfigError
-from offripp.data.sequences import SequenceBatch
 from offripp.nets import TASK_NETWORKS, CatnippNet, NetInput
+from offripp.nets.batch import SequenceBatch
 
 
 def batch_as_rollout(net: CatnippNet, batch: SequenceBatch, gamma: float, reward_scale: float = 1.0):

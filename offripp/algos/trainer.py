@@ -64,8 +64,9 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from offripp.config import ConfigBase
-from offripp.data.sequences import EpisodeSequence, SequenceBatch, episode_groups, make_sequence_batch
+from offripp.data.sequences import EpisodeSequence
 from offripp.io import atomic_write_bytes
+from offripp.nets.batch import SequenceBatch, episode_groups, make_sequence_batch
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, training_finished
 
 # The episodes of one epoch, in training order: a pure function of the epoch number (the

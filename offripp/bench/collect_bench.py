@@ -25,7 +25,8 @@ import torch
 
 from offripp.config import EnvConfig
 from offripp.data.cache import build_cache
-from offripp.data.collect import CollectConfig, collect, episode_seed
+from offripp.config import CollectConfig
+from offripp.collect import collect, episode_seed
 from offripp.data.reader import OfflineDataset
 from offripp.envs.light import LightIntensityEnv
 from offripp.planners import make_planner

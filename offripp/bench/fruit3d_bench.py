@@ -170,9 +170,11 @@ def run_fruit3d_data_bench(episodes: int = 8, lattice_size: int = 50, seed: int 
 
     from offripp.config import Fruit3DConfig
     from offripp.data.cache import build_cache
-    from offripp.data.collect import CollectConfig, collect
+    from offripp.config import CollectConfig
+    from offripp.collect import collect
     from offripp.data.reader import OfflineDataset
-    from offripp.data.sequences import dataset_sequences, episode_batches
+    from offripp.data.sequences import dataset_sequences
+    from offripp.nets.batch import episode_batches
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -37,10 +37,11 @@ from offripp.algos.bc import bc_loss
 from offripp.algos.offripp import OffRIPPConfig, offripp_losses
 from offripp.nets.offripp import OffRIPPNet
 from offripp.bench.timing import best_seconds, clock_function
-from offripp.config import EnvConfig
-from offripp.data.collect import CollectConfig, collect
+from offripp.config import CollectConfig, EnvConfig
+from offripp.collect import collect
 from offripp.data.reader import OfflineDataset
-from offripp.data.sequences import SequenceBatch, dataset_sequences, episode_groups, make_sequence_batch
+from offripp.data.sequences import dataset_sequences
+from offripp.nets.batch import SequenceBatch, episode_groups, make_sequence_batch
 from offripp.nets import CatnippNet
 
 PAPER_EPISODES = 18500

@@ -58,8 +58,12 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from offripp.config import EnvConfig
-from offripp.data.format import DatasetError, atomic_write_bytes, load_shard
+from offripp.config import EnvConfig, Fruit3DConfig
+from offripp.data.format import DatasetError, load_shard
+from offripp.data.fruit3d import check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
+from offripp.data.light import check_shard_shapes, episode_arrays, episode_piece_rest, episodes_of_shard
+from offripp.io import atomic_write_bytes
+from offripp.parallel import run_tasks
 from offripp.envs.fruit3d.graph import NUM_ACTION_NODES, NUM_POSITIONS, NUM_YAWS
 
 CACHE_DIR = "cache"
@@ -80,8 +84,6 @@ def has_cache(directory: str | Path, entry: dict[str, Any]) -> bool:
 def build_shard_cache(directory: str, entry: dict[str, Any], env_config: dict[str, Any]) -> dict[str, Any]:
     """Replay shard ``entry`` (every check of the replay, checksum verified) and write its
     state cache atomically; returns {"shard", "bytes", "states"} (a picklable task)."""
-    from offripp.data.reader import check_shard_shapes, episode_arrays, episodes_of_shard
-
     config = EnvConfig.from_dict(env_config)
     shard_file = Path(directory) / entry["file"]
     arrays = load_shard(Path(directory), entry, verify=True)
@@ -120,9 +122,6 @@ def _write_cache(directory: str, entry: dict[str, Any], cache: dict[str, np.ndar
 def build_fruit3d_shard_cache(directory: str, entry: dict[str, Any], env_config: dict[str, Any]) -> dict[str, Any]:
     """Replay fruit3d shard ``entry`` (every check of :func:`~offripp.data.fruit3d.replay_fruit3d`,
     checksum verified) and write its state cache atomically; as :func:`build_shard_cache`."""
-    from offripp.config import Fruit3DConfig
-    from offripp.data.fruit3d import check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
-
     config = Fruit3DConfig.from_dict(env_config)
     shard_file = Path(directory) / entry["file"]
     arrays = load_shard(Path(directory), entry, verify=True, task="fruit3d")
@@ -152,8 +151,6 @@ def build_cache(dataset: Any, workers: int = 1, rebuild: bool = False, progress:
     """Write the state cache of every shard of ``dataset`` (an OfflineDataset) that has none
     (all of them with ``rebuild``); resumable: finished shard caches are kept. Returns
     {"shards": built now, "bytes": total cache size, "states": states cached now}."""
-    from offripp.parallel import run_tasks
-
     build = build_fruit3d_shard_cache if getattr(dataset, "task", "light") == "fruit3d" else build_shard_cache
     todo = [entry for entry in dataset.shards if rebuild or not has_cache(dataset.directory, entry)]
     tasks = [(str(dataset.directory), entry, dataset.env_config.to_dict()) for entry in todo]
@@ -245,8 +242,6 @@ def load_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, n
 def cached_pieces(arrays: dict[str, np.ndarray], cache: dict[str, np.ndarray],
                   order: Sequence[int]) -> Iterator[dict[str, np.ndarray]]:
     """Episode pieces (exactly what the reader's replay builds) from a shard and its cache."""
-    from offripp.data.reader import episode_piece_rest
-
     node_offsets, step_offsets, state_offsets = arrays["node_offsets"], arrays["step_offsets"], cache["state_offsets"]
     for j in order:
         n0, n1 = node_offsets[j], node_offsets[j + 1]

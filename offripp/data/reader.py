@@ -4,10 +4,13 @@
     data = OfflineDataset("runs/data/greedy")          # checks the manifest; shards load lazily
     for episode in data.iter_episodes():                # one shard in memory at a time
         observations = episode.observations()           # s_0 ... s_T, bit-identical to the env's
-    for batch in data.iter_transitions(256, seed=0):    # dicts of torch tensors (see below)
-        x = transition_input(batch, hidden, cell)       # NetInput of s_t (next_state=True: s_{t+1})
-    for batch in data.iter_episode_batches(256):       # whole episodes, for the LSTM (SequenceBatch)
-        ...
+    for batch in data.iter_transitions(256, seed=0):    # dicts of numpy arrays (see below)
+        x = offripp.nets.batch.transition_input(batch)  # torch NetInput of s_t (next_state=True: s_{t+1})
+    for episode in data.iter_episode_sequences(epoch=0):  # whole episodes, for the LSTM (EpisodeSequence)
+        ...                                             # offripp.nets.batch.episode_batches groups them
+
+This package reads and checks data with numpy only; the torch side (network inputs,
+padded episode batches) is :mod:`offripp.nets.batch`.
 
 Observations are not stored (the format stores per-episode data once, see
 :mod:`offripp.data.format`); they are rebuilt by replaying the episode's instance in
@@ -28,7 +31,7 @@ Batches (:meth:`OfflineDataset.iter_transitions`): ``node_features`` (B, n, 4) f
 ``pos_encoding`` (B, n, 32) float32, ``budget_feature`` (B, n, 1) float32, ``current`` (B,)
 int64, ``neighbor_slots`` (B, k) int64, ``action_mask`` (B, k) bool, ``node_valid`` (B, n)
 bool or None (None when every graph of the batch has the same size), the same for s_{t+1}
-with the prefix ``next_`` (``next_pos_encoding`` and ``next_node_valid`` are the same tensors
+with the prefix ``next_`` (``next_pos_encoding`` and ``next_node_valid`` are the same arrays
 as for s_t: one episode, one graph), ``action`` (B,) int64, ``reward`` (B,) float32, ``done``
 (B,) bool (s_{t+1} is the episode's last state, whether it terminated or was truncated),
 ``terminal`` (B,) bool (s_{t+1} is the destination: do not bootstrap), ``behaviour_probs``
@@ -50,7 +53,7 @@ for any ``workers``). A shard with a state cache (:mod:`offripp.data.cache`, wri
 Fruit3d datasets (``OfflineDataset.task == "fruit3d"``): episodes are
 :class:`~offripp.data.fruit3d.Fruit3DEpisodeData`, rebuilt (and verified) by replaying
 ``Fruit3DEnv`` from the stored seed and actions (:mod:`offripp.data.fruit3d`);
-:meth:`OfflineDataset.iter_episode_batches` and the offline trainers work on them (from the
+:meth:`OfflineDataset.iter_episode_sequences` and the offline trainers work on them (from the
 shard's state cache when it has one, :mod:`offripp.data.cache`); the flat transition
 batches (:meth:`OfflineDataset.iter_transitions`) are light-only.
 """
@@ -60,206 +63,24 @@ from __future__ import annotations
 import os
 import re
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from offripp.config import ConfigError, EnvConfig, Fruit3DConfig
+from offripp.config import CollectConfig, ConfigError, EnvConfig, Fruit3DConfig
 from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard, manifest_field_order,
-                                 manifest_task, read_manifest, replay_matches, shard_name)
+                                 manifest_task, read_manifest, shard_name)
 from offripp.data.fruit3d import Fruit3DEpisodeData, check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
-from offripp.envs.light import Instance, InstanceError, LightIntensityEnv
-from offripp.envs.light.graph import POS_ENCODING_DIM
+from offripp.data.cache import cache_path, cached_pieces, has_cache, load_cache
+from offripp.data.light import (EpisodeData, check_shard_shapes, episode_arrays, episodes_of_shard,
+                                rebuild_observations, replay as replay_light)
+from offripp.data.sequences import EpisodeSequence, dataset_sequences
 
-__all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError", "rebuild_observations", "transition_input",
+__all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError", "rebuild_observations",
            "dataset_info", "format_dataset_info", "validate_dataset"]
 
 _SHARD_FILE = re.compile(r"shard-(\d{5})\.npz(\.tmp)?$")
-
-
-# ----------------------------------------------------------------------------- episodes
-@dataclass(eq=False)
-class EpisodeData:
-    """One stored episode (T transitions). Arrays are copies, independent of the shard.
-
-    ``instance`` (graph nodes, ground-truth field, budget) is the static part;
-    ``pos_encoding`` (n, 32) float16 the stored encoding; per step: ``action`` (T,) int8
-    slot, ``node`` (T,) int16 node moved to, ``reward`` (T,) float64, ``behaviour_probs``
-    (T, k) float16 (meaningful when ``has_probs``); measurements of step t are
-    ``measurement_points[o[t]:o[t+1]]`` / ``measurement_values[...]`` with
-    ``o = measurement_offsets`` (T + 1,), see :meth:`measurements`.
-    """
-
-    index: int
-    seed: int
-    instance: Instance
-    pos_encoding: np.ndarray
-    action: np.ndarray
-    node: np.ndarray
-    reward: np.ndarray
-    behaviour_probs: np.ndarray
-    has_probs: bool
-    measurement_offsets: np.ndarray
-    measurement_points: np.ndarray
-    measurement_values: np.ndarray
-    terminated: bool
-    truncated: bool
-    final_cov_trace: float
-    final_rmse: float
-    remaining_budget: float
-    env_config: EnvConfig
-    source: str = "<memory>"  # shard file, for error messages
-
-    def __len__(self) -> int:
-        return len(self.action)
-
-    @property
-    def budget(self) -> float:
-        return self.instance.budget
-
-    @property
-    def num_nodes(self) -> int:
-        return self.instance.num_nodes
-
-    @property
-    def episode_return(self) -> float:
-        return float(self.reward.sum())
-
-    def measurements(self, t: int) -> tuple[np.ndarray, np.ndarray]:
-        """(points (m, 2), values (m,)) measured during step t."""
-        a, b = self.measurement_offsets[t], self.measurement_offsets[t + 1]
-        return self.measurement_points[a:b], self.measurement_values[a:b]
-
-    def make_env(self, include_pos_encoding: bool = True) -> LightIntensityEnv:
-        """The dataset's environment on this episode's instance (masked actions raise)."""
-        kwargs = {key: value for key, value in self.env_config.env_kwargs().items()
-                  if key not in ("num_nodes", "k", "budget_range")}
-        # Rows of the visited nodes only (the env's default, explicit here: a replay never
-        # needs all pairs); the observations are bit-identical either way.
-        return LightIntensityEnv.from_instance(self.instance, k=self.env_config.k, invalid_action="raise",
-                                               include_pos_encoding=include_pos_encoding,
-                                               all_pairs_shortest_paths=False, **kwargs)
-
-    def observations(self, verify_encoding: bool = True) -> list[dict[str, Any]]:
-        """The T + 1 observations s_0 ... s_T, bit-identical to those the env produced during
-        collection (same keys and dtypes). ``verify_encoding=False`` skips recomputing the
-        positional encoding (uses the stored one). Raises DatasetError if the replay does not
-        reproduce the stored episode."""
-        observations: list[dict[str, Any]] = []
-        _replay(self, observations.append, verify_encoding)
-        return observations
-
-    def where(self) -> str:
-        return f"{self.source}: episode {self.index}"
-
-
-def rebuild_observations(episode: EpisodeData, verify_encoding: bool = True) -> list[dict[str, Any]]:
-    """Function form of :meth:`EpisodeData.observations`."""
-    return episode.observations(verify_encoding)
-
-
-def _replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:
-    """Replay ``episode`` calling ``visit(obs)`` for s_0 ... s_T; checks every step."""
-    where = episode.where()
-    stored_encoding = episode.pos_encoding.astype(np.float32)
-    try:
-        env = episode.make_env(include_pos_encoding=verify_encoding)
-        obs, _ = env.reset()
-    except (InstanceError, ValueError) as err:
-        raise DatasetError(f"{where}: the stored instance does not load ({err})") from None
-    if verify_encoding:
-        if not (obs["pos_encoding"].dtype == stored_encoding.dtype
-                and np.array_equal(obs["pos_encoding"], stored_encoding)):
-            raise DatasetError(f"{where}: the stored positional encoding differs from the env's")
-    else:
-        stored_encoding.flags.writeable = False
-        obs["pos_encoding"] = stored_encoding.copy()
-    visit(obs)
-    offsets = episode.measurement_offsets
-    k = env.k
-    for t in range(len(episode.action)):
-        action, node = int(episode.action[t]), int(episode.node[t])
-        current = env.current_node
-        if current == 0 or env.steps >= env.max_steps:
-            raise DatasetError(f"{where}, step {t}: the episode had already ended (destination or step cap)")
-        if not 0 <= action < k or not obs["action_mask"][action]:
-            raise DatasetError(f"{where}, step {t}: action {action} is not allowed at node {current}")
-        if int(env.graph.neighbors[current, action]) != node:
-            raise DatasetError(f"{where}, step {t}: slot {action} of node {current} leads to node "
-                               f"{int(env.graph.neighbors[current, action])}, the dataset says {node}")
-        try:
-            reward = env.move_to(node, measured_values=episode.measurement_values[offsets[t]:offsets[t + 1]])
-        except ValueError as err:
-            raise DatasetError(f"{where}, step {t}: the dataset does not match its instance ({err})") from None
-        if not replay_matches(reward, episode.reward[t], "light"):
-            raise DatasetError(f"{where}, step {t}: replayed reward {reward!r} differs from the stored "
-                               f"{float(episode.reward[t])!r}")
-        obs = env.observation()  # what env.step would have returned
-        if not verify_encoding:
-            obs["pos_encoding"] = stored_encoding.copy()
-        visit(obs)
-    if not np.array_equal(env.measurement_points, episode.measurement_points):
-        raise DatasetError(f"{where}: the stored measurement points differ from the env's "
-                           "(the dataset does not match its instance)")
-    terminated = env.current_node == 0
-    truncated = not terminated and env.steps >= env.max_steps
-    if (terminated, truncated) != (episode.terminated, episode.truncated):
-        raise DatasetError(f"{where}: the replay ends with terminated={terminated}, truncated={truncated}; "
-                           f"the dataset says {episode.terminated}, {episode.truncated}")
-    for name, replayed, stored in (("Tr(P)", env.cov_trace, episode.final_cov_trace),
-                                   ("RMSE", env.rmse, episode.final_rmse),
-                                   ("remaining budget", env.remaining_budget, episode.remaining_budget)):
-        if not replay_matches(replayed, stored, "light"):
-            raise DatasetError(f"{where}: replayed final {name} {replayed!r} differs from the stored {stored!r}")
-
-
-def episodes_of_shard(arrays: dict[str, np.ndarray], env_config: EnvConfig, source: str,
-                      order: Iterable[int] | None = None) -> Iterator[EpisodeData]:
-    """The episodes of one loaded shard (``order``: their positions in it, default all) as
-    :class:`EpisodeData`; ``source`` names the shard in errors. Used by the replay and by
-    the state cache (:mod:`offripp.data.cache`)."""
-    no, fo, so, mo = (arrays[key] for key in ("node_offsets", "field_offsets", "step_offsets",
-                                                "measurement_offsets"))
-    for j in (range(len(arrays["episode_index"])) if order is None else order):
-        n0, n1, f0, f1, s0, s1 = no[j], no[j + 1], fo[j], fo[j + 1], so[j], so[j + 1]
-        m0, m1 = mo[s0], mo[s1]
-        index = int(arrays["episode_index"][j])
-        try:
-            instance = Instance(arrays["node_coords"][n0:n1].copy(), arrays["field_means"][f0:f1].copy(),
-                                arrays["field_sigmas"][f0:f1].copy(), float(arrays["budget"][j]),
-                                env_config.field_order)
-        except InstanceError as err:
-            raise DatasetError(f"{source}: episode {index}: invalid instance ({err})") from None
-        yield EpisodeData(
-            index=index, seed=int(arrays["episode_seed"][j]), instance=instance,
-            pos_encoding=arrays["pos_encoding"][n0:n1].copy(), action=arrays["action"][s0:s1].copy(),
-            node=arrays["node"][s0:s1].copy(), reward=arrays["reward"][s0:s1].copy(),
-            behaviour_probs=arrays["behaviour_probs"][s0:s1].copy(), has_probs=bool(arrays["has_probs"][j]),
-            measurement_offsets=(mo[s0:s1 + 1] - m0).astype(np.int64),
-            measurement_points=arrays["measurement_points"][m0:m1].copy(),
-            measurement_values=arrays["measurement_values"][m0:m1].copy(),
-            terminated=bool(arrays["terminated"][j]), truncated=bool(arrays["truncated"][j]),
-            final_cov_trace=float(arrays["final_cov_trace"][j]), final_rmse=float(arrays["final_rmse"][j]),
-            remaining_budget=float(arrays["remaining_budget"][j]), env_config=env_config, source=source)
-
-
-def check_shard_shapes(arrays: dict[str, np.ndarray], k: int, path: Path) -> None:
-    """Shape checks that format.check_shard_structure leaves out (trailing dimensions)."""
-    for key, shape in (("node_coords", (2,)), ("pos_encoding", (POS_ENCODING_DIM,)), ("field_means", (2,)),
-                       ("field_sigmas", (2,)), ("behaviour_probs", (k,)), ("measurement_points", (2,))):
-        if arrays[key].shape[1:] != shape:
-            raise DatasetError(f"{path}: array {key} has shape {arrays[key].shape}, expected (*, {shape[0]})")
-    for key in ("action", "node", "reward", "measurement_values", "episode_index"):
-        if arrays[key].ndim != 1:
-            raise DatasetError(f"{path}: array {key} should be one-dimensional, has shape {arrays[key].shape}")
-    if len(arrays["action"]) and (arrays["action"].min() < 0 or arrays["action"].max() >= k):
-        raise DatasetError(f"{path}: actions outside the {k} neighbour slots")
-    if np.any(np.diff(arrays["node_offsets"]) < 2) or np.any(np.diff(arrays["field_offsets"]) < 1):
-        raise DatasetError(f"{path}: an episode has fewer than 2 nodes or no field component")
-    if np.any(np.diff(arrays["step_offsets"]) < 1):
-        raise DatasetError(f"{path}: an episode has no steps")
 
 
 def _check_shapes(arrays: dict[str, np.ndarray], task: str, config, path: Path) -> None:
@@ -275,60 +96,11 @@ _STATE_KEYS = ("node_features", "budget_feature", "current", "neighbor_slots", "
 _TRANSITION_KEYS = ("action", "reward", "done", "terminal", "behaviour_probs", "has_probs", "episode_index", "step")
 
 
-def episode_arrays(episode: EpisodeData, verify_encoding: bool) -> dict[str, np.ndarray]:
-    """States s_0 ... s_T of a replayed episode as stacked arrays, plus its transitions."""
-    T, n, k = len(episode.action), episode.num_nodes, episode.env_config.k
-    node_features = np.empty((T + 1, n, 4), np.float32)
-    budget = np.empty((T + 1, n, 1), np.float32)
-    current = np.empty(T + 1, np.int64)
-    slots = np.empty((T + 1, k), np.int64)
-    mask = np.empty((T + 1, k), np.bool_)
-    row = 0
-
-    def visit(obs: dict[str, Any]) -> None:
-        nonlocal row
-        node_features[row] = obs["node_features"]
-        budget[row] = obs["budget_feature"]
-        c = obs["current_node"]
-        current[row] = c
-        slots[row] = obs["neighbors"][c]
-        mask[row] = obs["action_mask"] > 0
-        row += 1
-
-    _replay(episode, visit, verify_encoding)
-    return {"node_features": node_features, "budget_feature": budget, "current": current,
-            "neighbor_slots": slots, "action_mask": mask,
-            **episode_piece_rest(episode.pos_encoding, episode.action, episode.reward, episode.behaviour_probs,
-                                 episode.has_probs, episode.index, episode.terminated)}
-
-
-def episode_piece_rest(pos_encoding: np.ndarray, action: np.ndarray, reward: np.ndarray,
-                       behaviour_probs: np.ndarray, has_probs: bool, index: int,
-                       terminated: bool) -> dict[str, np.ndarray]:
-    """Everything of an episode's pool piece but its state arrays: the encoding, the row
-    indices of s_t and s_{t+1}, and the transitions (shared by the replay and the state cache)."""
-    T = len(action)
-    done = np.zeros(T, np.bool_)
-    done[-1] = True
-    terminal = np.zeros(T, np.bool_)
-    terminal[-1] = terminated
-    return {
-        "pos_encoding": pos_encoding.astype(np.float32)[None], "size": np.array([len(pos_encoding)]),
-        "state_row": np.arange(T), "next_row": np.arange(1, T + 1), "pos_id": np.zeros(T, np.int64),
-        "action": action.astype(np.int64), "reward": reward.astype(np.float32),
-        "done": done, "terminal": terminal, "behaviour_probs": behaviour_probs.astype(np.float32),
-        "has_probs": np.full(T, bool(has_probs)), "episode_index": np.full(T, int(index), np.int64),
-        "step": np.arange(T, dtype=np.int64),
-    }
-
-
 def _rebuild_shard(directory: str, entry: dict[str, Any], env_config: dict[str, Any], verify: bool,
                    order: list[int], verify_encoding: bool, use_cache: bool | None = None) -> list[dict[str, np.ndarray]]:
     """Load one shard and rebuild its episodes ``order`` (a picklable task for worker processes):
     from its state cache when there is one (``use_cache`` None) or must be one (True), else by
     replay. ``verify_encoding`` needs the replay, so it ignores the cache."""
-    from offripp.data.cache import cache_path, cached_pieces, load_cache
-
     path = Path(directory) / entry["file"]
     config = EnvConfig.from_dict(env_config)
     arrays = load_shard(Path(directory), entry, verify=verify)
@@ -407,41 +179,6 @@ def _carry_piece(batch: dict[str, Any]) -> dict[str, np.ndarray]:
     piece["pos_id"] = np.arange(L)
     piece.update({key: batch[key] for key in _TRANSITION_KEYS})
     return piece
-
-
-def _to_torch(batch: dict[str, Any]) -> dict[str, Any]:
-    import torch
-
-    out: dict[str, Any] = {}
-    cache: dict[int, Any] = {}  # shared arrays (pos_encoding, node_valid) become one shared tensor
-    for key, value in batch.items():
-        if value is None:
-            out[key] = None
-        elif id(value) in cache:
-            out[key] = cache[id(value)]
-        else:
-            out[key] = cache[id(value)] = torch.from_numpy(np.ascontiguousarray(value))
-    return out
-
-
-def transition_input(batch: dict[str, Any], hidden=None, cell=None, next_state: bool = False):
-    """:class:`~offripp.nets.NetInput` for s_t (``next_state=True``: s_{t+1}) of a transition batch.
-    ``hidden``/``cell`` default to zeros (the dataset holds no LSTM state)."""
-    import torch
-
-    from offripp.nets import NetInput
-    from offripp.nets.catnipp import EMBEDDING_DIM
-
-    prefix = "next_" if next_state else ""
-    size = len(batch["action"])
-    if hidden is None:
-        hidden = torch.zeros(size, EMBEDDING_DIM)
-    if cell is None:
-        cell = torch.zeros(size, EMBEDDING_DIM)
-    return NetInput(node_features=batch[prefix + "node_features"], pos_encoding=batch[prefix + "pos_encoding"],
-                    budget_feature=batch[prefix + "budget_feature"], current=batch[prefix + "current"],
-                    neighbor_slots=batch[prefix + "neighbor_slots"], action_mask=batch[prefix + "action_mask"],
-                    hidden=hidden, cell=cell, node_valid=batch[prefix + "node_valid"])
 
 
 # ----------------------------------------------------------------------------- the dataset
@@ -560,7 +297,7 @@ class OfflineDataset:
             raise ValueError("workers must be >= 0 (0 = one per core, 1 = in this process)")
         if self.task != "light":
             raise DatasetError(f"{self.directory}: flat transition batches are built for light datasets only; "
-                               f"this is a {self.task} dataset: use iter_episode_batches (whole episodes, what "
+                               f"this is a {self.task} dataset: use iter_episode_sequences (whole episodes, what "
                                "OffRIPP, BC and offline PPO train on) or iter_episodes")
         entries = self._select(shards)
         if shuffle:
@@ -605,13 +342,14 @@ class OfflineDataset:
     def iter_transitions(self, batch_size: int, shuffle: bool = True, seed: int = 0,
                          buffer_episodes: int | None = None, drop_last: bool = False,
                          verify_encoding: bool = False, shards: Sequence[int | dict] | None = None,
-                         as_torch: bool = True, workers: int = 1,
+                         workers: int = 1,
                          use_cache: bool | None = None) -> Iterator[dict[str, Any]]:
         """One pass over the transitions in batches (see the module docstring for the keys).
 
         ``buffer_episodes`` (default: two shards' worth) bounds memory: about 5 n float32 per
         state, e.g. ~1 MB per 90-step episode of 402 nodes. ``drop_last`` drops the final
-        partial batch. ``as_torch=False`` yields numpy arrays instead of tensors.
+        partial batch. The batches are numpy arrays;
+        :func:`offripp.nets.batch.transition_input` makes a network input of one.
         ``workers``: processes rebuilding shards ahead (1 = in this process, 0 = one per
         core; > 1 needs an ``if __name__ == "__main__":`` guard in the calling script, the
         processes are spawned); the batches do not depend on it. ``use_cache``: read the
@@ -622,7 +360,6 @@ class OfflineDataset:
             raise ValueError("batch_size must be >= 1")
         buffer = self._default_buffer(buffer_episodes)
         rng = np.random.default_rng(seed)
-        convert = _to_torch if as_torch else (lambda batch: batch)
         carry: dict[str, np.ndarray] | None = None
         pieces: list[dict[str, np.ndarray]] = []
 
@@ -639,12 +376,12 @@ class OfflineDataset:
             order = rng.permutation(count) if shuffle else np.arange(count)
             full = count - count % batch_size
             for start in range(0, full, batch_size):
-                yield convert(_gather(pool, order[start:start + batch_size]))
+                yield _gather(pool, order[start:start + batch_size])
             if full < count:
                 rest = _gather(pool, order[full:])
                 if final:
                     if not drop_last:
-                        yield convert(rest)
+                        yield rest
                 else:
                     carry = _carry_piece(rest)
 
@@ -658,24 +395,18 @@ class OfflineDataset:
         yield from drain(final=True)
 
     # ---------------------------------------------------------------- whole episodes
-    def iter_episode_batches(self, batch_transitions: int = 256, epoch: int = 0, seed: int = 0,
-                             shuffle: bool = True) -> Iterator[Any]:
-        """Batches of whole episodes for recurrent training, about ``batch_transitions``
-        decisions each: :class:`~offripp.data.sequences.SequenceBatch` (network input of
-        every state s_0 ... s_L of every episode, padded in time; actions, rewards,
-        ``step_valid``, ``terminated``, ``lengths``), exactly what OffRIPP, BC and offline PPO
-        train on. The order is a function of (``seed``, ``epoch``), streaming one shard at a
-        time (see :func:`~offripp.data.sequences.dataset_sequences`)."""
-        from offripp.data.sequences import dataset_sequences, episode_batches
-
-        if batch_transitions < 1:
-            raise ValueError("batch_transitions must be >= 1")
-        return episode_batches(dataset_sequences(self, epoch, seed, shuffle=shuffle), batch_transitions)
+    def iter_episode_sequences(self, epoch: int = 0, seed: int = 0, shuffle: bool = True,
+                               lazy: bool | None = None,
+                               use_cache: bool | None = None) -> Iterator[EpisodeSequence]:
+        """Whole episodes for recurrent training, as :class:`~offripp.data.sequences.EpisodeSequence`
+        (observations s_0 ... s_T, actions, rewards, how it ended), exactly what OffRIPP, BC
+        and offline PPO train on; in an order that is a function of (``seed``, ``epoch``),
+        streaming one shard at a time (see :func:`~offripp.data.sequences.dataset_sequences`).
+        :func:`offripp.nets.batch.episode_batches` groups them into padded torch batches."""
+        return dataset_sequences(self, epoch, seed, shuffle=shuffle, lazy=lazy, use_cache=use_cache)
 
 
-def _collect_config(manifest: dict[str, Any]):
-    from offripp.data.collect import CollectConfig
-
+def _collect_config(manifest: dict[str, Any]) -> CollectConfig:
     config = manifest.get("config")
     if not isinstance(config, dict):
         raise ConfigError("the manifest has no 'config' object")
@@ -745,8 +476,6 @@ def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
                       if p.is_file())
     episodes = data.num_episodes
     env = data.env_config
-    from offripp.data.cache import cache_path
-
     cached = [path for path in (cache_path(data.directory, entry) for entry in data.shards) if path.is_file()]
     if fruit3d:
         task_info = {"lattice_size": env.lattice_size, "layout": env.layout,
@@ -832,8 +561,6 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
     every listed shard exists with the manifest's size and SHA-256 and a consistent structure,
     that any state cache (:mod:`offripp.data.cache`) is readable and matches its shard, and that there are no shard files the manifest does not list. ``replay=True`` also replays
     every episode against its instance (slow: a full rebuild; fruit3d: from its seed)."""
-    from offripp.data.cache import has_cache, load_cache
-
     directory = Path(directory)
     problems: list[str] = []
     try:
@@ -883,7 +610,7 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
                     replay_fruit3d(episode, lambda obs: None)
             elif replay:
                 for episode in episodes_of_shard(arrays, config.env, str(path)):
-                    _replay(episode, lambda obs: None, verify_encoding=True)
+                    replay_light(episode, lambda obs: None, verify_encoding=True)
         except DatasetError as err:
             problems.append(str(err))
         except (KeyError, TypeError, ValueError) as err:

@@ -1,10 +1,10 @@
-"""Whole-episode batches for offline training (the LSTM state is recomputed, never stored).
+"""Whole episodes for offline training, with exactly rebuilt observations (numpy only).
 
-An episode with T decisions has T + 1 observations s_0..s_T. A batch of B episodes is padded
-in time to L = max T + 1 by repeating each episode's last observation; ``step_valid[b, t]``
-marks real decisions (t < T_b). The network input holds the B * L observations row-major,
-so ``CatnippTrunk.forward_sequence(x, L)`` computes every state's embedding, starting from a
-zero LSTM state at each episode's start.
+An episode with T decisions has T + 1 observations s_0..s_T; :class:`EpisodeSequence` holds
+them (or how to rebuild them), its actions, rewards and whether it ended at the
+destination. :func:`dataset_sequences` yields a dataset's episodes in a seeded per-epoch
+order; :func:`offripp.nets.batch.episode_batches` turns them into the padded torch batches
+the networks train on (the LSTM state is recomputed from each episode's start, never stored).
 """
 
 from __future__ import annotations
@@ -12,13 +12,12 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
-from dataclasses import dataclass, fields, is_dataclass, replace
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterator
 
 import numpy as np
-import torch
 
-from offripp.nets import NetInput, observations_to_input
+from offripp.data.cache import cached_pieces, fruit3d_cached_observations, has_cache, load_cache
+from offripp.envs.light.graph import PRMGraph
 
 
 class EpisodeSequence:
@@ -61,95 +60,6 @@ class EpisodeSequence:
                 f"{'built' if self.built else 'lazy'})")
 
 
-@dataclass
-class SequenceBatch:
-    x: NetInput  # B * L rows
-    steps: int  # L
-    actions: torch.Tensor  # (B, L) long, 0 where padded
-    rewards: torch.Tensor  # (B, L)
-    step_valid: torch.Tensor  # (B, L) bool: a real decision
-    terminated: torch.Tensor  # (B,) bool
-    lengths: torch.Tensor  # (B,) T per episode
-    # Packing (see CatnippTrunk.forward_sequence): the rows of x that are real observations
-    # (t <= T_b; the rest repeat s_T), and for each of the B * L rows its position among them.
-    # None: the encoder runs on every row.
-    encoded_rows: torch.Tensor | None = None
-    encoded_index: torch.Tensor | None = None
-
-    @property
-    def num_transitions(self) -> int:
-        return int(self.step_valid.sum())
-
-    def to(self, device: torch.device | str) -> "SequenceBatch":
-        """The batch with every tensor (the network input's too) on ``device``."""
-        return _to_device(self, torch.device(device))
-
-
-def _to_device(value: Any, device: torch.device) -> Any:
-    if isinstance(value, torch.Tensor):
-        return value.to(device)
-    if is_dataclass(value) and not isinstance(value, type):
-        return replace(value, **{f.name: _to_device(getattr(value, f.name), device) for f in fields(value)
-                                 if f.init})
-    return value
-
-
-def make_sequence_batch(episodes: Sequence[EpisodeSequence], dim: int = 128, pack: bool = True) -> SequenceBatch:
-    """Whole episodes as one batch (see the module docs). ``pack``: record which rows are
-    real observations, so that the encoder skips the padding (22-27% of the rows at 256
-    decisions per batch; the losses agree to float32 rounding, tested)."""
-    lengths = [len(ep.actions) for ep in episodes]
-    steps = max(lengths) + 1
-    flat: list[dict[str, Any]] = []
-    actions = np.zeros((len(episodes), steps), dtype=np.int64)
-    rewards = np.zeros((len(episodes), steps), dtype=np.float32)
-    for b, ep in enumerate(episodes):
-        if len(ep.observations) != len(ep.actions) + 1:
-            raise ValueError("an episode needs one more observation than actions")
-        flat.extend(ep.observations)
-        flat.extend([ep.observations[-1]] * (steps - len(ep.observations)))
-        actions[b, : lengths[b]] = ep.actions
-        rewards[b, : lengths[b]] = ep.rewards
-    zeros = torch.zeros(len(episodes), dim)
-    x = observations_to_input(flat, zeros, zeros.clone())
-    length = torch.tensor(lengths)
-    valid = torch.arange(steps)[None, :] < length[:, None]
-    encoded_rows = encoded_index = None
-    if pack:
-        # Episode b's observations s_0..s_T are rows b * L + t, t <= T_b; padding row (b, t)
-        # repeats s_T and so takes encoded row offset_b + T_b.
-        t = torch.arange(steps)[None, :]
-        observed = t <= length[:, None]
-        encoded_rows = torch.nonzero(observed.reshape(-1))[:, 0]
-        offsets = torch.cumsum(length + 1, 0) - (length + 1)
-        encoded_index = (offsets[:, None] + torch.minimum(t, length[:, None])).reshape(-1)
-    return SequenceBatch(x=x, steps=steps, actions=torch.as_tensor(actions), rewards=torch.as_tensor(rewards),
-                         step_valid=valid, terminated=torch.tensor([ep.terminated for ep in episodes]),
-                         lengths=length, encoded_rows=encoded_rows, encoded_index=encoded_index)
-
-
-def episode_groups(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[list[EpisodeSequence]]:
-    """Group episodes into lists of about ``batch_transitions`` decisions (episodes are added
-    until a list holds at least that many). Only the episode lengths are used: lazy
-    sequences are not rebuilt."""
-    pending: list[EpisodeSequence] = []
-    count = 0
-    for episode in episodes:
-        pending.append(episode)
-        count += len(episode.actions)
-        if count >= batch_transitions:
-            yield pending
-            pending, count = [], 0
-    if pending:
-        yield pending
-
-
-def episode_batches(episodes: Iterable[EpisodeSequence], batch_transitions: int) -> Iterator[SequenceBatch]:
-    """Group episodes into batches of about ``batch_transitions`` decisions."""
-    for group in episode_groups(episodes, batch_transitions):
-        yield make_sequence_batch(group)
-
-
 def dataset_sha256(dataset: Any) -> str:
     """The SHA-256 that identifies an :class:`~offripp.data.reader.OfflineDataset`'s content:
     of its shards' SHA-256s (from the manifest, which the reader verifies against the files)
@@ -180,8 +90,6 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
     ``use_cache``: observations of a shard with a state cache (:mod:`offripp.data.cache`)
     come from the cache when None (default) or True (then a missing cache is an error), by
     replay when False; they are identical either way."""
-    from offripp.data.cache import has_cache
-
     if lazy is None:
         lazy = _world_size_from_env() > 1
     rng = np.random.default_rng([int(seed), int(epoch)])
@@ -211,8 +119,6 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
 def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Generator, shuffle: bool,
                       lazy: bool) -> Iterator[EpisodeSequence]:
     """The episodes of one shard from its state cache, in the same order as the replay path."""
-    from offripp.data.cache import fruit3d_cached_observations, load_cache
-
     arrays = dataset.load_shard(entry)
     fruit3d = getattr(dataset, "task", "light") == "fruit3d"
     cache = load_cache(dataset.directory, entry, arrays, None if fruit3d else dataset.env_config.k,
@@ -231,9 +137,6 @@ def _cached_observations(arrays: dict[str, np.ndarray], cache: dict[str, np.ndar
                          k: int) -> list[dict[str, Any]]:
     """Observation dicts of episode ``j`` of a shard from its state cache (the keys and dtypes
     of the env's observations; the neighbour table comes from the stored nodes)."""
-    from offripp.data.cache import cached_pieces
-    from offripp.envs.light.graph import PRMGraph
-
     piece = next(cached_pieces(arrays, cache, [j]))
     n0, n1 = arrays["node_offsets"][j], arrays["node_offsets"][j + 1]
     neighbors = PRMGraph(arrays["node_coords"][n0:n1], k, all_pairs=False).neighbors

@@ -330,7 +330,8 @@ def _method_spec(algo: str, run_dir: Path) -> str:
 def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
     """Run (or resume) the whole Table I pipeline (Table II for a fruit3d config); returns the
     path of table1.md (table2.md)."""
-    from offripp.data.collect import CollectConfig, behaviour_specs, collect, resolve_behaviour
+    from offripp.config import CollectConfig
+    from offripp.collect import behaviour_specs, collect, resolve_behaviour
     from offripp.planners import weights_path
 
     config.validate()

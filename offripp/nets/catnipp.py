@@ -236,7 +236,7 @@ class CatnippTrunk(nn.Module):
         Returns per-decision outputs (B*T rows; ``hidden``/``cell`` after each step).
 
         Packing (``encoded_rows`` and ``encoded_index``, as
-        :func:`~offripp.data.sequences.make_sequence_batch` builds them): the encoder, which
+        :func:`~offripp.nets.batch.make_sequence_batch` builds them): the encoder, which
         needs no time order and is nearly all of the cost, runs only on the rows
         ``encoded_rows`` of ``x`` (each episode's real observations, not the padding that
         repeats its last one), and row i of the layout takes the node embeddings of encoded
