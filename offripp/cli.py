@@ -26,6 +26,11 @@ from pathlib import Path
 from typing import Sequence
 
 from offripp import __version__
+from offripp.config import TASKS
+
+# The names of offripp.algos.ALGORITHMS, written out so that parsing the command line does not
+# import torch (tests/test_registries.py checks that they agree).
+OFFLINE_ALGORITHM_NAMES = ("offripp", "bc", "ppo-offline")
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
@@ -40,7 +45,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                     "detection rate (over fruit voxels, and over the reference's N), success and planning "
                     "time, next to the published figures. Methods on fruit3d: greedy, random, "
                     "catnipp:PATH, offripp:RUN, bc:RUN (fruit3d networks) or module:Class.")
-    p.add_argument("--task", choices=["light", "fruit3d"],
+    p.add_argument("--task", choices=list(TASKS),
                    help="evaluation task (default: the --config file's, else light)")
     p.add_argument("--preset", default="quick",
                    help="named config preset for either task: quick (default, 4 instances) or paper (50 instances "
@@ -153,10 +158,10 @@ def _add_instance(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_instance(args: argparse.Namespace) -> int:
-    from offripp.config import EnvConfig
+    from offripp.config import LightConfig
     from offripp.eval.runner import evaluation_instance
 
-    instance = evaluation_instance(EnvConfig(num_nodes=args.nodes, field_order=args.field_order), args.budget,
+    instance = evaluation_instance(LightConfig(num_nodes=args.nodes, field_order=args.field_order), args.budget,
                                    args.episode, args.seed)
     instance.to_json(args.out)
     print(f"wrote {args.out} ({instance.num_nodes} nodes, budget {instance.budget:g})")
@@ -280,7 +285,7 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
         description="Collect episodes with a behaviour into DIR as crash-safe shards (see README, dataset "
                     "format). An interrupted collection (Ctrl-C, kill) resumed with the same command continues "
                     "and produces exactly the dataset an uninterrupted run would have.")
-    p.add_argument("--task", choices=["light", "fruit3d"], help="task (default: the --config file's, else light)")
+    p.add_argument("--task", choices=list(TASKS), help="task (default: the --config file's, else light)")
     p.add_argument("--behaviour", help="greedy | raor | catnipp:PATH | medium | expert | module:Class (default greedy); "
                                        "fruit3d: greedy | random | catnipp:PATH | medium | expert | module:Class (medium, "
                                        "expert: the shipped fruit3d PPO snapshots, sampling)")
@@ -392,7 +397,7 @@ def _cmd_dataset_validate(args: argparse.Namespace) -> int:
 
 
 def _cmd_dataset_cache(args: argparse.Namespace) -> int:
-    from offripp.data.cache import build_cache
+    from offripp.data.codecs import build_cache
     from offripp.data.reader import OfflineDataset
 
     result = build_cache(OfflineDataset(args.directory), workers=args.workers, rebuild=args.rebuild,
@@ -420,9 +425,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                     "(full state after every round) and snapshots/ep*.pt, and a killed run continues exactly with "
                     "--resume RUN. --algo offripp | bc | ppo-offline --dataset DIR: offline training from a "
                     "collected dataset; RUN gets config.json, log.csv and model.pt.")
-    p.add_argument("--algo", default="ppo", choices=["ppo", "offripp", "bc", "ppo-offline"],
+    p.add_argument("--algo", default="ppo", choices=["ppo", *OFFLINE_ALGORITHM_NAMES],
                    help="training algorithm (default ppo)")
-    p.add_argument("--task", choices=["light", "fruit3d"],
+    p.add_argument("--task", choices=list(TASKS),
                    help="ppo: the task (default: the preset's or --config's; light for the default preset); "
                         "must match the preset, the config file or the resumed run. Offline algorithms: the "
                         "dataset's task (from its manifest); if given, must match it")
@@ -625,7 +630,7 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
         table.add_argument("--preset", default="quick", help="quick (default, 2 CPU cores) or paper")
         table.add_argument("--config", type=Path, help="ReproduceConfig JSON file (overrides --preset)")
         table.add_argument("--behaviours", nargs="+", help="datasets to use (default: the preset's)")
-        table.add_argument("--algos", nargs="+", choices=["offripp", "bc", "ppo-offline"],
+        table.add_argument("--algos", nargs="+", choices=list(OFFLINE_ALGORITHM_NAMES),
                            help="offline algorithms to train (default: all three)")
         table.add_argument("--seeds", nargs="+", type=int,
                            help="training seeds of the learned rows: one model per seed, cells pool them and show "
@@ -683,12 +688,12 @@ def _cmd_reproduce_table(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce_planning_time(args: argparse.Namespace) -> int:
-    from offripp.config import EnvConfig
+    from offripp.config import LightConfig
     from offripp.eval.reproduce import reproduce_planning_time
 
     methods = {"OffRIPP": f"offripp:{args.offripp}", "BC": f"bc:{args.bc}", "RAOr": args.raor}
     path = reproduce_planning_time(methods, args.out, budget=args.budget, episodes=args.episodes,
-                                   env=EnvConfig(num_nodes=args.nodes), progress=not args.quiet)
+                                   env=LightConfig(num_nodes=args.nodes), progress=not args.quiet)
     print(path.read_text())
     return 0
 

@@ -37,10 +37,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from offripp import __version__
-from offripp.config import CollectConfig, ConfigError
+from offripp.config import CollectConfig, ConfigError, task_config
 from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, manifest_field_order, manifest_task,
                                  read_manifest, shard_name, write_manifest, write_shard)
-from offripp.data.fruit3d import replay_env
+from offripp.envs import make_env
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
 from offripp.parallel import run_tasks
@@ -203,11 +203,9 @@ def _fruit3d_shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool]
 
 
 def make_collect_env(config: CollectConfig) -> LightIntensityEnv | Fruit3DEnv:
-    """The env a collection of ``config`` plays (masked actions raise); fruit3d: the env the
-    reader replays in (:func:`offripp.data.fruit3d.replay_env`)."""
-    if config.task == "fruit3d":
-        return replay_env(config.fruit3d)
-    return LightIntensityEnv(invalid_action="raise", **config.env.env_kwargs())
+    """The env a collection of ``config`` plays (masked actions raise): the env the reader
+    replays in (:func:`offripp.data.fruit3d.replay_env` for fruit3d)."""
+    return make_env(task_config(config), invalid_action="raise")
 
 
 def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> dict[str, Any]:
@@ -358,7 +356,7 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
 def _check_field_order(directory: Path, manifest: dict[str, Any], config: CollectConfig) -> None:
     """Refuse to resume a light dataset whose instances were drawn in another field order
     than ``config``'s (one dataset, one version), with a message naming the flag; a manifest
-    written before the version existed holds "blocked" ones (EnvConfig's legacy value)."""
+    written before the version existed holds "blocked" ones (LightConfig's legacy value)."""
     saved_order = manifest_field_order(manifest)
     wanted = config.env.field_order
     if saved_order != wanted:

@@ -131,8 +131,10 @@ def _coerce(owner: str, key: str, hint: Any, value: Any) -> Any:
 
 
 @dataclass
-class EnvConfig(ConfigBase):
-    """The light-intensity task (defaults: the paper's data-collection setting).
+class LightConfig(ConfigBase):
+    """The light-intensity task (defaults: the paper's data-collection setting). Called
+    ``EnvConfig`` before the fruit3d task existed: files saved under that name still load,
+    and ``offripp.config.EnvConfig`` still names this class.
 
     ``field_order`` is the draw order of each instance's light field from its seed (the
     version of the instances, :mod:`offripp.envs.light.field`): "interleaved", the reference's
@@ -155,20 +157,21 @@ class EnvConfig(ConfigBase):
     field_order: str = REFERENCE_FIELD_ORDER
 
     LEGACY_VALUES: ClassVar[dict[str, Any]] = {"field_order": LEGACY_FIELD_ORDER}
+    FORMER_NAMES: ClassVar[tuple[str, ...]] = ("EnvConfig",)
 
     def validate(self) -> None:
         if self.field_order not in FIELD_ORDERS:
-            raise ConfigError(f"EnvConfig.field_order must be one of {', '.join(FIELD_ORDERS)} "
+            raise ConfigError(f"LightConfig.field_order must be one of {', '.join(FIELD_ORDERS)} "
                               f"(interleaved: the reference's instances; blocked: offripp's earlier order), "
                               f"got {self.field_order!r}")
         if self.num_nodes < 1:
-            raise ConfigError(f"EnvConfig.num_nodes must be >= 1, got {self.num_nodes}")
+            raise ConfigError(f"LightConfig.num_nodes must be >= 1, got {self.num_nodes}")
         if not 2 <= self.k <= self.num_nodes + 2:
-            raise ConfigError(f"EnvConfig.k must be in [2, num_nodes + 2], got {self.k}")
+            raise ConfigError(f"LightConfig.k must be in [2, num_nodes + 2], got {self.k}")
         if len(self.budget_range) != 2 or not 0 < self.budget_range[0] <= self.budget_range[1]:
-            raise ConfigError(f"EnvConfig.budget_range must be (low, high) with 0 < low <= high, got {self.budget_range}")
+            raise ConfigError(f"LightConfig.budget_range must be (low, high) with 0 < low <= high, got {self.budget_range}")
         if self.sample_length <= 0 or self.max_steps < 1:
-            raise ConfigError("EnvConfig.sample_length must be > 0 and max_steps >= 1")
+            raise ConfigError("LightConfig.sample_length must be > 0 and max_steps >= 1")
 
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for :class:`~offripp.envs.light.LightIntensityEnv`."""
@@ -184,6 +187,10 @@ class EnvConfig(ConfigBase):
 # The fruit3d step-cost rules (offripp/envs/fruit3d/graph.py charges them; defined here, the
 # lowest layer, so that the config's validation and the env share one definition).
 FRUIT3D_STEP_COSTS = ("yaw_change", "graph", "always")
+
+
+# The class's former name, kept for code written against it.
+EnvConfig = LightConfig
 
 
 @dataclass
@@ -234,9 +241,44 @@ class Fruit3DConfig(ConfigBase):
         return kwargs
 
 
-# The evaluation tasks: "light" (2-D light intensity, ``EvalConfig.env``) and "fruit3d"
-# (3-D fruit identification, ``EvalConfig.fruit3d``).
-TASKS = ("light", "fruit3d")
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task as the configs see it: the config class of its env and the field that holds
+    that config in the configs covering both tasks (``EvalConfig``, ``CollectConfig``,
+    ``ReproduceConfig``: ``env`` for light, a name that predates the second task, and
+    ``fruit3d``). Each layer keeps its own per-task table under the same names: the env
+    class (:data:`offripp.envs.ENVS`), the network (:data:`offripp.nets.TASK_NETWORKS`),
+    the dataset codec (:data:`offripp.data.codecs.CODECS`)."""
+
+    name: str
+    config_class: type[ConfigBase]
+    section: str
+    title: str
+
+
+# The tasks: "light" (2-D light intensity) and "fruit3d" (3-D fruit identification).
+TASKS: dict[str, TaskSpec] = {
+    "light": TaskSpec("light", LightConfig, "env", "2-D light intensity"),
+    "fruit3d": TaskSpec("fruit3d", Fruit3DConfig, "fruit3d", "3-D fruit identification"),
+}
+
+
+def task_config(config: Any, task: str | None = None) -> LightConfig | Fruit3DConfig:
+    """The env config of ``task`` (default: ``config.task``) inside a config that covers
+    both tasks (``config.env`` for light, ``config.fruit3d`` for fruit3d)."""
+    task = task or config.task
+    if task not in TASKS:
+        raise ConfigError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    return getattr(config, TASKS[task].section)
+
+
+def task_of_env_config(env_config: ConfigBase) -> str:
+    """The task whose env ``env_config`` configures (by its class)."""
+    for spec in TASKS.values():
+        if isinstance(env_config, spec.config_class):
+            return spec.name
+    raise ConfigError(f"{type(env_config).__name__} configures no task; expected one of "
+                      + ", ".join(spec.config_class.__name__ for spec in TASKS.values()))
 
 
 @dataclass
@@ -253,7 +295,7 @@ class EvalConfig(ConfigBase):
     budgets: list[float] = field(default_factory=lambda: [6.0, 8.0, 10.0])
     episodes: int = 50
     seed: int = 0
-    env: EnvConfig = field(default_factory=EnvConfig)
+    env: LightConfig = field(default_factory=LightConfig)
     workers: int = 0  # 0 = one per CPU core
     pictures: bool = True
     gif: bool = False
@@ -317,7 +359,7 @@ class CollectConfig(ConfigBase):
     behaviour: str = "greedy"
     episodes: int = 18500
     seed: int = 0
-    env: EnvConfig = field(default_factory=EnvConfig)
+    env: LightConfig = field(default_factory=LightConfig)
     episodes_per_shard: int = 100
     workers: int = 0  # 0 = one per core
     task: str = "light"

@@ -150,12 +150,12 @@ def ref():
 def tiny_greedy_dataset(tmp_path_factory):
     """8 greedy episodes on 32-node graphs (budgets 2-2.5), collected once for the whole
     suite; tests only read it (copy it before damaging it)."""
-    from offripp.config import CollectConfig, EnvConfig
+    from offripp.config import CollectConfig, LightConfig
     from offripp.collect import collect
 
     directory = tmp_path_factory.mktemp("tiny-greedy")
     collect(CollectConfig(behaviour="greedy", episodes=8, episodes_per_shard=4,
-                          env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1), directory, progress=False)
+                          env=LightConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1), directory, progress=False)
     return directory
 
 

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from offripp.cli import main
-from offripp.data.cache import build_cache, cache_path
+from offripp.data.cache import cache_path
+from offripp.data.codecs import build_cache
 from offripp.data.reader import DatasetError, OfflineDataset, validate_dataset
 from offripp.data.sequences import dataset_sequences
 from offripp.nets.batch import episode_batches

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from offripp.config import EnvConfig
+from offripp.config import LightConfig
 from offripp.envs.light import LightIntensityEnv
 from offripp.envs.light.measurements import path_measurements
 from offripp.eval.runner import EvalTask, run_episode
@@ -291,7 +291,7 @@ def test_method_spec_forwards_ts_options(checkpoint):
 
 
 def test_evaluation_episode_with_ts(checkpoint):
-    env = EnvConfig(num_nodes=40).to_dict()
+    env = LightConfig(num_nodes=40).to_dict()
     row = run_episode(EvalTask(f"catnipp:path={checkpoint},mode=ts", 3.0, 0, 1, env))
     again = run_episode(EvalTask(f"catnipp:path={checkpoint},mode=ts", 3.0, 0, 1, env))
     assert row.success and row.remaining_budget >= 0 and row.planning_time_s > 0

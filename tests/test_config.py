@@ -7,12 +7,12 @@ import json
 import pytest
 
 from offripp.cli import main
-from offripp.config import EVAL_PRESETS, ConfigError, EnvConfig, EvalConfig, eval_preset
+from offripp.config import EVAL_PRESETS, ConfigError, LightConfig, EvalConfig, eval_preset
 
 
 def custom_eval_config() -> EvalConfig:
     return EvalConfig(methods=["greedy", "raor:iterations=3"], budgets=[3.5, 4.0], episodes=3, seed=7,
-                      env=EnvConfig(num_nodes=40, k=12, budget_range=(2.0, 3.0), max_steps=64),
+                      env=LightConfig(num_nodes=40, k=12, budget_range=(2.0, 3.0), max_steps=64),
                       workers=1, pictures=False, gif=True)
 
 
@@ -24,14 +24,14 @@ def test_eval_config_round_trip(tmp_path):
     assert json.loads(path.read_text())["kind"] == "EvalConfig"
     loaded = EvalConfig.load(path)
     assert loaded == config
-    assert isinstance(loaded.env, EnvConfig)
+    assert isinstance(loaded.env, LightConfig)
     assert isinstance(loaded.env.budget_range, tuple)
     assert EvalConfig.from_dict(config.to_dict()) == config
 
 
 def test_env_config_round_trip(tmp_path):
-    config = EnvConfig(num_nodes=40, k=5, budget_range=(3.0, 4.5), sample_length=0.1, threshold=0.3)
-    loaded = EnvConfig.load(config.save(tmp_path / "env.json"))
+    config = LightConfig(num_nodes=40, k=5, budget_range=(3.0, 4.5), sample_length=0.1, threshold=0.3)
+    loaded = LightConfig.load(config.save(tmp_path / "env.json"))
     assert loaded == config
     assert loaded.budget_range == (3.0, 4.5)
 
@@ -72,7 +72,7 @@ def test_unknown_preset():
 # ---------------------------------------------------------------- errors
 @pytest.mark.parametrize("data, message", [
     ({"bogus": 1}, r"unknown key\(s\) bogus"),
-    ({"env": {"bogus": 1}}, r"EnvConfig: unknown key\(s\) bogus"),
+    ({"env": {"bogus": 1}}, r"LightConfig: unknown key\(s\) bogus"),
     ({"episodes": "five"}, r"EvalConfig\.episodes: expected int, got 'five'"),
     ({"episodes": 2.0}, r"EvalConfig\.episodes: expected int"),
     ({"seed": None}, r"EvalConfig\.seed: expected int"),
@@ -87,15 +87,15 @@ def test_unknown_preset():
     ({"budgets": []}, r"budgets must be positive"),
     ({"episodes": 0}, r"episodes must be >= 1"),
     ({"workers": -1}, r"workers must be >= 0"),
-    ({"env": {"num_nodes": 40, "k": 43}}, r"EnvConfig\.k must be in \[2, num_nodes \+ 2\], got 43"),
-    ({"env": {"k": 1}}, r"EnvConfig\.k must be in"),
-    ({"env": {"num_nodes": 0}}, r"EnvConfig\.num_nodes must be >= 1"),
+    ({"env": {"num_nodes": 40, "k": 43}}, r"LightConfig\.k must be in \[2, num_nodes \+ 2\], got 43"),
+    ({"env": {"k": 1}}, r"LightConfig\.k must be in"),
+    ({"env": {"num_nodes": 0}}, r"LightConfig\.num_nodes must be >= 1"),
     ({"env": {"budget_range": [8.0, 6.0]}}, r"budget_range"),
     ({"env": {"budget_range": [-1.0, 6.0]}}, r"budget_range"),
-    ({"env": {"budget_range": 6.0}}, r"EnvConfig\.budget_range: expected a list"),
-    ({"env": {"length_scale": "wide"}}, r"EnvConfig\.length_scale: expected a number"),
-    ({"env": []}, r"EnvConfig: expected a JSON object"),
-    ({"kind": "EnvConfig"}, r"expected an? EvalConfig config.*EnvConfig"),
+    ({"env": {"budget_range": 6.0}}, r"LightConfig\.budget_range: expected a list"),
+    ({"env": {"length_scale": "wide"}}, r"LightConfig\.length_scale: expected a number"),
+    ({"env": []}, r"LightConfig: expected a JSON object"),
+    ({"kind": "LightConfig"}, r"expected an? EvalConfig config.*LightConfig"),
 ])
 def test_bad_eval_config_values(data, message):
     with pytest.raises(ConfigError, match=message):
@@ -103,7 +103,7 @@ def test_bad_eval_config_values(data, message):
 
 
 def test_k_up_to_num_nodes_plus_two_is_fine():
-    assert EnvConfig.from_dict({"num_nodes": 40, "k": 42}).k == 42
+    assert LightConfig.from_dict({"num_nodes": 40, "k": 42}).k == 42
 
 
 @pytest.mark.parametrize("data", [[1, 2], "config", None, 3])
@@ -111,14 +111,14 @@ def test_config_must_be_an_object(data):
     with pytest.raises(ConfigError, match="expected a JSON object"):
         EvalConfig.from_dict(data)
     with pytest.raises(ConfigError, match="expected a JSON object"):
-        EnvConfig.from_dict(data)
+        LightConfig.from_dict(data)
 
 
 def test_replace_validates():
     with pytest.raises(ConfigError, match="episodes"):
         EvalConfig().replace(episodes=-3)
     with pytest.raises(ConfigError, match="k must be"):
-        EnvConfig().replace(num_nodes=40, k=100)
+        LightConfig().replace(num_nodes=40, k=100)
 
 
 def test_missing_file(tmp_path):
@@ -158,7 +158,7 @@ def _assert_cli_error(capsys, argv, fragment):
     (json.dumps({"episodes": "five"}), "EvalConfig.episodes: expected int, got 'five'"),
     (json.dumps({"bogus": 1}), "unknown key(s) bogus"),
     (json.dumps({"budgets": [-4.0]}), "budgets must be positive"),
-    (json.dumps({"env": {"num_nodes": 40, "k": 100}}), "EnvConfig.k must be in"),
+    (json.dumps({"env": {"num_nodes": 40, "k": 100}}), "LightConfig.k must be in"),
     (json.dumps([1, 2]), "expected a JSON object"),
 ])
 def test_cli_bad_config_file(tmp_path, capsys, content, fragment):

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offripp.config import CollectConfig, EnvConfig
+from offripp.config import CollectConfig, LightConfig
 from offripp.collect import collect
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
 from offripp.nets.batch import episode_batches, transition_input
@@ -23,9 +23,9 @@ from _collect_child import kill_after_first_shard  # tests/ is on sys.path under
 from _helpers import assert_same_observations
 
 TINY = CollectConfig(behaviour="greedy", episodes=12, episodes_per_shard=4,
-                     env=EnvConfig(num_nodes=40, budget_range=(2.0, 3.0)), workers=1)
+                     env=LightConfig(num_nodes=40, budget_range=(2.0, 3.0)), workers=1)
 NOISY = CollectConfig(behaviour="greedy", episodes=4, episodes_per_shard=2,
-                      env=EnvConfig(num_nodes=40, budget_range=(2.0, 3.0), measurement_noise_std=0.05), workers=1)
+                      env=LightConfig(num_nodes=40, budget_range=(2.0, 3.0), measurement_noise_std=0.05), workers=1)
 
 
 @pytest.fixture(scope="module")
@@ -321,7 +321,7 @@ def test_resume_refuses_a_behaviour_whose_weights_changed(tmp_path):
     weights = tmp_path / "policy.pt"
     shutil.copyfile(first, weights)
     config = CollectConfig(behaviour=f"catnipp:{weights}", episodes=2, episodes_per_shard=1,
-                           env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
+                           env=LightConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
     out = tmp_path / "data"
     manifest = collect(config, out, progress=False)
     import hashlib
@@ -342,7 +342,7 @@ def test_resume_refuses_a_behaviour_whose_weights_changed(tmp_path):
 
 
 KILL = CollectConfig(behaviour="greedy", episodes=200, episodes_per_shard=20, seed=7,
-                     env=EnvConfig(num_nodes=100, budget_range=(4.0, 6.0)), workers=1)
+                     env=LightConfig(num_nodes=100, budget_range=(4.0, 6.0)), workers=1)
 
 
 def test_resume_after_kill_gives_the_uninterrupted_dataset(tmp_path):
@@ -418,7 +418,7 @@ def test_user_planner_behaviour(tmp_path, monkeypatch):
     (module_dir / "offripp_test_user_planners.py").write_text(textwrap.dedent(PLANNERS))
     monkeypatch.syspath_prepend(str(module_dir))
     module = importlib.import_module("offripp_test_user_planners")
-    env = EnvConfig(num_nodes=40, budget_range=(2.0, 3.0))
+    env = LightConfig(num_nodes=40, budget_range=(2.0, 3.0))
 
     first = CollectConfig(behaviour="offripp_test_user_planners:FirstAllowed", episodes=3, episodes_per_shard=2,
                           env=env, workers=1)
@@ -449,7 +449,7 @@ def test_mixed_graph_sizes_are_padded_with_node_valid(tiny, tmp_path):
     from offripp.nets.batch import make_sequence_batch
 
     small = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2,
-                          env=EnvConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)
+                          env=LightConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)
     collect(small, tmp_path / "small", progress=False)
     episodes = list(OfflineDataset(tiny).iter_episodes(shards=[0]))[:2] + list(OfflineDataset(tmp_path / "small").iter_episodes())
     pieces = [episode_arrays(e, verify_encoding=False) for e in episodes]

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offripp.config import EnvConfig
+from offripp.config import LightConfig
 from offripp.deploy import Arena, DeployError, MissionConfig, OnlinePlanner
 from offripp.envs.light import GaussianMixtureField, LightIntensityEnv, evaluation_seed
 from offripp.envs.light.measurements import place_measurements
@@ -26,7 +26,7 @@ SIMULATOR = MissionConfig(alpha=1e-10)  # the evaluation's GP noise
 def evaluate_route(method: str, budget: float, episode: int, num_nodes: int) -> tuple[list[int], float]:
     """Route and final Tr(P) of ``offripp evaluate``'s episode (its own runner gives the
     Tr(P); the same loop as its player gives the route)."""
-    env_config = EnvConfig(num_nodes=num_nodes)
+    env_config = LightConfig(num_nodes=num_nodes)
     result = run_episode(EvalTask(method, budget, episode, 0, env_config.to_dict()))
     instance = evaluation_instance(env_config, budget, episode, 0)
     planner = make_planner(method, seed=evaluation_seed(0, episode))
@@ -48,7 +48,7 @@ def drive_at_nodes(online: OnlinePlanner, budget: float, episode: int, num_nodes
                    side: float = SIDE) -> tuple[list[int], float]:
     """A perfect robot on a side x side m arena: drives each edge straight, reads the
     instance's field where the simulator measures, reports the node positions."""
-    instance = evaluation_instance(EnvConfig(num_nodes=num_nodes), budget, episode, 0)
+    instance = evaluation_instance(LightConfig(num_nodes=num_nodes), budget, episode, 0)
     field = GaussianMixtureField(instance.field_means, instance.field_sigmas)
     decision = online.start(arena=(0.0, 0.0, side, side), start=(0.0, 0.0), destination=(side, side),
                             budget=budget * side, num_nodes=num_nodes, seed=evaluation_seed(0, episode))

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from offripp.cli import main
-from offripp.config import EnvConfig, EvalConfig
+from offripp.config import LightConfig, EvalConfig
 from offripp.eval.results import RESULT_COLUMNS, EpisodeResult, read_results_csv
 from offripp.eval.runner import evaluate, method_slug
 
@@ -26,7 +26,7 @@ def quality(row: EpisodeResult) -> dict:
 
 def small_config(**changes) -> EvalConfig:
     base = EvalConfig(methods=["greedy", USER_SPEC], budgets=[3.5, 4.0], episodes=2, seed=0,
-                      env=EnvConfig(num_nodes=40), workers=1, pictures=True, gif=False)
+                      env=LightConfig(num_nodes=40), workers=1, pictures=True, gif=False)
     return base.replace(**changes)
 
 

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from gymnasium.utils import seeding
 
-from offripp.config import CollectConfig, ConfigError, EnvConfig, EvalConfig, collect_preset, eval_preset
+from offripp.config import CollectConfig, ConfigError, LightConfig, EvalConfig, collect_preset, eval_preset
 from offripp.collect import collect, episode_seed
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest
 from offripp.data.reader import OfflineDataset, dataset_info
 from offripp.envs.light import Instance, LightIntensityEnv
 from offripp.eval.runner import evaluation_instance
 
-SMALL = EnvConfig(num_nodes=30, budget_range=(2.0, 2.5))
+SMALL = LightConfig(num_nodes=30, budget_range=(2.0, 2.5))
 
 
 def _config(order: str, episodes: int = 4) -> CollectConfig:
@@ -42,25 +42,25 @@ def _instance_seed(episode_seed_value: int) -> int:
 
 # ----------------------------------------------------------------------------- configs
 def test_config_default_is_interleaved_and_a_config_without_the_key_is_blocked():
-    """A new EnvConfig (and every preset) draws the reference's instances; a saved config
+    """A new LightConfig (and every preset) draws the reference's instances; a saved config
     that predates the version (no ``field_order``, also nested in an evaluation or a
     collection config) loads as the blocked order it was made with."""
-    assert EnvConfig().field_order == "interleaved"
+    assert LightConfig().field_order == "interleaved"
     assert eval_preset("paper").env.field_order == "interleaved"
     assert collect_preset("paper").env.field_order == "interleaved"
-    old_env = {key: value for key, value in EnvConfig().to_dict().items() if key != "field_order"}
-    assert EnvConfig.from_dict(old_env).field_order == "blocked"
+    old_env = {key: value for key, value in LightConfig().to_dict().items() if key != "field_order"}
+    assert LightConfig.from_dict(old_env).field_order == "blocked"
     assert EvalConfig.from_dict({"env": old_env}).env.field_order == "blocked"
     assert CollectConfig.from_dict({"env": old_env}).env.field_order == "blocked"
-    assert EnvConfig.from_dict(EnvConfig().to_dict()).field_order == "interleaved"  # round trip keeps it
-    assert EnvConfig().env_kwargs()["field_order"] == "interleaved"
+    assert LightConfig.from_dict(LightConfig().to_dict()).field_order == "interleaved"  # round trip keeps it
+    assert LightConfig().env_kwargs()["field_order"] == "interleaved"
     with pytest.raises(ConfigError, match="field_order must be one of interleaved, blocked"):
-        EnvConfig(field_order="sorted").validate()
+        LightConfig(field_order="sorted").validate()
 
 
 def test_saved_evaluation_config_records_the_order(tmp_path):
     """config.json of an evaluation names the order; one without it replays the blocked instances."""
-    path = EvalConfig(env=EnvConfig(num_nodes=20)).save(tmp_path / "config.json")
+    path = EvalConfig(env=LightConfig(num_nodes=20)).save(tmp_path / "config.json")
     assert json.loads(path.read_text())["env"]["field_order"] == "interleaved"
     data = json.loads(path.read_text())
     del data["env"]["field_order"]

@@ -12,7 +12,7 @@ import pytest
 
 from offripp.algos import offline_config, train_offline
 from offripp.cli import main
-from offripp.config import ConfigError, EnvConfig, Fruit3DConfig
+from offripp.config import ConfigError, LightConfig, Fruit3DConfig
 from offripp.config import CollectConfig, collect_preset
 from offripp.collect import collect
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
@@ -30,7 +30,7 @@ from _helpers import assert_same_observations
 F3D = Fruit3DConfig(lattice_size=8, budget_range=(1.0, 3.0))
 TINY = CollectConfig(task="fruit3d", behaviour="greedy", episodes=6, episodes_per_shard=3, fruit3d=F3D, workers=1)
 LIGHT = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2,
-                      env=EnvConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)
+                      env=LightConfig(num_nodes=30, budget_range=(2.0, 3.0)), workers=1)
 
 
 @pytest.fixture(scope="module")
@@ -348,7 +348,8 @@ def test_state_cache_rebuilds_the_replayed_observations_exactly(tiny, tmp_path):
 
 
 def test_a_damaged_or_foreign_state_cache_is_refused_naming_the_file(tiny, tmp_path):
-    from offripp.data.cache import build_cache, cache_path, load_fruit3d_cache
+    from offripp.data.cache import cache_path, load_fruit3d_cache
+    from offripp.data.codecs import build_cache
 
     data_dir = tmp_path / "data"
     shutil.copytree(tiny, data_dir)

@@ -8,7 +8,7 @@ import pytest
 from _helpers import require_module  # tests/ is on sys.path under pytest
 minari = require_module("minari")
 
-from offripp.config import CollectConfig, EnvConfig  # noqa: E402
+from offripp.config import CollectConfig, LightConfig  # noqa: E402
 from offripp.collect import collect  # noqa: E402
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest  # noqa: E402
 from offripp.data.minari_export import export_minari  # noqa: E402
@@ -28,7 +28,7 @@ def _need_backend(data_format: str) -> None:
 def offripp_dataset(tmp_path_factory):
     directory = tmp_path_factory.mktemp("greedy")
     config = CollectConfig(behaviour="greedy", episodes=4, episodes_per_shard=2,
-                           env=EnvConfig(**SMALL_ENV), workers=1)
+                           env=LightConfig(**SMALL_ENV), workers=1)
     collect(config, directory, progress=False)
     return directory, config
 
@@ -119,7 +119,7 @@ def test_export_refuses_existing_and_incomplete(offripp_dataset, tmp_path):
     export_minari(directory, DATASET_ID, minari_root=tmp_path, overwrite=True)
 
     incomplete = tmp_path / "incomplete"
-    collect(CollectConfig(behaviour="greedy", episodes=1, env=EnvConfig(**SMALL_ENV), workers=1),
+    collect(CollectConfig(behaviour="greedy", episodes=1, env=LightConfig(**SMALL_ENV), workers=1),
             incomplete, progress=False)
     manifest = read_manifest(incomplete)
     manifest["complete"] = False
@@ -136,7 +136,7 @@ def test_tampered_dataset_is_rejected_and_cleaned_up(offripp_dataset, tmp_path, 
     root = tmp_path / "m"
     export_minari(offripp_dataset[0], "offripp/tampered-v0", minari_root=root)
     directory = tmp_path / "tampered"
-    collect(CollectConfig(behaviour="greedy", episodes=1, env=EnvConfig(**SMALL_ENV), workers=1),
+    collect(CollectConfig(behaviour="greedy", episodes=1, env=LightConfig(**SMALL_ENV), workers=1),
             directory, progress=False)
     manifest = read_manifest(directory)
     entry = manifest["shards"]["00000"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offripp.config import EnvConfig, EvalConfig
+from offripp.config import LightConfig, EvalConfig
 from offripp.eval.anchors import PUBLISHED
 from offripp.eval.paired import (COMPARISON, GENERALIZATION, PUBLISHED_DIR, load_published, paired_rows,
                                  pairing_problem, reference_variant, summarise_pairs)
@@ -65,9 +65,9 @@ def test_reference_variant(method, nodes, expected):
 def test_pairing_needs_the_reference_instances():
     """Only interleaved fields, base seed 0 and the reference's env settings are its instances."""
     assert pairing_problem(EvalConfig()) is None
-    assert "'blocked' order" in pairing_problem(EvalConfig(env=EnvConfig(field_order="blocked")))
+    assert "'blocked' order" in pairing_problem(EvalConfig(env=LightConfig(field_order="blocked")))
     assert "base seed 50" in pairing_problem(EvalConfig(seed=50))
-    assert "env.threshold" in pairing_problem(EvalConfig(env=EnvConfig(threshold=0.3)))
+    assert "env.threshold" in pairing_problem(EvalConfig(env=LightConfig(threshold=0.3)))
     assert "fruit3d" in pairing_problem(EvalConfig(task="fruit3d", methods=["greedy"]))
 
 
@@ -95,7 +95,7 @@ def test_paired_statistics_by_hand():
     assert summary.standard_error == pytest.approx(np.std(offsets, ddof=1) / 2)
     assert summary.theirs_mean == pytest.approx(theirs[:4].mean())
     assert summary.correlation == pytest.approx(np.corrcoef(theirs[:4] + offsets, theirs[:4])[0, 1])
-    assert paired_rows(rows, config.replace(env=EnvConfig(field_order="blocked"))) == []
+    assert paired_rows(rows, config.replace(env=LightConfig(field_order="blocked"))) == []
 
 
 def test_comparison_files_pair_the_mean_of_their_runs():
@@ -114,7 +114,7 @@ def test_summary_has_the_paired_column_and_table():
     assert "interleaved order (the reference's own test instances)" in text
     assert "-1.00 ± 0.00 (3/3 won) vs CAtNIPP greedy variant, 400 nodes" in text
     assert "| catnipp:x.pt | 6 | CAtNIPP greedy variant, 400 nodes | 3 |" in text
-    old = summary_markdown(rows, config.replace(env=EnvConfig(field_order="blocked")))
+    old = summary_markdown(rows, config.replace(env=LightConfig(field_order="blocked")))
     assert "blocked order (offripp's earlier instances, not the reference's)" in old
     assert "No instance-by-instance comparison with the published results" in old
     assert "(3/3 won)" not in old
@@ -138,6 +138,6 @@ def test_evaluate_writes_paired_csv(tmp_path):
     assert record["won"] == str(float(record["ours"]) < float(record["theirs"]))
     assert "Paired with the reference's published per-instance results" in (tmp_path / "summary.md").read_text()
     # a rerun on other instances leaves no stale pairs behind
-    evaluate(config.replace(env=EnvConfig(field_order="blocked")), out_dir=tmp_path, progress=False)
+    evaluate(config.replace(env=LightConfig(field_order="blocked")), out_dir=tmp_path, progress=False)
     assert not (tmp_path / "paired.csv").exists()
     assert not math.isnan(rows[0].cov_trace)

@@ -7,7 +7,7 @@ import textwrap
 
 import pytest
 
-from offripp.config import EnvConfig, EvalConfig
+from offripp.config import LightConfig, EvalConfig
 from offripp.eval.runner import evaluate
 from offripp.planners import (
     GreedyPlanner,
@@ -154,7 +154,7 @@ def test_user_class_from_module(user_module):
 
 def test_user_class_evaluated_by_the_runner(user_module):
     spec = f"{user_module}:UserPlanner"
-    config = EvalConfig(methods=[spec, "greedy"], budgets=[3.0], episodes=2, env=EnvConfig(num_nodes=40),
+    config = EvalConfig(methods=[spec, "greedy"], budgets=[3.0], episodes=2, env=LightConfig(num_nodes=40),
                         workers=1, pictures=False)
     rows = evaluate(config, out_dir=None, progress=False)
     assert [(r.method, r.episode) for r in rows] == [(spec, 0), (spec, 1), ("greedy", 0), ("greedy", 1)]

@@ -10,7 +10,7 @@ from _helpers import require_module  # tests/ is on sys.path under pytest
 
 ray = require_module("ray")
 
-from offripp.config import CollectConfig, EnvConfig, EvalConfig  # noqa: E402
+from offripp.config import CollectConfig, LightConfig, EvalConfig  # noqa: E402
 from offripp.collect import collect  # noqa: E402
 from offripp.eval.runner import evaluate  # noqa: E402
 
@@ -28,7 +28,7 @@ def _without_timings(row):
 
 def test_evaluate_on_ray_equals_local():
     config = EvalConfig(methods=["greedy", "raor:iterations=1"], budgets=[3.0], episodes=2,
-                        env=EnvConfig(num_nodes=30), workers=1, pictures=False)
+                        env=LightConfig(num_nodes=30), workers=1, pictures=False)
     local = evaluate(config, progress=False)
     remote = evaluate(config, ray_address="local", progress=False)
     assert [_without_timings(r) for r in local] == [_without_timings(r) for r in remote]
@@ -36,7 +36,7 @@ def test_evaluate_on_ray_equals_local():
 
 def test_collect_on_ray_writes_identical_shards(tmp_path):
     config = CollectConfig(behaviour="greedy", episodes=6, episodes_per_shard=3,
-                           env=EnvConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
+                           env=LightConfig(num_nodes=30, budget_range=(2.0, 2.5)), workers=1)
     collect(config, tmp_path / "local", progress=False)
     collect(config, tmp_path / "ray", ray_address="local", progress=False)
     for shard in ("shard-00000.npz", "shard-00001.npz"):

@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 
 from offripp.cli import main
-from offripp.config import EnvConfig
+from offripp.config import LightConfig
 from offripp.eval.reproduce import ReproduceConfig, reproduce_datasize, reproduce_table
 
-TINY = ReproduceConfig(behaviours=["greedy"], dataset_episodes=8, episodes_per_shard=4, env=EnvConfig(num_nodes=30),
+TINY = ReproduceConfig(behaviours=["greedy"], dataset_episodes=8, episodes_per_shard=4, env=LightConfig(num_nodes=30),
                        eval_episodes=2, budgets=[2.5, 3.0], raor="raor:iterations=1", workers=1)
 
 

@@ -90,7 +90,7 @@ class PPOConfig(ConfigBase):
     budget_range: tuple[float, ...] = (6.0, 8.0)
     k: int = 20
     max_steps: int = 256
-    # Draw order of the light training instances' fields (EnvConfig.field_order); a config
+    # Draw order of the light training instances' fields (LightConfig.field_order); a config
     # written before the order was recorded trained on "blocked" ones and resumes on them.
     field_order: str = REFERENCE_FIELD_ORDER
     task: str = "light"  # "light" or "fruit3d"

@@ -23,12 +23,12 @@ from typing import Any
 
 import torch
 
-from offripp.config import EnvConfig
-from offripp.data.cache import build_cache
+from offripp.config import LightConfig
+from offripp.data.codecs import build_cache
 from offripp.config import CollectConfig
 from offripp.collect import collect, episode_seed
 from offripp.data.reader import OfflineDataset
-from offripp.envs.light import LightIntensityEnv
+from offripp.envs import make_env
 from offripp.planners import make_planner
 
 PAPER_EPISODES = 18500
@@ -39,7 +39,7 @@ def _plain_loop(config: CollectConfig, spec: str) -> float:
     started = time.perf_counter()
     for episode in range(config.episodes):
         seed = episode_seed(config.seed, episode)
-        env = LightIntensityEnv(invalid_action="raise", **config.env.env_kwargs())
+        env = make_env(config.env, invalid_action="raise")
         planner = make_planner(spec, seed=seed)
         obs, _ = env.reset(seed=seed)
         planner.reset(obs, env)
@@ -56,7 +56,7 @@ def run_collect_bench(episodes: int = 40, num_nodes: int = 400, workers: int = 2
     torch.set_num_threads(1)
     work = Path(tempfile.mkdtemp(prefix="offripp-bench-collect-"))
     try:
-        env = EnvConfig(num_nodes=num_nodes)
+        env = LightConfig(num_nodes=num_nodes)
         greedy = CollectConfig(behaviour="greedy", episodes=episodes, seed=seed, env=env,
                                episodes_per_shard=max(1, episodes // (2 * max(workers, 1))), workers=workers)
         started = time.perf_counter()

@@ -169,7 +169,7 @@ def run_fruit3d_data_bench(episodes: int = 8, lattice_size: int = 50, seed: int 
     import torch
 
     from offripp.config import Fruit3DConfig
-    from offripp.data.cache import build_cache
+    from offripp.data.codecs import build_cache
     from offripp.config import CollectConfig
     from offripp.collect import collect
     from offripp.data.reader import OfflineDataset

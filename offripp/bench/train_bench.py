@@ -37,7 +37,7 @@ from offripp.algos.bc import bc_loss
 from offripp.algos.offripp import OffRIPPConfig, offripp_losses
 from offripp.nets.offripp import OffRIPPNet
 from offripp.bench.timing import best_seconds, clock_function
-from offripp.config import CollectConfig, EnvConfig
+from offripp.config import CollectConfig, LightConfig
 from offripp.collect import collect
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences
@@ -123,7 +123,7 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
         torch.set_num_threads(threads)
     work = Path(tempfile.mkdtemp(prefix="offripp-bench-train-"))
     try:
-        collect(CollectConfig(behaviour=behaviour, episodes=episodes, seed=seed, env=EnvConfig(num_nodes=num_nodes),
+        collect(CollectConfig(behaviour=behaviour, episodes=episodes, seed=seed, env=LightConfig(num_nodes=num_nodes),
                               episodes_per_shard=episodes, workers=1), work / "data", progress=False)
         dataset = OfflineDataset(work / "data")
 

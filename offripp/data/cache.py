@@ -56,14 +56,13 @@ from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
-from tqdm.auto import tqdm
 
-from offripp.config import EnvConfig, Fruit3DConfig
+from offripp.config import LightConfig, Fruit3DConfig
 from offripp.data.format import DatasetError, load_shard
 from offripp.data.fruit3d import check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
 from offripp.data.light import check_shard_shapes, episode_arrays, episode_piece_rest, episodes_of_shard
+from offripp.envs.light.graph import PRMGraph
 from offripp.io import atomic_write_bytes
-from offripp.parallel import run_tasks
 from offripp.envs.fruit3d.graph import NUM_ACTION_NODES, NUM_POSITIONS, NUM_YAWS
 
 CACHE_DIR = "cache"
@@ -84,7 +83,7 @@ def has_cache(directory: str | Path, entry: dict[str, Any]) -> bool:
 def build_shard_cache(directory: str, entry: dict[str, Any], env_config: dict[str, Any]) -> dict[str, Any]:
     """Replay shard ``entry`` (every check of the replay, checksum verified) and write its
     state cache atomically; returns {"shard", "bytes", "states"} (a picklable task)."""
-    config = EnvConfig.from_dict(env_config)
+    config = LightConfig.from_dict(env_config)
     shard_file = Path(directory) / entry["file"]
     arrays = load_shard(Path(directory), entry, verify=True)
     check_shard_shapes(arrays, config.k, shard_file)
@@ -147,23 +146,6 @@ def build_fruit3d_shard_cache(directory: str, entry: dict[str, Any], env_config:
     return _write_cache(directory, entry, cache, len(observations))
 
 
-def build_cache(dataset: Any, workers: int = 1, rebuild: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Write the state cache of every shard of ``dataset`` (an OfflineDataset) that has none
-    (all of them with ``rebuild``); resumable: finished shard caches are kept. Returns
-    {"shards": built now, "bytes": total cache size, "states": states cached now}."""
-    build = build_fruit3d_shard_cache if getattr(dataset, "task", "light") == "fruit3d" else build_shard_cache
-    todo = [entry for entry in dataset.shards if rebuild or not has_cache(dataset.directory, entry)]
-    tasks = [(str(dataset.directory), entry, dataset.env_config.to_dict()) for entry in todo]
-    states = 0
-    with tqdm(total=len(tasks), desc="cache states", unit="shard", disable=not progress) as bar:
-        for result in run_tasks(build, tasks, workers):
-            states += result["states"]
-            bar.update(1)
-    total = sum(cache_path(dataset.directory, e).stat().st_size for e in dataset.shards
-                if has_cache(dataset.directory, e))
-    return {"shards": len(tasks), "bytes": total, "states": states}
-
-
 def _read_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray],
                 keys: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray, str]:
     """(the cache's arrays, the state offsets the shard implies, advice for errors); raises
@@ -219,13 +201,11 @@ def fruit3d_cached_observations(cache: dict[str, np.ndarray], j: int) -> list[di
     return observations
 
 
-def load_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray], k: int | None = None,
-               task: str = "light") -> dict[str, np.ndarray]:
-    """The state cache of shard ``entry`` (whose loaded ``arrays`` it must describe) of a
-    ``task`` dataset (light needs its ``k``); raises DatasetError naming the file if it is
-    unreadable, built from other data or inconsistent."""
-    if task == "fruit3d":
-        return load_fruit3d_cache(directory, entry, arrays)
+def load_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray],
+               k: int) -> dict[str, np.ndarray]:
+    """The state cache of light shard ``entry`` (whose loaded ``arrays`` it must describe) of a
+    dataset with ``k`` neighbour slots; raises DatasetError naming the file if it is
+    unreadable, built from other data or inconsistent (:func:`load_fruit3d_cache`: fruit3d)."""
     cache, expected, advice = _read_cache(directory, entry, arrays, CACHE_KEYS)
     path = cache_path(directory, entry)
     states = int(expected[-1])
@@ -262,3 +242,18 @@ def cached_pieces(arrays: dict[str, np.ndarray], cache: dict[str, np.ndarray],
                                  arrays["behaviour_probs"][s0:s1], arrays["has_probs"][j],
                                  arrays["episode_index"][j], arrays["terminated"][j]),
         }
+
+
+def light_cached_observations(arrays: dict[str, np.ndarray], cache: dict[str, np.ndarray], j: int,
+                         k: int) -> list[dict[str, Any]]:
+    """Observation dicts of episode ``j`` of a shard from its state cache (the keys and dtypes
+    of the env's observations; the neighbour table comes from the stored nodes)."""
+    piece = next(cached_pieces(arrays, cache, [j]))
+    n0, n1 = arrays["node_offsets"][j], arrays["node_offsets"][j + 1]
+    neighbors = PRMGraph(arrays["node_coords"][n0:n1], k, all_pairs=False).neighbors
+    encoding = piece["pos_encoding"][0]
+    encoding.flags.writeable = False
+    return [{"node_features": piece["node_features"][t], "neighbors": neighbors,
+             "budget_feature": piece["budget_feature"][t], "current_node": int(piece["current"][t]),
+             "action_mask": piece["action_mask"][t].astype(np.int8), "pos_encoding": encoding}
+            for t in range(len(piece["current"]))]

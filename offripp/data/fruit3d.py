@@ -31,6 +31,7 @@ import numpy as np
 
 from offripp.config import Fruit3DConfig
 from offripp.data.format import DatasetError, replay_matches
+from offripp.envs import make_env
 from offripp.envs.fruit3d import NUM_ACTION_NODES, Fruit3DEnv
 
 __all__ = ["Fruit3DEpisodeData", "replay_env", "replay_fruit3d", "fruit3d_episodes_of_shard",
@@ -40,7 +41,7 @@ __all__ = ["Fruit3DEpisodeData", "replay_env", "replay_fruit3d", "fruit3d_episod
 def replay_env(config: Fruit3DConfig) -> Fruit3DEnv:
     """A fresh env of ``config`` with masked actions raising: the one env construction both
     collection and replay use, so that an episode replays in exactly the env it was played in."""
-    return Fruit3DEnv(invalid_action="raise", **config.env_kwargs())
+    return make_env(config, invalid_action="raise")
 
 
 @dataclass(eq=False)

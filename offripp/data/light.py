@@ -18,7 +18,7 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-from offripp.config import EnvConfig
+from offripp.config import LightConfig
 from offripp.data.format import DatasetError, replay_matches
 from offripp.envs.light import Instance, InstanceError, LightIntensityEnv
 from offripp.envs.light.graph import POS_ENCODING_DIM
@@ -56,7 +56,7 @@ class EpisodeData:
     final_cov_trace: float
     final_rmse: float
     remaining_budget: float
-    env_config: EnvConfig
+    env_config: LightConfig
     source: str = "<memory>"  # shard file, for error messages
 
     def __len__(self) -> int:
@@ -162,7 +162,7 @@ def replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:
             raise DatasetError(f"{where}: replayed final {name} {replayed!r} differs from the stored {stored!r}")
 
 
-def episodes_of_shard(arrays: dict[str, np.ndarray], env_config: EnvConfig, source: str,
+def episodes_of_shard(arrays: dict[str, np.ndarray], env_config: LightConfig, source: str,
                       order: Iterable[int] | None = None) -> Iterator[EpisodeData]:
     """The episodes of one loaded shard (``order``: their positions in it, default all) as
     :class:`EpisodeData`; ``source`` names the shard in errors. Used by the replay and by

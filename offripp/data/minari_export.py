@@ -26,7 +26,7 @@ What is written, per episode (Minari 0.5 conventions, T = number of transitions)
   plus ``offripp_episode``, ``budget``, ``has_probs``, ``final_cov_trace``, ``final_rmse``,
   ``final_remaining_budget``.
 
-The dataset's ``env_spec`` is ``gymnasium.make("offripp/LightIntensity-v0", **EnvConfig
+The dataset's ``env_spec`` is ``gymnasium.make("offripp/LightIntensity-v0", **LightConfig
 kwargs of the collection, include_pos_encoding=...)`` (string entry point, so
 ``recover_environment`` works in any process with offripp installed); its observation
 space, whose shapes depend on the node count, is shared by every episode. Dataset metadata:

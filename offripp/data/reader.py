@@ -68,13 +68,14 @@ from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from offripp.config import CollectConfig, ConfigError, EnvConfig, Fruit3DConfig
+from offripp.config import CollectConfig, ConfigError, Fruit3DConfig, LightConfig, task_config
 from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard, manifest_field_order,
                                  manifest_task, read_manifest, shard_name)
-from offripp.data.fruit3d import Fruit3DEpisodeData, check_fruit3d_shard_shapes, fruit3d_episodes_of_shard, replay_fruit3d
+from offripp.data.codecs import codec
+from offripp.data.fruit3d import Fruit3DEpisodeData
 from offripp.data.cache import cache_path, cached_pieces, has_cache, load_cache
 from offripp.data.light import (EpisodeData, check_shard_shapes, episode_arrays, episodes_of_shard,
-                                rebuild_observations, replay as replay_light)
+                                rebuild_observations)
 from offripp.data.sequences import EpisodeSequence, dataset_sequences
 
 __all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError", "rebuild_observations",
@@ -83,12 +84,9 @@ __all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError"
 _SHARD_FILE = re.compile(r"shard-(\d{5})\.npz(\.tmp)?$")
 
 
-def _check_shapes(arrays: dict[str, np.ndarray], task: str, config, path: Path) -> None:
-    """The shape checks of a loaded shard of ``task`` (``config``: the CollectConfig)."""
-    if task == "fruit3d":
-        check_fruit3d_shard_shapes(arrays, path)
-    else:
-        check_shard_shapes(arrays, config.env.k, path)
+def _check_shapes(arrays: dict[str, np.ndarray], task: str, config: CollectConfig, path: Path) -> None:
+    """The shape checks of a loaded shard of ``task`` (``config``: the dataset's CollectConfig)."""
+    codec(task).check_shapes(arrays, task_config(config, task), path)
 
 
 # ----------------------------------------------------------------------------- batching helpers
@@ -102,7 +100,7 @@ def _rebuild_shard(directory: str, entry: dict[str, Any], env_config: dict[str, 
     from its state cache when there is one (``use_cache`` None) or must be one (True), else by
     replay. ``verify_encoding`` needs the replay, so it ignores the cache."""
     path = Path(directory) / entry["file"]
-    config = EnvConfig.from_dict(env_config)
+    config = LightConfig.from_dict(env_config)
     arrays = load_shard(Path(directory), entry, verify=verify)
     check_shard_shapes(arrays, config.k, path)
     if use_cache and verify_encoding:
@@ -226,10 +224,10 @@ class OfflineDataset:
         self.num_transitions = sum(int(e["transitions"]) for e in self.shards)
 
     @property
-    def env_config(self) -> EnvConfig | Fruit3DConfig:
-        """The configuration of the env the dataset was collected in (EnvConfig for light,
+    def env_config(self) -> LightConfig | Fruit3DConfig:
+        """The configuration of the env the dataset was collected in (LightConfig for light,
         Fruit3DConfig for fruit3d)."""
-        return self.config.fruit3d if self.task == "fruit3d" else self.config.env
+        return task_config(self.config, self.task)
 
     @property
     def field_order(self) -> str | None:
@@ -267,10 +265,7 @@ class OfflineDataset:
 
     def _episodes_of(self, arrays: dict[str, np.ndarray], entry: dict[str, Any],
                      order: Iterable[int] | None = None) -> Iterator[EpisodeData | Fruit3DEpisodeData]:
-        source = str(self.directory / entry["file"])
-        if self.task == "fruit3d":
-            return fruit3d_episodes_of_shard(arrays, self.config.fruit3d, source, order)
-        return episodes_of_shard(arrays, self.config.env, source, order)
+        return codec(self.task).episodes_of_shard(arrays, self.env_config, str(self.directory / entry["file"]), order)
 
     def iter_episodes(self, shards: Sequence[int | dict] | None = None) -> Iterator[EpisodeData | Fruit3DEpisodeData]:
         """Episodes in episode order (of ``shards``: shard numbers or manifest entries; default
@@ -603,14 +598,12 @@ def validate_dataset(directory: str | Path, replay: bool = False) -> list[str]:
         try:
             arrays = load_shard(directory, entry, verify=True, task=task)
             _check_shapes(arrays, task, config, path)
+            task_codec, env_config = codec(task), task_config(config, task)
             if has_cache(directory, entry):
-                load_cache(directory, entry, arrays, config.env.k, task=task)
-            if replay and task == "fruit3d":
-                for episode in fruit3d_episodes_of_shard(arrays, config.fruit3d, str(path)):
-                    replay_fruit3d(episode, lambda obs: None)
-            elif replay:
-                for episode in episodes_of_shard(arrays, config.env, str(path)):
-                    replay_light(episode, lambda obs: None, verify_encoding=True)
+                task_codec.load_cache(directory, entry, arrays, env_config)
+            if replay:
+                for episode in task_codec.episodes_of_shard(arrays, env_config, str(path), None):
+                    task_codec.verify_episode(episode)
         except DatasetError as err:
             problems.append(str(err))
         except (KeyError, TypeError, ValueError) as err:

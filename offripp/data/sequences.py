@@ -16,8 +16,8 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from offripp.data.cache import cached_pieces, fruit3d_cached_observations, has_cache, load_cache
-from offripp.envs.light.graph import PRMGraph
+from offripp.data.cache import has_cache
+from offripp.data.codecs import codec
 
 
 class EpisodeSequence:
@@ -105,13 +105,7 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
         order = rng.permutation(len(episodes)) if shuffle else range(len(episodes))
         for i in order:
             episode = episodes[i]
-            if getattr(dataset, "task", "light") == "fruit3d":
-                rebuild = episode.observations  # the verified replay from the stored seed and actions
-            else:
-                # The stored positional encoding, as the reader's training iterators use: no
-                # eigen-decomposition per episode, and no DatasetError on a machine whose LAPACK
-                # rounds an eigenvector differently from the collecting one.
-                rebuild = functools.partial(episode.observations, verify_encoding=False)
+            rebuild = codec(dataset.task).training_observations(episode)
             yield EpisodeSequence(rebuild if lazy else rebuild(), episode.action.astype(np.int64), episode.reward,
                                   bool(episode.terminated))
 
@@ -120,32 +114,15 @@ def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Genera
                       lazy: bool) -> Iterator[EpisodeSequence]:
     """The episodes of one shard from its state cache, in the same order as the replay path."""
     arrays = dataset.load_shard(entry)
-    fruit3d = getattr(dataset, "task", "light") == "fruit3d"
-    cache = load_cache(dataset.directory, entry, arrays, None if fruit3d else dataset.env_config.k,
-                       task="fruit3d" if fruit3d else "light")
+    task = codec(dataset.task)
+    cache = task.load_cache(dataset.directory, entry, arrays, dataset.env_config)
     count = len(arrays["episode_index"])
     order = rng.permutation(count) if shuffle else range(count)
     for j in order:
-        rebuild = (functools.partial(fruit3d_cached_observations, cache, int(j)) if fruit3d
-                   else functools.partial(_cached_observations, arrays, cache, int(j), dataset.env_config.k))
+        rebuild = functools.partial(task.cached_observations, arrays, cache, int(j), dataset.env_config)
         s0, s1 = arrays["step_offsets"][j], arrays["step_offsets"][j + 1]
         yield EpisodeSequence(rebuild if lazy else rebuild(), arrays["action"][s0:s1].astype(np.int64),
                               arrays["reward"][s0:s1].copy(), bool(arrays["terminated"][j]))
-
-
-def _cached_observations(arrays: dict[str, np.ndarray], cache: dict[str, np.ndarray], j: int,
-                         k: int) -> list[dict[str, Any]]:
-    """Observation dicts of episode ``j`` of a shard from its state cache (the keys and dtypes
-    of the env's observations; the neighbour table comes from the stored nodes)."""
-    piece = next(cached_pieces(arrays, cache, [j]))
-    n0, n1 = arrays["node_offsets"][j], arrays["node_offsets"][j + 1]
-    neighbors = PRMGraph(arrays["node_coords"][n0:n1], k, all_pairs=False).neighbors
-    encoding = piece["pos_encoding"][0]
-    encoding.flags.writeable = False
-    return [{"node_features": piece["node_features"][t], "neighbors": neighbors,
-             "budget_feature": piece["budget_feature"][t], "current_node": int(piece["current"][t]),
-             "action_mask": piece["action_mask"][t].astype(np.int8), "pos_encoding": encoding}
-            for t in range(len(piece["current"]))]
 
 
 def _world_size_from_env() -> int:

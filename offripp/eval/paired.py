@@ -4,7 +4,7 @@ The reference stores its test results per instance (``offripp/eval/published/``,
 its repository; see the README there): one column per test instance j + 1, drawn from seed
 1 + 100 (j + 1). offripp's light evaluation draws its episode j from the same seed
 (:func:`~offripp.envs.light.evaluation_seed` with base seed 0), and with the reference's draw
-order (``EnvConfig.field_order = "interleaved"``) it gets the same roadmap and the same light
+order (``LightConfig.field_order = "interleaved"``) it gets the same roadmap and the same light
 field. On those instances our final Tr(P) and the published one pair up, and a paired
 difference has a much smaller standard error than a difference of two means over different
 instances (per-instance spread is 25-65% of the mean).
@@ -54,7 +54,7 @@ GENERALIZATION = "generalization_analysis"
 COMPARISON = "comparison_analysis"
 PUBLISHED_BUDGETS = (6.0, 8.0, 10.0, 12.0)
 
-# The reference's environment settings the published instances were run with (EnvConfig names).
+# The reference's environment settings the published instances were run with (LightConfig names).
 _REFERENCE_ENV = {"sample_length": 0.2, "length_scale": 0.45, "threshold": 0.4, "beta": 1.0,
                   "measurement_noise_std": 0.0, "max_steps": 256}
 

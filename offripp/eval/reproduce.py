@@ -29,17 +29,18 @@ from typing import Any, ClassVar
 
 from tqdm.auto import tqdm
 
+from offripp.algos import ALGORITHMS, offline_config, train_offline
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
-from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, ConfigBase, ConfigError, EnvConfig,
+from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, ConfigBase, ConfigError, LightConfig,
                             EvalConfig, Fruit3DConfig)
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint, training_finished
 from offripp.parallel import blas_controller
 
-ALGOS = ("offripp", "bc", "ppo-offline")
-ROW_NAMES = {"behaviour": "Behavior Policy (Dataset)", "ppo-offline": "CAtNIPP (Offline Trained)",
-             "bc": "BC", "offripp": "OffRIPP"}
-FRUIT3D_ROW_NAMES = {**ROW_NAMES, "ppo-offline": "3D RL-based IPP (Offline Trained)"}
+ALGOS = tuple(ALGORITHMS)
+BEHAVIOUR_ROW_NAME = "Behavior Policy (Dataset)"
+# The paper's row order within a dataset block, after the behaviour's row.
+TABLE_ROW_ORDER = ("ppo-offline", "bc", "offripp")
 
 
 @dataclass
@@ -62,7 +63,7 @@ class ReproduceConfig(ConfigBase):
     algos: list[str] = field(default_factory=lambda: list(ALGOS))  # rows to train: offripp, bc, ppo-offline
     dataset_episodes: int = 18500
     episodes_per_shard: int = 100
-    env: EnvConfig = field(default_factory=EnvConfig)
+    env: LightConfig = field(default_factory=LightConfig)
     eval_field_order: str = REFERENCE_FIELD_ORDER
     offripp: OffRIPPConfig = field(default_factory=OffRIPPConfig)
     bc: BCConfig = field(default_factory=BCConfig)
@@ -112,7 +113,7 @@ class ReproduceConfig(ConfigBase):
                           env=self.eval_env(), workers=self.workers, pictures=False, task=self.task,
                           fruit3d=self.fruit3d).replace(**changes)
 
-    def eval_env(self, env: EnvConfig | None = None) -> EnvConfig:
+    def eval_env(self, env: LightConfig | None = None) -> LightConfig:
         """The light env of the evaluations: ``env`` (default the datasets' env) with the
         evaluation instances' field order."""
         return (env or self.env).replace(field_order=self.eval_field_order)
@@ -147,7 +148,7 @@ REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
     # 2 CPU cores: 100-node graphs, 300-episode datasets, 10 instances per budget; all three
     # datasets of the paper.
     "quick": ReproduceConfig(dataset_episodes=300, episodes_per_shard=50,
-                             env=EnvConfig(num_nodes=100), offripp=offripp_preset("quick"), bc=bc_preset("quick"),
+                             env=LightConfig(num_nodes=100), offripp=offripp_preset("quick"), bc=bc_preset("quick"),
                              eval_episodes=10, raor="raor:iterations=2"),
     "paper": ReproduceConfig(),
 }
@@ -156,10 +157,10 @@ TABLE2_PRESETS: dict[str, ReproduceConfig] = {
     # 2 CPU cores: the 15^3 x 4 lattice for datasets and evaluation, 100-episode datasets, 10
     # instances per budget.
     "quick": ReproduceConfig(task="fruit3d", dataset_episodes=100, episodes_per_shard=25,
-                             fruit3d=Fruit3DConfig(lattice_size=15), offripp=offripp_preset("quick"),
+                             fruit3d=Fruit3DConfig(lattice_size=15), offripp=offripp_preset("quick", "fruit3d"),
                              bc=bc_preset("quick"), eval_episodes=10),
     # The paper: 18,500-episode datasets on the reference's lattice 50, 50 instances per budget.
-    "paper": ReproduceConfig(task="fruit3d"),
+    "paper": ReproduceConfig(task="fruit3d", offripp=offripp_preset("paper", "fruit3d")),
 }
 
 
@@ -278,8 +279,6 @@ def _evaluate_once(config: EvalConfig, eval_dir: Path, progress: bool) -> list[A
 
 def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
     """The training config of ``algo`` in this reproduction."""
-    from offripp.algos import offline_config
-
     if algo == "offripp":
         return config.offripp_config()
     if algo == "bc":
@@ -289,8 +288,6 @@ def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
 
 
 def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:
-    from offripp.algos import train_offline
-
     # reuse was decided by the caller, _train_all; the algo config carries this reproduction's
     # seed, which also orders the episodes
     return train_offline(algo, dataset_dir, run_dir, _algo_config(algo, config), progress)
@@ -324,7 +321,7 @@ def _write_records(path: Path, records: list[dict[str, Any]], columns: list[str]
 
 
 def _method_spec(algo: str, run_dir: Path) -> str:
-    return {"offripp": f"offripp:{run_dir}", "bc": f"bc:{run_dir}", "ppo-offline": f"catnipp:{run_dir / 'model.pt'}"}[algo]
+    return ALGORITHMS[algo].planner(run_dir)
 
 
 def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
@@ -397,7 +394,6 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     from offripp.eval.results import mean_std
     from offripp.eval.tables import pool_seeds
 
-    names = FRUIT3D_ROW_NAMES if config.task == "fruit3d" else ROW_NAMES
     budgets = list(config.budgets)
     scale = (f"datasets of {config.dataset_episodes} episodes on the {config.fruit3d.lattice_size}^3 x 4 lattice"
              if config.task == "fruit3d" else f"datasets of {config.dataset_episodes} episodes on "
@@ -435,10 +431,11 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
 
         for behaviour in config.behaviours:
             lines.append(f"| **{behaviour.capitalize()} dataset** |" + " |" * len(budgets))
-            add(behaviour, "behaviour", names["behaviour"])
-            for algo in ("ppo-offline", "bc", "offripp"):
+            add(behaviour, "behaviour", BEHAVIOUR_ROW_NAME)
+            order = [*TABLE_ROW_ORDER, *(algo for algo in ALGORITHMS if algo not in TABLE_ROW_ORDER)]
+            for algo in order:
                 if algo in config.algos:
-                    add(behaviour, algo, names[algo])
+                    add(behaviour, algo, ALGORITHMS[algo].row(config.task))
         if config.task == "light":
             lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
             add("solver", "greedy", "Greedy Planning")
@@ -467,7 +464,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
 
 # ----------------------------------------------------------------------------- planning time
 def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: float = 8.0, episodes: int = 10,
-                            env: EnvConfig | None = None, seed: int = 0, progress: bool = True) -> Path:
+                            env: LightConfig | None = None, seed: int = 0, progress: bool = True) -> Path:
     """Total planning time per trajectory of each method (label -> method spec), measured the
     same way for all in one run on the same instances, one process (no worker contention).
     Writes ``planning_time.md`` / ``.csv``; paper: OffRIPP 0.64 s, BC 0.62 s, RAOr 6.11 s."""
@@ -479,7 +476,7 @@ def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: fl
 
     out = Path(out)
     config = EvalConfig(methods=list(methods.values()), budgets=[budget], episodes=episodes, seed=seed,
-                        env=env or EnvConfig(), workers=1, pictures=False)
+                        env=env or LightConfig(), workers=1, pictures=False)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one core for every method, as the paper's per-trajectory figure
     try:

@@ -35,7 +35,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from offripp.config import EnvConfig, EvalConfig, Fruit3DConfig
+from offripp.config import EvalConfig, Fruit3DConfig, LightConfig, task_config
+from offripp.envs import make_env
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
 from offripp.parallel import run_tasks
@@ -47,7 +48,7 @@ from offripp.planners import Planner, make_planner, validate_method
 
 @dataclass(frozen=True)
 class EvalTask:
-    """One episode to run; ``env`` is the task's env config as a dict (EnvConfig for light,
+    """One episode to run; ``env`` is the task's env config as a dict (LightConfig for light,
     Fruit3DConfig for fruit3d)."""
 
     method: str
@@ -65,7 +66,7 @@ def method_slug(method: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", method).strip("-")
 
 
-def evaluation_instance(env_config: EnvConfig, budget: float, episode: int, base_seed: int) -> Instance:
+def evaluation_instance(env_config: LightConfig, budget: float, episode: int, base_seed: int) -> Instance:
     """The protocol instance ``episode`` at ``budget``."""
     return Instance.sample(evaluation_seed(base_seed, episode), env_config.num_nodes, budget=budget,
                            start=(0.0, 0.0), destination=(1.0, 1.0), field_order=env_config.field_order)
@@ -75,7 +76,7 @@ def evaluation_fruit3d_env(config: Fruit3DConfig, budget: float, episode: int, b
                            render_mode: str | None = None) -> tuple[Fruit3DEnv, dict[str, Any], dict[str, Any]]:
     """The fruit3d protocol instance ``episode`` at ``budget``: a fresh env, reset; returns
     (env, obs, info). The world depends on ``episode`` and ``base_seed`` only."""
-    env = Fruit3DEnv(invalid_action="raise", render_mode=render_mode, **config.env_kwargs())
+    env = make_env(config, invalid_action="raise", render_mode=render_mode)
     obs, info = env.reset(seed=evaluation_seed(base_seed, episode), options={"budget": float(budget)})
     return env, obs, info
 
@@ -86,7 +87,7 @@ def run_episode(task: EvalTask) -> EpisodeResult:
     planner = make_planner(task.method, seed=seed, task=task.task)
     if task.task == "fruit3d":
         return _run_fruit3d_episode(task, planner, seed)
-    env_config = EnvConfig.from_dict(task.env)
+    env_config = LightConfig.from_dict(task.env)
     instance = evaluation_instance(env_config, task.budget, task.episode, task.seed)
     kwargs = env_config.env_kwargs()
     kwargs.pop("num_nodes")
@@ -172,7 +173,7 @@ def _play(planner: Planner, env: Any, obs: dict[str, Any],
 
 def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
     tasks = []
-    env = config.fruit3d.to_dict() if config.task == "fruit3d" else config.env.to_dict()
+    env = task_config(config).to_dict()
     for method in config.methods:
         for budget in config.budgets:
             for episode in range(config.episodes):

@@ -52,7 +52,7 @@ def register_planner(name: str, factory: PlannerFactory, tasks: Sequence[str] = 
     """Make ``name`` (or ``name:args``) usable as a method spec on the given tasks."""
     unknown = set(tasks) - set(TASKS)
     if not tasks or unknown:
-        raise ValueError(f"register_planner({name!r}): tasks must be a non-empty subset of {TASKS}, got {tasks}")
+        raise ValueError(f"register_planner({name!r}): tasks must be a non-empty subset of {tuple(TASKS)}, got {tasks}")
     _REGISTRY[name] = factory
     _TASKS[name] = tuple(tasks)
 
