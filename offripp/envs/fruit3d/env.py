@@ -93,7 +93,32 @@ NODE_FEATURE_DIM = 6
 class Fruit3DEnv(gym.Env):
     """3D fruit identification on a per-step resampled 80-node action graph with a GP belief.
 
-    Args:
+    ## Description
+    A UAV with a travel budget flies over an orchard and photographs it; it should find as
+    many fruit voxels as it can while reducing the GP uncertainty over the high-information
+    lattice. ``gymnasium.make("offripp/Fruit3D-v0")``, or :func:`offripp.envs.make_env` with
+    a :class:`~offripp.config.Fruit3DConfig`.
+
+    ## Action Space
+    ``Discrete(80)``: a slot of ``neighbors[current_node]`` (20 positions x 4 yaws, resampled
+    every step); ``action_mask`` marks the affordable ones (the current node is masked).
+
+    ## Observation Space
+    A dict (below, "Observation").
+
+    ## Rewards
+    Exploration ``max(0, (T_prev - T) / T_prev)`` plus ``exploitation_weight`` per newly
+    detected fruit voxel; on termination ``-T / T0 - (fruit voxels not detected)``
+    (module docstring, item 6).
+
+    ## Starting State
+    A sampled world (or the given one), the pose (0, 0, 0) with yaw 0, a budget from
+    ``budget_range`` (or the fixed one), the GP at its prior.
+
+    ## Episode End
+    Terminated when no slot is affordable; truncated after ``max_steps`` decisions.
+
+    ## Arguments
         layout: tree layout of sampled worlds, "random" or "grid".
         budget_range: budgets are drawn uniformly from this range when ``budget`` is None
             (training: (7, 9)).
@@ -131,6 +156,10 @@ class Fruit3DEnv(gym.Env):
     ``budget_feature`` (80, 1) float32; ``current_node`` int (4 slot + yaw); ``action_mask``
     (80,) int8 (1 = allowed) over the slots of ``neighbors[current_node]``. No positional
     encoding (module docstring, item 11). An action is a slot j of the current node's row.
+
+    ## Version History
+    * v0: the 3D RL-IPP reference task; ``step_cost`` and ``turn_measures`` select the step
+      cost and turn rules (docs/fruit3d.md compares them), defaults unchanged since v0.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}

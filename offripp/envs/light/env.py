@@ -40,7 +40,33 @@ REVISIT_PENALTY = -0.1
 class LightIntensityEnv(gym.Env):
     """Light-intensity IPP on a PRM roadmap with a GP belief.
 
-    Args:
+    ## Description
+    A robot with a travel budget moves over a probabilistic roadmap of the unit square from
+    a start to a destination, measuring an unknown light field every ``sample_length`` of
+    path; it should leave as little GP uncertainty as possible over the high-information
+    area. ``gymnasium.make("offripp/LightIntensity-v0")``, or
+    :func:`offripp.envs.make_env` with a :class:`~offripp.config.LightConfig`.
+
+    ## Action Space
+    ``Discrete(k)``: a slot of the current node's neighbour row ``neighbors[current_node]``
+    (slot 0 is the node itself); ``action_mask`` marks the allowed slots.
+
+    ## Observation Space
+    A dict (below, "Observation"); n = ``num_nodes`` + 2 nodes (destination 0, start 1).
+
+    ## Rewards
+    The relative drop of Tr(P) over the high-information area, -0.1 for a revisit of one of
+    the last two nodes, and -Tr(P) / 900 on arrival at the destination (module docstring).
+
+    ## Starting State
+    A sampled instance (field, PRM points, start and destination in [0, 1)^2, budget from
+    ``budget_range``), or the fixed one given; the GP at its prior; the robot at node 1.
+
+    ## Episode End
+    Terminated when the robot reaches the destination (node 0); truncated, a failure, after
+    ``max_steps`` decisions. The mask keeps every move able to reach the destination.
+
+    ## Arguments
         num_nodes: random PRM points per sampled instance (the graph has num_nodes + 2 nodes).
         k: neighbour slots per node, the node itself included.
         budget_range: budgets are drawn uniformly from this range when ``budget`` is None.
@@ -71,6 +97,10 @@ class LightIntensityEnv(gym.Env):
     Observation (dict): ``node_features`` (n, 4) float32 [x, y, GP mean, GP std];
     ``neighbors`` (n, k) int64; ``budget_feature`` (n, 1) float32; ``current_node`` int;
     ``pos_encoding`` (n, 32) float32; ``action_mask`` (k,) int8 (1 = allowed).
+
+    ## Version History
+    * v0: the CAtNIPP reference task; ``field_order`` "interleaved" draws the reference's own
+      instances from a seed, "blocked" offripp's earlier ones.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
