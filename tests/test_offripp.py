@@ -498,3 +498,82 @@ def test_training_into_a_finished_run_is_refused_unless_overwrite(dataset_dir, t
     assert payload["transitions"] == 2 * OfflineDataset(dataset_dir).num_transitions
     assert load_checkpoint(train_offline("offripp", dataset_dir, killed, other, progress=False,
                                          overwrite=True))["complete"]
+
+
+# ----------------------------------------------------------------------------- reward scale
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_td_target_uses_the_rewards_times_reward_scale(gamma):
+    # a fruit3d-like episode: a small step reward, then the large negative terminal reward
+    rewards = torch.tensor([0.05, -135.0])
+    next_q = torch.tensor([[9.0, 2.0, 1.5, -1.0], [8.0, -0.5, 0.7, 0.4]])
+    next_allowed = torch.tensor([[False, True, True, False], [False, True, False, True]])
+    last_step, done = torch.tensor([False, True]), torch.tensor([True, True])
+    targets = td_targets(rewards, next_q, next_allowed, last_step, done, gamma, reward_scale=0.01)
+    assert targets.tolist() == pytest.approx([0.0005 + gamma * 2.0, -1.35], abs=1e-6)
+    assert rewards.tolist() == pytest.approx([0.05, -135.0])  # the logged rewards are left as they are
+    unscaled = td_targets(rewards, next_q, next_allowed, last_step, done, gamma)
+    assert unscaled.tolist() == pytest.approx([0.05 + gamma * 2.0, -135.0], abs=1e-4)
+
+
+def test_losses_see_the_scaled_rewards_and_the_batch_keeps_the_logged_ones(episodes):
+    import dataclasses
+
+    batch = make_sequence_batch(episodes[:3])
+    logged = batch.rewards.clone()
+    net, target = _nets()
+    config = OffRIPPConfig(reward_scale=0.25)
+    scaled = offripp_losses(net, target, config, batch, policy_learning=True)
+    assert torch.equal(batch.rewards, logged)
+    by_hand = offripp_losses(net, target, config.replace(reward_scale=1.0),
+                             dataclasses.replace(batch, rewards=logged * 0.25), policy_learning=True)
+    assert scaled["td"].item() == pytest.approx(by_hand["td"].item(), rel=1e-6)
+    plain = offripp_losses(net, target, config.replace(reward_scale=1.0), batch, policy_learning=True)
+    assert abs(plain["td"].item() - scaled["td"].item()) > 1e-4
+
+
+@pytest.mark.parametrize("task", ["light", "fruit3d"])
+def test_a_saved_config_without_reward_scale_loads_and_resumes_unscaled(task, tmp_path):
+    import json
+
+    from offripp.algos import offline_config
+    from offripp.algos.trainer import differing_fields
+
+    saved = OffRIPPConfig(task=task, threads=1).to_dict()
+    del saved["reward_scale"]
+    saved["tau"] = saved.pop("threshold")  # an old file can also use the former name
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"kind": "OffRIPPConfig", **saved}))
+    loaded = OffRIPPConfig.load(path)
+    assert loaded.reward_scale == 1.0 and loaded.task == task
+    assert offline_config("offripp", path=path, task=task).reward_scale == 1.0
+    # the trainer's resume check sees no difference between the old file and the config it loads as
+    assert differing_fields(saved, loaded) == []
+    assert differing_fields(saved, loaded.replace(reward_scale=0.01)) == ["reward_scale"]
+
+
+def test_reward_scale_defaults_per_task():
+    from offripp.algos import offline_config
+    from offripp.algos.offripp import offripp_preset
+
+    assert OffRIPPConfig().reward_scale == 1.0
+    for name in ("paper", "quick"):
+        assert offripp_preset(name).reward_scale == 1.0
+        fruit3d = offripp_preset(name, "fruit3d")
+        assert fruit3d.task == "fruit3d" and fruit3d.reward_scale == 0.01
+        assert fruit3d.replace(reward_scale=1.0, task="light") == offripp_preset(name)
+        assert offline_config("offripp", name, task="fruit3d").reward_scale == 0.01
+        assert offline_config("offripp", name, task="light").reward_scale == 1.0
+    assert offline_config("offripp", task="fruit3d").reward_scale == 0.01
+    # a saved config keeps its value through a round trip
+    config = offripp_preset("quick", "fruit3d")
+    assert OffRIPPConfig.from_dict(config.to_dict()) == config
+
+
+@pytest.mark.parametrize("value", [0.0, -0.01, -1.0, math.nan, math.inf])
+def test_reward_scale_must_be_a_positive_number(value):
+    from offripp.config import ConfigError
+
+    with pytest.raises(ConfigError, match="reward_scale"):
+        OffRIPPConfig().replace(reward_scale=value)
+    with pytest.raises(ConfigError, match="reward_scale"):
+        OffRIPPConfig.from_dict({**OffRIPPConfig().to_dict(), "reward_scale": value})

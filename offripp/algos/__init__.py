@@ -1,54 +1,134 @@
 """Training algorithms, one file each: ``ppo`` (online CAtNIPP), ``offripp`` (BCQ), ``bc`` and
 ``ppo_offline`` (the paper's "CAtNIPP (offline trained)" baseline).
 
-``train_offline`` is the one-call entry point for the three offline algorithms, used by
-``offripp train`` and ``offripp reproduce``::
+:data:`ALGORITHMS` registers the offline algorithms: each entry says its config class and
+presets, how it trains (through the shared fit loop of :mod:`offripp.algos.trainer`), which
+planner spec plays a trained run, and its row in the paper's tables. ``train_offline`` is
+the one-call entry point, used by ``offripp train`` and ``offripp reproduce``::
 
     from offripp.algos import train_offline
     from offripp.algos.offripp import offripp_preset
 
     model = train_offline("offripp", "runs/greedy-data", "runs/my-offripp", offripp_preset("quick"))
     # deploy it: offripp.planners.make_planner(f"offripp:{model.parent}")
+
+A new offline algorithm is one file with its config, its :class:`~offripp.algos.trainer.OfflineAlgorithm`
+(network, loss and update) and a train function, plus one :func:`register_algorithm` call here.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, Callable, Mapping
 
-if TYPE_CHECKING:
-    from offripp.algos.trainer import FitOptions
-    from offripp.config import ConfigBase
-    from offripp.data.reader import OfflineDataset
+from offripp.algos.bc import BCConfig, bc_preset, train_bc
+from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
+from offripp.algos.ppo import PPOConfig, ppo_preset
+from offripp.algos.ppo_offline import train_ppo_offline
+from offripp.algos.trainer import FitOptions
+from offripp.config import ConfigBase, ConfigError
+from offripp.data.reader import OfflineDataset
+from offripp.data.sequences import dataset_sequences, dataset_sha256
+from offripp.nets.checkpoint import load_checkpoint, training_finished
 
-OFFLINE_ALGOS = ("offripp", "bc", "ppo-offline")
+# (config, episodes_per_epoch, run_dir, num_transitions, passes, metadata, options) -> model path
+TrainFunction = Callable[..., Path]
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    """An offline algorithm as the rest of offripp sees it.
+
+    ``default_presets`` maps a task to the preset a training takes when none is named
+    (``"*"``: every other task); ``planner`` turns a run folder into the method spec that
+    plays the trained model (:func:`offripp.planners.make_planner`); ``row_name`` is its row
+    in the paper's tables (``task_row_names`` where a table names it otherwise).
+    """
+
+    name: str
+    config_class: type[ConfigBase]
+    preset: Callable[[str], ConfigBase]
+    default_presets: Mapping[str, str]
+    train: TrainFunction
+    planner: Callable[[Path], str]
+    row_name: str
+    task_row_names: Mapping[str, str] = field(default_factory=dict)
+
+    def default_preset(self, task: str) -> str:
+        return self.default_presets.get(task, self.default_presets["*"])
+
+    def row(self, task: str) -> str:
+        return self.task_row_names.get(task, self.row_name)
+
+
+ALGORITHMS: dict[str, AlgorithmSpec] = {}
+
+
+def register_algorithm(spec: AlgorithmSpec) -> None:
+    """Make ``spec.name`` usable by ``train_offline``, ``offripp train --algo`` and the tables."""
+    ALGORITHMS[spec.name] = spec
+
+
+def _train_offripp(config: OffRIPPConfig, episodes, run_dir, num_transitions: int, passes: float,
+                   metadata: dict[str, Any], options: FitOptions) -> Path:
+    # OffRIPP takes its passes over the data from config.epochs.
+    return train_offripp(config, episodes, run_dir, num_transitions, metadata=metadata, options=options)
+
+
+def _train_bc(config: BCConfig, episodes, run_dir, num_transitions: int, passes: float,
+              metadata: dict[str, Any], options: FitOptions) -> Path:
+    return train_bc(config, episodes, run_dir, num_transitions, metadata=metadata, options=options)
+
+
+def _train_ppo_offline(config: PPOConfig, episodes, run_dir, num_transitions: int, passes: float,
+                       metadata: dict[str, Any], options: FitOptions) -> Path:
+    # Offline PPO's config.epochs are PPO epochs per batch; the passes over the data are separate.
+    return train_ppo_offline(config, episodes, run_dir, num_transitions, passes, metadata=metadata, options=options)
+
+
+register_algorithm(AlgorithmSpec(
+    name="offripp", config_class=OffRIPPConfig, preset=offripp_preset, default_presets={"*": "paper"},
+    train=_train_offripp, planner=lambda run: f"offripp:{run}", row_name="OffRIPP"))
+register_algorithm(AlgorithmSpec(
+    name="bc", config_class=BCConfig, preset=bc_preset, default_presets={"*": "paper"},
+    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC"))
+register_algorithm(AlgorithmSpec(
+    name="ppo-offline", config_class=PPOConfig, preset=ppo_preset,
+    default_presets={"fruit3d": "fruit3d", "*": "reference"}, train=_train_ppo_offline,
+    planner=lambda run: f"catnipp:{Path(run) / 'model.pt'}", row_name="CAtNIPP (Offline Trained)",
+    task_row_names={"fruit3d": "3D RL-based IPP (Offline Trained)"}))
+
+OFFLINE_ALGOS = tuple(ALGORITHMS)
+
+
+def algorithm(name: str) -> AlgorithmSpec:
+    """The registered offline algorithm ``name``; ValueError naming the known ones otherwise."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown offline algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}")
+    return ALGORITHMS[name]
 
 
 def offline_config(algo: str, preset: str | None = None, path: str | Path | None = None,
-                   task: str = "light") -> "ConfigBase":
+                   task: str = "light") -> ConfigBase:
     """The training config of an offline algorithm: loaded from ``path`` (a saved config
-    file), else the named ``preset``, else the default preset ("paper" for OffRIPP and BC;
-    for offline PPO the PPO recipe of the ``task``: "reference" on light, "fruit3d" on fruit3d)."""
-    if algo == "offripp":
-        from offripp.algos.offripp import OffRIPPConfig as config_class, offripp_preset as named
-        default = "paper"
-    elif algo == "bc":
-        from offripp.algos.bc import BCConfig as config_class, bc_preset as named
-        default = "paper"
-    elif algo == "ppo-offline":
-        from offripp.algos.ppo import PPOConfig as config_class, ppo_preset as named
-        default = "fruit3d" if task == "fruit3d" else "reference"
-    else:
-        raise ValueError(f"unknown offline algorithm {algo!r}; choose one of {', '.join(OFFLINE_ALGOS)}")
+    file), else the named ``preset``, else the algorithm's default preset for ``task``
+    ("paper" for OffRIPP and BC; for offline PPO the PPO recipe of the task: "reference" on
+    light, "fruit3d" on fruit3d). An OffRIPP preset is the task's, ``offripp_preset(name, task)``
+    (on fruit3d ``reward_scale`` 0.01); a config file keeps what it says (without the key: 1.0)."""
+    spec = algorithm(algo)
     if path is not None:
-        return config_class.load(path)
-    return named(preset or default)
+        return spec.config_class.load(path)
+    name = preset or spec.default_preset(task)
+    if algo == "offripp":  # OffRIPP's presets take the task's values (fruit3d: reward_scale 0.01)
+        return offripp_preset(name, task)
+    return spec.preset(name)
 
 
-def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: str | Path,
-                  config: "ConfigBase | None" = None, progress: bool = True, ppo_passes: float = 1.0,
-                  overwrite: bool = False, options: "FitOptions | None" = None) -> Path:
-    """Train ``algo`` ("offripp", "bc" or "ppo-offline") on a collected dataset; return the
+def train_offline(algo: str, dataset: str | Path | OfflineDataset, run_dir: str | Path,
+                  config: ConfigBase | None = None, progress: bool = True, ppo_passes: float = 1.0,
+                  overwrite: bool = False, options: FitOptions | None = None) -> Path:
+    """Train ``algo`` (a name in :data:`ALGORITHMS`: "offripp", "bc" or "ppo-offline") on a collected dataset; return the
     path of the written ``model.pt``.
 
     ``config`` is the algorithm's config (``OffRIPPConfig``, ``BCConfig`` or ``PPOConfig``;
@@ -69,12 +149,7 @@ def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: st
     The task (light or fruit3d, which picks the network) is the dataset's, from its manifest:
     the default config takes it; a given ``config`` whose ``task`` differs raises ConfigError.
     """
-    from offripp.algos.trainer import FitOptions
-    from offripp.config import ConfigError
-    from offripp.data.reader import OfflineDataset
-    from offripp.data.sequences import dataset_sequences, dataset_sha256
-    from offripp.nets.checkpoint import load_checkpoint, training_finished
-
+    spec = algorithm(algo)
     options = options or FitOptions(progress=progress, overwrite=overwrite)
     model = Path(run_dir) / "model.pt"
     if not options.overwrite and model.exists() and training_finished(load_checkpoint(model)):
@@ -94,12 +169,4 @@ def train_offline(algo: str, dataset: "str | Path | OfflineDataset", run_dir: st
         # them; the order and the observations are those of eager sequences.
         return dataset_sequences(data, epoch, seed, lazy=True)
 
-    if algo == "offripp":
-        from offripp.algos.offripp import train_offripp
-        return train_offripp(config, episodes, run_dir, data.num_transitions, metadata=metadata, options=options)
-    if algo == "bc":
-        from offripp.algos.bc import train_bc
-        return train_bc(config, episodes, run_dir, data.num_transitions, metadata=metadata, options=options)
-    from offripp.algos.ppo_offline import train_ppo_offline
-    return train_ppo_offline(config, episodes, run_dir, data.num_transitions, ppo_passes, metadata=metadata,
-                             options=options)
+    return spec.train(config, episodes, run_dir, data.num_transitions, ppo_passes, metadata, options)

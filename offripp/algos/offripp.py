@@ -22,11 +22,11 @@ rule of Eq. 5 (:func:`~offripp.nets.offripp.allowed_slots`, ``constrained_argmax
   behaviour model gives any mass (greedy Q-learning) and tau -> 1 admits only the
   behaviour's most likely slot (imitation): the reverse of what the paper's prose says.
   Masked slots are never allowed; if no slot passes, the arg-max of pi_beta is taken.
-* TD target (Eq. 6): r + gamma * max over allowed a' of Q_target(s', a'), 0 after the
-  terminal step; the constraint uses the online pi_beta at s'. Q_target is a copy of the
-  network refreshed every ``target_update_every`` gradient steps. Option
-  ``target_action="online"``: double Q-learning as discrete BCQ (the online Q picks a',
-  Q_target values it).
+* TD target (Eq. 6): c * r + gamma * max over allowed a' of Q_target(s', a'), 0 after the
+  terminal step, where c is ``OffRIPPConfig.reward_scale`` (1 on light, 0.01 on fruit3d);
+  the constraint uses the online pi_beta at s'. Q_target is a copy of the network refreshed
+  every ``target_update_every`` gradient steps. Option ``target_action="online"``: double
+  Q-learning as discrete BCQ (the online Q picks a', Q_target values it).
 * LSTM state: computed by our own network over each episode from its start
   (``CatnippTrunk.forward_sequence``), never taken from the behaviour policy; training
   batches are whole episodes.
@@ -40,7 +40,8 @@ rule of Eq. 5 (:func:`~offripp.nets.offripp.allowed_slots`, ``constrained_argmax
   :func:`offripp.algos.trainer.fit`).
 
 Choices the paper leaves open, all in :class:`OffRIPPConfig`: discount (default 1, as the
-reference, on finite episodes), Huber or squared TD loss, reward as logged, whether TD
+reference, on finite episodes), Huber or squared TD loss, the reward's scale (as logged on
+light, x 0.01 on fruit3d), whether TD
 gradients reach the trunk (default yes; the quick preset: no), the relative weight of the two losses, and which
 network picks the next action in the TD target (Eq. 6 as written, or double Q).
 """
@@ -51,7 +52,7 @@ import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -67,9 +68,26 @@ from offripp.nets.offripp import OFFRIPP_NETWORKS, OffRIPPNet, allowed_slots, co
 @dataclass
 class OffRIPPConfig(ConfigBase):
     """OffRIPP training (defaults: the paper's Adam, ~256-transition batches, target update
-    every 100 steps, one epoch)."""
+    every 100 steps, one epoch).
+
+    ``reward_scale``: the TD target (Eq. 6) uses the logged rewards x this (the dataset, the
+    logs and the evaluations keep the env's rewards). A fruit3d episode earns 0.02-0.13 per
+    step and about -135 at its terminal step (the missed fruit voxels), so with unscaled
+    targets the Huber loss (delta 1) is an L1 loss on almost every target; x 0.01 brings
+    them to the order of 1, as ``PPOConfig.reward_scale`` does for online PPO. With
+    ``gamma`` 1 a constant scale multiplies every Q value by the same positive factor, so
+    the arg-max (the policy of Eq. 5) is the same; only the loss's shape changes. The
+    dataclass default, 1.0, is light's and that of every config saved before the field
+    existed (all of them trained on the rewards as logged, fruit3d ones included: such a
+    file loads as 1.0, and resumes as 1.0). New fruit3d trainings get 0.01 from the task's
+    preset values (:data:`TASK_PRESET_VALUES`, applied by ``offripp_preset(name, task)``,
+    which ``offripp train`` and ``offripp reproduce table2`` use); a config file or object
+    that sets ``reward_scale`` keeps its value.
+    """
 
     RENAMED_KEYS = {"tau": "threshold"}
+    # Saved configs without the key were trained on the rewards as logged (light and fruit3d).
+    LEGACY_VALUES: ClassVar[dict[str, Any]] = {"reward_scale": 1.0}
 
     epochs: float = 1.0
     batch_transitions: int = 256  # episodes are added to a batch until it holds this many
@@ -80,6 +98,9 @@ class OffRIPPConfig(ConfigBase):
     threshold: float = 0.3  # tau of Eq. 5, the BCQ threshold (saved configs before the rename: "tau")
     threshold_rule: str = "relative"  # "absolute" (Eq. 5 as written) or "relative" (discrete BCQ)
     gamma: float = 1.0
+    # TD targets use the rewards x this (the data keep the env's); 1.0 on light, 0.01 on
+    # fruit3d (TASK_PRESET_VALUES); saved configs without the key load as 1.0.
+    reward_scale: float = 1.0
     td_loss: str = "huber"  # "huber" or "mse"
     bc_weight: float = 1.0
     td_through_trunk: bool = True
@@ -107,6 +128,8 @@ class OffRIPPConfig(ConfigBase):
             raise ConfigError("OffRIPPConfig.target_action must be 'target' (Eq. 6) or 'online' (double Q)")
         if self.td_loss not in ("huber", "mse"):
             raise ConfigError("OffRIPPConfig.td_loss must be 'huber' or 'mse'")
+        if not (math.isfinite(self.reward_scale) and self.reward_scale > 0):
+            raise ConfigError(f"OffRIPPConfig.reward_scale must be a positive number, got {self.reward_scale}")
         if not 0.0 <= self.pretrain_fraction < 1.0:
             raise ConfigError("OffRIPPConfig.pretrain_fraction must lie in [0, 1)")
         if self.epochs <= 0 or self.batch_transitions < 1 or self.target_update_every < 1:
@@ -130,19 +153,33 @@ OFFRIPP_PRESETS: dict[str, OffRIPPConfig] = {
 }
 
 
-def offripp_preset(name: str) -> OffRIPPConfig:
+# What a preset sets on each task beyond OFFRIPP_PRESETS (the one place a task changes a
+# training default). fruit3d: TD targets of order 1 instead of ~-135 at the terminal step
+# (OffRIPPConfig, reward_scale).
+TASK_PRESET_VALUES: dict[str, dict[str, Any]] = {
+    "light": {},
+    "fruit3d": {"reward_scale": 0.01},
+}
+
+
+def offripp_preset(name: str, task: str = "light") -> OffRIPPConfig:
+    """A fresh copy of the named preset ("paper" or "quick") for ``task``: its ``task`` set
+    and the task's :data:`TASK_PRESET_VALUES` applied (fruit3d: ``reward_scale`` 0.01)."""
     if name not in OFFRIPP_PRESETS:
         raise ConfigError(f"unknown OffRIPP preset {name!r}; choose from {', '.join(OFFRIPP_PRESETS)}")
-    return OffRIPPConfig.from_dict(OFFRIPP_PRESETS[name].to_dict())
+    if task not in TASKS:
+        raise ConfigError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    return OffRIPPConfig.from_dict({**OFFRIPP_PRESETS[name].to_dict(), "task": task, **TASK_PRESET_VALUES[task]})
 
 
 # ----------------------------------------------------------------------------- TD target
 def td_targets(rewards: torch.Tensor, next_q_target: torch.Tensor, next_allowed: torch.Tensor,
                last_step: torch.Tensor, terminated: torch.Tensor, gamma: float,
-               next_q_online: torch.Tensor | None = None) -> torch.Tensor:
-    """r_t + gamma * max_{allowed a'} Q_target(s_{t+1}, a') (Eq. 6); no bootstrap after a
-    terminal step. ``last_step`` (N,) marks each episode's final decision, ``terminated``
-    (N,) whether that episode ended at the destination (a truncated one bootstraps).
+               next_q_online: torch.Tensor | None = None, reward_scale: float = 1.0) -> torch.Tensor:
+    """reward_scale * r_t + gamma * max_{allowed a'} Q_target(s_{t+1}, a') (Eq. 6); no
+    bootstrap after a terminal step. ``last_step`` (N,) marks each episode's final decision,
+    ``terminated`` (N,) whether that episode ended at the destination (a truncated one
+    bootstraps). ``rewards`` are the logged ones (OffRIPPConfig.reward_scale scales them here).
     With ``next_q_online`` (double Q), a' = argmax over the allowed slots of the online Q
     instead, valued by Q_target."""
     if next_q_online is None:
@@ -153,7 +190,8 @@ def td_targets(rewards: torch.Tensor, next_q_target: torch.Tensor, next_allowed:
         best_next = best_next.masked_fill(~next_allowed.any(dim=-1), float("-inf"))
     best_next = torch.where(torch.isfinite(best_next), best_next, torch.zeros_like(best_next))
     no_bootstrap = last_step & terminated
-    return rewards + gamma * torch.where(no_bootstrap, torch.zeros_like(best_next), best_next)
+    scaled = rewards if reward_scale == 1.0 else rewards * reward_scale
+    return scaled + gamma * torch.where(no_bootstrap, torch.zeros_like(best_next), best_next)
 
 
 # ----------------------------------------------------------------------------- update
@@ -193,7 +231,7 @@ def offripp_losses(net: OffRIPPNet, target: OffRIPPNet, config: OffRIPPConfig, b
         terminated = batch.terminated[:, None].expand(-1, steps).reshape(-1)
         next_q_online = q.detach()[next_index] if config.target_action == "online" else None
         targets = td_targets(batch.rewards.reshape(-1), q_target[next_index], allowed[next_index],
-                             last_step, terminated, config.gamma, next_q_online)
+                             last_step, terminated, config.gamma, next_q_online, config.reward_scale)
     q_taken = q.gather(1, actions[:, None])[:, 0]
     error = q_taken[valid] - targets[valid]
     if config.td_loss == "huber":
