@@ -30,8 +30,9 @@ from __future__ import annotations
 import json
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -72,12 +73,20 @@ def medium_checkpoints() -> list[Path]:
 def resolve_behaviour(spec: str, episode: int, task: str = "light") -> str:
     """Method spec used for ``episode`` (expands 'expert' and 'medium': on light the shipped
     expert and the medium checkpoints in turn, on fruit3d the shipped snapshots, sampling)."""
-    if task == "fruit3d" and spec in FRUIT3D_BEHAVIOURS:
+    return COLLECTION[task].resolve_behaviour(spec, episode)
+
+
+def _resolve_fruit3d_behaviour(spec: str, episode: int) -> str:
+    if spec in FRUIT3D_BEHAVIOURS:
         files = FRUIT3D_BEHAVIOURS[spec]
         path = FRUIT3D_MODELS_DIR / files[episode % len(files)]
         if not path.exists():
             raise ConfigError(f"the fruit3d {spec} policy {path} is not shipped")
         return f"catnipp:path={path},mode=sample"
+    return spec
+
+
+def _resolve_light_behaviour(spec: str, episode: int) -> str:
     if spec == "expert":
         path = MODELS_DIR / "catnipp-expert.pt"
         if not path.exists():
@@ -103,11 +112,16 @@ def behaviour_weights(spec: str, task: str = "light") -> dict[str, str]:
 def behaviour_specs(spec: str, task: str = "light") -> list[str]:
     """Every method spec the behaviour ``spec`` plays (the checkpoints a "medium" takes in
     turn; one spec otherwise)."""
-    if spec == "medium" and task == "light":
-        return [f"catnipp:{path}" for path in medium_checkpoints()]
-    if task == "fruit3d" and spec in FRUIT3D_BEHAVIOURS:
-        return [resolve_behaviour(spec, e, task) for e in range(len(FRUIT3D_BEHAVIOURS[spec]))]
-    return [resolve_behaviour(spec, 0, task)]
+    turns = COLLECTION[task].behaviour_turns(spec)
+    return [resolve_behaviour(spec, e, task) for e in range(turns)]
+
+
+def _light_behaviour_turns(spec: str) -> int:
+    return len(medium_checkpoints()) if spec == "medium" else 1
+
+
+def _fruit3d_behaviour_turns(spec: str) -> int:
+    return len(FRUIT3D_BEHAVIOURS[spec]) if spec in FRUIT3D_BEHAVIOURS else 1
 
 
 # ----------------------------------------------------------------------------- one shard
@@ -217,7 +231,7 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> di
     seeds = [episode_seed(config.seed, e) for e in episodes]
     started = time.perf_counter()
     specs = [resolve_behaviour(config.behaviour, e, config.task) for e in episodes]
-    if config.task == "light" and all(spec.startswith("catnipp:") for spec in specs):
+    if COLLECTION[config.task].lockstep_networks and all(spec.startswith("catnipp:") for spec in specs):
         records, has_probs, infos = _play_network_lockstep(config, episodes, seeds, specs)
     else:
         records, has_probs, infos = [], [], []
@@ -226,7 +240,7 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> di
             records.append(record)
             has_probs.append(probs_known)
             infos.append(info)
-    arrays = (_fruit3d_shard_arrays if config.task == "fruit3d" else _shard_arrays)(records, has_probs, infos)
+    arrays = COLLECTION[config.task].shard_arrays(records, has_probs, infos)
     name = shard_name(shard)
     checksum, size = write_shard(Path(directory) / name, arrays, config.task)
     return {"shard": shard, "file": name, "sha256": checksum, "bytes": size, "episodes": [start, stop],
@@ -304,8 +318,7 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
         if manifest_task(manifest) != config.task:
             raise DatasetError(f"{out} holds a {manifest_task(manifest)} dataset, this collection is {config.task}; "
                                "use another --out")
-        if config.task == "light":
-            _check_field_order(out, manifest, config)
+        COLLECTION[config.task].check_resume(out, manifest, config)
         saved_config = manifest.get("config")
         try:  # fields added since the manifest was written take their legacy values, which keep its meaning
             saved_config = CollectConfig.from_dict(saved_config).identity()
@@ -321,9 +334,7 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
         manifest = {"format": DATASET_FORMAT, "created_by": f"offripp {__version__}", "task": config.task,
                     "behaviour": config.behaviour, "behaviour_weights": weights, "config": config.identity(),
                     "num_shards": config.num_shards, "episodes": config.episodes, "shards": {},
-                    "complete": False}
-        if config.task == "light":
-            manifest["field_order"] = config.env.field_order  # the instances' version, also in config.env
+                    "complete": False, **COLLECTION[config.task].manifest_extras(config)}
     write_manifest(out, manifest)
     config.save(out / "collect_config.json")
     todo = [i for i in range(config.num_shards) if f"{i:05d}" not in manifest["shards"]]
@@ -366,6 +377,34 @@ def _check_field_order(directory: Path, manifest: dict[str, Any], config: Collec
             f"this collection draws them in the {wanted!r} order; resuming would mix two versions of the "
             f"instances in one dataset. Resume it with --field-order {saved_order} (or env.field_order in the "
             "config), or collect into another --out")
+
+
+@dataclass(frozen=True)
+class TaskCollection:
+    """What collecting differs in between the tasks (:data:`COLLECTION`)."""
+
+    resolve_behaviour: Callable[[str, int], str]  # (behaviour spec, episode) -> method spec
+    behaviour_turns: Callable[[str], int]  # how many method specs a behaviour takes in turn
+    shard_arrays: Callable[[list, list[bool], list[dict]], dict[str, np.ndarray]]  # played episodes -> shard
+    # Network behaviours play a shard's episodes in lock-step, one batched forward per decision
+    # (light); fruit3d plays each episode alone (a lock-step shard would hold one lattice GP
+    # per episode, ~100-200 MB each at lattice 50).
+    lockstep_networks: bool
+    check_resume: Callable[[Path, dict[str, Any], CollectConfig], None]  # refuse an incompatible folder
+    manifest_extras: Callable[[CollectConfig], dict[str, Any]]  # task-specific manifest keys
+
+
+COLLECTION: dict[str, TaskCollection] = {
+    "light": TaskCollection(
+        resolve_behaviour=_resolve_light_behaviour, behaviour_turns=_light_behaviour_turns,
+        shard_arrays=_shard_arrays, lockstep_networks=True, check_resume=_check_field_order,
+        # the instances' version (also in config.env), read without parsing the config
+        manifest_extras=lambda config: {"field_order": config.env.field_order}),
+    "fruit3d": TaskCollection(
+        resolve_behaviour=_resolve_fruit3d_behaviour, behaviour_turns=_fruit3d_behaviour_turns,
+        shard_arrays=_fruit3d_shard_arrays, lockstep_networks=False,
+        check_resume=lambda directory, manifest, config: None, manifest_extras=lambda config: {}),
+}
 
 
 def _check_behaviour_weights(directory: Path, manifest: dict[str, Any], weights: dict[str, str]) -> None:

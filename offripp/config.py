@@ -173,6 +173,9 @@ class LightConfig(ConfigBase):
         if self.sample_length <= 0 or self.max_steps < 1:
             raise ConfigError("LightConfig.sample_length must be > 0 and max_steps >= 1")
 
+    def check_budgets(self, budgets: list[float], owner: str) -> None:
+        """Raise ConfigError for evaluation budgets this env cannot play (every positive one can)."""
+
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for :class:`~offripp.envs.light.LightIntensityEnv`."""
         return {
@@ -234,6 +237,13 @@ class Fruit3DConfig(ConfigBase):
             raise ConfigError(f"Fruit3DConfig.step_cost must be one of {', '.join(FRUIT3D_STEP_COSTS)}, "
                               f"got {self.step_cost!r}")
 
+    def check_budgets(self, budgets: list[float], owner: str) -> None:
+        """Raise ConfigError for evaluation budgets this env cannot play: the env refuses a
+        budget that cannot pay for a single turn on the spot."""
+        if min(budgets) < self.yaw_cost:
+            raise ConfigError(f"{owner} must be >= fruit3d.yaw_cost = {self.yaw_cost:g} for task fruit3d, "
+                              f"got {budgets}")
+
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for :class:`~offripp.envs.fruit3d.Fruit3DEnv`."""
         kwargs = self.to_dict()
@@ -257,6 +267,8 @@ class TaskSpec:
 
 
 # The tasks: "light" (2-D light intensity) and "fruit3d" (3-D fruit identification).
+# LEGACY_TASK is the task of every file written before configs and manifests named one.
+LEGACY_TASK = "light"
 TASKS: dict[str, TaskSpec] = {
     "light": TaskSpec("light", LightConfig, "env", "2-D light intensity"),
     "fruit3d": TaskSpec("fruit3d", Fruit3DConfig, "fruit3d", "3-D fruit identification"),
@@ -309,10 +321,7 @@ class EvalConfig(ConfigBase):
             raise ConfigError("EvalConfig.methods must name at least one method")
         if not self.budgets or not all(b > 0 and b < float("inf") for b in self.budgets):
             raise ConfigError(f"EvalConfig.budgets must be positive numbers, got {self.budgets}")
-        if self.task == "fruit3d" and min(self.budgets) < self.fruit3d.yaw_cost:
-            # The env refuses a budget that cannot pay for a single turn on the spot.
-            raise ConfigError(f"EvalConfig.budgets must be >= fruit3d.yaw_cost = {self.fruit3d.yaw_cost:g} "
-                              f"for task fruit3d, got {self.budgets}")
+        task_config(self).check_budgets(self.budgets, "EvalConfig.budgets")
         if self.episodes < 1:
             raise ConfigError(f"EvalConfig.episodes must be >= 1, got {self.episodes}")
         if self.workers < 0:
@@ -382,11 +391,11 @@ class CollectConfig(ConfigBase):
         ``task`` and ``fruit3d`` and no ``env``."""
         data = self.to_dict()
         data.pop("workers")
-        if self.task == "light":
+        for name, spec in TASKS.items():  # only the collected task's section
+            if name != self.task:
+                data.pop(spec.section)
+        if self.task == LEGACY_TASK:
             data.pop("task")
-            data.pop("fruit3d")
-        else:
-            data.pop("env")
         return data
 
     @property
@@ -394,21 +403,23 @@ class CollectConfig(ConfigBase):
         return -(-self.episodes // self.episodes_per_shard)
 
 
-COLLECT_PRESETS: dict[str, CollectConfig] = {
-    # Embedded default: a few hundred episodes, minutes on 2 cores.
-    "quick": CollectConfig(episodes=300, episodes_per_shard=50),
-    # The paper's datasets: 18,500 episodes, 400 nodes, k = 20, budgets 6-8.
-    "paper": CollectConfig(episodes=18500),
-}
-
-FRUIT3D_COLLECT_PRESETS: dict[str, CollectConfig] = {
-    # 100 episodes on a 15^3 x 4 lattice at the training budgets 7-9: seconds per shard on
-    # one core (~2 ms per step, against ~20-30 ms at lattice 50).
-    "quick": CollectConfig(task="fruit3d", episodes=100, episodes_per_shard=25,
-                           fruit3d=Fruit3DConfig(lattice_size=15)),
-    # The paper's fruit3d datasets: 18,500 trajectories each (Sec. IV-A), the reference's
-    # lattice 50 and training budgets 7-9 (the Fruit3DConfig defaults).
-    "paper": CollectConfig(task="fruit3d", episodes=18500),
+# The collection presets of each task.
+COLLECT_PRESETS: dict[str, dict[str, CollectConfig]] = {
+    "light": {
+        # Embedded default: a few hundred episodes, minutes on 2 cores.
+        "quick": CollectConfig(episodes=300, episodes_per_shard=50),
+        # The paper's datasets: 18,500 episodes, 400 nodes, k = 20, budgets 6-8.
+        "paper": CollectConfig(episodes=18500),
+    },
+    "fruit3d": {
+        # 100 episodes on a 15^3 x 4 lattice at the training budgets 7-9: seconds per shard on
+        # one core (~2 ms per step, against ~20-30 ms at lattice 50).
+        "quick": CollectConfig(task="fruit3d", episodes=100, episodes_per_shard=25,
+                               fruit3d=Fruit3DConfig(lattice_size=15)),
+        # The paper's fruit3d datasets: 18,500 trajectories each (Sec. IV-A), the reference's
+        # lattice 50 and training budgets 7-9 (the Fruit3DConfig defaults).
+        "paper": CollectConfig(task="fruit3d", episodes=18500),
+    },
 }
 
 
@@ -416,7 +427,7 @@ def collect_preset(name: str, task: str = "light") -> CollectConfig:
     """A fresh copy of the named collection preset ("quick" or "paper") of ``task``."""
     if task not in TASKS:
         raise ConfigError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
-    presets = COLLECT_PRESETS if task == "light" else FRUIT3D_COLLECT_PRESETS
+    presets = COLLECT_PRESETS[task]
     if name not in presets:
         raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(presets)}")
     return CollectConfig.from_dict(presets[name].to_dict())

@@ -12,7 +12,7 @@ from offripp.eval.runner import evaluate
 from offripp.planners import (
     GreedyPlanner,
     UnknownMethodError,
-    _parse_kwargs,
+    parse_method_options,
     available_planners,
     make_planner,
     register_planner,
@@ -93,14 +93,14 @@ def test_raor_bad_option_name():
 
 
 def test_parse_options_types():
-    options = _parse_kwargs("key=1,other=2.5")
+    options = parse_method_options("key=1,other=2.5")
     assert options == {"key": 1, "other": 2.5}
     assert type(options["key"]) is int and type(options["other"]) is float
-    assert _parse_kwargs("a=true,b=false,c=text,d=-3,e=1e-3") == {
+    assert parse_method_options("a=true,b=false,c=text,d=-3,e=1e-3") == {
         "a": True, "b": False, "c": "text", "d": -3, "e": 1e-3}
-    assert _parse_kwargs("") == {}
+    assert parse_method_options("") == {}
     with pytest.raises(ValueError, match="expected key=value"):
-        _parse_kwargs("a=1,b")
+        parse_method_options("a=1,b")
 
 
 def test_options_reach_a_registered_factory():

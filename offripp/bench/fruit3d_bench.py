@@ -25,8 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from offripp.collect import collect
+from offripp.config import CollectConfig, Fruit3DConfig
+from offripp.data.codecs import build_cache
+from offripp.data.reader import OfflineDataset
+from offripp.data.sequences import dataset_sequences
 from offripp.envs.fruit3d.belief import ALPHA, BETA, LENGTH_SCALE, THRESHOLD, UtilityBelief, pose_lattice
 from offripp.envs.fruit3d.env import Fruit3DEnv
+from offripp.nets.batch import episode_batches
 from offripp.planners.greedy import GreedyPlanner
 
 
@@ -167,14 +173,6 @@ def run_fruit3d_data_bench(episodes: int = 8, lattice_size: int = 50, seed: int 
     from pathlib import Path
 
     import torch
-
-    from offripp.config import Fruit3DConfig
-    from offripp.data.codecs import build_cache
-    from offripp.config import CollectConfig
-    from offripp.collect import collect
-    from offripp.data.reader import OfflineDataset
-    from offripp.data.sequences import dataset_sequences
-    from offripp.nets.batch import episode_batches
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -48,6 +48,15 @@ class DatasetCodec:
     load_cache: Callable[[Any, dict[str, Any], Arrays, Any], Arrays]
     # (arrays, cache, j, env config) -> s_0 ... s_T of episode j from the cache
     cached_observations: Callable[[Arrays, Arrays, int, Any], list[dict[str, Any]]]
+    # Whether flat transition batches (OfflineDataset.iter_transitions) exist for the task.
+    flat_transitions: bool
+    # The dataset summary (offripp dataset info): the shard array of the task's own final
+    # metric, its label, the name of the trace, and the env's settings (dict and one line).
+    metric: str
+    metric_label: str
+    trace_label: str
+    env_info: Callable[[Any], dict[str, Any]]
+    env_line: Callable[[dict[str, Any]], str]
 
 
 def _light_training_observations(episode: light.EpisodeData) -> Callable[[], list[dict[str, Any]]]:
@@ -67,7 +76,13 @@ CODECS: dict[str, DatasetCodec] = {
         build_shard_cache=cache.build_shard_cache,
         load_cache=lambda directory, entry, arrays, config: cache.load_cache(directory, entry, arrays, config.k),
         cached_observations=lambda arrays, shard_cache, j, config: cache.light_cached_observations(
-            arrays, shard_cache, j, config.k)),
+            arrays, shard_cache, j, config.k),
+        flat_transitions=True, metric="final_rmse", metric_label="final RMSE   ", trace_label="Tr(P)",
+        env_info=lambda env: {"num_nodes": env.num_nodes + 2, "k": env.k,
+                              "measurement_noise_std": env.measurement_noise_std, "field_order": env.field_order},
+        env_line=lambda info: (f"{info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
+                               f"noise std {info['measurement_noise_std']}, seed {info['seed']}"
+                               + (f", field order {info['field_order']}" if "field_order" in info else ""))),
     "fruit3d": DatasetCodec(
         task="fruit3d", config_class=Fruit3DConfig,
         episodes_of_shard=fruit3d.fruit3d_episodes_of_shard,
@@ -78,7 +93,12 @@ CODECS: dict[str, DatasetCodec] = {
         build_shard_cache=cache.build_fruit3d_shard_cache,
         load_cache=lambda directory, entry, arrays, config: cache.load_fruit3d_cache(directory, entry, arrays),
         cached_observations=lambda arrays, shard_cache, j, config: cache.fruit3d_cached_observations(
-            shard_cache, j)),
+            shard_cache, j),
+        flat_transitions=False, metric="final_detection_rate", metric_label="detection    ", trace_label="trace",
+        env_info=lambda env: {"lattice_size": env.lattice_size, "layout": env.layout},
+        env_line=lambda info: (f"fruit3d, lattice {info['lattice_size']}^3 x 4, layout {info['layout']}, "
+                               f"budgets {tuple(info['budget_range'])}, seed {info['seed']} "
+                               "(the env replays from seeds)")),
 }
 
 

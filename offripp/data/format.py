@@ -85,7 +85,8 @@ from typing import Any
 
 import numpy as np
 
-from offripp.io import atomic_write_bytes  # noqa: F401  (the one atomic-write helper; also imported from here)
+from offripp.config import LEGACY_TASK
+from offripp.io import atomic_write_bytes
 
 DATASET_FORMAT = "offripp-dataset-v1"
 MANIFEST = "manifest.json"
@@ -114,8 +115,8 @@ TASK_SHARD_KEYS: dict[str, dict[str, type]] = {"light": SHARD_KEYS, "fruit3d": F
 
 
 def manifest_task(manifest: dict[str, Any]) -> str:
-    """The task of a dataset from its manifest ("light" when it names none)."""
-    task = manifest.get("task", "light")
+    """The task of a dataset from its manifest (light when it names none: written before fruit3d)."""
+    task = manifest.get("task", LEGACY_TASK)
     if task not in TASK_SHARD_KEYS:
         raise DatasetError(f"the manifest names an unknown task {task!r} (known: {', '.join(TASK_SHARD_KEYS)})")
     return task
@@ -234,9 +235,11 @@ def check_shard_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], 
     count = stop - start
     if len(arrays["episode_index"]) != count or not np.array_equal(arrays["episode_index"], np.arange(start, stop)):
         fail(f"episode indices do not match the manifest range [{start}, {stop})")
-    if task == "fruit3d":
-        _check_fruit3d_structure(arrays, entry, count, fail)
-        return
+    _STRUCTURE_CHECKS[task](arrays, entry, count, fail)
+
+
+def _check_light_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], count: int, fail) -> None:
+    """The per-episode, per-node, per-step and per-measurement lengths of a light shard."""
     for offsets, rows in (("node_offsets", ["node_coords", "pos_encoding"]),
                           ("field_offsets", ["field_means", "field_sigmas"]),
                           ("step_offsets", ["action", "node", "reward", "behaviour_probs"])):
@@ -272,3 +275,7 @@ def _check_fruit3d_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any
             fail(f"{key} has {len(arrays[key])} entries, expected {count}")
     if int(o[-1]) != entry.get("transitions", o[-1]):
         fail("transition count differs from the manifest")
+
+
+# The per-task part of check_shard_structure.
+_STRUCTURE_CHECKS = {"light": _check_light_structure, "fruit3d": _check_fruit3d_structure}

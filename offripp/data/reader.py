@@ -63,12 +63,14 @@ from __future__ import annotations
 import os
 import re
 from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from offripp.config import CollectConfig, ConfigError, Fruit3DConfig, LightConfig, task_config
+from offripp.config import LEGACY_TASK, CollectConfig, ConfigError, Fruit3DConfig, LightConfig, task_config
 from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard, manifest_field_order,
                                  manifest_task, read_manifest, shard_name)
 from offripp.data.codecs import codec
@@ -77,6 +79,7 @@ from offripp.data.cache import cache_path, cached_pieces, has_cache, load_cache
 from offripp.data.light import (EpisodeData, check_shard_shapes, episode_arrays, episodes_of_shard,
                                 rebuild_observations)
 from offripp.data.sequences import EpisodeSequence, dataset_sequences
+from offripp.parallel import single_threaded_children
 
 __all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError", "rebuild_observations",
            "dataset_info", "format_dataset_info", "validate_dataset"]
@@ -233,7 +236,7 @@ class OfflineDataset:
     def field_order(self) -> str | None:
         """The draw order of a light dataset's fields (the instances' version, see
         :mod:`offripp.data.format`); None for fruit3d."""
-        return None if self.task == "fruit3d" else self.config.env.field_order
+        return getattr(self.env_config, "field_order", None)
 
     def __len__(self) -> int:
         return self.num_episodes
@@ -290,7 +293,7 @@ class OfflineDataset:
         ``workers``). ``workers`` > 1 rebuilds shards in that many processes, in order."""
         if workers < 0:
             raise ValueError("workers must be >= 0 (0 = one per core, 1 = in this process)")
-        if self.task != "light":
+        if not codec(self.task).flat_transitions:
             raise DatasetError(f"{self.directory}: flat transition batches are built for light datasets only; "
                                f"this is a {self.task} dataset: use iter_episode_sequences (whole episodes, what "
                                "OffRIPP, BC and offline PPO train on) or iter_episodes")
@@ -307,11 +310,6 @@ class OfflineDataset:
             for task in tasks:
                 yield from _rebuild_shard(*task)
             return
-        from concurrent.futures import ProcessPoolExecutor
-        from multiprocessing import get_context
-
-        from offripp.parallel import single_threaded_children
-
         pool = ProcessPoolExecutor(max_workers=count, mp_context=get_context("spawn"))
         try:
             with single_threaded_children():  # the workers are spawned by these first submits
@@ -451,9 +449,9 @@ def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
     performance (final Tr(P) and RMSE; fruit3d: final trace T and detection rate). Reads the
     shards one at a time; no replay."""
     data = OfflineDataset(directory, verify=verify, allow_incomplete=True)
-    fruit3d = data.task == "fruit3d"
+    task = codec(data.task)
     # The per-episode arrays summarised; ``metric`` is the task's own performance measure.
-    metric = "final_detection_rate" if fruit3d else "final_rmse"
+    metric = task.metric
     columns: dict[str, list[np.ndarray]] = {key: [] for key in ("budget", "return", "length", "terminated",
                                                                  "final_cov_trace", metric, "remaining_budget",
                                                                  "has_probs")}
@@ -472,12 +470,7 @@ def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
     episodes = data.num_episodes
     env = data.env_config
     cached = [path for path in (cache_path(data.directory, entry) for entry in data.shards) if path.is_file()]
-    if fruit3d:
-        task_info = {"lattice_size": env.lattice_size, "layout": env.layout,
-                     "final_detection_rate": _stats(joined[metric])}
-    else:
-        task_info = {"num_nodes": env.num_nodes + 2, "k": env.k, "measurement_noise_std": env.measurement_noise_std,
-                     "field_order": env.field_order, "final_rmse": _stats(joined[metric])}
+    task_info = {**task.env_info(env), metric: _stats(joined[metric])}
     return {
         "directory": str(data.directory), "format": data.manifest.get("format", DATASET_FORMAT),
         "task": data.task, "created_by": data.manifest.get("created_by"), "behaviour": data.behaviour,
@@ -518,7 +511,7 @@ def format_dataset_info(info: dict[str, Any]) -> str:
 
     status = "complete" if info["complete"] else f"INCOMPLETE ({info['episodes']} of {info['episodes_planned']} episodes)"
     rate = (lambda x: "-" if x is None else f"{100 * x:.1f}%")
-    fruit3d = info.get("task") == "fruit3d"
+    task = codec(info.get("task", LEGACY_TASK))
     lines = [
         f"dataset       {info['directory']} ({info['format']}, {status})",
         f"behaviour     {info['behaviour']}",
@@ -528,24 +521,15 @@ def format_dataset_info(info: dict[str, Any]) -> str:
     ]
     lines.append(f"state cache   {info['cached_shards']} of {info['shards']} shards, {_bytes(info['cache_bytes'])}"
                  + ("" if info["cached_shards"] else " (none: training replays; `offripp dataset cache DIR` writes it)"))
-    if fruit3d:
-        lines.append(f"env           fruit3d, lattice {info['lattice_size']}^3 x 4, layout {info['layout']}, "
-                     f"budgets {tuple(info['budget_range'])}, seed {info['seed']} (the env replays from seeds)")
-    else:
-        lines.append(f"env           {info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
-                     f"noise std {info['measurement_noise_std']}, seed {info['seed']}"
-                     + (f", field order {info['field_order']}" if "field_order" in info else ""))
+    lines.append(f"env           {task.env_line(info)}")
     lines += [
         f"budget        {stat('budget')}",
         f"length        {stat('length', 1)} steps",
         f"return        {stat('return')}",
         f"success rate  {rate(info['success_rate'])}   action probabilities: {rate(info['has_probs_rate'])} of episodes",
-        f"final {'trace' if fruit3d else 'Tr(P)'}   {stat('final_cov_trace', 2)}",
+        f"final {task.trace_label}   {stat('final_cov_trace', 2)}",
+        f"{task.metric_label} {stat(task.metric, 4)}",
     ]
-    if fruit3d:
-        lines.append(f"detection     {stat('final_detection_rate', 4)} (final detection rate)")
-    else:
-        lines.append(f"final RMSE    {stat('final_rmse', 4)}")
     return "\n".join(lines)
 
 

@@ -48,6 +48,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from offripp.io import atomic_write_bytes
+from offripp.planners import split_method
 
 PUBLISHED_DIR = Path(__file__).resolve().with_name("published")
 GENERALIZATION = "generalization_analysis"
@@ -120,14 +121,10 @@ def load_published(study: str, budget: float, variant: str) -> PublishedResults 
 
 
 def _method_options(method: str) -> tuple[str, dict[str, Any]]:
-    from offripp.planners import _parse_kwargs
-
-    name, _, arg = method.partition(":")
     try:
-        options = _parse_kwargs(arg) if "=" in arg or not arg else {"path": arg}
-    except ValueError:
-        options = {}
-    return name, options
+        return split_method(method)
+    except ValueError:  # malformed options: no published variant, make_planner reports it
+        return method.partition(":")[0], {}
 
 
 def reference_variant(method: str, num_nodes: int = 400, k: int = 20) -> tuple[str, str] | None:

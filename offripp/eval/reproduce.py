@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -32,10 +33,20 @@ from tqdm.auto import tqdm
 from offripp.algos import ALGORITHMS, offline_config, train_offline
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
-from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, ConfigBase, ConfigError, LightConfig,
-                            EvalConfig, Fruit3DConfig)
+from offripp.collect import behaviour_specs, collect, resolve_behaviour
+from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, CollectConfig, ConfigBase, ConfigError,
+                            EvalConfig, Fruit3DConfig, LightConfig)
+from offripp.data.reader import OfflineDataset
+from offripp.data.sequences import dataset_sequences
+from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S
+from offripp.eval.plots import plot_datasize
+from offripp.eval.results import mean_std, read_results_csv
+from offripp.eval.runner import evaluate
+from offripp.eval.tables import pool_seeds
+from offripp.io import atomic_write_bytes
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint, training_finished
-from offripp.parallel import blas_controller
+from offripp.parallel import blas_controller, run_tasks
+from offripp.planners import weights_digests, weights_path
 
 ALGOS = tuple(ALGORITHMS)
 BEHAVIOUR_ROW_NAME = "Behavior Policy (Dataset)"
@@ -238,13 +249,6 @@ def _evaluate_once(config: EvalConfig, eval_dir: Path, progress: bool) -> list[A
     weights are unchanged reuses the results; a spec whose path is the same but whose weights
     changed (a run deleted and trained again) is evaluated again instead of reusing stale rows.
     Any other difference is refused (see :func:`_reusable`)."""
-    import warnings
-
-    from offripp.data.format import atomic_write_bytes
-    from offripp.eval.results import read_results_csv
-    from offripp.eval.runner import evaluate
-    from offripp.planners import weights_digests, weights_path
-
     results, record = eval_dir / "results.csv", eval_dir / _WEIGHTS_RECORD
     weights = [weights_digests(method) for method in config.methods]
 
@@ -298,7 +302,6 @@ def _train_all(trainings: list[tuple[str, Path, Path, ReproduceConfig]], workers
     Each training uses its config's threads, so with several ``workers`` (0 = one per core) the
     trainings run side by side in worker processes, one per core, each with a progress bar of
     its own turned off; the models are the same as when trained one after the other."""
-    from offripp.parallel import run_tasks
 
     trainings = [t for t in trainings if not _trained(t[2] / "model.pt", _algo_config(t[0], t[3]))]
     count = min(workers or os.cpu_count() or 1, len(trainings))
@@ -327,9 +330,6 @@ def _method_spec(algo: str, run_dir: Path) -> str:
 def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
     """Run (or resume) the whole Table I pipeline (Table II for a fruit3d config); returns the
     path of table1.md (table2.md)."""
-    from offripp.config import CollectConfig
-    from offripp.collect import behaviour_specs, collect, resolve_behaviour
-    from offripp.planners import weights_path
 
     config.validate()
     out = Path(out)
@@ -391,8 +391,6 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     A learned row with several training seeds pools the instances of all its models (mean ±
     std over them, as a single-seed cell) and adds the range of the per-seed means in
     brackets; the CSV has each seed's mean."""
-    from offripp.eval.results import mean_std
-    from offripp.eval.tables import pool_seeds
 
     budgets = list(config.budgets)
     scale = (f"datasets of {config.dataset_episodes} episodes on the {config.fruit3d.lattice_size}^3 x 4 lattice"
@@ -468,9 +466,6 @@ def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: fl
     """Total planning time per trajectory of each method (label -> method spec), measured the
     same way for all in one run on the same instances, one process (no worker contention).
     Writes ``planning_time.md`` / ``.csv``; paper: OffRIPP 0.64 s, BC 0.62 s, RAOr 6.11 s."""
-    from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S
-    from offripp.eval.results import mean_std
-    from offripp.eval.runner import evaluate
 
     import torch
 
@@ -514,9 +509,6 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
     same instances. With one seed a point's error bar is the std over instances; with several,
     the std of the per-seed means, i.e. the run-to-run spread. ``DIR/datasize.csv`` has the
     points, ``DIR/datasize_runs.csv`` every model's own mean and std."""
-    from offripp.data.reader import OfflineDataset
-    from offripp.data.sequences import dataset_sequences
-    from offripp.eval.results import mean_std
 
     config = config or ReproduceConfig()
     seeds = sorted(set(seeds)) if seeds else [config.seed]
@@ -553,7 +545,6 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
         spread = mean_std([run[2] for run in runs])
         curve.append((size, spread[0], runs[0][3] if len(runs) == 1 else spread[1], len(runs)))
     raor = mean_std(final_traces("raor", config.raor))
-    from offripp.eval.plots import plot_datasize
 
     png = plot_datasize([point[:3] for point in curve], raor, out / "datasize.png", budget=budget,
                         error="std over instances" if len(seeds) == 1 else f"std over {len(seeds)} training seeds")
@@ -594,8 +585,6 @@ def sweep_tau(dataset_dir: str | Path, taus: list[float], rules: list[str], out:
     instances as Table I does (mean ± std, [lowest-highest per-seed mean]). Trainings run
     side by side with ``config.workers``; resumable per model and per evaluation, so adding
     τ values or seeds later reuses what is done."""
-    from offripp.data.reader import OfflineDataset
-    from offripp.eval.tables import pool_seeds
 
     config = config or ReproduceConfig()
     budgets = list(budgets or config.budgets)

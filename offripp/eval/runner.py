@@ -39,6 +39,7 @@ from offripp.config import EvalConfig, Fruit3DConfig, LightConfig, task_config
 from offripp.envs import make_env
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
+from offripp.eval.plots import plot_episode, plot_quality_vs_time, save_gif, save_png
 from offripp.parallel import run_tasks
 from offripp.eval.paired import paired_rows, write_paired_csv
 from offripp.eval.results import EpisodeResult, write_results_csv
@@ -100,12 +101,8 @@ def run_episode(task: EvalTask) -> EpisodeResult:
     info, planning, env_time, episode_return, frames = _play(planner, env, obs, bool(task.gif_path))
     title = f"{task.method}  budget {task.budget:g}  instance {task.episode}"
     if task.picture_path:
-        from offripp.eval.plots import plot_episode
-
         plot_episode(env, task.picture_path, title=title)
     if task.gif_path:
-        from offripp.eval.plots import save_gif
-
         save_gif(frames, task.gif_path)
     return _episode_result(task, seed, info, planning, env_time, episode_return)
 
@@ -116,13 +113,9 @@ def _run_fruit3d_episode(task: EvalTask, planner: Planner, seed: int) -> Episode
                                          render_mode="rgb_array" if render else None)
     info, planning, env_time, episode_return, frames = _play(planner, env, obs, bool(task.gif_path))
     if task.picture_path:
-        from offripp.eval.plots import save_png
-
         # The env's own picture: orchard, fruits seen / not seen, the flown path.
         save_png(frames[-1] if frames else env.render(), task.picture_path)
     if task.gif_path:
-        from offripp.eval.plots import save_gif
-
         save_gif(frames, task.gif_path)
     return _episode_result(
         task, seed, info, planning, env_time, episode_return,
@@ -223,8 +216,6 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
 
         (out / "summary.md").write_text(summary_markdown(rows, config))
         if config.pictures:
-            from offripp.eval.plots import plot_quality_vs_time
-
             if config.task == "fruit3d":
                 plot_quality_vs_time(rows, out / "quality_vs_time.png", metric="detection_rate", scale=100.0,
                                      ylabel="mean detection rate [% of fruit voxels]",

@@ -62,7 +62,9 @@ def available_planners(task: str | None = None) -> list[str]:
     return sorted(name for name in _REGISTRY if task is None or task in _TASKS[name])
 
 
-def _parse_kwargs(text: str) -> dict[str, Any]:
+def parse_method_options(text: str) -> dict[str, Any]:
+    """The ``key=value,...`` options of a method spec as a dict (numbers and true/false
+    converted); ValueError on a part without ``=``."""
     kwargs: dict[str, Any] = {}
     for part in filter(None, text.split(",")):
         if "=" not in part:
@@ -81,6 +83,13 @@ def _parse_kwargs(text: str) -> dict[str, Any]:
     return kwargs
 
 
+def split_method(spec: str) -> tuple[str, dict[str, Any]]:
+    """(name, options) of a method spec: ``catnipp:PATH`` gives {"path": PATH},
+    ``raor:iterations=200`` {"iterations": 200}, ``greedy`` {}."""
+    name, _, arg = spec.partition(":")
+    return name, parse_method_options(arg) if "=" in arg or not arg else {"path": arg}
+
+
 def make_planner(spec: str, seed: int | None = None, task: str = "light") -> Planner:
     """Build a planner from a method spec for ``task``; ``seed`` goes to factories that
     accept one. Raises UnsupportedTaskError for a registered planner that does not support
@@ -94,7 +103,7 @@ def make_planner(spec: str, seed: int | None = None, task: str = "light") -> Pla
                 f"method {spec!r} does not support task {task!r} (it supports: {', '.join(_TASKS[name])}); "
                 f"methods for {task}: {', '.join(available_planners(task))}, or module:Class for your own planner")
         factory = _REGISTRY[name]
-        kwargs = _parse_kwargs(arg) if "=" in arg or not arg else {"path": arg}
+        kwargs = split_method(spec)[1]
         if name in _WEIGHTS_METHODS and "path" in kwargs:  # a shipped policy from any folder
             kwargs["path"] = str(resolve_model_path(str(kwargs["path"])))
     elif arg and "." in name or (arg and arg[:1].isupper()):
@@ -139,7 +148,7 @@ def weights_path(spec: str) -> Path | None:
     name, _, arg = spec.partition(":")
     if name not in _WEIGHTS_METHODS or not arg:
         return None
-    path = _parse_kwargs(arg).get("path") if "=" in arg else arg
+    path = split_method(spec)[1].get("path")
     return resolve_model_path(str(path)) if path else None
 
 
@@ -200,6 +209,6 @@ def _bc(path: str, mode: str = "greedy", seed: int = 0, task: str | None = None)
 register_planner("offripp", _offripp, tasks=TASKS)
 register_planner("bc", _bc, tasks=TASKS)
 
-__all__ = ["Planner", "GreedyPlanner", "RAOrPlanner", "RandomPlanner", "make_planner", "register_planner", "available_planners",
+__all__ = ["parse_method_options", "split_method", "Planner", "GreedyPlanner", "RAOrPlanner", "RandomPlanner", "make_planner", "register_planner", "available_planners",
            "UnknownMethodError", "UnsupportedTaskError", "validate_method", "weights_path",
            "weights_digests"]
