@@ -102,13 +102,20 @@ PUBLISHED_FRUIT3D: list[DetectionAnchor] = _paper_3d_rows() + [
 def published(method: str, budget: float, task: str = "light") -> list[str]:
     """Formatted published values for a method spec's base name at a budget on ``task``
     (fruit3d: detection rate in percent with the reference's denominator N)."""
-    base = method.split(":", 1)[0]
-    if task == "fruit3d":
-        return [anchor.text() for anchor in PUBLISHED_FRUIT3D
-                if anchor.method == base and anchor.budget == float(budget)]
+    return _PUBLISHED_BY_TASK[task](method.split(":", 1)[0], float(budget))
+
+
+def _published_fruit3d(base: str, budget: float) -> list[str]:
+    return [anchor.text() for anchor in PUBLISHED_FRUIT3D if anchor.method == base and anchor.budget == budget]
+
+
+def _published_light(base: str, budget: float) -> list[str]:
     out = []
     for source, table in PUBLISHED.items():
         if (base, float(budget)) in table:
             mean, std = table[(base, float(budget))]
             out.append(f"{mean:.2f} ± {std:.2f} ({source})")
     return out
+
+
+_PUBLISHED_BY_TASK = {"light": _published_light, "fruit3d": _published_fruit3d}

@@ -47,6 +47,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from offripp.config import LEGACY_TASK
 from offripp.io import atomic_write_bytes
 from offripp.planners import split_method
 
@@ -143,11 +144,16 @@ def reference_variant(method: str, num_nodes: int = 400, k: int = 20) -> tuple[s
     return None
 
 
+# The tasks with published per-instance results: the CAtNIPP reference's light instances.
+PUBLISHED_INSTANCE_TASKS = ("light",)
+
+
 def pairing_problem(config: Any) -> str | None:
     """Why the evaluation ``config`` (an EvalConfig) is not on the reference's instances, or
     None when its episode j is the reference's test instance j + 1."""
-    if getattr(config, "task", "light") != "light":
-        return "fruit3d has no published per-instance results"
+    task = getattr(config, "task", LEGACY_TASK)
+    if task not in PUBLISHED_INSTANCE_TASKS:
+        return f"{task} has no published per-instance results"
     env = config.env
     if env.field_order != "interleaved":
         return (f"the fields are drawn in the {env.field_order!r} order, not the reference's 'interleaved' "

@@ -26,7 +26,7 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 from tqdm.auto import tqdm
 
@@ -116,7 +116,7 @@ class ReproduceConfig(ConfigBase):
     @property
     def table_name(self) -> str:
         """The paper's table this reproduces: "table1" (light) or "table2" (fruit3d)."""
-        return "table2" if self.task == "fruit3d" else "table1"
+        return PAPER_TABLES[self.task].name
 
     def eval_config(self, methods: list[str], **changes: Any) -> EvalConfig:
         """The evaluation of ``methods`` on this reproduction's instances (its task's env)."""
@@ -175,10 +175,38 @@ TABLE2_PRESETS: dict[str, ReproduceConfig] = {
 }
 
 
+def _light_instances_note(config: ReproduceConfig) -> str:
+    return (" Instances: the reference's own test instances (fields in the interleaved order)."
+            if config.eval_field_order == "interleaved" else
+            " Instances: offripp's earlier ones (fields in the blocked order), not the reference's.")
+
+
+@dataclass(frozen=True)
+class PaperTable:
+    """The paper's table that a task's reproduction makes: its file name, presets, whether
+    it has the non-learning solver rows, how its scale and instances are described."""
+
+    name: str
+    presets: dict[str, ReproduceConfig]
+    solver_rows: bool
+    scale: Callable[[ReproduceConfig], str]
+    instances_note: Callable[[ReproduceConfig], str]
+
+
+PAPER_TABLES: dict[str, PaperTable] = {
+    "light": PaperTable("table1", REPRODUCE_PRESETS, solver_rows=True,
+                        scale=lambda config: f"{config.env.num_nodes}-node graphs",
+                        instances_note=_light_instances_note),
+    "fruit3d": PaperTable("table2", TABLE2_PRESETS, solver_rows=False,
+                          scale=lambda config: f"the {config.fruit3d.lattice_size}^3 x 4 lattice",
+                          instances_note=lambda config: ""),
+}
+
+
 def reproduce_preset(name: str, task: str = "light") -> ReproduceConfig:
     """A fresh copy of the named reproduction preset ("quick" or "paper") of Table I (task
     "light") or Table II ("fruit3d")."""
-    presets = TABLE2_PRESETS if task == "fruit3d" else REPRODUCE_PRESETS
+    presets = PAPER_TABLES[task].presets
     if name not in presets:
         raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(presets)}")
     return ReproduceConfig.from_dict(presets[name].to_dict())
@@ -361,7 +389,7 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
                 methods[f"{behaviour}/behaviour/{weights_path(spec).stem}"] = spec
         else:
             methods[f"{behaviour}/behaviour"] = specs[0]
-    if config.task == "light":  # the paper's Table II has no solver rows
+    if PAPER_TABLES[config.task].solver_rows:  # the paper's Table II has none
         methods["solver/greedy"] = "greedy"
         methods["solver/raor"] = config.raor
 
@@ -393,9 +421,8 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     brackets; the CSV has each seed's mean."""
 
     budgets = list(config.budgets)
-    scale = (f"datasets of {config.dataset_episodes} episodes on the {config.fruit3d.lattice_size}^3 x 4 lattice"
-             if config.task == "fruit3d" else f"datasets of {config.dataset_episodes} episodes on "
-             f"{config.env.num_nodes}-node graphs")
+    paper_table = PAPER_TABLES[config.task]
+    scale = f"datasets of {config.dataset_episodes} episodes on {paper_table.scale(config)}"
     parts_md: list[str] = []
     records: dict[tuple[str, str, float], dict[str, Any]] = {}  # (block, label, budget) -> CSV row, all metrics
     for metric_index, (attribute, factor, column, title) in enumerate(_TABLE_METRICS[config.task]):
@@ -434,15 +461,13 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             for algo in order:
                 if algo in config.algos:
                     add(behaviour, algo, ALGORITHMS[algo].row(config.task))
-        if config.task == "light":
+        if paper_table.solver_rows:
             lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
             add("solver", "greedy", "Greedy Planning")
             add("solver", "raor", f"RAOr ({config.raor})")
         header = title.format(n=config.eval_episodes) + (f"; {scale}." if metric_index == 0 else ".")
-        if config.task == "light" and metric_index == 0:
-            header += (" Instances: the reference's own test instances (fields in the interleaved order)."
-                       if config.eval_field_order == "interleaved" else
-                       " Instances: offripp's earlier ones (fields in the blocked order), not the reference's.")
+        if metric_index == 0:
+            header += paper_table.instances_note(config)
         if len(config.seeds()) > 1 and metric_index == 0:
             header += (f" Learned rows pool {len(config.seeds())} training seeds ({', '.join(map(str, config.seeds()))}): "
                        "mean ± std over all their instances, [lowest-highest per-seed mean].")

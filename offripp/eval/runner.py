@@ -30,7 +30,7 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -86,8 +86,10 @@ def run_episode(task: EvalTask) -> EpisodeResult:
     """Run one method on one instance (picklable entry point for worker processes)."""
     seed = evaluation_seed(task.seed, task.episode)
     planner = make_planner(task.method, seed=seed, task=task.task)
-    if task.task == "fruit3d":
-        return _run_fruit3d_episode(task, planner, seed)
+    return EPISODE_RUNNERS[task.task](task, planner, seed)
+
+
+def _run_light_episode(task: EvalTask, planner: Planner, seed: int) -> EpisodeResult:
     env_config = LightConfig.from_dict(task.env)
     instance = evaluation_instance(env_config, task.budget, task.episode, task.seed)
     kwargs = env_config.env_kwargs()
@@ -123,6 +125,18 @@ def _run_fruit3d_episode(task: EvalTask, planner: Planner, seed: int) -> Episode
         detection_rate_reference=float(info["detection_rate_reference"]),
         fruits_detected=int(info["fruits_detected"]), fruit_voxels=int(info["fruit_voxels"]),
         fruits_sampled=int(info["fruits_sampled"]))
+
+
+# How one evaluation episode of each task is played and recorded.
+EPISODE_RUNNERS: dict[str, Callable[[EvalTask, Planner, int], EpisodeResult]] = {
+    "light": _run_light_episode, "fruit3d": _run_fruit3d_episode}
+
+# The quality-vs-planning-time picture of each task: the metric and its labels.
+QUALITY_PLOTS: dict[str, dict[str, Any]] = {
+    "light": {"title": "final Tr(P) vs planning time per trajectory"},
+    "fruit3d": {"metric": "detection_rate", "scale": 100.0, "ylabel": "mean detection rate [% of fruit voxels]",
+                "title": "detection rate vs planning time per trajectory"},
+}
 
 
 def _episode_result(task: EvalTask, seed: int, info: dict[str, Any], planning: float, env_time: float,
@@ -216,11 +230,5 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
 
         (out / "summary.md").write_text(summary_markdown(rows, config))
         if config.pictures:
-            if config.task == "fruit3d":
-                plot_quality_vs_time(rows, out / "quality_vs_time.png", metric="detection_rate", scale=100.0,
-                                     ylabel="mean detection rate [% of fruit voxels]",
-                                     title="detection rate vs planning time per trajectory")
-            else:
-                plot_quality_vs_time(rows, out / "quality_vs_time.png",
-                                     title="final Tr(P) vs planning time per trajectory")
+            plot_quality_vs_time(rows, out / "quality_vs_time.png", **QUALITY_PLOTS[config.task])
     return rows

@@ -83,8 +83,10 @@ def summary_markdown(rows: Sequence[EpisodeResult], config: Any = None) -> str:
     fruit3d when the rows carry detection rates."""
     task = getattr(config, "task", None) or (
         "fruit3d" if rows and rows[0].detection_rate is not None else "light")
-    if task == "fruit3d":
-        return _fruit3d_summary_markdown(rows, config)
+    return SUMMARIES[task](rows, config)
+
+
+def _light_summary_markdown(rows: Sequence[EpisodeResult], config: Any = None) -> str:
     lines = []
     pairs: list[PairedRow] = []
     problem = None
@@ -148,6 +150,10 @@ def _fruit3d_summary_markdown(rows: Sequence[EpisodeResult], config: Any = None)
     lines.append("")
     lines.extend(published_fruit3d_markdown())
     return "\n".join(lines) + "\n"
+
+
+# The summary table of each task's evaluation.
+SUMMARIES = {"light": _light_summary_markdown, "fruit3d": _fruit3d_summary_markdown}
 
 
 def published_fruit3d_markdown() -> list[str]:
