@@ -636,6 +636,10 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
                            help="training seeds of the learned rows: one model per seed, cells pool them and show "
                                 "the range of the per-seed means (default: the config's seed)")
         table.add_argument("--out", type=Path, default=Path(f"runs/{name}"), help=f"output folder (default runs/{name})")
+        table.add_argument("--in-progress", type=Path, metavar="DIR",
+                           help="also copy every unfinished training's newest checkpoint to DIR/DATASET-RUN (e.g. "
+                                "models/in-progress/table1, to commit); a run whose folder under --out is gone "
+                                "resumes from it; each copy is removed when its run finishes")
         table.add_argument("--quiet", action="store_true", help="no progress bars")
         table.set_defaults(func=_cmd_reproduce_table, task=task)
     timing = what.add_parser(
@@ -681,7 +685,7 @@ def _cmd_reproduce_table(args: argparse.Namespace) -> int:
         config = config.replace(algos=list(args.algos))
     if args.seeds:
         config = config.replace(training_seeds=list(args.seeds))
-    path = reproduce_table(config, args.out, progress=not args.quiet)
+    path = reproduce_table(config, args.out, progress=not args.quiet, in_progress=args.in_progress)
     print(path.read_text())
     print(f"wrote {path} and {path.with_suffix('.csv')}")
     return 0

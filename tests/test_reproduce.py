@@ -345,3 +345,43 @@ def test_evaluation_instances_have_their_own_version(table, tmp_path):
     assert _reusable(results, TINY.eval_config(["greedy"]))
     with pytest.raises(ConfigError, match="differs in: env"):
         _reusable(results, TINY.replace(eval_field_order="blocked").eval_config(["greedy"]))
+
+
+def test_offline_ppo_gets_an_explicit_labelled_budget(tmp_path):
+    from offripp.config import ConfigError
+    from offripp.eval.reproduce import _row_label, _trained, reproduce_preset
+
+    assert reproduce_preset("paper").ppo_offline_passes == 0.1
+    assert reproduce_preset("quick").ppo_offline_passes == 1.0
+    assert _row_label("ppo-offline", TINY) == "CAtNIPP (Offline Trained)"
+    assert _row_label("ppo-offline", TINY.replace(ppo_offline_passes=0.1)) == "CAtNIPP (Offline Trained), 10% of one pass"
+    assert _row_label("bc", TINY.replace(ppo_offline_passes=0.1)) == "BC"
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ConfigError, match="ppo_offline_passes"):
+            TINY.replace(ppo_offline_passes=bad)
+    # A quarter pass is trained as such, recorded in the checkpoint, and labelled in the table.
+    config = TINY.replace(algos=["ppo-offline"], ppo_offline_passes=0.25, budgets=[3.0], eval_episodes=1)
+    text = reproduce_table(config, tmp_path, progress=False).read_text()
+    assert "| CAtNIPP (Offline Trained), 25% of one pass |" in text
+    model = tmp_path / "runs" / "greedy" / "ppo-offline" / "model.pt"
+    from offripp.eval.reproduce import _algo_config
+
+    assert _trained(model, _algo_config("ppo-offline", config), 0.25)
+    with pytest.raises(ConfigError, match="passes"):
+        _trained(model, _algo_config("ppo-offline", config), 1.0)
+
+
+def test_every_training_gets_its_in_progress_copy_folder(tmp_path, monkeypatch):
+    import offripp.eval.reproduce as reproduce
+
+    seen = {}
+
+    def fake_train(algo, dataset_dir, run_dir, config, ppo_passes=1.0, options=None):
+        seen[(Path(run_dir).parent.name, Path(run_dir).name)] = options.in_progress_dir
+        raise RuntimeError("stop after recording the options")
+
+    monkeypatch.setattr(reproduce, "train_offline", fake_train)
+    with pytest.raises(RuntimeError, match="stop"):
+        reproduce_table(TINY.replace(algos=["bc"]), tmp_path / "out", progress=False,
+                        in_progress=tmp_path / "keep")
+    assert seen == {("greedy", "bc"): tmp_path / "keep" / "greedy-bc"}

@@ -112,7 +112,7 @@ def _dies_after(dataset: OfflineDataset, episodes: int):
 
 @pytest.mark.parametrize("algo", ["offripp", "bc", "ppo-offline"])
 def test_every_algorithm_resumes_exactly_and_appends_its_log(algo, tiny_greedy_dataset, tmp_path, monkeypatch):
-    import offripp.data.sequences as sequences
+    import offripp.algos as algos  # train_offline reads its episodes through this name
 
     data = OfflineDataset(tiny_greedy_dataset)
     config = SMALL[algo]
@@ -121,7 +121,7 @@ def test_every_algorithm_resumes_exactly_and_appends_its_log(algo, tiny_greedy_d
 
     # killed in epoch 1 (episode 11 of 16), three updates after its last checkpoint's batch
     source = _dies_after(data, 11)
-    monkeypatch.setattr(sequences, "dataset_sequences", lambda d, epoch, seed, lazy: source(epoch))
+    monkeypatch.setattr(algos, "dataset_sequences", lambda d, epoch, seed, lazy: source(epoch))
     with pytest.raises(_Killed):
         train_offline(algo, data, tmp_path / "run", config, ppo_passes=2.0,
                       options=FitOptions(checkpoint_every_steps=3, progress=False))
@@ -130,7 +130,7 @@ def test_every_algorithm_resumes_exactly_and_appends_its_log(algo, tiny_greedy_d
     assert checkpoint["training"]["episodes_done"] > 0
     logged = _rows(tmp_path / "run" / "log.csv")
     assert len(logged) >= checkpoint["steps"]  # updates after the checkpoint were logged before the kill
-    monkeypatch.setattr(sequences, "dataset_sequences", real_dataset_sequences)
+    monkeypatch.setattr(algos, "dataset_sequences", real_dataset_sequences)
     resumed = train_offline(algo, data, tmp_path / "run", config, ppo_passes=2.0, options=options)
 
     _assert_same_weights(straight, resumed)
@@ -141,16 +141,16 @@ def test_every_algorithm_resumes_exactly_and_appends_its_log(algo, tiny_greedy_d
 
 def _unfinished(dataset_dir: Path, run: Path, options: FitOptions | None = None) -> None:
     """An OffRIPP training of SMALL["offripp"] killed in its second epoch."""
-    import offripp.data.sequences as sequences
+    import offripp.algos as algos  # train_offline reads its episodes through this name
 
     source = _dies_after(OfflineDataset(dataset_dir), 11)
-    sequences.dataset_sequences = lambda d, epoch, seed, lazy: source(epoch)
+    algos.dataset_sequences = lambda d, epoch, seed, lazy: source(epoch)
     try:
         with pytest.raises(_Killed):
             train_offline("offripp", dataset_dir, run, SMALL["offripp"],
                           options=options or FitOptions(checkpoint_every_steps=1, progress=False))
     finally:
-        sequences.dataset_sequences = real_dataset_sequences
+        algos.dataset_sequences = real_dataset_sequences
 
 
 def test_a_checkpoint_of_another_dataset_is_refused(tiny_greedy_dataset, tmp_path):

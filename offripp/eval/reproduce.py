@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ from tqdm.auto import tqdm
 from offripp.algos import ALGORITHMS, offline_config, train_offline
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
+from offripp.algos.trainer import FitOptions
 from offripp.collect import behaviour_specs, collect, resolve_behaviour
 from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, CollectConfig, ConfigBase, ConfigError,
                             EvalConfig, Fruit3DConfig, LightConfig)
@@ -59,7 +61,9 @@ class ReproduceConfig(ConfigBase):
     """Scale of a Table I (``task`` "light") or Table II ("fruit3d") reproduction. ``offripp``
     and ``bc`` are the training configs of the two (their ``seed``, ``threads`` and ``task``
     are replaced by this config's); offline PPO uses the task's PPO recipe ("reference" on
-    light, "fruit3d" on fruit3d), one pass. ``env`` configures light datasets and evaluation,
+    light, "fruit3d" on fruit3d) for ``ppo_offline_passes`` passes over the data: its
+    recipe's 8 PPO epochs per batch cost about 8.5 times a BC pass, so the paper preset gives
+    it an explicit budget, the first 10% of one pass (the table's row says so). ``env`` configures light datasets and evaluation,
     ``fruit3d`` fruit3d ones (datasets at its training budgets, evaluation at ``budgets``);
     ``raor`` is a light-only row.
 
@@ -89,6 +93,8 @@ class ReproduceConfig(ConfigBase):
     workers: int = 0
     task: str = "light"
     fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
+    # Offline PPO's passes over the data (< 1: the first part of one epoch's episode order).
+    ppo_offline_passes: float = 1.0
 
     LEGACY_VALUES: ClassVar[dict[str, Any]] = {"eval_field_order": LEGACY_FIELD_ORDER}
 
@@ -106,6 +112,9 @@ class ReproduceConfig(ConfigBase):
         if unknown or not self.algos:
             raise ConfigError(f"ReproduceConfig.algos must be a non-empty subset of {', '.join(ALGOS)}; "
                               f"got {self.algos}")
+        if not (math.isfinite(self.ppo_offline_passes) and self.ppo_offline_passes > 0):
+            raise ConfigError(f"ReproduceConfig.ppo_offline_passes must be a positive number, "
+                              f"got {self.ppo_offline_passes}")
         if self.dataset_episodes < 1 or self.eval_episodes < 1:
             raise ConfigError("ReproduceConfig.dataset_episodes and eval_episodes must be >= 1")
         self.env.validate()
@@ -161,7 +170,9 @@ REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
     "quick": ReproduceConfig(dataset_episodes=300, episodes_per_shard=50,
                              env=LightConfig(num_nodes=100), offripp=offripp_preset("quick"), bc=bc_preset("quick"),
                              eval_episodes=10, raor="raor:iterations=2"),
-    "paper": ReproduceConfig(),
+    # The paper's scale. Offline PPO, the paper's failing baseline, gets 10% of one pass: a
+    # full pass of its recipe is ~100 hours on 2 CPU cores (8 PPO epochs per batch).
+    "paper": ReproduceConfig(ppo_offline_passes=0.1),
 }
 
 TABLE2_PRESETS: dict[str, ReproduceConfig] = {
@@ -232,7 +243,7 @@ def _reusable(artifact: Path, config: ConfigBase) -> bool:
     return True
 
 
-def _trained(model: Path, config: ConfigBase) -> bool:
+def _trained(model: Path, config: ConfigBase, passes: float | None = None) -> bool:
     """True when ``model`` (a run's model.pt) is a finished training with ``config``, read from
     the checkpoint itself (the config.json beside it is rewritten when a training starts);
     False when there is none yet, or only the epoch checkpoint of a killed run (``complete``
@@ -249,6 +260,9 @@ def _trained(model: Path, config: ConfigBase) -> bool:
     if not training_finished(payload):
         return False
     _require_same_config(model, saved, config)
+    if passes is not None and not math.isclose(float(payload.get("passes", passes)), passes):
+        raise ConfigError(f"{model} was trained for {payload.get('passes')} passes over the data, this reproduction "
+                          f"asks for {passes:g}; delete the folder to redo it, or use another --out")
     return True
 
 
@@ -319,25 +333,42 @@ def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
     return offline_config(algo, task=config.task).replace(seed=config.seed, threads=config.threads, task=config.task)
 
 
-def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool) -> Path:
+def _passes(algo: str, config: ReproduceConfig) -> float | None:
+    """The passes over the data a run of ``algo`` makes when its config does not say them
+    (offline PPO, whose config's epochs are PPO epochs per batch); None for the others."""
+    return config.ppo_offline_passes if algo == "ppo-offline" else None
+
+
+def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool,
+           in_progress: Path | None = None) -> Path:
     # reuse was decided by the caller, _train_all; the algo config carries this reproduction's
     # seed, which also orders the episodes
-    return train_offline(algo, dataset_dir, run_dir, _algo_config(algo, config), progress)
+    options = FitOptions(progress=progress, in_progress_dir=in_progress)
+    return train_offline(algo, dataset_dir, run_dir, _algo_config(algo, config),
+                         ppo_passes=_passes(algo, config) or 1.0, options=options)
 
 
-def _train_all(trainings: list[tuple[str, Path, Path, ReproduceConfig]], workers: int, progress: bool) -> None:
+def _train_all(trainings: list[tuple[str, Path, Path, ReproduceConfig]], workers: int, progress: bool,
+               in_progress: Path | None = None) -> None:
     """Train every (algo, dataset, run folder, config with the training seed) not trained yet.
     Each training uses its config's threads, so with several ``workers`` (0 = one per core) the
     trainings run side by side in worker processes, one per core, each with a progress bar of
-    its own turned off; the models are the same as when trained one after the other."""
+    its own turned off; the models are the same as when trained one after the other.
+    ``in_progress``: every run also copies its checkpoints to ``in_progress/DATASET-RUN``
+    (:class:`~offripp.algos.trainer.FitOptions`), a folder to commit, and resumes from it when
+    its run folder is gone."""
+    def copy_dir(run_dir: Path) -> Path | None:
+        return None if in_progress is None else Path(in_progress) / f"{run_dir.parent.name}-{run_dir.name}"
 
-    trainings = [t for t in trainings if not _trained(t[2] / "model.pt", _algo_config(t[0], t[3]))]
+    trainings = [t for t in trainings
+                 if not _trained(t[2] / "model.pt", _algo_config(t[0], t[3]), _passes(t[0], t[3]))]
     count = min(workers or os.cpu_count() or 1, len(trainings))
     if count <= 1:
         for algo, dataset_dir, run_dir, config in trainings:
-            _train(algo, dataset_dir, run_dir, config, progress)
+            _train(algo, dataset_dir, run_dir, config, progress, copy_dir(run_dir))
         return
-    tasks = [(algo, dataset_dir, run_dir, config, False) for algo, dataset_dir, run_dir, config in trainings]
+    tasks = [(algo, dataset_dir, run_dir, config, False, copy_dir(run_dir))
+             for algo, dataset_dir, run_dir, config in trainings]
     with tqdm(total=len(tasks), desc=f"train ({count} processes)", unit="model", disable=not progress) as bar:
         for _ in run_tasks(_train, tasks, count):
             bar.update(1)
@@ -355,9 +386,12 @@ def _method_spec(algo: str, run_dir: Path) -> str:
     return ALGORITHMS[algo].planner(run_dir)
 
 
-def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = True) -> Path:
+def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = True,
+                    in_progress: str | Path | None = None) -> Path:
     """Run (or resume) the whole Table I pipeline (Table II for a fruit3d config); returns the
-    path of table1.md (table2.md)."""
+    path of table1.md (table2.md). ``in_progress``: a folder that receives a copy of every
+    unfinished training's newest checkpoint (``DATASET-RUN``, e.g. ``greedy-offripp``), to
+    commit, from which a later call resumes when ``out`` is gone (see :func:`_train_all`)."""
 
     config.validate()
     out = Path(out)
@@ -380,7 +414,7 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
                 run_dir = out / "runs" / behaviour / name
                 trainings.append((algo, dataset_dir, run_dir, config.replace(seed=seed)))
                 methods[f"{behaviour}/{name}"] = _method_spec(algo, run_dir)
-    _train_all(trainings, config.workers, progress)
+    _train_all(trainings, config.workers, progress, None if in_progress is None else Path(in_progress))
     for behaviour in config.behaviours:
         specs = behaviour_specs(behaviour, config.task)
         if len(specs) > 1:
@@ -398,6 +432,16 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
         eval_dir = out / "eval" / key.replace("/", "__")
         rows.extend((key, row) for row in _evaluate_once(config.eval_config([spec]), eval_dir, progress))
     return write_table(rows, config, out)
+
+
+def _row_label(algo: str, config: ReproduceConfig) -> str:
+    """The table row of ``algo``: the paper's name, with the share of the data a run made
+    fewer (or more) than one pass over."""
+    label = ALGORITHMS[algo].row(config.task)
+    passes = _passes(algo, config)
+    if passes is None or passes == 1:
+        return label
+    return f"{label}, {100 * passes:g}% of one pass" if passes < 1 else f"{label}, {passes:g} passes"
 
 
 # (row attribute, scale, CSV column stem, what the table says it is) of each table's cells
@@ -460,7 +504,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             order = [*TABLE_ROW_ORDER, *(algo for algo in ALGORITHMS if algo not in TABLE_ROW_ORDER)]
             for algo in order:
                 if algo in config.algos:
-                    add(behaviour, algo, ALGORITHMS[algo].row(config.task))
+                    add(behaviour, algo, _row_label(algo, config))
         if paper_table.solver_rows:
             lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
             add("solver", "greedy", "Greedy Planning")
