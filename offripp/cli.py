@@ -8,6 +8,7 @@ Sub-commands:
   dataset    info, validate, cache or export-minari an offline dataset
   train      train a policy: online PPO (resumable with --resume RUN) or offline from a dataset
   plot       learning curve of a training run
+  q-check    does an OffRIPP run's Q propagate? Q(s, a) against the data's return-to-go
   reproduce  Tables I and II (datasets, offline training, one evaluation), planning time, dataset size; resumable
   sweep      OffRIPP threshold sweep: tau x rule on one dataset, one evaluation
   bench      speed benchmarks against straightforward reference implementations
@@ -575,6 +576,33 @@ def _add_plot(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_plot)
 
 
+def _add_q_check(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("q-check", help="an OffRIPP run's Q against the dataset's return-to-go, along the episode",
+                       description="Replay EPISODES episodes of DATASET through the OffRIPP network of RUN and compare "
+                                   "Q(s_t, a_t) of the logged action with the return still to come (x the run's "
+                                   "reward_scale) at the first decision, 25%%, 50%%, 75%% of the way and the last "
+                                   "decision: mean Q, mean return-to-go, their difference and their correlation. "
+                                   "Q that tracks the return at the end but not at the start has not propagated.")
+    p.add_argument("run", type=Path, help="OffRIPP run folder (or its model.pt)")
+    p.add_argument("--dataset", type=Path, required=True, help="dataset folder (usually the training data)")
+    p.add_argument("--episodes", type=int, default=100, help="episodes to check (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episode order (default 0)")
+    p.add_argument("--out", type=Path, help="also write the table as CSV")
+    p.set_defaults(func=_cmd_q_check)
+
+
+def _cmd_q_check(args: argparse.Namespace) -> int:
+    from offripp.eval.qcheck import format_q_propagation, q_propagation, write_q_propagation_csv
+
+    if args.episodes < 1:
+        raise ValueError("--episodes must be >= 1")
+    rows = q_propagation(args.run, args.dataset, episodes=args.episodes, seed=args.seed)
+    print(format_q_propagation(rows))
+    if args.out:
+        print(f"wrote {write_q_propagation_csv(rows, args.out)}")
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from offripp.eval.plots import plot_learning_curve, plot_run_comparison
 
@@ -769,7 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show the full traceback of an error instead of its one-line message")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_evaluate, _add_replay, _add_instance, _add_collect, _add_dataset, _add_train, _add_plot,
-                _add_reproduce, _add_sweep, _add_bench):
+                _add_q_check, _add_reproduce, _add_sweep, _add_bench):
         add(sub)
     from offripp.deploy.commands import add_commands  # export, serve, sim-robot (argparse only)
 
