@@ -1,5 +1,5 @@
-"""Crash-safe file writes, the one helper every layer uses (the lowest layer: imports nothing
-of offripp).
+"""Crash-safe file writes and file checksums, the helpers every layer uses (the lowest layer:
+imports nothing of offripp).
 
 A write goes to a temporary file beside the target, is flushed and fsynced, renamed over the
 target (atomic on POSIX), and the folder is fsynced so that the rename itself survives a
@@ -9,6 +9,7 @@ write removes its temporary file and leaves the old file as it was.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import BinaryIO, Callable
@@ -51,3 +52,12 @@ def fsync_folder(folder: str | Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def sha256_file(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes (hex), read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

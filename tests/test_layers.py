@@ -133,6 +133,33 @@ def test_no_import_runs_up_a_layer_and_data_is_torch_free():
     assert not problems, "\n".join(problems)
 
 
+def _function_level_imports() -> list[str]:
+    """Imports of offripp modules inside functions, outside cli.py (where they keep the
+    command line quick to start), as "file:line module"."""
+    found = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if path.name == "cli.py":
+            continue
+        tree = ast.parse(path.read_text(), str(path))
+        for function in ast.walk(tree):
+            if not isinstance(function, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(function):
+                names = ([alias.name for alias in node.names] if isinstance(node, ast.Import)
+                         else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+                found.extend(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {name}" for name in names
+                             if name == "offripp" or name.startswith("offripp."))
+    return sorted(set(found))
+
+
+def test_few_imports_hide_in_functions():
+    # What is left keeps an optional or heavy dependency off a light path: torch for greedy
+    # collection and the torch-free planners, matplotlib for the envs' render(), the deploy
+    # subcommands' handlers (loaded when run, like cli.py's).
+    lazy = _function_level_imports()
+    assert len(lazy) <= 15, "\n".join(lazy)
+
+
 def test_no_import_circle():
     edges, _ = _graph()
     assert _cycles(edges) == []

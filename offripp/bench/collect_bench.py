@@ -23,12 +23,13 @@ from typing import Any
 
 import torch
 
-from offripp.config import LightConfig
+from offripp.config import CollectConfig, LightConfig
 from offripp.data.codecs import build_cache
-from offripp.config import CollectConfig
 from offripp.collect import collect, episode_seed
 from offripp.data.reader import OfflineDataset
 from offripp.envs import make_env
+from offripp.nets import CatnippNet
+from offripp.nets.checkpoint import save_checkpoint
 from offripp.planners import make_planner
 
 PAPER_EPISODES = 18500
@@ -81,9 +82,6 @@ def run_collect_bench(episodes: int = 40, num_nodes: int = 400, workers: int = 2
         cached, cached_s = load(True)
 
         if checkpoint is None:
-            from offripp.nets import CatnippNet
-            from offripp.nets.checkpoint import save_checkpoint
-
             torch.manual_seed(seed)
             checkpoint = str(save_checkpoint({"architecture": CatnippNet.architecture,
                                               "model": CatnippNet().state_dict()}, work / "random.pt"))

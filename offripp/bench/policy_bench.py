@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 
+from offripp.algos.ppo import PPOConfig, ppo_update
 from offripp.bench.timing import best_seconds
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import CatnippNet, observations_to_input
@@ -68,8 +69,6 @@ def run_policy_bench(num_nodes: int = 400, batch: int = 32, decisions: int = 32,
 def _ppo_update_throughput(net: CatnippNet, observations: list[dict[str, Any]], ppo_batch: int, epochs: int,
                            device: str, repeats: int) -> dict[str, Any]:
     """Transitions/s of forward + backward + Adam over a batch of ``ppo_batch`` transitions."""
-    from offripp.algos.ppo import PPOConfig, ppo_update
-
     net.train()
     picks = [observations[i % len(observations)] for i in range(ppo_batch)]
     hidden, cell = net.initial_state(ppo_batch, device)

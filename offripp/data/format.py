@@ -158,14 +158,6 @@ def shard_name(index: int) -> str:
     return f"shard-{index:05d}.npz"
 
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def write_shard(path: Path, arrays: dict[str, np.ndarray], task: str = "light") -> tuple[str, int]:
     """Atomically write one shard of ``task``; returns (sha256, bytes)."""
     keys = TASK_SHARD_KEYS[task]

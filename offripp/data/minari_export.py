@@ -73,10 +73,11 @@ from typing import Any, Iterator
 import numpy as np
 
 from offripp import __version__
+from offripp.data.format import DatasetError
+from offripp.data.reader import OfflineDataset
+from offripp.envs import FRUIT3D_ID, LIGHT_INTENSITY_ID  # importing offripp.envs registers both ids
 
 MINARI_MISSING = "Minari is not installed: pip install 'offripp[minari]' (or pip install 'minari[hdf5]')"
-LIGHT_INTENSITY_ID = "offripp/LightIntensity-v0"
-FRUIT3D_ID = "offripp/Fruit3D-v0"
 
 
 def _import_minari():
@@ -176,9 +177,6 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
     from minari.namespace import create_namespace, list_local_namespaces
     from minari.storage import get_dataset_path
 
-    import offripp.envs  # noqa: F401  (registers offripp/LightIntensity-v0 and offripp/Fruit3D-v0)
-    from offripp.data.reader import OfflineDataset
-
     data = OfflineDataset(directory)  # DatasetError if missing, incomplete or inconsistent
     parse_dataset_id(dataset_id)  # ValueError on a malformed id, before any work
     with _datasets_path(minari_root):
@@ -214,8 +212,6 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
 
 def _write(minari, env, data, dataset_id: str, data_format: str, include_infos: bool) -> None:
     """Create the Minari dataset under the current MINARI_DATASETS_PATH."""
-    from offripp.data.format import DatasetError
-
     env_config = data.env_config
     fruit3d = data.task == "fruit3d"
     k = int(env.action_space.n)

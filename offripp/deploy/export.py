@@ -28,9 +28,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from offripp.data.format import sha256_file
 from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
+from offripp.io import sha256_file
 from offripp.nets import ARCHITECTURES, MultiHeadAttention, NetInput, observations_to_input
 from offripp.nets.catnipp import ADAPTIVE_THRESHOLD
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint

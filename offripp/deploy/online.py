@@ -54,6 +54,7 @@ import numpy as np
 from offripp.config import ConfigBase, ConfigError
 from offripp.deploy.arena import Arena, DeployError, finite_number
 from offripp.deploy.belief import RobotBelief
+from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.envs.light import Instance, InstanceError
 from offripp.envs.light.graph import UNREACHABLE
 from offripp.planners import Planner, make_planner
@@ -149,10 +150,7 @@ class OnlinePlanner:
         ``catnipp:PATH``, ``bc:RUN``, ``offripp:RUN``, ``module:Class``, and ``onnx:PATH``
         (an exported network on onnxruntime, no torch). ``seed`` seeds sampling planners."""
         name, _, arg = spec.partition(":")
-        if name == "onnx":
-            # Imported here: onnxruntime is the optional deploy dependency.
-            from offripp.deploy.onnx_runtime import OnnxPlanner
-
+        if name == "onnx":  # onnxruntime itself is imported only when the model is opened
             return cls(OnnxPlanner(arg, seed=seed), spec, config)
         return cls(make_planner(spec, seed=seed, task="light"), spec, config)
 

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from offripp.config import TASKS
+from offripp.io import sha256_file
 from offripp.planners.base import Planner
 from offripp.shipped import resolve_model_path
 from offripp.planners.greedy import GreedyPlanner
@@ -156,8 +157,6 @@ def weights_digests(spec: str) -> dict[str, str]:
     """SHA-256 of every weights file a method spec plays, by file name (a run folder: its
     ``*.pt`` files); empty for a method without weights. Lets a saved result tell whether
     the weights behind a path are still the ones it was made with."""
-    from offripp.data.format import sha256_file
-
     path = weights_path(spec)
     if path is None:
         return {}
