@@ -16,7 +16,7 @@ from offripp.collect import collect
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
 from offripp.nets.batch import episode_batches, transition_input
 from offripp.data.reader import (EpisodeData, OfflineDataset, dataset_info, format_dataset_info,
-                                 rebuild_observations, validate_dataset)
+                                 validate_dataset)
 from offripp.envs.light import LightIntensityEnv
 
 from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
@@ -73,7 +73,7 @@ def test_rebuild_is_bit_identical_to_the_env(config, tiny, tmp_path):
         assert np.array_equal(np.array(rewards), episode.reward)
         # Stored float16 encoding = the env's; skipping the env's recomputation changes nothing.
         assert np.array_equal(episode.pos_encoding.astype(np.float32), expected[0]["pos_encoding"])
-        assert_same_observations(expected, rebuild_observations(episode, verify_encoding=False))
+        assert_same_observations(expected, episode.observations(verify_encoding=False))
         assert episode.instance.num_nodes == config.env.num_nodes + 2
         assert len(episode.measurement_offsets) == len(episode) + 1
         assert episode.final_cov_trace > 0 and episode.remaining_budget >= 0

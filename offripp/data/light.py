@@ -23,7 +23,7 @@ from offripp.data.format import DatasetError, replay_matches
 from offripp.envs.light import Instance, InstanceError, LightIntensityEnv
 from offripp.envs.light.graph import POS_ENCODING_DIM
 
-__all__ = ["EpisodeData", "rebuild_observations", "episodes_of_shard", "check_shard_shapes", "episode_arrays",
+__all__ = ["EpisodeData", "episodes_of_shard", "check_shard_shapes", "episode_arrays",
            "episode_piece_rest"]
 
 
@@ -100,11 +100,6 @@ class EpisodeData:
 
     def where(self) -> str:
         return f"{self.source}: episode {self.index}"
-
-
-def rebuild_observations(episode: EpisodeData, verify_encoding: bool = True) -> list[dict[str, Any]]:
-    """Function form of :meth:`EpisodeData.observations`."""
-    return episode.observations(verify_encoding)
 
 
 def replay(episode: EpisodeData, visit, verify_encoding: bool) -> None:

@@ -76,12 +76,11 @@ from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_sh
 from offripp.data.codecs import codec
 from offripp.data.fruit3d import Fruit3DEpisodeData
 from offripp.data.cache import cache_path, cached_pieces, has_cache, load_cache
-from offripp.data.light import (EpisodeData, check_shard_shapes, episode_arrays, episodes_of_shard,
-                                rebuild_observations)
+from offripp.data.light import EpisodeData, check_shard_shapes, episode_arrays, episodes_of_shard
 from offripp.data.sequences import EpisodeSequence, dataset_sequences
 from offripp.parallel import single_threaded_children
 
-__all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError", "rebuild_observations",
+__all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError",
            "dataset_info", "format_dataset_info", "validate_dataset"]
 
 _SHARD_FILE = re.compile(r"shard-(\d{5})\.npz(\.tmp)?$")
