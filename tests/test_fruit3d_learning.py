@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from offripp.algos.ppo import (FRUIT3D_LOG_COLUMNS, PPOConfig, batch_input, make_env, ppo_preset, round_generators,
+from offripp.algos.ppo import (FRUIT3D_LOG_COLUMNS, PPOConfig, batch_input, ppo_preset, round_generators, training_env,
                                rollout_round, train_ppo)
 from _helpers import assert_float32_close, lstm_states, perturb_layer_norms, random_walk  # tests/ is on sys.path under pytest
 from offripp.cli import main
@@ -333,7 +333,7 @@ def test_rollout_stores_per_step_graphs_and_matches_the_env():
         assert episode.action_mask.gather(1, episode.action[:, None]).all(), "a masked action was taken"
         assert episode.success and float(episode.next_value[-1]) == 0.0
         # Replay: every step's stored features, neighbour row and mask are that step's own.
-        env = make_env(config, None)
+        env = training_env(config, None)
         obs, _ = env.reset(seed=int(seeds[lane]))
         for t, action in enumerate(episode.action.tolist()):
             assert np.array_equal(obs["node_features"], episode.node_features[t].numpy())

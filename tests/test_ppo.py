@@ -419,7 +419,7 @@ def test_training_instances_keep_the_field_order_of_their_config(tmp_path):
     legacy = {key: value for key, value in ppo_preset("quick").to_dict().items() if key != "field_order"}
     old = PPOConfig.from_dict(legacy)
     assert old.field_order == "blocked"
-    assert ppo.make_env(old, 40).field_order == "blocked"
-    assert ppo.make_env(ppo_preset("quick"), 40).field_order == "interleaved"
+    assert ppo.training_env(old, 40).field_order == "blocked"
+    assert ppo.training_env(ppo_preset("quick"), 40).field_order == "interleaved"
     with pytest.raises(ConfigError, match="field_order must be one of"):
         ppo_preset("quick").replace(field_order="random")

@@ -59,14 +59,15 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
 from offripp.config import (FIELD_ORDERS, LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, ConfigBase, ConfigError,
-                            Fruit3DConfig)
+                            Fruit3DConfig, LightConfig)
+from offripp.envs import make_env
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
 from offripp.nets import TASK_NETWORKS, CatnippNet, NetInput, observations_to_input
@@ -273,13 +274,21 @@ def _rollout_task(weights: dict[str, torch.Tensor], config_dict: dict[str, Any],
     return rollout_lanes(net, config, round_index, num_nodes, lanes)
 
 
-def make_env(config: PPOConfig, num_nodes: int | None) -> LightIntensityEnv | Fruit3DEnv:
-    """A training environment of the config's task (a masked action raises: the policy
-    never takes one)."""
-    if config.task == "fruit3d":
-        return Fruit3DEnv(**config.fruit3d.env_kwargs(), invalid_action="raise")
-    return LightIntensityEnv(num_nodes=num_nodes, k=config.k, budget_range=tuple(config.budget_range),
-                             max_steps=config.max_steps, field_order=config.field_order, invalid_action="raise")
+def training_env(config: PPOConfig, num_nodes: int | None) -> LightIntensityEnv | Fruit3DEnv:
+    """A training environment of the config's task, built by :func:`offripp.envs.make_env`
+    (a masked action raises: the policy never takes one). ``num_nodes``: the round's light
+    graph size (None on fruit3d, whose graphs always have 80 action-nodes)."""
+    return make_env(_TRAINING_ENV_CONFIGS[config.task](config, num_nodes), invalid_action="raise")
+
+
+# The env config of a training round, per task: light takes PPOConfig's own fields and the
+# round's graph size, fruit3d its Fruit3DConfig section.
+_TRAINING_ENV_CONFIGS: dict[str, Callable[[PPOConfig, int | None], LightConfig | Fruit3DConfig]] = {
+    "light": lambda config, num_nodes: LightConfig(num_nodes=num_nodes, k=config.k,
+                                                   budget_range=tuple(config.budget_range),
+                                                   max_steps=config.max_steps, field_order=config.field_order),
+    "fruit3d": lambda config, num_nodes: config.fruit3d,
+}
 
 
 @torch.no_grad()
@@ -287,7 +296,7 @@ def rollout_lanes(net: CatnippNet, config: PPOConfig, round_index: int, num_node
                   lanes: list[tuple[int, int]]) -> list[Episode]:
     """Play episodes ``lanes`` ((lane index, instance seed) pairs) of a round in lock-step."""
     count = len(lanes)
-    envs = [make_env(config, num_nodes) for _ in range(count)]
+    envs = [training_env(config, num_nodes) for _ in range(count)]
     observations = [env.reset(seed=seed)[0] for env, (_, seed) in zip(envs, lanes)]
     generators = [lane_generator(config.seed, round_index, lane) for lane, _ in lanes]
     hidden, cell = net.initial_state(count)
@@ -450,7 +459,15 @@ FRUIT3D_LOG_COLUMNS = LOG_COLUMNS[:4] + ["mean_detection_rate"] + LOG_COLUMNS[4:
 
 def log_columns(task: str) -> list[str]:
     """The ``log.csv`` columns of a run of ``task``."""
-    return FRUIT3D_LOG_COLUMNS if task == "fruit3d" else LOG_COLUMNS
+    return _TASK_LOGS[task][0]
+
+
+# Per task: the log.csv columns, and the task's own values of a round's episodes.
+_TASK_LOGS: dict[str, tuple[list[str], Callable[[list], dict[str, float]]]] = {
+    "light": (LOG_COLUMNS, lambda episodes: {}),
+    "fruit3d": (FRUIT3D_LOG_COLUMNS,
+                lambda episodes: {"mean_detection_rate": float(np.mean([ep.detection_rate for ep in episodes]))}),
+}
 
 
 def _checkpoint_payload(net, optimizer, scheduler, config, state) -> dict[str, Any]:
@@ -545,8 +562,7 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
             state["round"] += 1
             state["episodes"] += len(episodes)
             state["wall_s"] += time.perf_counter() - started
-            detection = ({"mean_detection_rate": float(np.mean([ep.detection_rate for ep in episodes]))}
-                         if config.task == "fruit3d" else {})
+            detection = _TASK_LOGS[config.task][1](episodes)
             _append_log(log_path, columns, {
                 "round": state["round"], "episodes": state["episodes"], "updates": state["updates"],
                 "mean_final_cov_trace": float(np.mean([ep.final_cov_trace for ep in episodes])), **detection,
