@@ -551,7 +551,8 @@ def test_a_saved_config_without_reward_scale_loads_and_resumes_unscaled(task, tm
     assert differing_fields(saved, loaded.replace(reward_scale=0.01)) == ["reward_scale"]
 
 
-def test_reward_scale_defaults_per_task():
+def test_reward_scale_defaults_to_the_rewards_as_logged_on_both_tasks():
+    # 0.01 on fruit3d was measured and lost on held-out instances (docs/fruit3d.md).
     from offripp.algos import offline_config
     from offripp.algos.offripp import offripp_preset
 
@@ -559,11 +560,11 @@ def test_reward_scale_defaults_per_task():
     for name in ("paper", "quick"):
         assert offripp_preset(name).reward_scale == 1.0
         fruit3d = offripp_preset(name, "fruit3d")
-        assert fruit3d.task == "fruit3d" and fruit3d.reward_scale == 0.01
-        assert fruit3d.replace(reward_scale=1.0, task="light") == offripp_preset(name)
-        assert offline_config("offripp", name, task="fruit3d").reward_scale == 0.01
+        assert fruit3d.task == "fruit3d" and fruit3d.reward_scale == 1.0
+        assert fruit3d.replace(task="light") == offripp_preset(name)
+        assert offline_config("offripp", name, task="fruit3d").reward_scale == 1.0
         assert offline_config("offripp", name, task="light").reward_scale == 1.0
-    assert offline_config("offripp", task="fruit3d").reward_scale == 0.01
+    assert offline_config("offripp", task="fruit3d").reward_scale == 1.0
     # a saved config keeps its value through a round trip
     config = offripp_preset("quick", "fruit3d")
     assert OffRIPPConfig.from_dict(config.to_dict()) == config

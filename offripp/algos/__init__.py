@@ -114,15 +114,11 @@ def offline_config(algo: str, preset: str | None = None, path: str | Path | None
     """The training config of an offline algorithm: loaded from ``path`` (a saved config
     file), else the named ``preset``, else the algorithm's default preset for ``task``
     ("paper" for OffRIPP and BC; for offline PPO the PPO recipe of the task: "reference" on
-    light, "fruit3d" on fruit3d). An OffRIPP preset is the task's, ``offripp_preset(name, task)``
-    (on fruit3d ``reward_scale`` 0.01); a config file keeps what it says (without the key: 1.0)."""
+    light, "fruit3d" on fruit3d)."""
     spec = algorithm(algo)
     if path is not None:
         return spec.config_class.load(path)
-    name = preset or spec.default_preset(task)
-    if algo == "offripp":  # OffRIPP's presets take the task's values (fruit3d: reward_scale 0.01)
-        return offripp_preset(name, task)
-    return spec.preset(name)
+    return spec.preset(preset or spec.default_preset(task))
 
 
 def train_offline(algo: str, dataset: str | Path | OfflineDataset, run_dir: str | Path,

@@ -23,7 +23,7 @@ rule of Eq. 5 (:func:`~offripp.nets.offripp.allowed_slots`, ``constrained_argmax
   behaviour's most likely slot (imitation): the reverse of what the paper's prose says.
   Masked slots are never allowed; if no slot passes, the arg-max of pi_beta is taken.
 * TD target (Eq. 6): c * r + gamma * max over allowed a' of Q_target(s', a'), 0 after the
-  terminal step, where c is ``OffRIPPConfig.reward_scale`` (1 on light, 0.01 on fruit3d);
+  terminal step, where c is ``OffRIPPConfig.reward_scale`` (default 1: the rewards as logged);
   the constraint uses the online pi_beta at s'. Q_target is a copy of the network refreshed
   every ``target_update_every`` gradient steps. Option ``target_action="online"``: double
   Q-learning as discrete BCQ (the online Q picks a', Q_target values it).
@@ -40,10 +40,9 @@ rule of Eq. 5 (:func:`~offripp.nets.offripp.allowed_slots`, ``constrained_argmax
   :func:`offripp.algos.trainer.fit`).
 
 Choices the paper leaves open, all in :class:`OffRIPPConfig`: discount (default 1, as the
-reference, on finite episodes), Huber or squared TD loss, the reward's scale (as logged on
-light, x 0.01 on fruit3d), whether TD
-gradients reach the trunk (default yes; the quick preset: no), the relative weight of the two losses, and which
-network picks the next action in the TD target (Eq. 6 as written, or double Q).
+reference, on finite episodes), Huber or squared TD loss, the reward's scale (default: as
+logged), whether TD gradients reach the trunk (default yes; the quick preset: no), the
+relative weight of the two losses, and which network picks the next action in the TD target (Eq. 6 as written, or double Q).
 """
 
 from __future__ import annotations
@@ -77,12 +76,11 @@ class OffRIPPConfig(ConfigBase):
     them to the order of 1, as ``PPOConfig.reward_scale`` does for online PPO. With
     ``gamma`` 1 a constant scale multiplies every Q value by the same positive factor, so
     the arg-max (the policy of Eq. 5) is the same; only the loss's shape changes. The
-    dataclass default, 1.0, is light's and that of every config saved before the field
-    existed (all of them trained on the rewards as logged, fruit3d ones included: such a
-    file loads as 1.0, and resumes as 1.0). New fruit3d trainings get 0.01 from the task's
-    preset values (:data:`TASK_PRESET_VALUES`, applied by ``offripp_preset(name, task)``,
-    which ``offripp train`` and ``offripp reproduce table2`` use); a config file or object
-    that sets ``reward_scale`` keeps its value.
+    default is 1.0 on both tasks (and every config saved before the field existed loads as
+    1.0): on the quick fruit3d datasets, 3 seeds, held-out instances, 0.01 scored 0.9-6.0
+    points of detection rate below 1.0 in all 9 cells (docs/fruit3d.md, "OffRIPP reward
+    scale, measured"); whether it helps where Q can fit its targets (paper scale, longer
+    training) is not measured.
     """
 
     RENAMED_KEYS = {"tau": "threshold"}
@@ -98,8 +96,8 @@ class OffRIPPConfig(ConfigBase):
     threshold: float = 0.3  # tau of Eq. 5, the BCQ threshold (saved configs before the rename: "tau")
     threshold_rule: str = "relative"  # "absolute" (Eq. 5 as written) or "relative" (discrete BCQ)
     gamma: float = 1.0
-    # TD targets use the rewards x this (the data keep the env's); 1.0 on light, 0.01 on
-    # fruit3d (TASK_PRESET_VALUES); saved configs without the key load as 1.0.
+    # TD targets use the rewards x this (the data keep the env's); saved configs without
+    # the key load as 1.0.
     reward_scale: float = 1.0
     td_loss: str = "huber"  # "huber" or "mse"
     bc_weight: float = 1.0
@@ -153,23 +151,13 @@ OFFRIPP_PRESETS: dict[str, OffRIPPConfig] = {
 }
 
 
-# What a preset sets on each task beyond OFFRIPP_PRESETS (the one place a task changes a
-# training default). fruit3d: TD targets of order 1 instead of ~-135 at the terminal step
-# (OffRIPPConfig, reward_scale).
-TASK_PRESET_VALUES: dict[str, dict[str, Any]] = {
-    "light": {},
-    "fruit3d": {"reward_scale": 0.01},
-}
-
-
 def offripp_preset(name: str, task: str = "light") -> OffRIPPConfig:
-    """A fresh copy of the named preset ("paper" or "quick") for ``task``: its ``task`` set
-    and the task's :data:`TASK_PRESET_VALUES` applied (fruit3d: ``reward_scale`` 0.01)."""
+    """A fresh copy of the named preset ("paper" or "quick") with its ``task`` set."""
     if name not in OFFRIPP_PRESETS:
         raise ConfigError(f"unknown OffRIPP preset {name!r}; choose from {', '.join(OFFRIPP_PRESETS)}")
     if task not in TASKS:
         raise ConfigError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
-    return OffRIPPConfig.from_dict({**OFFRIPP_PRESETS[name].to_dict(), "task": task, **TASK_PRESET_VALUES[task]})
+    return OffRIPPConfig.from_dict({**OFFRIPP_PRESETS[name].to_dict(), "task": task})
 
 
 # ----------------------------------------------------------------------------- TD target

@@ -179,10 +179,10 @@ TABLE2_PRESETS: dict[str, ReproduceConfig] = {
     # 2 CPU cores: the 15^3 x 4 lattice for datasets and evaluation, 100-episode datasets, 10
     # instances per budget.
     "quick": ReproduceConfig(task="fruit3d", dataset_episodes=100, episodes_per_shard=25,
-                             fruit3d=Fruit3DConfig(lattice_size=15), offripp=offripp_preset("quick", "fruit3d"),
+                             fruit3d=Fruit3DConfig(lattice_size=15), offripp=offripp_preset("quick"),
                              bc=bc_preset("quick"), eval_episodes=10),
     # The paper: 18,500-episode datasets on the reference's lattice 50, 50 instances per budget.
-    "paper": ReproduceConfig(task="fruit3d", offripp=offripp_preset("paper", "fruit3d")),
+    "paper": ReproduceConfig(task="fruit3d"),
 }
 
 
