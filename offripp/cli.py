@@ -683,6 +683,24 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     timing.add_argument("--out", type=Path, default=Path("runs/planning-time"))
     timing.add_argument("--quiet", action="store_true")
     timing.set_defaults(func=_cmd_reproduce_planning_time)
+    frontier = what.add_parser(
+        "frontier", help="final Tr(P) against planning time: RAOr at several iteration counts and the other methods",
+        description="Evaluate every method and RAOr at each --raor-iterations on the same instances, one at a time "
+                    "on one core, and write DIR/frontier.md (with RAOr's Tr(P) at each method's planning time and "
+                    "the fewest iterations at which RAOr is at least as good), frontier.csv and frontier.png. "
+                    "Resumable method by method.")
+    frontier.add_argument("--methods", nargs="+", metavar="LABEL=SPEC",
+                          default=["Greedy planning=greedy", "CAtNIPP expert (arg-max)=catnipp:expert",
+                                   "CAtNIPP expert (TS)=catnipp:path=expert,mode=ts"],
+                          help="labelled method specs (default: greedy planning, the shipped expert arg-max and "
+                               "with trajectory sampling); add e.g. OffRIPP=offripp:RUN BC=bc:RUN")
+    frontier.add_argument("--raor-iterations", nargs="+", type=int, default=[1, 2, 4, 8, 16, 32])
+    frontier.add_argument("--budgets", nargs="+", type=float, default=[6.0, 8.0, 10.0])
+    frontier.add_argument("--episodes", type=int, default=50, help="instances per budget (default 50)")
+    frontier.add_argument("--nodes", type=int, default=400)
+    frontier.add_argument("--out", type=Path, default=Path("runs/frontier"))
+    frontier.add_argument("--quiet", action="store_true")
+    frontier.set_defaults(func=_cmd_reproduce_frontier)
     size = what.add_parser(
         "datasize", help="OffRIPP Tr(P) against the number of training episodes, RAOr as a line (PNG)",
         description="Train OffRIPP on the first N episodes of DATASET for every N, evaluate at one budget "
@@ -716,6 +734,25 @@ def _cmd_reproduce_table(args: argparse.Namespace) -> int:
     path = reproduce_table(config, args.out, progress=not args.quiet, in_progress=args.in_progress)
     print(path.read_text())
     print(f"wrote {path} and {path.with_suffix('.csv')}")
+    return 0
+
+
+def _cmd_reproduce_frontier(args: argparse.Namespace) -> int:
+    from offripp.config import LightConfig
+    from offripp.eval.reproduce import reproduce_frontier
+
+    methods = {}
+    for item in args.methods:
+        label, sep, spec = item.partition("=")
+        if not sep or not label or not spec:
+            raise ValueError(f"--methods takes LABEL=SPEC items, got {item!r}")
+        methods[label] = spec
+    if args.episodes < 1 or not args.raor_iterations or min(args.raor_iterations) < 1:
+        raise ValueError("--episodes and every --raor-iterations must be >= 1")
+    path = reproduce_frontier(methods, args.out, raor_iterations=args.raor_iterations, budgets=args.budgets,
+                              episodes=args.episodes, env=LightConfig(num_nodes=args.nodes), progress=not args.quiet)
+    print(path.read_text())
+    print(f"wrote {path}, {path.with_suffix('.csv')} and {path.with_suffix('.png')}")
     return 0
 
 

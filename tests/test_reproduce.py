@@ -385,3 +385,33 @@ def test_every_training_gets_its_in_progress_copy_folder(tmp_path, monkeypatch):
         reproduce_table(TINY.replace(algos=["bc"]), tmp_path / "out", progress=False,
                         in_progress=tmp_path / "keep")
     assert seen == {("greedy", "bc"): tmp_path / "keep" / "greedy-bc"}
+
+
+def test_frontier_puts_every_method_against_raor_on_the_same_instances(tmp_path, capsys):
+    from offripp.eval.reproduce import _interpolate_log_time
+
+    out = tmp_path / "frontier"
+    assert main(["reproduce", "frontier", "--methods", "Greedy=greedy", "--raor-iterations", "1", "2",
+                 "--budgets", "2.5", "3", "--episodes", "2", "--nodes", "30", "--out", str(out), "--quiet"]) == 0
+    text = (out / "frontier.md").read_text()
+    assert "| Greedy |" in text and "| RAOr (1) |" in text and "| RAOr (2) |" in text
+    rows = list(csv.DictReader((out / "frontier.csv").open()))
+    assert {(r["method"], float(r["budget"])) for r in rows} == {
+        (m, b) for m in ("Greedy", "RAOr (1)", "RAOr (2)") for b in (2.5, 3.0)}
+    assert all(int(r["instances"]) == 2 for r in rows) and (out / "frontier.png").stat().st_size > 0
+    # every method ran on the same instances: the evaluations' seeds agree
+    seeds = {}
+    for folder in (out / "eval").iterdir():
+        seeds[folder.name] = sorted({(r["budget"], r["seed"]) for r in csv.DictReader((folder / "results.csv").open())})
+    assert len(set(map(tuple, seeds.values()))) == 1
+    # a second call reuses every evaluation
+    before = {f: (f / "results.csv").stat().st_mtime_ns for f in (out / "eval").iterdir()}
+    assert main(["reproduce", "frontier", "--methods", "Greedy=greedy", "--raor-iterations", "1", "2",
+                 "--budgets", "2.5", "3", "--episodes", "2", "--nodes", "30", "--out", str(out), "--quiet"]) == 0
+    assert before == {f: (f / "results.csv").stat().st_mtime_ns for f in (out / "eval").iterdir()}
+    # the interpolation in log time, by hand: halfway between 0.1 s and 0.4 s in log time is 0.2 s
+    curve = [{"planning_time_s": 0.1, "cov_trace": 30.0}, {"planning_time_s": 0.4, "cov_trace": 10.0}]
+    assert _interpolate_log_time(curve, 0.2) == "20.00"
+    assert _interpolate_log_time(curve, 0.05).startswith("faster than")
+    assert _interpolate_log_time(curve, 1.0).startswith("slower than")
+    assert main(["reproduce", "frontier", "--methods", "nolabel", "--out", str(out)]) == 2

@@ -253,3 +253,44 @@ def plot_datasize(curve: Sequence[tuple[int, float, float]], raor: tuple[float, 
     ax.grid(alpha=0.3)
     ax.legend()
     return _save_figure(fig, path)
+
+
+def plot_frontier(records: Sequence[Mapping[str, Any]], path: str | Path, solver: str = "RAOr") -> Path:
+    """The quality-vs-planning-time frontier: one panel per budget, final Tr(P) against the
+    planning time per trajectory (log axis). ``records``: mappings with ``method`` (label),
+    ``budget``, ``planning_time_s``, ``cov_trace``, ``cov_trace_std`` and, for the
+    ``solver``'s settings, ``iterations`` (its points are joined in order of iterations and
+    labelled with them). Saves a PNG and returns its path."""
+    budgets = sorted({float(r["budget"]) for r in records})
+    if not budgets:
+        raise ValueError("plot_frontier needs at least one record")
+    fig = Figure(figsize=(4.2 * len(budgets), 4.0), dpi=PNG_DPI)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(budgets), squeeze=False)[0]
+    others = sorted({str(r["method"]) for r in records if r.get("iterations") is None})
+    markers = "osD^vP*Xhp<>"
+    for ax, budget in zip(axes, budgets):
+        rows = [r for r in records if float(r["budget"]) == budget]
+        curve = sorted((r for r in rows if r.get("iterations") is not None), key=lambda r: int(r["iterations"]))
+        if curve:
+            times = [max(float(r["planning_time_s"]), 1e-6) for r in curve]
+            ax.plot(times, [r["cov_trace"] for r in curve], "-", color="0.4", lw=1.2, marker=".", label=solver)
+            for r, t in zip(curve, times):
+                ax.annotate(str(r["iterations"]), (t, r["cov_trace"]), textcoords="offset points", xytext=(3, 3),
+                            fontsize=7, color="0.3")
+        for m, method in enumerate(others):
+            for r in (r for r in rows if str(r["method"]) == method):
+                ax.errorbar(max(float(r["planning_time_s"]), 1e-6), r["cov_trace"], yerr=r.get("cov_trace_std"),
+                            ls="", marker=markers[m % len(markers)], ms=6, color=f"C{m % 10}", capsize=2,
+                            label=method)
+        ax.set_xscale("log")
+        ax.set_xlabel("planning time per trajectory [s] (one core)")
+        ax.set_title(f"budget {budget:g}")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("mean final Tr(P) (lower is better)")
+    axes[-1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    return path

@@ -27,7 +27,7 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Sequence
 
 from tqdm.auto import tqdm
 
@@ -41,7 +41,7 @@ from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, Co
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences
 from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S
-from offripp.eval.plots import plot_datasize
+from offripp.eval.plots import plot_datasize, plot_frontier
 from offripp.eval.results import mean_std, read_results_csv
 from offripp.eval.runner import evaluate
 from offripp.eval.tables import pool_seeds
@@ -564,6 +564,98 @@ def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: fl
     (out / "planning_time.md").write_text("\n".join(lines) + "\n")
     _write_records(out / "planning_time.csv", records)
     return out / "planning_time.md"
+
+
+# ----------------------------------------------------------------------------- frontier
+def reproduce_frontier(methods: dict[str, str], out: str | Path, raor_iterations: Sequence[int] = (1, 2, 4, 8, 16, 32),
+                       budgets: Sequence[float] = (6.0, 8.0, 10.0), episodes: int = 50,
+                       env: LightConfig | None = None, seed: int = 0, progress: bool = True) -> Path:
+    """The quality-vs-planning-time frontier (the paper's second claim): final Tr(P) against
+    planning time per trajectory of ``methods`` (label -> method spec) and of RAOr at each of
+    ``raor_iterations``, all on the same instances, one method at a time in this process on
+    one core (one torch and BLAS thread), so their times compare.
+
+    Writes ``frontier.md`` (per budget: every method's Tr(P) and time; for each non-RAOr
+    method, RAOr's Tr(P) at the same planning time, interpolated in log time along its
+    curve, and the fewest iterations at which RAOr is at least as good), ``frontier.csv`` and
+    ``frontier.png``. Each method's evaluation is kept under ``out/eval/`` and reused by a
+    later call with the same settings (resumable; weights that changed are evaluated again)."""
+    import torch
+
+    out = Path(out)
+    raor = {f"RAOr ({n})": f"raor:iterations={int(n)}" for n in raor_iterations}
+    everything = {**methods, **raor}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    rows: dict[str, list[Any]] = {}
+    try:
+        with blas_controller().limit(limits=1, user_api="blas"):
+            for label, spec in everything.items():
+                config = EvalConfig(methods=[spec], budgets=list(budgets), episodes=episodes, seed=seed,
+                                    env=env or LightConfig(), workers=1, pictures=False)
+                rows[label] = _evaluate_once(config, out / "eval" / _folder_name(label), progress)
+    finally:
+        torch.set_num_threads(threads)
+    records = []
+    for label, spec in everything.items():
+        iterations = int(spec.split("=")[1]) if label in raor else None
+        for budget in budgets:
+            group = [r for r in rows[label] if float(r.budget) == float(budget)]
+            trace, plan = mean_std(r.cov_trace for r in group), mean_std(r.planning_time_s for r in group)
+            records.append({"method": label, "spec": spec, "budget": float(budget), "iterations": iterations,
+                            "instances": len(group), "cov_trace": trace[0], "cov_trace_std": trace[1],
+                            "planning_time_s": plan[0], "planning_time_std": plan[1]})
+    _write_records(out / "frontier.csv", records)
+    plot_frontier(records, out / "frontier.png")
+    lines = [f"Final Tr(P) (lower is better) against planning time per trajectory, {episodes} instances per "
+             "budget, one core, one method at a time (wall time inside the planner). RAOr at equal time: its "
+             "Tr(P) interpolated in log time between the two settings that bracket the method's time.", ""]
+    for budget in budgets:
+        at_budget = [r for r in records if r["budget"] == float(budget)]
+        curve = sorted((r for r in at_budget if r["iterations"] is not None), key=lambda r: r["planning_time_s"])
+        lines += [f"Budget {budget:g}:", "",
+                  "| method | planning time (s) | final Tr(P) | RAOr at equal time | RAOr at least as good from |",
+                  "|---|---|---|---|---|"]
+        for r in at_budget:
+            if r["iterations"] is not None:
+                lines.append(f"| {r['method']} | {r['planning_time_s']:.3f} | {r['cov_trace']:.2f} ± "
+                             f"{r['cov_trace_std']:.2f} | | |")
+                continue
+            equal = _interpolate_log_time(curve, r["planning_time_s"])
+            better = [c for c in sorted(curve, key=lambda c: c["iterations"]) if c["cov_trace"] <= r["cov_trace"]]
+            if better:
+                first = better[0]
+                plural = "" if first["iterations"] == 1 else "s"
+                overtakes = f"{first['iterations']} iteration{plural} ({first['planning_time_s']:.3f} s)"
+            else:
+                overtakes = "never, up to the largest setting"
+            lines.append(f"| {r['method']} | {r['planning_time_s']:.3f} | {r['cov_trace']:.2f} ± {r['cov_trace_std']:.2f} "
+                         f"| {equal} | {overtakes} |")
+        lines.append("")
+    (out / "frontier.md").write_text("\n".join(lines))
+    return out / "frontier.md"
+
+
+def _folder_name(label: str) -> str:
+    """A file-system-safe folder name for a method label."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in label).strip("_") or "method"
+
+
+def _interpolate_log_time(curve: list[dict[str, Any]], seconds: float) -> str:
+    """RAOr's Tr(P) at ``seconds`` along ``curve`` (records sorted by planning time),
+    linear in log time between the bracketing settings; a note when outside the curve."""
+    if not curve:
+        return "-"
+    if seconds < curve[0]["planning_time_s"]:
+        return f"faster than RAOr's fastest setting ({curve[0]['planning_time_s']:.3f} s)"
+    if seconds > curve[-1]["planning_time_s"]:
+        return f"slower than RAOr's slowest setting ({curve[-1]['planning_time_s']:.3f} s)"
+    for low, high in zip(curve, curve[1:]):
+        if low["planning_time_s"] <= seconds <= high["planning_time_s"]:
+            span = math.log(high["planning_time_s"]) - math.log(low["planning_time_s"])
+            w = 0.0 if span == 0 else (math.log(seconds) - math.log(low["planning_time_s"])) / span
+            return f"{(1 - w) * low['cov_trace'] + w * high['cov_trace']:.2f}"
+    return f"{curve[-1]['cov_trace']:.2f}"
 
 
 # ----------------------------------------------------------------------------- dataset size
