@@ -18,7 +18,7 @@ learner just before the epochs; leftover transitions of a round dropped.
 
 Tasks (``PPOConfig.task``): "light" plays ``LightIntensityEnv`` (graph size drawn per round
 from ``nodes_range``) with :class:`~offripp.nets.CatnippNet`; "fruit3d" plays
-``Fruit3DEnv(**config.fruit3d.env_kwargs())`` with :class:`~offripp.nets.Catnipp3DNet`.
+``make_env(config.fruit3d)`` with :class:`~offripp.nets.Catnipp3DNet`.
 Both store the same per-step data (node features, the current node's neighbour row, mask,
 budget feature), which is what fruit3d's per-step resampled graph needs; only the light
 positional encoding is static per episode (stored once; none on fruit3d).

@@ -31,7 +31,7 @@ from offripp.data.codecs import build_cache
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences
 from offripp.envs.fruit3d.belief import ALPHA, BETA, LENGTH_SCALE, THRESHOLD, UtilityBelief, pose_lattice
-from offripp.envs.fruit3d.env import Fruit3DEnv
+from offripp.envs import make_env
 from offripp.nets.batch import episode_batches
 from offripp.planners.greedy import GreedyPlanner
 
@@ -47,7 +47,7 @@ def _blas_limit(threads: int | None):
 def _greedy_episode(lattice_size: int, budget: float, seed: int,
                     max_steps: int | None) -> tuple[list[tuple[np.ndarray, np.ndarray]], float, int]:
     """Per-step (poses, utilities) batches our GP received, seconds of env.step, steps."""
-    env = Fruit3DEnv(lattice_size=lattice_size, budget=budget, invalid_action="raise", blas_threads=None)
+    env = make_env(Fruit3DConfig(lattice_size=lattice_size), budget=budget, invalid_action="raise", blas_threads=None)
     planner = GreedyPlanner()
     obs, _ = env.reset(seed=seed)
     planner.reset(obs, env)

@@ -19,14 +19,15 @@ import torch
 
 from offripp.algos.ppo import PPOConfig, ppo_update
 from offripp.bench.timing import best_seconds
-from offripp.envs.light import LightIntensityEnv
+from offripp.config import LightConfig
+from offripp.envs import make_env
 from offripp.nets import CatnippNet, observations_to_input
 
 
 def _observations(count: int, num_nodes: int, seed: int) -> list[dict[str, Any]]:
     observations = []
     for i in range(count):
-        env = LightIntensityEnv(num_nodes=num_nodes)
+        env = make_env(LightConfig(num_nodes=num_nodes))
         observations.append(env.reset(seed=seed + i)[0])
     return observations
 

@@ -9,7 +9,7 @@ Protocols (``EvalConfig.task``):
   roadmap and field, so its published per-instance results pair with ours
   (:mod:`offripp.eval.paired`); "blocked" gives the instances offripp used earlier.
 * ``fruit3d``: instance ``i`` at budget B is
-  ``Fruit3DEnv(**fruit3d.env_kwargs()).reset(seed=evaluation_seed(seed, i), options={"budget": B})``.
+  ``make_env(fruit3d).reset(seed=evaluation_seed(seed, i), options={"budget": B})``.
   The reset seed fixes the world (drawn before the budget, which the option skips), so
   instance ``i`` is the same orchard for every method and budget; the graphs after the
   first depend on the moves. Metrics: detection rate over the world's fruit voxels (ours)
