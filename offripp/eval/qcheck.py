@@ -28,8 +28,7 @@ import torch
 from offripp.data.reader import OfflineDataset
 from offripp.io import atomic_write_bytes
 from offripp.nets.batch import make_sequence_batch
-from offripp.nets.checkpoint import load_checkpoint, load_model_state
-from offripp.nets.offripp import OFFRIPP_ARCHITECTURES
+from offripp.nets.offripp import load_offripp
 
 POSITIONS = (0.0, 0.25, 0.5, 0.75, 1.0)  # of the way from the first decision (0) to the last (1)
 
@@ -46,12 +45,7 @@ def q_propagation(run: str | Path, dataset: str | Path | OfflineDataset, episode
     ``mean_return_to_go``, ``mean_difference`` (Q - G), ``correlation`` (Pearson, across the
     episodes; NaN when either side is constant). The ``episodes`` come from the dataset in
     its seeded training order of epoch 0 (``seed``), replayed exactly."""
-    run = Path(run)
-    path = run / "model.pt" if run.is_dir() else run
-    payload = load_checkpoint(path, tuple(OFFRIPP_ARCHITECTURES))
-    net = OFFRIPP_ARCHITECTURES[payload["architecture"]]()
-    load_model_state(net, payload, path)
-    net.eval()
+    net, payload, path = load_offripp(run)
     trained = payload.get("config", {})
     if float(trained.get("gamma", 1.0)) != 1.0:
         raise ValueError(f"{path}: trained with gamma {trained['gamma']}; the check compares undiscounted returns")

@@ -11,11 +11,15 @@ beside the network, because three layers act with them: the training loss
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from offripp.nets.catnipp import TASK_NETWORKS, CatnippTrunk, NetInput, PointerHead, QHead
+from offripp.nets.checkpoint import load_checkpoint, load_model_state
 
 
 # ----------------------------------------------------------------------------- network
@@ -91,3 +95,17 @@ def allowed_slots(log_beta: torch.Tensor, mask: torch.Tensor, threshold: float, 
 def constrained_argmax(q: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
     """argmax_a Q(s, a) over allowed slots (Eq. 5)."""
     return q.masked_fill(~allowed, float("-inf")).argmax(dim=-1)
+
+
+def load_offripp(path: str | Path) -> tuple[OffRIPPNet, dict[str, Any], Path]:
+    """The OffRIPP network of a run folder (its ``model.pt``) or checkpoint file, in eval
+    mode, with the checkpoint's payload and the file read; CheckpointError naming the file
+    if it is no OffRIPP checkpoint or its weights do not fit."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.pt"
+    payload = load_checkpoint(path, tuple(OFFRIPP_ARCHITECTURES))
+    net = OFFRIPP_ARCHITECTURES[payload["architecture"]]()
+    load_model_state(net, payload, path)
+    net.eval()
+    return net, payload, path

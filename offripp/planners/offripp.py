@@ -10,8 +10,8 @@ from typing import Any
 import torch
 
 from offripp.nets import TASK_NETWORKS, observations_to_input
-from offripp.nets.checkpoint import CheckpointError, load_checkpoint, load_model_state, training_finished
-from offripp.nets.offripp import OFFRIPP_ARCHITECTURES, allowed_slots, constrained_argmax
+from offripp.nets.checkpoint import CheckpointError, training_finished
+from offripp.nets.offripp import allowed_slots, constrained_argmax, load_offripp
 
 
 class OffRIPPPlanner:
@@ -22,22 +22,15 @@ class OffRIPPPlanner:
 
     def __init__(self, path: str | Path, threshold: float | None = None, threshold_rule: str | None = None,
                  task: str | None = None, tau: float | None = None) -> None:
-        path = Path(path)
-        if path.is_dir():
-            path = path / "model.pt"
-        payload = load_checkpoint(path, tuple(OFFRIPP_ARCHITECTURES))
-        network = OFFRIPP_ARCHITECTURES[payload["architecture"]]
-        if task is not None and network.task != task:
-            raise CheckpointError(f"{path}: holds a {network.task} OffRIPP network ({network.architecture}), "
+        self.net, payload, path = load_offripp(path)
+        if task is not None and self.net.task != task:
+            raise CheckpointError(f"{path}: holds a {self.net.task} OffRIPP network ({self.net.architecture}), "
                                   f"which cannot play the {task} task")
         if not training_finished(payload):
             warnings.warn(f"{path} is the epoch checkpoint of an unfinished training ({payload.get('transitions')} "
                           "transitions seen); it is not the trained model", UserWarning, stacklevel=2)
-        self.net = network()
         # Read by the light evaluation to build its env with or without the encoding.
-        self.uses_pos_encoding = TASK_NETWORKS[network.task].uses_pos_encoding
-        load_model_state(self.net, payload, path)
-        self.net.eval()
+        self.uses_pos_encoding = TASK_NETWORKS[self.net.task].uses_pos_encoding
         trained = payload.get("config", {})
         if threshold is None:
             threshold = tau  # the option's name before it was renamed (``offripp:path=RUN,tau=0.2``)
