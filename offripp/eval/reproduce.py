@@ -20,6 +20,7 @@ beside it.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -27,8 +28,9 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Sequence
+from typing import Any, Callable, ClassVar, Iterator, Sequence
 
+import torch
 from tqdm.auto import tqdm
 
 from offripp.algos import ALGORITHMS, offline_config, train_offline
@@ -530,24 +532,30 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
 
 
 # ----------------------------------------------------------------------------- planning time
+@contextlib.contextmanager
+def _one_core() -> Iterator[None]:
+    """One torch thread and one BLAS thread in this process, restored afterwards: planning
+    times measured inside it are those of one core."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with blas_controller().limit(limits=1, user_api="blas"):
+            yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def reproduce_planning_time(methods: dict[str, str], out: str | Path, budget: float = 8.0, episodes: int = 10,
                             env: LightConfig | None = None, seed: int = 0, progress: bool = True) -> Path:
     """Total planning time per trajectory of each method (label -> method spec), measured the
     same way for all in one run on the same instances, one process (no worker contention).
     Writes ``planning_time.md`` / ``.csv``; paper: OffRIPP 0.64 s, BC 0.62 s, RAOr 6.11 s."""
 
-    import torch
-
     out = Path(out)
     config = EvalConfig(methods=list(methods.values()), budgets=[budget], episodes=episodes, seed=seed,
                         env=env or LightConfig(), workers=1, pictures=False)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # one core for every method, as the paper's per-trajectory figure
-    try:
-        with blas_controller().limit(limits=1, user_api="blas"):
-            rows = evaluate(config, out_dir=out / "eval", progress=progress)
-    finally:
-        torch.set_num_threads(threads)
+    with _one_core():  # one core for every method, as the paper's per-trajectory figure
+        rows = evaluate(config, out_dir=out / "eval", progress=progress)
     lines = [f"Planning time per trajectory at budget {budget:g}, {episodes} instances, one process "
              "(wall time inside the planner; the environment's GP updates excluded).", "",
              "| method | planning time (s) | GP/env update time (s) | final Tr(P) | paper (s) |", "|---|---|---|---|---|"]
@@ -580,22 +588,15 @@ def reproduce_frontier(methods: dict[str, str], out: str | Path, raor_iterations
     curve, and the fewest iterations at which RAOr is at least as good), ``frontier.csv`` and
     ``frontier.png``. Each method's evaluation is kept under ``out/eval/`` and reused by a
     later call with the same settings (resumable; weights that changed are evaluated again)."""
-    import torch
-
     out = Path(out)
     raor = {f"RAOr ({n})": f"raor:iterations={int(n)}" for n in raor_iterations}
     everything = {**methods, **raor}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     rows: dict[str, list[Any]] = {}
-    try:
-        with blas_controller().limit(limits=1, user_api="blas"):
-            for label, spec in everything.items():
-                config = EvalConfig(methods=[spec], budgets=list(budgets), episodes=episodes, seed=seed,
-                                    env=env or LightConfig(), workers=1, pictures=False)
-                rows[label] = _evaluate_once(config, out / "eval" / _folder_name(label), progress)
-    finally:
-        torch.set_num_threads(threads)
+    with _one_core():
+        for label, spec in everything.items():
+            config = EvalConfig(methods=[spec], budgets=list(budgets), episodes=episodes, seed=seed,
+                                env=env or LightConfig(), workers=1, pictures=False)
+            rows[label] = _evaluate_once(config, out / "eval" / _folder_name(label), progress)
     records = []
     for label, spec in everything.items():
         iterations = int(spec.split("=")[1]) if label in raor else None
