@@ -20,7 +20,8 @@ import torch
 
 from _helpers import lstm_states, perturb_layer_norms, random_walk  # tests/ is on sys.path under pytest
 from offripp.envs.light import LightIntensityEnv
-from offripp.nets import CatnippNet, MultiHeadAttention, QHead, observations_to_input
+from offripp.nets import Catnipp3DNet, CatnippNet, MultiHeadAttention, QHead, observations_to_input
+from offripp.nets.offripp import OffRIPPNet
 from offripp.nets.catnipp import LOGIT_CLIP
 from offripp.nets.checkpoint import (CHECKPOINT_FORMAT, CheckpointError, load_checkpoint, load_model_state,
                                      save_checkpoint)
@@ -473,3 +474,45 @@ def test_forward_sequence_equals_step_by_step():
         x = NetInput(**{**vars(x), "hidden": torch.zeros(batch, 128), "cell": torch.zeros(batch, 128)})
         got = net.trunk.forward_sequence(x, steps).decision
     torch.testing.assert_close(got, torch.stack(expected), atol=1e-5, rtol=1e-5)
+
+
+# ---------------------------------------------------------------- rows needed
+@pytest.mark.parametrize("kind", ["catnipp", "offripp"])
+def test_rows_needed_equals_all_nodes(kind, observations):
+    """The trunk computes the encoder past its keys and values only for the rows a decision
+    reads (destination, current node, k slots): outputs and every parameter's gradient
+    agree with the all-nodes encoder (the network as specified), on a padded batch of two
+    graph sizes. 42 nodes > 22 rows, so the restricted path runs."""
+    torch.manual_seed(5)
+    model = perturb_layer_norms(CatnippNet() if kind == "catnipp" else OffRIPPNet())
+    x = observations_to_input(observations, *_states(len(observations), seed=2))
+    assert x.current.shape[0] == 6 and model.trunk.decision_rows(x).shape == (6, K + 2)
+    results = {}
+    for rows_needed in (True, False):
+        model.trunk.rows_needed = rows_needed
+        model.zero_grad()
+        first, second, out = model(x)
+        finite = torch.isfinite(second)  # OffRIPP's Q is -inf at masked slots
+        loss = first.sum() + second[finite].square().sum() + out.hidden.sum() + out.cell.square().sum()
+        loss.backward()
+        results[rows_needed] = ([first, second.masked_fill(~finite, 0.0), out.decision, out.hidden, out.cell],
+                                {name: p.grad.clone() for name, p in model.named_parameters()})
+    model.trunk.rows_needed = True
+    for fast, full in zip(results[True][0], results[False][0]):
+        torch.testing.assert_close(fast, full, atol=1e-5, rtol=1e-5)
+    gradients_fast, gradients_full = results[True][1], results[False][1]
+    assert gradients_fast.keys() == gradients_full.keys()
+    for name in gradients_fast:
+        torch.testing.assert_close(gradients_fast[name], gradients_full[name], atol=1e-4, rtol=1e-4, msg=name)
+    # The encoder's feed-forward gets a gradient from the needed rows only, and it is not zero.
+    assert gradients_fast["trunk.encoder.feed_forward.0.weight"].abs().sum() > 0
+
+
+def test_decision_rows_are_destination_current_and_slots(observations):
+    net = CatnippNet()
+    x = observations_to_input(observations, *_states(len(observations)))
+    rows = net.trunk.decision_rows(x)
+    assert rows[:, 0].eq(0).all()
+    assert torch.equal(rows[:, 1], x.current) and torch.equal(rows[:, 2:], x.neighbor_slots)
+    # fruit3d has no destination node: [current, slots]
+    assert Catnipp3DNet().trunk.decision_rows(x).shape == (6, K + 1)

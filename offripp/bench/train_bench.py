@@ -11,7 +11,9 @@ Measured in one run, on the same freshly collected episodes (greedy behaviour by
   training runs them (gradients accumulated over one-episode micro-batches, see
   ``FitOptions.micro_batch_transitions``) and, side by side, the whole batch at once with
   the encoder packed (only the real observations) and padded (every row of the (episodes x
-  longest episode) layout: the earlier loop);
+  longest episode) layout: the earlier loop); and, side by side, as training ran before the
+  trunk computed only the node rows a decision reads (``CatnippTrunk.rows_needed`` off:
+  the encoder's queries, feed-forward and fusion over all nodes);
 * the same OffRIPP policy step fed one episode per batch, the straightforward loop, as the
   baseline of batching;
 * the roofline ratio: each step's floating-point operations, counted once with
@@ -46,8 +48,8 @@ from offripp.nets import CatnippNet
 
 PAPER_EPISODES = 18500
 MATMUL_SIZE = 1024
-STEPS = ("bc", "bc_whole_batch", "bc_padded", "offripp_pretrain", "offripp_policy", "offripp_policy_whole_batch",
-         "offripp_policy_padded", "offripp_one_episode_batches")
+STEPS = ("bc", "bc_all_nodes", "bc_whole_batch", "bc_padded", "offripp_pretrain", "offripp_policy",
+         "offripp_policy_all_nodes", "offripp_policy_whole_batch", "offripp_policy_padded", "offripp_one_episode_batches")
 
 
 def _cpu_flash_forward(query, key, value, *args, **kwargs) -> int:
@@ -171,9 +173,23 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
                 opt.step()
             return step
 
-        variants = {"bc": (bc_step, micro), "bc_whole_batch": (bc_step, batches), "bc_padded": (bc_step, padded),
+        def on_all_nodes(step: Callable[[SequenceBatch | list[SequenceBatch]], None]
+                         ) -> Callable[[SequenceBatch | list[SequenceBatch]], None]:
+            def wrapped(item: SequenceBatch | list[SequenceBatch]) -> None:
+                for model in (bc_net, net, target):
+                    model.trunk.rows_needed = False
+                try:
+                    step(item)
+                finally:
+                    for model in (bc_net, net, target):
+                        model.trunk.rows_needed = True
+            return wrapped
+
+        variants = {"bc": (bc_step, micro), "bc_all_nodes": (on_all_nodes(bc_step), micro),
+                    "bc_whole_batch": (bc_step, batches), "bc_padded": (bc_step, padded),
                     "offripp_pretrain": (offripp_step(False), micro),
                     "offripp_policy": (offripp_step(True), micro),
+                    "offripp_policy_all_nodes": (on_all_nodes(offripp_step(True)), micro),
                     "offripp_policy_whole_batch": (offripp_step(True), batches),
                     "offripp_policy_padded": (offripp_step(True), padded),
                     "offripp_one_episode_batches": (offripp_step(True), singles)}
@@ -213,6 +229,9 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
                             / measured["offripp_policy_padded"]["transitions_per_s"]),
         "micro_batch_speedup": policy_rate / measured["offripp_policy_whole_batch"]["transitions_per_s"],
         "speedup": policy_rate / measured["offripp_policy_padded"]["transitions_per_s"],
+        "rows_needed_speedup": policy_rate / measured["offripp_policy_all_nodes"]["transitions_per_s"],
+        "bc_rows_needed_speedup": (measured["bc"]["transitions_per_s"]
+                                   / measured["bc_all_nodes"]["transitions_per_s"]),
         "end_to_end_transitions_per_s": end_to_end, "paper_episodes": paper_episodes,
         "paper_epoch_minutes": paper_episodes * mean_length / end_to_end / 60,
     })
@@ -234,11 +253,14 @@ def format_train_bench(result: dict[str, Any]) -> str:
         f"  dense float32 matmul ({MATMUL_SIZE}^2)     : {result['matmul_gflops']:9.1f} GFLOP/s (the roofline)",
         f"  data (replay + batching)          : {result['data_transitions_per_s']:9.1f} transitions/s",
         line("BC step", "bc"),
+        line("BC step, all node rows", "bc_all_nodes", f"   (rows needed {result['bc_rows_needed_speedup']:.2f}x)"),
         line("BC step, whole batch at once", "bc_whole_batch"),
         line("BC step, whole batch, padded", "bc_padded"),
         line("OffRIPP pre-training step", "offripp_pretrain"),
         line("OffRIPP policy step (NLL + TD)", "offripp_policy",
              f"   ({result['speedup']:.2f}x the padded whole batch)"),
+        line("OffRIPP policy, all node rows", "offripp_policy_all_nodes",
+             f"   (rows needed {result['rows_needed_speedup']:.2f}x)"),
         line("OffRIPP policy, whole batch", "offripp_policy_whole_batch",
              f"   (micro-batches {result['micro_batch_speedup']:.2f}x)"),
         line("OffRIPP policy, whole batch, padded", "offripp_policy_padded",

@@ -32,7 +32,6 @@ from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
 from offripp.io import sha256_file
 from offripp.nets import ARCHITECTURES, MultiHeadAttention, NetInput, observations_to_input
-from offripp.nets.catnipp import ADAPTIVE_THRESHOLD
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 from offripp.nets.offripp import OFFRIPP_ARCHITECTURES, allowed_slots, constrained_argmax
 from offripp.planners.catnipp import load_catnipp
@@ -93,52 +92,25 @@ def with_matmul_attention(net: nn.Module) -> nn.Module:
 class DecisionGraph(nn.Module):
     """The network's decision as a function of plain tensors (what ONNX exports).
 
-    ``rows_needed=True`` (the export default) computes exactly the same outputs with less
-    work: a decision reads the node embeddings of only 2 + k nodes (the destination, the
-    current node and its k neighbour slots), and everything in the trunk after the
-    encoder's keys and values is row-wise (LayerNorms, feed-forward, budget fusion) or
-    per query row (attention). So keys and values are computed for all n nodes, and the
-    attention queries, the feed-forward and the fusion only for those 2 + k rows: at 402
-    nodes about 6x fewer FLOPs. ``False`` runs the network's own forward.
+    It runs the network's own forward, whose trunk computes the encoder past its keys and
+    values only for the 2 + k nodes a decision reads (``CatnippTrunk.rows_needed``, at 402
+    nodes about 6x fewer FLOPs than all nodes). ``rows_needed=False`` switches the wrapped
+    network's trunk to the all-nodes path (the same function up to float32 rounding), which
+    the benchmark counts as the network's cost.
     """
 
     def __init__(self, net: nn.Module, kind: str, rows_needed: bool = True) -> None:
         super().__init__()
         self.net = net
         self.kind = kind
-        self.rows_needed = rows_needed
+        net.trunk.rows_needed = rows_needed
 
     def forward(self, node_features: torch.Tensor, pos_encoding: torch.Tensor, budget_feature: torch.Tensor,
                 current: torch.Tensor, neighbor_slots: torch.Tensor, action_mask: torch.Tensor,
                 hidden: torch.Tensor, cell: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        if not self.rows_needed:
-            x = NetInput(node_features, pos_encoding, budget_feature, current, neighbor_slots, action_mask, hidden,
-                         cell)
-            log_probs, second, out = self.net(x)
-            return log_probs, second, out.hidden, out.cell
-        trunk = self.net.trunk
-        embedded = torch.cat([trunk.destination_embedding(node_features[:, :1]),
-                              trunk.node_embedding(node_features[:, 1:])], dim=1)
-        embedded = embedded + trunk.pos_embedding(pos_encoding)
-        # Rows the decision reads: destination, current node, neighbour slots.
-        rows = torch.cat([torch.zeros_like(current)[:, None], current[:, None], neighbor_slots], dim=1)
-        index = rows[:, :, None].expand(-1, -1, embedded.shape[-1])
-        encoder = trunk.encoder
-        normed = encoder.norm1(embedded)
-        selected = torch.gather(embedded, 1, index)
-        h = selected + encoder.attention(torch.gather(normed, 1, index), normed)
-        encoded = h + encoder.feed_forward(encoder.norm2(h))
-        budget = torch.gather(budget_feature, 1, rows[:, :, None])
-        nodes = trunk.budget_fusion(torch.cat([encoded, budget, torch.full_like(budget, ADAPTIVE_THRESHOLD)], dim=-1))
-        slots = nodes[:, 2:]
-        hidden, cell = trunk.lstm(nodes[:, 1], (hidden, cell))
-        query = trunk.query(torch.cat([hidden, nodes[:, 0]], dim=-1))[:, None, :]  # LSTM output + destination
-        decision = trunk.decoder(query, slots, action_mask)[:, 0]
-        if self.kind == "offripp":
-            log_probs, second = self.net.heads(decision, slots, action_mask)
-        else:
-            log_probs, second = self.net.pointer(decision, slots, action_mask), self.net.value(decision)
-        return log_probs, second, hidden, cell
+        x = NetInput(node_features, pos_encoding, budget_feature, current, neighbor_slots, action_mask, hidden, cell)
+        log_probs, second, out = self.net(x)
+        return log_probs, second, out.hidden, out.cell
 
 
 def checkpoint_file(path: str | Path) -> Path:

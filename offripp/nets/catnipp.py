@@ -177,10 +177,12 @@ class CatnippTrunk(nn.Module):
     """
 
     def __init__(self, dim: int = EMBEDDING_DIM, heads: int = NUM_HEADS, fused: bool = True, node_dim: int = 4,
-                 destination: bool = True, pos_encoding: bool = True) -> None:
+                 destination: bool = True, pos_encoding: bool = True, rows_needed: bool = True) -> None:
         super().__init__()
         self.dim = dim
         self.node_dim = node_dim
+        # Not a parameter: switching it changes float rounding only (see decision_rows_embeddings).
+        self.rows_needed = rows_needed
         self.destination_embedding = nn.Linear(node_dim, dim) if destination else None
         self.node_embedding = nn.Linear(node_dim, dim)
         self.pos_embedding = nn.Linear(POS_ENCODING_DIM, dim) if pos_encoding else None
@@ -190,9 +192,8 @@ class CatnippTrunk(nn.Module):
         self.query = nn.Linear(2 * dim if destination else dim, dim)
         self.decoder = DecoderLayer(dim, heads, fused)
 
-    def node_embeddings(self, x: NetInput) -> torch.Tensor:
-        """(B, n, D) context-aware node embeddings E: embeddings (+ positional encoding),
-        the encoder, and the fusion with the budget feature and the 0.4 channel."""
+    def _embedded(self, x: NetInput) -> torch.Tensor:
+        """(B, n, D) node embeddings before the encoder (+ the positional encoding)."""
         features = x.node_features
         if features.shape[-1] != self.node_dim:
             raise ValueError(f"this network takes {self.node_dim} node features, the input has {features.shape[-1]} "
@@ -206,24 +207,66 @@ class CatnippTrunk(nn.Module):
             if x.pos_encoding is None:
                 raise ValueError("this network needs the positional encoding (observations with 'pos_encoding')")
             embedded = embedded + self.pos_embedding(x.pos_encoding)
-        encoded = self.encoder(embedded, x.node_valid)
-        threshold = torch.full_like(x.budget_feature, ADAPTIVE_THRESHOLD)
-        return self.budget_fusion(torch.cat([encoded, x.budget_feature, threshold], dim=-1))
+        return embedded
 
-    def _decide(self, destination: torch.Tensor, hidden: torch.Tensor, slots: torch.Tensor,
+    def _fuse(self, encoded: torch.Tensor, budget_feature: torch.Tensor) -> torch.Tensor:
+        threshold = torch.full_like(budget_feature, ADAPTIVE_THRESHOLD)
+        return self.budget_fusion(torch.cat([encoded, budget_feature, threshold], dim=-1))
+
+    def node_embeddings(self, x: NetInput) -> torch.Tensor:
+        """(B, n, D) context-aware node embeddings E of every node: embeddings (+ positional
+        encoding), the encoder, and the fusion with the budget feature and the 0.4 channel."""
+        return self._fuse(self.encoder(self._embedded(x), x.node_valid), x.budget_feature)
+
+    def decision_rows(self, x: NetInput) -> torch.Tensor:
+        """(B, m) the nodes a decision reads: [destination (light only), current node, its k
+        neighbour slots]."""
+        parts = [x.current[:, None], x.neighbor_slots]
+        if self.destination_embedding is not None:
+            parts.insert(0, torch.zeros_like(x.current)[:, None])
+        return torch.cat(parts, dim=1)
+
+    def decision_rows_embeddings(self, x: NetInput) -> torch.Tensor:
+        """(B, m, D): ``node_embeddings(x)`` at the rows of :meth:`decision_rows`.
+
+        With ``rows_needed`` (the default) only those m = k + 2 rows are computed past the
+        encoder's keys and values: everything after them is per row (the residual, the
+        LayerNorms, the feed-forward, the budget fusion) or per query row (attention). So
+        keys and values come from all n nodes and queries, feed-forward and fusion from m
+        rows: at 402 nodes and k = 20 about 6x fewer FLOPs, the same function up to float32
+        rounding (tested against the all-nodes path). Where m >= n (fruit3d: 80 slots of 80
+        nodes) nothing is saved and the all-nodes path runs.
+        """
+        rows = self.decision_rows(x)
+        if not self.rows_needed or rows.shape[1] >= x.node_features.shape[1]:
+            nodes = self.node_embeddings(x)
+            return torch.gather(nodes, 1, rows[:, :, None].expand(-1, -1, nodes.shape[-1]))
+        embedded = self._embedded(x)
+        index = rows[:, :, None].expand(-1, -1, embedded.shape[-1])
+        encoder = self.encoder
+        normed = encoder.norm1(embedded)
+        h = torch.gather(embedded, 1, index) + encoder.attention(torch.gather(normed, 1, index), normed, x.node_valid)
+        encoded = h + encoder.feed_forward(encoder.norm2(h))
+        return self._fuse(encoded, torch.gather(x.budget_feature, 1, rows[:, :, None]))
+
+    def _split_rows(self, nodes: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
+        """(destination or None, current node, slots) of (B, m, D) decision-row embeddings."""
+        if self.destination_embedding is None:
+            return None, nodes[:, 0], nodes[:, 1:]
+        return nodes[:, 0], nodes[:, 1], nodes[:, 2:]
+
+    def _decide(self, destination: torch.Tensor | None, hidden: torch.Tensor, slots: torch.Tensor,
                 action_mask: torch.Tensor) -> torch.Tensor:
         """Decision embedding from the LSTM output (and the destination embedding E[0]) and
         the neighbour-slot memory (decoder cross-attention)."""
-        context = torch.cat([hidden, destination], dim=-1) if self.destination_embedding is not None else hidden
+        context = torch.cat([hidden, destination], dim=-1) if destination is not None else hidden
         query = self.query(context)[:, None, :]
         return self.decoder(query, slots, action_mask)[:, 0]
 
     def forward(self, x: NetInput) -> TrunkOutput:
-        nodes = self.node_embeddings(x)
-        rows = torch.arange(len(nodes), device=nodes.device)
-        slots = nodes[rows[:, None], x.neighbor_slots]  # (B, k, D)
-        hidden, cell = self.lstm(nodes[rows, x.current], (x.hidden, x.cell))
-        return TrunkOutput(self._decide(nodes[:, 0], hidden, slots, x.action_mask), slots, hidden, cell)
+        destination, current, slots = self._split_rows(self.decision_rows_embeddings(x))
+        hidden, cell = self.lstm(current, (x.hidden, x.cell))
+        return TrunkOutput(self._decide(destination, hidden, slots, x.action_mask), slots, hidden, cell)
 
     def forward_sequence(self, x: NetInput, steps: int, encoded_rows: torch.Tensor | None = None,
                          encoded_index: torch.Tensor | None = None) -> TrunkOutput:
@@ -239,20 +282,19 @@ class CatnippTrunk(nn.Module):
         :func:`~offripp.nets.batch.make_sequence_batch` builds them): the encoder, which
         needs no time order and is nearly all of the cost, runs only on the rows
         ``encoded_rows`` of ``x`` (each episode's real observations, not the padding that
-        repeats its last one), and row i of the layout takes the node embeddings of encoded
-        row ``encoded_index[i]``. The result is that of the unpacked call up to float32
-        rounding: a padding row is a copy of its episode's last observation, so it gets that
-        observation's embeddings.
+        repeats its last one), and row i of the layout takes the embeddings of encoded row
+        ``encoded_index[i]``. The result is that of the unpacked call up to float32
+        rounding: a padding row is a copy of its episode's last observation (the same
+        current node and slots), so it gets that observation's embeddings.
         """
         total = len(x.current)
         batch = total // steps
-        rows = torch.arange(total, device=x.current.device)
         if encoded_rows is None:
-            nodes, source = self.node_embeddings(x), rows
+            nodes = self.decision_rows_embeddings(x)
         else:
-            nodes, source = self.node_embeddings(_select_rows(x, encoded_rows)), encoded_index
-        slots = nodes[source[:, None], x.neighbor_slots]
-        lstm_input = nodes[source, x.current].view(batch, steps, -1)
+            nodes = self.decision_rows_embeddings(_select_rows(x, encoded_rows))[encoded_index]
+        destination, current, slots = self._split_rows(nodes)
+        lstm_input = current.view(batch, steps, -1)
         hidden, cell = x.hidden, x.cell
         hiddens, cells = [], []
         for t in range(steps):
@@ -261,8 +303,7 @@ class CatnippTrunk(nn.Module):
             cells.append(cell)
         hidden_all = torch.stack(hiddens, dim=1).reshape(total, -1)
         cell_all = torch.stack(cells, dim=1).reshape(total, -1)
-        return TrunkOutput(self._decide(nodes[source, 0], hidden_all, slots, x.action_mask), slots, hidden_all,
-                           cell_all)
+        return TrunkOutput(self._decide(destination, hidden_all, slots, x.action_mask), slots, hidden_all, cell_all)
 
 
 def _select_rows(x: NetInput, rows: torch.Tensor) -> NetInput:
