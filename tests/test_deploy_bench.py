@@ -17,7 +17,7 @@ EXPERT = Path(__file__).resolve().parents[1] / "models/light/catnipp-expert.pt"
 
 def hand_count(n: int, rows: int | None = None, k: int = 20, d: int = 128, hidden: int = 512) -> int:
     """2 x multiply-adds of one light decision at n nodes; ``rows``: the encoder's queries,
-    feed-forward and fusion on that many rows only (the exported graph)."""
+    feed-forward and fusion on that many rows only (as the network runs)."""
     m = n if rows is None else rows
     mac = 4 * d + (n - 1) * 4 * d + n * 32 * d  # destination, node and positional embeddings
     mac += m * d * d + 2 * n * d * d + 2 * m * n * d + m * d * d  # encoder attention: Q, K and V, scores and sum, out
@@ -40,12 +40,13 @@ def test_small_bench_run_reports_every_number() -> None:
     require_module("fastapi")
     require_module("httpx")
     result = run_deploy_bench(str(EXPERT), num_nodes=60, repeats=1, http=True)
-    for key in ("belief_ms", "observation_ms", "network_torch_ms", "network_onnx_ms", "exported_graph_torch_ms",
+    for key in ("belief_ms", "observation_ms", "network_torch_ms", "network_onnx_ms", "network_torch_all_nodes_ms",
                 "matmul_gflops", "http_overhead_ms", "http_total_ms"):
         assert result[key] > 0, key
     assert result["decisions"] > 3 and result["nodes"] == 62
     assert result["decision_onnx_ms"] == pytest.approx(result["belief_ms"] + result["observation_ms"]
                                                        + result["network_onnx_ms"])
-    assert result["network_gflop"] * 1e9 == pytest.approx(hand_count(62))
+    assert result["network_gflop"] * 1e9 == pytest.approx(hand_count(62, rows=22))
+    assert result["all_nodes_gflop"] * 1e9 == pytest.approx(hand_count(62))
     table = format_deploy_bench(result)
     assert "| network |" in table and "GFLOP/s" in table

@@ -9,11 +9,13 @@ one onnxruntime thread, one BLAS thread), batch 1, 402 nodes:
    feature, mask), the planner.
 2. The network alone on the mission's recorded decisions (each with its recorded LSTM
    state): PyTorch's network as the planners run it (``observations_to_input`` +
-   forward), the exported graph (:class:`~offripp.deploy.export.DecisionGraph`, the same
-   outputs from the 2 + k node rows a decision reads) in PyTorch, and in onnxruntime
-   (feeds + ``session.run``); interleaved, best of ``repeats`` per decision, averaged.
+   forward, which computes the encoder past its keys and values only for the 2 + k node
+   rows a decision reads, ``CatnippTrunk.rows_needed``), the same network with every
+   node's row (``rows_needed`` off: the network as specified, the cost before), and the
+   exported graph in onnxruntime (feeds + ``session.run``); interleaved, best of
+   ``repeats`` per decision, averaged.
 3. The same core's dense float32 matmul rate (1024 x 1024, the best of numpy and torch),
-   the FLOPs per decision of the network and of the exported graph
+   the FLOPs per decision as run and with every node's row
    (``torch.utils.flop_counter``: matmuls, 2 per multiply-add) and the rates achieved.
 4. The HTTP round trip of ``offripp serve`` on loopback (the service in its own process,
    pinned to the same core as the client): client wall time of a ``measurements``
@@ -121,13 +123,14 @@ def record_mission(model: str, onnx_path: Path, num_nodes: int) -> tuple[OnlineP
 def time_networks(model: str, onnx_path: Path, observations: list[dict[str, Any]], states: list[np.ndarray],
                   repeats: int) -> dict[str, float]:
     """Mean over decisions of the best-of-``repeats`` wall time: PyTorch's network as the
-    planners run it, the exported graph in PyTorch, and the exported graph in onnxruntime;
-    and the FLOPs of the network and of the exported graph."""
+    planners run it, the same with every node's row, and the exported graph in
+    onnxruntime; and the FLOPs per decision of the first two."""
     net, kind, _ = load_for_export(model)
     net.eval()
-    exported = DecisionGraph(net, kind).eval()
+    all_nodes = copy.deepcopy(net)
+    all_nodes.trunk.rows_needed = False
     planner = OnnxPlanner(onnx_path, threads=1)
-    best = {name: [float("inf")] * len(observations) for name in ("torch", "torch_graph", "onnx")}
+    best = {name: [float("inf")] * len(observations) for name in ("torch", "torch_all_nodes", "onnx")}
     with torch.no_grad():
         for _ in range(max(1, repeats)):
             for i, (obs, state) in enumerate(zip(observations, states)):
@@ -136,10 +139,8 @@ def time_networks(model: str, onnx_path: Path, observations: list[dict[str, Any]
                 net(observations_to_input([obs], hidden, cell))
                 best["torch"][i] = min(best["torch"][i], time.perf_counter() - started)
                 started = time.perf_counter()
-                x = observations_to_input([obs], hidden, cell)
-                exported(x.node_features, x.pos_encoding, x.budget_feature, x.current, x.neighbor_slots,
-                         x.action_mask, x.hidden, x.cell)
-                best["torch_graph"][i] = min(best["torch_graph"][i], time.perf_counter() - started)
+                all_nodes(observations_to_input([obs], hidden, cell))
+                best["torch_all_nodes"][i] = min(best["torch_all_nodes"][i], time.perf_counter() - started)
                 planner.hidden, planner.cell = state[:1], state[1:]
                 started = time.perf_counter()
                 planner.forward(obs)
@@ -148,13 +149,13 @@ def time_networks(model: str, onnx_path: Path, observations: list[dict[str, Any]
     inputs = (x.node_features, x.pos_encoding, x.budget_feature, x.current, x.neighbor_slots, x.action_mask, x.hidden,
               x.cell)
     times = {f"{name}_ms": 1e3 * statistics.fmean(values) for name, values in best.items()}
-    return {**times, "flops": network_flops(net, kind, inputs, rows_needed=False),
-            "graph_flops": network_flops(net, kind, inputs, rows_needed=True)}
+    return {**times, "flops": network_flops(net, kind, inputs, rows_needed=True),
+            "all_nodes_flops": network_flops(net, kind, inputs, rows_needed=False)}
 
 
 def network_flops(net: torch.nn.Module, kind: str, inputs: tuple[torch.Tensor, ...], rows_needed: bool) -> float:
-    """FLOPs of one decision (2 per multiply-add of every matmul), the whole network
-    (``rows_needed=False``) or the exported graph. Counted on a copy whose attention is
+    """FLOPs of one decision (2 per multiply-add of every matmul), as the network runs
+    (``rows_needed``) or with every node's row. Counted on a copy whose attention is
     written as matmuls: ``FlopCounterMode`` does not see inside the fused CPU attention
     kernel the network itself uses, which would leave out the n x n attention products."""
     graph = DecisionGraph(with_matmul_attention(copy.deepcopy(net)), kind, rows_needed=rows_needed).eval()
@@ -246,14 +247,15 @@ def _measure(checkpoint: str, num_nodes: int, repeats: int, http: bool, core: in
             "belief_ms": statistics.fmean(d.belief_ms for d in decisions),
             "observation_ms": statistics.fmean(d.observation_ms for d in decisions),
             "network_torch_ms": network["torch_ms"], "network_onnx_ms": network["onnx_ms"],
-            "exported_graph_torch_ms": network["torch_graph_ms"],
-            "network_gflop": network["flops"] / 1e9, "exported_graph_gflop": network["graph_flops"] / 1e9,
+            "network_torch_all_nodes_ms": network["torch_all_nodes_ms"],
+            "network_gflop": network["flops"] / 1e9, "all_nodes_gflop": network["all_nodes_flops"] / 1e9,
             "matmul_gflops": gflops,
         }
         result["speedup_onnx"] = result["network_torch_ms"] / result["network_onnx_ms"]
+        result["speedup_rows_needed"] = result["network_torch_all_nodes_ms"] / result["network_torch_ms"]
         result["torch_gflops"] = network["flops"] / 1e6 / result["network_torch_ms"]
-        result["exported_graph_torch_gflops"] = network["graph_flops"] / 1e6 / result["exported_graph_torch_ms"]
-        result["onnx_gflops"] = network["graph_flops"] / 1e6 / result["network_onnx_ms"]
+        result["all_nodes_torch_gflops"] = network["all_nodes_flops"] / 1e6 / result["network_torch_all_nodes_ms"]
+        result["onnx_gflops"] = network["flops"] / 1e6 / result["network_onnx_ms"]
         result["decision_onnx_ms"] = result["belief_ms"] + result["observation_ms"] + result["network_onnx_ms"]
         result["decision_torch_ms"] = result["belief_ms"] + result["observation_ms"] + result["network_torch_ms"]
         if http:
@@ -280,13 +282,13 @@ def format_deploy_bench(result: dict[str, Any]) -> str:
     lines += [f"| {name} | {a} | {b} |" for name, a, b in rows]
     matmul = result["matmul_gflops"]
     lines += ["", f"onnxruntime runs the network {result['speedup_onnx']:.2f}x faster than PyTorch. This core's dense "
-              f"float32 matmul: {matmul:.1f} GFLOP/s. The network as the planners run it: "
-              f"{result['network_gflop']:.3f} GFLOP per decision, {result['torch_gflops']:.1f} GFLOP/s in PyTorch "
-              f"({100 * result['torch_gflops'] / matmul:.0f}%). The exported graph computes the same outputs from "
-              f"the 2 + k rows a decision reads: {result['exported_graph_gflop']:.3f} GFLOP, "
-              f"{result['onnx_gflops']:.1f} GFLOP/s in onnxruntime ({100 * result['onnx_gflops'] / matmul:.0f}%), "
-              f"{result['exported_graph_torch_ms']:.2f} ms and {result['exported_graph_torch_gflops']:.1f} GFLOP/s "
-              "in PyTorch."]
+              f"float32 matmul: {matmul:.1f} GFLOP/s. The network computes a decision from the 2 + k node rows it "
+              f"reads: {result['network_gflop']:.3f} GFLOP per decision, {result['torch_gflops']:.1f} GFLOP/s in "
+              f"PyTorch ({100 * result['torch_gflops'] / matmul:.0f}%), {result['onnx_gflops']:.1f} GFLOP/s in "
+              f"onnxruntime ({100 * result['onnx_gflops'] / matmul:.0f}%). With every node's row (the network as "
+              f"specified, {result['all_nodes_gflop']:.3f} GFLOP) PyTorch takes "
+              f"{result['network_torch_all_nodes_ms']:.2f} ms ({result['all_nodes_torch_gflops']:.1f} GFLOP/s), "
+              f"{result['speedup_rows_needed']:.2f}x the time."]
     return "\n".join(lines)
 
 
