@@ -28,6 +28,7 @@ from typing import Sequence
 
 from offripp import __version__
 from offripp.config import TASKS
+from offripp.parallel import tune_malloc
 
 # The names of offripp.algos.ALGORITHMS, written out so that parsing the command line does not
 # import torch (tests/test_registries.py checks that they agree).
@@ -845,6 +846,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    tune_malloc()  # every command, and the processes it starts: see offripp.parallel.tune_malloc
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

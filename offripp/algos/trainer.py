@@ -68,6 +68,7 @@ from offripp.data.sequences import EpisodeSequence
 from offripp.io import atomic_write_bytes
 from offripp.nets.batch import SequenceBatch, episode_groups, make_sequence_batch
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, training_finished
+from offripp.parallel import tune_malloc
 
 # The episodes of one epoch, in training order: a pure function of the epoch number (the
 # resume re-creates an epoch's order from it).
@@ -338,6 +339,7 @@ def fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run_dir:
     options = options or FitOptions()
     config = algorithm.config
     config.validate()
+    tune_malloc()  # a step's 1-30 MB activations: see offripp.parallel.tune_malloc
     if config.threads:
         torch.set_num_threads(config.threads)
     parallel = start_parallel(algorithm.device)

@@ -1,0 +1,84 @@
+"""Page faults and CPU time of OffRIPP policy steps with glibc's default allocator and tuned.
+
+    python benchmarks/malloc_faults.py DATASET_DIR [--episodes 12] [--passes 2]
+
+Runs the same OffRIPP policy-phase losses and backward passes (one-episode micro-batches,
+as training runs them) on the first ``--episodes`` episodes of the dataset's epoch-0 order,
+in two fresh processes one after the other: ``OFFRIPP_MALLOC=default`` (glibc's own
+behaviour) and tuned (``offripp.parallel.tune_malloc``). Prints minor page faults, user and
+system CPU seconds and transitions per CPU-second of each (docs/algorithms.md, "Speed").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+_CHILD = r"""
+import copy, json, resource, sys
+import torch
+from offripp.parallel import tune_malloc
+tuned = tune_malloc()
+torch.set_num_threads(1)
+from offripp.algos.offripp import OffRIPPConfig, offripp_losses
+from offripp.data.reader import OfflineDataset
+from offripp.data.sequences import dataset_sequences
+from offripp.nets.batch import make_sequence_batch
+from offripp.nets.offripp import OffRIPPNet
+
+directory, episodes, passes = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+sequences = []
+for sequence in dataset_sequences(OfflineDataset(directory), epoch=0, seed=0):
+    sequences.append(sequence)
+    if len(sequences) == episodes:
+        break
+batches = [make_sequence_batch([sequence]) for sequence in sequences]
+torch.manual_seed(0)
+net = OffRIPPNet()
+target = copy.deepcopy(net)
+config = OffRIPPConfig()
+normalizer = float(sum(len(s.actions) for s in sequences))
+
+
+def one_pass():
+    for batch in batches:
+        offripp_losses(net, target, config, batch, True, normalizer)["loss"].backward()
+
+
+one_pass()  # warm-up
+before = resource.getrusage(resource.RUSAGE_SELF)
+for _ in range(passes):
+    one_pass()
+after = resource.getrusage(resource.RUSAGE_SELF)
+cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+transitions = passes * int(normalizer)
+print(json.dumps({"tuned": tuned, "transitions": transitions, "minor_faults": after.ru_minflt - before.ru_minflt,
+                  "user_s": after.ru_utime - before.ru_utime, "system_s": after.ru_stime - before.ru_stime,
+                  "transitions_per_cpu_s": transitions / cpu}))
+"""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset")
+    parser.add_argument("--episodes", type=int, default=12)
+    parser.add_argument("--passes", type=int, default=2)
+    args = parser.parse_args()
+    base = {name: value for name, value in os.environ.items() if not name.startswith("MALLOC_")}
+    results = {}
+    for mode in ("default", "tuned"):
+        env = {**base, "OFFRIPP_MALLOC": mode}
+        done = subprocess.run([sys.executable, "-c", _CHILD, args.dataset, str(args.episodes), str(args.passes)],
+                              env=env, capture_output=True, text=True, check=True)
+        results[mode] = json.loads(done.stdout.strip().splitlines()[-1])
+        r = results[mode]
+        print(f"{mode:>7}: {r['transitions']} transitions, {r['minor_faults']:,} minor faults, user {r['user_s']:.2f} s, "
+              f"system {r['system_s']:.2f} s, {r['transitions_per_cpu_s']:.1f} transitions per CPU-second")
+    print(f"tuned / default: {results['tuned']['transitions_per_cpu_s'] / results['default']['transitions_per_cpu_s']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
