@@ -1,0 +1,151 @@
+"""Ship a finished offline training run as a model folder with its model card.
+
+    python scripts/model_card.py --run runs/offripp/light-expert --eval runs/table1-paper/eval-expert \
+        --method offripp:models/offripp/light-expert --compare expert=catnipp:models/light/catnipp-expert.pt \
+        --paper 23.28 7.83 3.96 --qcheck runs/offripp/light-expert-qcheck.csv --notes notes.md \
+        --out models/offripp/light-expert
+
+Copies the run's ``model.pt`` (the finished model: weights, config, dataset metadata),
+``config.json`` and ``log.csv`` to ``--out`` and writes ``--out/README.md``: what the model
+is and how to use it, its evaluation (mean +- std of final Tr(P) per budget of
+``--method`` and the ``--compare`` rows, read from the evaluation's ``results.csv``, beside
+the paper's numbers), the training dataset with its SHA-256 and the command that rebuilds
+it, the config, the training's size and time, the Q-propagation check and how to retrain.
+Refuses an unfinished run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+PAPER_LABEL = "paper (OffRIPP paper, Table I)"
+
+
+def _scores(eval_dir: Path) -> tuple[dict[str, dict[float, list[float]]], dict[str, dict[float, list[float]]]]:
+    """{method: {budget: [final Tr(P)]}} and the same for planning time per trajectory."""
+    traces: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
+    times: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
+    with open(eval_dir / "results.csv", newline="") as handle:
+        for row in csv.DictReader(handle):
+            traces[row["method"]][float(row["budget"])].append(float(row["cov_trace"]))
+            times[row["method"]][float(row["budget"])].append(float(row["planning_time_s"]))
+    return traces, times
+
+
+def _cell(values: list[float]) -> str:
+    return f"{statistics.fmean(values):.2f} ± {statistics.pstdev(values):.2f}"
+
+
+def evaluation_table(eval_dir: Path, method: str, compare: list[tuple[str, str]], paper: list[float] | None,
+                     paper_label: str) -> str:
+    traces, times = _scores(eval_dir)
+    if method not in traces:
+        raise SystemExit(f"{eval_dir}/results.csv has no rows of {method!r} (it has {', '.join(sorted(traces))})")
+    budgets = sorted(traces[method])
+    header = "| method | " + " | ".join(f"B = {b:g}" for b in budgets) + " | planning time / traj. |"
+    lines = [header, "|---" * (len(budgets) + 2) + "|"]
+    rows = [("**this model**", method)] + [(label, spec) for label, spec in compare]
+    for label, spec in rows:
+        if spec not in traces:
+            raise SystemExit(f"{eval_dir}/results.csv has no rows of {spec!r}")
+        cells = [f"{_cell(traces[spec][b])} (n = {len(traces[spec][b])})" for b in budgets]
+        timing = " / ".join(f"{statistics.fmean(times[spec][b]):.3f}" for b in budgets) + " s"
+        name = label if spec == method else f"{label} (`{spec}`)"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {timing} |")
+    if paper:
+        lines.append(f"| {paper_label} | " + " | ".join(f"{value:.2f}" for value in paper) + " | |")
+    return "\n".join(lines)
+
+
+def qcheck_table(path: Path) -> str:
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    columns = list(rows[0])
+    lines = ["| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
+    for row in rows:
+        lines.append("| " + " | ".join(row[c] for c in columns) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", required=True, type=Path, help="finished run folder (model.pt, config.json, log.csv)")
+    parser.add_argument("--eval", required=True, type=Path, help="offripp evaluate output folder (results.csv)")
+    parser.add_argument("--eval-command", required=True, help="the evaluate command that wrote --eval")
+    parser.add_argument("--method", required=True, help="this model's method label in results.csv")
+    parser.add_argument("--compare", nargs="*", default=[], help="LABEL=METHOD rows of the same results.csv")
+    parser.add_argument("--paper", nargs="*", type=float, help="the paper's numbers for this cell, per budget")
+    parser.add_argument("--paper-label", default=PAPER_LABEL)
+    parser.add_argument("--qcheck", type=Path, help="offripp q-check --out CSV of the finished run")
+    parser.add_argument("--qcheck-command", help="the q-check command that wrote --qcheck")
+    parser.add_argument("--rebuild", required=True, help="the command that rebuilds the training dataset")
+    parser.add_argument("--retrain", required=True, help="the command that retrains this run")
+    parser.add_argument("--hardware", required=True, help="where and how it trained (CPU, threads, what shared it)")
+    parser.add_argument("--title", required=True)
+    parser.add_argument("--notes", type=Path, help="Markdown appended under 'Notes'")
+    parser.add_argument("--out", required=True, type=Path)
+    args = parser.parse_args()
+
+    payload = torch.load(args.run / "model.pt", map_location="cpu", weights_only=False)
+    if not payload.get("complete"):
+        raise SystemExit(f"{args.run}/model.pt is an unfinished training; ship it when it has finished")
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name in ("model.pt", "config.json", "log.csv"):
+        shutil.copy2(args.run / name, args.out / name)
+    dataset = payload["dataset"]
+    config = json.loads((args.run / "config.json").read_text())
+    with open(args.run / "log.csv", newline="") as handle:
+        log = list(csv.DictReader(handle))
+    compare = [tuple(item.split("=", 1)) for item in args.compare]
+    spec = f"{payload['algo']}:{args.out.as_posix()}"
+    parts = [
+        f"# {args.title}", "",
+        f"`{spec}`: {payload['algo']} trained offline on the {dataset['episodes']:,}-episode "
+        f"`{dataset['behaviour']}` dataset of the {dataset['task']} task (docs/algorithms.md). The folder holds the finished "
+        "model (`model.pt`: weights, config and the dataset's identity), its `config.json` and the training log "
+        "(`log.csv`: one row per update).", "",
+        "## Use", "", "```bash",
+        f"offripp evaluate --preset paper --methods {spec} --out runs/eval-{args.out.name}",
+        f"offripp export {args.out.as_posix()} --out {args.out.name}.onnx   # the robot runtime (docs/deploy.md)",
+        "```", "",
+        "## Evaluation", "",
+        "Final Tr(P) (lower is better), mean ± population std over the instances of each budget, from one run of:",
+        "", "```bash", args.eval_command, "```", "",
+        evaluation_table(args.eval, args.method, compare, args.paper, args.paper_label), "",
+        "Planning times are means per trajectory (one process, one thread) on the machine of that run.", "",
+        "## Training", "",
+        f"- Dataset: `{dataset['path']}`, {dataset['episodes']:,} episodes, {dataset['transitions']:,} transitions, "
+        f"SHA-256 `{dataset['sha256']}`. Rebuild it byte for byte with `{args.rebuild}`.",
+        f"- {payload['steps']:,} updates, {payload['transitions']:,} transitions seen ({payload['passes']:g} pass), "
+        f"{float(log[-1]['wall_s']) / 3600:.2f} h of training wall time as logged.",
+        f"- Hardware: {args.hardware}.",
+        "- Config (`config.json`):", "",
+        "| field | value |", "|---|---|",
+        *[f"| `{key}` | `{json.dumps(value)}` |" for key, value in config.items()], "",
+    ]
+    if args.qcheck:
+        parts += ["## Q propagation", "",
+                  "The network's Q(s, a) of the logged action against the data's return-to-go at relative positions "
+                  "of the episode (docs/cli.md, `q-check`):", ""]
+        if args.qcheck_command:
+            parts += ["```bash", args.qcheck_command, "```", ""]
+        parts += [qcheck_table(args.qcheck), ""]
+    parts += ["## Retrain", "", "```bash", args.rebuild, args.retrain, "```", "",
+              "The training resumes exactly after any interruption when the same command is run again "
+              "(docs/algorithms.md).", ""]
+    if args.notes:
+        parts += ["## Notes", "", args.notes.read_text().strip(), ""]
+    (args.out / "README.md").write_text("\n".join(parts))
+    print(f"wrote {args.out}/README.md and copied model.pt, config.json, log.csv")
+
+
+if __name__ == "__main__":
+    main()
