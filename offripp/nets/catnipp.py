@@ -20,6 +20,12 @@ Two variants of the same trunk (``CatnippTrunk(node_dim, destination, pos_encodi
   resampled every step, which changes nothing here: every decision brings its own node
   features and neighbour row.
 
+A decision reads the context-aware embeddings of 2 + k nodes only (destination, current
+node, its k slots), so the trunk computes the encoder's keys and values over all nodes and
+everything after them for those rows (``CatnippTrunk.rows_needed``, the default; the same
+function as the all-nodes encoder up to float32 rounding, about 6x fewer FLOPs at 402
+nodes).
+
 The trunk returns the *decision embedding* (B, D) and the *neighbour-slot embeddings*
 (B, k, D, un-normalised, as the pointer expects). Heads: :class:`PointerHead` (policy
 logits, tanh-clipped at 10), :class:`ValueHead` (state value) and, for OffRIPP,
