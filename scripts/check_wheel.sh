@@ -33,5 +33,9 @@ PY
 "$WORK/venv/bin/offripp" evaluate --methods catnipp:expert catnipp:models/light/catnipp-medium.pt --budgets 4 \
   --episodes 1 --nodes 100 --no-pictures --quiet --out "$WORK/eval"
 grep -q "catnipp:expert" "$WORK/eval/summary.md"
+# A shipped offline-trained run, by its documented path, from the wheel.
+"$WORK/venv/bin/offripp" evaluate --methods offripp:models/offripp/light-expert --budgets 4 --episodes 1 --nodes 100 \
+  --no-pictures --quiet --out "$WORK/eval-offripp"
+grep -q "offripp:models/offripp/light-expert" "$WORK/eval-offripp/summary.md"
 "$WORK/venv/bin/offripp" collect --behaviour expert --episodes 2 --nodes 50 --workers 1 --out "$WORK/data" --quiet
 echo "wheel check passed: $(basename "$WHEEL") ($(du -h "$WHEEL" | cut -f1)) evaluates and collects with its shipped policies"

@@ -7,7 +7,9 @@ from __future__ import annotations
 import shutil
 
 import pytest
+import torch
 
+from offripp.envs.light import LightIntensityEnv
 from offripp.planners import make_planner, weights_digests
 from offripp.shipped import (CHECKOUT_MODELS, DEPLOYABLE, MODELS_ENV_VAR, NAMED_POLICIES, ShippedModelError,
                              models_dir, resolve_model_path, shipped_model)
@@ -47,3 +49,28 @@ def test_a_models_folder_named_by_the_setting_is_used(tmp_path, monkeypatch):
     monkeypatch.setenv(MODELS_ENV_VAR, str(tmp_path / "missing"))
     with pytest.raises(ShippedModelError, match="is not a folder"):
         models_dir()
+
+
+def _shipped_runs() -> list:
+    return sorted(path for algo in ("offripp", "bc") for path in (CHECKOUT_MODELS / algo).glob("*/") if path.is_dir())
+
+
+@pytest.mark.parametrize("run", _shipped_runs(), ids=lambda path: f"{path.parent.name}/{path.name}")
+def test_every_shipped_offline_run_is_finished_documented_and_plays(run, tmp_path, monkeypatch):
+    """A shipped run folder holds a finished model (no training state), its config and its
+    card, and its documented spec plays a whole episode from another folder."""
+    payload = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
+    assert payload["complete"] is True and "training" not in payload
+    assert payload["dataset"]["episodes"] == 18500 and len(payload["dataset"]["sha256"]) == 64
+    card = (run / "README.md").read_text()
+    assert payload["dataset"]["sha256"] in card and "## Evaluation" in card and "## Retrain" in card
+    monkeypatch.chdir(tmp_path)
+    planner = make_planner(f"{run.parent.name}:models/{run.parent.name}/{run.name}")
+    env = LightIntensityEnv(num_nodes=100, budget_range=(4.0, 4.0))
+    obs, _ = env.reset(seed=3)
+    planner.reset(obs, env)
+    done, steps = False, 0
+    while not done:
+        obs, _, terminated, truncated, _ = env.step(planner.act(obs))
+        done, steps = terminated or truncated, steps + 1
+    assert steps > 1
