@@ -5,7 +5,8 @@ import math
 
 import torch
 
-from offripp.bench.train_bench import STEPS, format_train_bench, matmul_gflops, run_train_bench, step_flops
+from offripp.bench.timing import matmul_gflops
+from offripp.bench.train_bench import STEPS, format_train_bench, run_train_bench, step_flops
 
 
 def test_train_bench_reports_consistent_figures():

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import copy
 import os
-import platform
 import socket
 import statistics
 import subprocess
@@ -41,7 +40,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from offripp.bench.timing import best_seconds
+from offripp.bench.timing import cpu_flags, cpu_name, matmul_gflops
 from offripp.deploy import MissionConfig, OnlinePlanner
 from offripp.deploy.export import DecisionGraph, export_onnx, load_for_export, with_matmul_attention
 from offripp.deploy.onnx_runtime import OnnxPlanner
@@ -51,40 +50,6 @@ from offripp.nets import observations_to_input
 from offripp.parallel import blas_controller
 
 SIDE = 1.5
-
-
-def cpu_name() -> str:
-    """The CPU model from /proc/cpuinfo (Linux), else platform.processor()."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def cpu_flags() -> list[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                return [f for f in ("avx2", "avx512f", "fma", "neon") if f in flags]
-    except OSError:
-        pass
-    return []
-
-
-def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
-    """Dense float32 matmul GFLOP/s of this thread (best of torch and numpy)."""
-    a = torch.rand(size, size)
-    b = torch.rand(size, size)
-    torch.mm(a, b)
-    torch_s = best_seconds(lambda: torch.mm(a, b), repeats)
-    an, bn = a.numpy(), b.numpy()
-    an @ bn
-    numpy_s = best_seconds(lambda: an @ bn, repeats)
-    return 2.0 * size**3 / min(torch_s, numpy_s) / 1e9
 
 
 def record_mission(model: str, onnx_path: Path, num_nodes: int) -> tuple[OnlinePlanner, list[dict[str, Any]],
@@ -292,4 +257,4 @@ def format_deploy_bench(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["cpu_name", "format_deploy_bench", "http_round_trip", "matmul_gflops", "network_flops", "run_deploy_bench"]
+__all__ = ["format_deploy_bench", "http_round_trip", "network_flops", "run_deploy_bench"]

@@ -1,4 +1,5 @@
-"""Wall-clock timing of torch work that is correct on a GPU as well as on the CPU.
+"""Timing shared by the benchmarks: clocks that are correct on a GPU as well as on the CPU,
+the machine's own compute limit (dense matmul GFLOP/s) and the CPU it was measured on.
 
 CUDA kernels run asynchronously: without a synchronisation the clock stops when the last
 kernel is *queued*, not finished, and a GPU benchmark reports a rate it never achieved.
@@ -6,7 +7,9 @@ kernel is *queued*, not finished, and a GPU benchmark reports a rate it never ac
 
 from __future__ import annotations
 
+import platform
 import time
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -49,3 +52,44 @@ def best_seconds(fn: Callable[[], object], repeats: int, device: torch.device | 
         synchronize(device)
         best = min(best, now() - started)
     return best
+
+
+# Side of the square matmul that stands for the machine's limit: large enough to reach the
+# BLAS kernel's steady rate, small enough to time in well under a second on one core.
+MATMUL_SIZE = 1024
+
+
+def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu", clock: str = "wall") -> float:
+    """GFLOP/s of a dense float32 (size x size) @ (size x size) matmul with the current torch
+    threads: the practical compute limit of the core(s) the measured work runs on, and the
+    denominator of every roofline ratio the benchmarks report."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    a @ b  # warm-up
+
+    def product() -> None:
+        for _ in range(4):
+            a @ b
+
+    return 4 * 2 * size ** 3 / best_seconds(product, repeats, device, clock) / 1e9
+
+
+def _cpuinfo_field(name: str) -> str | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(name):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo (Linux), else platform.processor()."""
+    return _cpuinfo_field("model name") or platform.processor() or "unknown"
+
+
+def cpu_flags() -> list[str]:
+    """The vector-unit flags that decide which kernels torch runs (avx2, avx512f, fma, neon)."""
+    flags = set((_cpuinfo_field("flags") or "").split())
+    return [flag for flag in ("avx2", "avx512f", "fma", "neon") if flag in flags]

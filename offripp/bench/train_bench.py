@@ -38,7 +38,7 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, 
 from offripp.algos.bc import bc_loss
 from offripp.algos.offripp import OffRIPPConfig, offripp_losses
 from offripp.nets.offripp import OffRIPPNet
-from offripp.bench.timing import best_seconds, clock_function
+from offripp.bench.timing import MATMUL_SIZE, best_seconds, clock_function, cpu_flags, cpu_name, matmul_gflops
 from offripp.config import CollectConfig, LightConfig
 from offripp.collect import collect
 from offripp.data.reader import OfflineDataset
@@ -47,7 +47,6 @@ from offripp.nets.batch import SequenceBatch, episode_groups, make_sequence_batc
 from offripp.nets import CatnippNet
 
 PAPER_EPISODES = 18500
-MATMUL_SIZE = 1024
 STEPS = ("bc", "bc_all_nodes", "bc_whole_batch", "bc_padded", "offripp_pretrain", "offripp_policy",
          "offripp_policy_all_nodes", "offripp_policy_whole_batch", "offripp_policy_padded", "offripp_one_episode_batches")
 
@@ -76,20 +75,6 @@ def step_flops(step: Callable[[SequenceBatch], None], batches: list[SequenceBatc
         for batch in batches:
             step(batch)
     return int(counter.get_total_flops())
-
-
-def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu", clock: str = "wall") -> float:
-    """GFLOP/s of a dense float32 (size x size) @ (size x size) matmul with the current torch
-    threads: the practical compute limit of the core(s) that the steps run on."""
-    a = torch.randn(size, size, device=device)
-    b = torch.randn(size, size, device=device)
-    a @ b  # warm-up
-
-    def product() -> None:
-        for _ in range(4):
-            a @ b
-
-    return 4 * 2 * size ** 3 / best_seconds(product, repeats, device, clock) / 1e9
 
 
 def _transitions(batch: SequenceBatch | list[SequenceBatch]) -> int:
@@ -213,7 +198,8 @@ def run_train_bench(num_nodes: int = 400, episodes: int = 12, batch_transitions:
     # Data and gradient steps in sequence on one process (no prefetching worker).
     end_to_end = 1.0 / (1.0 / data_rate + 1.0 / policy_rate)
     result: dict[str, Any] = {
-        "device": device, "threads": threads or previous_threads, "clock": clock, "num_nodes": num_nodes + 2,
+        "device": device, "cpu": cpu_name(), "cpu_flags": cpu_flags(),
+        "threads": threads or previous_threads, "clock": clock, "num_nodes": num_nodes + 2,
         "behaviour": behaviour, "episodes": episodes, "transitions": transitions, "mean_episode_length": mean_length,
         "batch_transitions": batch_transitions, "batches": len(batches), "padding_share": 1 - observations / rows,
         "matmul_gflops": peak, "data_transitions_per_s": data_rate,
@@ -245,7 +231,8 @@ def format_train_bench(result: dict[str, Any]) -> str:
                 f"= {100 * result[f'{name}_roofline']:4.1f}% of matmul{note}")
 
     return "\n".join([
-        f"train bench: {result['device']}, {result['threads']} torch thread(s), {result['clock']} clock, "
+        f"train bench: {result['device']} ({result.get('cpu', 'CPU unknown')}, "
+        f"{', '.join(result.get('cpu_flags', [])) or 'no AVX flags'}), {result['threads']} torch thread(s), {result['clock']} clock, "
         f"{result['num_nodes']} nodes, "
         f"{result['episodes']} {result['behaviour']} episodes ({result['transitions']} transitions, "
         f"mean length {result['mean_episode_length']:.1f}), batches of ~{result['batch_transitions']} decisions, "
