@@ -26,6 +26,8 @@ from pathlib import Path
 
 import torch
 
+from offripp.eval.results import read_results_csv
+
 PAPER_LABEL = "paper (OffRIPP paper, Table I)"
 
 
@@ -33,10 +35,9 @@ def _scores(eval_dir: Path) -> tuple[dict[str, dict[float, list[float]]], dict[s
     """{method: {budget: [final Tr(P)]}} and the same for planning time per trajectory."""
     traces: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
     times: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
-    with open(eval_dir / "results.csv", newline="") as handle:
-        for row in csv.DictReader(handle):
-            traces[row["method"]][float(row["budget"])].append(float(row["cov_trace"]))
-            times[row["method"]][float(row["budget"])].append(float(row["planning_time_s"]))
+    for row in read_results_csv(eval_dir / "results.csv"):
+        traces[row.method][row.budget].append(row.cov_trace)
+        times[row.method][row.budget].append(row.planning_time_s)
     return traces, times
 
 
