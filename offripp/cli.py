@@ -669,6 +669,14 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
                            help="also copy every unfinished training's newest checkpoint to DIR/DATASET-RUN (e.g. "
                                 "models/in-progress/table1, to commit); a run whose folder under --out is gone "
                                 "resumes from it; each copy is removed when its run finishes")
+        table.add_argument("--models", type=Path, metavar="DIR",
+                           help="collect and train nothing: the learned rows are the finished models in "
+                                "DIR/<algo>/<task>-<dataset> (e.g. --models models: the shipped ones, "
+                                "models/offripp/light-expert), evaluated with the behaviours and solvers in one "
+                                "evaluation run; a missing model leaves its cells empty")
+        table.add_argument("--raor-extra", nargs="+", metavar="SPEC", default=[],
+                           help="further RAOr settings as rows of their own (e.g. raor:iterations=16)")
+        table.add_argument("--workers", type=int, help="worker processes (default: the config's; 0 = one per core)")
         table.add_argument("--quiet", action="store_true", help="no progress bars")
         table.set_defaults(func=_cmd_reproduce_table, task=task)
     timing = what.add_parser(
@@ -732,7 +740,14 @@ def _cmd_reproduce_table(args: argparse.Namespace) -> int:
         config = config.replace(algos=list(args.algos))
     if args.seeds:
         config = config.replace(training_seeds=list(args.seeds))
-    path = reproduce_table(config, args.out, progress=not args.quiet, in_progress=args.in_progress)
+    if args.raor_extra:
+        config = config.replace(raor_extra=list(args.raor_extra))
+    if args.workers is not None:
+        config = config.replace(workers=args.workers)
+    if args.models is not None and not args.models.is_dir():
+        raise ValueError(f"--models {args.models}: no such folder")
+    path = reproduce_table(config, args.out, progress=not args.quiet, in_progress=args.in_progress,
+                           models=args.models)
     print(path.read_text())
     print(f"wrote {path} and {path.with_suffix('.csv')}")
     return 0

@@ -191,3 +191,41 @@ def test_pool_seeds_hand_computed():
     assert pool_seeds({0: [2.0, 4.0]}).markdown() == "3.00 ± 1.00"  # one seed: no range
     with pytest.raises(ValueError):
         pool_seeds({0: []})
+
+
+def test_an_interrupted_evaluation_resumes_with_the_missing_episodes_only(run, tmp_path, monkeypatch):
+    """A kill leaves results.partial.jsonl (header, finished episodes, maybe a torn line); the
+    same call runs only what is missing and gives the uninterrupted run's rows. Another
+    config's partial file is not mixed in."""
+    import json
+
+    import offripp.eval.runner as runner
+
+    config, rows, _ = run
+    config = config.replace(pictures=False)
+    out = tmp_path / "eval"
+    out.mkdir()
+    header = runner._partial_header(config)
+    finished = [dataclasses.asdict(row) | {"picture": ""} for row in rows[:3]]
+    (out / runner.PARTIAL_RESULTS).write_text("\n".join(json.dumps(item) for item in [header, *finished])
+                                              + '\n{"method": "gre')  # the torn line of a kill
+    played = []
+    real = runner.run_episode
+    monkeypatch.setattr(runner, "run_episode", lambda task: played.append(task) or real(task))
+    resumed = evaluate(config, out_dir=out, progress=False)
+    assert len(played) == len(rows) - 3
+    assert {(t.method, t.budget, t.episode) for t in played}.isdisjoint(
+        {(r.method, r.budget, r.episode) for r in rows[:3]})
+    assert [quality(r) | {"picture": ""} for r in rows] == [quality(r) for r in resumed]
+    assert [quality(r) for r in read_results_csv(out / "results.csv")] == [quality(r) for r in resumed]
+    assert not (out / runner.PARTIAL_RESULTS).exists()
+
+    # a partial file of other settings is discarded with a warning, and everything runs
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / runner.PARTIAL_RESULTS).write_text(
+        "\n".join(json.dumps(item) for item in [runner._partial_header(config.replace(seed=5)), *finished]) + "\n")
+    played.clear()
+    with pytest.warns(UserWarning, match="another evaluation"):
+        evaluate(config, out_dir=other, progress=False)
+    assert len(played) == len(rows)

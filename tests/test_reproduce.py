@@ -415,3 +415,66 @@ def test_frontier_puts_every_method_against_raor_on_the_same_instances(tmp_path,
     assert _interpolate_log_time(curve, 0.05).startswith("faster than")
     assert _interpolate_log_time(curve, 1.0).startswith("slower than")
     assert main(["reproduce", "frontier", "--methods", "nolabel", "--out", str(out)]) == 2
+
+
+def test_table_of_trained_models_comes_from_one_evaluation(table, tmp_path):
+    """``models=DIR``: nothing is collected or trained; the finished models in
+    DIR/<algo>/light-<dataset> are evaluated with the behaviours and solvers in one run, each
+    spec once (greedy planning is both the greedy data's behaviour and a solver), and a
+    missing model leaves its cells empty with a warning."""
+    import shutil
+
+    out, _ = table
+    models = tmp_path / "models"
+    shutil.copytree(out / "runs" / "greedy" / "offripp", models / "offripp" / "light-greedy")
+    config = TINY.replace(raor_extra=["raor:iterations=2"])
+    with pytest.warns(UserWarning, match="no finished model in .*bc/light-greedy"):
+        path = reproduce_table(config, tmp_path / "table", progress=False, models=models)
+    assert not (tmp_path / "table" / "datasets").exists() and not (tmp_path / "table" / "runs").exists()
+    results = list(csv.DictReader((tmp_path / "table" / "eval" / "results.csv").open()))
+    spec = f"offripp:{models / 'offripp' / 'light-greedy'}"
+    assert {r["method"] for r in results} == {spec, "greedy", "raor:iterations=1", "raor:iterations=2"}
+    assert len(results) == 4 * 2 * 2  # four specs, two budgets, two instances
+    text = path.read_text()
+    assert "| BC | - | - |" in text and "| RAOr (raor:iterations=2) |" in text
+    assert "Not trained yet (empty cells)" in text and "bc/light-greedy" in text
+    rows = {(r["model"], float(r["budget"])): r for r in csv.DictReader(path.with_suffix(".csv").open())}
+    trained = {(r["model"], float(r["budget"])): r for r in csv.DictReader((out / "table1.csv").open())}
+    for budget in TINY.budgets:
+        # the same model on the same instances as in the training table: the same cell
+        assert float(rows[("OffRIPP", budget)]["mean_cov_trace"]) == pytest.approx(
+            float(trained[("OffRIPP", budget)]["mean_cov_trace"]))
+        ours = [float(r["cov_trace"]) for r in results if r["method"] == spec and float(r["budget"]) == budget]
+        assert float(rows[("OffRIPP", budget)]["mean_cov_trace"]) == pytest.approx(sum(ours) / len(ours))
+
+
+def test_the_papers_numbers_stand_beside_ours(tmp_path):
+    """Every cell of the paper's Table I that the reproduction has is in the table and its CSV,
+    at the paper's budgets; a budget or row the paper lacks gets "-"."""
+    from offripp.eval.reproduce import write_table
+    from offripp.eval.results import EpisodeResult
+
+    def row(method, budget, trace):
+        return EpisodeResult(method=method, budget=budget, episode=0, seed=1, cov_trace=trace, rmse=0.1,
+                             success=True, planning_time_s=0.1, steps=10, env_time_s=0.1, path_length=budget,
+                             remaining_budget=0.0, episode_return=0.0)
+
+    config = ReproduceConfig(behaviours=["expert", "medium"], algos=["offripp", "bc"], budgets=[6.0, 8.0, 7.0],
+                             eval_episodes=1, raor_extra=["raor:iterations=16"])
+    keys = ["expert/offripp", "expert/bc", "expert/behaviour", "medium/bc", "solver/greedy", "solver/raor",
+            "solver/raor1"]
+    rows = [(key, row(key, budget, 10.0 + index)) for index, key in enumerate(keys) for budget in config.budgets]
+    text = write_table(rows, config, tmp_path).read_text()
+    assert "| Model | Budget 6 | Budget 8 | Budget 7 | Paper (budget 6 / 8 / 7) |" in text
+    assert "| OffRIPP | 10.00 ± 0.00 | 10.00 ± 0.00 | 10.00 ± 0.00 | 23.28 ± 5.80 / 7.83 ± 2.87 / - |" in text
+    assert "| 30.84 ± 14.02 / 9.93 ± 5.03 / - |" in text  # BC on the expert data
+    assert "| 48.08 ± 33.02 / 23.59 ± 19.07 / - |" in text  # BC on the medium data
+    assert "| 49.47 ± 20.29 / 19.87 ± 7.71 / - |" in text  # RAOr
+    assert text.count("| 73.21 ± 99.80 / 65.00 ± 102.84 / - |") == 1  # greedy planning (the solver row)
+    assert "| RAOr (raor:iterations=16) | 16.00 ± 0.00 | 16.00 ± 0.00 | 16.00 ± 0.00 | - / - / - |" in text
+    csv_rows = {(r["dataset"], r["model"], float(r["budget"])): r
+                for r in csv.DictReader(tmp_path.joinpath("table1.csv").open())}
+    assert float(csv_rows[("medium", "BC", 8.0)]["paper_mean"]) == 23.59
+    assert float(csv_rows[("medium", "BC", 8.0)]["paper_std"]) == 19.07
+    assert csv_rows[("medium", "BC", 7.0)]["paper_mean"] == ""
+    assert csv_rows[("expert", "Behavior Policy (Dataset)", 6.0)]["paper_mean"] == "18.48"

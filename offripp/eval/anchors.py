@@ -15,13 +15,38 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+# The OffRIPP paper's Table I (final Tr(P), mean ± std over its 50 instances, budgets 6, 8
+# and 10), by (dataset block, row): "behaviour" is the dataset's behaviour policy,
+# "ppo-offline" the offline-trained CAtNIPP row, "solver" the non-learning block.
+PAPER_TABLE1: dict[tuple[str, str], tuple[tuple[float, float], ...]] = {
+    ("expert", "behaviour"): ((18.48, 7.76), (6.96, 2.68), (3.73, 1.57)),
+    ("expert", "ppo-offline"): ((137.5, 167.2), (125.8, 203.7), (110.3, 245.1)),
+    ("expert", "bc"): ((30.84, 14.02), (9.93, 5.03), (7.02, 3.06)),
+    ("expert", "offripp"): ((23.28, 5.80), (7.83, 2.87), (3.96, 1.41)),
+    ("medium", "behaviour"): ((32.84, 7.98), (18.20, 5.69), (9.78, 2.25)),
+    ("medium", "ppo-offline"): ((480.8, 199.2), (557.4, 207.5), (628.6, 182.7)),
+    ("medium", "bc"): ((48.08, 33.02), (23.59, 19.07), (11.36, 9.47)),
+    ("medium", "offripp"): ((34.47, 27.41), (17.91, 10.54), (8.10, 4.42)),
+    ("greedy", "behaviour"): ((73.21, 99.80), (65.00, 102.84), (60.46, 104.41)),
+    ("greedy", "ppo-offline"): ((433.1, 169.1), (517.8, 195.7), (602.9, 176.5)),
+    ("greedy", "bc"): ((42.25, 27.91), (16.39, 10.27), (10.04, 5.86)),
+    ("greedy", "offripp"): ((39.16, 22.42), (16.56, 12.82), (7.61, 5.75)),
+    ("solver", "greedy"): ((73.21, 99.80), (65.00, 102.84), (60.46, 104.41)),
+    ("solver", "raor"): ((49.47, 20.29), (19.87, 7.71), (12.54, 5.13)),
+}
+PAPER_TABLE1_BUDGETS = (6.0, 8.0, 10.0)
+
+
+def _by_budget(cells: tuple[tuple[float, float], ...]) -> dict[float, tuple[float, float]]:
+    return dict(zip(PAPER_TABLE1_BUDGETS, cells))
+
+
 PUBLISHED: dict[str, dict[tuple[str, float], tuple[float, float]]] = {
-    "offripp-paper": {
-        ("greedy", 6.0): (73.21, 99.80), ("greedy", 8.0): (65.00, 102.84), ("greedy", 10.0): (60.46, 104.41),
-        ("raor", 6.0): (49.47, 20.29), ("raor", 8.0): (19.87, 7.71), ("raor", 10.0): (12.54, 5.13),
-        ("expert", 6.0): (18.48, 7.76), ("expert", 8.0): (6.96, 2.68), ("expert", 10.0): (3.73, 1.57),
-        ("offripp-expert", 6.0): (23.28, 5.80), ("offripp-expert", 8.0): (7.83, 2.87), ("offripp-expert", 10.0): (3.96, 1.41),
-    },
+    # Method spec base name -> the paper's Table I row it compares with.
+    "offripp-paper": {(method, budget): cell
+                      for method, key in (("greedy", ("solver", "greedy")), ("raor", ("solver", "raor")),
+                                          ("expert", ("expert", "behaviour")), ("offripp-expert", ("expert", "offripp")))
+                      for budget, cell in _by_budget(PAPER_TABLE1[key]).items()},
     "catnipp": {
         ("catnipp-greedy-400", 6.0): (24.75, 5.72), ("catnipp-greedy-400", 8.0): (8.47, 3.40),
         ("catnipp-greedy-400", 10.0): (4.67, 1.84),
@@ -119,3 +144,24 @@ def _published_light(base: str, budget: float) -> list[str]:
 
 
 _PUBLISHED_BY_TASK = {"light": _published_light, "fruit3d": _published_fruit3d}
+
+
+# The fruit3d method keys of a Table II row (see _paper_3d_rows), by row.
+_TABLE2_METHOD = {"behaviour": "{block}", "ppo-offline": "rl-offline-{block}", "bc": "bc-{block}",
+                  "offripp": "offripp-{block}"}
+
+
+def paper_table_cell(task: str, block: str, row: str, budget: float) -> tuple[float, float | None] | None:
+    """The OffRIPP paper's (mean, std) for one cell of its Table I (``task`` "light", final
+    Tr(P)) or Table II ("fruit3d", detection rate in % of N): ``block`` is the dataset
+    ("expert", "medium", "greedy") or "solver", ``row`` "behaviour", "ppo-offline", "bc",
+    "offripp", or a solver ("greedy", "raor"). None where the paper has no such cell."""
+    if task == "light":
+        cells = PAPER_TABLE1.get((block, row))
+        return _by_budget(cells).get(float(budget)) if cells else None
+    if task == "fruit3d" and row in _TABLE2_METHOD:
+        method = _TABLE2_METHOD[row].format(block=block)
+        for anchor in PUBLISHED_FRUIT3D:
+            if anchor.source == "offripp-paper" and anchor.method == method and anchor.budget == float(budget):
+                return anchor.mean, anchor.std
+    return None

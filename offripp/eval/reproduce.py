@@ -42,7 +42,7 @@ from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, Co
                             EvalConfig, Fruit3DConfig, LightConfig)
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences
-from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S
+from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S, paper_table_cell
 from offripp.eval.plots import plot_datasize, plot_frontier
 from offripp.eval.results import mean_std, read_results_csv
 from offripp.eval.runner import evaluate
@@ -87,6 +87,9 @@ class ReproduceConfig(ConfigBase):
     eval_episodes: int = 50
     budgets: list[float] = field(default_factory=lambda: [6.0, 8.0, 10.0])
     raor: str = "raor"
+    # Further RAOr settings as rows of their own, e.g. the one whose planning time is nearest
+    # the paper's RAOr (6.11 s per trajectory; `offripp reproduce frontier` measures them).
+    raor_extra: list[str] = field(default_factory=list)
     seed: int = 0
     # Training seeds of the learned rows (network initialisation, episode order); empty = [seed].
     # Datasets and evaluation instances always use ``seed``.
@@ -388,12 +391,43 @@ def _method_spec(algo: str, run_dir: Path) -> str:
     return ALGORITHMS[algo].planner(run_dir)
 
 
+def shipped_run_dir(models: str | Path, algo: str, task: str, behaviour: str) -> Path:
+    """The folder of a trained model shipped (or kept) in ``models``: ``models/<algo>/<task>-<behaviour>``,
+    e.g. ``models/offripp/light-expert`` for OffRIPP trained on the light task's expert data."""
+    return Path(models) / algo / f"{task}-{behaviour}"
+
+
+def _reference_methods(config: ReproduceConfig) -> dict[str, str]:
+    """Table row key -> method spec of the rows that are not trained here: each dataset's
+    behaviour, and (Table I) greedy planning and RAOr."""
+    methods: dict[str, str] = {}
+    for behaviour in config.behaviours:
+        specs = behaviour_specs(behaviour, config.task)
+        if len(specs) > 1:
+            # A medium behaviour mixes checkpoints: its row pools each of them on the instances.
+            for spec in specs:
+                methods[f"{behaviour}/behaviour/{weights_path(spec).stem}"] = spec
+        else:
+            methods[f"{behaviour}/behaviour"] = specs[0]
+    if PAPER_TABLES[config.task].solver_rows:  # the paper's Table II has none
+        methods["solver/greedy"] = "greedy"
+        methods["solver/raor"] = config.raor
+        for index, spec in enumerate(config.raor_extra, start=1):
+            methods[f"solver/raor{index}"] = spec
+    return methods
+
+
 def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = True,
-                    in_progress: str | Path | None = None) -> Path:
+                    in_progress: str | Path | None = None, models: str | Path | None = None) -> Path:
     """Run (or resume) the whole Table I pipeline (Table II for a fruit3d config); returns the
     path of table1.md (table2.md). ``in_progress``: a folder that receives a copy of every
     unfinished training's newest checkpoint (``DATASET-RUN``, e.g. ``greedy-offripp``), to
-    commit, from which a later call resumes when ``out`` is gone (see :func:`_train_all`)."""
+    commit, from which a later call resumes when ``out`` is gone (see :func:`_train_all`).
+
+    ``models``: collect and train nothing; the learned rows are the finished models in
+    ``models`` (:func:`shipped_run_dir`, e.g. the repository's ``models/`` folder), evaluated
+    with the behaviours and solvers in one evaluation run (``out/eval``). A model that is
+    missing or unfinished leaves its row's cells empty ("-"), with a warning."""
 
     config.validate()
     out = Path(out)
@@ -401,6 +435,8 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
     config.save(out / "reproduce_config.json")
     for behaviour in config.behaviours:
         resolve_behaviour(behaviour, 0, config.task)  # fail early if a behaviour policy is not shipped
+    if models is not None:
+        return _table_of_trained_models(config, out, Path(models), progress)
 
     methods: dict[str, str] = {}  # table row key -> method spec
     trainings = []
@@ -417,23 +453,46 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
                 trainings.append((algo, dataset_dir, run_dir, config.replace(seed=seed)))
                 methods[f"{behaviour}/{name}"] = _method_spec(algo, run_dir)
     _train_all(trainings, config.workers, progress, None if in_progress is None else Path(in_progress))
-    for behaviour in config.behaviours:
-        specs = behaviour_specs(behaviour, config.task)
-        if len(specs) > 1:
-            # A medium behaviour mixes checkpoints: its row pools each of them on the instances.
-            for spec in specs:
-                methods[f"{behaviour}/behaviour/{weights_path(spec).stem}"] = spec
-        else:
-            methods[f"{behaviour}/behaviour"] = specs[0]
-    if PAPER_TABLES[config.task].solver_rows:  # the paper's Table II has none
-        methods["solver/greedy"] = "greedy"
-        methods["solver/raor"] = config.raor
+    methods.update(_reference_methods(config))
 
     rows = []
     for key, spec in methods.items():
         eval_dir = out / "eval" / key.replace("/", "__")
         rows.extend((key, row) for row in _evaluate_once(config.eval_config([spec]), eval_dir, progress))
     return write_table(rows, config, out)
+
+
+def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, progress: bool) -> Path:
+    """Table I/II of the finished models in ``models`` with the behaviours and solvers, from
+    one evaluation run over all of them (see :func:`reproduce_table`)."""
+    methods: dict[str, str] = {}
+    missing: list[str] = []
+    for behaviour in config.behaviours:
+        for algo in config.algos:
+            run_dir = shipped_run_dir(models, algo, config.task, behaviour)
+            model = run_dir / "model.pt"
+            try:
+                finished = model.exists() and training_finished(load_checkpoint(model))
+            except CheckpointError as err:
+                raise ConfigError(f"{model} is not a readable trained model ({err})") from None
+            if finished:
+                methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
+            else:
+                missing.append(str(run_dir))
+    if missing:
+        warnings.warn(f"no finished model in {', '.join(missing)}: their cells stay empty", stacklevel=3)
+    methods.update(_reference_methods(config))
+    specs = list(dict.fromkeys(methods.values()))  # greedy planning is also the greedy data's behaviour
+    by_spec: dict[str, list[Any]] = {spec: [] for spec in specs}
+    for row in _evaluate_once(config.eval_config(specs), out / "eval", progress):
+        by_spec[row.method].append(row)
+    table = write_table([(key, row) for key, spec in methods.items() for row in by_spec[spec]], config, out)
+    note = (f"\nLearned rows: the trained models in `{models}` (`<algo>/{config.task}-<dataset>`), "
+            f"all rows from one evaluation run (`{out / 'eval'}`).")
+    if missing:
+        note += f" Not trained yet (empty cells): {', '.join(f'`{m}`' for m in missing)}."
+    table.write_text(table.read_text() + note + "\n")
+    return table
 
 
 def _row_label(algo: str, config: ReproduceConfig) -> str:
@@ -446,14 +505,16 @@ def _row_label(algo: str, config: ReproduceConfig) -> str:
     return f"{label}, {100 * passes:g}% of one pass" if passes < 1 else f"{label}, {passes:g} passes"
 
 
-# (row attribute, scale, CSV column stem, what the table says it is) of each table's cells
+# (row attribute, scale, CSV column stem, what the table says it is, whether the paper's
+# table reports this metric: then its numbers stand beside ours) of each table's cells
 _TABLE_METRICS = {
-    "light": [("cov_trace", 1.0, "cov_trace", "Final Tr(P), mean ± std over {n} instances per budget (lower is better)")],
+    "light": [("cov_trace", 1.0, "cov_trace", "Final Tr(P), mean ± std over {n} instances per budget (lower is better)",
+               True)],
     "fruit3d": [("detection_rate", 100.0, "detection_rate",
                  "Fruit detection rate in % of the fruit voxels, mean ± std over {n} instances per budget "
-                 "(higher is better)"),
+                 "(higher is better)", False),
                 ("detection_rate_reference", 100.0, "detection_rate_of_n",
-                 "The same episodes in % of N, the sampled fruit count (the paper's denominator)")],
+                 "The same episodes in % of N, the sampled fruit count (the paper's denominator)", True)],
 }
 
 
@@ -471,7 +532,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     scale = f"datasets of {config.dataset_episodes} episodes on {paper_table.scale(config)}"
     parts_md: list[str] = []
     records: dict[tuple[str, str, float], dict[str, Any]] = {}  # (block, label, budget) -> CSV row, all metrics
-    for metric_index, (attribute, factor, column, title) in enumerate(_TABLE_METRICS[config.task]):
+    for metric_index, (attribute, factor, column, title, beside_paper) in enumerate(_TABLE_METRICS[config.task]):
         # (block, row, budget) -> training seed (None: not a trained model) -> values per instance
         cells_by_seed: dict[tuple[str, str, float], dict[int | None, list[float]]] = {}
         for key, row in rows:
@@ -479,10 +540,13 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             name, seed = config.split_run_name(name)
             cells_by_seed.setdefault((block, name, row.budget), {}).setdefault(seed, []).append(
                 factor * float(getattr(row, attribute)))
-        lines = ["| Model | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |", "|---|" + "---|" * len(budgets)]
+        paper_header = [f"Paper (budget {' / '.join(f'{b:g}' for b in budgets)})"] if beside_paper else []
+        lines = ["| Model | " + " | ".join([*(f"Budget {b:g}" for b in budgets), *paper_header]) + " |",
+                 "|---|" + "---|" * (len(budgets) + len(paper_header))]
 
-        def add(block: str, name: str, label: str) -> None:
-            cells = []
+        def add(block: str, name: str, label: str, in_paper: bool = True) -> None:
+            """One table row (``in_paper``: the paper's table has the row ``name`` of ``block``)."""
+            cells, paper_cells = [], []
             for budget in budgets:
                 by_seed = cells_by_seed.get((block, name, float(budget)))
                 if not by_seed:
@@ -498,6 +562,16 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
                                "seeds": len(seed_means) or "",
                                f"seed_means{suffix}": cell.seed_means_text() if trained else "",
                                f"std_of_seed_means{suffix}": mean_std(seed_means.values())[1] if seed_means else ""})
+                if beside_paper:
+                    paper = paper_table_cell(config.task, block, name, budget) if in_paper else None
+                    record.update({"paper_mean": paper[0] if paper else "",
+                                   "paper_std": paper[1] if paper and paper[1] is not None else ""})
+            if beside_paper:
+                for budget in budgets:
+                    paper = paper_table_cell(config.task, block, name, budget) if in_paper else None
+                    paper_cells.append("-" if paper is None else
+                                       f"{paper[0]:.2f}" + ("" if paper[1] is None else f" ± {paper[1]:.2f}"))
+                cells.append(" / ".join(paper_cells))
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
 
         for behaviour in config.behaviours:
@@ -511,6 +585,8 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
             add("solver", "greedy", "Greedy Planning")
             add("solver", "raor", f"RAOr ({config.raor})")
+            for index, spec in enumerate(config.raor_extra, start=1):
+                add("solver", f"raor{index}", f"RAOr ({spec})", in_paper=False)
         header = title.format(n=config.eval_episodes) + (f"; {scale}." if metric_index == 0 else ".")
         if metric_index == 0:
             header += paper_table.instances_note(config)
@@ -520,9 +596,9 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
         parts_md.append(header + "\n\n" + "\n".join(lines) + "\n")
     table = out / f"{config.table_name}.md"
     table.write_text("\n".join(parts_md))
-    first, *others = [column for _, _, column, _ in _TABLE_METRICS[config.task]]
+    first, *others = [column for _, _, column, _, _ in _TABLE_METRICS[config.task]]
     columns = ["dataset", "model", "budget", f"mean_{first}", f"std_{first}", "instances", "seeds", "seed_means",
-               "std_of_seed_means"]
+               "std_of_seed_means", "paper_mean", "paper_std"]
     for column in others:
         columns += [f"mean_{column}", f"std_{column}", f"seed_means_{column}", f"std_of_seed_means_{column}"]
     csv_rows = list(records.values())

@@ -26,9 +26,12 @@ the timings.
 
 from __future__ import annotations
 
+import json
+import os
 import re
 import time
-from dataclasses import dataclass
+import warnings
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -44,7 +47,8 @@ from offripp.parallel import run_tasks
 from offripp.eval.paired import paired_rows, write_paired_csv
 from offripp.eval.results import EpisodeResult, write_results_csv
 from offripp.eval.tables import summary_markdown
-from offripp.planners import Planner, make_planner, validate_method
+from offripp.io import atomic_write_bytes
+from offripp.planners import Planner, make_planner, validate_method, weights_digests
 
 
 @dataclass(frozen=True)
@@ -195,6 +199,56 @@ def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
     return tasks
 
 
+# Beside an unfinished evaluation's output: a JSON header line (the config without its
+# ``workers``, and each method's weights digests), then one JSON line per finished episode.
+PARTIAL_RESULTS = "results.partial.jsonl"
+
+
+def _partial_header(config: EvalConfig) -> dict[str, Any]:
+    settings = config.to_dict()
+    settings.pop("workers", None)
+    return {"config": settings, "weights": [weights_digests(method) for method in config.methods]}
+
+
+def _write_partial_header(path: Path, config: EvalConfig) -> None:
+    atomic_write_bytes(path, (json.dumps(_partial_header(config)) + "\n").encode())
+
+
+def _append_partial(path: Path, row: EpisodeResult) -> None:
+    with path.open("a") as handle:
+        handle.write(json.dumps(asdict(row)) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def _finished_rows(path: Path, config: EvalConfig) -> list[EpisodeResult]:
+    """The episodes an interrupted evaluation of the same config and weights has finished;
+    none (with a warning) when ``path`` belongs to another evaluation."""
+    if not path.exists():
+        return []
+    lines = path.read_text().splitlines()
+    try:
+        header = json.loads(lines[0]) if lines else None
+    except ValueError:
+        header = None
+    if header != json.loads(json.dumps(_partial_header(config))):
+        warnings.warn(f"{path} is from another evaluation (other settings or weights): starting again", stacklevel=3)
+        return []
+    wanted = {(task.method, task.budget, task.episode) for task in make_tasks(config, None)}
+    rows = []
+    for line in lines[1:]:
+        try:
+            row = EpisodeResult(**json.loads(line))
+        except (ValueError, TypeError):
+            break  # the line a kill tore: that episode runs again, and so does any after it
+        if (row.method, row.budget, row.episode) in wanted:
+            rows.append(row)
+    # Rewrite without a torn tail, so that the rows appended next start on a line of their own.
+    atomic_write_bytes(path, "".join(json.dumps(item) + "\n" for item in
+                                     [header, *(asdict(row) for row in rows)]).encode())
+    return rows
+
+
 def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address: str | None = None,
              progress: bool = True) -> list[EpisodeResult]:
     """Run ``config`` and return the rows sorted by (method order, budget, episode).
@@ -202,6 +256,12 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
     With ``out_dir``, writes ``config.json``, ``results.csv``, ``summary.md`` and pictures, and
     ``paired.csv`` when some method has published per-instance results on these instances
     (:mod:`offripp.eval.paired`: ours, theirs, difference and won per instance).
+
+    Resumable: with ``out_dir`` every finished episode is appended to
+    ``results.partial.jsonl`` at once, and a later call with the same config (``workers``
+    aside) and the same weights behind each method runs only the episodes still missing.
+    Episodes are seeded one by one, so the resumed rows equal an uninterrupted run's apart
+    from the timings. The file is removed when ``results.csv`` is written.
     """
     config.validate()
     for method in config.methods:
@@ -212,15 +272,24 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
         (out / "pictures").mkdir(exist_ok=True)
         config.save(out / "config.json")
     tasks = make_tasks(config, out)
-    rows = []
-    with tqdm(total=len(tasks), desc="evaluate", unit="ep", disable=not progress) as bar:
-        for row in run_tasks(run_episode, [(task,) for task in tasks], config.workers, ray_address):
+    partial = None if out is None else out / PARTIAL_RESULTS
+    rows = [] if partial is None else _finished_rows(partial, config)
+    done = {(row.method, row.budget, row.episode) for row in rows}
+    todo = [task for task in tasks if (task.method, task.budget, task.episode) not in done]
+    if partial is not None and not rows:
+        _write_partial_header(partial, config)
+    with tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="evaluate", unit="ep",
+              disable=not progress) as bar:
+        for row in run_tasks(run_episode, [(task,) for task in todo], config.workers, ray_address):
             rows.append(row)
+            if partial is not None:
+                _append_partial(partial, row)
             bar.update()
     order = {m: i for i, m in enumerate(config.methods)}
     rows.sort(key=lambda r: (order[r.method], r.budget, r.episode))
     if out is not None:
         write_results_csv(rows, out / "results.csv")
+        partial.unlink(missing_ok=True)
 
         pairs = paired_rows(rows, config)
         if pairs:
