@@ -1,12 +1,14 @@
 """Page faults and CPU time of OffRIPP policy steps with glibc's default allocator and tuned.
 
-    python benchmarks/malloc_faults.py DATASET_DIR [--episodes 12] [--passes 2]
+    python benchmarks/malloc_faults.py DATASET_DIR [--episodes 12] [--passes 2] [--modes M ...]
 
 Runs the same OffRIPP policy-phase losses and backward passes (one-episode micro-batches,
 as training runs them) on the first ``--episodes`` episodes of the dataset's epoch-0 order,
-in two fresh processes one after the other: ``OFFRIPP_MALLOC=default`` (glibc's own
-behaviour) and tuned (``offripp.parallel.tune_malloc``). Prints minor page faults, user and
-system CPU seconds and transitions per CPU-second of each (docs/algorithms.md, "Speed").
+in one fresh process per allocator mode, one after the other: ``default`` (glibc's own
+behaviour, ``OFFRIPP_MALLOC=default``), ``tuned`` (``offripp.parallel.tune_malloc``) and
+``tuned-no-mmap`` (the same with ``MALLOC_MMAP_MAX_=0`` set from outside). Prints minor
+page faults, user and system CPU seconds, transitions per CPU-second and peak RSS of each,
+and each mode's rate against the first (docs/algorithms.md, "Speed").
 """
 
 from __future__ import annotations
@@ -57,8 +59,13 @@ cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
 transitions = passes * int(normalizer)
 print(json.dumps({"tuned": tuned, "transitions": transitions, "minor_faults": after.ru_minflt - before.ru_minflt,
                   "user_s": after.ru_utime - before.ru_utime, "system_s": after.ru_stime - before.ru_stime,
-                  "transitions_per_cpu_s": transitions / cpu}))
+                  "transitions_per_cpu_s": transitions / cpu, "max_rss_mb": after.ru_maxrss / 1024}))
 """
+
+
+# Allocator settings by name: glibc's own ("default"), offripp's (tune_malloc), and offripp's
+# with mmap off altogether (every block from the heap: no block is ever returned on free).
+MODES = {"default": {}, "tuned": {}, "tuned-no-mmap": {"MALLOC_MMAP_MAX_": "0"}}
 
 
 def main() -> None:
@@ -66,18 +73,23 @@ def main() -> None:
     parser.add_argument("dataset")
     parser.add_argument("--episodes", type=int, default=12)
     parser.add_argument("--passes", type=int, default=2)
+    parser.add_argument("--modes", nargs="+", choices=list(MODES), default=["default", "tuned"])
     args = parser.parse_args()
     base = {name: value for name, value in os.environ.items() if not name.startswith("MALLOC_")}
     results = {}
-    for mode in ("default", "tuned"):
-        env = {**base, "OFFRIPP_MALLOC": mode}
+    for mode in args.modes:
+        env = {**base, "OFFRIPP_MALLOC": mode, **MODES[mode]}
         done = subprocess.run([sys.executable, "-c", _CHILD, args.dataset, str(args.episodes), str(args.passes)],
                               env=env, capture_output=True, text=True, check=True)
         results[mode] = json.loads(done.stdout.strip().splitlines()[-1])
         r = results[mode]
         print(f"{mode:>7}: {r['transitions']} transitions, {r['minor_faults']:,} minor faults, user {r['user_s']:.2f} s, "
-              f"system {r['system_s']:.2f} s, {r['transitions_per_cpu_s']:.1f} transitions per CPU-second")
-    print(f"tuned / default: {results['tuned']['transitions_per_cpu_s'] / results['default']['transitions_per_cpu_s']:.2f}x")
+              f"system {r['system_s']:.2f} s, {r['transitions_per_cpu_s']:.1f} transitions per CPU-second, "
+              f"peak RSS {r['max_rss_mb']:.0f} MB")
+    first, *others = args.modes
+    for mode in others:
+        ratio = results[mode]["transitions_per_cpu_s"] / results[first]["transitions_per_cpu_s"]
+        print(f"{mode} / {first}: {ratio:.2f}x")
 
 
 if __name__ == "__main__":

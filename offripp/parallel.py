@@ -24,26 +24,33 @@ _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS
 
 
 # glibc malloc tuning (see tune_malloc). mallopt's parameter numbers are glibc's <malloc.h>.
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -3, -4
 MMAP_THRESHOLD_BYTES = 32 * 2**20  # the largest value glibc accepts on 64-bit systems
 TRIM_THRESHOLD_BYTES = 2**30
-_MALLOC_VARIABLES = {"MALLOC_MMAP_THRESHOLD_": MMAP_THRESHOLD_BYTES, "MALLOC_TRIM_THRESHOLD_": TRIM_THRESHOLD_BYTES}
+# No block from mmap at all: blocks above the 32 MB threshold (offline PPO's 1,024-transition
+# batches hold 50+ MB activations) would otherwise still be unmapped on free and faulted in
+# again at the next step.
+MMAP_MAX = 0
+_MALLOC_VARIABLES = {"MALLOC_MMAP_THRESHOLD_": MMAP_THRESHOLD_BYTES, "MALLOC_TRIM_THRESHOLD_": TRIM_THRESHOLD_BYTES,
+                     "MALLOC_MMAP_MAX_": MMAP_MAX}
 
 
 @lru_cache(maxsize=1)
 def tune_malloc() -> bool:
-    """Keep freed memory of up to 32 MB blocks in the process instead of handing it back to
-    the kernel, in this process (``mallopt``) and in every process it starts later (the
-    ``MALLOC_*`` environment variables, read by glibc at start-up). Returns whether it did
-    (glibc only; a user's own ``MALLOC_MMAP_THRESHOLD_``/``MALLOC_TRIM_THRESHOLD_`` are left
-    alone, and ``OFFRIPP_MALLOC=default`` turns the tuning off).
+    """Keep freed memory in the process instead of handing it back to the kernel, in this
+    process (``mallopt``) and in every process it starts later (the ``MALLOC_*`` environment
+    variables, read by glibc at start-up): every block comes from the heap (no ``mmap``), and
+    up to 1 GB of free heap top is kept. Returns whether it did (glibc only; a user's own
+    ``MALLOC_MMAP_THRESHOLD_``/``MALLOC_TRIM_THRESHOLD_``/``MALLOC_MMAP_MAX_`` are left alone,
+    and ``OFFRIPP_MALLOC=default`` turns the tuning off).
 
     Why: a training step allocates and frees activation tensors of 1-30 MB. glibc's default
     sends such blocks to ``mmap`` or trims them off the heap top when freed, so the next
     step faults every page in again: on a 400-node OffRIPP step about 400 minor page faults
     per transition, 18% of the process's CPU time in the kernel, 1.3-1.4x slower steps
-    (docs/algorithms.md, "Speed"). The cost is memory the process keeps: at most the
-    high-water mark it reached anyway.
+    (docs/algorithms.md, "Speed"); offline PPO's larger blocks spent 25% of its CPU time in
+    the kernel. The cost is memory the process keeps: the high-water mark it reached anyway,
+    plus the heap's fragmentation (peak RSS +6% on an OffRIPP step, +35% on offline PPO).
     """
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
@@ -54,7 +61,8 @@ def tune_malloc() -> bool:
     except OSError:
         return False
     if not (libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) and libc.mallopt(_M_TRIM_THRESHOLD,
-                                                                                  TRIM_THRESHOLD_BYTES)):
+                                                                                  TRIM_THRESHOLD_BYTES)
+            and libc.mallopt(_M_MMAP_MAX, MMAP_MAX)):
         return False
     os.environ.update({name: str(value) for name, value in _MALLOC_VARIABLES.items()})
     return True

@@ -39,7 +39,7 @@ import numpy as np
 from offripp.parallel import tune_malloc
 if sys.argv[1] == "tuned":
     assert tune_malloc()
-block = 8 * 2**20 // 8  # 8 MB of float64, a training step's activation size
+block = int(sys.argv[2]) * 2**20 // 8  # MB of float64, a training step's activation size
 def step():
     blocks = [np.ones(block) for _ in range(4)]  # a step's activations, alive together
     return sum(b.sum() for b in blocks)
@@ -53,19 +53,23 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
 @pytest.mark.skipif(not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"),
                     reason="tune_malloc tunes glibc's malloc")
-def test_tune_malloc_stops_refaulting_freed_blocks():
-    """20 steps that each hold four 8 MB blocks and free them: glibc's default trims the
-    freed heap top each time, so the next step faults its pages in again (2,048 per block);
-    tuned, the freed memory is reused without a fault. The environment variables reach the
-    processes started afterwards."""
+@pytest.mark.parametrize("megabytes", [8, 48])
+def test_tune_malloc_stops_refaulting_freed_blocks(megabytes):
+    """20 steps that each hold four blocks and free them: glibc's default trims the freed
+    heap top (8 MB blocks) or unmaps the block (48 MB, above any mmap threshold glibc
+    accepts) each time, so the next step faults its pages in again; tuned, the freed memory
+    is reused without a fault. The environment variables reach the processes started
+    afterwards."""
     env = {name: value for name, value in os.environ.items() if not name.startswith("MALLOC_")}
     faults = {}
     for mode in ("default", "tuned"):
-        done = subprocess.run([sys.executable, "-c", _FAULTS_SCRIPT, mode], env=env, capture_output=True, text=True,
-                              check=True)
+        done = subprocess.run([sys.executable, "-c", _FAULTS_SCRIPT, mode, str(megabytes)], env=env,
+                              capture_output=True, text=True, check=True)
         faults[mode] = int(done.stdout.split()[-1])
-    pages = 8 * 2**20 // resource.getpagesize()
-    assert faults["default"] > 10 * pages, faults
+    pages = megabytes * 2**20 // resource.getpagesize()
+    # A fresh 48 MB mapping may be backed by transparent huge pages (one fault per 2 MB), so
+    # its default count is only bounded by one block's pages over the 20 steps.
+    assert faults["default"] > (10 if megabytes < 32 else 1) * pages, faults
     assert faults["tuned"] < pages, faults
     parent = ("import subprocess, sys; from offripp.parallel import tune_malloc; tune_malloc(); "
               "subprocess.run([sys.executable, '-c', 'import os; print(os.environ[\"MALLOC_TRIM_THRESHOLD_\"])'])")
