@@ -6,7 +6,7 @@ Runs the same OffRIPP policy-phase losses and backward passes (one-episode micro
 as training runs them) on the first ``--episodes`` episodes of the dataset's epoch-0 order,
 in one fresh process per allocator mode, one after the other: ``default`` (glibc's own
 behaviour, ``OFFRIPP_MALLOC=default``), ``tuned`` (``offripp.parallel.tune_malloc``) and
-``tuned-no-mmap`` (the same with ``MALLOC_MMAP_MAX_=0`` set from outside). Prints minor
+``threshold-only`` (its thresholds without turning mmap off, as offripp tuned before). Prints minor
 page faults, user and system CPU seconds, transitions per CPU-second and peak RSS of each,
 and each mode's rate against the first (docs/algorithms.md, "Speed").
 """
@@ -63,9 +63,12 @@ print(json.dumps({"tuned": tuned, "transitions": transitions, "minor_faults": af
 """
 
 
-# Allocator settings by name: glibc's own ("default"), offripp's (tune_malloc), and offripp's
-# with mmap off altogether (every block from the heap: no block is ever returned on free).
-MODES = {"default": {}, "tuned": {}, "tuned-no-mmap": {"MALLOC_MMAP_MAX_": "0"}}
+# Allocator settings by name, as environment variables of the child: glibc's own ("default"),
+# offripp's (tune_malloc: no mmap, 1 GB trim threshold), and the thresholds alone (32 MB mmap
+# threshold, 1 GB trim threshold: blocks above 32 MB still come from mmap; tune_malloc leaves
+# a user's own MALLOC_* settings alone, so these are what the child runs with).
+MODES = {"default": {}, "tuned": {},
+         "threshold-only": {"MALLOC_MMAP_THRESHOLD_": str(32 * 2**20), "MALLOC_TRIM_THRESHOLD_": str(2**30)}}
 
 
 def main() -> None:
