@@ -446,6 +446,16 @@ def test_table_of_trained_models_comes_from_one_evaluation(table, tmp_path):
             float(trained[("OffRIPP", budget)]["mean_cov_trace"]))
         ours = [float(r["cov_trace"]) for r in results if r["method"] == spec and float(r["budget"]) == budget]
         assert float(rows[("OffRIPP", budget)]["mean_cov_trace"]) == pytest.approx(sum(ours) / len(ours))
+    # the same models again: the evaluation is reused; one more model: all evaluated again
+    stamp = (tmp_path / "table" / "eval" / "results.csv").stat().st_mtime_ns
+    with pytest.warns(UserWarning, match="no finished model"):
+        reproduce_table(config, tmp_path / "table", progress=False, models=models)
+    assert (tmp_path / "table" / "eval" / "results.csv").stat().st_mtime_ns == stamp
+    shutil.copytree(out / "runs" / "greedy" / "bc", models / "bc" / "light-greedy")
+    with pytest.warns(UserWarning, match="evaluating all 5 again in one run"):
+        text = reproduce_table(config, tmp_path / "table", progress=False, models=models).read_text()
+    assert "| BC | - |" not in text
+    assert len(list(csv.DictReader((tmp_path / "table" / "eval" / "results.csv").open()))) == 5 * 2 * 2
 
 
 def test_the_papers_numbers_stand_beside_ours(tmp_path):

@@ -483,8 +483,19 @@ def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, p
         warnings.warn(f"no finished model in {', '.join(missing)}: their cells stay empty", stacklevel=3)
     methods.update(_reference_methods(config))
     specs = list(dict.fromkeys(methods.values()))  # greedy planning is also the greedy data's behaviour
+    eval_dir = out / "eval"
+    try:
+        saved = EvalConfig.load(eval_dir / "config.json").methods if (eval_dir / "config.json").exists() else specs
+    except (OSError, ConfigError, ValueError):
+        saved = None
+    if saved != specs:
+        # Another set of models (one more has finished): the table stays one evaluation run.
+        warnings.warn(f"{eval_dir} evaluated other methods; evaluating all {len(specs)} again in one run",
+                      stacklevel=3)
+        for name in ("results.csv", _WEIGHTS_RECORD):
+            (eval_dir / name).unlink(missing_ok=True)
     by_spec: dict[str, list[Any]] = {spec: [] for spec in specs}
-    for row in _evaluate_once(config.eval_config(specs), out / "eval", progress):
+    for row in _evaluate_once(config.eval_config(specs), eval_dir, progress):
         by_spec[row.method].append(row)
     table = write_table([(key, row) for key, spec in methods.items() for row in by_spec[spec]], config, out)
     note = (f"\nLearned rows: the trained models in `{models}` (`<algo>/{config.task}-<dataset>`), "
