@@ -589,15 +589,17 @@ def _add_q_check(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=100, help="episodes to check (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the episode order (default 0)")
     p.add_argument("--out", type=Path, help="also write the table as CSV")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on a machine busy with trainings more threads mostly wait)")
     p.set_defaults(func=_cmd_q_check)
 
 
 def _cmd_q_check(args: argparse.Namespace) -> int:
     from offripp.eval.qcheck import format_q_propagation, q_propagation, write_q_propagation_csv
 
-    if args.episodes < 1:
-        raise ValueError("--episodes must be >= 1")
-    rows = q_propagation(args.run, args.dataset, episodes=args.episodes, seed=args.seed)
+    if args.episodes < 1 or args.threads < 1:
+        raise ValueError("--episodes and --threads must be >= 1")
+    rows = q_propagation(args.run, args.dataset, episodes=args.episodes, seed=args.seed, threads=args.threads)
     print(format_q_propagation(rows))
     if args.out:
         print(f"wrote {write_q_propagation_csv(rows, args.out)}")

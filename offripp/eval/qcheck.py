@@ -40,11 +40,24 @@ def return_to_go(rewards: np.ndarray, scale: float = 1.0) -> np.ndarray:
 
 def q_propagation(run: str | Path, dataset: str | Path | OfflineDataset, episodes: int = 100,
                   seed: int = 0, batch_episodes: int = 8,
-                  positions: Sequence[float] = POSITIONS) -> list[dict[str, Any]]:
+                  positions: Sequence[float] = POSITIONS, threads: int | None = None) -> list[dict[str, Any]]:
     """One row per relative position: ``position``, ``decisions`` (one per episode), ``mean_q``,
     ``mean_return_to_go``, ``mean_difference`` (Q - G), ``correlation`` (Pearson, across the
     episodes; NaN when either side is constant). The ``episodes`` come from the dataset in
-    its seeded training order of epoch 0 (``seed``), replayed exactly."""
+    its seeded training order of epoch 0 (``seed``), replayed exactly. ``threads``: torch
+    threads for the replay (default: as they are)."""
+    if threads is None:
+        return _q_propagation(run, dataset, episodes, seed, batch_episodes, positions)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _q_propagation(run, dataset, episodes, seed, batch_episodes, positions)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _q_propagation(run: str | Path, dataset: str | Path | OfflineDataset, episodes: int, seed: int,
+                   batch_episodes: int, positions: Sequence[float]) -> list[dict[str, Any]]:
     net, payload, path = load_offripp(run)
     trained = payload.get("config", {})
     if float(trained.get("gamma", 1.0)) != 1.0:
