@@ -586,14 +586,14 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
 
         for behaviour in config.behaviours:
-            lines.append(f"| **{behaviour.capitalize()} dataset** |" + " |" * len(budgets))
+            lines.append(f"| **{behaviour.capitalize()} dataset** |" + " |" * (len(budgets) + len(paper_header)))
             add(behaviour, "behaviour", BEHAVIOUR_ROW_NAME)
             order = [*TABLE_ROW_ORDER, *(algo for algo in ALGORITHMS if algo not in TABLE_ROW_ORDER)]
             for algo in order:
                 if algo in config.algos:
                     add(behaviour, algo, _row_label(algo, config))
         if paper_table.solver_rows:
-            lines.append("| **Non-learning IPP solvers** |" + " |" * len(budgets))
+            lines.append("| **Non-learning IPP solvers** |" + " |" * (len(budgets) + len(paper_header)))
             add("solver", "greedy", "Greedy Planning")
             add("solver", "raor", f"RAOr ({config.raor})")
             for index, spec in enumerate(config.raor_extra, start=1):
