@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# The paper-scale Table I campaign on a 2-core machine: the long collections and trainings
+# that are still to do, in two lanes (one per core) at idle priority, so the machine stays
+# usable. Every step resumes where it stopped (datasets shard by shard, trainings from their
+# newest checkpoint, also from the committed copy in models/in-progress/ when runs/ is gone)
+# and is skipped once it is done, so after any stop the same command picks the campaign up:
+#
+#     bash scripts/table1_campaign.sh            # starts both lanes in the background
+#     tail -f runs/campaign/lane-1.log runs/campaign/lane-2.log
+#
+# A finished training is shipped by hand (scripts/model_card.py), after its q-check and its
+# evaluation; a step whose model is shipped in models/ is skipped. The lanes, in order:
+#   lane 1: the medium dataset; OffRIPP on the expert data with a target refresh every 25
+#           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
+#           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`)
+#   lane 2: BC on the expert, greedy-planning and (once it is complete) medium data
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OFFRIPP=.venv/bin/offripp
+PYTHON=.venv/bin/python
+mkdir -p runs/campaign
+
+finished() {  # RUN_DIR: true when RUN_DIR/model.pt is a finished training
+    "$PYTHON" - "$1" <<'EOF'
+import sys
+from pathlib import Path
+
+from offripp.nets.checkpoint import load_checkpoint, training_finished
+
+model = Path(sys.argv[1]) / "model.pt"
+sys.exit(0 if model.is_file() and training_finished(load_checkpoint(model)) else 1)
+EOF
+}
+
+complete() {  # DATASET_DIR: true when its manifest says complete
+    "$PYTHON" -c 'import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))["complete"] else 1)' \
+        "$1/manifest.json" 2>/dev/null
+}
+
+collect() {  # BEHAVIOUR
+    complete "runs/data/$1-paper" && return 0
+    echo "$(date -u +%FT%TZ) collect $1"
+    nice -n 19 "$OFFRIPP" collect --behaviour "$1" --preset paper --workers 1 --out "runs/data/$1-paper" --quiet
+}
+
+train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/light-NAME
+    local algo=$1 data=$2 name=$3
+    shift 3
+    if finished "models/$algo/light-$name" || finished "runs/$algo/light-$name"; then
+        echo "$(date -u +%FT%TZ) $algo light-$name: finished"
+        return 0
+    fi
+    until complete "runs/data/$data-paper"; do  # e.g. the medium data, collected by lane 1
+        echo "$(date -u +%FT%TZ) $algo light-$name: waiting for runs/data/$data-paper"
+        sleep 120
+    done
+    echo "$(date -u +%FT%TZ) train $algo light-$name"
+    nice -n 19 "$OFFRIPP" train --algo "$algo" --dataset "runs/data/$data-paper" --out "runs/$algo/light-$name" \
+        --threads 1 --quiet --in-progress "models/in-progress/$algo-light-$name" "$@"
+}
+
+lane_1() {
+    collect medium
+    train offripp expert expert-refresh25 --config docs/offripp-refresh25.json
+}
+
+lane_2() {
+    train bc expert expert
+    train bc greedy greedy
+    train bc medium medium
+}
+
+lane_1 > runs/campaign/lane-1.log 2>&1 &
+echo "lane 1 (pid $!): runs/campaign/lane-1.log"
+lane_2 > runs/campaign/lane-2.log 2>&1 &
+echo "lane 2 (pid $!): runs/campaign/lane-2.log"
