@@ -12,8 +12,14 @@
 # evaluation; a step whose model is shipped in models/ is skipped. The lanes, in order:
 #   lane 1: the medium dataset; OffRIPP on the expert data with a target refresh every 25
 #           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
-#           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`)
-#   lane 2: BC on the expert, greedy-planning and (once it is complete) medium data
+#           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`);
+#           offline PPO on the expert and medium data
+#   lane 2: BC on the expert, greedy-planning and (once it is complete) medium data; offline
+#           PPO on the greedy-planning data
+# Offline PPO trains on the first 10% of one pass, as the paper preset of `reproduce table1`
+# (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~100 h). OffRIPP on
+# the medium data is not in a lane: it waits for the held-out comparison to choose its
+# target refresh (add `train offripp medium medium [--config FILE]` to a lane then).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OFFRIPP=.venv/bin/offripp
@@ -62,12 +68,15 @@ train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/light-NAME
 lane_1() {
     collect medium
     train offripp expert expert-refresh25 --config docs/offripp-refresh25.json
+    train ppo-offline expert expert --epochs 0.1
+    train ppo-offline medium medium --epochs 0.1
 }
 
 lane_2() {
     train bc expert expert
     train bc greedy greedy
     train bc medium medium
+    train ppo-offline greedy greedy --epochs 0.1
 }
 
 lane_1 > runs/campaign/lane-1.log 2>&1 &
