@@ -8,8 +8,8 @@
 #     bash scripts/table1_campaign.sh            # starts both lanes in the background
 #     tail -f runs/campaign/lane-1.log runs/campaign/lane-2.log
 #
-# A finished training is shipped by hand (scripts/model_card.py), after its q-check and its
-# evaluation; a step whose model is shipped in models/ is skipped. The lanes, in order:
+# A finished training is shipped by hand (`python scripts/ship_model.py ALGO NAME`: q-check,
+# evaluation, model card); a step whose model is shipped in models/ is skipped. The lanes:
 #   lane 1: the medium dataset; OffRIPP on the expert data with a target refresh every 25
 #           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
 #           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`);
