@@ -452,8 +452,9 @@ def test_table_of_trained_models_comes_from_one_evaluation(table, tmp_path):
         reproduce_table(config, tmp_path / "table", progress=False, models=models)
     assert (tmp_path / "table" / "eval" / "results.csv").stat().st_mtime_ns == stamp
     shutil.copytree(out / "runs" / "greedy" / "bc", models / "bc" / "light-greedy")
-    with pytest.warns(UserWarning, match="evaluating all 5 again in one run"):
+    with pytest.warns(UserWarning) as caught:  # ppo-offline is still missing, and the set changed
         text = reproduce_table(config, tmp_path / "table", progress=False, models=models).read_text()
+    assert any("evaluating all 5 again in one run" in str(w.message) for w in caught)
     assert "| BC | - |" not in text
     assert len(list(csv.DictReader((tmp_path / "table" / "eval" / "results.csv").open()))) == 5 * 2 * 2
 
