@@ -455,6 +455,14 @@ def test_table_of_trained_models_comes_from_one_evaluation(table, tmp_path):
     with pytest.warns(UserWarning) as caught:  # ppo-offline is still missing, and the set changed
         text = reproduce_table(config, tmp_path / "table", progress=False, models=models).read_text()
     assert any("evaluating all 5 again in one run" in str(w.message) for w in caught)
+    # a model in another dataset's folder is refused, not tabulated in the wrong row
+    wrong = tmp_path / "wrong"
+    shutil.copytree(out / "runs" / "greedy" / "offripp", wrong / "offripp" / "light-expert")
+    from offripp.config import ConfigError
+
+    with pytest.raises(ConfigError, match="trained on the light 'greedy' data, not offripp on the light 'expert'"):
+        reproduce_table(config.replace(behaviours=["expert"], algos=["offripp"]), tmp_path / "wrong-table",
+                        progress=False, models=wrong)
     assert "| BC | - |" not in text
     assert len(list(csv.DictReader((tmp_path / "table" / "eval" / "results.csv").open()))) == 5 * 2 * 2
 

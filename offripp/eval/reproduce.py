@@ -472,10 +472,17 @@ def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, p
             run_dir = shipped_run_dir(models, algo, config.task, behaviour)
             model = run_dir / "model.pt"
             try:
-                finished = model.exists() and training_finished(load_checkpoint(model))
+                payload = load_checkpoint(model) if model.exists() else None
             except CheckpointError as err:
                 raise ConfigError(f"{model} is not a readable trained model ({err})") from None
-            if finished:
+            if payload is not None and training_finished(payload):
+                # A model in the wrong folder would fill another dataset's row.
+                trained = payload.get("dataset", {})
+                if (payload.get("algo"), trained.get("behaviour"), trained.get("task")) != (algo, behaviour,
+                                                                                          config.task):
+                    raise ConfigError(f"{model} is {payload.get('algo')} trained on the {trained.get('task')} "
+                                      f"{trained.get('behaviour')!r} data, not {algo} on the {config.task} "
+                                      f"{behaviour!r} data its folder names")
                 methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
             else:
                 missing.append(str(run_dir))
