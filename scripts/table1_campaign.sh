@@ -10,7 +10,8 @@
 #
 # A finished training is shipped by hand (`python scripts/ship_model.py ALGO NAME`: q-check,
 # evaluation, model card); a step whose model is shipped in models/ is skipped. The lanes:
-#   lane 1: the medium dataset; OffRIPP on the expert data with a target refresh every 25
+#   lane 1: the datasets that are missing or incomplete (expert, greedy planning, medium);
+#           OffRIPP on the expert data with a target refresh every 25
 #           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
 #           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`);
 #           offline PPO on the expert and medium data
@@ -43,10 +44,11 @@ complete() {  # DATASET_DIR: true when its manifest says complete
         "$1/manifest.json" 2>/dev/null
 }
 
-collect() {  # BEHAVIOUR
+collect() {  # BEHAVIOUR: a complete dataset is only checked, a partial one resumed
     complete "runs/data/$1-paper" && return 0
     echo "$(date -u +%FT%TZ) collect $1"
-    nice -n 19 "$OFFRIPP" collect --behaviour "$1" --preset paper --workers 1 --out "runs/data/$1-paper" --quiet
+    # 2 workers: lane 2 mostly waits for these datasets meanwhile (the data do not depend on it)
+    nice -n 19 "$OFFRIPP" collect --behaviour "$1" --preset paper --workers 2 --out "runs/data/$1-paper" --quiet
 }
 
 train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/light-NAME
@@ -66,6 +68,10 @@ train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/light-NAME
 }
 
 lane_1() {
+    # Every dataset first (on a fresh machine all three are rebuilt, byte for byte: ~2.5 h),
+    # in the order the lanes' first steps need them.
+    collect expert
+    collect greedy
     collect medium
     train offripp expert expert-refresh25 --config docs/offripp-refresh25.json
     train ppo-offline expert expert --epochs 0.1
