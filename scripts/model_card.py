@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from offripp.algos import ALGORITHMS
 from offripp.eval.results import read_results_csv
 
 PAPER_LABEL = "paper (OffRIPP paper, Table I)"
@@ -106,7 +107,7 @@ def main() -> None:
     with open(args.run / "log.csv", newline="") as handle:
         log = list(csv.DictReader(handle))
     compare = [tuple(item.split("=", 1)) for item in args.compare]
-    spec = f"{payload['algo']}:{args.out.as_posix()}"
+    spec = ALGORITHMS[payload["algo"]].planner(args.out.as_posix())
     parts = [
         f"# {args.title}", "",
         f"`{spec}`: {payload['algo']} trained offline on the {dataset['episodes']:,}-episode "

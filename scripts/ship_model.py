@@ -20,6 +20,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from offripp.algos import ALGORITHMS
 from offripp.collect import behaviour_specs
 from offripp.eval.anchors import paper_table_cell
 from offripp.nets.checkpoint import load_checkpoint, training_finished
@@ -28,7 +29,6 @@ ROOT = Path(__file__).resolve().parent.parent
 OFFRIPP = [sys.executable, "-m", "offripp.cli"]
 HARDWARE = ("one core of a 2-core AMD EPYC (AVX2), 1 torch thread, nice 19, side by side with another "
             "paper-scale run; torch 2.13.0 CPU")
-ROW_NAMES = {"offripp": "OffRIPP", "bc": "BC", "ppo-offline": "offline PPO (CAtNIPP, offline trained)"}
 
 
 def run(command: list[str]) -> str:
@@ -41,7 +41,7 @@ def run(command: list[str]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("algo", choices=sorted(ROW_NAMES))
+    parser.add_argument("algo", choices=sorted(ALGORITHMS))
     parser.add_argument("name", help="run name: runs/ALGO/light-NAME becomes models/ALGO/light-NAME")
     parser.add_argument("--data", help="the dataset's behaviour: expert, medium or greedy (default: NAME)")
     parser.add_argument("--config", help="the config file the run was trained with (for the retrain command)")
@@ -69,7 +69,7 @@ def main() -> None:
 
 def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
     """Q-check, evaluation and card of the run copied to ``out``."""
-    spec = f"{args.algo}:{out.as_posix()}"
+    spec = ALGORITHMS[args.algo].planner(out.as_posix())  # e.g. offline PPO plays as catnipp:RUN/model.pt
     dataset = f"runs/data/{data}-paper"
     card = [sys.executable, str(ROOT / "scripts" / "model_card.py")]
     if args.algo == "offripp":
@@ -89,12 +89,12 @@ def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
              "--compare", *(f"its behaviour ({data} data)={behaviour}" for behaviour in behaviours),
              "--rebuild", f"offripp collect --behaviour {data} --preset paper --workers 2 --out {dataset}",
              "--retrain", shlex.join(retrain), "--hardware", args.hardware,
-             "--title", f"{ROW_NAMES[args.algo]}, light task, {data} dataset (paper scale)"
+             "--title", f"{ALGORITHMS[args.algo].row('light')}, light task, {data} dataset (paper scale)"
                         + (f", run {args.name}" if args.name != data else ""),
              "--out", str(out)]
     if all(paper):
         card += ["--paper", *(f"{cell[0]:g}" for cell in paper),
-                 "--paper-label", f"paper: {ROW_NAMES[args.algo]} on its {data} data (Table I)"]
+                 "--paper-label", f"paper: {ALGORITHMS[args.algo].row('light')} on its {data} data (Table I)"]
     if args.notes:
         card += ["--notes", str(args.notes)]
     run(card)

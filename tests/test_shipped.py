@@ -9,6 +9,7 @@ import shutil
 import pytest
 import torch
 
+from offripp.algos import ALGORITHMS
 from offripp.envs.light import LightIntensityEnv
 from offripp.planners import make_planner, weights_digests
 from offripp.shipped import (CHECKOUT_MODELS, DEPLOYABLE, MODELS_ENV_VAR, NAMED_POLICIES, ShippedModelError,
@@ -52,7 +53,7 @@ def test_a_models_folder_named_by_the_setting_is_used(tmp_path, monkeypatch):
 
 
 def _shipped_runs() -> list:
-    return sorted(path for algo in ("offripp", "bc") for path in (CHECKOUT_MODELS / algo).glob("*/") if path.is_dir())
+    return sorted(path for algo in ALGORITHMS for path in (CHECKOUT_MODELS / algo).glob("*/") if path.is_dir())
 
 
 @pytest.mark.parametrize("run", _shipped_runs(), ids=lambda path: f"{path.parent.name}/{path.name}")
@@ -65,7 +66,7 @@ def test_every_shipped_offline_run_is_finished_documented_and_plays(run, tmp_pat
     card = (run / "README.md").read_text()
     assert payload["dataset"]["sha256"] in card and "## Evaluation" in card and "## Retrain" in card
     monkeypatch.chdir(tmp_path)
-    planner = make_planner(f"{run.parent.name}:models/{run.parent.name}/{run.name}")
+    planner = make_planner(ALGORITHMS[run.parent.name].planner(f"models/{run.parent.name}/{run.name}"))
     env = LightIntensityEnv(num_nodes=100, budget_range=(4.0, 4.0))
     obs, _ = env.reset(seed=3)
     planner.reset(obs, env)
