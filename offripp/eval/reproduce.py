@@ -506,7 +506,7 @@ def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, p
         by_spec[row.method].append(row)
     table = write_table([(key, row) for key, spec in methods.items() for row in by_spec[spec]], config, out)
     note = (f"\nLearned rows: the trained models in `{models}` (`<algo>/{config.task}-<dataset>`), "
-            f"all rows from one evaluation run (`{out / 'eval'}`).")
+            f"all rows from one evaluation run (`{eval_dir}`).")
     if missing:
         note += f" Not trained yet (empty cells): {', '.join(f'`{m}`' for m in missing)}."
     table.write_text(table.read_text() + note + "\n")

@@ -210,8 +210,8 @@ def _partial_header(config: EvalConfig) -> dict[str, Any]:
     return {"config": settings, "weights": [weights_digests(method) for method in config.methods]}
 
 
-def _write_partial_header(path: Path, config: EvalConfig) -> None:
-    atomic_write_bytes(path, (json.dumps(_partial_header(config)) + "\n").encode())
+def _write_partial_header(path: Path, header: dict[str, Any]) -> None:
+    atomic_write_bytes(path, (json.dumps(header) + "\n").encode())
 
 
 def _append_partial(path: Path, row: EpisodeResult) -> None:
@@ -221,20 +221,21 @@ def _append_partial(path: Path, row: EpisodeResult) -> None:
         os.fsync(handle.fileno())
 
 
-def _finished_rows(path: Path, config: EvalConfig) -> list[EpisodeResult]:
-    """The episodes an interrupted evaluation of the same config and weights has finished;
-    none (with a warning) when ``path`` belongs to another evaluation."""
+def _finished_rows(path: Path, header: dict[str, Any], tasks: list[EvalTask]) -> list[EpisodeResult]:
+    """The episodes of ``tasks`` that an interrupted evaluation with the same ``header``
+    (:func:`_partial_header`: settings and weights) has finished; none (with a warning) when
+    ``path`` belongs to another evaluation."""
     if not path.exists():
         return []
     lines = path.read_text().splitlines()
     try:
-        header = json.loads(lines[0]) if lines else None
+        saved = json.loads(lines[0]) if lines else None
     except ValueError:
-        header = None
-    if header != json.loads(json.dumps(_partial_header(config))):
+        saved = None
+    if saved != json.loads(json.dumps(header)):
         warnings.warn(f"{path} is from another evaluation (other settings or weights): starting again", stacklevel=3)
         return []
-    wanted = {(task.method, task.budget, task.episode) for task in make_tasks(config, None)}
+    wanted = {(task.method, task.budget, task.episode) for task in tasks}
     rows = []
     for line in lines[1:]:
         try:
@@ -245,7 +246,7 @@ def _finished_rows(path: Path, config: EvalConfig) -> list[EpisodeResult]:
             rows.append(row)
     # Rewrite without a torn tail, so that the rows appended next start on a line of their own.
     atomic_write_bytes(path, "".join(json.dumps(item) + "\n" for item in
-                                     [header, *(asdict(row) for row in rows)]).encode())
+                                     [saved, *(asdict(row) for row in rows)]).encode())
     return rows
 
 
@@ -273,11 +274,12 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
         config.save(out / "config.json")
     tasks = make_tasks(config, out)
     partial = None if out is None else out / PARTIAL_RESULTS
-    rows = [] if partial is None else _finished_rows(partial, config)
+    header = None if partial is None else _partial_header(config)  # hashes every method's weights: once
+    rows = [] if partial is None else _finished_rows(partial, header, tasks)
     done = {(row.method, row.budget, row.episode) for row in rows}
     todo = [task for task in tasks if (task.method, task.budget, task.episode) not in done]
     if partial is not None and not rows:
-        _write_partial_header(partial, config)
+        _write_partial_header(partial, header)
     with tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="evaluate", unit="ep",
               disable=not progress) as bar:
         for row in run_tasks(run_episode, [(task,) for task in todo], config.workers, ray_address):
