@@ -44,6 +44,7 @@ from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, manif
 from offripp.envs import make_env
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
+from offripp.io import exclusive_folder
 from offripp.parallel import run_tasks
 from offripp.planners import make_planner, validate_method, weights_digests
 from offripp.shipped import models_dir
@@ -307,9 +308,15 @@ def _play_network_lockstep(config: CollectConfig, episodes: list[int], seeds: li
 # ----------------------------------------------------------------------------- driver
 def collect(config: CollectConfig, directory: str | Path, ray_address: str | None = None,
             progress: bool = True) -> dict[str, Any]:
-    """Collect (or resume collecting) ``config`` into ``directory``; returns the manifest."""
+    """Collect (or resume collecting) ``config`` into ``directory``; returns the manifest.
+    Raises :class:`~offripp.io.FolderBusyError` while another process collects into it."""
     config.validate()
     validate_method(resolve_behaviour(config.behaviour, 0, config.task), task=config.task)
+    with exclusive_folder(directory, "collects into"):
+        return _collect(config, directory, ray_address, progress)
+
+
+def _collect(config: CollectConfig, directory: str | Path, ray_address: str | None, progress: bool) -> dict[str, Any]:
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     weights = behaviour_weights(config.behaviour, config.task)

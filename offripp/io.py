@@ -1,18 +1,37 @@
-"""Crash-safe file writes and file checksums, the helpers every layer uses (the lowest layer:
-imports nothing of offripp).
+"""Crash-safe file writes, file checksums and folder locks, the helpers every layer uses (the
+lowest layer: imports nothing of offripp).
 
 A write goes to a temporary file beside the target, is flushed and fsynced, renamed over the
 target (atomic on POSIX), and the folder is fsynced so that the rename itself survives a
 power cut. A reader therefore sees the old file or the new one, never a torn one; a failed
 write removes its temporary file and leaves the old file as it was.
+
+A folder that one long job writes (a training run, a dataset, an evaluation) is held with
+:func:`exclusive_folder` for the job's lifetime, so that the same command started twice
+(a second terminal, a campaign script run again) fails at once with the other process's pid
+instead of two processes interleaving checkpoints or shards. The lock is the kernel's
+(``flock``): it goes with the process however that ends, kill -9 included, so a stale lock
+file never blocks a resume.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 from pathlib import Path
-from typing import BinaryIO, Callable
+from typing import BinaryIO, Callable, Iterator
+
+try:
+    import fcntl
+except ImportError:  # Windows: no flock; folders are not locked there
+    fcntl = None  # type: ignore[assignment]
+
+LOCK_FILE = ".offripp.lock"
+
+
+class FolderBusyError(RuntimeError):
+    """Another process holds the folder (see :func:`exclusive_folder`)."""
 
 
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
@@ -61,3 +80,36 @@ def sha256_file(path: str | Path) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+@contextlib.contextmanager
+def exclusive_folder(folder: str | Path, what: str = "writes") -> Iterator[Path]:
+    """Hold ``folder`` (made if missing) for this process while the block runs; raise
+    :class:`FolderBusyError` at once, naming the holder's pid, when another process holds it.
+    ``what`` says what this process does there (e.g. "trains into"), for the message another
+    process gets."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if fcntl is None:
+        yield folder
+        return
+    handle = open(folder / LOCK_FILE, "a+")
+    try:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            pid, _, doing = handle.read().strip().partition(" ")
+            raise FolderBusyError(f"{folder} is in use: another offripp process (pid {pid or 'unknown'}) "
+                                  f"{doing or 'writes'} it; wait for it to finish or stop it, or use another "
+                                  "folder") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()} {what}\n")  # for the message another process gets
+        handle.flush()
+        try:
+            yield folder
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+    finally:
+        handle.close()

@@ -6,6 +6,7 @@
 # and is skipped once it is done, so after any stop the same command picks the campaign up:
 #
 #     bash scripts/table1_campaign.sh            # starts both lanes in the background
+#     bash scripts/table1_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
 #     tail -f runs/campaign/lane-1.log runs/campaign/lane-2.log
 #
 # A finished training is shipped by hand (`python scripts/ship_model.py ALGO NAME`: q-check,
@@ -85,7 +86,27 @@ lane_2() {
     train ppo-offline greedy greedy --epochs 0.1
 }
 
-lane_1 > runs/campaign/lane-1.log 2>&1 &
-echo "lane 1 (pid $!): runs/campaign/lane-1.log"
-lane_2 > runs/campaign/lane-2.log 2>&1 &
-echo "lane 2 (pid $!): runs/campaign/lane-2.log"
+start_lane() {  # N: lane_N in the background, unless a lane N is running already
+    local lock=runs/campaign/lane-$1.lock
+    exec {fd}>>"$lock"
+    if ! flock -n "$fd"; then
+        echo "lane $1 is running already (pid $(cat "$lock")): not started again"
+        exec {fd}>&-
+        return 0
+    fi
+    # The lane's subshell inherits the locked descriptor, so the lock lasts as long as it runs
+    # (however it ends); this shell lets go of its copy.
+    "lane_$1" > "runs/campaign/lane-$1.log" 2>&1 &
+    echo "$!" > "$lock"
+    echo "lane $1 (pid $!): runs/campaign/lane-$1.log"
+    exec {fd}>&-
+}
+
+for lane in "${@:-1 2}"; do
+    for n in $lane; do
+        case $n in
+            1|2) start_lane "$n" ;;
+            *) echo "usage: bash scripts/table1_campaign.sh [1] [2]   (the lanes to start; default both)" >&2; exit 2 ;;
+        esac
+    done
+done

@@ -1,5 +1,6 @@
 """The shared offline fit loop (offripp.algos.trainer): a training killed with SIGKILL
-mid-epoch and run again with the same command ends bit-identical to an uninterrupted one;
+mid-epoch and run again with the same command ends bit-identical to an uninterrupted one
+(and while it runs, the same command started twice is refused);
 every algorithm resumes exactly; the log is appended, not truncated; a checkpoint of another
 dataset or config is refused; the in-progress copy stands in for a vanished run folder."""
 
@@ -74,6 +75,14 @@ def test_sigkill_mid_epoch_then_the_same_command_gives_bit_identical_weights(tin
                 if position["training"]["episodes_done"] > 0:
                     break
             time.sleep(0.05)
+        # Frozen, the child still holds the run folder: the same command started again fails at
+        # once, naming it, and leaves its checkpoint alone.
+        child.send_signal(signal.SIGSTOP)
+        held = (killed / "model.pt").read_bytes()
+        second = subprocess.run(command(killed, 0.0), env=_env(), timeout=120, capture_output=True, text=True)
+        assert second.returncode != 0
+        assert f"in use: another offripp process (pid {child.pid}) trains into it" in second.stderr, second.stderr
+        assert (killed / "model.pt").read_bytes() == held
         child.send_signal(signal.SIGKILL)
         child.wait(timeout=30)
     finally:

@@ -70,6 +70,7 @@ from offripp.config import (FIELD_ORDERS, LEGACY_FIELD_ORDER, REFERENCE_FIELD_OR
 from offripp.envs import make_env
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
+from offripp.io import exclusive_folder
 from offripp.nets import TASK_NETWORKS, CatnippNet, NetInput, observations_to_input
 from offripp.nets.checkpoint import load_checkpoint, load_model_state, save_checkpoint
 from offripp.parallel import TaskPool
@@ -485,7 +486,8 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
     ``snapshot_every`` episodes; the medium policy is picked from these). ``max_rounds``
     stops early (tests, time-boxed sessions); resuming continues exactly. ``workers`` > 1
     (or ``ray_address``) plays each round's rollouts in that many worker processes (or Ray
-    tasks), kept alive for the whole run; the update stays in this process.
+    tasks), kept alive for the whole run; the update stays in this process. Raises
+    :class:`~offripp.io.FolderBusyError` while another process trains into ``run_dir``.
     """
     run = Path(run_dir)
     last = run / "last.pt"
@@ -496,6 +498,13 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
     elif last.exists():
         raise ConfigError(f"{run} already holds a run; use --resume to continue it or choose another --out")
     config.validate()
+    with exclusive_folder(run, "trains into"):
+        return _train_ppo(config, run, resume, progress, max_rounds, workers, ray_address)
+
+
+def _train_ppo(config: PPOConfig, run: Path, resume: bool, progress: bool, max_rounds: int | None, workers: int,
+               ray_address: str | None) -> Path:
+    last = run / "last.pt"
     if config.threads:
         torch.set_num_threads(config.threads)
     run.mkdir(parents=True, exist_ok=True)

@@ -65,7 +65,7 @@ from tqdm.auto import tqdm
 
 from offripp.config import ConfigBase
 from offripp.data.sequences import EpisodeSequence
-from offripp.io import atomic_write_bytes
+from offripp.io import atomic_write_bytes, exclusive_folder
 from offripp.nets.batch import SequenceBatch, episode_groups, make_sequence_batch
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, training_finished
 from offripp.parallel import tune_malloc
@@ -346,8 +346,10 @@ def fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run_dir:
     try:
         if parallel.world > 1 and not algorithm.supports_ddp:
             raise RuntimeError(f"{algorithm.name} does not support data-parallel training (WORLD_SIZE > 1)")
-        path = _fit(algorithm, episodes_per_epoch, Path(run_dir), num_transitions, passes, metadata or {}, options,
-                    parallel)
+        # rank 0 alone writes the run folder, so it alone holds it
+        with exclusive_folder(run_dir, "trains into") if parallel.writer else contextlib.nullcontext():
+            path = _fit(algorithm, episodes_per_epoch, Path(run_dir), num_transitions, passes, metadata or {},
+                        options, parallel)
         if parallel.world > 1:
             dist.barrier()
         return path

@@ -47,7 +47,7 @@ from offripp.parallel import run_tasks
 from offripp.eval.paired import paired_rows, write_paired_csv
 from offripp.eval.results import EpisodeResult, write_results_csv
 from offripp.eval.tables import summary_markdown
-from offripp.io import atomic_write_bytes
+from offripp.io import atomic_write_bytes, exclusive_folder
 from offripp.planners import Planner, make_planner, validate_method, weights_digests
 
 
@@ -262,12 +262,19 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
     ``results.partial.jsonl`` at once, and a later call with the same config (``workers``
     aside) and the same weights behind each method runs only the episodes still missing.
     Episodes are seeded one by one, so the resumed rows equal an uninterrupted run's apart
-    from the timings. The file is removed when ``results.csv`` is written.
+    from the timings. The file is removed when ``results.csv`` is written. Raises
+    :class:`~offripp.io.FolderBusyError` while another process evaluates into ``out_dir``.
     """
     config.validate()
     for method in config.methods:
-        validate_method(method, config.task)  # fail before any worker starts
-    out = Path(out_dir) if out_dir is not None else None
+        validate_method(method, config.task)  # fail before any worker starts or a folder is made
+    if out_dir is None:
+        return _evaluate(config, None, ray_address, progress)
+    with exclusive_folder(out_dir, "evaluates into"):
+        return _evaluate(config, Path(out_dir), ray_address, progress)
+
+
+def _evaluate(config: EvalConfig, out: Path | None, ray_address: str | None, progress: bool) -> list[EpisodeResult]:
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "pictures").mkdir(exist_ok=True)
