@@ -16,12 +16,12 @@
 #           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
 #           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`);
 #           offline PPO on the expert and medium data
-#   lane 2: BC on the expert, greedy-planning and (once it is complete) medium data; offline
-#           PPO on the greedy-planning data
+#   lane 2: BC on the expert data; OffRIPP on the medium data (the paper preset, as the
+#           shipped expert- and greedy-data models); BC on the greedy-planning and medium
+#           data; offline PPO on the greedy-planning data
 # Offline PPO trains on the first 10% of one pass, as the paper preset of `reproduce table1`
-# (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~100 h). OffRIPP on
-# the medium data is not in a lane: it waits for the held-out comparison to choose its
-# target refresh (add `train offripp medium medium [--config FILE]` to a lane then).
+# (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~100 h). The issue's
+# order: OffRIPP before BC, so each OffRIPP cell of the table is filled first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OFFRIPP=.venv/bin/offripp
@@ -81,6 +81,7 @@ lane_1() {
 
 lane_2() {
     train bc expert expert
+    train offripp medium medium
     train bc greedy greedy
     train bc medium medium
     train ppo-offline greedy greedy --epochs 0.1
