@@ -748,6 +748,8 @@ def _cmd_reproduce_table(args: argparse.Namespace) -> int:
         config = config.replace(workers=args.workers)
     if args.models is not None and not args.models.is_dir():
         raise ValueError(f"--models {args.models}: no such folder")
+    if args.models is not None and (args.seeds or args.in_progress):
+        raise ValueError("--models trains nothing: --seeds and --in-progress do not apply to it")
     path = reproduce_table(config, args.out, progress=not args.quiet, in_progress=args.in_progress,
                            models=args.models)
     print(path.read_text())

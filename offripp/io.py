@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import warnings
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
 
@@ -100,9 +101,16 @@ def exclusive_folder(folder: str | Path, what: str = "writes") -> Iterator[Path]
         except BlockingIOError:
             handle.seek(0)
             pid, _, doing = handle.read().strip().partition(" ")
+            if pid == str(os.getpid()):
+                raise FolderBusyError(f"{folder} is in use by this process already ({doing or 'writes'} it)") from None
             raise FolderBusyError(f"{folder} is in use: another offripp process (pid {pid or 'unknown'}) "
                                   f"{doing or 'writes'} it; wait for it to finish or stop it, or use another "
                                   "folder") from None
+        except OSError as err:  # a file system without locks (some NFS or FUSE mounts)
+            warnings.warn(f"{folder}: cannot lock it ({err}); nothing stops a second process from writing "
+                          "into it meanwhile", RuntimeWarning, stacklevel=3)
+            yield folder
+            return
         handle.seek(0)
         handle.truncate()
         handle.write(f"{os.getpid()} {what}\n")  # for the message another process gets

@@ -24,10 +24,10 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
-import torch
 
 from offripp.algos import ALGORITHMS
 from offripp.eval.results import read_results_csv
+from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 PAPER_LABEL = "paper (OffRIPP paper, Table I)"
 
@@ -96,8 +96,8 @@ def main() -> None:
     parser.add_argument("--out", required=True, type=Path)
     args = parser.parse_args()
 
-    payload = torch.load(args.run / "model.pt", map_location="cpu", weights_only=False)
-    if not payload.get("complete"):
+    payload = load_checkpoint(args.run / "model.pt")
+    if not training_finished(payload):
         raise SystemExit(f"{args.run}/model.pt is an unfinished training; ship it when it has finished")
     args.out.mkdir(parents=True, exist_ok=True)
     for name in ("model.pt", "config.json", "log.csv"):

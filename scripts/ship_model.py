@@ -56,13 +56,15 @@ def main() -> None:
     model = ROOT / run_dir / "model.pt"
     if not (model.is_file() and training_finished(load_checkpoint(model))):
         raise SystemExit(f"{run_dir} has no finished training")
+    if (ROOT / out).exists() and any((ROOT / out).iterdir()):
+        raise SystemExit(f"{out} exists and is not empty: to ship into it again, remove it first "
+                         f"(`git rm -r {out}`; `git checkout HEAD -- {out}` restores it)")
     (ROOT / out).mkdir(parents=True, exist_ok=True)
     shutil.copy2(model, ROOT / out / "model.pt")  # evaluated under the path users will load it from
     try:
         ship(args, data, run_dir, out)
     except BaseException:
-        if not (ROOT / out / "README.md").exists():  # no half-shipped folder without its card
-            shutil.rmtree(ROOT / out)
+        shutil.rmtree(ROOT / out)  # made by this call: no half-shipped folder stays behind
         raise
     print(f"shipped {out}; commit it, and run `python -m pytest tests/test_shipped.py`")
 
@@ -72,7 +74,7 @@ def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
     spec = ALGORITHMS[args.algo].planner(out.as_posix())  # e.g. offline PPO plays as catnipp:RUN/model.pt
     dataset = f"runs/data/{data}-paper"
     card = [sys.executable, str(ROOT / "scripts" / "model_card.py")]
-    if args.algo == "offripp":
+    if ALGORITHMS[args.algo].learns_q:
         qcheck = run_dir.parent / f"light-{args.name}-qcheck.csv"
         card += ["--qcheck", str(qcheck), "--qcheck-command",
                  run([*OFFRIPP, "q-check", str(run_dir), "--dataset", dataset, "--episodes", "200",

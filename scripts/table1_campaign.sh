@@ -60,6 +60,11 @@ train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/light-NAME
         return 0
     fi
     until complete "runs/data/$data-paper"; do  # e.g. the medium data, collected by lane 1
+        if flock -n runs/campaign/lane-1.lock true; then
+            echo "$(date -u +%FT%TZ) $algo light-$name: runs/data/$data-paper is incomplete and lane 1," \
+                "which collects it, is not running: start it (bash scripts/table1_campaign.sh 1)"
+            return 1
+        fi
         echo "$(date -u +%FT%TZ) $algo light-$name: waiting for runs/data/$data-paper"
         sleep 120
     done
@@ -91,15 +96,18 @@ start_lane() {  # N: lane_N in the background, unless a lane N is running alread
     local lock=runs/campaign/lane-$1.lock
     exec {fd}>>"$lock"
     if ! flock -n "$fd"; then
-        echo "lane $1 is running already (pid $(cat "$lock")): not started again"
+        echo "lane $1 is running already (kill -- -$(cat "$lock") stops it): not started again"
         exec {fd}>&-
         return 0
     fi
-    # The lane's subshell inherits the locked descriptor, so the lock lasts as long as it runs
-    # (however it ends); this shell lets go of its copy.
+    # The lane and its trainings inherit the locked descriptor, so the lock lasts as long as any
+    # of them runs (however they end); this shell lets go of its copy. Job control gives each
+    # lane its own process group, so `kill -- -PID` stops a lane with its training.
+    set -m
     "lane_$1" > "runs/campaign/lane-$1.log" 2>&1 &
+    set +m
     echo "$!" > "$lock"
-    echo "lane $1 (pid $!): runs/campaign/lane-$1.log"
+    echo "lane $1 (pid $!, stop it and its training with: kill -- -$!): runs/campaign/lane-$1.log"
     exec {fd}>&-
 }
 

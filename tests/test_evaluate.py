@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from offripp.cli import main
-from offripp.config import LightConfig, EvalConfig
+from offripp.config import ConfigError, EvalConfig, LightConfig
 from offripp.eval.results import RESULT_COLUMNS, EpisodeResult, read_results_csv
 from offripp.eval.runner import evaluate, method_slug
 
@@ -220,12 +220,45 @@ def test_an_interrupted_evaluation_resumes_with_the_missing_episodes_only(run, t
     assert [quality(r) for r in read_results_csv(out / "results.csv")] == [quality(r) for r in resumed]
     assert not (out / runner.PARTIAL_RESULTS).exists()
 
-    # a partial file of other settings is discarded with a warning, and everything runs
+    # a partial file of other settings is refused, not discarded: its episodes stay
     other = tmp_path / "other"
     other.mkdir()
-    (other / runner.PARTIAL_RESULTS).write_text(
-        "\n".join(json.dumps(item) for item in [runner._partial_header(config.replace(seed=5)), *finished]) + "\n")
+    text = "\n".join(json.dumps(item) for item in [runner._partial_header(config.replace(seed=5)), *finished]) + "\n"
+    (other / runner.PARTIAL_RESULTS).write_text(text)
     played.clear()
-    with pytest.warns(UserWarning, match="another evaluation"):
+    with pytest.raises(ConfigError, match=r"other settings \(differs in seed\)"):
         evaluate(config, out_dir=other, progress=False)
-    assert len(played) == len(rows)
+    assert not played and (other / runner.PARTIAL_RESULTS).read_text() == text
+
+
+def test_a_resume_keeps_each_methods_episodes_when_methods_are_added_and_reads_an_older_header(run, tmp_path,
+                                                                                             monkeypatch):
+    """Episodes are seeded one by one, so an interrupted evaluation of one method resumed
+    with one more method plays only the new method's episodes and the first method's
+    missing ones; a header written by an older offripp (the whole config, digests as a list)
+    is read the same way."""
+    import json
+
+    import offripp.eval.runner as runner
+
+    config, rows, _ = run
+    config = config.replace(pictures=False)
+    greedy_only = config.replace(methods=["greedy"])
+    greedy_rows = [dataclasses.asdict(row) | {"picture": ""} for row in rows if row.method == "greedy"]
+    legacy = greedy_only.to_dict()
+    legacy.pop("workers")
+    headers = {"current": runner._partial_header(greedy_only),
+               "older": {"config": legacy, "weights": [runner.weights_digests("greedy")]}}
+    real = runner.run_episode
+    for name, header in headers.items():
+        out = tmp_path / name
+        out.mkdir()
+        (out / runner.PARTIAL_RESULTS).write_text(
+            "\n".join(json.dumps(item) for item in [header, *greedy_rows[:3]]) + "\n")
+        played = []
+        monkeypatch.setattr(runner, "run_episode", lambda task: played.append(task) or real(task))
+        resumed = evaluate(config, out_dir=out, progress=False)
+        expected = {(r.method, r.budget, r.episode) for r in rows} - {
+            (r["method"], r["budget"], r["episode"]) for r in greedy_rows[:3]}
+        assert {(t.method, t.budget, t.episode) for t in played} == expected, name
+        assert [quality(r) | {"picture": ""} for r in rows] == [quality(r) for r in resumed], name

@@ -3,6 +3,7 @@ every artifact is written, a rerun reuses them (resumable), and the table has th
 
 import csv
 import time
+import os
 from pathlib import Path
 
 import pytest
@@ -465,6 +466,17 @@ def test_table_of_trained_models_comes_from_one_evaluation(table, tmp_path):
                         progress=False, models=wrong)
     assert "| BC | - |" not in text
     assert len(list(csv.DictReader((tmp_path / "table" / "eval" / "results.csv").open()))) == 5 * 2 * 2
+    # a model of another scale (the paper's models under the quick preset) is refused too
+    with pytest.raises(ConfigError, match=rf"trained on {TINY.dataset_episodes} episodes of data; this "
+                                          rf"reproduction's datasets have {TINY.dataset_episodes + 1}"):
+        reproduce_table(config.replace(dataset_episodes=TINY.dataset_episodes + 1), tmp_path / "other-scale",
+                        progress=False, models=models)
+    # the same models named by another path: the finished evaluation is reused, not redone
+    stamp = (tmp_path / "table" / "eval" / "results.csv").stat().st_mtime_ns
+    relative = Path(os.path.relpath(models))
+    with pytest.warns(UserWarning, match="no finished model"):  # ppo-offline
+        reproduce_table(config, tmp_path / "table", progress=False, models=relative)
+    assert (tmp_path / "table" / "eval" / "results.csv").stat().st_mtime_ns == stamp
 
 
 def test_the_papers_numbers_stand_beside_ours(tmp_path):

@@ -43,7 +43,8 @@ class AlgorithmSpec:
     ``default_presets`` maps a task to the preset a training takes when none is named
     (``"*"``: every other task); ``planner`` turns a run folder into the method spec that
     plays the trained model (:func:`offripp.planners.make_planner`); ``row_name`` is its row
-    in the paper's tables (``task_row_names`` where a table names it otherwise).
+    in the paper's tables (``task_row_names`` where a table names it otherwise); ``learns_q``:
+    it learns a Q-function, whose propagation ``offripp q-check`` tests.
     """
 
     name: str
@@ -54,6 +55,7 @@ class AlgorithmSpec:
     planner: Callable[[Path], str]
     row_name: str
     task_row_names: Mapping[str, str] = field(default_factory=dict)
+    learns_q: bool = False
 
     def default_preset(self, task: str) -> str:
         return self.default_presets.get(task, self.default_presets["*"])
@@ -89,7 +91,7 @@ def _train_ppo_offline(config: PPOConfig, episodes, run_dir, num_transitions: in
 
 register_algorithm(AlgorithmSpec(
     name="offripp", config_class=OffRIPPConfig, preset=offripp_preset, default_presets={"*": "paper"},
-    train=_train_offripp, planner=lambda run: f"offripp:{run}", row_name="OffRIPP"))
+    train=_train_offripp, planner=lambda run: f"offripp:{run}", row_name="OffRIPP", learns_q=True))
 register_algorithm(AlgorithmSpec(
     name="bc", config_class=BCConfig, preset=bc_preset, default_presets={"*": "paper"},
     train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC"))

@@ -490,21 +490,22 @@ def train_ppo(config: PPOConfig, run_dir: str | Path, resume: bool = False, prog
     :class:`~offripp.io.FolderBusyError` while another process trains into ``run_dir``.
     """
     run = Path(run_dir)
-    last = run / "last.pt"
-    if resume:
-        if not last.exists():
-            raise ConfigError(f"{run}: nothing to resume (no last.pt)")
-        config = PPOConfig.load(run / "config.json")
-    elif last.exists():
-        raise ConfigError(f"{run} already holds a run; use --resume to continue it or choose another --out")
-    config.validate()
-    with exclusive_folder(run, "trains into"):
+    if resume and not (run / "last.pt").exists():
+        raise ConfigError(f"{run}: nothing to resume (no last.pt)")
+    if not resume:
+        config.validate()  # before the folder is made
+    with exclusive_folder(run, "trains into"):  # the checks below see no run that is still going
         return _train_ppo(config, run, resume, progress, max_rounds, workers, ray_address)
 
 
 def _train_ppo(config: PPOConfig, run: Path, resume: bool, progress: bool, max_rounds: int | None, workers: int,
                ray_address: str | None) -> Path:
     last = run / "last.pt"
+    if resume:
+        config = PPOConfig.load(run / "config.json")
+        config.validate()
+    elif last.exists():
+        raise ConfigError(f"{run} already holds a run; use --resume to continue it or choose another --out")
     if config.threads:
         torch.set_num_threads(config.threads)
     run.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -166,6 +167,7 @@ class ReproduceConfig(ConfigBase):
         return self.offripp.replace(seed=self.seed, threads=self.threads, task=self.task, **changes)
 
     def bc_config(self, **changes: Any) -> BCConfig:
+        """The BC training config of this reproduction (its seed, threads and task), with ``changes``."""
         return self.bc.replace(seed=self.seed, threads=self.threads, task=self.task, **changes)
 
 
@@ -298,34 +300,38 @@ def _evaluate_once(config: EvalConfig, eval_dir: Path, progress: bool) -> list[A
     Any other difference is refused (see :func:`_reusable`)."""
     results, record = eval_dir / "results.csv", eval_dir / _WEIGHTS_RECORD
     weights = [weights_digests(method) for method in config.methods]
-
-    def without_paths(methods: list[str]) -> list[str]:
-        return [method.replace(str(weights_path(method)), "<weights>") if weights_path(method) else method
-                for method in methods]
-
     if results.exists() and record.exists():
         try:
             saved = EvalConfig.load(eval_dir / "config.json")
         except (OSError, ConfigError, ValueError):
             saved = None
-        if saved is None or without_paths(saved.methods) != without_paths(config.methods):
+        if saved is None or _without_paths(saved.methods) != _without_paths(config.methods):
             _reusable(results, config)  # raises, naming what differs
         _reusable(results, config.replace(methods=saved.methods))  # every other field must match
         try:
             saved_weights = json.loads(record.read_text())
         except (OSError, ValueError):
             saved_weights = None  # damaged record: evaluate again
-        if saved_weights == weights:
-            return read_results_csv(results)
+        if saved_weights == weights:  # the rows under the specs as given now (a moved path)
+            rename = dict(zip(saved.methods, config.methods))
+            return [dataclasses.replace(row, method=rename[row.method]) for row in read_results_csv(results)]
         warnings.warn(f"{eval_dir}: the weights of {', '.join(config.methods)} changed since it was "
                       "evaluated; evaluating again", stacklevel=2)
         results.unlink()
     elif _reusable(results, config):
         return read_results_csv(results)  # written before weights were recorded: paths must match
-    record.unlink(missing_ok=True)
-    evaluate(config, out_dir=eval_dir, progress=progress)
+    # The record is written before the evaluation, and results.csv only at its end, so a
+    # results.csv beside a record always holds the recorded weights' rows, whenever a kill came.
+    results.unlink(missing_ok=True)
     atomic_write_bytes(record, json.dumps(weights, indent=1).encode())
+    evaluate(config, out_dir=eval_dir, progress=progress)
     return read_results_csv(results)  # the rows as saved, whether evaluated now or earlier
+
+
+def _without_paths(methods: list[str]) -> list[str]:
+    """Method specs with their weights paths masked: the same methods wherever the weights lie."""
+    return [method.replace(str(weights_path(method)), "<weights>") if weights_path(method) else method
+            for method in methods]
 
 
 def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
@@ -483,6 +489,15 @@ def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, p
                     raise ConfigError(f"{model} is {payload.get('algo')} trained on the {trained.get('task')} "
                                       f"{trained.get('behaviour')!r} data, not {algo} on the {config.task} "
                                       f"{behaviour!r} data its folder names")
+                # ... and a model of another scale would sit under this preset's headings.
+                if trained.get("episodes") != config.dataset_episodes:
+                    raise ConfigError(f"{model} was trained on {trained.get('episodes')} episodes of data; this "
+                                      f"reproduction's datasets have {config.dataset_episodes} (the shipped models "
+                                      "are the paper's scale: --preset paper)")
+                passes = _passes(algo, config)
+                if passes is not None and float(payload.get("passes", passes)) != passes:
+                    raise ConfigError(f"{model} made {payload.get('passes')} passes over its data; this "
+                                      f"reproduction's {algo} row is {passes} passes")
                 methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
             else:
                 missing.append(str(run_dir))
@@ -495,8 +510,9 @@ def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, p
         saved = EvalConfig.load(eval_dir / "config.json").methods if (eval_dir / "config.json").exists() else specs
     except (OSError, ConfigError, ValueError):
         saved = None
-    if saved != specs:
+    if saved is None or _without_paths(saved) != _without_paths(specs):
         # Another set of models (one more has finished): the table stays one evaluation run.
+        # (Only moved paths, as --models given another way, are left to _evaluate_once.)
         warnings.warn(f"{eval_dir} evaluated other methods; evaluating all {len(specs)} again in one run",
                       stacklevel=3)
         for name in ("results.csv", _WEIGHTS_RECORD):
@@ -684,6 +700,10 @@ def reproduce_frontier(methods: dict[str, str], out: str | Path, raor_iterations
     later call with the same settings (resumable; weights that changed are evaluated again)."""
     out = Path(out)
     raor = {f"RAOr ({n})": f"raor:iterations={int(n)}" for n in raor_iterations}
+    clash = sorted(set(methods) & set(raor))
+    if clash:
+        raise ConfigError(f"method label {', '.join(clash)} is one of the RAOr rows the frontier adds; "
+                          "label it otherwise")
     everything = {**methods, **raor}
     rows: dict[str, list[Any]] = {}
     with _one_core():

@@ -38,7 +38,7 @@ from typing import Any, Callable
 import numpy as np
 from tqdm.auto import tqdm
 
-from offripp.config import EvalConfig, Fruit3DConfig, LightConfig, task_config
+from offripp.config import ConfigError, EvalConfig, Fruit3DConfig, LightConfig, task_config
 from offripp.envs import make_env
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
@@ -183,6 +183,8 @@ def _play(planner: Planner, env: Any, obs: dict[str, Any],
 
 
 def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
+    """One task per (method, budget, episode) of ``config``, in the rows' order; with
+    ``out_dir``, episode 0 of each method and budget also draws its picture (and GIF) there."""
     tasks = []
     env = task_config(config).to_dict()
     for method in config.methods:
@@ -199,15 +201,38 @@ def make_tasks(config: EvalConfig, out_dir: Path | None) -> list[EvalTask]:
     return tasks
 
 
-# Beside an unfinished evaluation's output: a JSON header line (the config without its
-# ``workers``, and each method's weights digests), then one JSON line per finished episode.
+# Beside an unfinished evaluation's output: a JSON header line (the settings: the config without
+# its ``methods`` and ``workers``; and each method's weights digests), then one JSON line per
+# finished episode. Episodes are seeded one by one, so a method's rows stay valid when other
+# methods are added or removed; they are kept as long as its weights are the same.
 PARTIAL_RESULTS = "results.partial.jsonl"
 
 
 def _partial_header(config: EvalConfig) -> dict[str, Any]:
     settings = config.to_dict()
     settings.pop("workers", None)
-    return {"config": settings, "weights": [weights_digests(method) for method in config.methods]}
+    settings.pop("methods", None)
+    header = {"settings": settings, "weights": {method: weights_digests(method) for method in config.methods}}
+    return json.loads(json.dumps(header))  # JSON form (lists where the config has tuples), as read back
+
+
+def _read_header(line: str) -> dict[str, Any] | None:
+    """A partial file's header; one of an older offripp (the whole config and a list of
+    digests in method order) is read into the same form."""
+    try:
+        header = json.loads(line)
+    except ValueError:
+        return None
+    if not isinstance(header, dict):
+        return None
+    if "config" in header and isinstance(header.get("weights"), list):
+        settings = dict(header["config"])
+        methods = settings.pop("methods", [])
+        settings.pop("workers", None)
+        return {"settings": settings, "weights": dict(zip(methods, header["weights"]))}
+    if isinstance(header.get("settings"), dict) and isinstance(header.get("weights"), dict):
+        return header
+    return None
 
 
 def _write_partial_header(path: Path, header: dict[str, Any]) -> None:
@@ -222,31 +247,49 @@ def _append_partial(path: Path, row: EpisodeResult) -> None:
 
 
 def _finished_rows(path: Path, header: dict[str, Any], tasks: list[EvalTask]) -> list[EpisodeResult]:
-    """The episodes of ``tasks`` that an interrupted evaluation with the same ``header``
-    (:func:`_partial_header`: settings and weights) has finished; none (with a warning) when
-    ``path`` belongs to another evaluation."""
-    if not path.exists():
+    """The episodes of ``tasks`` that an interrupted evaluation with the same settings has
+    finished with the same weights behind their method (:func:`_partial_header`). Rewrites
+    ``path`` for this evaluation: without a torn last line or the rows of a method whose
+    weights changed, keeping those of methods this evaluation does not run. Raises
+    :class:`~offripp.config.ConfigError` when ``path`` holds episodes of other settings
+    rather than discard them."""
+    lines = path.read_text().splitlines() if path.exists() else []
+    saved = _read_header(lines[0]) if lines else None
+    if lines and saved is None:
+        raise ConfigError(f"{path}: unreadable header; it is not an offripp evaluation's partial results "
+                          "(move it away to start this evaluation)")
+    if saved is None:
+        _write_partial_header(path, header)
         return []
-    lines = path.read_text().splitlines()
-    try:
-        saved = json.loads(lines[0]) if lines else None
-    except ValueError:
-        saved = None
-    if saved != json.loads(json.dumps(header)):
-        warnings.warn(f"{path} is from another evaluation (other settings or weights): starting again", stacklevel=3)
-        return []
+    if saved["settings"] != header["settings"]:
+        changed = sorted(key for key in set(saved["settings"]) | set(header["settings"])
+                         if saved["settings"].get(key) != header["settings"].get(key))
+        raise ConfigError(f"{path} holds the finished episodes of an interrupted evaluation with other settings "
+                          f"(differs in {', '.join(changed)}); finish it with its settings, or use another --out "
+                          "(or delete that file to start afresh)")
+    stale = sorted(method for method, digests in header["weights"].items()
+                   if method in saved["weights"] and digests != saved["weights"][method])
+    if stale:
+        warnings.warn(f"{path}: the weights of {', '.join(stale)} changed since their episodes were played; "
+                      "playing them again", stacklevel=3)
+    weights = {method: digests for method, digests in saved["weights"].items() if method not in stale}
+    weights.update(header["weights"])
     wanted = {(task.method, task.budget, task.episode) for task in tasks}
-    rows = []
+    kept, rows = [], []
     for line in lines[1:]:
         try:
             row = EpisodeResult(**json.loads(line))
         except (ValueError, TypeError):
             break  # the line a kill tore: that episode runs again, and so does any after it
+        if row.method in stale or row.method not in weights:
+            continue
+        kept.append(row)
         if (row.method, row.budget, row.episode) in wanted:
             rows.append(row)
     # Rewrite without a torn tail, so that the rows appended next start on a line of their own.
     atomic_write_bytes(path, "".join(json.dumps(item) + "\n" for item in
-                                     [saved, *(asdict(row) for row in rows)]).encode())
+                                     [{"settings": header["settings"], "weights": weights},
+                                      *(asdict(row) for row in kept)]).encode())
     return rows
 
 
@@ -259,11 +302,14 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
     (:mod:`offripp.eval.paired`: ours, theirs, difference and won per instance).
 
     Resumable: with ``out_dir`` every finished episode is appended to
-    ``results.partial.jsonl`` at once, and a later call with the same config (``workers``
-    aside) and the same weights behind each method runs only the episodes still missing.
+    ``results.partial.jsonl`` at once, and a later call with the same settings (``workers``
+    aside) runs only the episodes still missing, method by method: a method's finished
+    episodes count while its weights are the same, also when methods were added or removed.
     Episodes are seeded one by one, so the resumed rows equal an uninterrupted run's apart
-    from the timings. The file is removed when ``results.csv`` is written. Raises
-    :class:`~offripp.io.FolderBusyError` while another process evaluates into ``out_dir``.
+    from the timings. The file is removed once every output is written. Raises
+    :class:`~offripp.config.ConfigError` when it holds episodes of other settings (rather than
+    discard them), :class:`~offripp.io.FolderBusyError` while another process evaluates into
+    ``out_dir``.
     """
     config.validate()
     for method in config.methods:
@@ -285,8 +331,6 @@ def _evaluate(config: EvalConfig, out: Path | None, ray_address: str | None, pro
     rows = [] if partial is None else _finished_rows(partial, header, tasks)
     done = {(row.method, row.budget, row.episode) for row in rows}
     todo = [task for task in tasks if (task.method, task.budget, task.episode) not in done]
-    if partial is not None and not rows:
-        _write_partial_header(partial, header)
     with tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="evaluate", unit="ep",
               disable=not progress) as bar:
         for row in run_tasks(run_episode, [(task,) for task in todo], config.workers, ray_address):
@@ -298,15 +342,13 @@ def _evaluate(config: EvalConfig, out: Path | None, ray_address: str | None, pro
     rows.sort(key=lambda r: (order[r.method], r.budget, r.episode))
     if out is not None:
         write_results_csv(rows, out / "results.csv")
-        partial.unlink(missing_ok=True)
-
         pairs = paired_rows(rows, config)
         if pairs:
             write_paired_csv(pairs, out / "paired.csv")
         else:  # a rerun into the same folder must not leave another run's pairs behind
             (out / "paired.csv").unlink(missing_ok=True)
-
-        (out / "summary.md").write_text(summary_markdown(rows, config))
+        atomic_write_bytes(out / "summary.md", summary_markdown(rows, config).encode())
         if config.pictures:
             plot_quality_vs_time(rows, out / "quality_vs_time.png", **QUALITY_PLOTS[config.task])
+        partial.unlink(missing_ok=True)  # last: a kill before this resumes from the episodes, not afresh
     return rows
