@@ -25,6 +25,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter
 
 from offripp.envs.light.render import episode_figure
 
@@ -257,10 +258,12 @@ def plot_datasize(curve: Sequence[tuple[int, float, float]], raor: tuple[float, 
 
 def plot_frontier(records: Sequence[Mapping[str, Any]], path: str | Path, solver: str = "RAOr") -> Path:
     """The quality-vs-planning-time frontier: one panel per budget, final Tr(P) against the
-    planning time per trajectory (log axis). ``records``: mappings with ``method`` (label),
-    ``budget``, ``planning_time_s``, ``cov_trace``, ``cov_trace_std`` and, for the
-    ``solver``'s settings, ``iterations`` (its points are joined in order of iterations and
-    labelled with them). Saves a PNG and returns its path."""
+    planning time per trajectory, both on log axes (the methods' Tr(P) spans two orders of
+    magnitude). ``records``: mappings with ``method`` (label), ``budget``, ``planning_time_s``,
+    ``cov_trace``, ``cov_trace_std``, ``instances`` and, for the ``solver``'s settings,
+    ``iterations`` (its points are joined in order of iterations and labelled with them). Error
+    bars are the standard error of the mean (std / sqrt(instances)): the spread over instances
+    is in the table. Saves a PNG and returns its path."""
     budgets = sorted({float(r["budget"]) for r in records})
     if not budgets:
         raise ValueError("plot_frontier needs at least one record")
@@ -280,14 +283,20 @@ def plot_frontier(records: Sequence[Mapping[str, Any]], path: str | Path, solver
                             fontsize=7, color="0.3")
         for m, method in enumerate(others):
             for r in (r for r in rows if str(r["method"]) == method):
-                ax.errorbar(max(float(r["planning_time_s"]), 1e-6), r["cov_trace"], yerr=r.get("cov_trace_std"),
+                sem = float(r["cov_trace_std"]) / math.sqrt(max(int(r.get("instances") or 1), 1))
+                ax.errorbar(max(float(r["planning_time_s"]), 1e-6), r["cov_trace"], yerr=sem,
                             ls="", marker=markers[m % len(markers)], ms=6, color=f"C{m % 10}", capsize=2,
                             label=method)
         ax.set_xscale("log")
+        ax.set_yscale("log")
+        plain = FuncFormatter(lambda value, _: f"{value:g}")  # 4, 6, 10, 20 rather than 6 x 10^0
+        ax.yaxis.set_major_formatter(plain)
+        ax.yaxis.set_minor_formatter(plain)
+        ax.tick_params(axis="y", which="minor", labelsize=7)
         ax.set_xlabel("planning time per trajectory [s] (one core)")
         ax.set_title(f"budget {budget:g}")
         ax.grid(True, which="both", alpha=0.3)
-    axes[0].set_ylabel("mean final Tr(P) (lower is better)")
+    axes[0].set_ylabel("mean final Tr(P), ± s.e.m. (lower is better)")
     axes[-1].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     path = Path(path)
