@@ -88,36 +88,47 @@ def exclusive_folder(folder: str | Path, what: str = "writes") -> Iterator[Path]
     """Hold ``folder`` (made if missing) for this process while the block runs; raise
     :class:`FolderBusyError` at once, naming the holder's pid, when another process holds it.
     ``what`` says what this process does there (e.g. "trains into"), for the message another
-    process gets."""
+    process gets. The lock file is removed on the way out, so a folder nobody holds has none
+    (one left by a killed process is taken over)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     if fcntl is None:
         yield folder
         return
-    handle = open(folder / LOCK_FILE, "a+")
-    try:
+    path = folder / LOCK_FILE
+    while True:
+        handle = open(path, "a+")
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             handle.seek(0)
             pid, _, doing = handle.read().strip().partition(" ")
+            handle.close()
             if pid == str(os.getpid()):
                 raise FolderBusyError(f"{folder} is in use by this process already ({doing or 'writes'} it)") from None
             raise FolderBusyError(f"{folder} is in use: another offripp process (pid {pid or 'unknown'}) "
                                   f"{doing or 'writes'} it; wait for it to finish or stop it, or use another "
                                   "folder") from None
         except OSError as err:  # a file system without locks (some NFS or FUSE mounts)
+            handle.close()
             warnings.warn(f"{folder}: cannot lock it ({err}); nothing stops a second process from writing "
                           "into it meanwhile", RuntimeWarning, stacklevel=3)
             yield folder
             return
+        # The holder that left just before may have removed the file this handle locked: then
+        # the lock guards nothing, and the file at the path is the one to lock.
+        try:
+            if os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        handle.close()
+    try:
         handle.seek(0)
         handle.truncate()
         handle.write(f"{os.getpid()} {what}\n")  # for the message another process gets
         handle.flush()
-        try:
-            yield folder
-        finally:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+        yield folder
     finally:
-        handle.close()
+        path.unlink(missing_ok=True)  # while still locked: nobody else holds this file meanwhile
+        handle.close()  # ... and closing it releases the lock

@@ -39,10 +39,11 @@ def test_a_held_folder_is_refused_with_the_holders_pid_until_the_holder_is_kille
     finally:
         child.send_signal(signal.SIGKILL)
         child.wait(timeout=30)
-    assert (folder / LOCK_FILE).exists()  # the file stays behind, the lock does not
+    assert (folder / LOCK_FILE).exists()  # a killed holder leaves the file behind, not the lock
     with exclusive_folder(folder) as held:
         assert held == folder
         assert (folder / LOCK_FILE).read_text().split()[0] == str(os.getpid())
+    assert not (folder / LOCK_FILE).exists()  # a folder nobody holds has no lock file
 
 
 def test_one_process_takes_a_folder_again_after_leaving_it_and_others_after_it(tmp_path):
