@@ -484,7 +484,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     resumed = _offline_checkpoint(args.resume, args.in_progress) if args.resume else None
     if args.algo == "ppo" and resumed is None:
         return _train_online_ppo(args)
-    from offripp.algos import OFFLINE_ALGOS, offline_config, train_offline
+    from offripp.algos import OFFLINE_ALGOS, algorithm, offline_config, train_offline
     from offripp.algos.trainer import FitOptions
     from offripp.data.reader import OfflineDataset
 
@@ -518,7 +518,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     # offline PPO's passes over the data (its config's epochs are PPO epochs per batch)
     passes = float(resumed["passes"]) if resumed is not None and "passes" in resumed else (args.epochs or 1.0)
     path = train_offline(args.algo, dataset, args.out, config.replace(**common),
-                         ppo_passes=passes if args.algo == "ppo-offline" else 1.0, options=options)
+                         ppo_passes=passes if algorithm(args.algo).passes_outside_config else 1.0, options=options)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, also under torchrun
         print(f"model: {path}")
     return 0

@@ -47,6 +47,17 @@ def test_the_command_line_knows_every_registered_algorithm():
         assert spec.planner("RUN").split(":")[0] in ("offripp", "bc", "catnipp")
     assert ALGORITHMS["ppo-offline"].row("fruit3d") == "3D RL-based IPP (Offline Trained)"
     assert ALGORITHMS["ppo-offline"].row("light") == "CAtNIPP (Offline Trained)"
+    # Only offline PPO's config uses "epochs" for something else than passes over the data.
+    assert [name for name, spec in ALGORITHMS.items() if spec.passes_outside_config] == ["ppo-offline"]
+    assert [name for name, spec in ALGORITHMS.items() if spec.learns_q] == ["offripp"]
+
+
+def test_the_table_gives_the_passes_only_to_the_algorithm_that_takes_them_separately():
+    from offripp.eval.reproduce import ReproduceConfig, _passes
+
+    config = ReproduceConfig(ppo_offline_passes=0.25)
+    assert _passes("ppo-offline", config) == 0.25
+    assert _passes("offripp", config) is None and _passes("bc", config) is None
 
 
 def test_configs_saved_under_the_former_names_still_load(tmp_path):

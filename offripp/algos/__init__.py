@@ -44,7 +44,9 @@ class AlgorithmSpec:
     (``"*"``: every other task); ``planner`` turns a run folder into the method spec that
     plays the trained model (:func:`offripp.planners.make_planner`); ``row_name`` is its row
     in the paper's tables (``task_row_names`` where a table names it otherwise); ``learns_q``:
-    it learns a Q-function, whose propagation ``offripp q-check`` tests.
+    it learns a Q-function, whose propagation ``offripp q-check`` tests; ``passes_outside_config``:
+    its passes over the data are an argument of the training (``ppo_passes``, ``offripp train
+    --epochs``), because its config's ``epochs`` mean something else (PPO epochs per batch).
     """
 
     name: str
@@ -56,6 +58,7 @@ class AlgorithmSpec:
     row_name: str
     task_row_names: Mapping[str, str] = field(default_factory=dict)
     learns_q: bool = False
+    passes_outside_config: bool = False
 
     def default_preset(self, task: str) -> str:
         return self.default_presets.get(task, self.default_presets["*"])
@@ -99,7 +102,7 @@ register_algorithm(AlgorithmSpec(
     name="ppo-offline", config_class=PPOConfig, preset=ppo_preset,
     default_presets={"fruit3d": "fruit3d", "*": "reference"}, train=_train_ppo_offline,
     planner=lambda run: f"catnipp:{Path(run) / 'model.pt'}", row_name="CAtNIPP (Offline Trained)",
-    task_row_names={"fruit3d": "3D RL-based IPP (Offline Trained)"}))
+    task_row_names={"fruit3d": "3D RL-based IPP (Offline Trained)"}, passes_outside_config=True))
 
 OFFLINE_ALGOS = tuple(ALGORITHMS)
 

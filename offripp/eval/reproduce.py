@@ -34,7 +34,7 @@ from typing import Any, Callable, ClassVar, Iterator, Sequence
 import torch
 from tqdm.auto import tqdm
 
-from offripp.algos import ALGORITHMS, offline_config, train_offline
+from offripp.algos import ALGORITHMS, algorithm, offline_config, train_offline
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 from offripp.algos.trainer import FitOptions
@@ -347,7 +347,7 @@ def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
 def _passes(algo: str, config: ReproduceConfig) -> float | None:
     """The passes over the data a run of ``algo`` makes when its config does not say them
     (offline PPO, whose config's epochs are PPO epochs per batch); None for the others."""
-    return config.ppo_offline_passes if algo == "ppo-offline" else None
+    return config.ppo_offline_passes if algorithm(algo).passes_outside_config else None
 
 
 def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig, progress: bool,

@@ -322,8 +322,7 @@ def evaluate(config: EvalConfig, out_dir: str | Path | None = None, ray_address:
 
 def _evaluate(config: EvalConfig, out: Path | None, ray_address: str | None, progress: bool) -> list[EpisodeResult]:
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "pictures").mkdir(exist_ok=True)
+        (out / "pictures").mkdir(exist_ok=True)  # out itself was made by exclusive_folder
         config.save(out / "config.json")
     tasks = make_tasks(config, out)
     partial = None if out is None else out / PARTIAL_RESULTS
