@@ -127,7 +127,8 @@ def main() -> None:
         f"- Dataset: `{dataset['path']}`, {dataset['episodes']:,} episodes, {dataset['transitions']:,} transitions, "
         f"SHA-256 `{dataset['sha256']}`. Rebuild it byte for byte with `{args.rebuild}`.",
         f"- {payload['steps']:,} updates, {payload['transitions']:,} transitions seen ({payload['passes']:g} pass), "
-        f"{float(log[-1]['wall_s']) / 3600:.2f} h of training wall time as logged.",
+        f"{float(log[-1]['wall_s']) / 3600:.2f} h of training wall time as logged "
+        "(it also counts time the process was paused, for instance stopped while tests ran beside it).",
         f"- Hardware: {args.hardware}.",
         "- Config (`config.json`):", "",
         "| field | value |", "|---|---|",
