@@ -15,13 +15,15 @@
 #           OffRIPP on the expert data with a target refresh every 25
 #           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
 #           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`);
-#           offline PPO on the expert and medium data
+#           offline PPO on the expert data; BC on the medium data; offline PPO on the
+#           medium data
 #   lane 2: BC on the expert data; OffRIPP on the medium data (the paper preset, as the
-#           shipped expert- and greedy-data models); BC on the greedy-planning and medium
-#           data; offline PPO on the greedy-planning data
+#           shipped expert- and greedy-data models); BC on the greedy-planning data;
+#           offline PPO on the greedy-planning data
 # Offline PPO trains on the first 10% of one pass, as the paper preset of `reproduce table1`
 # (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~100 h). The issue's
-# order: OffRIPP before BC, so each OffRIPP cell of the table is filled first.
+# order: OffRIPP before BC, so each OffRIPP cell of the table is filled first, and every BC
+# cell before the offline-PPO baseline's last two rows.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OFFRIPP=.venv/bin/offripp
@@ -81,6 +83,7 @@ lane_1() {
     collect medium
     train offripp expert expert-refresh25 --config docs/offripp-refresh25.json
     train ppo-offline expert expert --epochs 0.1
+    train bc medium medium
     train ppo-offline medium medium --epochs 0.1
 }
 
@@ -88,7 +91,6 @@ lane_2() {
     train bc expert expert
     train offripp medium medium
     train bc greedy greedy
-    train bc medium medium
     train ppo-offline greedy greedy --epochs 0.1
 }
 
