@@ -484,7 +484,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     resumed = _offline_checkpoint(args.resume, args.in_progress) if args.resume else None
     if args.algo == "ppo" and resumed is None:
         return _train_online_ppo(args)
-    from offripp.algos import OFFLINE_ALGOS, algorithm, offline_config, train_offline
+    from offripp.algos import ALGORITHMS, OFFLINE_ALGOS, algorithm, offline_config, train_offline
     from offripp.algos.trainer import FitOptions
     from offripp.data.reader import OfflineDataset
 
@@ -506,11 +506,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
         config = type(config).from_dict(resumed["config"])
     elif args.config is None:  # a preset trains on the dataset's task; a config file must name it (checked)
         common["task"] = dataset.task
-    if args.algo == "offripp":
-        common.update({name: value for name, value in (("epochs", args.epochs), ("threshold", args.threshold),
-                                                       ("threshold_rule", args.threshold_rule)) if value is not None})
-    elif args.algo == "bc" and args.epochs is not None:
-        common["epochs"] = args.epochs
+    spec = algorithm(args.algo)
+    # --epochs is every offline algorithm's passes over the data (offline PPO's outside its
+    # config, below); the other config flags belong to some algorithms only
+    foreign = sorted({name for other in ALGORITHMS.values() for name in other.train_flags}
+                     - {"epochs", *spec.train_flags})
+    given = [name for name in foreign if getattr(args, name) is not None]
+    if given:
+        owners = [name for name, other in ALGORITHMS.items() if given[0] in other.train_flags]
+        raise ValueError(f"--{given[0].replace('_', '-')} is an option of --algo {' / '.join(owners)}, "
+                         f"not of --algo {args.algo}")
+    common.update({name: getattr(args, name) for name in spec.train_flags if getattr(args, name) is not None})
     options = FitOptions(checkpoint_every_s=60.0 * args.checkpoint_every,
                          checkpoint_every_steps=args.checkpoint_every_steps, progress=not args.quiet,
                          overwrite=args.overwrite, in_progress_dir=args.in_progress, tensorboard=args.tensorboard,
@@ -518,7 +524,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     # offline PPO's passes over the data (its config's epochs are PPO epochs per batch)
     passes = float(resumed["passes"]) if resumed is not None and "passes" in resumed else (args.epochs or 1.0)
     path = train_offline(args.algo, dataset, args.out, config.replace(**common),
-                         ppo_passes=passes if algorithm(args.algo).passes_outside_config else 1.0, options=options)
+                         ppo_passes=passes if spec.passes_outside_config else 1.0, options=options)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, also under torchrun
         print(f"model: {path}")
     return 0

@@ -440,6 +440,11 @@ def test_cli_training_presets(dataset_dir, tmp_path, capsys):
     assert main(["train", "--algo", "bc", "--preset", "huge", "--dataset", str(dataset_dir), "--out",
                  str(tmp_path / "x"), "--quiet"]) == 2
     assert "unknown BC preset 'huge'" in capsys.readouterr().err
+    # An OffRIPP-only flag on another algorithm is refused before anything is written, not ignored.
+    assert main(["train", "--algo", "bc", "--dataset", str(dataset_dir), "--out", str(tmp_path / "y"),
+                 "--threshold", "0.2", "--quiet"]) == 2
+    assert "--threshold is an option of --algo offripp, not of --algo bc" in capsys.readouterr().err
+    assert not (tmp_path / "y").exists()
 
 
 # ----------------------------------------------------------------------------- unfinished runs

@@ -46,7 +46,8 @@ class AlgorithmSpec:
     in the paper's tables (``task_row_names`` where a table names it otherwise); ``learns_q``:
     it learns a Q-function, whose propagation ``offripp q-check`` tests; ``passes_outside_config``:
     its passes over the data are an argument of the training (``ppo_passes``, ``offripp train
-    --epochs``), because its config's ``epochs`` mean something else (PPO epochs per batch).
+    --epochs``), because its config's ``epochs`` mean something else (PPO epochs per batch);
+    ``train_flags``: the config fields that ``offripp train`` sets from flags of the same name.
     """
 
     name: str
@@ -59,6 +60,7 @@ class AlgorithmSpec:
     task_row_names: Mapping[str, str] = field(default_factory=dict)
     learns_q: bool = False
     passes_outside_config: bool = False
+    train_flags: tuple[str, ...] = ()
 
     def default_preset(self, task: str) -> str:
         return self.default_presets.get(task, self.default_presets["*"])
@@ -94,10 +96,11 @@ def _train_ppo_offline(config: PPOConfig, episodes, run_dir, num_transitions: in
 
 register_algorithm(AlgorithmSpec(
     name="offripp", config_class=OffRIPPConfig, preset=offripp_preset, default_presets={"*": "paper"},
-    train=_train_offripp, planner=lambda run: f"offripp:{run}", row_name="OffRIPP", learns_q=True))
+    train=_train_offripp, planner=lambda run: f"offripp:{run}", row_name="OffRIPP", learns_q=True,
+    train_flags=("epochs", "threshold", "threshold_rule")))
 register_algorithm(AlgorithmSpec(
     name="bc", config_class=BCConfig, preset=bc_preset, default_presets={"*": "paper"},
-    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC"))
+    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC", train_flags=("epochs",)))
 register_algorithm(AlgorithmSpec(
     name="ppo-offline", config_class=PPOConfig, preset=ppo_preset,
     default_presets={"fruit3d": "fruit3d", "*": "reference"}, train=_train_ppo_offline,
