@@ -543,7 +543,7 @@ def _offline_checkpoint(run: Path, in_progress: Path | None) -> dict | None:
 
 
 def _train_online_ppo(args: argparse.Namespace) -> int:
-    from offripp.algos.ppo import PPOConfig, ppo_preset, train_ppo
+    from offripp.algos.ppo import DEFAULT_PPO_PRESETS, PPOConfig, ppo_preset, train_ppo
 
     if args.resume:
         if args.init_from:
@@ -557,7 +557,7 @@ def _train_online_ppo(args: argparse.Namespace) -> int:
     else:
         if args.out is None:
             raise ValueError("give --out RUN for a new run (or --resume RUN to continue one)")
-        preset = args.preset or ("fruit3d" if args.task == "fruit3d" else "fast")
+        preset = args.preset or DEFAULT_PPO_PRESETS[args.task or "light"]
         config = PPOConfig.load(args.config) if args.config else ppo_preset(preset)
         if args.task and config.task != args.task:
             source = str(args.config) if args.config else f"preset {preset!r}"
@@ -740,8 +740,8 @@ def _cmd_reproduce_table(args: argparse.Namespace) -> int:
 
     config = ReproduceConfig.load(args.config) if args.config else reproduce_preset(args.preset, args.task)
     if config.task != args.task:
-        other = "table2" if config.task == "fruit3d" else "table1"
-        raise ValueError(f"{args.config} is a {config.task} reproduction; run it with 'offripp reproduce {other}'")
+        raise ValueError(f"{args.config} is a {config.task} reproduction; run it with "
+                         f"'offripp reproduce {config.table_name}'")
     if args.behaviours:
         config = config.replace(behaviours=list(args.behaviours))
     if args.algos:

@@ -60,6 +60,14 @@ def test_the_table_gives_the_passes_only_to_the_algorithm_that_takes_them_separa
     assert _passes("offripp", config) is None and _passes("bc", config) is None
 
 
+def test_every_task_has_a_default_online_ppo_preset_of_that_task():
+    from offripp.algos.ppo import DEFAULT_PPO_PRESETS, ppo_preset
+
+    assert set(DEFAULT_PPO_PRESETS) == set(TASKS)
+    for task, preset in DEFAULT_PPO_PRESETS.items():
+        assert ppo_preset(preset).task == task
+
+
 def test_configs_saved_under_the_former_names_still_load(tmp_path):
     from offripp.algos.offripp import OffRIPPConfig
 

@@ -182,7 +182,12 @@ PPO_PRESETS: dict[str, PPOConfig] = {
 }
 
 
+# The preset `offripp train --algo ppo` takes on each task when none is named.
+DEFAULT_PPO_PRESETS: dict[str, str] = {"light": "fast", "fruit3d": "fruit3d"}
+
+
 def ppo_preset(name: str) -> PPOConfig:
+    """A fresh copy of the PPO preset ``name`` (a key of :data:`PPO_PRESETS`); ConfigError otherwise."""
     if name not in PPO_PRESETS:
         raise ConfigError(f"unknown PPO preset {name!r}; choose from {', '.join(PPO_PRESETS)}")
     return PPOConfig.from_dict(PPO_PRESETS[name].to_dict())
