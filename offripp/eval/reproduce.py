@@ -335,13 +335,12 @@ def _without_paths(methods: list[str]) -> list[str]:
 
 
 def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
-    """The training config of ``algo`` in this reproduction."""
-    if algo == "offripp":
-        return config.offripp_config()
-    if algo == "bc":
-        return config.bc_config()
-    # offline PPO: the task's default recipe, one pass, every batch already used for 8 epochs
-    return offline_config(algo, task=config.task).replace(seed=config.seed, threads=config.threads, task=config.task)
+    """The training config of ``algo`` in this reproduction: its section of ``config`` (the
+    field named after it: ``offripp``, ``bc``), else its default preset on the task (offline
+    PPO: the task's PPO recipe), with this reproduction's seed, threads and task."""
+    section = getattr(config, algo, None)
+    base = section if isinstance(section, algorithm(algo).config_class) else offline_config(algo, task=config.task)
+    return base.replace(seed=config.seed, threads=config.threads, task=config.task)
 
 
 def _passes(algo: str, config: ReproduceConfig) -> float | None:
