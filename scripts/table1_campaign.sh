@@ -21,7 +21,7 @@
 #           shipped expert- and greedy-data models); BC on the greedy-planning data;
 #           offline PPO on the greedy-planning data
 # Offline PPO trains on the first 10% of one pass, as the paper preset of `reproduce table1`
-# (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~100 h). The issue's
+# (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~16 h on one core). The issue's
 # order: OffRIPP before BC, so each OffRIPP cell of the table is filled first, and every BC
 # cell before the offline-PPO baseline's last two rows.
 set -euo pipefail

@@ -65,8 +65,9 @@ class ReproduceConfig(ConfigBase):
     and ``bc`` are the training configs of the two (their ``seed``, ``threads`` and ``task``
     are replaced by this config's); offline PPO uses the task's PPO recipe ("reference" on
     light, "fruit3d" on fruit3d) for ``ppo_offline_passes`` passes over the data: its
-    recipe's 8 PPO epochs per batch cost about 8.5 times a BC pass, so the paper preset gives
-    it an explicit budget, the first 10% of one pass (the table's row says so). ``env`` configures light datasets and evaluation,
+    recipe's 8 PPO epochs per batch make a pass about 5 times as costly as BC's (measured on
+    the paper-scale expert data), so the paper preset gives it an explicit budget, the first
+    10% of one pass (the table's row says so). ``env`` configures light datasets and evaluation,
     ``fruit3d`` fruit3d ones (datasets at its training budgets, evaluation at ``budgets``);
     ``raor`` is a light-only row.
 
@@ -177,8 +178,9 @@ REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
     "quick": ReproduceConfig(dataset_episodes=300, episodes_per_shard=50,
                              env=LightConfig(num_nodes=100), offripp=offripp_preset("quick"), bc=bc_preset("quick"),
                              eval_episodes=10, raor="raor:iterations=2"),
-    # The paper's scale. Offline PPO, the paper's failing baseline, gets 10% of one pass: a
-    # full pass of its recipe is ~100 hours on 2 CPU cores (8 PPO epochs per batch).
+    # The paper's scale. Offline PPO, the paper's failing baseline, gets 10% of one pass: its
+    # first 10% of the expert data took 1.6 h on one core, so a full pass would take ~16 h per
+    # dataset (8 PPO epochs per batch).
     "paper": ReproduceConfig(ppo_offline_passes=0.1),
 }
 
