@@ -657,12 +657,12 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
             ("table1", "light", "datasets -> OffRIPP, BC, offline PPO -> one evaluation with greedy and RAOr",
              "Collect (or reuse) a dataset per behaviour, train OffRIPP, BC and offline PPO on each, evaluate all "
              "of them, the behaviours, greedy planning and RAOr on the same instances, and write DIR/table1.md "
-             "and DIR/table1.csv (final Tr(P)). A killed run continues where it stopped."),
+             "and DIR/table1.csv (final Tr(P)), and DIR/table1.png (our cells beside the paper's). A killed run continues where it stopped."),
             ("table2", "fruit3d", "the same on the 3D fruit task: detection rates of OffRIPP, BC, offline PPO",
              "Table II: collect (or reuse) a fruit3d dataset per behaviour (expert, medium: the shipped fruit3d "
              "PPO snapshots, sampling; greedy planning), train OffRIPP, BC and offline PPO on each, evaluate them "
              "and the behaviours on the same instances, and write DIR/table2.md and DIR/table2.csv (detection "
-             "rate in % of the fruit voxels and in % of N). A killed run continues where it stopped.")):
+             "rate in % of the fruit voxels and in % of N) and DIR/table2.png. A killed run continues where it stopped.")):
         table = what.add_parser(name, help=help_text, description=description)
         table.add_argument("--preset", default="quick", help="quick (default, 2 CPU cores) or paper")
         table.add_argument("--config", type=Path, help="ReproduceConfig JSON file (overrides --preset)")

@@ -129,6 +129,32 @@ def test_plot_quality_vs_time(tmp_path):
         plot_quality_vs_time([], tmp_path / "none.png")
 
 
+def test_table_vs_paper_draws_each_cell_where_its_numbers_are(tmp_path):
+    from offripp.eval.plots import plot_table_vs_paper, table_vs_paper_figure
+
+    records = [  # two blocks; one cell without a paper number, one without ours (not trained yet)
+        {"dataset": "expert", "model": "OffRIPP", "budget": 6.0, "mean_cov_trace": 20.5, "paper_mean": 23.28},
+        {"dataset": "expert", "model": "OffRIPP", "budget": 8.0, "mean_cov_trace": 8.4, "paper_mean": 7.83},
+        {"dataset": "expert", "model": "BC", "budget": 6.0, "mean_cov_trace": "", "paper_mean": 30.84},
+        {"dataset": "solver", "model": "RAOr (16)", "budget": 6.0, "mean_cov_trace": 11.0, "paper_mean": ""},
+    ]
+    fig = table_vs_paper_figure(records)
+    expert, solver = fig.axes
+    assert [t.get_text() for t in expert.get_xticklabels()] == ["OffRIPP", "BC"]
+    assert expert.get_yscale() == "log" and solver.get_title() == "non-learning solvers"
+    points = sorted((line.get_marker(), round(float(line.get_ydata()[0]), 2)) for line in expert.lines
+                    if line.get_marker() in ("o", "D"))
+    assert points == [("D", 7.83), ("D", 23.28), ("D", 30.84), ("o", 8.4), ("o", 20.5)]
+    # a gap line joins ours and the paper's only where both exist
+    gaps = [sorted(map(float, line.get_ydata())) for line in expert.lines if line.get_linestyle() == "-"]
+    assert sorted(gaps) == [[7.83, 8.4], [20.5, 23.28]]
+    assert [float(line.get_ydata()[0]) for line in solver.lines] == [11.0]
+    with Image.open(plot_table_vs_paper(records, tmp_path / "t.png")) as image:
+        assert image.format == "PNG"
+    with pytest.raises(ValueError):
+        table_vs_paper_figure([])
+
+
 def test_env_checker_with_render():
     from gymnasium.utils.env_checker import check_env
 

@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 import pytest
+from PIL import Image
 
 from offripp.cli import main
 from offripp.config import LightConfig
@@ -36,6 +37,8 @@ def test_table1_has_the_paper_layout(table):
     behaviour = [r["mean_cov_trace"] for r in rows if r["model"] == "Behavior Policy (Dataset)"]
     greedy = [r["mean_cov_trace"] for r in rows if r["model"] == "Greedy Planning"]
     assert behaviour == greedy
+    with Image.open(out / "table1.png") as image:  # the cells beside the paper's, as a picture
+        assert image.format == "PNG"
     for artifact in ("reproduce_config.json", "datasets/greedy/manifest.json", "runs/greedy/offripp/model.pt",
                      "runs/greedy/bc/config.json", "runs/greedy/ppo-offline/log.csv"):
         assert (out / artifact).exists(), artifact
@@ -296,7 +299,7 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
                              bc=bc_preset("quick").replace(batch_transitions=16))
     out = tmp_path / "table2"
     path = reproduce_table(config, out, progress=False)
-    assert path == out / "table2.md"
+    assert path == out / "table2.md" and (out / "table2.png").is_file()
     text = path.read_text()
     for row in ("Greedy dataset", "Medium dataset", "Behavior Policy (Dataset)", "3D RL-based IPP (Offline Trained)",
                 "| BC |", "| OffRIPP |", "% of the fruit voxels", "% of N"):

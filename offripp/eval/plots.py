@@ -11,6 +11,8 @@ worker processes and threads without a display.
 * :func:`save_png` -- one frame (any env's ``render()``, e.g. fruit3d's) as a PNG.
 * :func:`plot_quality_vs_time` -- mean final Tr(P) (or another per-episode metric, e.g.
   fruit3d's detection rate) against mean planning time per (method, budget), log time axis.
+* :func:`plot_table_vs_paper` -- a reproduced table's cells beside the paper's, one panel
+  per dataset block.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from matplotlib.ticker import FuncFormatter
 
 from offripp.envs.light.render import episode_figure
 
-__all__ = ["plot_episode", "save_gif", "save_png", "plot_quality_vs_time"]
+__all__ = ["plot_episode", "save_gif", "save_png", "plot_quality_vs_time", "plot_table_vs_paper"]
 
 PNG_DPI = 110
 
@@ -303,3 +305,68 @@ def plot_frontier(records: Sequence[Mapping[str, Any]], path: str | Path, solver
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     return path
+
+
+def plot_table_vs_paper(records: Sequence[Mapping[str, Any]], path: str | Path, value: str = "mean_cov_trace",
+                        ylabel: str = "mean final Tr(P) (lower is better)", log_y: bool = True) -> Path:
+    """Draw :func:`table_vs_paper_figure` of ``records`` and save it as a PNG at ``path``."""
+    return _save_figure(table_vs_paper_figure(records, value, ylabel, log_y), path)
+
+
+def table_vs_paper_figure(records: Sequence[Mapping[str, Any]], value: str = "mean_cov_trace",
+                          ylabel: str = "mean final Tr(P) (lower is better)", log_y: bool = True) -> Figure:
+    """A reproduced table (``offripp reproduce table1`` / ``table2``) beside the paper's:
+    one panel per dataset block in the order of ``records``, one column per model row; at
+    each budget ours is a filled circle and the paper's an open diamond, joined by a line, so
+    the gap's size and sign read at a glance. ``records``: the table's CSV rows (``dataset``,
+    ``model``, ``budget``, ``value`` and ``paper_mean``, either may be empty). Log y by
+    default: the failing baseline's Tr(P) is two orders of magnitude above the others'."""
+    def number(record: Mapping[str, Any], key: str) -> float | None:
+        raw = record.get(key, "")
+        return None if raw in ("", None) else float(raw)
+
+    blocks = list(dict.fromkeys(str(r["dataset"]) for r in records))
+    if not blocks:
+        raise ValueError("plot_table_vs_paper needs at least one record")
+    budgets = sorted({float(r["budget"]) for r in records})
+    fig = Figure(figsize=(3.3 * len(blocks), 4.0), dpi=PNG_DPI)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(blocks), squeeze=False, sharey=True)[0]
+    width = 0.6 / max(len(budgets), 1)
+    for ax, block in zip(axes, blocks):
+        models = list(dict.fromkeys(str(r["model"]) for r in records if str(r["dataset"]) == block))
+        for b, budget in enumerate(budgets):
+            offset = (b - (len(budgets) - 1) / 2) * width
+            for m, model in enumerate(models):
+                cell = next((r for r in records if str(r["dataset"]) == block and str(r["model"]) == model
+                             and float(r["budget"]) == budget), None)
+                if cell is None:
+                    continue
+                ours, paper = number(cell, value), number(cell, "paper_mean")
+                x = m + offset
+                if ours is not None and paper is not None:
+                    ax.plot([x, x], [ours, paper], "-", color=f"C{b}", lw=1, alpha=0.6)
+                if ours is not None:
+                    ax.plot(x, ours, "o", color=f"C{b}", ms=5, label=f"ours, B = {budget:g}" if m == 0 else None)
+                if paper is not None:
+                    ax.plot(x, paper, "D", mfc="none", mec=f"C{b}", ms=5,
+                            label=f"paper, B = {budget:g}" if m == 0 else None)
+        ax.set_xticks(range(len(models)))
+        ax.set_xticklabels(models, rotation=30, ha="right", fontsize=7)
+        ax.set_title(f"{block} dataset" if block != "solver" else "non-learning solvers", fontsize=9)
+        if log_y:
+            ax.set_yscale("log")
+            plain = FuncFormatter(lambda v, _: f"{v:g}")
+            ax.yaxis.set_major_formatter(plain)
+            ax.yaxis.set_minor_formatter(plain)
+            ax.tick_params(axis="y", which="minor", labelsize=6)
+        ax.grid(True, which="both", axis="y", alpha=0.3)
+    axes[0].set_ylabel(ylabel)
+    handles, labels = [], []
+    for ax in axes:  # the legend of every marker kind, whichever panel drew it first
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            if label not in labels:
+                handles.append(handle)
+                labels.append(label)
+    axes[-1].legend(handles, labels, fontsize=6, loc="best")
+    return fig

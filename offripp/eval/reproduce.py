@@ -44,7 +44,7 @@ from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, Co
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences
 from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S, paper_table_cell
-from offripp.eval.plots import plot_datasize, plot_frontier
+from offripp.eval.plots import plot_datasize, plot_frontier, plot_table_vs_paper
 from offripp.eval.results import mean_std, read_results_csv
 from offripp.eval.runner import evaluate
 from offripp.eval.tables import pool_seeds
@@ -204,22 +204,27 @@ def _light_instances_note(config: ReproduceConfig) -> str:
 @dataclass(frozen=True)
 class PaperTable:
     """The paper's table that a task's reproduction makes: its file name, presets, whether
-    it has the non-learning solver rows, how its scale and instances are described."""
+    it has the non-learning solver rows, how its scale and instances are described, and the
+    y axis of its picture beside the paper's (``TABLE.png``)."""
 
     name: str
     presets: dict[str, ReproduceConfig]
     solver_rows: bool
     scale: Callable[[ReproduceConfig], str]
     instances_note: Callable[[ReproduceConfig], str]
+    plot_label: str
+    plot_log_y: bool
 
 
 PAPER_TABLES: dict[str, PaperTable] = {
     "light": PaperTable("table1", REPRODUCE_PRESETS, solver_rows=True,
                         scale=lambda config: f"{config.env.num_nodes}-node graphs",
-                        instances_note=_light_instances_note),
+                        instances_note=_light_instances_note,
+                        plot_label="mean final Tr(P) (lower is better)", plot_log_y=True),
     "fruit3d": PaperTable("table2", TABLE2_PRESETS, solver_rows=False,
                           scale=lambda config: f"the {config.fruit3d.lattice_size}^3 x 4 lattice",
-                          instances_note=lambda config: ""),
+                          instances_note=lambda config: "",
+                          plot_label="detection rate, % of N (higher is better)", plot_log_y=False),
 }
 
 
@@ -639,6 +644,10 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     csv_rows = list(records.values())
     _write_records(table.with_suffix(".csv"), csv_rows, columns)
     table.with_suffix(".json").write_text(json.dumps(csv_rows, indent=1))
+    # the picture of the metric printed beside the paper's
+    column = next(metric[2] for metric in _TABLE_METRICS[config.task] if metric[4])
+    plot_table_vs_paper(csv_rows, table.with_suffix(".png"), value=f"mean_{column}",
+                        ylabel=paper_table.plot_label, log_y=paper_table.plot_log_y)
     return table
 
 
