@@ -62,6 +62,18 @@ def evaluation_table(eval_dir: Path, method: str, compare: list[tuple[str, str]]
         timing = " / ".join(f"{statistics.fmean(times[spec][b]):.3f}" for b in budgets) + " s"
         name = label if spec == method else f"{label} (`{spec}`)"
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {timing} |")
+    # A behaviour of several policies (the medium data's checkpoints) also gets the row of all
+    # their episodes together: the dataset's behaviour as a whole.
+    by_label: dict[str, list[str]] = defaultdict(list)
+    for label, spec in compare:
+        by_label[label].append(spec)
+    for label, specs in by_label.items():
+        if len(specs) > 1:
+            cells = [f"{_cell([v for spec in specs for v in traces[spec][b]])} "
+                     f"(n = {sum(len(traces[spec][b]) for spec in specs)})" for b in budgets]
+            timing = " / ".join(f"{statistics.fmean([t for spec in specs for t in times[spec][b]]):.3f}"
+                                for b in budgets) + " s"
+            lines.append(f"| {label}, its {len(specs)} policies pooled | " + " | ".join(cells) + f" | {timing} |")
     if paper:
         lines.append(f"| {paper_label} | " + " | ".join(f"{value:.2f}" for value in paper) + " | |")
     return "\n".join(lines)
