@@ -9,8 +9,10 @@
 #     bash scripts/table1_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
 #     tail -f runs/campaign/lane-1.log runs/campaign/lane-2.log
 #
-# A finished training is shipped by hand (`python scripts/ship_model.py ALGO NAME`: q-check,
-# evaluation, model card); a step whose model is shipped in models/ is skipped. The lanes:
+# Each finished training is shipped next in its lane (`python scripts/ship_model.py ALGO NAME`:
+# q-check, evaluation, model card into models/ALGO/light-NAME, to commit); a step whose model
+# is shipped in models/ is skipped. The lane that finishes last makes the final table, one
+# evaluation run over every shipped model (runs/table1-paper-final, resumable). The lanes:
 #   lane 1: the datasets that are missing or incomplete (expert, greedy planning, medium);
 #           OffRIPP on the expert data with a target refresh every 25
 #           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
@@ -75,6 +77,48 @@ train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/light-NAME
         --threads 1 --quiet --in-progress "models/in-progress/$algo-light-$name" "$@"
 }
 
+ship() {  # ALGO NAME [ship_model options]: models/ALGO/light-NAME with its card, once
+    local algo=$1 name=$2 out=models/$1/light-$2
+    shift 2
+    [ -f "$out/README.md" ] && return 0
+    # a folder without its card is a shipping that was killed (kill -9) before it finished
+    # (a shipped folder is committed only with its card): ship it again
+    if [ -d "$out" ] && ! git ls-files --error-unmatch "$out" > /dev/null 2>&1; then rm -rf "$out"; fi
+    echo "$(date -u +%FT%TZ) ship $algo light-$name"
+    # a failed shipping stops only itself: the lane's next training does not depend on it
+    nice -n 19 "$PYTHON" scripts/ship_model.py "$algo" "$name" "$@" > "runs/campaign/ship-$algo-$name.log" 2>&1 \
+        || echo "$(date -u +%FT%TZ) ship $algo light-$name failed: see runs/campaign/ship-$algo-$name.log"
+}
+
+MODELS=(offripp/light-expert offripp/light-medium offripp/light-greedy bc/light-expert bc/light-medium
+        bc/light-greedy ppo-offline/light-expert ppo-offline/light-medium ppo-offline/light-greedy)
+
+final_table() {  # once every model is shipped: the table, by whichever lane gets here last
+    local model
+    for model in "${MODELS[@]}"; do
+        if [ ! -f "models/$model/README.md" ]; then
+            echo "$(date -u +%FT%TZ) final table: waits for models/$model (the other lane makes it)"
+            return 0
+        fi
+    done
+    local fd
+    exec {fd}>>runs/campaign/final.lock
+    if ! flock -n "$fd"; then
+        echo "$(date -u +%FT%TZ) final table: the other lane is making it"
+        exec {fd}>&-
+        return 0
+    fi
+    # the other lane is done, so the evaluation has both cores: one worker process per core
+    echo "$(date -u +%FT%TZ) final table"
+    if nice -n 19 "$OFFRIPP" reproduce table1 --preset paper --models models --raor-extra raor:iterations=16 \
+            --workers 2 --out runs/table1-paper-final > runs/campaign/final-table.log 2>&1; then
+        echo "$(date -u +%FT%TZ) final table: runs/table1-paper-final/table1.md"
+    else
+        echo "$(date -u +%FT%TZ) final table failed: see runs/campaign/final-table.log"
+    fi
+    exec {fd}>&-
+}
+
 lane_1() {
     # Every dataset first (on a fresh machine all three are rebuilt, byte for byte: ~2.5 h),
     # in the order the lanes' first steps need them.
@@ -82,16 +126,18 @@ lane_1() {
     collect greedy
     collect medium
     train offripp expert expert-refresh25 --config docs/offripp-refresh25.json
-    train ppo-offline expert expert --epochs 0.1
-    train bc medium medium
-    train ppo-offline medium medium --epochs 0.1
+    train ppo-offline expert expert --epochs 0.1 && ship ppo-offline expert --epochs 0.1
+    train bc medium medium && ship bc medium
+    train ppo-offline medium medium --epochs 0.1 && ship ppo-offline medium --epochs 0.1
+    final_table
 }
 
 lane_2() {
-    train bc expert expert
-    train offripp medium medium
-    train bc greedy greedy
-    train ppo-offline greedy greedy --epochs 0.1
+    train bc expert expert && ship bc expert
+    train offripp medium medium && ship offripp medium
+    train bc greedy greedy && ship bc greedy
+    train ppo-offline greedy greedy --epochs 0.1 && ship ppo-offline greedy --epochs 0.1
+    final_table
 }
 
 start_lane() {  # N: lane_N in the background, unless a lane N is running already
