@@ -572,6 +572,8 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     scale = f"datasets of {config.dataset_episodes} episodes on {paper_table.scale(config)}"
     parts_md: list[str] = []
     records: dict[tuple[str, str, float], dict[str, Any]] = {}  # (block, label, budget) -> CSV row, all metrics
+    paper_only: list[dict[str, Any]] = []  # the paper's cells of rows not evaluated (yet): in the picture only
+    row_order: dict[tuple[str, str], int] = {}  # (block, label) -> its position in the table
     for metric_index, (attribute, factor, column, title, beside_paper) in enumerate(_TABLE_METRICS[config.task]):
         # (block, row, budget) -> training seed (None: not a trained model) -> values per instance
         cells_by_seed: dict[tuple[str, str, float], dict[int | None, list[float]]] = {}
@@ -586,11 +588,15 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
 
         def add(block: str, name: str, label: str, in_paper: bool = True) -> None:
             """One table row (``in_paper``: the paper's table has the row ``name`` of ``block``)."""
+            row_order.setdefault((block, label), len(row_order))
             cells, paper_cells = [], []
             for budget in budgets:
                 by_seed = cells_by_seed.get((block, name, float(budget)))
                 if not by_seed:
                     cells.append("-")
+                    paper = paper_table_cell(config.task, block, name, budget) if beside_paper and in_paper else None
+                    if paper is not None:
+                        paper_only.append({"dataset": block, "model": label, "budget": budget, "paper_mean": paper[0]})
                     continue
                 trained = None not in by_seed
                 cell = pool_seeds({seed if trained else 0: values for seed, values in by_seed.items()})
@@ -646,7 +652,8 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     table.with_suffix(".json").write_text(json.dumps(csv_rows, indent=1))
     # the picture of the metric printed beside the paper's
     column = next(metric[2] for metric in _TABLE_METRICS[config.task] if metric[4])
-    plot_table_vs_paper(csv_rows, table.with_suffix(".png"), value=f"mean_{column}",
+    in_order = sorted(csv_rows + paper_only, key=lambda r: row_order[r["dataset"], r["model"]])
+    plot_table_vs_paper(in_order, table.with_suffix(".png"), value=f"mean_{column}",
                         ylabel=paper_table.plot_label, log_y=paper_table.plot_log_y)
     return table
 
