@@ -258,6 +258,15 @@ def plot_datasize(curve: Sequence[tuple[int, float, float]], raor: tuple[float, 
     return _save_figure(fig, path)
 
 
+def _plain_log_y(ax: Any, minor_size: float) -> None:
+    """A log y axis whose ticks read 4, 6, 10, 20 rather than 6 x 10^0."""
+    ax.set_yscale("log")
+    plain = FuncFormatter(lambda value, _: f"{value:g}")
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(plain)
+    ax.tick_params(axis="y", which="minor", labelsize=minor_size)
+
+
 def plot_frontier(records: Sequence[Mapping[str, Any]], path: str | Path, solver: str = "RAOr") -> Path:
     """The quality-vs-planning-time frontier: one panel per budget, final Tr(P) against the
     planning time per trajectory, both on log axes (the methods' Tr(P) spans two orders of
@@ -290,11 +299,7 @@ def plot_frontier(records: Sequence[Mapping[str, Any]], path: str | Path, solver
                             ls="", marker=markers[m % len(markers)], ms=6, color=f"C{m % 10}", capsize=2,
                             label=method)
         ax.set_xscale("log")
-        ax.set_yscale("log")
-        plain = FuncFormatter(lambda value, _: f"{value:g}")  # 4, 6, 10, 20 rather than 6 x 10^0
-        ax.yaxis.set_major_formatter(plain)
-        ax.yaxis.set_minor_formatter(plain)
-        ax.tick_params(axis="y", which="minor", labelsize=7)
+        _plain_log_y(ax, minor_size=7)
         ax.set_xlabel("planning time per trajectory [s] (one core)")
         ax.set_title(f"budget {budget:g}")
         ax.grid(True, which="both", alpha=0.3)
@@ -355,11 +360,7 @@ def table_vs_paper_figure(records: Sequence[Mapping[str, Any]], value: str = "me
         ax.set_xticklabels(models, rotation=30, ha="right", fontsize=7)
         ax.set_title(f"{block} dataset" if block != "solver" else "non-learning solvers", fontsize=9)
         if log_y:
-            ax.set_yscale("log")
-            plain = FuncFormatter(lambda v, _: f"{v:g}")
-            ax.yaxis.set_major_formatter(plain)
-            ax.yaxis.set_minor_formatter(plain)
-            ax.tick_params(axis="y", which="minor", labelsize=6)
+            _plain_log_y(ax, minor_size=6)
         ax.grid(True, which="both", axis="y", alpha=0.3)
     axes[0].set_ylabel(ylabel)
     handles, labels = [], []
