@@ -145,6 +145,41 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_compare(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "compare", help="paired comparison of methods on the same instances of one evaluation run",
+        description="Pair each instance of METHOD in one evaluation run with the same instance (budget, episode) "
+                    "of the --against methods (their mean per instance when several, e.g. the medium data's "
+                    "checkpoints as one behaviour) and print, per budget, the mean final Tr(P) of both, the "
+                    "mean difference with its standard error, the instances won and the correlation. Also "
+                    "writes the pairs as CSV with --csv.")
+    p.add_argument("run", type=Path, help="an evaluation folder (with results.csv) or a results.csv")
+    p.add_argument("method", help="the method spec as in results.csv, e.g. offripp:models/offripp/light-expert")
+    p.add_argument("--against", nargs="+", required=True, metavar="SPEC",
+                   help="the method(s) to pair with, as in results.csv")
+    p.add_argument("--csv", type=Path, help="also write every pair (one row per instance) to this CSV")
+    p.set_defaults(func=_cmd_compare)
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from offripp.config import ConfigError
+    from offripp.eval.paired import in_run_markdown, pair_in_run, summarise_pairs, write_paired_csv
+    from offripp.eval.results import read_results_csv
+
+    path = args.run / "results.csv" if args.run.is_dir() else args.run
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist: give an evaluation folder or its results.csv")
+    try:
+        pairs = pair_in_run(read_results_csv(path), args.method, args.against)
+    except ValueError as err:
+        raise ConfigError(f"{path}: {err}") from None
+    print("\n".join(in_run_markdown(summarise_pairs(pairs), args.against)))
+    if args.csv:
+        write_paired_csv(pairs, args.csv)
+        print(f"wrote {args.csv}")
+    return 0
+
+
 def _add_instance(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("instance", help="write an evaluation instance as JSON",
                        description="Write evaluation instance EPISODE (seeded as `evaluate` does) as JSON.")
@@ -859,8 +894,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help="show the full traceback of an error instead of its one-line message")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_evaluate, _add_replay, _add_instance, _add_collect, _add_dataset, _add_train, _add_plot,
-                _add_q_check, _add_reproduce, _add_sweep, _add_bench):
+    for add in (_add_evaluate, _add_compare, _add_replay, _add_instance, _add_collect, _add_dataset, _add_train,
+                _add_plot, _add_q_check, _add_reproduce, _add_sweep, _add_bench):
         add(sub)
     from offripp.deploy.commands import add_commands  # export, serve, sim-robot (argparse only)
 

@@ -141,3 +141,37 @@ def test_evaluate_writes_paired_csv(tmp_path):
     evaluate(config.replace(env=LightConfig(field_order="blocked")), out_dir=tmp_path, progress=False)
     assert not (tmp_path / "paired.csv").exists()
     assert not math.isnan(rows[0].cov_trace)
+
+
+def test_pairing_two_methods_of_one_run_by_hand(tmp_path, capsys):
+    """``offripp compare``: each instance of a method against the mean of two others on the same
+    (budget, episode), with the statistics worked out by hand; a missing method or instance is
+    an error, not a comparison over other instances."""
+    from offripp.cli import main
+    from offripp.eval.paired import pair_in_run
+    from offripp.eval.results import write_results_csv
+
+    rows = [_row("a", 8.0, 0, 10.0), _row("a", 8.0, 1, 4.0), _row("a", 8.0, 2, 6.0),
+            _row("b1", 8.0, 0, 11.0), _row("b1", 8.0, 1, 5.0), _row("b1", 8.0, 2, 4.0),
+            _row("b2", 8.0, 0, 13.0), _row("b2", 8.0, 1, 3.0), _row("b2", 8.0, 2, 6.0)]
+    pairs = pair_in_run(rows, "a", ["b1", "b2"])
+    # theirs = (11 + 13) / 2, (5 + 3) / 2, (4 + 6) / 2 = 12, 4, 5: differences -2, 0, +1
+    assert [p.theirs for p in pairs] == [12.0, 4.0, 5.0]
+    assert [p.difference for p in pairs] == [-2.0, 0.0, 1.0]
+    (summary,) = summarise_pairs(pairs)
+    assert summary.won == 1 and summary.n == 3
+    assert summary.mean_difference == pytest.approx(-1 / 3)
+    # std (ddof 1) of (-2, 0, 1): sqrt(((5/3)^2 + (1/3)^2 + (4/3)^2) / 2) = sqrt(7/3)
+    assert summary.standard_error == pytest.approx(math.sqrt(7 / 3) / math.sqrt(3))
+    with pytest.raises(ValueError, match="no rows of 'c'"):
+        pair_in_run(rows, "a", ["c"])
+    with pytest.raises(ValueError, match="no episode 2 at budget 8"):
+        pair_in_run(rows[:-1], "a", ["b1", "b2"])
+
+    write_results_csv(rows, tmp_path / "results.csv")
+    assert main(["compare", str(tmp_path), "a", "--against", "b1", "b2", "--csv", str(tmp_path / "pairs.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "| a | 8 | 3 | 6.67 | 7.00 | -0.33 ± 0.88 | 1/3 |" in out
+    with open(tmp_path / "pairs.csv") as f:
+        assert [float(r["difference"]) for r in csv.DictReader(f)] == [-2.0, 0.0, 1.0]
+    assert main(["compare", str(tmp_path), "a", "--against", "zz"]) != 0

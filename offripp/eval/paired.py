@@ -281,3 +281,44 @@ def paired_markdown(summaries: Sequence[PairedSummary], problem: str | None = No
         lines.append(f"| {s.method} | {s.budget:g} | {s.label} | {s.n} | {s.ours_mean:.2f} | {s.theirs_mean:.2f} "
                      f"| {s.mean_difference:+.2f} ± {se} | {s.won}/{s.n} | {corr} |")
     return lines
+
+
+def pair_in_run(rows: Sequence[Any], method: str, against: Sequence[str]) -> list[PairedRow]:
+    """Every instance of ``method`` in one evaluation run (EpisodeResult rows) paired with the
+    same instance (budget, episode) of the ``against`` methods of that run: ``theirs`` is their
+    mean there (one method, or e.g. the medium data's five checkpoints as one behaviour).
+
+    Raises ValueError when a method has no rows, or an instance of ``method`` is missing in
+    one of ``against`` (the two would not be compared on the same instances)."""
+    if not against:
+        raise ValueError("nothing to compare with: give at least one method to pair against")
+    values: dict[str, dict[tuple[float, int], tuple[float, int]]] = {}
+    for row in rows:
+        values.setdefault(row.method, {})[(float(row.budget), int(row.episode))] = (float(row.cov_trace), int(row.seed))
+    for name in (method, *against):
+        if name not in values:
+            raise ValueError(f"no rows of {name!r} in this run (its methods: {', '.join(sorted(values))})")
+    label = against[0] if len(against) == 1 else f"mean of {len(against)} methods"
+    out = []
+    for (budget, episode), (ours, seed) in values[method].items():
+        missing = [name for name in against if (budget, episode) not in values[name]]
+        if missing:
+            raise ValueError(f"{missing[0]!r} has no episode {episode} at budget {budget:g}, which {method!r} has")
+        theirs = float(np.mean([values[name][(budget, episode)][0] for name in against]))
+        out.append(PairedRow(method, budget, episode, seed, ours, theirs, len(against), "same run", label))
+    return sorted(out, key=lambda p: (p.budget, p.episode))
+
+
+def in_run_markdown(summaries: Sequence[PairedSummary], against: Sequence[str]) -> list[str]:
+    """The lines of a within-run paired table (:func:`pair_in_run`, :func:`summarise_pairs`)."""
+    lines = [f"Paired on the same instances of one run against {', '.join(f'`{a}`' for a in against)}"
+             + (" (their mean per instance)" if len(against) > 1 else "")
+             + " (difference = method - other, negative = method lower; SE = std of the differences / sqrt(n); "
+               "won = instances where the method is lower):", "",
+             "| method | budget | n | method | other | difference ± SE | won | r |", "|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        corr = "-" if math.isnan(s.correlation) else f"{s.correlation:.2f}"
+        se = "-" if math.isnan(s.standard_error) else f"{s.standard_error:.2f}"
+        lines.append(f"| {s.method} | {s.budget:g} | {s.n} | {s.ours_mean:.2f} | {s.theirs_mean:.2f} "
+                     f"| {s.mean_difference:+.2f} ± {se} | {s.won}/{s.n} | {corr} |")
+    return lines
