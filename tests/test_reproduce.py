@@ -119,8 +119,8 @@ def test_reproduce_config_nests_the_training_configs(tmp_path):
     quick.replace(seed=7, threads=1).save(path)
     loaded = ReproduceConfig.load(path)
     assert loaded == quick.replace(seed=7, threads=1)
-    assert loaded.offripp_config().seed == 7 and loaded.bc_config().threads == 1
-    assert loaded.offripp_config(threshold=0.6).threshold == 0.6
+    assert loaded.algo_config("offripp").seed == 7 and loaded.algo_config("bc").threads == 1
+    assert loaded.algo_config("offripp", threshold=0.6).threshold == 0.6
 
 
 def test_each_run_saves_the_training_config_it_used(table):
@@ -128,7 +128,7 @@ def test_each_run_saves_the_training_config_it_used(table):
 
     out, _ = table
     saved = OffRIPPConfig.load(out / "runs" / "greedy" / "offripp" / "config.json")
-    assert saved == TINY.offripp_config()
+    assert saved == TINY.algo_config("offripp")
 
 
 def test_a_rerun_with_another_training_config_is_refused(table):
@@ -368,11 +368,10 @@ def test_offline_ppo_gets_an_explicit_labelled_budget(tmp_path):
     text = reproduce_table(config, tmp_path, progress=False).read_text()
     assert "| CAtNIPP (Offline Trained), 25% of one pass |" in text
     model = tmp_path / "runs" / "greedy" / "ppo-offline" / "model.pt"
-    from offripp.eval.reproduce import _algo_config
 
-    assert _trained(model, _algo_config("ppo-offline", config), 0.25)
+    assert _trained(model, config.algo_config("ppo-offline"), 0.25)
     with pytest.raises(ConfigError, match="passes"):
-        _trained(model, _algo_config("ppo-offline", config), 1.0)
+        _trained(model, config.algo_config("ppo-offline"), 1.0)
 
 
 def test_every_training_gets_its_in_progress_copy_folder(tmp_path, monkeypatch):

@@ -163,13 +163,14 @@ class ReproduceConfig(ConfigBase):
             return name, None
         return algo, int(seed) if seed else self.seed
 
-    def offripp_config(self, **changes: Any) -> OffRIPPConfig:
-        """The OffRIPP training config with this reproduction's seed, threads and task."""
-        return self.offripp.replace(seed=self.seed, threads=self.threads, task=self.task, **changes)
-
-    def bc_config(self, **changes: Any) -> BCConfig:
-        """The BC training config of this reproduction (its seed, threads and task), with ``changes``."""
-        return self.bc.replace(seed=self.seed, threads=self.threads, task=self.task, **changes)
+    def algo_config(self, algo: str, **changes: Any) -> ConfigBase:
+        """The training config of ``algo`` in this reproduction, with ``changes``: its section of
+        this config (the field named after it: ``offripp``, ``bc``), else its default preset on
+        the task (offline PPO: the task's PPO recipe), with this reproduction's seed, threads and
+        task."""
+        section = getattr(self, algo, None)
+        base = section if isinstance(section, algorithm(algo).config_class) else offline_config(algo, task=self.task)
+        return base.replace(seed=self.seed, threads=self.threads, task=self.task, **changes)
 
 
 REPRODUCE_PRESETS: dict[str, ReproduceConfig] = {
@@ -341,15 +342,6 @@ def _without_paths(methods: list[str]) -> list[str]:
             for method in methods]
 
 
-def _algo_config(algo: str, config: ReproduceConfig) -> ConfigBase:
-    """The training config of ``algo`` in this reproduction: its section of ``config`` (the
-    field named after it: ``offripp``, ``bc``), else its default preset on the task (offline
-    PPO: the task's PPO recipe), with this reproduction's seed, threads and task."""
-    section = getattr(config, algo, None)
-    base = section if isinstance(section, algorithm(algo).config_class) else offline_config(algo, task=config.task)
-    return base.replace(seed=config.seed, threads=config.threads, task=config.task)
-
-
 def _passes(algo: str, config: ReproduceConfig) -> float | None:
     """The passes over the data a run of ``algo`` makes when its config does not say them
     (offline PPO, whose config's epochs are PPO epochs per batch); None for the others."""
@@ -361,7 +353,7 @@ def _train(algo: str, dataset_dir: Path, run_dir: Path, config: ReproduceConfig,
     # reuse was decided by the caller, _train_all; the algo config carries this reproduction's
     # seed, which also orders the episodes
     options = FitOptions(progress=progress, in_progress_dir=in_progress)
-    return train_offline(algo, dataset_dir, run_dir, _algo_config(algo, config),
+    return train_offline(algo, dataset_dir, run_dir, config.algo_config(algo),
                          ppo_passes=_passes(algo, config) or 1.0, options=options)
 
 
@@ -378,7 +370,7 @@ def _train_all(trainings: list[tuple[str, Path, Path, ReproduceConfig]], workers
         return None if in_progress is None else Path(in_progress) / f"{run_dir.parent.name}-{run_dir.name}"
 
     trainings = [t for t in trainings
-                 if not _trained(t[2] / "model.pt", _algo_config(t[0], t[3]), _passes(t[0], t[3]))]
+                 if not _trained(t[2] / "model.pt", t[3].algo_config(t[0]), _passes(t[0], t[3]))]
     count = min(workers or os.cpu_count() or 1, len(trainings))
     if count <= 1:
         for algo, dataset_dir, run_dir, config in trainings:
@@ -589,12 +581,14 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
         def add(block: str, name: str, label: str, in_paper: bool = True) -> None:
             """One table row (``in_paper``: the paper's table has the row ``name`` of ``block``)."""
             row_order.setdefault((block, label), len(row_order))
-            cells, paper_cells = [], []
+            papers = {budget: paper_table_cell(config.task, block, name, budget) if beside_paper and in_paper else None
+                      for budget in budgets}
+            cells = []
             for budget in budgets:
                 by_seed = cells_by_seed.get((block, name, float(budget)))
+                paper = papers[budget]
                 if not by_seed:
                     cells.append("-")
-                    paper = paper_table_cell(config.task, block, name, budget) if beside_paper and in_paper else None
                     if paper is not None:
                         paper_only.append({"dataset": block, "model": label, "budget": budget, "paper_mean": paper[0]})
                     continue
@@ -609,15 +603,12 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
                                f"seed_means{suffix}": cell.seed_means_text() if trained else "",
                                f"std_of_seed_means{suffix}": mean_std(seed_means.values())[1] if seed_means else ""})
                 if beside_paper:
-                    paper = paper_table_cell(config.task, block, name, budget) if in_paper else None
                     record.update({"paper_mean": paper[0] if paper else "",
                                    "paper_std": paper[1] if paper and paper[1] is not None else ""})
             if beside_paper:
-                for budget in budgets:
-                    paper = paper_table_cell(config.task, block, name, budget) if in_paper else None
-                    paper_cells.append("-" if paper is None else
-                                       f"{paper[0]:.2f}" + ("" if paper[1] is None else f" ± {paper[1]:.2f}"))
-                cells.append(" / ".join(paper_cells))
+                cells.append(" / ".join("-" if paper is None else
+                                        f"{paper[0]:.2f}" + ("" if paper[1] is None else f" ± {paper[1]:.2f}")
+                                        for paper in papers.values()))
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
 
         for behaviour in config.behaviours:
@@ -816,7 +807,7 @@ def reproduce_datasize(dataset_dir: str | Path, sizes: list[int], out: str | Pat
         transitions = sum(len(e.action) for e in _first(dataset.iter_episodes(), size))
         for seed in seeds:
             run = out / config.run_name(f"offripp_n{size}", seed)
-            training = config.replace(seed=seed).offripp_config()
+            training = config.replace(seed=seed).algo_config("offripp")
             if not _trained(run / "model.pt", training):
                 subset = lambda epoch, n=size, s=seed: _first(dataset_sequences(dataset, epoch, s, shuffle=False), n)  # noqa: E731
                 train_offripp(training, subset, run, transitions, progress, {"path": str(dataset_dir), "episodes": size})
