@@ -13,7 +13,8 @@
 # q-check, evaluation, model card into models/ALGO/light-NAME, to commit); a step whose model
 # is shipped in models/ is skipped. The lane that finishes last makes the final table, one
 # evaluation run over every shipped model (runs/table1-paper-final, resumable). The lanes:
-#   lane 1: the datasets that are missing or incomplete (expert, greedy planning, medium);
+#   lane 1: the datasets that are missing or incomplete and that an unfinished training
+#           still needs (expert, greedy planning, medium);
 #           OffRIPP on the expert data with a target refresh every 25
 #           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
 #           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`);
@@ -23,7 +24,7 @@
 #           shipped expert- and greedy-data models); BC on the greedy-planning data;
 #           offline PPO on the greedy-planning data
 # Offline PPO trains on the first 10% of one pass, as the paper preset of `reproduce table1`
-# (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~16 h on one core). The issue's
+# (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~16 h on one core). The
 # order: OffRIPP before BC, so each OffRIPP cell of the table is filled first, and every BC
 # cell before the offline-PPO baseline's last two rows.
 set -euo pipefail
@@ -49,8 +50,31 @@ complete() {  # DATASET_DIR: true when its manifest says complete
         "$1/manifest.json" 2>/dev/null
 }
 
+# The lanes' trainings, in order: "ALGO DATASET NAME [offripp train options]" each, trained into
+# runs/ALGO/light-NAME and shipped as models/ALGO/light-NAME (with the same options).
+LANE_1_STEPS=("offripp expert expert-refresh25 --config docs/offripp-refresh25.json"
+              "ppo-offline expert expert --epochs 0.1" "bc medium medium"
+              "ppo-offline medium medium --epochs 0.1")
+LANE_2_STEPS=("bc expert expert" "offripp medium medium" "bc greedy greedy"
+              "ppo-offline greedy greedy --epochs 0.1")
+
+wanted() {  # DATASET: true while a training on runs/data/DATASET-paper is unfinished (on a
+    # fresh machine the data of finished models are not rebuilt)
+    local step algo data name
+    for step in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do
+        read -r algo data name _ <<< "$step"
+        [ "$data" = "$1" ] || continue
+        finished "models/$algo/light-$name" || finished "runs/$algo/light-$name" || return 0
+    done
+    return 1
+}
+
 collect() {  # BEHAVIOUR: a complete dataset is only checked, a partial one resumed
     complete "runs/data/$1-paper" && return 0
+    if ! wanted "$1"; then
+        echo "$(date -u +%FT%TZ) collect $1: every training on it is finished, not needed"
+        return 0
+    fi
     echo "$(date -u +%FT%TZ) collect $1"
     # 2 workers: lane 2 mostly waits for these datasets meanwhile (the data do not depend on it)
     nice -n 19 "$OFFRIPP" collect --behaviour "$1" --preset paper --workers 2 --out "runs/data/$1-paper" --quiet
@@ -119,24 +143,27 @@ final_table() {  # once every model is shipped: the table, by whichever lane get
     exec {fd}>&-
 }
 
+run_steps() {  # STEP...: train each step, then ship it
+    local step algo data name options
+    for step in "$@"; do
+        read -r algo data name options <<< "$step"
+        # shellcheck disable=SC2086  # the options are words
+        train "$algo" "$data" "$name" $options && ship "$algo" "$name" --data "$data" $options
+    done
+}
+
 lane_1() {
-    # Every dataset first (on a fresh machine all three are rebuilt, byte for byte: ~2.5 h),
-    # in the order the lanes' first steps need them.
+    # The datasets first (on a fresh machine each one a training still needs is rebuilt, byte
+    # for byte: ~50 min each), in the order the lanes' first steps need them.
     collect expert
     collect greedy
     collect medium
-    train offripp expert expert-refresh25 --config docs/offripp-refresh25.json
-    train ppo-offline expert expert --epochs 0.1 && ship ppo-offline expert --epochs 0.1
-    train bc medium medium && ship bc medium
-    train ppo-offline medium medium --epochs 0.1 && ship ppo-offline medium --epochs 0.1
+    run_steps "${LANE_1_STEPS[@]}"
     final_table
 }
 
 lane_2() {
-    train bc expert expert && ship bc expert
-    train offripp medium medium && ship offripp medium
-    train bc greedy greedy && ship bc greedy
-    train ppo-offline greedy greedy --epochs 0.1 && ship ppo-offline greedy --epochs 0.1
+    run_steps "${LANE_2_STEPS[@]}"
     final_table
 }
 
