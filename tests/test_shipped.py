@@ -75,3 +75,36 @@ def test_every_shipped_offline_run_is_finished_documented_and_plays(run, tmp_pat
         obs, _, terminated, truncated, _ = env.step(planner.act(obs))
         done, steps = terminated or truncated, steps + 1
     assert steps > 1
+
+
+def test_the_readme_headline_table_is_the_model_cards_and_the_paper():
+    """Every learned row of the README's Table I is the evaluation its model card records
+    (``| **this model** | mean ± std ...``) and, beside it, the paper's cell
+    (offripp.eval.anchors): the landing page cannot drift from the shipped models."""
+    import re
+
+    from offripp.eval.anchors import paper_table_cell
+
+    readme = (CHECKOUT_MODELS.parent / "README.md").read_text()
+    section = readme[readme.index("## Headline result"):]
+    section = section[:section.index("\n## ")]
+    blocks = {"Expert dataset": "expert", "Medium dataset": "medium", "Greedy planning dataset": "greedy"}
+    rows = {"OffRIPP": "offripp", "BC": "bc", "CAtNIPP (Offline Trained), 10% of one pass": "ppo-offline"}
+    block, checked = None, set()
+    for line in section.splitlines():
+        if not line.startswith("| ") or line.startswith("|---"):
+            continue
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if cells[0].startswith("**"):
+            block = blocks.get(cells[0].strip("*"))
+            continue
+        if block is None or cells[0] not in rows:
+            continue
+        algo = rows[cells[0]]
+        card = (CHECKOUT_MODELS / algo / f"light-{block}" / "README.md").read_text()
+        means = [float(m) for m in re.findall(r"([\d.]+) ± [\d.]+ \(n = 50\)", card.split("| **this model** |")[1]
+                                                                             .splitlines()[0])]
+        assert [float(c) for c in cells[1:4]] == means, (block, algo)
+        assert [float(c) for c in cells[4:7]] == [paper_table_cell("light", block, algo, b)[0] for b in (6, 8, 10)]
+        checked.add((block, algo))
+    assert {(b, a) for b in blocks.values() for a in ("offripp", "bc")} <= checked
