@@ -164,3 +164,13 @@ def test_env_checker_with_render():
         check_env(env)
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3
+
+
+def test_log_axis_labels_thin_out_over_many_decades():
+    """Minor ticks of a log Tr(P) axis: all labelled over up to 1.5 decades (10-70: 30 too),
+    only the 2s and 5s beyond (3-800: 20, 50, 200, not 30 or 300)."""
+    from offripp.eval.plots import _minor_log_label
+
+    assert [_minor_log_label(v, (10.0, 70.0)) for v in (20.0, 30.0, 60.0)] == ["20", "30", "60"]
+    assert [_minor_log_label(v, (3.0, 800.0)) for v in (5.0, 20.0, 30.0, 200.0, 300.0, 500.0)] == \
+        ["5", "20", "", "200", "", "500"]

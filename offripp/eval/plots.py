@@ -259,12 +259,24 @@ def plot_datasize(curve: Sequence[tuple[int, float, float]], raor: tuple[float, 
 
 
 def _plain_log_y(ax: Any, minor_size: float) -> None:
-    """A log y axis whose ticks read 4, 6, 10, 20 rather than 6 x 10^0."""
+    """A log y axis whose ticks read 2, 5, 10, 20 rather than 2 x 10^0, all in one size. Every
+    minor tick is labelled while the axis spans at most a decade and a half; beyond that
+    labels at every minor tick overlap, so only the 2s and 5s of each decade are."""
     ax.set_yscale("log")
-    plain = FuncFormatter(lambda value, _: f"{value:g}")
-    ax.yaxis.set_major_formatter(plain)
-    ax.yaxis.set_minor_formatter(plain)
-    ax.tick_params(axis="y", which="minor", labelsize=minor_size)
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+    ax.yaxis.set_minor_formatter(FuncFormatter(lambda value, _: _minor_log_label(value, ax.get_ylim())))
+    ax.tick_params(axis="y", which="both", labelsize=minor_size)
+
+
+def _minor_log_label(value: float, limits: tuple[float, float]) -> str:
+    """The label of a minor log tick at ``value`` on an axis with ``limits``."""
+    low, high = sorted(limits)
+    if value <= 0 or low <= 0:
+        return ""
+    if math.log10(high / low) <= 1.5:
+        return f"{value:g}"
+    leading = round(value / 10 ** math.floor(math.log10(value)))
+    return f"{value:g}" if leading in (2, 5) else ""
 
 
 def plot_frontier(records: Sequence[Mapping[str, Any]], path: str | Path, solver: str = "RAOr") -> Path:
