@@ -210,6 +210,13 @@ class PairedSummary:
         """``Δ ± SE (won/n)`` for the summary table."""
         return f"{self.mean_difference:+.2f} ± {self.standard_error:.2f} ({self.won}/{self.n} won)"
 
+    def row_tail(self) -> str:
+        """``n | ours | theirs | Δ ± SE | won/n | r |``: the columns every paired table ends with."""
+        corr = "-" if math.isnan(self.correlation) else f"{self.correlation:.2f}"
+        se = "-" if math.isnan(self.standard_error) else f"{self.standard_error:.2f}"
+        return (f"{self.n} | {self.ours_mean:.2f} | {self.theirs_mean:.2f} | {self.mean_difference:+.2f} ± {se} "
+                f"| {self.won}/{self.n} | {corr} |")
+
 
 def paired_rows(rows: Sequence[Any], config: Any) -> list[PairedRow]:
     """Every evaluation row (EpisodeResult) that has a published counterpart on the same
@@ -275,11 +282,7 @@ def paired_markdown(summaries: Sequence[PairedSummary], problem: str | None = No
              "of ours and published over the instances):", "",
              "| method | budget | published | n | ours | published | difference ± SE | won | r |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for s in summaries:
-        corr = "-" if math.isnan(s.correlation) else f"{s.correlation:.2f}"
-        se = "-" if math.isnan(s.standard_error) else f"{s.standard_error:.2f}"
-        lines.append(f"| {s.method} | {s.budget:g} | {s.label} | {s.n} | {s.ours_mean:.2f} | {s.theirs_mean:.2f} "
-                     f"| {s.mean_difference:+.2f} ± {se} | {s.won}/{s.n} | {corr} |")
+    lines.extend(f"| {s.method} | {s.budget:g} | {s.label} | {s.row_tail()}" for s in summaries)
     return lines
 
 
@@ -316,9 +319,5 @@ def in_run_markdown(summaries: Sequence[PairedSummary], against: Sequence[str]) 
              + " (difference = method - other, negative = method lower; SE = std of the differences / sqrt(n); "
                "won = instances where the method is lower):", "",
              "| method | budget | n | method | other | difference ± SE | won | r |", "|---|---|---|---|---|---|---|---|"]
-    for s in summaries:
-        corr = "-" if math.isnan(s.correlation) else f"{s.correlation:.2f}"
-        se = "-" if math.isnan(s.standard_error) else f"{s.standard_error:.2f}"
-        lines.append(f"| {s.method} | {s.budget:g} | {s.n} | {s.ours_mean:.2f} | {s.theirs_mean:.2f} "
-                     f"| {s.mean_difference:+.2f} ± {se} | {s.won}/{s.n} | {corr} |")
+    lines.extend(f"| {s.method} | {s.budget:g} | {s.row_tail()}" for s in summaries)
     return lines
