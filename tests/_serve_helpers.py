@@ -16,6 +16,7 @@ httpx = require_module("httpx")  # the serve extra; tests that need a server ski
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERT_SPEC = "catnipp:models/light/catnipp-expert.pt"
+OFFRIPP_SPEC = "offripp:models/offripp/light-expert"  # the deploy commands' default planner
 ARENA = [0.0, 0.0, 1.5, 1.5]
 
 

@@ -66,7 +66,8 @@ def drive_at_nodes(online: OnlinePlanner, budget: float, episode: int, num_nodes
     return route, decision.cov_trace
 
 
-@pytest.mark.parametrize("method", ["greedy", f"catnipp:{EXPERT}"], ids=["greedy", "catnipp-expert"])
+@pytest.mark.parametrize("method", ["greedy", f"catnipp:{EXPERT}", f"offripp:{ROOT / 'models/offripp/light-expert'}"],
+                         ids=["greedy", "catnipp-expert", "offripp-expert-data"])
 def test_online_planner_reproduces_evaluate(method: str) -> None:
     expected_route, expected_trace = evaluate_route(method, 8.0, 0, 400)
     route, trace = drive_at_nodes(OnlinePlanner.from_spec(method, seed=evaluation_seed(0, 0), config=SIMULATOR),

@@ -17,7 +17,7 @@ require_module("fastapi")
 require_module("uvicorn")
 httpx = require_module("httpx")
 
-from _serve_helpers import ARENA, EXPERT_SPEC, ServerProcess  # noqa: E402
+from _serve_helpers import ARENA, EXPERT_SPEC, OFFRIPP_SPEC, ServerProcess  # noqa: E402
 from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402
 
 SLOW_RAOR = "raor:iterations=800"  # ~3 s per decision on one core
@@ -180,7 +180,7 @@ def test_a_slow_raor_mission_does_not_block_other_missions(server: ServerProcess
 
 
 def test_kill_9_and_restart_continue_every_open_mission_exactly(tmp_path: Path) -> None:
-    planners = [EXPERT_SPEC, "greedy"]
+    planners = [EXPERT_SPEC, OFFRIPP_SPEC, "greedy"]
     first = ServerProcess(tmp_path / "state", planners).start()
     rng = np.random.default_rng(0)
     missions = []

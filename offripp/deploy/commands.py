@@ -8,7 +8,9 @@ import argparse
 import json
 from pathlib import Path
 
-DEFAULT_MODEL = "catnipp:models/light/catnipp-expert.pt"
+# The paper's planner: OffRIPP trained on the paper-scale expert data (models/offripp/light-expert,
+# also in the wheel); it plans level with the expert it learned from (docs/results.md).
+DEFAULT_MODEL = "offripp:models/offripp/light-expert"
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
