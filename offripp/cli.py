@@ -692,7 +692,9 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
             ("table1", "light", "datasets -> OffRIPP, BC, offline PPO -> one evaluation with greedy and RAOr",
              "Collect (or reuse) a dataset per behaviour, train OffRIPP, BC and offline PPO on each, evaluate all "
              "of them, the behaviours, greedy planning and RAOr on the same instances, and write DIR/table1.md "
-             "and DIR/table1.csv (final Tr(P)), and DIR/table1.png (our cells beside the paper's). A killed run continues where it stopped."),
+             "and DIR/table1.csv (final Tr(P)), DIR/table1.png (our cells beside the paper's) and DIR/paired.md (each "
+             "learned row against its behaviour and the other learned rows, instance by instance). A killed run "
+             "continues where it stopped."),
             ("table2", "fruit3d", "the same on the 3D fruit task: detection rates of OffRIPP, BC, offline PPO",
              "Table II: collect (or reuse) a fruit3d dataset per behaviour (expert, medium: the shipped fruit3d "
              "PPO snapshots, sampling; greedy planning), train OffRIPP, BC and offline PPO on each, evaluate them "

@@ -39,9 +39,41 @@ def test_table1_has_the_paper_layout(table):
     assert behaviour == greedy
     with Image.open(out / "table1.png") as image:  # the cells beside the paper's, as a picture
         assert image.format == "PNG"
+    paired = (out / "paired.md").read_text()  # the learned rows paired on the same instances
+    assert "| greedy | OffRIPP | BC |" in paired and "| greedy | BC | Behavior Policy (Dataset) |" in paired
     for artifact in ("reproduce_config.json", "datasets/greedy/manifest.json", "runs/greedy/offripp/model.pt",
                      "runs/greedy/bc/config.json", "runs/greedy/ppo-offline/log.csv"):
         assert (out / artifact).exists(), artifact
+
+
+def test_the_paired_table_by_hand(tmp_path):
+    """paired.md: each learned row against its block's behaviour (a behaviour of two policies
+    is their mean per instance), then OffRIPP against BC, from made-up rows on 2 instances."""
+    from offripp.eval.reproduce import write_paired_table
+    from offripp.eval.results import EpisodeResult
+
+    def row(method, episode, trace):
+        return EpisodeResult(method=method, budget=3.0, episode=episode, seed=episode, cov_trace=trace, rmse=0.0,
+                             success=True, planning_time_s=0.0, steps=1, env_time_s=0.0, path_length=0.0,
+                             remaining_budget=0.0, episode_return=0.0)
+
+    config = TINY.replace(behaviours=["medium"], algos=["offripp", "bc"], budgets=[3.0])
+    rows = [("medium/behaviour/a", row("catnipp:a.pt", 0, 10.0)), ("medium/behaviour/a", row("catnipp:a.pt", 1, 6.0)),
+            ("medium/behaviour/b", row("catnipp:b.pt", 0, 14.0)), ("medium/behaviour/b", row("catnipp:b.pt", 1, 2.0)),
+            ("medium/offripp", row("offripp:o", 0, 9.0)), ("medium/offripp", row("offripp:o", 1, 5.0)),
+            ("medium/bc", row("bc:b", 0, 13.0)), ("medium/bc", row("bc:b", 1, 3.0)),
+            ("solver/greedy", row("greedy", 0, 50.0)), ("solver/greedy", row("greedy", 1, 40.0))]
+    path = write_paired_table(rows, config, tmp_path / "paired.md", ("cov_trace", "final Tr(P)"))
+    lines = [line for line in path.read_text().splitlines() if line.startswith("| medium")]
+    # behaviour per instance: (10 + 14) / 2 = 12, (6 + 2) / 2 = 4.
+    # BC - behaviour: +1, -1: mean 0, SE = std(+1, -1; ddof 1) / sqrt(2) = sqrt(2) / sqrt(2) = 1, 1 won.
+    # OffRIPP - behaviour: -3, +1: mean -1, SE = sqrt(8) / sqrt(2) = 2, 1 won.
+    # OffRIPP - BC: -4, +2: mean -1, SE = sqrt(18) / sqrt(2) = 3, 1 won.
+    assert lines == ["| medium | BC | Behavior Policy (Dataset) | +0.00 ± 1.00 (1/2) |",
+                     "| medium | OffRIPP | Behavior Policy (Dataset) | -1.00 ± 2.00 (1/2) |",
+                     "| medium | OffRIPP | BC | -1.00 ± 3.00 (1/2) |"]
+    # nothing learned to pair: no file, and an earlier one is removed
+    assert write_paired_table(rows[:4], config, path, ("cov_trace", "final Tr(P)")) is None and not path.exists()
 
 
 def test_table1_rerun_reuses_every_artifact(table):

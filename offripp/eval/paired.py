@@ -286,10 +286,11 @@ def paired_markdown(summaries: Sequence[PairedSummary], problem: str | None = No
     return lines
 
 
-def pair_in_run(rows: Sequence[Any], method: str, against: Sequence[str]) -> list[PairedRow]:
+def pair_in_run(rows: Sequence[Any], method: str, against: Sequence[str], metric: str = "cov_trace") -> list[PairedRow]:
     """Every instance of ``method`` in one evaluation run (EpisodeResult rows) paired with the
     same instance (budget, episode) of the ``against`` methods of that run: ``theirs`` is their
-    mean there (one method, or e.g. the medium data's five checkpoints as one behaviour).
+    mean there (one method, or e.g. the medium data's five checkpoints as one behaviour), of
+    the rows' ``metric`` (a lower-is-better one: ``won`` counts the instances where ours is lower).
 
     Raises ValueError when a method has no rows, or an instance of ``method`` is missing in
     one of ``against`` (the two would not be compared on the same instances)."""
@@ -297,7 +298,8 @@ def pair_in_run(rows: Sequence[Any], method: str, against: Sequence[str]) -> lis
         raise ValueError("nothing to compare with: give at least one method to pair against")
     values: dict[str, dict[tuple[float, int], tuple[float, int]]] = {}
     for row in rows:
-        values.setdefault(row.method, {})[(float(row.budget), int(row.episode))] = (float(row.cov_trace), int(row.seed))
+        values.setdefault(row.method, {})[(float(row.budget), int(row.episode))] = (float(getattr(row, metric)),
+                                                                                   int(row.seed))
     for name in (method, *against):
         if name not in values:
             raise ValueError(f"no rows of {name!r} in this run (its methods: {', '.join(sorted(values))})")

@@ -44,6 +44,7 @@ from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, Co
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences
 from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S, paper_table_cell
+from offripp.eval.paired import pair_in_run, summarise_pairs
 from offripp.eval.plots import plot_datasize, plot_frontier, plot_table_vs_paper
 from offripp.eval.results import mean_std, read_results_csv
 from offripp.eval.runner import evaluate
@@ -215,13 +216,17 @@ class PaperTable:
     instances_note: Callable[[ReproduceConfig], str]
     plot_label: str
     plot_log_y: bool
+    # (EpisodeResult field, its name in prose) of the lower-is-better metric the within-run
+    # paired table compares (paired.md); None: no paired table
+    paired_metric: tuple[str, str] | None = None
 
 
 PAPER_TABLES: dict[str, PaperTable] = {
     "light": PaperTable("table1", REPRODUCE_PRESETS, solver_rows=True,
                         scale=lambda config: f"{config.env.num_nodes}-node graphs",
                         instances_note=_light_instances_note,
-                        plot_label="mean final Tr(P) (lower is better)", plot_log_y=True),
+                        plot_label="mean final Tr(P) (lower is better)", plot_log_y=True,
+                        paired_metric=("cov_trace", "final Tr(P)")),
     "fruit3d": PaperTable("table2", TABLE2_PRESETS, solver_rows=False,
                           scale=lambda config: f"the {config.fruit3d.lattice_size}^3 x 4 lattice",
                           instances_note=lambda config: "",
@@ -646,7 +651,63 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     in_order = sorted(csv_rows + paper_only, key=lambda r: row_order[r["dataset"], r["model"]])
     plot_table_vs_paper(in_order, table.with_suffix(".png"), value=f"mean_{column}",
                         ylabel=paper_table.plot_label, log_y=paper_table.plot_log_y)
+    if paper_table.paired_metric is not None:
+        paired = write_paired_table(rows, config, out / "paired.md", paper_table.paired_metric)
+        if paired is not None:
+            table.write_text(table.read_text() + f"\nPaired comparisons on the same instances: `{paired.name}`.\n")
     return table
+
+
+def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, path: Path,
+                       metric: tuple[str, str]) -> Path | None:
+    """The within-run paired comparisons of a table's learned rows (``path``, Markdown): in
+    each dataset block every learned row against the block's behaviour (all its policies'
+    mean per instance), then every two learned rows of one training seed against each other,
+    the one later in the table first. The rows of one reproduction share their instances, so
+    each (budget, episode) pairs up. ``metric``: (EpisodeResult field, its name in prose), lower
+    is better. None (and no file) when no block has anything to pair."""
+    field_name, metric_name = metric
+    specs: dict[str, list[str]] = {}  # table row key without a behaviour's checkpoint -> its specs
+    for key, row in rows:
+        block, name = key.split("/")[:2]
+        specs.setdefault(f"{block}/{name}", [])
+        if row.method not in specs[f"{block}/{name}"]:
+            specs[f"{block}/{name}"].append(row.method)
+    episode_rows = [row for _, row in rows]
+    order = [*TABLE_ROW_ORDER, *(algo for algo in ALGORITHMS if algo not in TABLE_ROW_ORDER)]
+    budgets = list(config.budgets)
+    lines = [f"Paired on the same {config.eval_episodes} instances per budget of one evaluation run: difference = "
+             f"first - second in {metric_name} (lower is better: negative = first lower) ± the standard error of "
+             "the per-instance differences, (instances where the first is lower / n). A behaviour of several "
+             "policies is their mean on each instance.", "",
+             "| dataset | first | second | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |",
+             "|---|---|---|" + "---|" * len(budgets)]
+    compared = 0
+    for block in config.behaviours:
+        learned = []  # (label, spec, seed) in the table's order
+        for algo in order:
+            for seed in config.seeds():
+                key = f"{block}/{config.run_name(algo, seed)}"
+                if algo in config.algos and key in specs:
+                    label = _row_label(algo, config) + (f" (seed {seed})" if len(config.seeds()) > 1 else "")
+                    learned.append((label, specs[key][0], seed))
+        behaviour = specs.get(f"{block}/behaviour")
+        comparisons = [(label, spec, BEHAVIOUR_ROW_NAME, behaviour) for label, spec, _ in learned if behaviour]
+        comparisons += [(first[0], first[1], second[0], [second[1]]) for i, first in reversed(list(enumerate(learned)))
+                        for second in reversed(learned[:i]) if first[2] == second[2]]
+        for first_label, first_spec, second_label, second_specs in comparisons:
+            summaries = {s.budget: s for s in summarise_pairs(pair_in_run(episode_rows, first_spec, second_specs,
+                                                                          field_name))}
+            cells = [f"{summaries[float(b)].mean_difference:+.2f} ± {summaries[float(b)].standard_error:.2f} "
+                     f"({summaries[float(b)].won}/{summaries[float(b)].n})" if float(b) in summaries else "-"
+                     for b in budgets]
+            lines.append(f"| {block} | {first_label} | {second_label} | " + " | ".join(cells) + " |")
+            compared += 1
+    if not compared:
+        path.unlink(missing_ok=True)  # an earlier call's comparisons are not this table's
+        return None
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 # ----------------------------------------------------------------------------- planning time
