@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Sequence
 
 from offripp import __version__
-from offripp.config import TASKS
+from offripp.config import TASKS, ConfigBase
 from offripp.parallel import tune_malloc
 
 # The names of offripp.algos.ALGORITHMS, written out so that parsing the command line does not
@@ -79,14 +79,34 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_evaluate)
 
 
-def _refuse_other_task_flags(args: argparse.Namespace, task: str) -> None:
-    """Flags of the other task would be silently ignored: refuse them instead."""
-    other = {"light": (("--layout", args.layout), ("--lattice-size", args.lattice_size)),
-             "fruit3d": (("--nodes", args.nodes), ("--k", args.k),
-                         ("--field-order", getattr(args, "field_order", None)))}[task]
-    given = [flag for flag, value in other if value is not None]
-    if given:
-        raise ValueError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --task {task}")
+# The env flags of each task: (flag, its argparse name, the field of the task's env config it
+# sets). A command has the flags it defines; --budget-range belongs to both tasks.
+_TASK_ENV_FLAGS: dict[str, tuple[tuple[str, str, str], ...]] = {
+    "light": (("--nodes", "nodes", "num_nodes"), ("--k", "k", "k"), ("--field-order", "field_order", "field_order"),
+              ("--budget-range", "budget_range", "budget_range")),
+    "fruit3d": (("--layout", "layout", "layout"), ("--lattice-size", "lattice_size", "lattice_size"),
+                ("--budget-range", "budget_range", "budget_range")),
+}
+
+
+def _with_env_flags(args: argparse.Namespace, config: ConfigBase) -> dict[str, ConfigBase]:
+    """The change to ``config``'s env section (``env`` or ``fruit3d``) that the given env flags
+    of its task make ({} when none is given); flags of another task are refused, since they
+    would be silently ignored."""
+    own = {flag for flag, _, _ in _TASK_ENV_FLAGS[config.task]}
+    other = [flag for task, flags in _TASK_ENV_FLAGS.items() if task != config.task
+             for flag, name, _ in flags if flag not in own and getattr(args, name, None) is not None]
+    if other:
+        raise ValueError(f"{', '.join(other)} {'does' if len(other) == 1 else 'do'} not apply to --task {config.task}")
+    changes = {}
+    for _, name, field in _TASK_ENV_FLAGS[config.task]:
+        value = getattr(args, name, None)
+        if value is not None:
+            changes[field] = tuple(value) if isinstance(value, list) else value
+    if not changes:
+        return {}
+    section = TASKS[config.task].section
+    return {section: getattr(config, section).replace(**changes)}
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -100,17 +120,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             raise ValueError(f"--task {args.task}, but {args.config} is a {config.task} evaluation")
     else:
         config = eval_preset(args.preset, args.task or "light")
-    _refuse_other_task_flags(args, config.task)
     changes = {name: getattr(args, name) for name in ("methods", "budgets", "episodes", "seed", "workers")
                if getattr(args, name) is not None}
-    env_changes = {key: value for key, value in (("num_nodes", args.nodes), ("k", args.k),
-                                                 ("field_order", args.field_order)) if value is not None}
-    if env_changes:
-        changes["env"] = config.env.replace(**env_changes)
-    fruit3d_changes = {key: value for key, value in (("layout", args.layout), ("lattice_size", args.lattice_size))
-                       if value is not None}
-    if fruit3d_changes:
-        changes["fruit3d"] = config.fruit3d.replace(**fruit3d_changes)
+    changes.update(_with_env_flags(args, config))
     if args.gif:
         changes["gif"] = True
     if args.no_pictures:
@@ -359,22 +371,10 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             raise ValueError(f"--task {args.task}, but {args.config} is a {config.task} collection")
     else:
         config = collect_preset(args.preset, args.task or "light")
-    _refuse_other_task_flags(args, config.task)
     changes = {name: value for name, value in (("behaviour", args.behaviour), ("episodes", args.episodes),
                                                ("seed", args.seed), ("workers", args.workers),
                                                ("episodes_per_shard", args.episodes_per_shard)) if value is not None}
-    budgets = tuple(args.budget_range) if args.budget_range else None
-    if config.task == "light":
-        env_changes = {name: value for name, value in (("num_nodes", args.nodes), ("k", args.k),
-                                                       ("budget_range", budgets), ("field_order", args.field_order))
-                       if value is not None}
-        if env_changes:
-            changes["env"] = config.env.replace(**env_changes)
-    else:
-        fruit3d_changes = {name: value for name, value in (("lattice_size", args.lattice_size), ("layout", args.layout),
-                                                           ("budget_range", budgets)) if value is not None}
-        if fruit3d_changes:
-            changes["fruit3d"] = config.fruit3d.replace(**fruit3d_changes)
+    changes.update(_with_env_flags(args, config))
     config = config.replace(**changes)
     manifest = collect(config, args.out, ray_address=args.ray, progress=not args.quiet)
     done = sum(e["episodes"][1] - e["episodes"][0] for e in manifest["shards"].values())
