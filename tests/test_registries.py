@@ -17,7 +17,11 @@ from offripp.nets.offripp import OFFRIPP_NETWORKS
 
 
 def test_every_task_table_covers_the_same_tasks():
+    from offripp.algos.ppo import _TASK_TRAINING
+    from offripp.cli import _TASK_ENV_FLAGS
+
     assert set(ENVS) == set(CODECS) == set(TASK_NETWORKS) == set(OFFRIPP_NETWORKS) == set(TASKS)
+    assert set(_TASK_TRAINING) == set(_TASK_ENV_FLAGS) == set(TASKS)
     for name, spec in TASKS.items():
         assert spec.name == name and CODECS[name].config_class is spec.config_class
         assert TASK_NETWORKS[name].task == name and OFFRIPP_NETWORKS[name].task == name

@@ -130,14 +130,7 @@ class PPOConfig(ConfigBase):
                               f"got {self.field_order!r}")
         if self.task not in TASKS:
             raise ConfigError(f"PPOConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
-        if self.task == "light":
-            if len(self.nodes_range) != 2 or not 1 <= self.nodes_range[0] <= self.nodes_range[1]:
-                raise ConfigError("PPOConfig.nodes_range must be (low, high) with 1 <= low <= high, "
-                                  f"got {self.nodes_range}")
-            if self.k > self.nodes_range[0] + 2:
-                raise ConfigError(f"PPOConfig.k = {self.k} needs graphs of at least {self.k} nodes")
-            if len(self.budget_range) != 2 or not 0 < self.budget_range[0] <= self.budget_range[1]:
-                raise ConfigError("PPOConfig.budget_range must be (low, high) with 0 < low <= high")
+        _TASK_TRAINING[self.task].validate(self)
         self.fruit3d.validate()
         if self.batch_size < 1 or self.epochs < 1 or (self.minibatch_size is not None and self.minibatch_size < 1):
             raise ConfigError("PPOConfig.batch_size, epochs and minibatch_size must be >= 1")
@@ -257,9 +250,7 @@ def rollout_round(net: CatnippNet, config: PPOConfig, round_index: int, pool: Ta
     a CPU copy of the weights. Episodes come back in lane order; the same episodes for any
     split, up to the last bits of batched floating-point arithmetic."""
     numpy_rng, _ = round_generators(config.seed, round_index)
-    num_nodes = None  # fruit3d graphs always have 80 action-nodes
-    if config.task == "light":  # one graph size per round
-        num_nodes = int(numpy_rng.integers(config.nodes_range[0], config.nodes_range[1] + 1))
+    num_nodes = _TASK_TRAINING[config.task].round_graph_size(config, numpy_rng)  # drawn before the seeds
     seeds = numpy_rng.integers(2**31 - 1, size=config.episodes_per_round)
     lanes = [(lane, int(seed)) for lane, seed in enumerate(seeds)]
     if pool is None or pool.size <= 1:
@@ -284,16 +275,40 @@ def training_env(config: PPOConfig, num_nodes: int | None) -> LightIntensityEnv 
     """A training environment of the config's task, built by :func:`offripp.envs.make_env`
     (a masked action raises: the policy never takes one). ``num_nodes``: the round's light
     graph size (None on fruit3d, whose graphs always have 80 action-nodes)."""
-    return make_env(_TRAINING_ENV_CONFIGS[config.task](config, num_nodes), invalid_action="raise")
+    return make_env(_TASK_TRAINING[config.task].env_config(config, num_nodes), invalid_action="raise")
 
 
-# The env config of a training round, per task: light takes PPOConfig's own fields and the
-# round's graph size, fruit3d its Fruit3DConfig section.
-_TRAINING_ENV_CONFIGS: dict[str, Callable[[PPOConfig, int | None], LightConfig | Fruit3DConfig]] = {
-    "light": lambda config, num_nodes: LightConfig(num_nodes=num_nodes, k=config.k,
-                                                   budget_range=tuple(config.budget_range),
-                                                   max_steps=config.max_steps, field_order=config.field_order),
-    "fruit3d": lambda config, num_nodes: config.fruit3d,
+@dataclass(frozen=True)
+class _TaskTraining:
+    """What online PPO does differently per task: the checks of the task's own PPOConfig
+    fields, the graph size of a round (drawn from the round's generator before its episode
+    seeds; None where the task's graphs have one size) and the env config of a round."""
+
+    validate: Callable[[PPOConfig], None]
+    round_graph_size: Callable[[PPOConfig, np.random.Generator], int | None]
+    env_config: Callable[[PPOConfig, int | None], LightConfig | Fruit3DConfig]
+
+
+def _validate_light_fields(config: PPOConfig) -> None:
+    if len(config.nodes_range) != 2 or not 1 <= config.nodes_range[0] <= config.nodes_range[1]:
+        raise ConfigError(f"PPOConfig.nodes_range must be (low, high) with 1 <= low <= high, got {config.nodes_range}")
+    if config.k > config.nodes_range[0] + 2:
+        raise ConfigError(f"PPOConfig.k = {config.k} needs graphs of at least {config.k} nodes")
+    if len(config.budget_range) != 2 or not 0 < config.budget_range[0] <= config.budget_range[1]:
+        raise ConfigError("PPOConfig.budget_range must be (low, high) with 0 < low <= high")
+
+
+# Light draws one graph size per round and takes PPOConfig's own env fields; fruit3d graphs
+# always have 80 action-nodes, and its env is the Fruit3DConfig section.
+_TASK_TRAINING: dict[str, _TaskTraining] = {
+    "light": _TaskTraining(
+        validate=_validate_light_fields,
+        round_graph_size=lambda config, rng: int(rng.integers(config.nodes_range[0], config.nodes_range[1] + 1)),
+        env_config=lambda config, num_nodes: LightConfig(num_nodes=num_nodes, k=config.k,
+                                                         budget_range=tuple(config.budget_range),
+                                                         max_steps=config.max_steps, field_order=config.field_order)),
+    "fruit3d": _TaskTraining(validate=lambda config: None, round_graph_size=lambda config, rng: None,
+                             env_config=lambda config, num_nodes: config.fruit3d),
 }
 
 
