@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from offripp.config import ConfigBase, Fruit3DConfig, LightConfig
 from offripp.data import cache, fruit3d, light
+from offripp.data.format import DatasetError, manifest_field_order
 from offripp.parallel import run_tasks
 
 Arrays = dict[str, np.ndarray]
@@ -57,6 +58,9 @@ class DatasetCodec:
     trace_label: str
     env_info: Callable[[Any], dict[str, Any]]
     env_line: Callable[[dict[str, Any]], str]
+    # (manifest, env config, manifest path): the manifest's task-specific fields agree with its
+    # collection config (DatasetError otherwise)
+    check_manifest: Callable[[dict[str, Any], Any, Path], None] = lambda manifest, config, path: None
 
 
 def _light_training_observations(episode: light.EpisodeData) -> Callable[[], list[dict[str, Any]]]:
@@ -64,6 +68,14 @@ def _light_training_observations(episode: light.EpisodeData) -> Callable[[], lis
     # eigen-decomposition per episode, and no DatasetError on a machine whose LAPACK rounds an
     # eigenvector differently from the collecting one.
     return functools.partial(episode.observations, verify_encoding=False)
+
+
+def _check_light_manifest(manifest: dict[str, Any], config: LightConfig, path: Path) -> None:
+    # The instances' version: a manifest and config that disagree on it would train on one
+    # field order and evaluate on another.
+    order = manifest_field_order(manifest)
+    if order != config.field_order:
+        raise DatasetError(f"{path}: the manifest says field order {order!r}, its config {config.field_order!r}")
 
 
 CODECS: dict[str, DatasetCodec] = {
@@ -82,7 +94,8 @@ CODECS: dict[str, DatasetCodec] = {
                               "measurement_noise_std": env.measurement_noise_std, "field_order": env.field_order},
         env_line=lambda info: (f"{info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
                                f"noise std {info['measurement_noise_std']}, seed {info['seed']}"
-                               + (f", field order {info['field_order']}" if "field_order" in info else ""))),
+                               + (f", field order {info['field_order']}" if "field_order" in info else "")),
+        check_manifest=_check_light_manifest),
     "fruit3d": DatasetCodec(
         task="fruit3d", config_class=Fruit3DConfig,
         episodes_of_shard=fruit3d.fruit3d_episodes_of_shard,

@@ -71,7 +71,7 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 
 from offripp.config import LEGACY_TASK, CollectConfig, ConfigError, Fruit3DConfig, LightConfig, task_config
-from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard, manifest_field_order,
+from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard,
                                  manifest_task, read_manifest, shard_name)
 from offripp.data.codecs import codec
 from offripp.data.fruit3d import Fruit3DEpisodeData
@@ -204,9 +204,7 @@ class OfflineDataset:
             raise DatasetError(f"{manifest_path}: invalid collection config ({err})") from None
         if self.config.task != self.task:
             raise DatasetError(f"{manifest_path}: the manifest says task {self.task!r}, its config {self.config.task!r}")
-        if self.task == "light" and manifest_field_order(self.manifest) != self.config.env.field_order:
-            raise DatasetError(f"{manifest_path}: the manifest says field order {manifest_field_order(self.manifest)!r}, "
-                               f"its config {self.config.env.field_order!r}")
+        codec(self.task).check_manifest(self.manifest, task_config(self.config), manifest_path)
         if not self.manifest.get("complete"):
             if not allow_incomplete:
                 raise DatasetError(f"{self.directory}: the dataset is incomplete ({len(self.manifest.get('shards', {}))} "
