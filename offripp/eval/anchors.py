@@ -156,12 +156,24 @@ def paper_table_cell(task: str, block: str, row: str, budget: float) -> tuple[fl
     Tr(P)) or Table II ("fruit3d", detection rate in % of N): ``block`` is the dataset
     ("expert", "medium", "greedy") or "solver", ``row`` "behaviour", "ppo-offline", "bc",
     "offripp", or a solver ("greedy", "raor"). None where the paper has no such cell."""
-    if task == "light":
-        cells = PAPER_TABLE1.get((block, row))
-        return _by_budget(cells).get(float(budget)) if cells else None
-    if task == "fruit3d" and row in _TABLE2_METHOD:
-        method = _TABLE2_METHOD[row].format(block=block)
-        for anchor in PUBLISHED_FRUIT3D:
-            if anchor.source == "offripp-paper" and anchor.method == method and anchor.budget == float(budget):
-                return anchor.mean, anchor.std
+    if task not in _PAPER_CELL_BY_TASK:
+        raise ValueError(f"the paper has no table for task {task!r}; known: {', '.join(_PAPER_CELL_BY_TASK)}")
+    return _PAPER_CELL_BY_TASK[task](block, row, float(budget))
+
+
+def _paper_table1_cell(block: str, row: str, budget: float) -> tuple[float, float | None] | None:
+    cells = PAPER_TABLE1.get((block, row))
+    return _by_budget(cells).get(budget) if cells else None
+
+
+def _paper_table2_cell(block: str, row: str, budget: float) -> tuple[float, float | None] | None:
+    if row not in _TABLE2_METHOD:
+        return None
+    method = _TABLE2_METHOD[row].format(block=block)
+    for anchor in PUBLISHED_FRUIT3D:
+        if anchor.source == "offripp-paper" and anchor.method == method and anchor.budget == budget:
+            return anchor.mean, anchor.std
     return None
+
+
+_PAPER_CELL_BY_TASK = {"light": _paper_table1_cell, "fruit3d": _paper_table2_cell}
