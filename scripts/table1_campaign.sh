@@ -58,13 +58,14 @@ LANE_1_STEPS=("offripp expert expert-refresh25 --config docs/offripp-refresh25.j
 LANE_2_STEPS=("bc expert expert" "offripp medium medium" "bc greedy greedy"
               "ppo-offline greedy greedy --epochs 0.1")
 
-wanted() {  # DATASET: true while a training on runs/data/DATASET-paper is unfinished (on a
-    # fresh machine the data of finished models are not rebuilt)
+wanted() {  # DATASET: true while a step on runs/data/DATASET-paper is not shipped (its
+    # training or its shipping, whose q-check reads the data, still needs them); on a fresh
+    # machine the data of shipped models are not rebuilt
     local step algo data name
     for step in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do
         read -r algo data name _ <<< "$step"
         [ "$data" = "$1" ] || continue
-        finished "models/$algo/light-$name" || finished "runs/$algo/light-$name" || return 0
+        [ -f "models/$algo/light-$name/README.md" ] || return 0
     done
     return 1
 }
@@ -143,18 +144,23 @@ final_table() {  # once every model is shipped: the table, by whichever lane get
     exec {fd}>&-
 }
 
-run_steps() {  # STEP...: train each step, then ship it
+run_steps() {  # STEP...: train each step, then ship it; a step that fails stops only itself
     local step algo data name options
     for step in "$@"; do
         read -r algo data name options <<< "$step"
         # shellcheck disable=SC2086  # the options are words
-        train "$algo" "$data" "$name" $options && ship "$algo" "$name" --data "$data" $options
+        if train "$algo" "$data" "$name" $options; then
+            ship "$algo" "$name" --data "$data" $options
+        else
+            echo "$(date -u +%FT%TZ) $algo light-$name: the training stopped with an error (above); the lane goes on"
+        fi
     done
 }
 
 lane_1() {
-    # The datasets first (on a fresh machine each one a training still needs is rebuilt, byte
-    # for byte: ~50 min each), in the order the lanes' first steps need them.
+    # The datasets first (on a fresh machine each one a step still needs is rebuilt, byte for
+    # byte: greedy planning 5-12 min, medium ~55 min, expert ~1.5 h), in the order the lanes'
+    # first steps need them.
     collect expert
     collect greedy
     collect medium

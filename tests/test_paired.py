@@ -5,6 +5,7 @@ instances are the reference's, the paired statistics, and their place in ``offri
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from pathlib import Path
 
@@ -167,6 +168,17 @@ def test_pairing_two_methods_of_one_run_by_hand(tmp_path, capsys):
         pair_in_run(rows, "a", ["c"])
     with pytest.raises(ValueError, match="no episode 2 at budget 8"):
         pair_in_run(rows[:-1], "a", ["b1", "b2"])
+    with pytest.raises(ValueError, match="twice"):  # two runs' rows mixed
+        pair_in_run(rows + [_row("a", 8.0, 0, 1.0)], "a", ["b1"])
+    other_seeds = [r if r.method != "b1" else dataclasses.replace(r, seed=r.seed + 1) for r in rows]
+    with pytest.raises(ValueError, match="other instances"):
+        pair_in_run(other_seeds, "a", ["b1"])
+    with pytest.raises(ValueError, match="once"):
+        pair_in_run(rows, "a", ["b1", "a"])
+    # a weights path written another way names the same method
+    absolute = f"catnipp:{EXPERT}"
+    moved = [dataclasses.replace(r, method=absolute) if r.method == "b1" else r for r in rows]
+    assert pair_in_run(moved, "a", ["catnipp:models/light/catnipp-expert.pt"])[0].theirs == 11.0
 
     write_results_csv(rows, tmp_path / "results.csv")
     assert main(["compare", str(tmp_path), "a", "--against", "b1", "b2", "--csv", str(tmp_path / "pairs.csv")]) == 0

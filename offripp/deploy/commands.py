@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 
 # The paper's planner: OffRIPP trained on the paper-scale expert data (models/offripp/light-expert,
-# also in the wheel); it plans level with the expert it learned from (docs/results.md).
+# also in the wheel); it plans about as well as the expert it learned from (docs/results.md).
 DEFAULT_MODEL = "offripp:models/offripp/light-expert"
 
 

@@ -49,7 +49,7 @@ import numpy as np
 
 from offripp.config import LEGACY_TASK
 from offripp.io import atomic_write_bytes
-from offripp.planners import split_method
+from offripp.planners import split_method, weights_path
 
 PUBLISHED_DIR = Path(__file__).resolve().with_name("published")
 GENERALIZATION = "generalization_analysis"
@@ -206,9 +206,11 @@ class PairedSummary:
     won: int
     correlation: float
 
-    def cell(self) -> str:
-        """``Δ ± SE (won/n)`` for the summary table."""
-        return f"{self.mean_difference:+.2f} ± {self.standard_error:.2f} ({self.won}/{self.n} won)"
+    def cell(self, won: str = " won") -> str:
+        """``Δ ± SE (won/n won)`` for a table cell (SE "-" with one instance); ``won``: the
+        word after the count."""
+        se = "-" if math.isnan(self.standard_error) else f"{self.standard_error:.2f}"
+        return f"{self.mean_difference:+.2f} ± {se} ({self.won}/{self.n}{won})"
 
     def row_tail(self) -> str:
         """``n | ours | theirs | Δ ± SE | won/n | r |``: the columns every paired table ends with."""
@@ -256,7 +258,7 @@ def summarise_pairs(pairs: Sequence[PairedRow]) -> list[PairedSummary]:
 
 
 PAIRED_COLUMNS = ["method", "budget", "episode", "seed", "ours", "theirs", "difference", "won", "published_runs",
-                  "source"]
+                  "source", "variant"]
 
 
 def write_paired_csv(pairs: Sequence[PairedRow], path: Path) -> None:
@@ -266,7 +268,7 @@ def write_paired_csv(pairs: Sequence[PairedRow], path: Path) -> None:
     writer.writerow(PAIRED_COLUMNS)
     for p in pairs:
         writer.writerow([p.method, p.budget, p.episode, p.seed, repr(p.ours), repr(p.theirs), repr(p.difference),
-                         p.won, p.published_runs, p.source])
+                         p.won, p.published_runs, p.source, p.variant])
     atomic_write_bytes(path, text.getvalue().encode())
 
 
@@ -286,29 +288,62 @@ def paired_markdown(summaries: Sequence[PairedSummary], problem: str | None = No
     return lines
 
 
+def _method_key(spec: str) -> tuple[str, Any, dict[str, Any]] | None:
+    """(name, resolved weights path, other options) of a learned method spec: the same
+    method wherever its path is written from (relative, absolute, ``models/...``); None for
+    a method without weights."""
+    path = weights_path(spec)
+    if path is None:
+        return None
+    name, options = split_method(spec)
+    return name, path.resolve(), {key: value for key, value in options.items() if key != "path"}
+
+
+def _find_method(methods: Sequence[str], name: str) -> str:
+    """The method of a run that ``name`` means: itself, else the one that plays the same
+    weights with the same options (results.csv may hold the path written another way)."""
+    if name in methods:
+        return name
+    key = _method_key(name)
+    same = [method for method in methods if key is not None and _method_key(method) == key]
+    if len(same) != 1:
+        raise ValueError(f"no rows of {name!r} in this run (its methods: {', '.join(sorted(methods))})")
+    return same[0]
+
+
 def pair_in_run(rows: Sequence[Any], method: str, against: Sequence[str], metric: str = "cov_trace") -> list[PairedRow]:
     """Every instance of ``method`` in one evaluation run (EpisodeResult rows) paired with the
     same instance (budget, episode) of the ``against`` methods of that run: ``theirs`` is their
     mean there (one method, or e.g. the medium data's five checkpoints as one behaviour), of
     the rows' ``metric`` (a lower-is-better one: ``won`` counts the instances where ours is lower).
+    A method is named as in the rows or by the same weights written another way.
 
-    Raises ValueError when a method has no rows, or an instance of ``method`` is missing in
-    one of ``against`` (the two would not be compared on the same instances)."""
+    Raises ValueError when a method has no rows or appears twice, an instance appears twice
+    for one method, an instance of ``method`` is missing in one of ``against``, or the two
+    were drawn from different seeds (they would not be compared on the same instances)."""
     if not against:
         raise ValueError("nothing to compare with: give at least one method to pair against")
     values: dict[str, dict[tuple[float, int], tuple[float, int]]] = {}
     for row in rows:
-        values.setdefault(row.method, {})[(float(row.budget), int(row.episode))] = (float(getattr(row, metric)),
-                                                                                   int(row.seed))
-    for name in (method, *against):
-        if name not in values:
-            raise ValueError(f"no rows of {name!r} in this run (its methods: {', '.join(sorted(values))})")
+        instance = (float(row.budget), int(row.episode))
+        by_instance = values.setdefault(row.method, {})
+        if instance in by_instance:
+            raise ValueError(f"{row.method!r} has episode {instance[1]} at budget {instance[0]:g} twice: "
+                             "not one evaluation run")
+        by_instance[instance] = (float(getattr(row, metric)), int(row.seed))
+    method = _find_method(list(values), method)
+    against = [_find_method(list(values), name) for name in against]
+    if method in against or len(set(against)) != len(against):
+        raise ValueError(f"each method may appear once: {method!r} against {', '.join(map(repr, against))}")
     label = against[0] if len(against) == 1 else f"mean of {len(against)} methods"
     out = []
     for (budget, episode), (ours, seed) in values[method].items():
-        missing = [name for name in against if (budget, episode) not in values[name]]
-        if missing:
-            raise ValueError(f"{missing[0]!r} has no episode {episode} at budget {budget:g}, which {method!r} has")
+        for name in against:
+            if (budget, episode) not in values[name]:
+                raise ValueError(f"{name!r} has no episode {episode} at budget {budget:g}, which {method!r} has")
+            if values[name][(budget, episode)][1] != seed:
+                raise ValueError(f"episode {episode} at budget {budget:g} of {name!r} has seed "
+                                 f"{values[name][(budget, episode)][1]}, that of {method!r} {seed}: other instances")
         theirs = float(np.mean([values[name][(budget, episode)][0] for name in against]))
         out.append(PairedRow(method, budget, episode, seed, ours, theirs, len(against), "same run", label))
     return sorted(out, key=lambda p: (p.budget, p.episode))
@@ -320,6 +355,7 @@ def in_run_markdown(summaries: Sequence[PairedSummary], against: Sequence[str]) 
              + (" (their mean per instance)" if len(against) > 1 else "")
              + " (difference = method - other, negative = method lower; SE = std of the differences / sqrt(n); "
                "won = instances where the method is lower):", "",
-             "| method | budget | n | method | other | difference ± SE | won | r |", "|---|---|---|---|---|---|---|---|"]
+             "| method | budget | n | mean (method) | mean (other) | difference ± SE | won | r |",
+             "|---|---|---|---|---|---|---|---|"]
     lines.extend(f"| {s.method} | {s.budget:g} | {s.row_tail()}" for s in summaries)
     return lines

@@ -673,13 +673,12 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
         specs.setdefault(f"{block}/{name}", [])
         if row.method not in specs[f"{block}/{name}"]:
             specs[f"{block}/{name}"].append(row.method)
-    episode_rows = [row for _, row in rows]
     order = [*TABLE_ROW_ORDER, *(algo for algo in ALGORITHMS if algo not in TABLE_ROW_ORDER)]
     budgets = list(config.budgets)
-    lines = [f"Paired on the same {config.eval_episodes} instances per budget of one evaluation run: difference = "
-             f"first - second in {metric_name} (lower is better: negative = first lower) ± the standard error of "
-             "the per-instance differences, (instances where the first is lower / n). A behaviour of several "
-             "policies is their mean on each instance.", "",
+    lines = [f"Paired on the same {config.eval_episodes} instances per budget (every row of this table plays "
+             f"them): difference = first - second in {metric_name} (lower is better: negative = first lower) ± the "
+             "standard error of the per-instance differences (- with one instance), (instances where the first is "
+             "lower / n). A behaviour of several policies is their mean on each instance.", "",
              "| dataset | first | second | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |",
              "|---|---|---|" + "---|" * len(budgets)]
     compared = 0
@@ -691,16 +690,16 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
                 if algo in config.algos and key in specs:
                     label = _row_label(algo, config) + (f" (seed {seed})" if len(config.seeds()) > 1 else "")
                     learned.append((label, specs[key][0], seed))
+        # the block's own rows (greedy planning is also the solvers' row, evaluated again there)
+        block_rows = [row for key, row in rows if key.split("/")[0] == block]
         behaviour = specs.get(f"{block}/behaviour")
         comparisons = [(label, spec, BEHAVIOUR_ROW_NAME, behaviour) for label, spec, _ in learned if behaviour]
         comparisons += [(first[0], first[1], second[0], [second[1]]) for i, first in reversed(list(enumerate(learned)))
                         for second in reversed(learned[:i]) if first[2] == second[2]]
         for first_label, first_spec, second_label, second_specs in comparisons:
-            summaries = {s.budget: s for s in summarise_pairs(pair_in_run(episode_rows, first_spec, second_specs,
+            summaries = {s.budget: s for s in summarise_pairs(pair_in_run(block_rows, first_spec, second_specs,
                                                                           field_name))}
-            cells = [f"{summaries[float(b)].mean_difference:+.2f} ± {summaries[float(b)].standard_error:.2f} "
-                     f"({summaries[float(b)].won}/{summaries[float(b)].n})" if float(b) in summaries else "-"
-                     for b in budgets]
+            cells = [summaries[float(b)].cell(won="") if float(b) in summaries else "-" for b in budgets]
             lines.append(f"| {block} | {first_label} | {second_label} | " + " | ".join(cells) + " |")
             compared += 1
     if not compared:
