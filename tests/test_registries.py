@@ -19,11 +19,12 @@ from offripp.nets.offripp import OFFRIPP_NETWORKS
 def test_every_task_table_covers_the_same_tasks():
     from offripp.algos.ppo import _TASK_TRAINING
     from offripp.cli import _TASK_ENV_FLAGS
+    from offripp.data.minari_export import _MINARI_TASKS
     from offripp.eval.anchors import _PAPER_CELL_BY_TASK, _PUBLISHED_BY_TASK
 
     assert set(ENVS) == set(CODECS) == set(TASK_NETWORKS) == set(OFFRIPP_NETWORKS) == set(TASKS)
     assert set(_TASK_TRAINING) == set(_TASK_ENV_FLAGS) == set(_PAPER_CELL_BY_TASK) == set(_PUBLISHED_BY_TASK) \
-        == set(TASKS)
+        == set(_MINARI_TASKS) == set(TASKS)
     for name, spec in TASKS.items():
         assert spec.name == name and CODECS[name].config_class is spec.config_class
         assert TASK_NETWORKS[name].task == name and OFFRIPP_NETWORKS[name].task == name

@@ -67,9 +67,11 @@ import os
 import shutil
 import tempfile
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
+import gymnasium as gym
 import numpy as np
 
 from offripp import __version__
@@ -172,7 +174,6 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
         ValueError: a malformed ``dataset_id``, or the dataset exists and not ``overwrite``.
     """
     minari = _import_minari()
-    import gymnasium as gym
     from minari.dataset.minari_dataset import parse_dataset_id
     from minari.namespace import create_namespace, list_local_namespaces
     from minari.storage import get_dataset_path
@@ -188,8 +189,7 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
     # Minari skips hidden folders, so a staging root inside the root is invisible to it and
     # on the same file system (the final move is a rename).
     staging = Path(tempfile.mkdtemp(prefix=".offripp-export-", dir=root))
-    env = (gym.make(FRUIT3D_ID, **data.env_config.env_kwargs()) if data.task == "fruit3d" else
-           gym.make(LIGHT_INTENSITY_ID, **data.env_config.env_kwargs(), include_pos_encoding=bool(include_pos_encoding)))
+    env = _MINARI_TASKS[data.task].make_env(data.env_config, bool(include_pos_encoding))
     try:
         with _datasets_path(staging):
             _write(minari, env, data, dataset_id, data_format, include_infos)
@@ -210,34 +210,58 @@ def export_minari(directory: str | Path, dataset_id: str = "offripp/light-greedy
     return target
 
 
+def _light_observations(episode: Any, env_config: Any, include_pos: bool) -> list[dict[str, Any]]:
+    n = env_config.num_nodes + 2
+    if episode.num_nodes != n:
+        raise DatasetError(f"{episode.where()}: {episode.num_nodes} nodes, the dataset's env has {n}")
+    observations = episode.observations(verify_encoding=include_pos)
+    if not include_pos:
+        for obs in observations:
+            obs.pop("pos_encoding", None)
+    return observations
+
+
+@dataclass(frozen=True)
+class _MinariTask:
+    """What the export does differently per task: the env Minari records (env config,
+    include_pos_encoding), an episode's observations by exact replay (episode, env config,
+    include_pos_encoding) and the one-line setting of the description (env config, k)."""
+
+    make_env: Callable[[Any, bool], Any]
+    observations: Callable[[Any, Any, bool], list[dict[str, Any]]]
+    setting: Callable[[Any, int], str]
+
+
+_MINARI_TASKS: dict[str, _MinariTask] = {
+    "light": _MinariTask(
+        make_env=lambda config, include_pos: gym.make(LIGHT_INTENSITY_ID, **config.env_kwargs(),
+                                                      include_pos_encoding=include_pos),
+        observations=_light_observations,
+        setting=lambda config, k: f"light intensity, {config.num_nodes} PRM nodes + start and destination, k = {k}"),
+    "fruit3d": _MinariTask(
+        make_env=lambda config, include_pos: gym.make(FRUIT3D_ID, **config.env_kwargs()),  # no positional encoding
+        observations=lambda episode, config, include_pos: episode.observations(),  # the verified replay
+        setting=lambda config, k: (f"3D fruit identification on the {config.lattice_size}^3 x 4 pose lattice, "
+                                   f"{config.layout} layout, 80 action-nodes")),
+}
+
+
 def _write(minari, env, data, dataset_id: str, data_format: str, include_infos: bool) -> None:
     """Create the Minari dataset under the current MINARI_DATASETS_PATH."""
     env_config = data.env_config
-    fruit3d = data.task == "fruit3d"
+    task = _MINARI_TASKS[data.task]
     k = int(env.action_space.n)
     include_pos = "pos_encoding" in env.observation_space.spaces
     metadatas: list[dict[str, Any]] = []
 
     def buffers():
         for episode in data.iter_episodes():  # one shard in memory at a time
-            if fruit3d:
-                metadatas.append(_episode_metadata(episode))
-                yield _buffer(episode, episode.observations(), include_infos, k)  # the verified replay
-                continue
-            n = env_config.num_nodes + 2
-            if episode.num_nodes != n:
-                raise DatasetError(f"{episode.where()}: {episode.num_nodes} nodes, the dataset's env has {n}")
-            observations = episode.observations(verify_encoding=include_pos)
-            if not include_pos:
-                for obs in observations:
-                    obs.pop("pos_encoding", None)
+            observations = task.observations(episode, env_config, include_pos)
             metadatas.append(_episode_metadata(episode))
             yield _buffer(episode, observations, include_infos, k)
 
     manifest = data.manifest
-    setting = (f"3D fruit identification on the {env_config.lattice_size}^3 x 4 pose lattice, {env_config.layout} "
-               f"layout, 80 action-nodes" if fruit3d else
-               f"light intensity, {env_config.num_nodes} PRM nodes + start and destination, k = {k}")
+    setting = task.setting(env_config, k)
     description = (
         f"offripp informative path planning dataset exported from {data.directory.resolve()}: "
         f"{data.num_episodes} episodes, {data.num_transitions} transitions of behaviour {data.behaviour!r} "
