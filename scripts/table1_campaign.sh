@@ -8,6 +8,7 @@
 #     bash scripts/table1_campaign.sh            # starts both lanes in the background
 #     bash scripts/table1_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
 #     tail -f runs/campaign/lane-1.log runs/campaign/lane-2.log
+#     bash scripts/table1_campaign.sh status     # each dataset, step and lane, one line each
 #
 # Each finished training is shipped next in its lane (`python scripts/ship_model.py ALGO NAME`:
 # q-check, evaluation, model card into models/ALGO/light-NAME, to commit); a step whose model
@@ -192,11 +193,57 @@ start_lane() {  # N: lane_N in the background, unless a lane N is running alread
     exec {fd}>&-
 }
 
+status() {  # where the campaign stands: each dataset, each step, each lane
+    local behaviour step algo data name options log
+    for behaviour in expert greedy medium; do
+        if complete "runs/data/$behaviour-paper"; then
+            echo "data $behaviour: complete"
+        elif [ -f "runs/data/$behaviour-paper/manifest.json" ]; then
+            echo "data $behaviour: $("$PYTHON" -c 'import json, sys; m = json.load(open(sys.argv[1]))
+print(len(m["shards"]), "of", m["num_shards"], "shards")' "runs/data/$behaviour-paper/manifest.json")"
+        elif wanted "$behaviour"; then
+            echo "data $behaviour: missing (lane 1 collects it)"
+        else
+            echo "data $behaviour: not needed (every model trained on it is shipped)"
+        fi
+    done
+    for step in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do
+        read -r algo data name options <<< "$step"
+        if [ -f "models/$algo/light-$name/README.md" ]; then
+            echo "$algo light-$name: shipped (models/$algo/light-$name)"
+        elif finished "runs/$algo/light-$name"; then
+            echo "$algo light-$name: trained, not shipped yet (runs/$algo/light-$name)"
+        else
+            log=runs/$algo/light-$name/log.csv
+            [ -f "$log" ] || log=models/in-progress/$algo-light-$name/log.csv
+            if [ -f "$log" ]; then
+                echo "$algo light-$name: unfinished, $(tail -n 1 "$log" | awk -F, '{print $(NF-1)}') transitions" \
+                     "at its last logged update ($log)"
+            else
+                echo "$algo light-$name: not started"
+            fi
+        fi
+    done
+    for n in 1 2; do
+        if [ -f "runs/campaign/lane-$n.lock" ] && ! flock -n "runs/campaign/lane-$n.lock" true; then
+            echo "lane $n: running (runs/campaign/lane-$n.log)"
+        else
+            echo "lane $n: not running"
+        fi
+    done
+}
+
+if [ "${1:-}" = status ]; then
+    status
+    exit 0
+fi
+
 for lane in "${@:-1 2}"; do
     for n in $lane; do
         case $n in
             1|2) start_lane "$n" ;;
-            *) echo "usage: bash scripts/table1_campaign.sh [1] [2]   (the lanes to start; default both)" >&2; exit 2 ;;
+            *) echo "usage: bash scripts/table1_campaign.sh [1] [2]   (the lanes to start; default both)" \
+                    "| status" >&2; exit 2 ;;
         esac
     done
 done

@@ -4,8 +4,10 @@ itself, a shipped step is skipped, and a dataset is rebuilt only while a step st
 
 from __future__ import annotations
 
+import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -15,16 +17,17 @@ pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash
 
 
 def _run(tmp_path: Path, body: str) -> subprocess.CompletedProcess:
-    """``body`` after the script's definitions (everything from finished() to start_lane(),
-    i.e. none of its side effects), in ``tmp_path``, under the script's own shell options."""
+    """``body`` after the script's function and step definitions (from finished() to its
+    command dispatch: none of its side effects), in ``tmp_path``, under the script's own shell
+    options, with this interpreter as its Python."""
     text = SCRIPT.read_text()
-    definitions = text[text.index("finished() {"):text.index("start_lane() {")]
+    definitions = text[text.index("finished() {"):text.index('if [ "${1:-}" = status ]; then')]
     stubs = """
 finished() { [ -f "$1/finished" ]; }
 train() { echo "train $*"; [ "$3" != broken ]; }
 ship() { echo "ship $*"; }
 """
-    program = "set -euo pipefail\n" + definitions + stubs + body
+    program = f"set -euo pipefail\nPYTHON={shlex.quote(sys.executable)}\n" + definitions + stubs + body
     return subprocess.run(["bash", "-c", program], cwd=tmp_path, capture_output=True, text=True, timeout=60)
 
 
@@ -60,3 +63,16 @@ def test_every_step_names_a_known_algorithm_and_dataset(tmp_path):
     assert len(steps) == 8
     for algo, data, _name, *_options in steps:
         assert algo in ALGORITHMS and data in ("expert", "medium", "greedy")
+
+
+def test_status_names_each_dataset_step_and_lane(tmp_path):
+    log = tmp_path / "models" / "in-progress" / "ppo-offline-light-medium" / "log.csv"
+    log.parent.mkdir(parents=True)
+    log.write_text("update,epoch,policy_loss,value_loss,entropy,transitions,wall_s\n1,0,0.1,0.2,2.7,1072,37.5\n")
+    (tmp_path / "runs" / "campaign").mkdir(parents=True)
+    lines = _run(tmp_path, "status\n").stdout.splitlines()
+    assert lines[:3] == [f"data {d}: missing (lane 1 collects it)" for d in ("expert", "greedy", "medium")]
+    assert "ppo-offline light-medium: unfinished, 1072 transitions at its last logged update " \
+           "(models/in-progress/ppo-offline-light-medium/log.csv)" in lines
+    assert "bc light-expert: not started" in lines
+    assert lines[-2:] == ["lane 1: not running", "lane 2: not running"]
