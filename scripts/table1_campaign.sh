@@ -160,7 +160,7 @@ run_steps() {  # STEP...: train each step, then ship it; a step that fails stops
 
 lane_1() {
     # The datasets first (on a fresh machine each one a step still needs is rebuilt, byte for
-    # byte: greedy planning 5-12 min, medium ~55 min, expert ~1.5 h), in the order the lanes'
+    # byte: greedy planning 5-12 min, medium 35-55 min, expert ~1.5 h), in the order the lanes'
     # first steps need them.
     collect expert
     collect greedy
