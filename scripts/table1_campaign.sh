@@ -74,7 +74,7 @@ wanted() {  # DATASET: true while a step on runs/data/DATASET-paper is not shipp
 collect() {  # BEHAVIOUR: a complete dataset is only checked, a partial one resumed
     complete "runs/data/$1-paper" && return 0
     if ! wanted "$1"; then
-        echo "$(date -u +%FT%TZ) collect $1: every training on it is finished, not needed"
+        echo "$(date -u +%FT%TZ) collect $1: not needed (every model trained on it is shipped)"
         return 0
     fi
     echo "$(date -u +%FT%TZ) collect $1"

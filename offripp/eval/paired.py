@@ -206,17 +206,19 @@ class PairedSummary:
     won: int
     correlation: float
 
-    def cell(self, won: str = " won") -> str:
-        """``Δ ± SE (won/n won)`` for a table cell (SE "-" with one instance); ``won``: the
-        word after the count."""
+    def difference_text(self) -> str:
+        """``Δ ± SE`` (SE "-" with one instance)."""
         se = "-" if math.isnan(self.standard_error) else f"{self.standard_error:.2f}"
-        return f"{self.mean_difference:+.2f} ± {se} ({self.won}/{self.n}{won})"
+        return f"{self.mean_difference:+.2f} ± {se}"
+
+    def cell(self, won: str = " won") -> str:
+        """``Δ ± SE (won/n won)`` for a table cell; ``won``: the word after the count."""
+        return f"{self.difference_text()} ({self.won}/{self.n}{won})"
 
     def row_tail(self) -> str:
         """``n | ours | theirs | Δ ± SE | won/n | r |``: the columns every paired table ends with."""
         corr = "-" if math.isnan(self.correlation) else f"{self.correlation:.2f}"
-        se = "-" if math.isnan(self.standard_error) else f"{self.standard_error:.2f}"
-        return (f"{self.n} | {self.ours_mean:.2f} | {self.theirs_mean:.2f} | {self.mean_difference:+.2f} ± {se} "
+        return (f"{self.n} | {self.ours_mean:.2f} | {self.theirs_mean:.2f} | {self.difference_text()} "
                 f"| {self.won}/{self.n} | {corr} |")
 
 

@@ -60,6 +60,12 @@ BEHAVIOUR_ROW_NAME = "Behavior Policy (Dataset)"
 TABLE_ROW_ORDER = ("ppo-offline", "bc", "offripp")
 
 
+def _learned_row_order() -> list[str]:
+    """Every registered algorithm in table order: the paper's rows, then any other (read at
+    call time, so an algorithm registered later gets its row too)."""
+    return [*TABLE_ROW_ORDER, *(algo for algo in ALGORITHMS if algo not in TABLE_ROW_ORDER)]
+
+
 @dataclass
 class ReproduceConfig(ConfigBase):
     """Scale of a Table I (``task`` "light") or Table II ("fruit3d") reproduction. ``offripp``
@@ -619,8 +625,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
         for behaviour in config.behaviours:
             lines.append(f"| **{behaviour.capitalize()} dataset** |" + " |" * (len(budgets) + len(paper_header)))
             add(behaviour, "behaviour", BEHAVIOUR_ROW_NAME)
-            order = [*TABLE_ROW_ORDER, *(algo for algo in ALGORITHMS if algo not in TABLE_ROW_ORDER)]
-            for algo in order:
+            for algo in _learned_row_order():
                 if algo in config.algos:
                     add(behaviour, algo, _row_label(algo, config))
         if paper_table.solver_rows:
@@ -673,7 +678,6 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
         specs.setdefault(f"{block}/{name}", [])
         if row.method not in specs[f"{block}/{name}"]:
             specs[f"{block}/{name}"].append(row.method)
-    order = [*TABLE_ROW_ORDER, *(algo for algo in ALGORITHMS if algo not in TABLE_ROW_ORDER)]
     budgets = list(config.budgets)
     lines = [f"Paired on the same {config.eval_episodes} instances per budget (every row of this table plays "
              f"them): difference = first - second in {metric_name} (lower is better: negative = first lower) ± the "
@@ -684,7 +688,7 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
     compared = 0
     for block in config.behaviours:
         learned = []  # (label, spec, seed) in the table's order
-        for algo in order:
+        for algo in _learned_row_order():
             for seed in config.seeds():
                 key = f"{block}/{config.run_name(algo, seed)}"
                 if algo in config.algos and key in specs:
