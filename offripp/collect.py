@@ -139,10 +139,12 @@ class _EpisodeRecorder:
         self.nodes: list[int] = []
         self.rewards: list[float] = []
         self.probs: list[np.ndarray] = []
+        self.scores: list[np.ndarray] | None = []  # None once a step had no solver scores
         self.measure_counts: list[int] = []
         self.last_measurement = 0
 
-    def record(self, action: int, reward: float, probs: np.ndarray | None) -> None:
+    def record(self, action: int, reward: float, probs: np.ndarray | None,
+               scores: np.ndarray | None = None) -> None:
         env = self.env
         self.actions.append(action)
         self.nodes.append(env.current_node)
@@ -154,6 +156,13 @@ class _EpisodeRecorder:
             if probs.shape != (self.k,):
                 raise ValueError(f"behaviour action probabilities must have shape ({self.k},), got {probs.shape}")
         self.probs.append(probs)
+        if scores is None:
+            self.scores = None
+        elif self.scores is not None:
+            scores = np.array(scores, dtype=np.float64)
+            if scores.shape != (self.k,):
+                raise ValueError(f"solver scores must have shape ({self.k},), got {scores.shape}")
+            self.scores.append(scores)
         if self.light:
             self.measure_counts.append(env.gp.count - self.last_measurement)
             self.last_measurement = env.gp.count
@@ -167,7 +176,10 @@ def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos:
     """The light shard (:data:`offripp.data.format.SHARD_KEYS`) of played episodes."""
     envs = [r.env for r in records]
     lengths = [len(r.actions) for r in records]
-    return {
+    # A solver behaviour's per-slot scores, kept only when every step of the shard has them.
+    scores = ({"solver_scores": np.concatenate([np.reshape(r.scores, (-1, r.k)) for r in records])}
+              if all(r.scores is not None for r in records) else {})
+    return {**scores,
         "episode_index": np.array([r.index for r in records]),
         "episode_seed": np.array([r.seed for r in records]),
         "budget": np.array([e.total_budget for e in envs]),
@@ -259,8 +271,9 @@ def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tup
         action = planner.act(obs)
         probs = getattr(planner, "last_action_probs", None)
         probs_known = probs_known and probs is not None  # meaningful only if given at every step
+        scores = getattr(planner, "last_slot_scores", None)
         obs, reward, terminated, truncated, info = env.step(action)
-        record.record(action, reward, probs)
+        record.record(action, reward, probs, scores)
         if terminated or truncated:
             return record, probs_known, info
 

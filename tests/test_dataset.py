@@ -471,3 +471,24 @@ def test_mixed_graph_sizes_are_padded_with_node_valid(tiny, tmp_path):
     whole = make_sequence_batch(sequences)
     per_episode = whole.x.node_valid.view(len(episodes), whole.steps, -1)[:, 0]
     assert per_episode.sum(dim=1).tolist() == [e.num_nodes for e in episodes]
+
+
+def test_raor_collection_stores_its_slot_scores_and_others_do_not(tmp_path):
+    env = LightConfig(num_nodes=40, budget_range=(2.0, 3.0))
+    raor = CollectConfig(behaviour="raor:iterations=2", episodes=3, episodes_per_shard=2, env=env, workers=1)
+    collect(raor, tmp_path / "raor", progress=False)
+    episodes = list(OfflineDataset(tmp_path / "raor").iter_episodes())
+    for episode in episodes:
+        scores = episode.solver_scores
+        assert scores.dtype == np.float32 and scores.shape == (len(episode), 20)
+        # The chosen move is the solver's best-scored first move at every step (no fallback here).
+        chosen = scores[np.arange(len(episode)), episode.action]
+        assert np.isfinite(chosen).all() and np.array_equal(chosen, np.nanmin(scores, axis=1))
+        masks = np.stack([o["action_mask"] for o in episode.observations()[:-1]]) > 0
+        assert np.isnan(scores[~masks]).all()
+    assert validate_dataset(tmp_path / "raor", replay=True) == []
+    greedy = raor.replace(behaviour="greedy")
+    collect(greedy, tmp_path / "greedy", progress=False)
+    entry = read_manifest(tmp_path / "greedy")["shards"]["00000"]
+    assert "solver_scores" not in load_shard(tmp_path / "greedy", entry)
+    assert all(e.solver_scores is None for e in OfflineDataset(tmp_path / "greedy").iter_episodes())

@@ -215,3 +215,51 @@ def test_other_biases_and_horizon_run(bias):
     env = make_env(95, 60, 3.0)
     env, route = run_episode(RAOrPlanner(iterations=2, bias=bias, horizon=1.0, seed=1), env)
     assert env.current_node == 0
+
+
+def test_slot_scores_hold_the_best_scored_route_per_first_move():
+    env = make_env(7, num_nodes=80, budget=3.5)
+    obs = advance(env, 2)
+    planner = RAOrPlanner(iterations=6, seed=3)
+    planner.reset(obs, env)
+    slot = planner.act(obs)
+    scores = planner.last_slot_scores
+    mask = obs["action_mask"] > 0
+    assert scores.shape == (env.k,)
+    assert np.isnan(scores[~mask]).all()  # masked slots are never scored
+    # The executed move is the best route's first move, so its entry is the decision's best score,
+    # and no other first move had a better route.
+    assert scores[slot] == pytest.approx(planner.last_score, rel=0, abs=0)
+    assert np.nanmin(scores) == planner.last_score
+    # Every finite entry is the score of a route the planner scored whose first move is that slot:
+    # recompute it from the cache with the GP's own fantasised variance.
+    cur = int(obs["current_node"])
+    row = obs["neighbors"][cur]
+    for s in np.flatnonzero(np.isfinite(scores)):
+        routes = [r for r in planner._cache if planner._leg(r[0], r[1])[1] == row[s]]
+        best = min(planner._cache[r] for r in routes)
+        assert scores[s] == best
+        route = min(routes, key=planner._cache.get)
+        points = polyline_measurements(env.graph.coords[planner._expand(list(route))], env.residual,
+                                       env.sample_length)
+        target = env.num_nodes + np.flatnonzero(env.high_info)
+        assert scores[s] == pytest.approx(float(env.gp.fantasized_variance(points, target).sum()), rel=1e-9)
+
+
+def test_slot_scores_do_not_change_the_routes():
+    """Recording the per-slot scores draws nothing: the same seed gives the same route as a
+    planner that never exposes them (the scores attribute is removed after each act)."""
+    routes = []
+    for strip in (False, True):
+        env = make_env(11, num_nodes=80, budget=3.0)
+        planner = RAOrPlanner(iterations=4, seed=5)
+        obs, _ = env.reset()
+        planner.reset(obs, env)
+        while True:
+            obs, _, terminated, truncated, _ = env.step(planner.act(obs))
+            if strip:
+                planner.last_slot_scores = None
+            if terminated or truncated:
+                break
+        routes.append(list(env.route))
+    assert routes[0] == routes[1]

@@ -36,6 +36,15 @@ final_rmse                float64     (E,) RMSE at the end
 remaining_budget          float64     (E,) budget left at the end
 ========================  ==========  =============================================================
 
+Optional arrays (:data:`OPTIONAL_SHARD_KEYS`), present only when the behaviour provides them
+for every step of the shard; a shard without them is exactly what it was before they existed:
+
+========================  ==========  =============================================================
+solver_scores             float32     (T, k) a solver behaviour's (RAOr's) fantasised final Tr(P)
+                                      of the best route it scored through each neighbour slot at
+                                      s_t, NaN where it scored none (lower is better)
+========================  ==========  =============================================================
+
 A transition t of an episode is (s_t, action[t], reward[t], s_{t+1}); s_0 is the reset
 state. Observations are rebuilt exactly by replaying the episode: the instance (nodes, field,
 budget) gives the roadmap and the prior, and each step applies the stored measurements.
@@ -109,6 +118,9 @@ FRUIT3D_SHARD_KEYS = {
     "final_cov_trace": np.float64, "remaining_budget": np.float64,
 }
 
+# Arrays a shard holds only when its behaviour provides them (see the module docstring).
+OPTIONAL_SHARD_KEYS: dict[str, dict[str, type]] = {"light": {"solver_scores": np.float32}, "fruit3d": {}}
+
 # The arrays of a shard per task (the manifest's "task"; absent = light, every dataset
 # written before fruit3d existed).
 TASK_SHARD_KEYS: dict[str, dict[str, type]] = {"light": SHARD_KEYS, "fruit3d": FRUIT3D_SHARD_KEYS}
@@ -164,6 +176,7 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray], task: str = "light") 
     missing = set(keys) - set(arrays)
     if missing:
         raise ValueError(f"shard is missing arrays: {sorted(missing)}")
+    keys = {**keys, **{key: dtype for key, dtype in OPTIONAL_SHARD_KEYS[task].items() if key in arrays}}
     buffer = io.BytesIO()
     np.savez(buffer, **{key: np.asarray(arrays[key], dtype=keys[key]) for key in keys})
     data = buffer.getvalue()
@@ -220,9 +233,13 @@ def check_shard_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], 
     missing = set(keys) - set(arrays)
     if missing:
         fail(f"missing arrays {sorted(missing)}")
-    for key, dtype in keys.items():
+    present = {**keys, **{key: dtype for key, dtype in OPTIONAL_SHARD_KEYS[task].items() if key in arrays}}
+    for key, dtype in present.items():
         if arrays[key].dtype != np.dtype(dtype):
             fail(f"array {key} has dtype {arrays[key].dtype}, expected {np.dtype(dtype)}")
+    if "solver_scores" in arrays and arrays["solver_scores"].shape != arrays["behaviour_probs"].shape:
+        fail(f"solver_scores has shape {arrays['solver_scores'].shape}, "
+             f"expected the behaviour_probs shape {arrays['behaviour_probs'].shape}")
     start, stop = entry["episodes"]
     count = stop - start
     if len(arrays["episode_index"]) != count or not np.array_equal(arrays["episode_index"], np.arange(start, stop)):

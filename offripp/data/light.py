@@ -36,7 +36,9 @@ class EpisodeData:
     slot, ``node`` (T,) int16 node moved to, ``reward`` (T,) float64, ``behaviour_probs``
     (T, k) float16 (meaningful when ``has_probs``); measurements of step t are
     ``measurement_points[o[t]:o[t+1]]`` / ``measurement_values[...]`` with
-    ``o = measurement_offsets`` (T + 1,), see :meth:`measurements`.
+    ``o = measurement_offsets`` (T + 1,), see :meth:`measurements`. ``solver_scores`` (T, k)
+    float32 is a solver behaviour's per-slot route scores (``None`` when the shard has none,
+    :data:`offripp.data.format.OPTIONAL_SHARD_KEYS`).
     """
 
     index: int
@@ -58,6 +60,7 @@ class EpisodeData:
     remaining_budget: float
     env_config: LightConfig
     source: str = "<memory>"  # shard file, for error messages
+    solver_scores: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.action)
@@ -184,7 +187,8 @@ def episodes_of_shard(arrays: dict[str, np.ndarray], env_config: LightConfig, so
             measurement_values=arrays["measurement_values"][m0:m1].copy(),
             terminated=bool(arrays["terminated"][j]), truncated=bool(arrays["truncated"][j]),
             final_cov_trace=float(arrays["final_cov_trace"][j]), final_rmse=float(arrays["final_rmse"][j]),
-            remaining_budget=float(arrays["remaining_budget"][j]), env_config=env_config, source=source)
+            remaining_budget=float(arrays["remaining_budget"][j]), env_config=env_config, source=source,
+            solver_scores=arrays["solver_scores"][s0:s1].copy() if "solver_scores" in arrays else None)
 
 
 def check_shard_shapes(arrays: dict[str, np.ndarray], k: int, path: Path) -> None:

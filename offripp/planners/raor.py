@@ -64,6 +64,14 @@ Execution and safety
     at the budget boundary), we fall back to the unmasked slot that minimises
     ``edge + SP(neighbour, g)``, i.e. the feasible move on a shortest path toward ``g``.
 
+Per-slot scores
+    After each decision ``last_slot_scores`` (k,) holds, per neighbour slot of the current
+    node, the lowest fantasised Tr(P) of the routes scored in that decision whose first PRM
+    move goes to that neighbour (NaN for a masked slot or one no scored route starts with).
+    The planned first move's entry is the decision's best score. Recording them costs no random
+    draws, so the routes are the same with or without anyone reading them; collections store
+    them as ``solver_scores`` (:mod:`offripp.data.format`).
+
 Seeding
     The planner owns a ``np.random.Generator``. ``reset`` reseeds it from
     ``SeedSequence([seed, episode])`` where ``episode`` is ``self.episode_seed`` if set (an int,
@@ -265,6 +273,7 @@ class RAOrPlanner:
         self.rng = np.random.default_rng(self.seed)
         self.plan: list[int] | None = None
         self.stats = {"decisions": 0, "routes": 0, "act_time": 0.0}
+        self.last_slot_scores: np.ndarray | None = None
 
     # ------------------------------------------------------------------ episode set-up
     def reset(self, obs: dict[str, Any], env: Any = None) -> None:
@@ -336,6 +345,10 @@ class RAOrPlanner:
         value = self._scorer(points)
         self._cache[key] = value
         self.stats["routes"] += 1
+        # The best route seen through each first move: the per-slot scores a learner can use.
+        first = self._leg(route[0], route[1])[1] if len(route) > 1 else route[0]
+        if value < self._first_move_best.get(first, np.inf):
+            self._first_move_best[first] = value
         return value
 
     def _fill(self, route: list[int], total: float, budget: float) -> tuple[list[int], float]:
@@ -439,6 +452,7 @@ class RAOrPlanner:
         target_index = env.num_nodes + np.flatnonzero(np.asarray(env.high_info))
         self._scorer = _Scorer(env.gp, target_index, fast=self.fast_scoring)
         self._cache: dict[tuple[int, ...], float] = {}
+        self._first_move_best: dict[int, float] = {}
 
         ellipse = metric[cur] + metric[:, 0] <= budget
         ellipse[[cur, 0]] = False
@@ -480,9 +494,13 @@ class RAOrPlanner:
 
         self.plan = best_route
         self.last_score = best_score
+        row = np.asarray(obs["neighbors"])[cur]
+        mask = np.asarray(obs["action_mask"]) > 0
+        self.last_slot_scores = np.array([self._first_move_best.get(int(v), np.nan) if ok else np.nan
+                                          for v, ok in zip(row, mask)])
         nxt = self._leg(best_route[0], best_route[1])[1]
-        slot = int(np.flatnonzero(np.asarray(obs["neighbors"])[cur] == nxt)[0])
-        if not np.asarray(obs["action_mask"])[slot]:
+        slot = int(np.flatnonzero(row == nxt)[0])
+        if not mask[slot]:
             slot = self._fallback_slot(obs)
             self.plan = None
         return slot
