@@ -12,6 +12,7 @@ from offripp.envs.light.instance import Instance
 from offripp.envs.light.measurements import path_measurements
 from offripp.planners.base import Planner
 from offripp.planners.greedy import GreedyPlanner
+from offripp.planners import raor_fill
 from offripp.planners.raor import RAOrPlanner, _Scorer, polyline_measurements
 
 
@@ -263,3 +264,55 @@ def test_slot_scores_do_not_change_the_routes():
                 break
         routes.append(list(env.route))
     assert routes[0] == routes[1]
+
+
+def _episode_trace(engine: str, seed: int, num_nodes: int, budget: float) -> tuple[list[int], list]:
+    env = make_env(seed, num_nodes=num_nodes, budget=budget)
+    planner = RAOrPlanner(iterations=5, seed=seed, engine=engine)
+    obs, _ = env.reset()
+    planner.reset(obs, env)
+    trace = []
+    while True:
+        obs, _, terminated, truncated, _ = env.step(planner.act(obs))
+        trace.append((planner.last_score, planner.last_slot_scores.copy()))
+        if terminated or truncated:
+            return list(env.route), trace
+
+
+@pytest.mark.parametrize("seed,num_nodes,budget", [(0, 80, 3.5), (4, 150, 4.0), (9, 60, 2.5)])
+def test_every_engine_gives_the_same_routes_and_scores_bit_for_bit(seed, num_nodes, budget):
+    engines = ["reference", "numpy"] + (["compiled"] if raor_fill.COMPILED else [])
+    route, trace = _episode_trace("reference", seed, num_nodes, budget)
+    for engine in engines[1:]:
+        other_route, other_trace = _episode_trace(engine, seed, num_nodes, budget)
+        assert other_route == route, engine
+        for (score, slots), (other_score, other_slots) in zip(trace, other_trace):
+            assert other_score == score and np.array_equal(other_slots, slots, equal_nan=True), engine
+
+
+@pytest.mark.skipif(not raor_fill.COMPILED, reason="numba is not installed")
+def test_compiled_fill_equals_the_numpy_fill_on_random_metrics():
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        n = int(rng.integers(3, 40))
+        points = rng.random((n, 2))
+        metric = np.hypot(*(points[:, None, :] - points[None, :, :]).transpose(2, 0, 1))
+        if trial % 3 == 0:  # unreachable pairs and exact ties, as the roadmap metric has
+            metric[rng.random((n, n)) < 0.1] = np.inf
+            np.fill_diagonal(metric, 0.0)
+            metric = np.round(metric, 1)
+        route = [0, 1] if trial % 2 else [0, 2, 1]
+        for a, b in zip(route[:-1], route[1:]):  # a route's own legs are always finite
+            metric[a, b] = np.hypot(*(points[a] - points[b]))
+        cand = rng.permutation(np.arange(3, n)) if n > 3 else np.empty(0, dtype=np.int64)
+        metric_t = np.ascontiguousarray(metric.T)
+        total = float(sum(metric[a, b] for a, b in zip(route[:-1], route[1:])))
+        budget = total + float(rng.random() * 3.0)
+        expected = raor_fill.fill_numpy(metric, metric_t, list(route), cand, total, budget)
+        got = raor_fill.fill_compiled(metric, metric_t, list(route), cand, total, budget)
+        assert got == expected
+
+
+def test_engine_argument_is_checked():
+    with pytest.raises(ValueError, match="engine"):
+        RAOrPlanner(engine="gpu")

@@ -64,6 +64,15 @@ Execution and safety
     at the budget boundary), we fall back to the unmasked slot that minimises
     ``edge + SP(neighbour, g)``, i.e. the feasible move on a shortest path toward ``g``.
 
+Engines
+    ``engine`` picks how the routes are computed, never which: every engine gives the same
+    routes, scores and per-slot scores bit for bit for the same seed (the tests check it).
+    "reference" is the original form. "numpy" caches, per episode, the Matern kernels of the
+    bias weights (node to high-information grid point, reading to node; the same numbers,
+    computed once instead of every decision). "compiled" adds the route fill of
+    :mod:`offripp.planners.raor_fill` compiled by numba (the same operations in the same
+    order). "auto" is "compiled" when numba is installed, else "numpy".
+
 Per-slot scores
     After each decision ``last_slot_scores`` (k,) holds, per neighbour slot of the current
     node, the lowest fantasised Tr(P) of the routes scored in that decision whose first PRM
@@ -118,10 +127,12 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial.distance import cdist
 
 from offripp.parallel import blas_controller
+from offripp.planners.raor_fill import COMPILED, ZERO_COST, fill_compiled, fill_numpy
 
 _SQRT3 = np.sqrt(3.0)
 _MARGIN = 1e-6  # plan against B - margin, so the executed move is strictly feasible
-_ZERO_COST = 1e-9  # insertion cost treated as "already on the route"
+_ZERO_COST = ZERO_COST  # insertion cost treated as "already on the route"
+ENGINES = ("auto", "compiled", "numpy", "reference")
 
 
 def _matern15(a: np.ndarray, b: np.ndarray, length_scale: float) -> np.ndarray:
@@ -197,19 +208,24 @@ class _Scorer:
         reduction = (new_cov * cho_solve(factor, new_cov, check_finite=False)).sum(axis=0)
         return float(np.maximum(self.base - reduction, 0.0).sum())
 
-    def single_point_gain(self, nodes_xy: np.ndarray) -> np.ndarray:
-        """Tr(P) drop from one measurement at each of the (C, 2) points (bias weights)."""
+    def single_point_gain(self, nodes_xy: np.ndarray, target_cov: np.ndarray | None = None,
+                          point_cov: np.ndarray | None = None) -> np.ndarray:
+        """Tr(P) drop from one measurement at each of the (C, 2) points (bias weights).
+        ``target_cov`` (C, targets) and ``point_cov`` (measurements, C), if given, are the
+        kernels ``_matern15(nodes_xy, targets)`` and ``_matern15(x, nodes_xy)`` taken from a
+        per-episode cache (the same numbers, computed once)."""
         if len(self.target_index) == 0:
             return np.ones(len(nodes_xy))
         gp = self.gp
         if not self.fast:
             return np.array([self.base_sum - self(p[None, :]) for p in nodes_xy])
         ls = self.length_scale
-        cov = _matern15(nodes_xy, self.targets, ls)
+        cov = _matern15(nodes_xy, self.targets, ls) if target_cov is None else target_cov
         var = np.ones(len(nodes_xy))
         if self.m:
-            lower = solve_triangular(self.chol, _matern15(self.x, nodes_xy, ls), lower=True,
-                                     check_finite=False)
+            if point_cov is None:
+                point_cov = _matern15(self.x, nodes_xy, ls)
+            lower = solve_triangular(self.chol, point_cov, lower=True, check_finite=False)
             cov -= lower.T @ self.proj
             var -= (lower * lower).sum(axis=0)
         var = np.maximum(var, 0.0) + gp.alpha
@@ -235,6 +251,9 @@ class RAOrPlanner:
         episode_seed: fixed per-episode seed component (None: count resets).
         blas_threads: BLAS threads during ``act`` via threadpoolctl if installed (None: leave
             as is). The matrices are tiny; extra BLAS threads only add contention.
+        engine: how the same routes are computed (see "Engines" in the module docstring):
+            "auto" (default: "compiled" when numba is installed, else "numpy"), "compiled",
+            "numpy" or "reference" (the original form, for benchmarks and tests).
     """
 
     name = "raor"
@@ -243,7 +262,8 @@ class RAOrPlanner:
                  bias: str = "info", bias_power: float = 1.0, perturb_prob: float = 0.8,
                  removal_fraction: float = 0.3, max_attempts: int | None = None,
                  horizon: float | None = None, fast_scoring: bool = True,
-                 episode_seed: int | None = None, blas_threads: int | None = 1) -> None:
+                 episode_seed: int | None = None, blas_threads: int | None = 1,
+                 engine: str = "auto") -> None:
         if int(iterations) < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         if bias not in ("info", "std", "uniform"):
@@ -256,6 +276,14 @@ class RAOrPlanner:
             raise ValueError("time_limit must be positive or None")
         if horizon is not None and not horizon > 0:
             raise ValueError("horizon must be positive or None")
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        if engine == "compiled" and not COMPILED:
+            raise ValueError("engine 'compiled' needs numba (pip install numba); 'numpy' computes the same")
+        if engine == "auto":
+            engine = "compiled" if COMPILED else "numpy"
+        self.engine = engine
+        self._fill_route = fill_compiled if engine == "compiled" else fill_numpy
         self.iterations = int(iterations)
         self.seed = int(seed)
         self.time_limit = time_limit
@@ -304,6 +332,14 @@ class RAOrPlanner:
         self._metric_t = np.ascontiguousarray(metric.T)
         self._pred = pred
         self._legs: dict[tuple[int, int], list[int]] = {}
+        # Per-episode kernel caches of the bias weights (engines other than "reference"): node to
+        # high-information grid point, and measurement point to node, grown as readings arrive.
+        gp = env.gp
+        self._cache_kernels = (self.engine != "reference" and self.bias == "info" and self.bias_power != 0.0
+                               and self.fast_scoring and hasattr(gp, "_x"))
+        if self._cache_kernels:
+            self._node_grid_cov = _matern15(self._coords, gp.targets[env.num_nodes:], gp.length_scale)
+            self._point_node_cov = np.empty((0, n))
 
     # ------------------------------------------------------------------ helpers
     def _leg(self, a: int, b: int) -> list[int]:
@@ -365,47 +401,7 @@ class RAOrPlanner:
         if self.max_attempts is not None:
             order = order[: self.max_attempts]
         cand = cand[order]  # draw order
-        w = np.asarray(route)
-        heads, tails = w[:-1], w[1:]
-        delta = (metric[heads[:, None], cand[None, :]] + metric_t[tails[:, None], cand[None, :]]
-                 - metric[heads, tails][:, None])  # (legs, candidates)
-        pos = np.argmin(delta, axis=0)
-        best = delta[pos, np.arange(len(cand))]
-        keep = (best > _ZERO_COST) & (total + best <= budget)
-        cand, best, pos = cand[keep], best[keep], pos[keep]
-        route = list(route)
-        # Invariant: cand holds, in draw order, the candidates that fit now; best/pos are their
-        # cheapest insertion cost and leg. The next draw that fits is therefore cand[0].
-        while len(cand):
-            u, p = int(cand[0]), int(pos[0])
-            total += float(best[0])
-            a, b = route[p], route[p + 1]
-            route.insert(p + 1, u)
-            cand, best, pos = cand[1:], best[1:], pos[1:]
-            if not len(cand):
-                break
-            d1 = metric[a, cand] + metric_t[u, cand] - metric[a, u]
-            d2 = metric[u, cand] + metric_t[b, cand] - metric[u, b]
-            stale = pos == p  # their cheapest leg (a, b) is gone
-            pos = pos + (pos > p)
-            fresh = np.minimum(d1, d2)
-            better = stale | (fresh < best)
-            best = np.where(better, fresh, best)
-            pos = np.where(better, np.where(d1 <= d2, p, p + 1), pos)
-            if stale.any():
-                idx = np.flatnonzero(stale)
-                c = cand[idx]
-                w = np.asarray(route)
-                heads, tails = w[:-1], w[1:]
-                dd = (metric[heads[:, None], c[None, :]] + metric_t[tails[:, None], c[None, :]]
-                      - metric[heads, tails][:, None])
-                bp = np.argmin(dd, axis=0)
-                pos[idx] = bp
-                best[idx] = dd[bp, np.arange(len(c))]
-            keep = (best > _ZERO_COST) & (total + best <= budget)
-            if not keep.all():
-                cand, best, pos = cand[keep], best[keep], pos[keep]
-        return route, total
+        return self._fill_route(metric, metric_t, route, cand, total, budget)
 
     def _repair(self, route: list[int], budget: float) -> tuple[list[int], float]:
         """Drop waypoints (largest saving first) until the route fits."""
@@ -462,6 +458,18 @@ class RAOrPlanner:
         elif self.bias == "std":
             weight = np.zeros(n)
             weight[self._candidates] = np.asarray(env.gp.std)[self._candidates]
+        elif self._cache_kernels and self._scorer.fast and len(target_index):
+            m = env.gp.count
+            if len(self._point_node_cov) > m:  # the belief was rebuilt with fewer readings
+                self._point_node_cov = np.empty((0, n))
+            if len(self._point_node_cov) < m:
+                fresh = _matern15(env.gp._x[len(self._point_node_cov):m], self._coords, env.gp.length_scale)
+                self._point_node_cov = np.concatenate([self._point_node_cov, fresh])
+            cand = self._candidates
+            weight = np.zeros(n)
+            weight[cand] = self._scorer.single_point_gain(
+                self._coords[cand], target_cov=self._node_grid_cov[np.ix_(cand, target_index - env.num_nodes)],
+                point_cov=self._point_node_cov[:m][:, cand])
         else:
             weight = np.zeros(n)
             weight[self._candidates] = self._scorer.single_point_gain(self._coords[self._candidates])
