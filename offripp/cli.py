@@ -231,6 +231,18 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     env.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     env.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     env.set_defaults(func=_cmd_bench_env)
+    raor = bench.add_parser(
+        "raor", help="RAOr decisions/s per engine (reference, numpy, compiled) and its scoring rate",
+        description="Plan the same evaluation instances with every RAOr engine, side by side in one run, on "
+                    "one core: decisions per second, whether the routes are identical, and the route "
+                    "scoring's GFLOP/s against the core's float64 matmul rate.")
+    raor.add_argument("--episodes", type=int, default=4, help="instances to plan (default 4)")
+    raor.add_argument("--budget", type=float, default=8.0, help="budget (default 8)")
+    raor.add_argument("--nodes", type=int, default=400, help="random PRM points (default 400)")
+    raor.add_argument("--iterations", type=int, default=8, help="RAOr iterations (default 8)")
+    raor.add_argument("--seed", type=int, default=0, help="base seed of the instances (default 0)")
+    raor.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    raor.set_defaults(func=_cmd_bench_raor)
     policy = bench.add_parser(
         "policy", help="CAtNIPP network: decisions/s at batch 1 vs lock-step batches, PPO transitions/s",
         description="Forward passes of the CAtNIPP network one environment at a time (the reference's way) "
@@ -317,6 +329,15 @@ def _cmd_bench_fruit3d_data(args: argparse.Namespace) -> int:
 
     result = run_fruit3d_data_bench(episodes=args.episodes, lattice_size=args.lattice_size)
     print(json.dumps(result) if args.json else format_fruit3d_data_bench(result))
+    return 0
+
+
+def _cmd_bench_raor(args: argparse.Namespace) -> int:
+    from offripp.bench.raor_bench import format_raor_bench, run_raor_bench
+
+    result = run_raor_bench(episodes=args.episodes, budget=args.budget, num_nodes=args.nodes,
+                            iterations=args.iterations, seed=args.seed)
+    print(json.dumps(result) if args.json else format_raor_bench(result))
     return 0
 
 

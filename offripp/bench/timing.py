@@ -59,12 +59,13 @@ def best_seconds(fn: Callable[[], object], repeats: int, device: torch.device | 
 MATMUL_SIZE = 1024
 
 
-def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu", clock: str = "wall") -> float:
-    """GFLOP/s of a dense float32 (size x size) @ (size x size) matmul with the current torch
-    threads: the practical compute limit of the core(s) the measured work runs on, and the
-    denominator of every roofline ratio the benchmarks report."""
-    a = torch.randn(size, size, device=device)
-    b = torch.randn(size, size, device=device)
+def matmul_gflops(size: int = MATMUL_SIZE, repeats: int = 5, device: str = "cpu", clock: str = "wall",
+                  dtype: torch.dtype = torch.float32) -> float:
+    """GFLOP/s of a dense ``dtype`` (float32 by default) (size x size) @ (size x size) matmul
+    with the current torch threads: the practical compute limit of the core(s) the measured
+    work runs on, and the denominator of every roofline ratio the benchmarks report."""
+    a = torch.randn(size, size, device=device, dtype=dtype)
+    b = torch.randn(size, size, device=device, dtype=dtype)
     a @ b  # warm-up
 
     def product() -> None:
