@@ -375,6 +375,13 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
                    help="fruit3d: points per axis of the GP's high-information lattice (quick 15, paper 50)")
     p.add_argument("--layout", choices=["random", "grid"], help="fruit3d: tree layout of the worlds (default random)")
     p.add_argument("--episodes-per-shard", type=int, help="episodes per shard (default 100; quick 50)")
+    p.add_argument("--labeller", metavar="SPEC",
+                   help="light: a planner (e.g. raor) that labels every visited state with its own move and "
+                        "per-slot route scores, stored beside the behaviour's (a DAgger round: the learned "
+                        "planner drives, the solver labels; see docs/datasets.md)")
+    p.add_argument("--labeller-drives", type=float, metavar="P",
+                   help="probability per decision that the labeller's move is executed instead of the "
+                        "behaviour's (default 0)")
     p.add_argument("--workers", type=int, help="local worker processes (0 = one per core, 1 = in-process)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster: 'auto', an address, or 'local'")
     p.add_argument("--out", type=Path, required=True, help="dataset folder")
@@ -394,7 +401,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         config = collect_preset(args.preset, args.task or "light")
     changes = {name: value for name, value in (("behaviour", args.behaviour), ("episodes", args.episodes),
                                                ("seed", args.seed), ("workers", args.workers),
-                                               ("episodes_per_shard", args.episodes_per_shard)) if value is not None}
+                                               ("episodes_per_shard", args.episodes_per_shard),
+                                               ("labeller", args.labeller), ("labeller_drives", args.labeller_drives))
+               if value is not None}
     changes.update(_with_env_flags(args, config))
     config = config.replace(**changes)
     manifest = collect(config, args.out, ray_address=args.ray, progress=not args.quiet)
@@ -489,7 +498,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    help="ppo: the task (default: the preset's or --config's; light for the default preset); "
                         "must match the preset, the config file or the resumed run. Offline algorithms: the "
                         "dataset's task (from its manifest); if given, must match it")
-    p.add_argument("--dataset", type=Path, help="dataset folder (offline algorithms)")
+    p.add_argument("--dataset", type=Path, nargs="+",
+                   help="dataset folder (offline algorithms); several folders of one task and env settings train "
+                        "together, their shards shuffled as one dataset (e.g. solver data and its DAgger rounds)")
     p.add_argument("--preset", help="config preset. ppo: fast (default; 2 epochs of 256-transition minibatches, "
                                     "GAE 0.95: more policy per CPU hour), reference (the CAtNIPP recipe) or quick; "
                                     "ppo --task fruit3d: fruit3d (default; the reference recipe, lattice 50, budgets "
@@ -502,6 +513,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", "--tau", dest="threshold", type=float,
                    help="OffRIPP threshold tau of Eq. 5, in (0, 1) (--tau: its former name)")
     p.add_argument("--threshold-rule", choices=["absolute", "relative"], help="OffRIPP threshold rule")
+    p.add_argument("--actions", choices=["action", "solver"],
+                   help="BC: imitate the executed moves (action, default) or a labeller's where the data has "
+                        "them (solver: the solver_action of labelled collections)")
     p.add_argument("--seed", type=int, help="training seed")
     p.add_argument("--threads", type=int, help="torch threads (1 is fastest on a shared machine)")
     p.add_argument("--out", type=Path, help="run folder for a new run")
@@ -550,12 +564,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if args.algo != "ppo" and args.algo != resumed["algo"]:
             raise ValueError(f"--algo {args.algo}, but {args.resume} is a {resumed['algo']} run")
         args.algo, args.out = resumed["algo"], args.resume
-        args.dataset = args.dataset or Path(resumed.get("dataset", {}).get("path", ""))
+        recorded = resumed.get("dataset", {})
+        args.dataset = args.dataset or [Path(p) for p in recorded.get("paths", [recorded.get("path", "")])]
     if args.dataset is None or args.out is None:
         raise ValueError(f"--algo {args.algo} needs --dataset DIR and --out RUN")
-    dataset = OfflineDataset(args.dataset)
+    datasets = [OfflineDataset(path) for path in args.dataset]
+    dataset = datasets[0]
     if args.task is not None and args.task != dataset.task:
-        raise ValueError(f"--task {args.task}, but {args.dataset} is a {dataset.task} dataset")
+        raise ValueError(f"--task {args.task}, but {args.dataset[0]} is a {dataset.task} dataset")
     common = {name: value for name, value in (("seed", args.seed), ("threads", args.threads)) if value is not None}
     config = offline_config(args.algo, args.preset, args.config, task=dataset.task)
     if resumed is not None:
@@ -579,7 +595,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          micro_batch_transitions=args.micro_batch_transitions or None)
     # offline PPO's passes over the data (its config's epochs are PPO epochs per batch)
     passes = float(resumed["passes"]) if resumed is not None and "passes" in resumed else (args.epochs or 1.0)
-    path = train_offline(args.algo, dataset, args.out, config.replace(**common),
+    path = train_offline(args.algo, datasets if len(datasets) > 1 else dataset, args.out, config.replace(**common),
                          ppo_passes=passes if spec.passes_outside_config else 1.0, options=options)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, also under torchrun
         print(f"model: {path}")

@@ -140,6 +140,7 @@ class _EpisodeRecorder:
         self.rewards: list[float] = []
         self.probs: list[np.ndarray] = []
         self.scores: list[np.ndarray] | None = []  # None once a step had no solver scores
+        self.labels: list[int] = []  # the labeller's slot per step (labelled collections only)
         self.measure_counts: list[int] = []
         self.last_measurement = 0
 
@@ -179,6 +180,8 @@ def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos:
     # A solver behaviour's per-slot scores, kept only when every step of the shard has them.
     scores = ({"solver_scores": np.concatenate([np.reshape(r.scores, (-1, r.k)) for r in records])}
               if all(r.scores is not None for r in records) else {})
+    if records and all(len(r.labels) == len(r.actions) and r.labels for r in records):  # a labelled collection
+        scores["solver_action"] = np.concatenate([r.labels for r in records])
     return {**scores,
         "episode_index": np.array([r.index for r in records]),
         "episode_seed": np.array([r.seed for r in records]),
@@ -244,7 +247,8 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> di
     seeds = [episode_seed(config.seed, e) for e in episodes]
     started = time.perf_counter()
     specs = [resolve_behaviour(config.behaviour, e, config.task) for e in episodes]
-    if COLLECTION[config.task].lockstep_networks and all(spec.startswith("catnipp:") for spec in specs):
+    if (COLLECTION[config.task].lockstep_networks and not config.labeller
+            and all(spec.startswith("catnipp:") for spec in specs)):
         records, has_probs, infos = _play_network_lockstep(config, episodes, seeds, specs)
     else:
         records, has_probs, infos = [], [], []
@@ -260,11 +264,21 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> di
             "transitions": int(arrays["step_offsets"][-1]), "seconds": time.perf_counter() - started}
 
 
+def labeller_seed(seed: int) -> int:
+    """Seed of an episode's labeller (and of its drive draws), from the episode's seed: apart
+    from the behaviour's own."""
+    return int(np.random.SeedSequence([int(seed), 1]).generate_state(1)[0])
+
+
 def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tuple[_EpisodeRecorder, bool, dict]:
     env = make_collect_env(config)
     planner = make_planner(spec, seed=seed, task=config.task)
     obs, info = env.reset(seed=seed)
     planner.reset(obs, env)
+    labeller = make_planner(config.labeller, seed=labeller_seed(seed), task=config.task) if config.labeller else None
+    drives = np.random.default_rng([labeller_seed(seed), 2])
+    if labeller is not None:
+        labeller.reset(obs, env)
     record = _EpisodeRecorder(env, index, seed)
     probs_known = True
     while True:
@@ -272,6 +286,12 @@ def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tup
         probs = getattr(planner, "last_action_probs", None)
         probs_known = probs_known and probs is not None  # meaningful only if given at every step
         scores = getattr(planner, "last_slot_scores", None)
+        if labeller is not None:  # the labeller plans on the same belief; it drives with labeller_drives
+            label = labeller.act(obs)
+            scores = getattr(labeller, "last_slot_scores", None)
+            record.labels.append(label)
+            if drives.random() < config.labeller_drives:
+                action = label
         obs, reward, terminated, truncated, info = env.step(action)
         record.record(action, reward, probs, scores)
         if terminated or truncated:
@@ -325,6 +345,8 @@ def collect(config: CollectConfig, directory: str | Path, ray_address: str | Non
     Raises :class:`~offripp.io.FolderBusyError` while another process collects into it."""
     config.validate()
     validate_method(resolve_behaviour(config.behaviour, 0, config.task), task=config.task)
+    if config.labeller:
+        validate_method(config.labeller, task=config.task)
     with exclusive_folder(directory, "collects into"):
         return _collect(config, directory, ray_address, progress)
 

@@ -363,6 +363,13 @@ class CollectConfig(ConfigBase):
     ``task`` "light" plays ``LightIntensityEnv`` configured by ``env``; "fruit3d" plays
     ``Fruit3DEnv`` configured by ``fruit3d``. The other task's section is unused (and left
     out of :meth:`identity`). Files written before ``task`` existed load as light configs.
+
+    ``labeller`` (light only; a planner spec, e.g. ``raor``) labels every state the episodes
+    visit: it plans on the same belief at each decision and its chosen slot and per-slot
+    scores are stored (``solver_action``, ``solver_scores``) beside the executed ``action``.
+    The executed move is the behaviour's, or, with probability ``labeller_drives`` per
+    decision, the labeller's own (a DAgger round's mixture; 0 = the behaviour always drives).
+    Empty (the default) labels nothing, and leaves the identity as it was before labels existed.
     """
 
     behaviour: str = "greedy"
@@ -373,10 +380,18 @@ class CollectConfig(ConfigBase):
     workers: int = 0  # 0 = one per core
     task: str = "light"
     fruit3d: Fruit3DConfig = field(default_factory=Fruit3DConfig)
+    labeller: str = ""
+    labeller_drives: float = 0.0
 
     def validate(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"CollectConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        if self.labeller and self.task != "light":
+            raise ConfigError("CollectConfig.labeller is a light feature (its solver plans on the light GP)")
+        if not 0.0 <= self.labeller_drives <= 1.0:
+            raise ConfigError(f"CollectConfig.labeller_drives must lie in [0, 1], got {self.labeller_drives}")
+        if self.labeller_drives and not self.labeller:
+            raise ConfigError("CollectConfig.labeller_drives needs a labeller")
         if self.episodes < 1 or self.episodes_per_shard < 1:
             raise ConfigError("CollectConfig.episodes and episodes_per_shard must be >= 1")
         if self.workers < 0:
@@ -396,6 +411,9 @@ class CollectConfig(ConfigBase):
                 data.pop(spec.section)
         if self.task == LEGACY_TASK:
             data.pop("task")
+        if not self.labeller:  # unlabelled datasets keep the identity they had before labels existed
+            data.pop("labeller")
+            data.pop("labeller_drives")
         return data
 
     @property

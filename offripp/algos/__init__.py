@@ -29,7 +29,7 @@ from offripp.algos.ppo_offline import train_ppo_offline
 from offripp.algos.trainer import FitOptions
 from offripp.config import ConfigBase, ConfigError
 from offripp.data.reader import OfflineDataset
-from offripp.data.sequences import dataset_sequences, dataset_sha256
+from offripp.data.sequences import as_datasets, dataset_sequences, dataset_sha256
 from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 # (config, episodes_per_epoch, run_dir, num_transitions, passes, metadata, options) -> model path
@@ -100,7 +100,7 @@ register_algorithm(AlgorithmSpec(
     train_flags=("epochs", "threshold", "threshold_rule")))
 register_algorithm(AlgorithmSpec(
     name="bc", config_class=BCConfig, preset=bc_preset, default_presets={"*": "paper"},
-    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC", train_flags=("epochs",)))
+    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC", train_flags=("epochs", "actions")))
 register_algorithm(AlgorithmSpec(
     name="ppo-offline", config_class=PPOConfig, preset=ppo_preset,
     default_presets={"fruit3d": "fruit3d", "*": "reference"}, train=_train_ppo_offline,
@@ -129,7 +129,7 @@ def offline_config(algo: str, preset: str | None = None, path: str | Path | None
     return spec.preset(preset or spec.default_preset(task))
 
 
-def train_offline(algo: str, dataset: str | Path | OfflineDataset, run_dir: str | Path,
+def train_offline(algo: str, dataset: str | Path | OfflineDataset | list[str | Path | OfflineDataset], run_dir: str | Path,
                   config: ConfigBase | None = None, progress: bool = True, ppo_passes: float = 1.0,
                   overwrite: bool = False, options: FitOptions | None = None) -> Path:
     """Train ``algo`` (a name in :data:`ALGORITHMS`: "offripp", "bc" or "ppo-offline") on a collected dataset; return the
@@ -159,18 +159,32 @@ def train_offline(algo: str, dataset: str | Path | OfflineDataset, run_dir: str 
     if not options.overwrite and model.exists() and training_finished(load_checkpoint(model)):
         raise ValueError(f"{run_dir} already holds a trained model ({model}); choose another run folder, "
                          "delete it, or overwrite it on purpose (--overwrite, overwrite=True)")
-    data = dataset if isinstance(dataset, OfflineDataset) else OfflineDataset(dataset)
+    datasets = [one if isinstance(one, OfflineDataset) else OfflineDataset(one) for one in as_datasets(dataset)]
+    if not datasets:
+        raise ValueError("train_offline needs at least one dataset")
+    data = datasets[0]
+    for other in datasets[1:]:  # rounds of one growing dataset: one task, one env
+        if other.task != data.task or other.env_config != data.env_config:
+            raise ConfigError(f"{other.directory} and {data.directory} are not of one task and env configuration; "
+                              "only datasets collected with the same env settings train together")
     config = offline_config(algo, task=data.task).replace(task=data.task) if config is None else config
     if config.task != data.task:
         raise ConfigError(f"{data.directory} is a {data.task} dataset, but the {type(config).__name__} is for task "
                           f"{config.task!r}; set its \"task\" to {data.task!r}")
-    metadata = {"path": str(data.directory), "task": data.task, "behaviour": data.behaviour,
-                "episodes": data.num_episodes, "transitions": data.num_transitions, "sha256": dataset_sha256(data)}
+    metadata = {"path": str(data.directory), "task": data.task,
+                "behaviour": " + ".join(one.behaviour for one in datasets),
+                "episodes": sum(one.num_episodes for one in datasets),
+                "transitions": sum(one.num_transitions for one in datasets), "sha256": dataset_sha256(datasets)}
+    if len(datasets) > 1:
+        metadata["paths"] = [str(one.directory) for one in datasets]
     seed = config.seed
+    # What the sequences' actions are: BC may imitate a solver's labels (BCConfig.actions).
+    actions = getattr(config, "actions", "action")
+    source = datasets if len(datasets) > 1 else data
 
     def episodes(epoch: int):
         # Lazy: a resume skips the episodes trained on before its checkpoint without rebuilding
         # them; the order and the observations are those of eager sequences.
-        return dataset_sequences(data, epoch, seed, lazy=True)
+        return dataset_sequences(source, epoch, seed, lazy=True, actions=actions)
 
-    return spec.train(config, episodes, run_dir, data.num_transitions, ppo_passes, metadata, options)
+    return spec.train(config, episodes, run_dir, metadata["transitions"], ppo_passes, metadata, options)

@@ -19,6 +19,7 @@ from torch import nn
 
 from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import TASKS, ConfigBase, ConfigError
+from offripp.data.sequences import ACTION_SOURCES
 from offripp.nets import TASK_NETWORKS, CatnippNet
 from offripp.nets.batch import SequenceBatch
 
@@ -34,10 +35,16 @@ class BCConfig(ConfigBase):
     device: str = "cpu"  # "cpu" or "cuda" (under torchrun: the GPU of LOCAL_RANK)
     # The dataset's task, which picks the network; config files written before it existed are light.
     task: str = "light"
+    # What BC imitates: the executed moves ("action"), or a solver's labels where the data has
+    # them ("solver": a labelled collection's solver_action, e.g. DAgger rounds; elsewhere the
+    # executed move, which in a solver's own data is the solver's choice).
+    actions: str = "action"
 
     def validate(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"BCConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        if self.actions not in ACTION_SOURCES:
+            raise ConfigError(f"BCConfig.actions must be one of {', '.join(ACTION_SOURCES)}, got {self.actions!r}")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"BCConfig.device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.epochs <= 0 or self.batch_transitions < 1 or self.lr <= 0:

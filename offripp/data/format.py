@@ -42,7 +42,10 @@ for every step of the shard; a shard without them is exactly what it was before 
 ========================  ==========  =============================================================
 solver_scores             float32     (T, k) a solver behaviour's (RAOr's) fantasised final Tr(P)
                                       of the best route it scored through each neighbour slot at
-                                      s_t, NaN where it scored none (lower is better)
+                                      s_t, NaN where it scored none (lower is better); in a
+                                      labelled collection, the labeller's
+solver_action             int8        (T,) the slot a labeller (CollectConfig.labeller) chose at
+                                      s_t, which the executed ``action`` may differ from
 ========================  ==========  =============================================================
 
 A transition t of an episode is (s_t, action[t], reward[t], s_{t+1}); s_0 is the reset
@@ -119,7 +122,8 @@ FRUIT3D_SHARD_KEYS = {
 }
 
 # Arrays a shard holds only when its behaviour provides them (see the module docstring).
-OPTIONAL_SHARD_KEYS: dict[str, dict[str, type]] = {"light": {"solver_scores": np.float32}, "fruit3d": {}}
+OPTIONAL_SHARD_KEYS: dict[str, dict[str, type]] = {
+    "light": {"solver_scores": np.float32, "solver_action": np.int8}, "fruit3d": {}}
 
 # The arrays of a shard per task (the manifest's "task"; absent = light, every dataset
 # written before fruit3d existed).
@@ -237,6 +241,9 @@ def check_shard_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], 
     for key, dtype in present.items():
         if arrays[key].dtype != np.dtype(dtype):
             fail(f"array {key} has dtype {arrays[key].dtype}, expected {np.dtype(dtype)}")
+    if "solver_action" in arrays and arrays["solver_action"].shape != arrays["action"].shape:
+        fail(f"solver_action has shape {arrays['solver_action'].shape}, expected the action shape "
+             f"{arrays['action'].shape}")
     if "solver_scores" in arrays and arrays["solver_scores"].shape != arrays["behaviour_probs"].shape:
         fail(f"solver_scores has shape {arrays['solver_scores'].shape}, "
              f"expected the behaviour_probs shape {arrays['behaviour_probs'].shape}")

@@ -37,7 +37,8 @@ class EpisodeData:
     (T, k) float16 (meaningful when ``has_probs``); measurements of step t are
     ``measurement_points[o[t]:o[t+1]]`` / ``measurement_values[...]`` with
     ``o = measurement_offsets`` (T + 1,), see :meth:`measurements`. ``solver_scores`` (T, k)
-    float32 is a solver behaviour's per-slot route scores (``None`` when the shard has none,
+    float32 is a solver behaviour's (or labeller's) per-slot route scores and ``solver_action``
+    (T,) int8 a labeller's chosen slots (each ``None`` when the shard has none,
     :data:`offripp.data.format.OPTIONAL_SHARD_KEYS`).
     """
 
@@ -61,6 +62,7 @@ class EpisodeData:
     env_config: LightConfig
     source: str = "<memory>"  # shard file, for error messages
     solver_scores: np.ndarray | None = None
+    solver_action: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.action)
@@ -188,7 +190,8 @@ def episodes_of_shard(arrays: dict[str, np.ndarray], env_config: LightConfig, so
             terminated=bool(arrays["terminated"][j]), truncated=bool(arrays["truncated"][j]),
             final_cov_trace=float(arrays["final_cov_trace"][j]), final_rmse=float(arrays["final_rmse"][j]),
             remaining_budget=float(arrays["remaining_budget"][j]), env_config=env_config, source=source,
-            solver_scores=arrays["solver_scores"][s0:s1].copy() if "solver_scores" in arrays else None)
+            solver_scores=arrays["solver_scores"][s0:s1].copy() if "solver_scores" in arrays else None,
+            solver_action=arrays["solver_action"][s0:s1].copy() if "solver_action" in arrays else None)
 
 
 def check_shard_shapes(arrays: dict[str, np.ndarray], k: int, path: Path) -> None:

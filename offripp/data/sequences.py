@@ -60,19 +60,32 @@ class EpisodeSequence:
                 f"{'built' if self.built else 'lazy'})")
 
 
+def as_datasets(dataset: Any) -> list[Any]:
+    """One dataset or a sequence of them (the rounds of a growing dataset) as a list."""
+    return list(dataset) if isinstance(dataset, (list, tuple)) else [dataset]
+
+
 def dataset_sha256(dataset: Any) -> str:
     """The SHA-256 that identifies an :class:`~offripp.data.reader.OfflineDataset`'s content:
     of its shards' SHA-256s (from the manifest, which the reader verifies against the files)
     in shard order. A dataset rebuilt by its collection command has byte-identical shards
-    and so the same value; training checkpoints record it and a resume checks it."""
+    and so the same value; training checkpoints record it and a resume checks it. A list of
+    datasets (trained on together) has the digest of all their shards, in list order."""
     digest = hashlib.sha256()
-    for entry in dataset.shards:
-        digest.update(f"{entry['file']} {entry['sha256']}\n".encode())
+    for one in as_datasets(dataset):
+        for entry in one.shards:
+            digest.update(f"{entry['file']} {entry['sha256']}\n".encode())
     return digest.hexdigest()
 
 
+# What an EpisodeSequence's ``actions`` are: the executed moves, or a labeller's where the
+# shard has them (a labelled or solver collection, ``solver_action``; else the executed ones).
+ACTION_SOURCES = ("action", "solver")
+
+
 def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = True,
-                      lazy: bool | None = None, use_cache: bool | None = None) -> Iterator[EpisodeSequence]:
+                      lazy: bool | None = None, use_cache: bool | None = None,
+                      actions: str = "action") -> Iterator[EpisodeSequence]:
     """Episodes of an :class:`~offripp.data.reader.OfflineDataset` as EpisodeSequence, with
     exactly rebuilt observations; shuffled per epoch (shard order, then episodes within a
     shard) from (seed, epoch), streaming one shard at a time.
@@ -89,39 +102,49 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
 
     ``use_cache``: observations of a shard with a state cache (:mod:`offripp.data.cache`)
     come from the cache when None (default) or True (then a missing cache is an error), by
-    replay when False; they are identical either way."""
+    replay when False; they are identical either way.
+
+    ``dataset`` may be a list of datasets of one task (the rounds of a growing dataset, e.g.
+    solver data and DAgger rounds): their shards are shuffled together, and a single dataset
+    draws exactly what it drew before lists were possible. ``actions`` ("action" or "solver",
+    :data:`ACTION_SOURCES`) picks what the sequences' actions are."""
+    if actions not in ACTION_SOURCES:
+        raise ValueError(f"actions must be one of {', '.join(ACTION_SOURCES)}, got {actions!r}")
     if lazy is None:
         lazy = _world_size_from_env() > 1
     rng = np.random.default_rng([int(seed), int(epoch)])
-    shards = list(range(len(dataset.shards)))
+    shards = [(one, i) for one in as_datasets(dataset) for i in range(len(one.shards))]
     if shuffle:
         shards = [shards[i] for i in rng.permutation(len(shards))]
-    for shard in shards:
-        entry = dataset.shards[shard]
-        if use_cache or (use_cache is None and has_cache(dataset.directory, entry)):
-            yield from _cached_sequences(dataset, entry, rng, shuffle, lazy)
+    for one, shard in shards:
+        entry = one.shards[shard]
+        if use_cache or (use_cache is None and has_cache(one.directory, entry)):
+            yield from _cached_sequences(one, entry, rng, shuffle, lazy, actions)
             continue
-        episodes = list(dataset.iter_episodes(shards=[shard]))
+        episodes = list(one.iter_episodes(shards=[shard]))
         order = rng.permutation(len(episodes)) if shuffle else range(len(episodes))
         for i in order:
             episode = episodes[i]
-            rebuild = codec(dataset.task).training_observations(episode)
-            yield EpisodeSequence(rebuild if lazy else rebuild(), episode.action.astype(np.int64), episode.reward,
+            rebuild = codec(one.task).training_observations(episode)
+            labels = getattr(episode, "solver_action", None) if actions == "solver" else None
+            chosen = episode.action if labels is None else labels
+            yield EpisodeSequence(rebuild if lazy else rebuild(), chosen.astype(np.int64), episode.reward,
                                   bool(episode.terminated))
 
 
 def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Generator, shuffle: bool,
-                      lazy: bool) -> Iterator[EpisodeSequence]:
+                      lazy: bool, actions: str = "action") -> Iterator[EpisodeSequence]:
     """The episodes of one shard from its state cache, in the same order as the replay path."""
     arrays = dataset.load_shard(entry)
     task = codec(dataset.task)
     cache = task.load_cache(dataset.directory, entry, arrays, dataset.env_config)
     count = len(arrays["episode_index"])
     order = rng.permutation(count) if shuffle else range(count)
+    key = "solver_action" if actions == "solver" and "solver_action" in arrays else "action"
     for j in order:
         rebuild = functools.partial(task.cached_observations, arrays, cache, int(j), dataset.env_config)
         s0, s1 = arrays["step_offsets"][j], arrays["step_offsets"][j + 1]
-        yield EpisodeSequence(rebuild if lazy else rebuild(), arrays["action"][s0:s1].astype(np.int64),
+        yield EpisodeSequence(rebuild if lazy else rebuild(), arrays[key][s0:s1].astype(np.int64),
                               arrays["reward"][s0:s1].copy(), bool(arrays["terminated"][j]))
 
 

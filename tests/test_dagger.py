@@ -1,0 +1,97 @@
+"""Labelled collections (a solver labels the states another behaviour visits) and training on
+several datasets at once: the pieces of offline expert iteration (DAgger rounds)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from offripp.algos import train_offline
+from offripp.algos.bc import bc_preset
+from offripp.collect import collect
+from offripp.config import CollectConfig, ConfigError, LightConfig
+from offripp.data.reader import OfflineDataset, validate_dataset
+from offripp.data.sequences import dataset_sequences, dataset_sha256
+from offripp.nets.checkpoint import load_checkpoint
+
+ENV = LightConfig(num_nodes=40, budget_range=(2.0, 3.0))
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dagger")
+    base = CollectConfig(behaviour="greedy", episodes=3, episodes_per_shard=2, env=ENV, workers=1)
+    collect(base, root / "greedy", progress=False)
+    collect(base.replace(labeller="raor:iterations=2"), root / "labelled", progress=False)
+    collect(base.replace(labeller="raor:iterations=2", labeller_drives=1.0), root / "solver-drives", progress=False)
+    collect(base.replace(labeller="raor:iterations=2", labeller_drives=0.5, seed=1), root / "mixed", progress=False)
+    return root
+
+
+def test_a_labeller_that_never_drives_leaves_the_behaviours_episodes_unchanged(folders):
+    plain = list(OfflineDataset(folders / "greedy").iter_episodes())
+    labelled = list(OfflineDataset(folders / "labelled").iter_episodes())
+    for a, b in zip(plain, labelled):
+        assert np.array_equal(a.action, b.action) and np.array_equal(a.reward, b.reward)
+        assert a.solver_action is None and b.solver_action is not None
+        assert b.solver_action.shape == b.action.shape and b.solver_scores.shape == (len(b), 20)
+        # The label is the labeller's best-scored first move.
+        chosen = b.solver_scores[np.arange(len(b)), b.solver_action]
+        assert np.array_equal(chosen, np.nanmin(b.solver_scores, axis=1))
+    assert validate_dataset(folders / "labelled", replay=True) == []
+
+
+def test_a_labeller_that_always_drives_executes_its_labels(folders):
+    for episode in OfflineDataset(folders / "solver-drives").iter_episodes():
+        assert np.array_equal(episode.action, episode.solver_action)
+    mixed = list(OfflineDataset(folders / "mixed").iter_episodes())
+    agree = np.concatenate([e.action == e.solver_action for e in mixed])
+    assert 0 < agree.mean() < 1  # some moves the behaviour's, some the solver's
+    assert validate_dataset(folders / "mixed", replay=True) == []
+
+
+def test_labelled_identity_and_checks():
+    plain = CollectConfig(behaviour="greedy", env=ENV)
+    assert "labeller" not in plain.identity()  # unlabelled datasets keep their former identity
+    assert plain.replace(labeller="raor").identity()["labeller"] == "raor"
+    with pytest.raises(ConfigError, match="labeller_drives"):
+        plain.replace(labeller_drives=0.5).validate()
+    with pytest.raises(ConfigError, match="light"):
+        CollectConfig(task="fruit3d", labeller="raor").validate()
+
+
+def test_sequences_take_the_solver_labels_where_the_data_has_them(folders):
+    labelled = OfflineDataset(folders / "labelled")
+    plain = OfflineDataset(folders / "greedy")
+    by_label = list(dataset_sequences(labelled, 0, shuffle=False, actions="solver"))
+    episodes = list(labelled.iter_episodes())
+    assert all(np.array_equal(s.actions, e.solver_action) for s, e in zip(by_label, episodes))
+    unlabelled = list(dataset_sequences(plain, 0, shuffle=False, actions="solver"))
+    assert all(np.array_equal(s.actions, e.action) for s, e in zip(unlabelled, plain.iter_episodes()))
+    with pytest.raises(ValueError, match="actions"):
+        next(dataset_sequences(plain, 0, actions="labels"))
+
+
+def test_several_datasets_are_one_shuffled_dataset(folders):
+    one = OfflineDataset(folders / "greedy")
+    # A single dataset draws what it drew before lists existed; a list of one is the same.
+    alone = [s.actions.tolist() for s in dataset_sequences(one, 3, seed=2)]
+    listed = [s.actions.tolist() for s in dataset_sequences([one], 3, seed=2)]
+    assert alone == listed and dataset_sha256([one]) == dataset_sha256(one)
+    two = [one, OfflineDataset(folders / "mixed")]
+    union = [tuple(s.actions.tolist()) for s in dataset_sequences(two, 0, seed=0)]
+    expected = [tuple(e.action.tolist()) for d in two for e in d.iter_episodes()]
+    assert sorted(union) == sorted(expected)
+    assert dataset_sha256(two) != dataset_sha256(one)
+
+
+def test_bc_trains_on_solver_labels_of_several_datasets(folders, tmp_path):
+    datasets = [folders / "labelled", folders / "mixed"]
+    config = bc_preset("quick").replace(epochs=1.0, actions="solver", batch_transitions=32)
+    model = train_offline("bc", datasets, tmp_path / "run", config, progress=False)
+    payload = load_checkpoint(model)
+    recorded = payload["dataset"]
+    assert recorded["paths"] == [str(p) for p in datasets]
+    assert recorded["episodes"] == 6
+    assert recorded["sha256"] == dataset_sha256([OfflineDataset(p) for p in datasets])
+    assert payload["config"]["actions"] == "solver"
