@@ -539,8 +539,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tensorboard", action="store_true",
                    help="offline algorithms: also log to RUN/tensorboard (needs the tensorboard package)")
     p.add_argument("--init-from", metavar="CHECKPOINT",
-                   help="ppo, new run: start from this checkpoint's weights (fine-tuning; optimizer and schedule "
-                        "start afresh), e.g. models/light/catnipp-expert.pt")
+                   help="ppo or bc, new run: start from this checkpoint's weights (fine-tuning; optimizer and "
+                        "schedule start afresh), e.g. models/light/catnipp-expert.pt or models/bc/light-expert/model.pt")
     p.add_argument("--max-rounds", type=int, help="stop after this many rounds (ppo; resume later)")
     p.add_argument("--workers", type=int, default=1,
                    help="ppo: worker processes playing each round's rollouts (0 = one per core; default 1 = "

@@ -95,3 +95,15 @@ def test_bc_trains_on_solver_labels_of_several_datasets(folders, tmp_path):
     assert recorded["episodes"] == 6
     assert recorded["sha256"] == dataset_sha256([OfflineDataset(p) for p in datasets])
     assert payload["config"]["actions"] == "solver"
+
+
+def test_bc_starts_from_a_given_checkpoint(folders, tmp_path):
+    import torch
+
+    first = train_offline("bc", folders / "labelled", tmp_path / "first",
+                          bc_preset("quick").replace(epochs=0.01, batch_transitions=8), progress=False)
+    start = load_checkpoint(first)["model"]
+    # A run that starts from it with a zero learning rate keeps its weights exactly.
+    config = bc_preset("quick").replace(epochs=0.01, batch_transitions=8, lr=1e-30, init_from=str(first))
+    again = load_checkpoint(train_offline("bc", folders / "labelled", tmp_path / "again", config, progress=False))
+    assert all(torch.allclose(start[k], again["model"][k], rtol=0, atol=1e-20) for k in start)

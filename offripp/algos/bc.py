@@ -21,6 +21,7 @@ from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, P
 from offripp.config import TASKS, ConfigBase, ConfigError
 from offripp.data.sequences import ACTION_SOURCES
 from offripp.nets import TASK_NETWORKS, CatnippNet
+from offripp.nets.checkpoint import load_checkpoint, load_model_state
 from offripp.nets.batch import SequenceBatch
 
 
@@ -39,6 +40,9 @@ class BCConfig(ConfigBase):
     # them ("solver": a labelled collection's solver_action, e.g. DAgger rounds; elsewhere the
     # executed move, which in a solver's own data is the solver's choice).
     actions: str = "action"
+    # A CAtNIPP checkpoint of the task's architecture to start from (None: random weights), e.g.
+    # a shipped expert or BC model fine-tuned on solver data, or the previous DAgger round's.
+    init_from: str | None = None
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -94,7 +98,11 @@ class BC(OfflineAlgorithm):
 
     def build(self, parallel: Parallel) -> None:
         self.parallel = parallel
-        self.net = TASK_NETWORKS[self.config.task]().to(parallel.device)
+        self.net = TASK_NETWORKS[self.config.task]()
+        if self.config.init_from:  # a resumed run then loads its own weights over these
+            path = self.config.init_from
+            load_model_state(self.net, load_checkpoint(path, self.net.architecture), path)
+        self.net = self.net.to(parallel.device)
         self.loss = parallel.wrap(_BCLoss(self.net))
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
 
