@@ -316,3 +316,26 @@ def test_compiled_fill_equals_the_numpy_fill_on_random_metrics():
 def test_engine_argument_is_checked():
     with pytest.raises(ValueError, match="engine"):
         RAOrPlanner(engine="gpu")
+
+
+def test_score_moves_scores_every_feasible_first_move_and_executes_the_best():
+    env = make_env(3, num_nodes=80, budget=3.5)
+    obs = advance(env, 2)
+    planner = RAOrPlanner(iterations=3, seed=1, score_moves=True)
+    planner.reset(obs, env)
+    slot = planner.act(obs)
+    scores = planner.last_slot_scores
+    cur = int(obs["current_node"])
+    row = obs["neighbors"][cur]
+    mask = obs["action_mask"] > 0
+    movable = mask & (row != cur) & (row != 0)
+    assert np.isfinite(scores[movable]).all()  # a score for every feasible move
+    assert np.isnan(scores[~mask]).all()
+    assert scores[slot] == np.nanmin(scores) == planner.last_score
+    # Slots that lead to the same neighbour share its score.
+    for s in np.flatnonzero(movable):
+        assert np.all(scores[(row == row[s]) & mask] == scores[s])
+    plain = RAOrPlanner(iterations=3, seed=1)
+    plain.reset(obs, env)
+    plain.act(obs)
+    assert planner.last_score <= plain.last_score  # the same search plus more routes

@@ -251,6 +251,9 @@ class RAOrPlanner:
         episode_seed: fixed per-episode seed component (None: count resets).
         blas_threads: BLAS threads during ``act`` via threadpoolctl if installed (None: leave
             as is). The matrices are tiny; extra BLAS threads only add contention.
+        score_moves: after the iterations, build one more route per feasible first move (that
+            move, then a fresh fill), so that every unmasked slot has a score; the best route
+            overall is executed (a stronger, slower planner; see "Per-slot scores").
         engine: how the same routes are computed (see "Engines" in the module docstring):
             "auto" (default: "compiled" when numba is installed, else "numpy"), "compiled",
             "numpy" or "reference" (the original form, for benchmarks and tests).
@@ -263,7 +266,7 @@ class RAOrPlanner:
                  removal_fraction: float = 0.3, max_attempts: int | None = None,
                  horizon: float | None = None, fast_scoring: bool = True,
                  episode_seed: int | None = None, blas_threads: int | None = 1,
-                 engine: str = "auto") -> None:
+                 engine: str = "auto", score_moves: bool = False) -> None:
         if int(iterations) < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         if bias not in ("info", "std", "uniform"):
@@ -293,6 +296,7 @@ class RAOrPlanner:
         self.removal_fraction = float(removal_fraction)
         self.max_attempts = max_attempts
         self.horizon = horizon
+        self.score_moves = bool(score_moves)
         self.fast_scoring = bool(fast_scoring)
         self.episode_seed = episode_seed
         self.blas_threads = blas_threads
@@ -403,6 +407,26 @@ class RAOrPlanner:
         cand = cand[order]  # draw order
         return self._fill_route(metric, metric_t, route, cand, total, budget)
 
+    def _score_every_move(self, obs: dict[str, Any], cur: int, budget: float, best_route: list[int],
+                          best_score: float) -> tuple[list[int], float]:
+        """One more route per feasible first move: the move, then a fresh fill from its end with
+        the budget left (so every unmasked slot gets a score); the best route overall wins."""
+        metric = self._metric
+        mask = np.asarray(obs["action_mask"]) > 0
+        for v in np.unique(np.asarray(obs["neighbors"])[cur][mask]):
+            v = int(v)
+            if v == cur or v == 0:  # staying scores nothing new; the direct route is already scored
+                continue
+            rest = budget - metric[cur, v]
+            if not metric[v, 0] <= rest:
+                continue
+            tail, _ = self._fill([v, 0], float(metric[v, 0]), rest)
+            route = [cur] + tail
+            score = self._score(route)
+            if score < best_score:
+                best_route, best_score = route, score
+        return best_route, best_score
+
     def _repair(self, route: list[int], budget: float) -> tuple[list[int], float]:
         """Drop waypoints (largest saving first) until the route fits."""
         total = self._length(route)
@@ -499,6 +523,8 @@ class RAOrPlanner:
             score = self._score(route)
             if score < best_score:
                 best_route, best_score = route, score
+        if self.score_moves:
+            best_route, best_score = self._score_every_move(obs, cur, budget, best_route, best_score)
 
         self.plan = best_route
         self.last_score = best_score

@@ -1,0 +1,125 @@
+#!/usr/bin/env bash
+# The solver-distillation campaign (a learned planner on the quality-vs-planning-time
+# frontier): RAOr's own data, BC on it, then offline expert-iteration rounds in which the
+# learned planner drives and RAOr labels every visited state, BC on the growing dataset, each
+# model checked on held-out instances (base seed 50, not the protocol's 0). One lane at idle
+# priority; every step resumes where it stopped (datasets shard by shard, trainings from their
+# newest checkpoint or the committed copy in models/in-progress/) and is skipped once done:
+#
+#     bash scripts/frontier_campaign.sh            # runs the lane in the background
+#     bash scripts/frontier_campaign.sh status     # where each step stands
+#     tail -f runs/campaign/frontier.log
+#
+# Datasets are rebuilt byte for byte by the same commands (RAOr is seeded per episode and has
+# no time limit). ROUNDS labelled rounds of ROUND_EPISODES episodes follow the first dataset;
+# round r's behaviour is round r-1's model, so a round's data needs that model's exact weights
+# (the manifest records their SHA-256 and refuses others).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OFFRIPP=.venv/bin/offripp
+PYTHON=.venv/bin/python
+mkdir -p runs/campaign
+SOLVER=${SOLVER:-raor:score_moves=true}
+FIRST_EPISODES=${FIRST_EPISODES:-2000}
+ROUNDS=${ROUNDS:-2}
+ROUND_EPISODES=${ROUND_EPISODES:-1000}
+EPOCHS=${EPOCHS:-3}
+INIT=${INIT:-models/bc/light-expert/model.pt}
+HELDOUT_EPISODES=${HELDOUT_EPISODES:-20}
+
+finished() {  # RUN_DIR: true when RUN_DIR/model.pt is a finished training
+    "$PYTHON" - "$1" <<'EOF'
+import sys
+from pathlib import Path
+
+from offripp.nets.checkpoint import load_checkpoint, training_finished
+
+model = Path(sys.argv[1]) / "model.pt"
+sys.exit(0 if model.is_file() and training_finished(load_checkpoint(model)) else 1)
+EOF
+}
+
+complete() {  # DATASET_DIR: true when its manifest says complete
+    "$PYTHON" -c 'import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))["complete"] else 1)' \
+        "$1/manifest.json" 2>/dev/null
+}
+
+data_dir() { [ "$1" -eq 0 ] && echo runs/data/light-raor || echo "runs/data/light-raor-round$1"; }
+run_dir() { [ "$1" -eq 0 ] && echo runs/bc/light-raor || echo "runs/bc/light-raor-round$1"; }
+
+collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven by round R-1's model
+    local out
+    out=$(data_dir "$1")
+    complete "$out" && return 0
+    echo "$(date -u +%FT%TZ) collect round $1 into $out"
+    if [ "$1" -eq 0 ]; then
+        nice -n 19 "$OFFRIPP" collect --behaviour "$SOLVER" --preset paper --episodes "$FIRST_EPISODES" \
+            --workers 2 --out "$out" --quiet
+    else
+        nice -n 19 "$OFFRIPP" collect --behaviour "bc:$(run_dir $(($1 - 1)))" --labeller "$SOLVER" --preset paper \
+            --episodes "$ROUND_EPISODES" --seed "$1" --workers 2 --out "$out" --quiet
+    fi
+}
+
+train_round() {  # R: BC on rounds 0..R (the solver's labels), from round R-1's model (round 0: INIT)
+    local run datasets=() r init
+    run=$(run_dir "$1")
+    finished "$run" && return 0
+    for r in $(seq 0 "$1"); do datasets+=("$(data_dir "$r")"); done
+    [ "$1" -eq 0 ] && init=$INIT || init=$(run_dir $(($1 - 1)))/model.pt
+    local copy=models/in-progress/bc-$(basename "$run")
+    echo "$(date -u +%FT%TZ) train $run on ${datasets[*]}"
+    if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
+        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads 2 --quiet
+    else
+        nice -n 19 "$OFFRIPP" train --algo bc --actions solver --dataset "${datasets[@]}" --init-from "$init" \
+            --epochs "$EPOCHS" --threads 2 --out "$run" --in-progress "$copy" --quiet
+    fi
+}
+
+heldout() {  # R: round R's model and RAOr(1) on held-out instances
+    local out=runs/eval/heldout-$(basename "$(run_dir "$1")")
+    [ -f "$out/summary.md" ] && return 0
+    echo "$(date -u +%FT%TZ) held-out evaluation of $(run_dir "$1")"
+    nice -n 19 "$OFFRIPP" evaluate --preset paper --episodes "$HELDOUT_EPISODES" --seed 50 \
+        --methods "bc:$(run_dir "$1")" "raor:iterations=1" --workers 2 --no-pictures --quiet --out "$out"
+}
+
+lane() {
+    local r
+    for r in $(seq 0 "$ROUNDS"); do
+        collect_round "$r"
+        train_round "$r"
+        heldout "$r"
+    done
+    echo "$(date -u +%FT%TZ) done"
+}
+
+status() {
+    local r
+    for r in $(seq 0 "$ROUNDS"); do
+        if complete "$(data_dir "$r")"; then echo "round $r data: complete ($(data_dir "$r"))"
+        elif [ -f "$(data_dir "$r")/manifest.json" ]; then
+            echo "round $r data: $("$PYTHON" -c 'import json,sys; m=json.load(open(sys.argv[1])); print(sum(e["episodes"][1]-e["episodes"][0] for e in m["shards"].values()), "of", m["episodes"], "episodes")' "$(data_dir "$r")/manifest.json")"
+        else echo "round $r data: not started"; fi
+        if finished "$(run_dir "$r")"; then echo "round $r model: trained ($(run_dir "$r"))"
+        elif [ -f "$(run_dir "$r")/model.pt" ]; then echo "round $r model: training, checkpoint in $(run_dir "$r")"
+        else echo "round $r model: not started"; fi
+        local out=runs/eval/heldout-$(basename "$(run_dir "$r")")
+        [ -f "$out/summary.md" ] && echo "round $r held-out: $out/summary.md"
+    done
+    if flock -n runs/campaign/frontier.lock true; then echo "lane: not running"; else echo "lane: running"; fi
+}
+
+case "${1:-start}" in
+    status) status ;;
+    start)
+        exec {fd}>>runs/campaign/frontier.lock
+        if ! flock -n "$fd"; then echo "the campaign is running already"; exit 0; fi
+        set -m
+        lane > runs/campaign/frontier.log 2>&1 &
+        set +m
+        echo "campaign lane (pid $!, stop it with: kill -- -$!): runs/campaign/frontier.log"
+        ;;
+    *) echo "usage: bash scripts/frontier_campaign.sh [start|status]" >&2; exit 2 ;;
+esac
