@@ -516,6 +516,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--actions", choices=["action", "solver"],
                    help="BC: imitate the executed moves (action, default) or a labeller's where the data has "
                         "them (solver: the solver_action of labelled collections)")
+    p.add_argument("--score-temperature", type=float, metavar="T",
+                   help="BC: imitate the solver's per-slot scores where the data has them (soft targets "
+                        "exp(-(q / q_min - 1) / T); e.g. 0.05: a move whose best route leaves 5%% more Tr(P) "
+                        "gets e^-1 of the best move's weight)")
     p.add_argument("--seed", type=int, help="training seed")
     p.add_argument("--threads", type=int, help="torch threads (1 is fastest on a shared machine)")
     p.add_argument("--out", type=Path, help="run folder for a new run")

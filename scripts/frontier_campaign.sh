@@ -24,8 +24,13 @@ FIRST_EPISODES=${FIRST_EPISODES:-2000}
 ROUNDS=${ROUNDS:-2}
 ROUND_EPISODES=${ROUND_EPISODES:-1000}
 EPOCHS=${EPOCHS:-3}
-INIT=${INIT:-models/bc/light-expert/model.pt}
+# Round 0 starts from random weights: from the shipped BC model (expert data) its NLL on RAOr's
+# moves stayed at 2.83-2.88 for 100 updates, from random weights it fell to 2.67 in 55
+INIT=${INIT:-}
 HELDOUT_EPISODES=${HELDOUT_EPISODES:-20}
+# BC imitates the solver's per-slot scores (soft targets; RAOr's single moves are too noisy a
+# label: 12 seeds of RAOr(8) agree on the first move in 32% of states)
+TEMPERATURE=${TEMPERATURE:-0.05}
 
 finished() {  # RUN_DIR: true when RUN_DIR/model.pt is a finished training
     "$PYTHON" - "$1" <<'EOF'
@@ -61,19 +66,22 @@ collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven 
     fi
 }
 
-train_round() {  # R: BC on rounds 0..R (the solver's labels), from round R-1's model (round 0: INIT)
+train_round() {  # R: BC on rounds 0..R (the solver's scores and labels), from round R-1's model (round 0: INIT)
     local run datasets=() r init
     run=$(run_dir "$1")
     finished "$run" && return 0
     for r in $(seq 0 "$1"); do datasets+=("$(data_dir "$r")"); done
     [ "$1" -eq 0 ] && init=$INIT || init=$(run_dir $(($1 - 1)))/model.pt
+    local from=()
+    [ -n "$init" ] && from=(--init-from "$init")
     local copy=models/in-progress/bc-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on ${datasets[*]}"
     if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
         nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads 2 --quiet
     else
-        nice -n 19 "$OFFRIPP" train --algo bc --actions solver --dataset "${datasets[@]}" --init-from "$init" \
-            --epochs "$EPOCHS" --threads 2 --out "$run" --in-progress "$copy" --quiet
+        nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
+            --dataset "${datasets[@]}" "${from[@]}" --epochs "$EPOCHS" --threads 2 --out "$run" \
+            --in-progress "$copy" --quiet
     fi
 }
 

@@ -107,3 +107,45 @@ def test_bc_starts_from_a_given_checkpoint(folders, tmp_path):
     config = bc_preset("quick").replace(epochs=0.01, batch_transitions=8, lr=1e-30, init_from=str(first))
     again = load_checkpoint(train_offline("bc", folders / "labelled", tmp_path / "again", config, progress=False))
     assert all(torch.allclose(start[k], again["model"][k], rtol=0, atol=1e-20) for k in start)
+
+
+def test_score_targets_by_hand():
+    from offripp.data.sequences import score_targets
+
+    nan = np.nan
+    scores = np.array([[10.0, 11.0, nan, 10.0], [nan, nan, nan, nan], [4.0, nan, 2.0, nan]])
+    got = score_targets(scores, 0.1)
+    # step 0: q / q_min - 1 = 0, 0.1, -, 0 -> weights 1, e^-1, 0, 1
+    w = np.array([1.0, np.exp(-1.0), 0.0, 1.0])
+    assert np.allclose(got[0], w / w.sum(), rtol=1e-6)
+    assert np.all(got[1] == 0)  # nothing scored
+    # step 2: q_min = 2: 4 / 2 - 1 = 1 -> e^-10 against 1
+    assert np.allclose(got[2], [np.exp(-10) / (1 + np.exp(-10)), 0, 1 / (1 + np.exp(-10)), 0], rtol=1e-5)
+    with pytest.raises(ValueError):
+        score_targets(scores, 0.0)
+
+
+def test_soft_targets_of_one_hot_equal_the_nll_and_bc_trains_on_scores(folders, tmp_path):
+    import torch
+
+    from offripp.algos.bc import bc_loss
+    from offripp.nets import CatnippNet
+    from offripp.nets.batch import make_sequence_batch
+
+    labelled = OfflineDataset(folders / "labelled")
+    episodes = list(dataset_sequences(labelled, 0, shuffle=False, actions="solver", score_temperature=0.05))
+    assert all(e.target_probs is not None and np.allclose(e.target_probs.sum(axis=1), 1) for e in episodes)
+    # The label is the solver's best-scored move, so it carries the largest target weight.
+    assert all(np.array_equal(e.target_probs.argmax(axis=1), e.actions) for e in episodes)
+    torch.manual_seed(0)
+    net = CatnippNet()
+    hard = make_sequence_batch(episodes)
+    one_hot = [type(e)(e.observations, e.actions, e.rewards, e.terminated,
+                       np.eye(20, dtype=np.float32)[e.actions]) for e in episodes]
+    soft = make_sequence_batch(one_hot)
+    hard.target_probs = None
+    with torch.no_grad():
+        assert torch.allclose(bc_loss(net, hard), bc_loss(net, soft), rtol=1e-6)
+    config = bc_preset("quick").replace(epochs=1.0, batch_transitions=32, actions="solver", score_temperature=0.05)
+    model = train_offline("bc", folders / "labelled", tmp_path / "soft", config, progress=False)
+    assert load_checkpoint(model)["config"]["score_temperature"] == 0.05

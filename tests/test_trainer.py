@@ -130,7 +130,7 @@ def test_every_algorithm_resumes_exactly_and_appends_its_log(algo, tiny_greedy_d
 
     # killed in epoch 1 (episode 11 of 16), three updates after its last checkpoint's batch
     source = _dies_after(data, 11)
-    monkeypatch.setattr(algos, "dataset_sequences", lambda d, epoch, seed, lazy, actions="action": source(epoch))
+    monkeypatch.setattr(algos, "dataset_sequences", lambda d, epoch, seed, lazy, actions="action", score_temperature=None: source(epoch))
     with pytest.raises(_Killed):
         train_offline(algo, data, tmp_path / "run", config, ppo_passes=2.0,
                       options=FitOptions(checkpoint_every_steps=3, progress=False))
@@ -153,7 +153,7 @@ def _unfinished(dataset_dir: Path, run: Path, options: FitOptions | None = None)
     import offripp.algos as algos  # train_offline reads its episodes through this name
 
     source = _dies_after(OfflineDataset(dataset_dir), 11)
-    algos.dataset_sequences = lambda d, epoch, seed, lazy, actions="action": source(epoch)
+    algos.dataset_sequences = lambda d, epoch, seed, lazy, actions="action", score_temperature=None: source(epoch)
     try:
         with pytest.raises(_Killed):
             train_offline("offripp", dataset_dir, run, SMALL["offripp"],

@@ -100,7 +100,7 @@ register_algorithm(AlgorithmSpec(
     train_flags=("epochs", "threshold", "threshold_rule")))
 register_algorithm(AlgorithmSpec(
     name="bc", config_class=BCConfig, preset=bc_preset, default_presets={"*": "paper"},
-    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC", train_flags=("epochs", "actions", "init_from")))
+    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC", train_flags=("epochs", "actions", "init_from", "score_temperature")))
 register_algorithm(AlgorithmSpec(
     name="ppo-offline", config_class=PPOConfig, preset=ppo_preset,
     default_presets={"fruit3d": "fruit3d", "*": "reference"}, train=_train_ppo_offline,
@@ -180,11 +180,12 @@ def train_offline(algo: str, dataset: str | Path | OfflineDataset | list[str | P
     seed = config.seed
     # What the sequences' actions are: BC may imitate a solver's labels (BCConfig.actions).
     actions = getattr(config, "actions", "action")
+    temperature = getattr(config, "score_temperature", None)
     source = datasets if len(datasets) > 1 else data
 
     def episodes(epoch: int):
         # Lazy: a resume skips the episodes trained on before its checkpoint without rebuilding
         # them; the order and the observations are those of eager sequences.
-        return dataset_sequences(source, epoch, seed, lazy=True, actions=actions)
+        return dataset_sequences(source, epoch, seed, lazy=True, actions=actions, score_temperature=temperature)
 
     return spec.train(config, episodes, run_dir, metadata["transitions"], ppo_passes, metadata, options)

@@ -43,10 +43,16 @@ class BCConfig(ConfigBase):
     # A CAtNIPP checkpoint of the task's architecture to start from (None: random weights), e.g.
     # a shipped expert or BC model fine-tuned on solver data, or the previous DAgger round's.
     init_from: str | None = None
+    # Imitate a solver's per-slot scores instead of its single move, where the data has them
+    # (solver_scores): cross-entropy against probabilities exp(-(q / q_min - 1) / T) over the
+    # scored slots (offripp.data.sequences.score_targets). None: the hard labels only.
+    score_temperature: float | None = None
 
     def validate(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"BCConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        if self.score_temperature is not None and not self.score_temperature > 0:
+            raise ConfigError(f"BCConfig.score_temperature must be positive or null, got {self.score_temperature}")
         if self.actions not in ACTION_SOURCES:
             raise ConfigError(f"BCConfig.actions must be one of {', '.join(ACTION_SOURCES)}, got {self.actions!r}")
         if self.device not in ("cpu", "cuda"):
@@ -71,10 +77,18 @@ def bc_preset(name: str) -> BCConfig:
 def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None) -> torch.Tensor:
     """NLL of the dataset actions over the batch's real decisions: their mean, or (given
     ``normalizer``, as data-parallel processes do, see :func:`~offripp.algos.trainer.rank_share`)
-    their sum divided by it."""
+    their sum divided by it. With the batch's soft targets (``target_probs``, from a solver's
+    scores) it is their cross-entropy instead (the NLL of the one-hot targets equals the former)."""
     out = net.trunk.forward_sequence(batch.x, batch.steps, batch.encoded_rows, batch.encoded_index)
     log_probs = net.pointer(out.decision, out.slots, batch.x.action_mask)
-    taken = log_probs.gather(1, batch.actions.reshape(-1, 1))[:, 0][batch.step_valid.reshape(-1)]
+    valid = batch.step_valid.reshape(-1)
+    if batch.target_probs is not None:
+        targets = batch.target_probs.reshape(log_probs.shape)
+        # masked slots have log-probability -inf and target 0: their term is 0, not nan
+        terms = torch.where(targets > 0, targets * log_probs, torch.zeros_like(log_probs))
+        taken = terms.sum(dim=1)[valid]
+    else:
+        taken = log_probs.gather(1, batch.actions.reshape(-1, 1))[:, 0][valid]
     return -taken.mean() if normalizer is None else -taken.sum() / normalizer
 
 

@@ -30,10 +30,11 @@ class EpisodeSequence:
     before any of them is rebuilt.
     """
 
-    __slots__ = ("_observations", "_rebuild", "actions", "rewards", "terminated")
+    __slots__ = ("_observations", "_rebuild", "actions", "rewards", "terminated", "target_probs")
 
     def __init__(self, observations: list[dict[str, Any]] | Callable[[], list[dict[str, Any]]],
-                 actions: np.ndarray, rewards: np.ndarray, terminated: bool) -> None:
+                 actions: np.ndarray, rewards: np.ndarray, terminated: bool,
+                 target_probs: np.ndarray | None = None) -> None:
         if callable(observations):
             self._observations, self._rebuild = None, observations
         else:
@@ -41,6 +42,7 @@ class EpisodeSequence:
         self.actions = actions  # (T,) slots
         self.rewards = rewards  # (T,)
         self.terminated = terminated  # ended at the destination (False: truncated at the step cap)
+        self.target_probs = target_probs  # (T, k) soft targets from a solver's scores, or None
 
     @property
     def observations(self) -> list[dict[str, Any]]:
@@ -78,6 +80,36 @@ def dataset_sha256(dataset: Any) -> str:
     return digest.hexdigest()
 
 
+def score_targets(scores: np.ndarray, temperature: float) -> np.ndarray:
+    """Soft targets (T, k) from a solver's per-slot scores (T, k) (lower is better, NaN = not
+    scored): per step, probabilities proportional to ``exp(-(q / q_min - 1) / temperature)``
+    over the scored slots and 0 elsewhere, so a slot whose best route leaves ``temperature``
+    (relative) more Tr(P) than the best one gets e^-1 of its weight. A step with no score
+    gets all zeros (callers fall back to the hard label)."""
+    if not temperature > 0:
+        raise ValueError(f"the score temperature must be positive, got {temperature}")
+    q = np.asarray(scores, dtype=np.float64)
+    finite = np.isfinite(q)
+    best = np.min(np.where(finite, q, np.inf), axis=1, keepdims=True)
+    scale = np.where(np.isfinite(best) & (best > 0), best, 1.0)
+    logits = np.where(finite, -(q / scale - 1.0) / temperature, -np.inf)
+    peak = np.max(logits, axis=1, keepdims=True)
+    weights = np.exp(logits - np.where(np.isfinite(peak), peak, 0.0))
+    total = weights.sum(axis=1, keepdims=True)
+    return np.divide(weights, total, out=np.zeros_like(weights), where=total > 0).astype(np.float32)
+
+
+def _episode_targets(scores: np.ndarray | None, actions: np.ndarray, temperature: float | None) -> np.ndarray | None:
+    """The soft targets of one episode, or None (no temperature, or no scores in the data).
+    Steps without any score take the one-hot of the episode's action."""
+    if temperature is None or scores is None:
+        return None
+    targets = score_targets(scores, temperature)
+    empty = targets.sum(axis=1) == 0
+    targets[empty, actions[empty]] = 1.0
+    return targets
+
+
 # What an EpisodeSequence's ``actions`` are: the executed moves, or a labeller's where the
 # shard has them (a labelled or solver collection, ``solver_action``; else the executed ones).
 ACTION_SOURCES = ("action", "solver")
@@ -85,7 +117,7 @@ ACTION_SOURCES = ("action", "solver")
 
 def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = True,
                       lazy: bool | None = None, use_cache: bool | None = None,
-                      actions: str = "action") -> Iterator[EpisodeSequence]:
+                      actions: str = "action", score_temperature: float | None = None) -> Iterator[EpisodeSequence]:
     """Episodes of an :class:`~offripp.data.reader.OfflineDataset` as EpisodeSequence, with
     exactly rebuilt observations; shuffled per epoch (shard order, then episodes within a
     shard) from (seed, epoch), streaming one shard at a time.
@@ -107,7 +139,9 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
     ``dataset`` may be a list of datasets of one task (the rounds of a growing dataset, e.g.
     solver data and DAgger rounds): their shards are shuffled together, and a single dataset
     draws exactly what it drew before lists were possible. ``actions`` ("action" or "solver",
-    :data:`ACTION_SOURCES`) picks what the sequences' actions are."""
+    :data:`ACTION_SOURCES`) picks what the sequences' actions are. ``score_temperature``, if
+    given, adds soft targets from the solver's per-slot scores where the shard has them
+    (:func:`score_targets`; ``target_probs`` stays None where it has none)."""
     if actions not in ACTION_SOURCES:
         raise ValueError(f"actions must be one of {', '.join(ACTION_SOURCES)}, got {actions!r}")
     if lazy is None:
@@ -119,7 +153,7 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
     for one, shard in shards:
         entry = one.shards[shard]
         if use_cache or (use_cache is None and has_cache(one.directory, entry)):
-            yield from _cached_sequences(one, entry, rng, shuffle, lazy, actions)
+            yield from _cached_sequences(one, entry, rng, shuffle, lazy, actions, score_temperature)
             continue
         episodes = list(one.iter_episodes(shards=[shard]))
         order = rng.permutation(len(episodes)) if shuffle else range(len(episodes))
@@ -127,13 +161,15 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
             episode = episodes[i]
             rebuild = codec(one.task).training_observations(episode)
             labels = getattr(episode, "solver_action", None) if actions == "solver" else None
-            chosen = episode.action if labels is None else labels
-            yield EpisodeSequence(rebuild if lazy else rebuild(), chosen.astype(np.int64), episode.reward,
-                                  bool(episode.terminated))
+            chosen = (episode.action if labels is None else labels).astype(np.int64)
+            targets = _episode_targets(getattr(episode, "solver_scores", None), chosen, score_temperature)
+            yield EpisodeSequence(rebuild if lazy else rebuild(), chosen, episode.reward,
+                                  bool(episode.terminated), targets)
 
 
 def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Generator, shuffle: bool,
-                      lazy: bool, actions: str = "action") -> Iterator[EpisodeSequence]:
+                      lazy: bool, actions: str = "action",
+                      score_temperature: float | None = None) -> Iterator[EpisodeSequence]:
     """The episodes of one shard from its state cache, in the same order as the replay path."""
     arrays = dataset.load_shard(entry)
     task = codec(dataset.task)
@@ -144,8 +180,10 @@ def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Genera
     for j in order:
         rebuild = functools.partial(task.cached_observations, arrays, cache, int(j), dataset.env_config)
         s0, s1 = arrays["step_offsets"][j], arrays["step_offsets"][j + 1]
-        yield EpisodeSequence(rebuild if lazy else rebuild(), arrays[key][s0:s1].astype(np.int64),
-                              arrays["reward"][s0:s1].copy(), bool(arrays["terminated"][j]))
+        chosen = arrays[key][s0:s1].astype(np.int64)
+        scores = arrays["solver_scores"][s0:s1] if "solver_scores" in arrays else None
+        yield EpisodeSequence(rebuild if lazy else rebuild(), chosen, arrays["reward"][s0:s1].copy(),
+                              bool(arrays["terminated"][j]), _episode_targets(scores, chosen, score_temperature))
 
 
 def _world_size_from_env() -> int:

@@ -77,6 +77,7 @@ class Episode(Protocol):
     actions: Any  # (T,) slots
     rewards: Any  # (T,)
     terminated: bool
+    # optional: target_probs (T, k) soft targets (read with getattr; None or absent: none)
 
     @property
     def observations(self) -> list[dict[str, Any]]: ...
@@ -96,6 +97,10 @@ class SequenceBatch:
     # None: the encoder runs on every row.
     encoded_rows: torch.Tensor | None = None
     encoded_index: torch.Tensor | None = None
+    # (B, L, k) soft targets of the decisions (a solver's scores, offripp.data.sequences.score_targets;
+    # the one-hot action for episodes without them, zeros where padded), or None when no
+    # episode of the batch has them.
+    target_probs: torch.Tensor | None = None
 
     @property
     def num_transitions(self) -> int:
@@ -133,6 +138,17 @@ def make_sequence_batch(episodes: Sequence[Episode], dim: int = 128, pack: bool 
         rewards[b, : lengths[b]] = ep.rewards
     zeros = torch.zeros(len(episodes), dim)
     x = observations_to_input(flat, zeros, zeros.clone())
+    target_probs = None
+    if any(getattr(ep, "target_probs", None) is not None for ep in episodes):
+        k = x.action_mask.shape[-1]
+        soft = np.zeros((len(episodes), steps, k), dtype=np.float32)
+        for b, ep in enumerate(episodes):
+            given = getattr(ep, "target_probs", None)
+            if given is not None:
+                soft[b, : lengths[b]] = given
+            else:
+                soft[b, np.arange(lengths[b]), np.asarray(ep.actions)] = 1.0
+        target_probs = torch.as_tensor(soft)
     length = torch.tensor(lengths)
     valid = torch.arange(steps)[None, :] < length[:, None]
     encoded_rows = encoded_index = None
@@ -146,7 +162,8 @@ def make_sequence_batch(episodes: Sequence[Episode], dim: int = 128, pack: bool 
         encoded_index = (offsets[:, None] + torch.minimum(t, length[:, None])).reshape(-1)
     return SequenceBatch(x=x, steps=steps, actions=torch.as_tensor(actions), rewards=torch.as_tensor(rewards),
                          step_valid=valid, terminated=torch.tensor([ep.terminated for ep in episodes]),
-                         lengths=length, encoded_rows=encoded_rows, encoded_index=encoded_index)
+                         lengths=length, encoded_rows=encoded_rows, encoded_index=encoded_index,
+                         target_probs=target_probs)
 
 
 def episode_groups(episodes: Iterable[Episode], batch_transitions: int) -> Iterator[list[Episode]]:
