@@ -15,6 +15,7 @@ Sub-commands:
   export     export a trained network to ONNX (runs without torch on onnxruntime)
   serve      HTTP planning service for robots (missions, tokens, SQLite log; docs/deploy.md)
   sim-robot  robot-in-the-loop simulation: unicycle, noisy odometry and readings; noise sweep
+  ros-node   the online planner as a ROS 1 node (ros-sim-robot: the simulated robot as one)
 """
 
 from __future__ import annotations

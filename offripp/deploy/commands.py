@@ -1,6 +1,6 @@
-"""The deploy sub-commands of the ``offripp`` CLI: ``export``, ``serve``, ``sim-robot`` and
-``bench deploy``. Only argparse at import time, so ``offripp --help`` stays fast; each
-handler imports what it runs."""
+"""The deploy sub-commands of the ``offripp`` CLI: ``export``, ``serve``, ``sim-robot``,
+``ros-node``, ``ros-sim-robot`` and ``bench deploy``. Only argparse at import time, so
+``offripp --help`` stays fast; each handler imports what it runs."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ DEFAULT_MODEL = "offripp:models/offripp/light-expert"
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Add ``export``, ``serve`` and ``sim-robot`` to the CLI's sub-command parsers."""
+    """Add ``export``, ``serve``, ``sim-robot``, ``ros-node`` and ``ros-sim-robot`` to the CLI's
+    sub-command parsers."""
     p = sub.add_parser(
         "export", help="export a trained network's per-decision forward pass (ONNX)",
         description="Write the per-decision network of a checkpoint (catnipp .pt) or a run folder (bc, offripp) "
@@ -73,6 +74,25 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_sim_robot)
 
+    ros_usage = ("ROS 1 (Debian's rospy; bash scripts/install_ros.sh): private parameters as _name:=value, "
+                 "remaps as from:=to, as rosrun takes them (docs/deploy.md#deploy-with-ros).")
+    p = sub.add_parser(
+        "ros-node", help="the online planner as a ROS 1 node (odometry and readings in, /way_point out)",
+        description="Run the online planner as a ROS 1 node: subscribes /state_estimation (nav_msgs/Odometry) "
+                    "and /illuminance (sensor_msgs/Illuminance), publishes /way_point (geometry_msgs/PointStamped), "
+                    "the route, the belief and ~status; services ~start_mission, ~stop_mission, ~get_status. "
+                    f"Default planner {DEFAULT_MODEL}. " + ros_usage)
+    p.add_argument("ros_args", nargs=argparse.REMAINDER, metavar="ROS_ARG", help="_name:=value or from:=to")
+    p.set_defaults(func=_cmd_ros_node)
+
+    p = sub.add_parser(
+        "ros-sim-robot", help="the sim-robot unicycle as a ROS 1 node: follows /way_point, publishes odometry, readings",
+        description="A simulated robot for the ROS planner node: the sim-robot unicycle (or, with _mode:=exact, a "
+                    "perfect robot reading the field where the simulator measures) on the seeded light field, "
+                    "following /way_point and publishing /state_estimation and /illuminance. " + ros_usage)
+    p.add_argument("ros_args", nargs=argparse.REMAINDER, metavar="ROS_ARG", help="_name:=value or from:=to")
+    p.set_defaults(func=_cmd_ros_sim_robot)
+
 
 def add_bench_command(bench: argparse._SubParsersAction) -> None:
     """Add ``bench deploy`` to the ``bench`` targets."""
@@ -119,6 +139,18 @@ def _cmd_sim_robot(args: argparse.Namespace) -> int:
     table = run_sweep(sweep, robot, args.out, gif=args.gif, progress=not args.quiet)
     print(table)
     return 0
+
+
+def _cmd_ros_node(args: argparse.Namespace) -> int:
+    from offripp.deploy.ros import run_planner_node
+
+    return run_planner_node(args.ros_args, default_planner=DEFAULT_MODEL)
+
+
+def _cmd_ros_sim_robot(args: argparse.Namespace) -> int:
+    from offripp.deploy.ros import run_sim_robot_node
+
+    return run_sim_robot_node(args.ros_args)
 
 
 def _cmd_bench_deploy(args: argparse.Namespace) -> int:
