@@ -39,6 +39,7 @@ The planner node (all names relative to the node, ``~`` = private):
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import importlib.machinery
 import importlib.util
 import json
@@ -165,6 +166,14 @@ def read_params(config_class: type[ConfigBase], defaults: dict[str, Any] | None 
         if key.startswith(prefix):
             values[key[len(prefix):]] = rospy.get_param(key)
     values.pop("kind", None)
+    floats = {f.name for f in dataclasses.fields(config_class) if isinstance(f.default, float)}
+    for key in floats & set(values):
+        # YAML 1.1 reads `1e-6` (no dot) as a string; a number is clearly meant.
+        if isinstance(values[key], str):
+            try:
+                values[key] = float(values[key])
+            except ValueError:
+                raise ConfigError(f"~{key}: expected a number, got {values[key]!r}") from None
     return config_class.from_dict(values)
 
 

@@ -10,6 +10,7 @@
   <arg name="num_nodes" default="400" doc="roadmap points"/>
   <arg name="value_range" default="[0.0, 1000.0]" doc="[lo, hi] of the raw readings"/>
   <arg name="reach_tolerance" default="0.03" doc="metres: closer than this to the waypoint = arrived, replan"/>
+  <arg name="alpha" default="1e-4" doc="GP reading noise variance, normalised units (1e-4: a std of 1% of the range)"/>
   <arg name="autostart" default="true" doc="start the mission at the first odometry"/>
   <arg name="state_dir" default="" doc="mission log folder; empty: $ROS_HOME/offripp"/>
   <arg name="picture" default="" doc="PNG of the mission written when it ends; empty: none"/>
@@ -28,6 +29,7 @@
     <param name="num_nodes" value="$(arg num_nodes)" type="int"/>
     <rosparam param="value_range" subst_value="true">$(arg value_range)</rosparam>
     <param name="reach_tolerance" value="$(arg reach_tolerance)" type="double"/>
+    <param name="alpha" value="$(arg alpha)" type="double"/>
     <param name="autostart" value="$(arg autostart)" type="bool"/>
     <param name="state_dir" value="$(arg state_dir)" type="str"/>
     <param name="picture" value="$(arg picture)" type="str"/>

@@ -13,6 +13,7 @@
   <arg name="drift" default="0.0" doc="odometry drift, rad/sqrt(m) (unicycle)"/>
   <arg name="real_time" default="1.0" doc="simulated seconds per second; 0: as fast as possible"/>
   <arg name="reach_tolerance" default="0.03"/>
+  <arg name="alpha" default="1e-4"/>
   <arg name="state_dir" default=""/>
   <arg name="picture" default=""/>
   <include file="$(find offripp_ros)/launch/planner.launch">
@@ -22,6 +23,7 @@
     <arg name="num_nodes" value="$(arg num_nodes)"/>
     <arg name="start" value="[0.0, 0.0]"/>
     <arg name="reach_tolerance" value="$(arg reach_tolerance)"/>
+    <arg name="alpha" value="$(arg alpha)"/>
     <arg name="state_dir" value="$(arg state_dir)"/>
     <arg name="picture" value="$(arg picture)"/>
   </include>
