@@ -30,6 +30,13 @@ print(f"wheel: {len(list(folder.rglob('*.pt')))} policies in {folder}")
 from offripp.eval.paired import PUBLISHED_DIR, load_published
 assert repo not in PUBLISHED_DIR.parents and load_published("generalization_analysis", 8.0, "greedy_400_20") is not None
 PY
+# The ROS package of `offripp ros-node` ships with executable node wrappers (roslaunch runs them).
+"$WORK/venv/bin/python" -c "
+import os, offripp.deploy as d
+ros = os.path.join(os.path.dirname(d.__file__), 'offripp_ros')
+assert os.path.isfile(os.path.join(ros, 'package.xml')) and os.path.isfile(os.path.join(ros, 'launch', 'sim.launch')), ros
+assert all(os.access(os.path.join(ros, 'nodes', n), os.X_OK) for n in ('planner_node', 'sim_robot_node')), ros
+"
 "$WORK/venv/bin/offripp" evaluate --methods catnipp:expert catnipp:models/light/catnipp-medium.pt --budgets 4 \
   --episodes 1 --nodes 100 --no-pictures --quiet --out "$WORK/eval"
 grep -q "catnipp:expert" "$WORK/eval/summary.md"

@@ -203,8 +203,9 @@ def test_launched_mission_through_the_sim_robot_is_offripp_evaluates(ros_env, tm
 
 
 def test_unicycle_with_noise_and_drift_completes_and_every_decision_replays(ros_env, tmp_path) -> None:
+    # The launch file's defaults: the shipped OffRIPP model plans (an empty ~planner).
     state = tmp_path / "state"
-    launch = roslaunch(ros_env, tmp_path / "launch.log", "sim.launch", planner="greedy", state_dir=str(state),
+    launch = roslaunch(ros_env, tmp_path / "launch.log", "sim.launch", state_dir=str(state),
                        noise="0.05", drift="0.02", real_time="0", seed=str(evaluation_seed(0, 1)))
     try:
         found = wait_for(lambda: done_mission(state), 180, "mission done", launch)

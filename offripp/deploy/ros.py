@@ -247,7 +247,10 @@ class PlannerNode:
 
     def __init__(self, config: PlannerNodeConfig) -> None:
         config.validate()
+        if not config.planner:
+            raise ConfigError("PlannerNode: give the planner spec (the CLI fills in its default)")
         self.config = config
+        self.default_planner = config.planner
         self.arena = Arena.from_bounds(config.arena)
         self.store = MissionStore(config.state_folder)
         self.token = f"ros:{rospy.get_name()}"  # missions of this node in the shared store
@@ -322,7 +325,9 @@ class PlannerNode:
     def start_mission(self, position: np.ndarray | None = None) -> _Mission:
         """Start a mission from the current parameters (re-read now) at ``~start`` or the
         robot's ``position``; ends this node's open mission first."""
-        config = read_params(PlannerNodeConfig, {"planner": self.config.planner})
+        config = read_params(PlannerNodeConfig)
+        if not config.planner:  # an empty ~planner (as the launch files pass it): the default
+            config = config.replace(planner=self.default_planner)
         with self.lock:
             if self.mission is not None and self.mission.status == "open":
                 self._end("deleted")
