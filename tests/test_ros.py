@@ -281,7 +281,7 @@ def _documented_names(section: str) -> set[str]:
 
 
 def _config_fields(class_name: str) -> set[str]:
-    tree = ast.parse((ROOT / "offripp/deploy/ros.py").read_text())
+    tree = ast.parse((ROOT / "offripp/deploy/nodes.py").read_text())
     cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == class_name)
     return {n.target.id for n in cls.body if isinstance(n, ast.AnnAssign)}
 
