@@ -244,10 +244,11 @@ def test_malformed_messages_are_dropped_logged_and_counted(ros_env, tmp_path) ->
 
 def test_kill_9_then_restart_continues_the_logged_mission(ros_env, tmp_path) -> None:
     state = tmp_path / "state"
+    # The odometry on another topic: a remap for the planner, the topic parameter for the robot.
     planner_args = ("_planner:=greedy", f"_seed:={SEED}", "_alpha:=1e-10", "_reach_tolerance:=1e-6",
-                    f"_state_dir:={state}")
-    robot = Process(offripp_command("ros-sim-robot", f"_seed:={SEED}", "_mode:=exact", "_real_time:=0"),
-                    ros_env, tmp_path / "robot.log")
+                    f"_state_dir:={state}", "state_estimation:=/robot/odom")
+    robot = Process(offripp_command("ros-sim-robot", f"_seed:={SEED}", "_mode:=exact", "_real_time:=0",
+                                    "_odometry_topic:=/robot/odom"), ros_env, tmp_path / "robot.log")
     node = Process(offripp_command("ros-node", *planner_args), ros_env, tmp_path / "node1.log")
     try:
         mission_id = wait_for(lambda: (lambda m: m[0][0] if m and len(events(state, m[0][0])) >= 15 else None)(
