@@ -123,8 +123,11 @@ def missions(state_dir: Path) -> list[tuple[str, str, dict]]:
     """(id, status, request) of the node's missions in its store."""
     if not (state_dir / "missions.sqlite").exists():
         return []
-    with sqlite3.connect(state_dir / "missions.sqlite") as db:
-        rows = db.execute("SELECT id, status, request FROM missions ORDER BY created").fetchall()
+    try:
+        with sqlite3.connect(state_dir / "missions.sqlite") as db:
+            rows = db.execute("SELECT id, status, request FROM missions ORDER BY created").fetchall()
+    except sqlite3.OperationalError:  # the node is creating the tables right now
+        return []
     return [(i, s, json.loads(r)) for i, s, r in rows]
 
 

@@ -227,6 +227,7 @@ class PlannerNode:
 
 
 # ----------------------------------------------------------------------------- sim robot node
+_FAST_ARRIVAL_PAUSE = 0.02  # seconds before a leg's arrival odometry when real_time is 0
 class SimRobotNode:
     """The simulated robot (:class:`~offripp.deploy.nodes.SimRobotCore`) on rospy: follows
     ``/way_point``, publishes its odometry and readings (raw units, 0-1000)."""
@@ -277,7 +278,12 @@ class SimRobotNode:
                 waypoint = self.waypoints.get()
             if waypoint != self.target or self.core.here().position != waypoint:
                 self.target = waypoint
-                for step in self.core.drive(waypoint):
+                steps = self.core.drive(waypoint)
+                for index, step in enumerate(steps):
+                    if index == len(steps) - 1 and self.config.real_time == 0:
+                        # As fast as possible, the leg's last readings would race the arrival
+                        # odometry on the other topic; the planner waits ~settle_time on top.
+                        time.sleep(_FAST_ARRIVAL_PAUSE)
                     self.publish(step)
             self.publish(self.core.here())
 
