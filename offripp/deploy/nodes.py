@@ -150,18 +150,21 @@ class PlannerCore:
         config: the node's parameters (``planner`` filled in).
         node_name: the node's name; its missions in the store belong to it.
         clock: seconds now, on the clock the message stamps use.
-        log: a warning logger.
+        log: the logger of what happens (missions started, resumed, done).
         on_change: called (with the core's lock held) after a mission starts, resumes,
             decides or ends: the adapter publishes there.
+        warn: the logger of dropped messages and refused starts (default ``log``).
     """
 
     def __init__(self, config: PlannerNodeConfig, node_name: str, clock: Callable[[], float],
-                 log: Callable[[str], None], on_change: Callable[["PlannerCore"], None] = lambda core: None) -> None:
+                 log: Callable[[str], None], on_change: Callable[["PlannerCore"], None] = lambda core: None,
+                 warn: Callable[[str], None] | None = None) -> None:
         config.validate()
         if not config.planner:
             raise ConfigError("planner: give the planner spec (the CLI fills in its default)")
         self.config, self.default_planner = config, config.planner
         self.node_name, self.clock, self.log, self.on_change = node_name, clock, log, on_change
+        self.warn = warn or log
         self.arena = Arena.from_bounds(config.arena)
         self.store = MissionStore(config.state_folder)
         self.token = f"ros:{node_name}"  # the node's missions in a store `offripp serve` may share
@@ -273,7 +276,7 @@ class PlannerCore:
             self.dropped[reason] += 1
             count = self.dropped[reason]
         if count <= 10 or count % 100 == 0:  # every drop is counted; the log stays readable
-            self.log(f"offripp: dropped ({reason}, #{count}): {message}")
+            self.warn(f"offripp: dropped ({reason}, #{count}): {message}")
 
     def _stamp(self, stamp: float) -> float:
         return stamp if stamp > 0 else self.clock()  # an unset stamp: the time of arrival
@@ -305,7 +308,7 @@ class PlannerCore:
                 try:
                     self.start_mission(self.config, point)
                 except (DeployError, ConfigError, ValueError, OSError) as err:
-                    self.log(f"offripp: mission not started (autostart off until ~start_mission): {err}")
+                    self.warn(f"offripp: mission not started (autostart off until ~start_mission): {err}")
                     self.config = self.config.replace(autostart=False)
                     return False
             last = self.odometry[-1].distance if self.odometry else 0.0

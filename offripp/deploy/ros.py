@@ -154,7 +154,8 @@ class PlannerNode:
         self.pub_std = rospy.Publisher("~belief_std", OccupancyGrid, **latched)
         self.pub_runtime = rospy.Publisher("~decision_ms", Float32, queue_size=10)
         self.pub_budget = rospy.Publisher("~remaining_budget", Float32, queue_size=10, latch=True)
-        self.core = PlannerCore(config, rospy.get_name(), rospy.get_time, rospy.logwarn, self._publish)
+        self.core = PlannerCore(config, rospy.get_name(), rospy.get_time, rospy.loginfo, self._publish,
+                                warn=rospy.logwarn)
         self.core.resume()
         self._wake: queue.Queue = queue.Queue()
         self._stopped = threading.Event()
