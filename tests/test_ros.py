@@ -40,7 +40,6 @@ ROS_PACKAGE = ROOT / "offripp/deploy/offripp_ros"
 OFFRIPP_MODEL = f"offripp:{ROOT / 'models/offripp/light-expert'}"
 SEED = evaluation_seed(0, 0)  # offripp evaluate's instance 0
 NODE = "/offripp_planner"
-TOKEN = f"ros:{NODE}"
 # A perfect robot: straight legs, readings of the exact field where the simulator measures,
 # and the evaluation's GP noise; the node then plans on offripp evaluate's instance 0 at budget 8.
 EXACT = {"budget": "12.0", "seed": str(SEED), "mode": "exact", "real_time": "0", "reach_tolerance": "1e-6"}

@@ -165,6 +165,10 @@ def test_start_and_stop_through_the_services_keep_one_open_mission(tmp_path) -> 
     assert core.status()["state"] == "stopped"
     assert [core.store.mission(m.mission_id)["status"] for m in (first, second)] == ["deleted", "deleted"]
     assert core.store.owned(core.token) == []  # a stopped mission is not resumed
+    # The missions' owner token is secret (the store may be shared with offripp serve).
+    token_file = tmp_path / "state" / "ros-node.test_planner.token"
+    assert token_file.read_text() == core.token and len(core.token) >= 32
+    assert token_file.stat().st_mode & 0o077 == 0
 
 
 def test_exact_sim_robot_reads_the_field_where_the_simulator_measures() -> None:

@@ -111,6 +111,24 @@ class PlannerNodeConfig(ConfigBase):
         return Path(os.environ.get("ROS_HOME", Path.home() / ".ros")).expanduser() / "offripp"
 
 
+def node_token(state_dir: Path, node_name: str) -> str:
+    """The bearer token that owns the node's missions in the store (kept in ``state_dir``,
+    readable by its owner only): the store may be shared with ``offripp serve``, whose
+    clients must not reach the node's missions by guessing a token."""
+    path = Path(state_dir) / f"ros-node{node_name.replace('/', '.')}.token"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:  # another process of the same node wrote it first
+            return path.read_text().strip()
+        with os.fdopen(descriptor, "w") as handle:
+            handle.write(secrets.token_urlsafe(24))
+            handle.flush()
+            os.fsync(handle.fileno())
+    return path.read_text().strip()
+
+
 def apply_event(online: OnlinePlanner, event: dict[str, Any]) -> Decision:
     """One logged decision (``{position, samples: [{position, value}], travelled}``, the
     event format of ``offripp serve``) on a mission: live and in replay alike."""
@@ -167,7 +185,7 @@ class PlannerCore:
         self.warn = warn or log
         self.arena = Arena.from_bounds(config.arena)
         self.store = MissionStore(config.state_folder)
-        self.token = f"ros:{node_name}"  # the node's missions in a store `offripp serve` may share
+        self.token = node_token(config.state_folder, node_name)
         self.lock = threading.RLock()
         self.mission: Mission | None = None
         self.odometry: list[Odometry] = []
@@ -536,4 +554,4 @@ class SimRobotCore:
 
 
 __all__ = ["DROP_REASONS", "Mission", "Odometry", "PlannerCore", "PlannerNodeConfig", "READING_TYPES", "SIM_MODES",
-           "SimRobotCore", "SimRobotNodeConfig", "Step", "apply_event", "coerce_params"]
+           "SimRobotCore", "SimRobotNodeConfig", "Step", "apply_event", "coerce_params", "node_token"]
