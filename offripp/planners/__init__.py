@@ -9,6 +9,8 @@ Method specs (used by ``offripp evaluate --methods`` and later ``collect --behav
 * ``catnipp:PATH`` or ``catnipp:path=PATH,mode=sample`` - a trained CAtNIPP checkpoint;
 * ``offripp:RUN`` (or ``offripp:path=RUN,threshold=0.2``; ``tau=`` is its former name) and
   ``bc:RUN`` - offline-trained runs;
+* ``guided:PATH`` or ``guided:path=PATH,moves=3,iterations=0`` - RAOr scoring the first moves a
+  light CAtNIPP network ranks highest (:mod:`offripp.planners.guided`);
 * ``package.module:ClassName`` - any importable class implementing :class:`Planner`.
 
 Register more with :func:`register_planner`. Each registered planner names the evaluation
@@ -140,7 +142,7 @@ def make_planner(spec: str, seed: int | None = None, task: str = "light") -> Pla
 
 
 # Registered methods whose ``path`` option names trained weights (a file or a run folder).
-_WEIGHTS_METHODS = ("catnipp", "bc", "offripp")
+_WEIGHTS_METHODS = ("catnipp", "bc", "offripp", "guided")
 
 
 def weights_path(spec: str) -> Path | None:
@@ -203,6 +205,15 @@ def _bc(path: str, mode: str = "greedy", seed: int = 0, task: str | None = None)
     planner.name = f"bc:{path}"
     return planner
 
+
+def _guided(path: str, moves: int = 3, iterations: int = 0, seed: int = 0, task: str | None = None,
+            episode_seed: int | None = None) -> Planner:
+    from offripp.planners.guided import GuidedPlanner
+
+    return GuidedPlanner(path, moves=moves, iterations=iterations, seed=seed, episode_seed=episode_seed, task=task)
+
+
+register_planner("guided", _guided)
 
 # Offline-trained runs of either task; the planner refuses a run of the other task.
 register_planner("offripp", _offripp, tasks=TASKS)

@@ -297,6 +297,9 @@ class RAOrPlanner:
         self.max_attempts = max_attempts
         self.horizon = horizon
         self.score_moves = bool(score_moves)
+        # With score_moves, the first moves (neighbour nodes) to build a route for at the next
+        # decision; None: every feasible one. A guide (offripp.planners.guided) sets it.
+        self.move_nodes: set[int] | None = None
         self.fast_scoring = bool(fast_scoring)
         self.episode_seed = episode_seed
         self.blas_threads = blas_threads
@@ -415,6 +418,8 @@ class RAOrPlanner:
         mask = np.asarray(obs["action_mask"]) > 0
         for v in np.unique(np.asarray(obs["neighbors"])[cur][mask]):
             v = int(v)
+            if self.move_nodes is not None and v not in self.move_nodes:
+                continue
             if v == cur or v == 0:  # staying scores nothing new; the direct route is already scored
                 continue
             rest = budget - metric[cur, v]
