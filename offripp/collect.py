@@ -292,6 +292,8 @@ def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tup
             record.labels.append(label)
             if drives.random() < config.labeller_drives:
                 action = label
+            # the executed move then comes from a mixture, not from the recorded probabilities
+            probs_known = probs_known and config.labeller_drives == 0.0
         obs, reward, terminated, truncated, info = env.step(action)
         record.record(action, reward, probs, scores)
         if terminated or truncated:
@@ -355,6 +357,8 @@ def _collect(config: CollectConfig, directory: str | Path, ray_address: str | No
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     weights = behaviour_weights(config.behaviour, config.task)
+    if config.labeller:  # a labeller with weights files (catnipp:, bc:, guided:) is checked the same way
+        weights.update({f"labeller:{name}": digest for name, digest in weights_digests(config.labeller).items()})
     if (out / "manifest.json").exists():
         manifest = read_manifest(out)
         if manifest_task(manifest) != config.task:

@@ -55,7 +55,8 @@ run_dir() { [ "$1" -eq 0 ] && echo runs/bc/light-raor || echo "runs/bc/light-rao
 collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven by round R-1's model
     local out
     out=$(data_dir "$1")
-    complete "$out" && return 0
+    # always through offripp collect: on a complete dataset it only verifies the shards and that
+    # the behaviour's weights (round R-1's model) are the ones the data were collected with
     echo "$(date -u +%FT%TZ) collect round $1 into $out"
     if [ "$1" -eq 0 ]; then
         nice -n 19 "$OFFRIPP" collect --behaviour "$SOLVER" --preset paper --episodes "$FIRST_EPISODES" \
@@ -74,13 +75,14 @@ train_round() {  # R: BC on rounds 0..R (the solver's scores and labels), from r
     [ "$1" -eq 0 ] && init=$INIT || init=$(run_dir $(($1 - 1)))/model.pt
     local from=()
     [ -n "$init" ] && from=(--init-from "$init")
-    local copy=models/in-progress/bc-$(basename "$run")
+    local copy
+    copy=models/in-progress/bc-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on ${datasets[*]}"
     if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
         nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads 2 --quiet
     else
         nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
-            --dataset "${datasets[@]}" "${from[@]}" --epochs "$EPOCHS" --threads 2 --out "$run" \
+            --dataset "${datasets[@]}" ${from[@]+"${from[@]}"} --epochs "$EPOCHS" --threads 2 --out "$run" \
             --in-progress "$copy" --quiet
     fi
 }
@@ -125,7 +127,7 @@ case "${1:-start}" in
         exec {fd}>>runs/campaign/frontier.lock
         if ! flock -n "$fd"; then echo "the campaign is running already"; exit 0; fi
         set -m
-        lane > runs/campaign/frontier.log 2>&1 &
+        lane >> runs/campaign/frontier.log 2>&1 &
         set +m
         echo "campaign lane (pid $!, stop it with: kill -- -$!): runs/campaign/frontier.log"
         ;;

@@ -3,6 +3,8 @@ several datasets at once: the pieces of offline expert iteration (DAgger rounds)
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -149,3 +151,37 @@ def test_soft_targets_of_one_hot_equal_the_nll_and_bc_trains_on_scores(folders, 
     config = bc_preset("quick").replace(epochs=1.0, batch_transitions=32, actions="solver", score_temperature=0.05)
     model = train_offline("bc", folders / "labelled", tmp_path / "soft", config, progress=False)
     assert load_checkpoint(model)["config"]["score_temperature"] == 0.05
+
+
+def test_solver_targets_on_data_without_them_are_refused(folders, tmp_path):
+    for config in (bc_preset("quick").replace(actions="solver"), bc_preset("quick").replace(score_temperature=0.1)):
+        with pytest.raises(ConfigError, match="solver"):
+            train_offline("bc", folders / "greedy", tmp_path / "run", config, progress=False)
+
+
+def test_a_driving_labeller_marks_the_behaviours_probabilities_as_not_meaningful(tmp_path):
+    from offripp.shipped import resolve_model_path
+
+    expert = f"catnipp:{resolve_model_path('expert')}"
+    config = CollectConfig(behaviour=expert, episodes=2, episodes_per_shard=2, env=ENV, workers=1,
+                           labeller="raor:iterations=1", labeller_drives=0.5)
+    collect(config, tmp_path / "mixed", progress=False)
+    manifest = OfflineDataset(tmp_path / "mixed").manifest
+    assert not any(e.has_probs for e in OfflineDataset(tmp_path / "mixed").iter_episodes())
+    assert not any(name.startswith("labeller:") for name in manifest["behaviour_weights"])  # raor has no files
+    # A labeller with weights files has them recorded (and checked on resume) like a behaviour's.
+    labelled_by_net = config.replace(labeller=expert, labeller_drives=0.0, behaviour="greedy")
+    collect(labelled_by_net, tmp_path / "net-labels", progress=False)
+    weights = OfflineDataset(tmp_path / "net-labels").manifest["behaviour_weights"]
+    name = Path(resolve_model_path("expert")).name
+    assert set(weights) == {f"labeller:{name}"} and len(weights[f"labeller:{name}"]) == 64
+
+
+def test_init_from_takes_a_run_folder_and_is_recorded(folders, tmp_path):
+    from offripp.io import sha256_file
+
+    first = train_offline("bc", folders / "labelled", tmp_path / "first",
+                          bc_preset("quick").replace(epochs=0.01, batch_transitions=8), progress=False)
+    config = bc_preset("quick").replace(epochs=0.01, batch_transitions=8, init_from=str(tmp_path / "first"))
+    again = load_checkpoint(train_offline("bc", folders / "labelled", tmp_path / "again", config, progress=False))
+    assert again["dataset"]["init_sha256"] == sha256_file(first)

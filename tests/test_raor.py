@@ -247,19 +247,28 @@ def test_slot_scores_hold_the_best_scored_route_per_first_move():
         assert scores[s] == pytest.approx(float(env.gp.fantasized_variance(points, target).sum()), rel=1e-9)
 
 
+class _NotRecording(RAOrPlanner):
+    """RAOr whose scoring records nothing per slot: the planner before the per-slot scores."""
+
+    def _score(self, route):
+        key = tuple(route)
+        if key not in self._cache:
+            coords = self._coords[self._expand(route)]
+            points = polyline_measurements(coords, self.env.residual, self.env.sample_length)
+            self._cache[key] = self._scorer(points)
+        return self._cache[key]
+
+
 def test_slot_scores_do_not_change_the_routes():
     """Recording the per-slot scores draws nothing: the same seed gives the same route as a
-    planner that never exposes them (the scores attribute is removed after each act)."""
+    planner whose scoring records nothing."""
     routes = []
-    for strip in (False, True):
+    for planner in (RAOrPlanner(iterations=4, seed=5), _NotRecording(iterations=4, seed=5)):
         env = make_env(11, num_nodes=80, budget=3.0)
-        planner = RAOrPlanner(iterations=4, seed=5)
         obs, _ = env.reset()
         planner.reset(obs, env)
         while True:
             obs, _, terminated, truncated, _ = env.step(planner.act(obs))
-            if strip:
-                planner.last_slot_scores = None
             if terminated or truncated:
                 break
         routes.append(list(env.route))
@@ -313,9 +322,11 @@ def test_compiled_fill_equals_the_numpy_fill_on_random_metrics():
         assert got == expected
 
 
-def test_engine_argument_is_checked():
+def test_engine_and_flag_arguments_are_checked():
     with pytest.raises(ValueError, match="engine"):
         RAOrPlanner(engine="gpu")
+    with pytest.raises(ValueError, match="score_moves must be true or false"):
+        RAOrPlanner(score_moves="False")  # a spec's "False" is a string, not a bool
 
 
 def test_score_moves_scores_every_feasible_first_move_and_executes_the_best():

@@ -22,12 +22,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from offripp.algos.bc import BCConfig, bc_preset, train_bc
+from offripp.algos.bc import BCConfig, bc_preset, init_checkpoint, train_bc
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 from offripp.algos.ppo import PPOConfig, ppo_preset
 from offripp.algos.ppo_offline import train_ppo_offline
 from offripp.algos.trainer import FitOptions
 from offripp.config import ConfigBase, ConfigError
+from offripp.io import sha256_file
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import as_datasets, dataset_sequences, dataset_sha256
 from offripp.nets.checkpoint import load_checkpoint, training_finished
@@ -129,6 +130,20 @@ def offline_config(algo: str, preset: str | None = None, path: str | Path | None
     return spec.preset(preset or spec.default_preset(task))
 
 
+def _check_solver_arrays(datasets: list[OfflineDataset], actions: str, temperature: float | None) -> None:
+    """Refuse solver targets that no dataset has (they would silently train on the executed moves)."""
+    if actions != "solver" and temperature is None:
+        return
+    present = set().union(*(one.optional_arrays() for one in datasets))
+    names = ", ".join(str(one.directory) for one in datasets)
+    if temperature is not None and "solver_scores" not in present:
+        raise ConfigError(f"score_temperature (--score-temperature) imitates a solver's per-slot scores, but {names} "
+                          "holds none (collect with --behaviour raor or --labeller raor)")
+    if actions == "solver" and not present & {"solver_action", "solver_scores"}:
+        raise ConfigError(f"actions='solver' (--actions solver) imitates a solver's moves, but {names} is neither a "
+                          "solver's data nor a labelled collection (--behaviour raor, --labeller raor)")
+
+
 def train_offline(algo: str, dataset: str | Path | OfflineDataset | list[str | Path | OfflineDataset], run_dir: str | Path,
                   config: ConfigBase | None = None, progress: bool = True, ppo_passes: float = 1.0,
                   overwrite: bool = False, options: FitOptions | None = None) -> Path:
@@ -181,6 +196,9 @@ def train_offline(algo: str, dataset: str | Path | OfflineDataset | list[str | P
     # What the sequences' actions are: BC may imitate a solver's labels (BCConfig.actions).
     actions = getattr(config, "actions", "action")
     temperature = getattr(config, "score_temperature", None)
+    _check_solver_arrays(datasets, actions, temperature)
+    if getattr(config, "init_from", None):  # the starting weights, so a round's model can be re-made and checked
+        metadata["init_sha256"] = sha256_file(init_checkpoint(config.init_from))
     source = datasets if len(datasets) > 1 else data
 
     def episodes(epoch: int):

@@ -22,6 +22,7 @@ from offripp.config import TASKS, ConfigBase, ConfigError
 from offripp.data.sequences import ACTION_SOURCES
 from offripp.nets import TASK_NETWORKS, CatnippNet
 from offripp.nets.checkpoint import load_checkpoint, load_model_state
+from offripp.shipped import resolve_model_path
 from offripp.nets.batch import SequenceBatch
 
 
@@ -74,6 +75,13 @@ def bc_preset(name: str) -> BCConfig:
     return BCConfig.from_dict(BC_PRESETS[name].to_dict())
 
 
+def init_checkpoint(path: str | Path) -> Path:
+    """The checkpoint file behind an ``init_from`` as a user names it: a file, a run folder
+    (its ``model.pt``), or a shipped name (``models/...``, ``expert``)."""
+    resolved = resolve_model_path(str(path))
+    return resolved / "model.pt" if resolved.is_dir() else resolved
+
+
 def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None) -> torch.Tensor:
     """NLL of the dataset actions over the batch's real decisions: their mean, or (given
     ``normalizer``, as data-parallel processes do, see :func:`~offripp.algos.trainer.rank_share`)
@@ -84,7 +92,8 @@ def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = No
     valid = batch.step_valid.reshape(-1)
     if batch.target_probs is not None:
         targets = batch.target_probs.reshape(log_probs.shape)
-        # masked slots have log-probability -inf and target 0: their term is 0, not nan
+        # masked slots have target 0 (their log-probability is the mask's large negative
+        # logit, or -inf): their term is exactly 0, never -inf * 0 = nan
         terms = torch.where(targets > 0, targets * log_probs, torch.zeros_like(log_probs))
         taken = terms.sum(dim=1)[valid]
     else:
@@ -113,8 +122,8 @@ class BC(OfflineAlgorithm):
     def build(self, parallel: Parallel) -> None:
         self.parallel = parallel
         self.net = TASK_NETWORKS[self.config.task]()
-        if self.config.init_from:  # a resumed run then loads its own weights over these
-            path = self.config.init_from
+        if self.config.init_from and not self.resuming:  # a resumed run loads its own weights
+            path = init_checkpoint(self.config.init_from)
             load_model_state(self.net, load_checkpoint(path, self.net.architecture), path)
         self.net = self.net.to(parallel.device)
         self.loss = parallel.wrap(_BCLoss(self.net))

@@ -243,6 +243,9 @@ class OfflineAlgorithm:
 
     def __init__(self, config: ConfigBase) -> None:
         self.config = config
+        # Set by fit before build: whether a checkpoint's weights will replace the built ones
+        # (so build may skip loading starting weights, e.g. BC's init_from).
+        self.resuming = False
 
     @property
     def batch_transitions(self) -> int:
@@ -367,6 +370,7 @@ def _fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run: Pa
         dist.barrier()  # every process reads the restored checkpoint
     saved = _resumable_checkpoint(algorithm, run, passes, metadata, options)
     seed_everything(config.seed)
+    algorithm.resuming = saved is not None
     algorithm.build(parallel)
     position = _Position()
     if saved is not None:

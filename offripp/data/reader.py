@@ -71,7 +71,7 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 
 from offripp.config import LEGACY_TASK, CollectConfig, ConfigError, Fruit3DConfig, LightConfig, task_config
-from offripp.data.format import (DATASET_FORMAT, MANIFEST, DatasetError, load_shard,
+from offripp.data.format import (DATASET_FORMAT, MANIFEST, OPTIONAL_SHARD_KEYS, DatasetError, load_shard,
                                  manifest_task, read_manifest, shard_name)
 from offripp.data.codecs import codec
 from offripp.data.fruit3d import Fruit3DEpisodeData
@@ -222,6 +222,13 @@ class OfflineDataset:
         self.behaviour = str(self.manifest.get("behaviour", self.config.behaviour))
         self.num_episodes = sum(e["episodes"][1] - e["episodes"][0] for e in self.shards)
         self.num_transitions = sum(int(e["transitions"]) for e in self.shards)
+
+    def optional_arrays(self) -> set[str]:
+        """The optional arrays (:data:`~offripp.data.format.OPTIONAL_SHARD_KEYS`) the dataset's
+        shards hold, read from its first shard (a collection writes them in every shard or none)."""
+        if not self.shards:
+            return set()
+        return set(self.load_shard(self.shards[0])) & set(OPTIONAL_SHARD_KEYS[self.task])
 
     @property
     def env_config(self) -> LightConfig | Fruit3DConfig:

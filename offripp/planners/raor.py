@@ -279,6 +279,9 @@ class RAOrPlanner:
             raise ValueError("time_limit must be positive or None")
         if horizon is not None and not horizon > 0:
             raise ValueError("horizon must be positive or None")
+        for name, flag in (("fast_scoring", fast_scoring), ("score_moves", score_moves)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise ValueError(f"{name} must be true or false, got {flag!r}")
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
         if engine == "compiled" and not COMPILED:

@@ -148,7 +148,10 @@ def _fill_kernel(metric, metric_t, route, cand, total, budget, zero_cost):  # pr
 
 
 if COMPILED:
-    _compiled_kernel = numba.njit(cache=True, nogil=True)(_fill_kernel)
+    try:  # the compiled kernel cached on disk beside the module (or in numba's user cache folder)
+        _compiled_kernel = numba.njit(cache=True, nogil=True)(_fill_kernel)
+    except RuntimeError:  # no writable cache location (a read-only install run as a service user)
+        _compiled_kernel = numba.njit(cache=False, nogil=True)(_fill_kernel)
 
 
 def fill_compiled(metric: np.ndarray, metric_t: np.ndarray, route: list[int], cand: np.ndarray,
