@@ -274,11 +274,14 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     train.add_argument("--json", action="store_true", help="print one JSON object")
     train.set_defaults(func=_cmd_bench_train)
     fruit = bench.add_parser(
-        "fruit3d", help="fruit3d GP belief update vs a scikit-learn refit every step",
-        description="Play a greedy fruit3d episode, then feed its measurements step by step to offripp's "
-                    "incremental belief and to a scikit-learn GP refit on all measurements and predicted on the "
-                    "whole pose lattice (the reference system's way), side by side in one run; print ms per step, "
-                    "the speed-up and the largest relative difference of the trace T.")
+        "fruit3d", help="fruit3d env.step vs its first implementation; GP belief vs a scikit-learn refit",
+        description="Play a greedy fruit3d episode, then replay its actions on the env's first implementation "
+                    "(offripp.bench.reference_fruit3d) and on today's env, alternately, and print CPU ms per "
+                    "env.step of both, the ratio and whether every output is bit-identical; then feed its "
+                    "measurements step by step to offripp's incremental belief and to a scikit-learn GP refit on "
+                    "all measurements and predicted on the whole pose lattice (the reference system's way), side "
+                    "by side in one run; print ms per step, the speed-up and the largest relative difference of "
+                    "the trace T.")
     fruit.add_argument("--lattice-size", type=int, default=50,
                        help="lattice points per axis (default 50 = the reference's 500,000-point lattice)")
     fruit.add_argument("--budget", type=float, default=10.0, help="episode budget (default 10)")

@@ -1,4 +1,5 @@
-"""The fruit3d belief benchmark: ours against a scikit-learn refit (tiny lattice)."""
+"""The fruit3d benchmark: the env against its first implementation, the belief against a
+scikit-learn refit (tiny lattice)."""
 
 import json
 import subprocess
@@ -19,8 +20,11 @@ def test_bench_agrees_with_the_sklearn_refit():
     # Both beliefs are the same posterior: T agrees after every step (float32 lattice arrays).
     assert result["max_rel_diff_trace"] < 1e-5
     assert result["ours_ms_per_step"] > 0 and result["ref_ms_per_step"] > 0
+    # The env against its first implementation: the same outputs byte for byte, both timed.
+    assert result["env_bit_identical"] is True
+    assert result["env_step_ms"] > 0 and result["env_step_ms_reference"] > 0 and result["env_speedup"] > 0
     text = format_fruit3d_bench(result)
-    assert "speedup" in text and "6^3 x 4" in text
+    assert "speedup" in text and "6^3 x 4" in text and "bit-identical" in text
 
 
 def test_whole_episode_and_bad_arguments():

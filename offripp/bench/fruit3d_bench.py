@@ -1,19 +1,23 @@
-"""``offripp bench fruit3d``: the fruit3d belief update against a refit-every-step reference.
+"""``offripp bench fruit3d``: the fruit3d env against its first implementation, and its belief
+update against a refit-every-step reference.
 
-The reference system refits a scikit-learn ``GaussianProcessRegressor`` on every measurement
+Env: a greedy episode is played once on :class:`~offripp.envs.fruit3d.Fruit3DEnv`; its
+actions are then replayed on :class:`~offripp.bench.reference_fruit3d.ReferenceFruit3DEnv`
+(the first implementation) and on today's env, alternately, one untimed episode each first
+(the steady state of a collection, which reuses its env), and ``env.step`` is timed in CPU
+seconds of this process. Every observation, reward and info of the two is compared byte for
+byte (``env_bit_identical``).
+
+Belief: the reference system refits a scikit-learn ``GaussianProcessRegressor`` on every measurement
 after every step and predicts mean and std on the whole pose lattice (500,000 points at the
 reference's 50^3 x 4) to find the high-information area and its trace T; about 1.3 s per
 step for it (docs/design/fruit3d-reference.md §7).
 Ours (:class:`~offripp.envs.fruit3d.belief.UtilityBelief`)
 appends each measurement to a Cholesky factor and updates float32 lattice arrays in O(m T).
-
-A greedy episode is played once on :class:`~offripp.envs.fruit3d.Fruit3DEnv`; its
-measurement poses and utilities are recorded per step. Both beliefs are then fed the same
-per-step batches (the poses our GP holds, so exact duplicates, which ours skips, are left
-out of the reference as well) and timed on the belief work only: ours ``UtilityBelief.add``
-(update, area, T), the reference fit + lattice predict + area + T. The full ``env.step``
-(sensor, belief, graph resampling, observation) is timed for context. Agreement: the
-relative difference of T after every step.
+Both beliefs are fed the same per-step batches of the greedy episode (the poses our GP
+holds, so exact duplicates, which ours skips, are left out of the reference as well) and
+timed on the belief work only: ours ``UtilityBelief.add`` (update, area, T), the reference
+fit + lattice predict + area + T. Agreement: the relative difference of T after every step.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from offripp.config import CollectConfig, Fruit3DConfig
 from offripp.data.codecs import build_cache
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences
+from offripp.bench.reference_fruit3d import ReferenceFruit3DEnv
+from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.fruit3d.belief import ALPHA, BETA, LENGTH_SCALE, THRESHOLD, UtilityBelief, pose_lattice
 from offripp.envs import make_env
 from offripp.nets.batch import episode_batches
@@ -44,29 +50,73 @@ def _blas_limit(threads: int | None):
     return threadpool_limits(limits=int(threads), user_api="blas")
 
 
+def _env_kwargs(lattice_size: int, budget: float) -> dict[str, Any]:
+    return dict(Fruit3DConfig(lattice_size=lattice_size).env_kwargs(), budget=budget, invalid_action="raise",
+                blas_threads=None)
+
+
 def _greedy_episode(lattice_size: int, budget: float, seed: int,
-                    max_steps: int | None) -> tuple[list[tuple[np.ndarray, np.ndarray]], float, int]:
-    """Per-step (poses, utilities) batches our GP received, seconds of env.step, steps."""
+                    max_steps: int | None) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[int]]:
+    """Per-step (poses, utilities) batches our GP received, and the actions."""
     env = make_env(Fruit3DConfig(lattice_size=lattice_size), budget=budget, invalid_action="raise", blas_threads=None)
     planner = GreedyPlanner()
     obs, _ = env.reset(seed=seed)
     planner.reset(obs, env)
     batches = []
+    actions = []
     held = 0
-    step_seconds = 0.0
-    steps = 0
-    while max_steps is None or steps < max_steps:
-        action = planner.act(obs)
-        t0 = time.perf_counter()
-        obs, _, terminated, truncated, _ = env.step(action)
-        step_seconds += time.perf_counter() - t0
-        steps += 1
+    while max_steps is None or len(actions) < max_steps:
+        actions.append(int(planner.act(obs)))
+        obs, _, terminated, truncated, _ = env.step(actions[-1])
         gp = env.belief.gp
         batches.append((gp.points[held:].copy(), gp.values[held:].copy()))
         held = gp.count
         if terminated or truncated:
             break
-    return batches, step_seconds, steps
+    return batches, actions
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Byte-for-byte equality of observations, rewards and infos (nested dicts and tuples)."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    if isinstance(a, float):
+        return type(b) is float and np.float64(a).tobytes() == np.float64(b).tobytes()
+    return type(a) is type(b) and a == b
+
+
+def _play(env: Fruit3DEnv, seed: int, actions: list[int]) -> tuple[float, list[Any]]:
+    """CPU seconds of ``env.step`` over ``actions`` after ``reset(seed)``, and every output."""
+    outputs = [env.reset(seed=seed)]
+    seconds = 0.0
+    for action in actions:
+        t0 = time.process_time()
+        out = env.step(action)
+        seconds += time.process_time() - t0
+        outputs.append(out)
+    return seconds, outputs
+
+
+def _compare_envs(lattice_size: int, budget: float, seed: int, actions: list[int],
+                  repeats: int) -> tuple[float, float, bool]:
+    """Best CPU seconds of the reference env and of ours over ``actions``, and whether every
+    output was bit-identical."""
+    kwargs = _env_kwargs(lattice_size, budget)
+    envs = {"reference": ReferenceFruit3DEnv(**kwargs), "ours": Fruit3DEnv(**kwargs)}
+    best = {name: math.inf for name in envs}
+    identical = True
+    for repeat in range(repeats + 1):  # repeat 0: untimed warm-up of both
+        outputs = {}
+        for name, env in envs.items():
+            seconds, outputs[name] = _play(env, seed, actions)
+            if repeat:
+                best[name] = min(best[name], seconds)
+        identical = identical and _same(outputs["ours"], outputs["reference"])
+    return best["reference"], best["ours"], identical
 
 
 def _replay_ours(lattice_size: int, batches) -> tuple[float, list[float]]:
@@ -112,14 +162,17 @@ def _replay_reference(lattice_size: int, batches) -> tuple[float, list[float]]:
 def run_fruit3d_bench(lattice_size: int = 50, budget: float = 10.0, seed: int = 101,
                       steps: int | None = 12, repeats: int = 2,
                       blas_threads: int | None = 1) -> dict[str, Any]:
-    """Time the belief update of ``steps`` greedy steps (None: the whole episode), ours
-    against the scikit-learn refit; the fastest of ``repeats`` runs of each is kept."""
+    """Time ``env.step`` of ``steps`` greedy steps (None: the whole episode), ours against the
+    first implementation (CPU seconds), and the belief update, ours against the scikit-learn
+    refit (wall seconds); the fastest of ``repeats`` runs of each is kept."""
     if lattice_size < 2:
         raise ValueError(f"lattice_size must be >= 2, got {lattice_size}")
     if repeats < 1 or (steps is not None and steps < 1):
         raise ValueError("repeats and steps must be >= 1")
     with _blas_limit(blas_threads):
-        batches, env_seconds, played = _greedy_episode(lattice_size, budget, seed, steps)
+        batches, actions = _greedy_episode(lattice_size, budget, seed, steps)
+        played = len(actions)
+        env_ref_s, env_ours_s, identical = _compare_envs(lattice_size, budget, seed, actions, repeats)
         _replay_ours(lattice_size, batches[:1])  # warm-up
         ours_s = ref_s = math.inf
         ours_traces = ref_traces = []
@@ -143,7 +196,10 @@ def run_fruit3d_bench(lattice_size: int = 50, budget: float = 10.0, seed: int = 
         "ours_ms_per_step": 1e3 * ours_s / played,
         "ref_ms_per_step": 1e3 * ref_s / played,
         "speedup": ref_s / ours_s if ours_s > 0 else math.inf,
-        "env_step_ms": 1e3 * env_seconds / played,
+        "env_step_ms": 1e3 * env_ours_s / played,
+        "env_step_ms_reference": 1e3 * env_ref_s / played,
+        "env_speedup": env_ref_s / env_ours_s if env_ours_s > 0 else math.inf,
+        "env_bit_identical": bool(identical),
         "max_rel_diff_trace": rel,
     }
 
@@ -151,13 +207,16 @@ def run_fruit3d_bench(lattice_size: int = 50, budget: float = 10.0, seed: int = 
 def format_fruit3d_bench(result: dict[str, Any]) -> str:
     """A short side-by-side table of a :func:`run_fruit3d_bench` result."""
     return "\n".join([
-        f"fruit3d belief bench: lattice {result['lattice_size']}^3 x 4 = {result['lattice_points']:,} points, "
+        f"fruit3d bench: lattice {result['lattice_size']}^3 x 4 = {result['lattice_points']:,} points, "
         f"{result['steps']} greedy steps ({result['measurements']} measurements), budget {result['budget']:g}, "
         f"seed {result['seed']}, best of {result['repeats']}, {result['blas_threads']} BLAS thread(s)",
+        f"  env.step, first implementation (reference): {result['env_step_ms_reference']:9.2f} CPU ms/step",
+        f"  env.step, ours:                             {result['env_step_ms']:9.2f} CPU ms/step",
+        f"  ratio:                                      {result['env_speedup']:9.2f}x "
+        f"({'bit-identical' if result['env_bit_identical'] else 'OUTPUTS DIFFER'})",
         f"  belief update, ours (incremental, float32 lattice): {result['ours_ms_per_step']:9.2f} ms/step",
         f"  belief update, reference (sklearn refit + predict): {result['ref_ms_per_step']:9.2f} ms/step",
         f"  speedup:                                            {result['speedup']:9.1f}x",
-        f"  full env.step, ours (sensor, belief, graph, obs):   {result['env_step_ms']:9.2f} ms/step",
         f"  max relative difference of T over the steps:        {result['max_rel_diff_trace']:9.2e}",
     ])
 

@@ -70,6 +70,7 @@ Deliberate decisions where the reference is inconsistent or buggy (spec §9):
 
 from __future__ import annotations
 
+import math
 from contextlib import nullcontext
 from typing import Any
 
@@ -237,10 +238,19 @@ class Fruit3DEnv(gym.Env):
         })
         self.action_space = spaces.Discrete(n)
         # The lattice and its kernel columns are built once; reset only clears the posterior.
-        self.belief = UtilityBelief(self.lattice_size, length_scale, alpha, threshold, beta,
-                                    dtype=np.dtype(lattice_dtype))
+        self.belief = self._make_belief(self.lattice_size, length_scale, alpha, threshold, beta,
+                                        np.dtype(lattice_dtype))
         self.world: FruitWorld | None = None
         self.graph: ActionGraph | None = None
+
+    def _make_belief(self, lattice_size: int, length_scale: float, alpha: float, threshold: float,
+                     beta: float, dtype: np.dtype) -> UtilityBelief:
+        """The GP belief (a hook: the reference env of the benchmark builds its own)."""
+        return UtilityBelief(lattice_size, length_scale, alpha, threshold, beta, dtype=dtype)
+
+    def _make_sensor(self, world: FruitWorld) -> FruitSensor:
+        """The camera over ``world`` (a hook, as :meth:`_make_belief`)."""
+        return FruitSensor(world)
 
     def _blas_limit(self):
         if self.blas_threads is None:
@@ -268,7 +278,7 @@ class Fruit3DEnv(gym.Env):
         elif not (budget > 0 and budget >= self.yaw_cost):
             raise ValueError(f"budget must be positive and at least yaw_cost = {self.yaw_cost}, got {budget}")
         self.world = world
-        self.sensor = FruitSensor(world)
+        self.sensor = self._make_sensor(world)
         self.belief.reset()
         self.total_budget = float(budget)
         self.remaining_budget = float(budget)
@@ -323,8 +333,8 @@ class Fruit3DEnv(gym.Env):
     @property
     def rmse(self) -> float:
         """RMSE between the true voxel grid (0/1/2) and the observed one (reference metric)."""
-        diff = self.world.grid.astype(np.float64) - self.sensor.belief
-        return float(np.sqrt(np.mean(diff * diff)))
+        # An integer sum of squares, so the same float as the mean over the 50^3 grids.
+        return math.sqrt(self.sensor.squared_error / self.world.grid.size)
 
     def budget_feature(self) -> np.ndarray:
         """(80,) (remaining budget - cost(current -> p)) / 10, float64."""

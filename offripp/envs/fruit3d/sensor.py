@@ -22,7 +22,7 @@ from functools import cache
 
 import numpy as np
 
-from offripp.envs.fruit3d.world import FRUIT, GRID_SIZE, TREE, FruitWorld, flat_index, voxel_index
+from offripp.envs.fruit3d.world import FRUIT, GRID_SIZE, TREE, FruitWorld, voxel_index
 
 DEPTH = 12
 NUM_YAWS = 4
@@ -69,6 +69,28 @@ def view_offsets(yaw: int) -> np.ndarray:
     return offsets
 
 
+@cache
+def _view_columns(yaw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The offsets of :func:`view_offsets` per axis (dx, dy, dz) and as flat-index offsets."""
+    offsets = view_offsets(yaw)
+    columns = tuple(np.ascontiguousarray(offsets[:, c]) for c in range(3))
+    flat = (columns[0] * GRID_SIZE + columns[1]) * GRID_SIZE + columns[2]
+    for array in (*columns, flat):
+        array.flags.writeable = False
+    return (*columns, flat)
+
+
+def visible_flat(point: np.ndarray, yaw: int, min_index: int = 0) -> np.ndarray:
+    """Flat indices of :func:`visible_voxels`, in the same order: the camera voxel's flat
+    index plus the per-yaw flat offsets, clipped axis by axis (no (3836, 3) temporaries)."""
+    vx, vy, vz = (int(v) for v in voxel_index(point))
+    dx, dy, dz, flat = _view_columns(int(yaw))
+    inside = (dx >= min_index - vx) & (dx < GRID_SIZE - vx)
+    inside &= (dy >= min_index - vy) & (dy < GRID_SIZE - vy)
+    inside &= (dz >= min_index - vz) & (dz < GRID_SIZE - vz)
+    return flat[inside] + ((vx * GRID_SIZE + vy) * GRID_SIZE + vz)
+
+
 def visible_voxels(point: np.ndarray, yaw: int, min_index: int = 0) -> np.ndarray:
     """(K, 3) voxel indices inside the view from continuous ``point`` with ``yaw``,
     clipped to indices ``min_index`` .. 49 on every axis."""
@@ -108,6 +130,7 @@ class FruitSensor:
         seen: (125000,) bool, voxels that were inside at least one view since ``reset``.
         belief: (50, 50, 50) uint8, observed tree (1) and fruit (2) voxels; free space is
             never marked (reference rule).
+        fruit_voxels_seen, tree_voxels_seen: distinct fruit / tree voxels seen since ``reset``.
     """
 
     def __init__(self, world: FruitWorld, min_index: int = 0) -> None:
@@ -116,6 +139,7 @@ class FruitSensor:
         self.world = world
         self.min_index = int(min_index)
         self._truth = world.grid.ravel()
+        self._tree_voxels = world.num_tree_voxels
         self.reset()
 
     def reset(self) -> None:
@@ -123,10 +147,11 @@ class FruitSensor:
         self.seen = np.zeros(GRID_SIZE**3, dtype=bool)
         self.belief = np.zeros((GRID_SIZE,) * 3, dtype=np.uint8)
         self.fruit_voxels_seen = 0
+        self.tree_voxels_seen = 0
 
     def visible(self, point: np.ndarray, yaw: int) -> np.ndarray:
         """Flat indices of the voxels in view from ``point`` with ``yaw``."""
-        return flat_index(visible_voxels(point, yaw, self.min_index))
+        return visible_flat(point, yaw, self.min_index)
 
     def measure(self, point: np.ndarray, yaw: int) -> Measurement:
         """Take one shot: report the trees and fruits in view and record them as seen."""
@@ -135,9 +160,17 @@ class FruitSensor:
         fruits = flat[values == FRUIT]
         trees = flat[values == TREE]
         new = int(np.count_nonzero(~self.seen[fruits]))
+        self.tree_voxels_seen += int(np.count_nonzero(~self.seen[trees]))
         self.seen[flat] = True
         belief = self.belief.reshape(-1)
         belief[fruits] = FRUIT
         belief[trees] = TREE
         self.fruit_voxels_seen += new
         return Measurement(fruits, trees, new)
+
+    @property
+    def squared_error(self) -> int:
+        """Sum over the grid of (true value - observed value)^2: only unseen tree and fruit
+        voxels differ (the observed grid holds the true value once seen), so it is a count."""
+        return (FRUIT**2 * (self.world.num_fruit_voxels - self.fruit_voxels_seen)
+                + TREE**2 * (self._tree_voxels - self.tree_voxels_seen))

@@ -133,9 +133,8 @@ class IncrementalGP:
         if len(points) == 0:
             return
         target_cov = self._matern_to_targets(points)
-        # Scalars and the new factor row are cast to the target dtype so that float32
-        # targets stay float32 (a float64 operand would upcast whole (m, T) products).
-        cast = self.dtype.type
+        # In _update_targets, scalars and the new factor row are cast to the target dtype so
+        # that float32 targets stay float32 (a float64 operand would upcast (m, T) products).
         for i in range(len(points)):
             if self.count == len(self._x):
                 self._grow()
@@ -155,16 +154,24 @@ class IncrementalGP:
                 schur = 1.0 + self.alpha
             diag = np.sqrt(max(schur, self.alpha))  # jitter policy, see module docstring
             whitened = (values[i] - lower @ self._whitened_y[:m]) / diag
-            proj = (target_cov[i] - lower.astype(self.dtype, copy=False) @ self._proj[:m]) / cast(diag)
+            self._update_targets(m, target_cov[i], lower, diag, whitened)
             self._chol[m, :m] = lower
             self._chol[m, m] = diag
             self._whitened_y[m] = whitened
-            self._proj[m] = proj
             self._x[m] = point
             self._y[m] = values[i]
-            self.mean += proj * cast(whitened)
-            self._var -= proj * proj
             self.count = m + 1
+
+    def _update_targets(self, m: int, target_cov: np.ndarray, lower: np.ndarray, diag: float,
+                        whitened: float) -> None:
+        """The target side of adding measurement ``m``: store its projection row
+        ``(k(x_m, targets) - lower @ proj[:m]) / diag`` and update the mean and the variance
+        (a hook: the fruit3d lattice GP does the same arithmetic in place)."""
+        cast = self.dtype.type
+        proj = (target_cov - lower.astype(self.dtype, copy=False) @ self._proj[:m]) / cast(diag)
+        self._proj[m] = proj
+        self.mean += proj * cast(whitened)
+        self._var -= proj * proj
 
     def fantasized_variance(self, points: np.ndarray, target_index: np.ndarray) -> np.ndarray:
         """Posterior variance at ``targets[target_index]`` if measurements were also taken at
