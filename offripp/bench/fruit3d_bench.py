@@ -119,8 +119,8 @@ def _compare_envs(lattice_size: int, budget: float, seed: int, actions: list[int
     return best["reference"], best["ours"], identical
 
 
-def _replay_ours(lattice_size: int, batches) -> tuple[float, list[float]]:
-    belief = UtilityBelief(lattice_size)
+def _replay_ours(belief: UtilityBelief, batches) -> tuple[float, list[float]]:
+    belief.reset()  # one belief for all passes, as an env keeps its own across episodes
     traces = [belief.trace]
     elapsed = 0.0
     for poses, utilities in batches:
@@ -173,11 +173,12 @@ def run_fruit3d_bench(lattice_size: int = 50, budget: float = 10.0, seed: int = 
         batches, actions = _greedy_episode(lattice_size, budget, seed, steps)
         played = len(actions)
         env_ref_s, env_ours_s, identical = _compare_envs(lattice_size, budget, seed, actions, repeats)
-        _replay_ours(lattice_size, batches[:1])  # warm-up
+        belief = UtilityBelief(lattice_size)
+        _replay_ours(belief, batches)  # warm-up
         ours_s = ref_s = math.inf
         ours_traces = ref_traces = []
         for _ in range(repeats):
-            seconds, ours_traces = _replay_ours(lattice_size, batches)
+            seconds, ours_traces = _replay_ours(belief, batches)
             ours_s = min(ours_s, seconds)
             seconds, ref_traces = _replay_reference(lattice_size, batches)
             ref_s = min(ref_s, seconds)
