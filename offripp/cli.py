@@ -289,6 +289,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     fruit.add_argument("--steps", type=int, default=12,
                        help="greedy steps to replay (default 12; 0 = the whole episode, ~40 at budget 10)")
     fruit.add_argument("--repeats", type=int, default=2, help="timed passes, best taken (default 2)")
+    fruit.add_argument("--profile", action="store_true",
+                       help="also profile env.step of both envs by part (camera, belief, graph, observation)")
     fruit.add_argument("--json", action="store_true", help="print one JSON object")
     fruit.set_defaults(func=_cmd_bench_fruit3d)
     fruit_data = bench.add_parser(
@@ -310,7 +312,7 @@ def _cmd_bench_fruit3d(args: argparse.Namespace) -> int:
     from offripp.bench.fruit3d_bench import format_fruit3d_bench, run_fruit3d_bench
 
     result = run_fruit3d_bench(lattice_size=args.lattice_size, budget=args.budget, seed=args.seed,
-                               steps=args.steps or None, repeats=args.repeats)
+                               steps=args.steps or None, repeats=args.repeats, profile=args.profile)
     print(json.dumps(result) if args.json else format_fruit3d_bench(result))
     return 0
 

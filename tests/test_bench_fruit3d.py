@@ -41,3 +41,14 @@ def test_cli_json():
                           "--budget", "2", "--steps", "3", "--repeats", "1", "--json"],
                          capture_output=True, text=True, check=True)
     assert json.loads(out.stdout)["steps"] == 3
+
+
+def test_profile_splits_env_step_into_its_parts():
+    result = run_fruit3d_bench(lattice_size=5, budget=2.0, seed=3, steps=4, repeats=1, profile=True)
+    parts = result["env_profile_ms_per_step"]
+    for env in ("reference", "ours"):
+        # Every part is inside env.step: each is timed and together they do not exceed it.
+        assert all(parts[env][label] > 0 for label in parts[env] if not label.startswith("graph")), parts[env]
+        assert sum(v for k, v in parts[env].items() if k != "env.step") <= parts[env]["env.step"] * 1.01
+    assert "profile of env.step" in format_fruit3d_bench(result)
+    assert run_fruit3d_bench(lattice_size=4, budget=1.0, seed=1, steps=2, repeats=1)["env_profile_ms_per_step"] is None

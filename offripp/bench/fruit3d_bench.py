@@ -3,8 +3,9 @@ update against a refit-every-step reference.
 
 Env: a greedy episode is played once on :class:`~offripp.envs.fruit3d.Fruit3DEnv`; its
 actions are then replayed on :class:`~offripp.bench.reference_fruit3d.ReferenceFruit3DEnv`
-(the first implementation) and on today's env, alternately, one untimed episode each first
-(the steady state of a collection, which reuses its env), and ``env.step`` is timed in CPU
+(the first implementation) and on today's env in lock-step (step of one, step of the
+other: the load of a shared machine falls on both alike), after one untimed pass (the
+steady state of a collection, which reuses its env), and ``env.step`` is timed in CPU
 seconds of this process. Every observation, reward and info of the two is compared byte for
 byte (``env_bit_identical``).
 
@@ -89,34 +90,80 @@ def _same(a: Any, b: Any) -> bool:
     return type(a) is type(b) and a == b
 
 
-def _play(env: Fruit3DEnv, seed: int, actions: list[int]) -> tuple[float, list[Any]]:
-    """CPU seconds of ``env.step`` over ``actions`` after ``reset(seed)``, and every output."""
-    outputs = [env.reset(seed=seed)]
-    seconds = 0.0
-    for action in actions:
-        t0 = time.process_time()
-        out = env.step(action)
-        seconds += time.process_time() - t0
-        outputs.append(out)
-    return seconds, outputs
+def _timed_step(env: Fruit3DEnv, action: int) -> tuple[float, Any]:
+    t0 = time.process_time()
+    out = env.step(action)
+    return time.process_time() - t0, out
 
 
 def _compare_envs(lattice_size: int, budget: float, seed: int, actions: list[int],
                   repeats: int) -> tuple[float, float, bool]:
     """Best CPU seconds of the reference env and of ours over ``actions``, and whether every
-    output was bit-identical."""
+    output was bit-identical. The two envs step in lock-step, so that the load of a shared
+    machine falls on both alike; pass 0 is an untimed warm-up."""
+    kwargs = _env_kwargs(lattice_size, budget)
+    reference, ours = ReferenceFruit3DEnv(**kwargs), Fruit3DEnv(**kwargs)
+    best_reference = best_ours = math.inf
+    identical = True
+    for repeat in range(repeats + 1):
+        identical = identical and _same(ours.reset(seed=seed), reference.reset(seed=seed))
+        seconds_reference = seconds_ours = 0.0
+        for action in actions:
+            dt_reference, out_reference = _timed_step(reference, action)
+            dt_ours, out_ours = _timed_step(ours, action)
+            seconds_reference += dt_reference
+            seconds_ours += dt_ours
+            identical = identical and _same(out_ours, out_reference)
+        if repeat:
+            best_reference = min(best_reference, seconds_reference)
+            best_ours = min(best_ours, seconds_ours)
+    return best_reference, best_ours, identical
+
+
+# Where env.step spends its time: (label, the functions whose cumulative time it is).
+PROFILE_PARTS = (
+    ("camera (view, seen-set)", (("sensor.py", "measure"),)),
+    ("belief: kernel rows to the lattice", (("gp.py", "_matern_to_targets"), ("belief.py", "_matern_to_targets"))),
+    ("belief: projection rows (gemv), mean, variance", (("gp.py", "_update_targets"),
+                                                        ("belief.py", "_update_targets"))),
+    ("belief: high-information area and T", (("belief.py", "_summarise"), ("reference_fruit3d.py", "_summarise"))),
+    ("graph resampling", (("graph.py", "sample"),)),
+    ("observation (node features, budget, mask)", (("env.py", "observation"),)),
+    ("info (rmse included)", (("env.py", "_info"),)),
+)
+
+
+def _profile_envs(lattice_size: int, budget: float, seed: int, actions: list[int]) -> dict[str, dict[str, float]]:
+    """CPU ms per step of each part of ``env.step`` (:data:`PROFILE_PARTS`) and in all, for the
+    reference env and ours, from one lock-step pass under cProfile after a warm-up pass."""
+    import cProfile
+    import pstats
+
     kwargs = _env_kwargs(lattice_size, budget)
     envs = {"reference": ReferenceFruit3DEnv(**kwargs), "ours": Fruit3DEnv(**kwargs)}
-    best = {name: math.inf for name in envs}
-    identical = True
-    for repeat in range(repeats + 1):  # repeat 0: untimed warm-up of both
-        outputs = {}
-        for name, env in envs.items():
-            seconds, outputs[name] = _play(env, seed, actions)
-            if repeat:
-                best[name] = min(best[name], seconds)
-        identical = identical and _same(outputs["ours"], outputs["reference"])
-    return best["reference"], best["ours"], identical
+    profiles = {name: cProfile.Profile(time.process_time) for name in envs}
+    for profiled in (False, True):
+        for env in envs.values():
+            env.reset(seed=seed)
+        for action in actions:
+            for name, env in envs.items():
+                if profiled:
+                    profiles[name].enable()
+                env.step(action)
+                if profiled:
+                    profiles[name].disable()
+    result = {}
+    for name, profile in profiles.items():
+        stats = pstats.Stats(profile).stats  # {(file, line, function): (cc, nc, tt, ct, callers)}
+
+        def cumulative(targets) -> float:
+            return sum(ct for (file, _, function), (_, _, _, ct, _) in stats.items()
+                       if any(file.endswith(f"/{module}") and function == fn for module, fn in targets))
+
+        parts = {label: 1e3 * cumulative(targets) / len(actions) for label, targets in PROFILE_PARTS}
+        parts["env.step"] = 1e3 * cumulative((("env.py", "step"),)) / len(actions)
+        result[name] = parts
+    return result
 
 
 def _replay_ours(belief: UtilityBelief, batches) -> tuple[float, list[float]]:
@@ -161,7 +208,7 @@ def _replay_reference(lattice_size: int, batches) -> tuple[float, list[float]]:
 
 def run_fruit3d_bench(lattice_size: int = 50, budget: float = 10.0, seed: int = 101,
                       steps: int | None = 12, repeats: int = 2,
-                      blas_threads: int | None = 1) -> dict[str, Any]:
+                      blas_threads: int | None = 1, profile: bool = False) -> dict[str, Any]:
     """Time ``env.step`` of ``steps`` greedy steps (None: the whole episode), ours against the
     first implementation (CPU seconds), and the belief update, ours against the scikit-learn
     refit (wall seconds); the fastest of ``repeats`` runs of each is kept."""
@@ -173,6 +220,7 @@ def run_fruit3d_bench(lattice_size: int = 50, budget: float = 10.0, seed: int = 
         batches, actions = _greedy_episode(lattice_size, budget, seed, steps)
         played = len(actions)
         env_ref_s, env_ours_s, identical = _compare_envs(lattice_size, budget, seed, actions, repeats)
+        parts = _profile_envs(lattice_size, budget, seed, actions) if profile else None
         belief = UtilityBelief(lattice_size)
         _replay_ours(belief, batches)  # warm-up
         ours_s = ref_s = math.inf
@@ -201,6 +249,7 @@ def run_fruit3d_bench(lattice_size: int = 50, budget: float = 10.0, seed: int = 
         "env_step_ms_reference": 1e3 * env_ref_s / played,
         "env_speedup": env_ref_s / env_ours_s if env_ours_s > 0 else math.inf,
         "env_bit_identical": bool(identical),
+        "env_profile_ms_per_step": parts,
         "max_rel_diff_trace": rel,
     }
 
@@ -219,7 +268,17 @@ def format_fruit3d_bench(result: dict[str, Any]) -> str:
         f"  belief update, reference (sklearn refit + predict): {result['ref_ms_per_step']:9.2f} ms/step",
         f"  speedup:                                            {result['speedup']:9.1f}x",
         f"  max relative difference of T over the steps:        {result['max_rel_diff_trace']:9.2e}",
-    ])
+    ] + _format_profile(result.get("env_profile_ms_per_step")))
+
+
+def _format_profile(parts: dict[str, dict[str, float]] | None) -> list[str]:
+    if not parts:
+        return []
+    lines = ["  profile of env.step (cProfile, CPU ms per step):   reference      ours   ratio"]
+    for label in [label for label, _ in PROFILE_PARTS] + ["env.step"]:
+        ref, ours = parts["reference"][label], parts["ours"][label]
+        lines.append(f"    {label:48s} {ref:9.2f} {ours:9.2f} {ref / ours if ours > 0 else math.inf:7.2f}x")
+    return lines
 
 
 # ----------------------------------------------------------------------------- dataset loading
