@@ -15,8 +15,8 @@ another machine's BLAS replays), how the episode ended, and the final detection 
 remaining budget. Any mismatch is a :class:`~offripp.data.format.DatasetError`
 naming the shard, the episode and the step.
 
-Cost: the replay is the env's cost (one GP update over the lattice per measurement, ~20-30 ms
-per step at lattice 50 on one core); ``offripp dataset cache DIR`` pays it once per shard
+Cost: the replay is the env's cost (one GP update over the lattice per measurement, ~8-10 CPU
+ms per step at lattice 50 on one core, ``offripp bench fruit3d``); ``offripp dataset cache DIR`` pays it once per shard
 (:mod:`offripp.data.cache`, fruit3d keys), after which training reads the observations from
 the cache.
 """
