@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from offripp.algos import offline_config, train_offline
+from offripp.bench.reference_fruit3d import ReferenceFruit3DEnv
 from offripp.cli import main
 from offripp.config import ConfigError, LightConfig, Fruit3DConfig
 from offripp.config import CollectConfig, collect_preset
@@ -104,6 +105,22 @@ def test_collect_validate_and_replay_equal_a_live_run(tiny):
     assert batches[0].x.node_features.shape[1:] == (80, 6) and batches[0].x.pos_encoding is None
     with pytest.raises(DatasetError, match="light datasets only"):
         next(data.iter_transitions(8))
+
+
+def test_the_first_implementation_of_the_env_writes_the_same_datasets(tiny):
+    """Every stored episode, played in the env's first implementation (the reference of
+    ``offripp bench fruit3d``), gives exactly the stored rewards, ending and final metrics:
+    datasets collected before the faster env and after it are the same data."""
+    for episode in OfflineDataset(tiny).iter_episodes():
+        env = ReferenceFruit3DEnv(invalid_action="raise", **F3D.env_kwargs())
+        _, info = env.reset(seed=episode.seed)
+        assert info["budget"] == episode.budget
+        rewards = [env.step(int(action)) for action in episode.action]
+        assert np.array_equal([r[1] for r in rewards], episode.reward)
+        assert (rewards[-1][2], rewards[-1][3]) == (episode.terminated, episode.truncated)
+        final = rewards[-1][4]
+        assert (final["detection_rate"], final["cov_trace"], final["remaining_budget"]) == (
+            episode.final_detection_rate, episode.final_cov_trace, episode.remaining_budget)
 
 
 def test_info_and_cli(tiny, capsys):
