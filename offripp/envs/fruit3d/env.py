@@ -237,7 +237,7 @@ class Fruit3DEnv(gym.Env):
             "action_mask": spaces.MultiBinary(n),
         })
         self.action_space = spaces.Discrete(n)
-        # The lattice and its kernel columns are built once; reset only clears the posterior.
+        # The belief and its lattice buffers are built once; reset only clears the posterior.
         self.belief = self._make_belief(self.lattice_size, length_scale, alpha, threshold, beta,
                                         np.dtype(lattice_dtype))
         self.world: FruitWorld | None = None
