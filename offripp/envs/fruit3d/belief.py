@@ -22,9 +22,12 @@ floating-point operations in the same order, so its mean, variance, high-informa
 and T are bit-identical to the general :class:`~offripp.envs.light.gp.IncrementalGP` on the
 materialised lattice (``offripp.bench.reference_fruit3d`` keeps that one as the reference;
 tested): the squared distances to the lattice are sums of per-axis squares, built by
-broadcasting 3 x 50 + 4 values instead of four (M, T) differences; every elementwise step
-writes into buffers kept for the env's lifetime, so a step allocates (and page-faults) no
-new 2 MB arrays; the lattice itself (16 MB) is materialised only if asked for.
+broadcasting 3 x 50 + 4 values instead of four (M, T) differences, and the kernel is
+evaluated once per distinct squared yaw distance; every elementwise step of an update
+writes into buffers kept for the env's lifetime instead of fresh 2 MB arrays; the lattice
+itself (16 MB) is materialised only if asked for. What remains, the (m, T) matrix-vector
+product per measurement and the kernel's sqrt and exp, is the posterior itself
+(benchmarks/README.md, "Fruit3d").
 
 Exact duplicates: a yaw-only turn back to a yaw already measured at the same position
 repeats an earlier pose with the same (deterministic, noise-free) utility. It is not added
