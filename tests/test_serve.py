@@ -147,11 +147,21 @@ def test_auth_unknown_missions_and_spent_budgets(server: ServerProcess) -> None:
     assert server.client.get("/v1/missions", headers=headers).json() == {"missions": [mission["mission_id"]]}
     assert server.client.get("/v1/missions", headers=other_headers).json() == {"missions": [other["mission_id"]]}
     assert server.client.delete(url, headers=other_headers).status_code == 404
-    # The odometer reports the whole budget driven: the answer says so, the next request is refused.
+    # The odometer reports the whole budget driven: the answer says so, and the robot is
+    # still led home (the next node on the shortest path each time), not stranded.
     spent = measure(server, mission, headers, {"position": [0.1, 0.1], "travelled": 12.0}).json()
     assert spent["remaining_budget"] == 0.0 and not spent["destination_reachable"]
-    answer = measure(server, mission, headers, {"position": [0.1, 0.1]})
-    assert answer.status_code == 409 and "budget" in field_of(answer)[0]
+    online = OnlinePlanner.from_spec("greedy", seed=3)
+    online.start(arena=ARENA, start=[0, 0], destination=[1.5, 1.5], budget=12.0, num_nodes=100, seed=3)
+    home = online.belief.graph.shortest_path(spent["node"], 0)
+    data, steps = spent, 0
+    while not data["done"]:
+        answer = measure(server, mission, headers, {"position": data["waypoint"]})
+        assert answer.status_code == 200, answer.text
+        data = answer.json()
+        steps += 1
+        assert data["node"] == home[min(steps, len(home) - 1)] and data["remaining_budget"] == 0.0
+    assert data["waypoint"] == [1.5, 1.5] and steps == len(home)  # the last one reports arriving
 
 
 def test_a_slow_raor_mission_does_not_block_other_missions(server: ServerProcess) -> None:

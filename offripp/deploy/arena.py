@@ -31,6 +31,11 @@ class DeployError(ValueError):
 
 # Sides may differ by rounding only (e.g. an arena computed from sensor calibration).
 _SQUARE_TOLERANCE = 1e-9
+# Scale limits: a side of at least 1e-6 of the coordinates' magnitude keeps ~10 significant
+# digits in the unit-square coordinates; sides from 1 micrometre to 1e9 m cover any robot
+# and keep every squared length finite.
+MIN_SIDE, MAX_SIDE = 1e-6, 1e9
+_MIN_RELATIVE_SIDE = 1e-6
 
 
 def finite_point(value: Sequence[float], field: str) -> np.ndarray:
@@ -79,6 +84,9 @@ class Arena:
         width, height = self.xmax - self.xmin, self.ymax - self.ymin
         if not (width > 0 and height > 0):
             raise DeployError(f"arena: needs xmax > xmin and ymax > ymin, got {self.bounds}")
+        # An arena of +-1e308 has an infinite side (and the square check below would pass NaN).
+        if not (math.isfinite(width) and math.isfinite(height)):
+            raise DeployError(f"arena: the sides of {list(self.bounds)} overflow; give bounds within +-{MAX_SIDE:g} m")
         if abs(width - height) > _SQUARE_TOLERANCE * max(width, height):
             raise DeployError(
                 f"arena: must be square (the policies plan on the unit square, a stretched axis would change "
@@ -87,6 +95,13 @@ class Arena:
                 f"{self.ymin + min(width, height):g})")
         if self.margin < 0:
             raise DeployError(f"arena.margin: must be >= 0, got {self.margin}")
+        side, magnitude = max(width, height), max(abs(v) for v in (self.xmin, self.ymin, self.xmax, self.ymax))
+        if not MIN_SIDE <= side <= MAX_SIDE:
+            raise DeployError(f"arena: side {side:g} m is outside [{MIN_SIDE:g}, {MAX_SIDE:g}] m")
+        if side < _MIN_RELATIVE_SIDE * magnitude:
+            raise DeployError(f"arena: side {side:g} m is too small for coordinates of {magnitude:g} m (under "
+                              f"{_MIN_RELATIVE_SIDE:g} of them, positions would lose their digits); "
+                              f"shift the origin closer to the arena")
 
     @classmethod
     def from_bounds(cls, bounds: Sequence[float], margin: float = 0.0) -> "Arena":
@@ -123,5 +138,7 @@ class Arena:
         return (np.asarray(points, dtype=np.float64) - np.array([self.xmin, self.ymin])) / self.side
 
     def to_metres(self, points: np.ndarray) -> np.ndarray:
-        """Planner units -> metres."""
-        return np.asarray(points, dtype=np.float64) * self.side + np.array([self.xmin, self.ymin])
+        """Planner units -> metres, clamped into the arena: u * L + xmin can round one ulp past
+        xmax, and a waypoint the robot echoes back must pass :meth:`check`."""
+        metres = np.asarray(points, dtype=np.float64) * self.side + np.array([self.xmin, self.ymin])
+        return np.clip(metres, [self.xmin, self.ymin], [self.xmax, self.ymax])

@@ -6,11 +6,43 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 # The paper's planner: OffRIPP trained on the paper-scale expert data (models/offripp/light-expert,
 # also in the wheel); it plans about as well as the expert it learned from (docs/results.md).
 DEFAULT_MODEL = "offripp:models/offripp/light-expert"
+
+# ``offripp serve``'s limits: flag, ServiceConfig field, type, default, help. The defaults are
+# ServiceConfig's (tests/test_serve_robust.py checks): written out here because importing
+# the service (FastAPI) would slow every ``offripp`` command down.
+SERVE_LIMITS = (
+    ("--cached-missions", "cached_missions", int, 128, "missions kept in memory, least recently used dropped first; "
+     "others are rebuilt from the log when used (a few MB each)"),
+    ("--max-open-missions", "max_open_missions", int, 1000, "open missions; creating one more answers 429"),
+    ("--mission-expiry", "mission_expiry_s", float, 86400.0, "seconds an open mission may stay idle before it "
+     "expires (0: never)"),
+    ("--max-requests-per-mission", "max_requests_per_mission", int, 5000, "measurements requests per mission "
+     "(409 beyond)"),
+    ("--max-waiting-per-mission", "max_waiting_per_mission", int, 8, "requests queued on one mission (429 beyond)"),
+    ("--max-samples-per-request", "max_samples_per_request", int, 10000, "samples in one measurements request "
+     "(422 beyond)"),
+    ("--max-readings-per-request", "max_readings_per_request", int, 200, "readings one request feeds to the GP; "
+     "more are thinned by distance along the path"),
+    ("--max-readings-per-mission", "max_readings_per_mission", int, 2000, "readings one mission feeds to the GP"),
+    ("--mission-rate", "mission_rate", float, 20.0, "requests per second on one mission (0: no limit; 429 beyond)"),
+    ("--mission-burst", "mission_burst", int, 40, "burst of requests on one mission"),
+    ("--create-rate", "create_rate", float, 2.0, "new missions per second per client address (0: no limit)"),
+    ("--create-burst", "create_burst", int, 100, "burst of new missions per client address"),
+    ("--max-body-bytes", "max_body_bytes", int, 2_000_000, "request body size (413 beyond)"),
+    ("--arena-margin", "arena_margin", float, 0.0, "metres outside the arena still accepted (clipped onto it)"),
+    ("--value-policy", "value_policy", str, "refuse", "readings outside value_range by more than the tolerance: "
+     "refuse (422) or clip (with a warning)"),
+    ("--value-tolerance", "value_tolerance", float, 0.5, "fraction of the value range a reading may lie outside "
+     "it (sensor noise)"),
+    ("--synchronous", "synchronous", str, "FULL", "SQLite synchronous mode: FULL (a commit survives a power loss) "
+     "or NORMAL (faster, survives a crash of the service only)"),
+)
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -43,6 +75,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=4,
                    help="decisions computed at once, each in its own thread (default 4): a slow mission's "
                         "decision does not block the others' answers")
+    for flag, _, kind, default, text in SERVE_LIMITS:
+        p.add_argument(flag, type=kind, default=default, help=f"{text} (default {default})")
+    p.add_argument("--admin-token-file", type=Path,
+                   help="file holding an admin token (>= 16 characters; or set OFFRIPP_SERVE_ADMIN_TOKEN): "
+                        "creating missions then needs 'Authorization: Bearer ADMIN_TOKEN', and /v1/health shows "
+                        "planners and open missions only to it (default: no admin token)")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser(
@@ -101,11 +139,24 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from offripp.deploy.service import ServiceConfig, run_service
+    import os
 
+    from offripp.config import ConfigError
+    from offripp.deploy.service import ServiceConfig, run_service
+    from offripp.deploy.store import StateDirInUse
+
+    admin = os.environ.get("OFFRIPP_SERVE_ADMIN_TOKEN") or None
+    if args.admin_token_file is not None:
+        admin = args.admin_token_file.read_text().strip()
+    limits = {name: getattr(args, flag[2:].replace("-", "_")) for flag, name, *_ in SERVE_LIMITS}
     config = ServiceConfig(planners=tuple(args.planner or [DEFAULT_MODEL]), state_dir=str(args.state_dir),
-                           workers=args.workers, **({"alpha": args.alpha} if args.alpha is not None else {}))
-    run_service(config, host=args.host, port=args.port)
+                           workers=args.workers, admin_token=admin, **limits,
+                           **({"alpha": args.alpha} if args.alpha is not None else {}))
+    try:
+        run_service(config, host=args.host, port=args.port)
+    except (StateDirInUse, ConfigError) as err:
+        print(f"offripp serve: {err}", file=sys.stderr)
+        return 2
     return 0
 
 

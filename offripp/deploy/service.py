@@ -5,7 +5,8 @@ Contract (the OpenAPI document is served at ``/openapi.json``; docs/deploy.md ha
 * ``POST /v1/missions`` ``{arena, start, destination, budget, planner?, num_nodes?, seed?,
   value_range?}`` -> ``201 {mission_id, token, waypoint, remaining_budget, done}``.
 * ``POST /v1/missions/{id}/measurements`` ``{position, samples: [{position, value}, ...],
-  travelled?}`` -> ``200 {waypoint, remaining_budget, done, cov_trace, decision_ms, ...}``.
+  travelled?, seq?}`` -> ``200 {waypoint, remaining_budget, done, cov_trace, decision_ms,
+  seq, warnings, ...}``.
 * ``GET /v1/missions`` (the caller's own missions), ``GET /v1/missions/{id}`` (status and
   path), ``GET /v1/missions/{id}/belief.png`` (picture) and ``belief.json`` (GP mean and std
   on the 30 x 30 grid, metres and reading units), ``DELETE /v1/missions/{id}``,
@@ -13,32 +14,59 @@ Contract (the OpenAPI document is served at ``/openapi.json``; docs/deploy.md ha
 
 Every mission call needs ``Authorization: Bearer TOKEN`` with the token its creation
 returned (401 without one; another mission's token gets 404, as an unknown mission does).
-Bad input gets a 4xx whose ``detail`` names the field (``loc``) and never touches any
-mission: 422 for malformed JSON, missing or mistyped fields, NaN/infinite numbers,
-positions outside the arena, a non-positive budget or a planner the service was not
-started with (the service never imports a module or opens a path a client names), 409 for
-a mission that is done or whose budget is spent, 413 for a body over the size limit.
+With an admin token configured (``ServiceConfig.admin_token``, off by default) creating a
+mission needs ``Authorization: Bearer ADMIN_TOKEN`` and ``/v1/health`` shows its details
+only to it. Bad input gets a 4xx whose ``detail`` names the field (``loc``) and never
+touches any mission: 422 for malformed JSON, missing or mistyped fields, NaN/infinite
+numbers, positions outside the arena, readings outside the mission's value range (unless
+the service clips them), a non-positive or absurd budget, an arena that is not a sane
+square, start == destination, or a planner the service was not started with (the service
+never imports a module or opens a path a client names); 409 for a mission that is done or
+expired, a request number out of order, or a mission at its request limit; 413 for a body
+over the size limit; 429 (with ``Retry-After``) over a rate or mission limit.
 
-Concurrency: requests run in threads; each mission has its own lock (its requests are
-answered in order) and at most ``workers`` decisions run at once, so one mission's slow
-RAOr decision does not hold up the others beyond the machine's cores.
+**Idempotent requests**: a measurements request may carry ``seq``, its number in the
+mission (1 for the first). The request numbered one more than the last logged one is
+applied; a repeat of a logged number (a retry after a timeout or a lost answer) gets the
+recorded answer and changes nothing; any other number gets 409 naming the expected one.
+Without ``seq`` every request is applied, as before.
 
-Persistence: :class:`~offripp.deploy.store.MissionStore` under ``state_dir``. Open missions
-are rebuilt after a restart (also after SIGKILL) by replaying their log on first access;
-the replayed mission is in exactly the state the killed service had, the network
-planners' LSTM state included, so the next waypoint is the one it would have answered.
+**One state per mission**: each mission has one lock (from a guarded registry); loading a
+mission (from memory or by replaying its log), applying a request and logging it all happen
+under it, and a request changes the mission in memory only if its log entry was written
+(on any failure the in-memory mission is dropped and rebuilt from the log when next used).
+A delete takes the same lock and is final. At most ``workers`` decisions run at once, so
+one mission's slow RAOr decision does not hold up the others beyond the machine's cores.
+
+**Bounded work**: ``ServiceConfig`` caps the samples per request, the readings a request
+and a mission feed to the GP (thinned by distance along the reported path), the requests
+per mission, the requests queued on one mission, the open missions (idle missions expire)
+and the request rates per mission and per client address; missions are kept in an LRU
+cache of ``cached_missions``.
+
+Persistence: :class:`~offripp.deploy.store.MissionStore` under ``state_dir`` (one process
+per folder). Open missions are rebuilt after a restart (also after SIGKILL) by replaying
+their log on first access; the replayed mission is in exactly the state the killed service
+had, the network planners' LSTM state included, so the next waypoint is the one it would
+have answered. Each mission's belief settings (``alpha``, reading caps, value policy,
+arena margin) are saved with it, so a restart with other settings leaves open missions
+unchanged; missions logged before settings were saved replay with the service's
+``alpha`` and accept any finite reading, as they did.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import math
 import secrets
 import sys
 import threading
+import time
 from collections import OrderedDict
+from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass, field
-from typing import Annotated, Any
+from typing import Annotated, Any, AsyncIterator, Iterator
 
 import numpy as np
 from fastapi import Depends, FastAPI, Request
@@ -50,31 +78,71 @@ from pydantic import BaseModel, ConfigDict, Field
 from offripp import __version__
 from offripp.config import ConfigBase, ConfigError
 from offripp.deploy.arena import DeployError
-from offripp.deploy.online import Decision, MissionConfig, OnlinePlanner
-from offripp.deploy.store import MissionStore, token_digest
+from offripp.deploy.online import VALUE_POLICIES, Decision, MissionConfig, OnlinePlanner
+from offripp.deploy.store import SYNCHRONOUS_MODES, MissionStore, token_digest
 
 MAX_NODES = 2000
-MAX_SAMPLES = 10_000
+MAX_SAMPLES = 10_000  # the schema's bound; ServiceConfig.max_samples_per_request may be lower
 _SEED_LIMIT = 2**31 - 2
+# Buckets of idle clients are forgotten beyond this many (a full bucket carries no state).
+_MAX_BUCKETS = 10_000
 
 
 @dataclass
 class ServiceConfig(ConfigBase):
-    """``offripp serve`` settings."""
+    """``offripp serve`` settings (every limit is here, in ``offripp serve --help`` and in
+    docs/deploy.md)."""
 
     planners: tuple[str, ...] = ("greedy",)
     state_dir: str = "runs/serve"
-    alpha: float = 1e-4  # GP reading noise variance (normalised units) of every mission
+    alpha: float = 1e-4  # GP reading noise variance (normalised units) of new missions
     workers: int = 4  # decisions computed at once
     max_body_bytes: int = 2_000_000
-    cached_missions: int = 64  # missions kept in memory; others are replayed from the log when used
+    cached_missions: int = 128  # missions kept in memory (LRU); others are replayed from the log when used
     default_num_nodes: int = 400
+    arena_margin: float = 0.0  # metres outside the arena still accepted (clipped onto it)
+    value_policy: str = "refuse"  # readings beyond value_tolerance outside value_range: "refuse" (422) or "clip"
+    value_tolerance: float = 0.5  # fraction of the value range a reading may lie outside it (sensor noise)
+    max_samples_per_request: int = MAX_SAMPLES
+    max_readings_per_request: int = 200  # readings one request feeds to the GP (thinned by distance)
+    max_readings_per_mission: int = 2000  # readings one mission feeds to the GP
+    max_requests_per_mission: int = 5000  # measurements requests per mission (409 beyond)
+    max_waiting_per_mission: int = 8  # requests queued on one mission's lock (429 beyond)
+    max_open_missions: int = 1000  # open missions (429 for a new one beyond)
+    mission_expiry_s: float = 86_400.0  # an open mission idle this long expires (0: never)
+    mission_rate: float = 20.0  # requests per second per mission (token bucket; 0: no limit)
+    mission_burst: int = 40
+    create_rate: float = 2.0  # mission creations per second per client address (0: no limit)
+    create_burst: int = 100
+    admin_token: str | None = None  # required for creation and health details when set
+    synchronous: str = "FULL"  # SQLite synchronous: FULL survives a power loss, NORMAL only a crash
 
     def validate(self) -> None:
         if not self.planners:
             raise ConfigError("ServiceConfig.planners: give at least one planner spec")
         if self.workers < 1 or self.max_body_bytes < 1024 or self.cached_missions < 1:
             raise ConfigError("ServiceConfig: workers >= 1, max_body_bytes >= 1024, cached_missions >= 1")
+        if self.value_policy not in VALUE_POLICIES:
+            raise ConfigError(f"ServiceConfig.value_policy must be one of {VALUE_POLICIES}, got {self.value_policy!r}")
+        if self.synchronous.upper() not in SYNCHRONOUS_MODES:
+            raise ConfigError(f"ServiceConfig.synchronous must be one of {SYNCHRONOUS_MODES}")
+        if not 0 <= self.max_samples_per_request <= MAX_SAMPLES:
+            raise ConfigError(f"ServiceConfig.max_samples_per_request must be in [0, {MAX_SAMPLES}]")
+        if min(self.max_readings_per_request, self.max_readings_per_mission, self.max_requests_per_mission,
+               self.max_waiting_per_mission, self.max_open_missions, self.mission_burst, self.create_burst) < 1:
+            raise ConfigError("ServiceConfig: the reading, request, mission and burst limits must be >= 1")
+        if min(self.mission_expiry_s, self.mission_rate, self.create_rate, self.arena_margin) < 0:
+            raise ConfigError("ServiceConfig: mission_expiry_s, mission_rate, create_rate and arena_margin "
+                              "must be >= 0 (0: no expiry / no rate limit)")
+        if self.admin_token is not None and len(self.admin_token) < 16:
+            raise ConfigError("ServiceConfig.admin_token: use at least 16 characters")
+
+    def mission_config(self) -> MissionConfig:
+        """The belief settings of a new mission (saved with it)."""
+        return MissionConfig(alpha=self.alpha, arena_margin=self.arena_margin, value_policy=self.value_policy,
+                             value_tolerance=self.value_tolerance,
+                             max_readings_per_decision=self.max_readings_per_request,
+                             max_readings=self.max_readings_per_mission)
 
 
 # ----------------------------------------------------------------------------- schema
@@ -107,7 +175,10 @@ class MeasurementsRequest(_Strict):
     position: Point
     samples: Annotated[list[Sample], Field(max_length=MAX_SAMPLES)] = []
     travelled: Annotated[float | None, Field(ge=0, allow_inf_nan=False,
-                                             description="odometer metres since the last decision")] = None
+                                             description="odometer metres since the last decision (0 or absent: "
+                                                         "the reported path is charged)")] = None
+    seq: Annotated[int | None, Field(ge=1, le=2**62, description="this request's number in the mission (1 = the "
+                                                                  "first): a repeat gets the recorded answer")] = None
 
 
 class MissionCreated(BaseModel):
@@ -128,6 +199,12 @@ class DecisionAnswer(BaseModel):
     node: int
     belief_ms: float
     planner_ms: float
+    seq: int = Field(0, description="the number of this request in the mission's log")
+    repeated: bool = Field(False, description="a repeat of a logged request: the recorded answer, nothing applied")
+    readings_used: int = Field(0, description="readings this request fed to the GP")
+    readings_capped: int = Field(0, description="readings dropped by the per-request or per-mission reading cap")
+    values_clipped: int = Field(0, description="readings clipped into the value range (value_policy clip)")
+    warnings: list[str] = []
 
 
 class MissionStatus(BaseModel):
@@ -142,15 +219,17 @@ class MissionStatus(BaseModel):
     readings: int
     path: list[list[float]]
     waypoints: list[list[float]]
+    seq: int = Field(0, description="measurements requests logged (the next seq is this + 1)")
 
 
 # ----------------------------------------------------------------------------- errors
 class ServiceError(Exception):
     """An answer other than 2xx, with the field it concerns."""
 
-    def __init__(self, status: int, field_name: str, message: str) -> None:
+    def __init__(self, status: int, field_name: str, message: str, retry_after: float | None = None) -> None:
         super().__init__(message)
         self.status, self.field_name, self.message = status, field_name, message
+        self.retry_after = retry_after
 
 
 def _detail(loc: list[Any], message: str, kind: str) -> dict[str, Any]:
@@ -173,17 +252,77 @@ def _json_problem(body: bytes) -> str | None:
     return None
 
 
+# Where an error's field lives when its name alone does not say.
+_LOCATIONS = {"seq": "body", "samples": "body", "Authorization": "header", "rate": "request"}
+
+
+# ----------------------------------------------------------------------------- limits
+class RateLimiter:
+    """Token buckets by key: ``rate`` per second, up to ``burst`` at once (rate 0: no limit)."""
+
+    def __init__(self, rate: float, burst: int) -> None:
+        self.rate, self.burst = float(rate), float(burst)
+        self._buckets: dict[str, tuple[float, float]] = {}  # key -> (tokens, time)
+        self._lock = threading.Lock()
+
+    def take(self, key: str, what: str) -> None:
+        """Spend one token of ``key``; ServiceError 429 with Retry-After when there is none."""
+        if not self.rate:
+            return
+        now = time.monotonic()
+        with self._lock:
+            tokens, last = self._buckets.get(key, (self.burst, now))
+            tokens = min(self.burst, tokens + (now - last) * self.rate)
+            if tokens < 1.0:
+                self._buckets[key] = (tokens, now)
+                raise ServiceError(429, "rate", f"too many {what}: at most {self.rate:g} per second "
+                                                f"(bursts of {self.burst:g})", retry_after=(1.0 - tokens) / self.rate)
+            self._buckets[key] = (tokens - 1.0, now)
+            if len(self._buckets) > _MAX_BUCKETS:  # forget idle clients (their buckets have refilled)
+                full = [k for k, (t, at) in self._buckets.items() if t + (now - at) * self.rate >= self.burst]
+                for k in full:
+                    del self._buckets[k]
+
+
+class MissionLocks:
+    """One lock per mission, from a registry guarded by its own lock: every request on a
+    mission, from loading it to logging it, runs under the mission's one lock. An entry
+    lives while a request holds or waits for it; more than ``max_waiting`` at once get 429."""
+
+    def __init__(self, max_waiting: int) -> None:
+        self.max_waiting = max_waiting
+        self._guard = threading.Lock()
+        self._entries: dict[str, list[Any]] = {}  # mission id -> [lock, requests holding or waiting]
+
+    @contextmanager
+    def hold(self, mission_id: str) -> Iterator[None]:
+        with self._guard:
+            entry = self._entries.setdefault(mission_id, [threading.Lock(), 0])
+            if entry[1] >= self.max_waiting:
+                raise ServiceError(429, "mission_id", f"{entry[1]} requests are already queued on mission "
+                                                      f"{mission_id}; wait for their answers", retry_after=1.0)
+            entry[1] += 1
+        try:
+            with entry[0]:
+                yield
+        finally:
+            with self._guard:
+                entry[1] -= 1
+                if entry[1] == 0:
+                    del self._entries[mission_id]
+
+
 # ----------------------------------------------------------------------------- missions
 @dataclass
 class _Mission:
+    """A mission's state in memory; used only under the mission's lock."""
+
     mission_id: str
     request: dict[str, Any]
     online: OnlinePlanner
-    status: str
-    seq: int = 0
+    seq: int = 0  # measurements requests applied (= logged)
     waypoints: list[tuple[float, float]] = field(default_factory=list)
     last: Decision | None = None
-    lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 def _apply(online: OnlinePlanner, body: dict[str, Any]) -> Decision:
@@ -193,27 +332,62 @@ def _apply(online: OnlinePlanner, body: dict[str, Any]) -> Decision:
     return online.next_waypoint(body["position"], travelled=body.get("travelled"))
 
 
+_ANSWER_FIELDS = ("remaining_budget", "done", "cov_trace", "decision_ms", "destination_reachable", "node",
+                  "belief_ms", "planner_ms", "readings_used", "readings_capped", "values_clipped")
+
+
+def _answer(decision: dict[str, Any], seq: int, repeated: bool = False) -> dict[str, Any]:
+    """The measurements answer of a decision (``Decision.to_dict()``, live or as logged)."""
+    answer = {key: decision.get(key, 0) for key in _ANSWER_FIELDS}
+    answer.update(waypoint=list(decision["waypoint"]), seq=seq, repeated=repeated, warnings=[])
+    if answer["values_clipped"]:
+        answer["warnings"].append(f"{answer['values_clipped']} reading(s) outside the value range were clipped")
+    if answer["readings_capped"]:
+        answer["warnings"].append(f"{answer['readings_capped']} reading(s) not used: over the readings limit of a "
+                                  f"request or a mission (thinned by distance along the path)")
+    return answer
+
+
+# Missions logged before belief settings were saved with them: the service's alpha, and
+# readings were taken as they came (the value check did not exist).
+_LEGACY_VALUE_TOLERANCE = 1e6
+
+
 class PlanningService:
     """Missions, their planners and their log (the app's state)."""
 
     def __init__(self, config: ServiceConfig) -> None:
         config.validate()
         self.config = config
-        self.store = MissionStore(config.state_dir)
-        self.mission_config = MissionConfig(alpha=config.alpha)
-        self._missions: OrderedDict[str, _Mission] = OrderedDict()
-        self._missions_lock = threading.Lock()
-        self._deciding = threading.BoundedSemaphore(config.workers)
+        self.mission_config = config.mission_config()
         for spec in config.planners:  # fail at start-up, not at the first mission
             OnlinePlanner.from_spec(spec, config=self.mission_config)
+        self.store = MissionStore(config.state_dir, synchronous=config.synchronous)
+        self._missions: OrderedDict[str, _Mission] = OrderedDict()  # LRU cache
+        self._missions_lock = threading.Lock()
+        self._locks = MissionLocks(config.max_waiting_per_mission)
+        self._create_lock = threading.Lock()
+        self._deciding = threading.BoundedSemaphore(config.workers)
+        self._mission_rate = RateLimiter(config.mission_rate, config.mission_burst)
+        self._create_rate = RateLimiter(config.create_rate, config.create_burst)
         if "torch" in sys.modules:
             import torch
 
             torch.set_num_threads(1)  # one core per decision; concurrent missions use the others
 
+    def close(self) -> None:
+        """Close the log (and release the state directory)."""
+        self.store.close()
+
     # -------------------------------------------------------------- helpers
+    def _config_of(self, request: dict[str, Any]) -> MissionConfig:
+        saved = request.get("mission_config")
+        if saved is None:  # logged before settings were saved with the mission
+            return MissionConfig(alpha=self.config.alpha, value_policy="clip", value_tolerance=_LEGACY_VALUE_TOLERANCE)
+        return MissionConfig.from_dict(saved)
+
     def _start(self, request: dict[str, Any]) -> tuple[OnlinePlanner, Decision]:
-        online = OnlinePlanner.from_spec(request["planner"], seed=request["seed"], config=self.mission_config)
+        online = OnlinePlanner.from_spec(request["planner"], seed=request["seed"], config=self._config_of(request))
         decision = online.start(arena=request["arena"], start=request["start"], destination=request["destination"],
                                 budget=request["budget"], num_nodes=request["num_nodes"], seed=request["seed"],
                                 value_range=request["value_range"])
@@ -224,33 +398,70 @@ class PlanningService:
             self._missions[mission.mission_id] = mission
             self._missions.move_to_end(mission.mission_id)
             while len(self._missions) > self.config.cached_missions:
-                self._missions.popitem(last=False)  # replayed from the log when used again
+                self._missions.popitem(last=False)  # least recently used; replayed from the log when used again
 
-    def mission(self, mission_id: str, token: str) -> _Mission:
-        """The caller's mission (replayed from the log if not in memory); 404 otherwise."""
+    def _evict(self, *mission_ids: str) -> None:
+        with self._missions_lock:
+            for mission_id in mission_ids:
+                self._missions.pop(mission_id, None)
+
+    def _authorised(self, mission_id: str, token: str) -> dict[str, Any]:
+        """The caller's mission row; 404 for an unknown or deleted mission or another token."""
         row = self.store.mission(mission_id)
         if row is None or row["status"] == "deleted" or not secrets.compare_digest(row["token_sha256"],
                                                                                   token_digest(token)):
             raise ServiceError(404, "mission_id", f"no mission {mission_id!r} for this token")
+        return row
+
+    @contextmanager
+    def _held(self, mission_id: str, token: str) -> Iterator[dict[str, Any]]:
+        """The mission's lock and its fresh row (a delete that won the lock is seen here)."""
+        self._authorised(mission_id, token)  # before queueing: strangers cannot fill the queue
+        self._mission_rate.take(mission_id, f"requests on mission {mission_id}")
+        with self._locks.hold(mission_id):
+            yield self._authorised(mission_id, token)
+
+    def _load(self, mission_id: str, row: dict[str, Any]) -> _Mission:
+        """The mission in memory (LRU) or replayed from its log; call under its lock."""
         with self._missions_lock:
             mission = self._missions.get(mission_id)
-        if mission is None:
-            mission = self._replay(mission_id, row)
+            if mission is not None:
+                self._missions.move_to_end(mission_id)
+                return mission
+        try:
+            with self._deciding:
+                mission = self._replay(mission_id, row)
+        except DeployError as err:
+            raise ServiceError(409, "mission_id", f"mission {mission_id} cannot be rebuilt from its log: {err}") from None
+        self._cache(mission)
         return mission
 
     def _replay(self, mission_id: str, row: dict[str, Any]) -> _Mission:
         online, decision = self._start(row["request"])
-        mission = _Mission(mission_id, row["request"], online, row["status"], waypoints=[decision.waypoint],
-                           last=decision)
+        mission = _Mission(mission_id, row["request"], online, waypoints=[decision.waypoint], last=decision)
         for body in self.store.events(mission_id):
             mission.last = _apply(online, body)
             mission.waypoints.append(mission.last.waypoint)
             mission.seq += 1
-        self._cache(mission)
         return mission
 
+    def _expired(self, mission_id: str, row: dict[str, Any]) -> bool:
+        expiry = self.config.mission_expiry_s
+        if row["status"] == "open" and expiry and time.time() - row["updated"] > expiry:
+            self.store.expire(time.time() - expiry)
+            return True
+        return row["status"] == "expired"
+
     # -------------------------------------------------------------- endpoints
-    def create(self, body: MissionRequest) -> dict[str, Any]:
+    def check_admin(self, token: str | None) -> None:
+        """401 unless no admin token is configured or ``token`` is it."""
+        if self.config.admin_token is not None and not (
+                token and secrets.compare_digest(token_digest(token), token_digest(self.config.admin_token))):
+            raise ServiceError(401, "Authorization", "this service needs its admin token ('Authorization: Bearer "
+                                                     "ADMIN_TOKEN') to create missions")
+
+    def create(self, body: MissionRequest, client: str = "") -> dict[str, Any]:
+        self._create_rate.take(client, "new missions from this address")
         planner = body.planner or self.config.planners[0]
         if planner not in self.config.planners:
             raise ServiceError(422, "planner", f"planner {planner!r} is not served here; choose one of "
@@ -258,64 +469,91 @@ class PlanningService:
         request = body.model_dump()
         request.update(planner=planner, num_nodes=body.num_nodes or self.config.default_num_nodes,
                        seed=body.seed if body.seed is not None else secrets.randbelow(_SEED_LIMIT),
-                       value_range=body.value_range or [0.0, 1.0])
+                       value_range=body.value_range or [0.0, 1.0], mission_config=self.mission_config.to_dict())
         with self._deciding:
             online, decision = self._start(request)
         mission_id, token = secrets.token_hex(8), secrets.token_urlsafe(24)
         status = "done" if decision.done else "open"
-        self.store.create(mission_id, token, request, status)
-        self._cache(_Mission(mission_id, request, online, status, waypoints=[decision.waypoint], last=decision))
+        with self._create_lock:  # count and insert together: the limit holds under concurrent creations
+            if self.config.mission_expiry_s:
+                self._evict(*self.store.expire(time.time() - self.config.mission_expiry_s))
+            if status == "open" and self.store.count_open() >= self.config.max_open_missions:
+                raise ServiceError(429, "mission_id", f"the service has {self.config.max_open_missions} open "
+                                                      f"missions, its limit; end (DELETE) finished ones",
+                                   retry_after=60.0)
+            self.store.create(mission_id, token, request, status)
+        self._cache(_Mission(mission_id, request, online, waypoints=[decision.waypoint], last=decision))
         return {"mission_id": mission_id, "token": token, "waypoint": list(decision.waypoint),
                 "remaining_budget": decision.remaining_budget, "done": decision.done}
 
     def measure(self, mission_id: str, token: str, body: MeasurementsRequest) -> dict[str, Any]:
-        mission = self.mission(mission_id, token)
-        with mission.lock:
+        payload = body.model_dump()
+        if payload["seq"] is None:
+            del payload["seq"]  # logged as a client that sends none sent it
+        with self._held(mission_id, token) as row:
+            mission = self._load(mission_id, row)
+            if body.seq is not None and body.seq <= mission.seq:  # a retry: the recorded answer
+                recorded = self.store.event(mission_id, body.seq)
+                if recorded is None or recorded["request"] != payload:
+                    raise ServiceError(409, "seq", f"request {body.seq} of mission {mission_id} was a different "
+                                                   f"request; the next request is seq {mission.seq + 1}")
+                return _answer(recorded["decision"], body.seq, repeated=True)
+            if body.seq is not None and body.seq != mission.seq + 1:
+                raise ServiceError(409, "seq", f"expected seq {mission.seq + 1} (requests logged: {mission.seq}), "
+                                               f"got {body.seq}")
+            status = "expired" if self._expired(mission_id, row) else row["status"]
+            if status != "open" or (mission.last is not None and mission.last.done):
+                raise ServiceError(409, "mission_id", f"mission {mission_id} is {status}; start a new one")
+            if mission.seq >= self.config.max_requests_per_mission:
+                raise ServiceError(409, "mission_id", f"mission {mission_id} reached the limit of "
+                                                      f"{self.config.max_requests_per_mission} requests")
             online = mission.online
-            if mission.status != "open" or (mission.last is not None and mission.last.done):
-                raise ServiceError(409, "mission_id", f"mission {mission_id} is {mission.status}; start a new one")
-            if online.remaining_budget <= 0:
-                raise ServiceError(409, "budget", "the mission's budget is already spent")
-            payload = body.model_dump()
             # Validate everything before the mission sees any of it: a refused request
             # leaves the mission exactly as it was.
+            if len(payload["samples"]) > self.config.max_samples_per_request:
+                raise ServiceError(422, "samples", f"at most {self.config.max_samples_per_request} samples per "
+                                                   f"request, got {len(payload['samples'])}")
             for i, sample in enumerate(payload["samples"]):
                 try:
-                    online.arena.check(sample["position"], "position")
+                    online.check_reading(sample["position"], sample["value"])
                 except DeployError as err:
-                    raise ServiceError(422, f"samples.{i}.position", str(err)) from None
+                    raise ServiceError(422, f"samples.{i}.{_deploy_field(err)}", str(err)) from None
             online.arena.check(payload["position"], "position")
-            with self._deciding:
-                decision = _apply(online, payload)
+            try:
+                with self._deciding:
+                    decision = _apply(online, payload)
+                record = decision.to_dict()
+                self.store.append(mission_id, mission.seq + 1, payload, record, "done" if decision.done else "open")
+            except BaseException:
+                # The planner may be ahead of the log: forget it, the log rebuilds it.
+                self._evict(mission_id)
+                raise
             mission.seq += 1
             mission.last = decision
             mission.waypoints.append(decision.waypoint)
-            mission.status = "done" if decision.done else "open"
-            self.store.append(mission_id, mission.seq, payload, decision.to_dict(), mission.status)
-        return {"waypoint": list(decision.waypoint), "remaining_budget": decision.remaining_budget,
-                "done": decision.done, "cov_trace": decision.cov_trace, "decision_ms": decision.decision_ms,
-                "destination_reachable": decision.destination_reachable, "node": decision.node,
-                "belief_ms": decision.belief_ms, "planner_ms": decision.planner_ms}
+            return _answer(record, mission.seq)
 
     def status(self, mission_id: str, token: str) -> dict[str, Any]:
-        mission = self.mission(mission_id, token)
-        with mission.lock:
+        with self._held(mission_id, token) as row:
+            mission = self._load(mission_id, row)
             online = mission.online
-            return {"mission_id": mission_id, "status": mission.status, "planner": mission.request["planner"],
+            status = "expired" if self._expired(mission_id, row) else row["status"]
+            return {"mission_id": mission_id, "status": status, "planner": mission.request["planner"],
                     "request": mission.request, "remaining_budget": online.remaining_budget,
                     "done": bool(mission.last and mission.last.done), "cov_trace": float(online.belief.cov_trace),
                     "decisions": len(online.decisions), "readings": online.readings_received,
-                    "path": [list(p) for p in online.reported_path], "waypoints": [list(w) for w in mission.waypoints]}
+                    "path": [list(p) for p in online.reported_path], "waypoints": [list(w) for w in mission.waypoints],
+                    "seq": mission.seq}
 
     def belief_png(self, mission_id: str, token: str) -> bytes:
-        mission = self.mission(mission_id, token)
-        with mission.lock:
-            return render_belief(mission.online, mission.waypoints[-1])
+        with self._held(mission_id, token) as row:
+            mission = self._load(mission_id, row)
+            with self._deciding:  # matplotlib takes a core for a while
+                return render_belief(mission.online, mission.waypoints[-1])
 
     def belief(self, mission_id: str, token: str) -> dict[str, Any]:
-        mission = self.mission(mission_id, token)
-        with mission.lock:
-            online = mission.online
+        with self._held(mission_id, token) as row:
+            online = self._load(mission_id, row).online
             low, high = online.value_range
             return {"grid": online.arena.to_metres(online.belief.grid).tolist(),
                     "mean": (online.belief.grid_mean * (high - low) + low).tolist(),
@@ -323,13 +561,18 @@ class PlanningService:
                     "cov_trace": float(online.belief.cov_trace)}
 
     def delete(self, mission_id: str, token: str) -> dict[str, Any]:
-        mission = self.mission(mission_id, token)
-        with mission.lock:
-            mission.status = "deleted"
+        with self._held(mission_id, token):
             self.store.set_status(mission_id, "deleted")
-        with self._missions_lock:
-            self._missions.pop(mission_id, None)
+            self._evict(mission_id)
         return {"mission_id": mission_id, "status": "deleted"}
+
+    def health(self, token: str | None) -> dict[str, Any]:
+        """Liveness for anyone; planners and open missions only to the admin (when configured)."""
+        answer: dict[str, Any] = {"status": "ok", "version": __version__}
+        if self.config.admin_token is None or (token and secrets.compare_digest(
+                token_digest(token), token_digest(self.config.admin_token))):
+            answer.update(planners=list(self.config.planners), open_missions=self.store.count_open())
+        return answer
 
 
 def render_belief(online: OnlinePlanner, waypoint: tuple[float, float]) -> bytes:
@@ -408,7 +651,13 @@ class BodyLimit:
 def create_app(config: ServiceConfig) -> FastAPI:
     """The FastAPI application of ``offripp serve``."""
     service = PlanningService(config)
-    app = FastAPI(title="offripp planning service", version=__version__,
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        service.close()  # releases the state directory for the next process
+
+    app = FastAPI(title="offripp planning service", version=__version__, lifespan=lifespan,
                   description="Online informative path planning for robots (offripp.deploy).")
     app.state.service = service
     bearer = HTTPBearer(auto_error=False)
@@ -420,12 +669,17 @@ def create_app(config: ServiceConfig) -> FastAPI:
             raise ServiceError(401, "Authorization", "send the mission's token as 'Authorization: Bearer TOKEN'")
         return credentials.credentials
 
+    async def optional_token(credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> str | None:
+        return credentials.credentials if credentials is not None else None
+
     @app.exception_handler(ServiceError)
     def _service_error(request: Request, err: ServiceError) -> JSONResponse:
-        headers = {"WWW-Authenticate": "Bearer"} if err.status == 401 else None
-        return JSONResponse(_detail(["body" if "." in err.field_name or err.status == 422 else "path",
-                                     *err.field_name.split(".")], err.message, "offripp"),
-                            status_code=err.status, headers=headers)
+        headers = {"WWW-Authenticate": "Bearer"} if err.status == 401 else {}
+        if err.retry_after is not None:
+            headers["Retry-After"] = str(max(1, math.ceil(err.retry_after)))
+        where = _LOCATIONS.get(err.field_name, "body" if "." in err.field_name or err.status == 422 else "path")
+        return JSONResponse(_detail([where, *err.field_name.split(".")], err.message, "offripp"),
+                            status_code=err.status, headers=headers or None)
 
     @app.exception_handler(DeployError)
     def _deploy_error(request: Request, err: DeployError) -> JSONResponse:
@@ -446,13 +700,16 @@ def create_app(config: ServiceConfig) -> FastAPI:
     app.add_middleware(BodyLimit, limit=config.max_body_bytes)
 
     @app.get("/v1/health")
-    def health() -> dict[str, Any]:
-        return {"status": "ok", "version": __version__, "planners": list(config.planners),
-                "open_missions": service.store.count_open()}
+    def health(auth: str | None = Depends(optional_token)) -> dict[str, Any]:
+        """Liveness; the planners and the open missions too (to the admin only, when an
+        admin token is configured)."""
+        return service.health(auth)
 
     @app.post("/v1/missions", status_code=201, response_model=MissionCreated)
-    def create_mission(body: MissionRequest) -> dict[str, Any]:
-        return service.create(body)
+    def create_mission(request: Request, body: MissionRequest,
+                       auth: str | None = Depends(optional_token)) -> dict[str, Any]:
+        service.check_admin(auth)
+        return service.create(body, client=request.client.host if request.client else "")
 
     @app.get("/v1/missions")
     def my_missions(auth: str = Depends(token)) -> dict[str, Any]:
@@ -489,9 +746,9 @@ def run_service(config: ServiceConfig, host: str = "127.0.0.1", port: int = 8080
 
     app = create_app(config)
     print(f"offripp serve: http://{host}:{port} (planners: {', '.join(config.planners)}; "
-          f"state: {config.state_dir})", flush=True)
+          f"state: {config.state_dir}; admin token: {'on' if config.admin_token else 'off'})", flush=True)
     uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
 
 
-__all__ = ["MissionRequest", "MeasurementsRequest", "PlanningService", "ServiceConfig", "create_app",
-           "render_belief", "run_service"]
+__all__ = ["MissionLocks", "MissionRequest", "MeasurementsRequest", "PlanningService", "RateLimiter", "ServiceConfig",
+           "create_app", "render_belief", "run_service"]
