@@ -29,8 +29,9 @@ def free_port() -> int:
 class ServerProcess:
     """``python -m offripp.cli serve`` in a subprocess; ``client`` talks to it over HTTP."""
 
-    def __init__(self, state_dir: Path, planners: list[str], port: int | None = None) -> None:
-        self.state_dir, self.planners = state_dir, planners
+    def __init__(self, state_dir: Path, planners: list[str], port: int | None = None, args: tuple[str, ...] = (),
+                 env: dict[str, str] | None = None) -> None:
+        self.state_dir, self.planners, self.args, self.env = state_dir, planners, tuple(args), env or {}
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.process: subprocess.Popen | None = None
@@ -40,8 +41,9 @@ class ServerProcess:
                    "--state-dir", str(self.state_dir)]
         for spec in self.planners:
             command += ["--planner", spec]
+        command += list(self.args)
         self.log = open(self.state_dir.parent / f"serve-{self.port}.log", "ab")
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", **self.env}
         self.process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -55,17 +57,21 @@ class ServerProcess:
                 time.sleep(0.2)
         raise RuntimeError(f"offripp serve did not answer within {timeout} s")
 
+    def log_text(self) -> str:
+        return (self.state_dir.parent / f"serve-{self.port}.log").read_text(errors="replace")
+
     def kill(self, sig: int = signal.SIGKILL) -> None:
         if self.process is not None and self.process.poll() is None:
             self.process.send_signal(sig)
             self.process.wait(timeout=30)
         self.log.close()
 
-    def create(self, **overrides) -> tuple[dict, dict]:
-        """A mission; returns (answer, auth headers)."""
+    def create(self, headers: dict | None = None, **overrides) -> tuple[dict, dict]:
+        """A mission; returns (answer, auth headers). ``headers``: of the creation request
+        (an admin token)."""
         body = {"arena": ARENA, "start": [0.0, 0.0], "destination": [1.5, 1.5], "budget": 12.0,
                 "num_nodes": 100, "seed": 3, **overrides}
-        answer = self.client.post("/v1/missions", json=body)
+        answer = self.client.post("/v1/missions", json=body, headers=headers)
         assert answer.status_code == 201, answer.text
         data = answer.json()
         return data, {"Authorization": f"Bearer {data['token']}"}

@@ -1,6 +1,7 @@
 """Property-based fuzz of ``offripp serve``'s OpenAPI schema on a real server: bodies built
 from the schema's own request fields, each field valid, mistyped, non-finite, out of range
-or missing, plus unknown fields, mission ids and tokens. No answer may be a 5xx."""
+or missing, plus unknown fields, mission ids and tokens; and missions on every shipped
+planner with arbitrary arenas, value ranges and sample counts. No answer may be a 5xx."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ require_module("fastapi")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from _serve_helpers import ServerProcess  # noqa: E402
+from _serve_helpers import OFFRIPP_SPEC, ROOT, ServerProcess  # noqa: E402
 
 EXAMPLES = 60  # per test; the whole file stays under a minute on one core
 TOKEN_CHARS = st.characters(min_codepoint=33, max_codepoint=126)  # what an HTTP header can carry
@@ -102,3 +103,94 @@ def test_reads_and_deletes_never_answer_5xx(server: ServerProcess, method: str, 
     headers = {"Authorization": f"Bearer x{token}"}
     answer = server.client.request(method, f"/v1/missions/{mission_id}{suffix}", headers=headers)
     assert answer.status_code < 500, answer.text
+
+
+# ----------------------------------------------------------------------------- every planner
+def shipped_planners() -> list[str]:
+    """greedy, RAOr and every shipped light policy: the CAtNIPP behaviour policies, the
+    OffRIPP, BC and offline PPO runs (the deploy commands' default OffRIPP model among them)."""
+    root = ROOT / "models"
+    specs = ["greedy", "raor:iterations=20"]
+    specs += [f"catnipp:models/light/{name}.pt" for name in ("catnipp-expert", "catnipp-medium")]
+    specs += [f"offripp:models/offripp/{run.name}" for run in sorted((root / "offripp").iterdir())
+              if (run / "model.pt").is_file()]
+    specs += [f"bc:models/bc/{run.name}" for run in sorted((root / "bc").iterdir()) if (run / "model.pt").is_file()]
+    specs += [f"catnipp:models/ppo-offline/{run.name}/model.pt" for run in sorted((root / "ppo-offline").iterdir())
+              if (run / "model.pt").is_file()]
+    return specs
+
+
+@pytest.fixture(scope="module")
+def every_planner(tmp_path_factory: pytest.TempPathFactory):
+    specs = shipped_planners()
+    assert OFFRIPP_SPEC in specs and len(specs) >= 12
+    process = ServerProcess(tmp_path_factory.mktemp("fuzz-planners") / "state", specs,
+                            # clip: out-of-range readings reach the planners instead of a 422
+                            args=("--create-burst", "1000", "--mission-burst", "1000", "--value-policy", "clip")).start()
+    process.specs = specs
+    yield process
+    process.kill()
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+absurd = st.sampled_from([1e-300, 1e-9, 1e9, 1e300, 1e308])
+
+
+@st.composite
+def missions(draw, specs: list[str]) -> dict:
+    """A mission: any planner, a square arena of any origin and side, any value range, start
+    and destination inside; in about half of them one of these is odd (absurd scales,
+    huge origins, a point outside, a budget far too large)."""
+    odd = draw(st.sampled_from([None] * 5 + ["side", "origin", "range", "budget", "corner"]))
+    side = draw(absurd if odd == "side" else st.floats(1e-2, 1e2))
+    origin = finite if odd == "origin" else st.floats(-1e2, 1e2)
+    xmin, ymin = draw(origin), draw(origin)
+    arena = [xmin, ymin, xmin + side, ymin + side]
+    corner = st.tuples(st.floats(-0.1, 1.1) if odd == "corner" else st.floats(0.0, 1.0), st.floats(0.0, 1.0))
+    start, destination = draw(corner), draw(corner)
+    low = draw(finite if odd == "range" else st.floats(-1e3, 1e3))
+    width = draw(absurd if odd == "range" else st.floats(1e-3, 1e4))
+    return {"arena": arena, "planner": draw(st.sampled_from(specs)),
+            "start": [xmin + start[0] * side, ymin + start[1] * side],
+            "destination": [xmin + destination[0] * side, ymin + destination[1] * side],
+            "budget": draw(absurd if odd == "budget" else st.floats(1.5, 20.0).map(lambda b: b * side)),
+            "num_nodes": draw(st.integers(18, 60)), "seed": draw(st.integers(0, 100)),
+            "value_range": [low, low + width]}
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                                                 HealthCheck.too_slow])
+@given(data=st.data())
+def test_every_planner_never_answers_5xx_and_keeps_waypoints_in_the_arena(every_planner: ServerProcess,
+                                                                         data: st.DataObject) -> None:
+    server = every_planner
+    body = data.draw(missions(server.specs))
+    created = post(server, "/v1/missions", body)
+    assert created.status_code in (201, 422), (body, created.text)
+    hypothesis.event(f"mission {created.status_code}")
+    if created.status_code != 201:
+        return
+    mission = created.json()
+    xmin, ymin, xmax, ymax = body["arena"]
+    low, high = body["value_range"]
+    headers = {"Authorization": f"Bearer {mission['token']}"}
+    waypoint = mission["waypoint"]
+    for _ in range(data.draw(st.integers(1, 3))):
+        assert xmin <= waypoint[0] <= xmax and ymin <= waypoint[1] <= ymax, (body, waypoint)
+        count = data.draw(st.integers(0, 30))
+        fractions = st.one_of(st.floats(0.0, 1.0), st.floats(-2.0, 3.0), st.sampled_from([1e39, -1e39, 1e10]))
+        samples = [{"position": [xmin + data.draw(st.floats(0, 1)) * (xmax - xmin),
+                                 ymin + data.draw(st.floats(0, 1)) * (ymax - ymin)],
+                    "value": low + data.draw(fractions) * (high - low)} for _ in range(count)]
+        answer = post(server, f"/v1/missions/{mission['mission_id']}/measurements",
+                      {"position": waypoint, "samples": samples}, headers)
+        assert answer.status_code in (200, 409, 422), (body, samples, answer.text)
+        hypothesis.event(f"measurements {answer.status_code}")
+        if answer.status_code != 200:
+            continue
+        result = answer.json()
+        assert all(math.isfinite(v) for v in (*result["waypoint"], result["cov_trace"], result["remaining_budget"]))
+        waypoint = result["waypoint"]
+        if result["done"]:
+            break
+    assert xmin <= waypoint[0] <= xmax and ymin <= waypoint[1] <= ymax, (body, waypoint)

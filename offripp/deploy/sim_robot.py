@@ -29,6 +29,7 @@ from __future__ import annotations
 import csv
 import itertools
 import math
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol, Sequence
@@ -120,13 +121,34 @@ class LocalLink:
 
 
 class ServerLink:
-    """A mission on a running ``offripp serve`` (``url``)."""
+    """A mission on a running ``offripp serve`` (``url``).
 
-    def __init__(self, url: str, spec: str | None = None, timeout: float = 120.0) -> None:
+    Every measurements request carries its number ``seq``; a request whose answer is lost
+    (timeout, dropped connection) is sent again with the same number up to ``retries``
+    times, and the service answers a repeat with its recorded answer, so nothing is
+    applied twice. A 429 is retried after its ``Retry-After``."""
+
+    def __init__(self, url: str, spec: str | None = None, timeout: float = 120.0, retries: int = 3) -> None:
         import httpx  # the optional serve dependency
 
         self.client = httpx.Client(base_url=url.rstrip("/"), timeout=timeout)
-        self.spec = spec
+        self.spec, self.retries, self.seq = spec, retries, 0
+        self._transport_errors = (httpx.TransportError,)
+
+    def _post(self, url: str, **kwargs: Any) -> Any:
+        """POST with retries on lost answers and on 429."""
+        for attempt in range(self.retries + 1):
+            try:
+                answer = self.client.post(url, **kwargs)
+            except self._transport_errors:
+                if attempt == self.retries:
+                    raise
+                time.sleep(0.2 * (attempt + 1))
+                continue
+            if answer.status_code != 429 or attempt == self.retries:
+                return answer
+            time.sleep(min(float(answer.headers.get("retry-after", 1)), 10.0))
+        raise AssertionError("unreachable")
 
     def _check(self, answer: Any) -> dict[str, Any]:
         if answer.status_code >= 400:
@@ -138,15 +160,17 @@ class ServerLink:
                 "arena": list(request["arena"]), "value_range": list(request["value_range"])}
         if self.spec:
             body["planner"] = self.spec
-        created = self._check(self.client.post("/v1/missions", json=body))
+        created = self._check(self._post("/v1/missions", json=body))
         self.mission, self.headers = created["mission_id"], {"Authorization": f"Bearer {created['token']}"}
+        self.seq = 0
         created["waypoint"] = tuple(created["waypoint"])
         return created
 
     def measure(self, position: list[float], samples: list[dict[str, Any]], travelled: float) -> dict[str, Any]:
-        answer = self._check(self.client.post(f"/v1/missions/{self.mission}/measurements", headers=self.headers,
-                                              json={"position": position, "samples": samples,
-                                                    "travelled": travelled}))
+        self.seq += 1
+        answer = self._check(self._post(f"/v1/missions/{self.mission}/measurements", headers=self.headers,
+                                        json={"position": position, "samples": samples, "travelled": travelled,
+                                              "seq": self.seq}))
         answer["waypoint"] = tuple(answer["waypoint"])
         return answer
 
