@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from _helpers import require_module
-from offripp.bench.deploy_bench import format_deploy_bench, network_flops, run_deploy_bench
+from offripp.bench.deploy_bench import (_percentile, format_deploy_bench, format_load_test, load_test, network_flops,
+                                        run_deploy_bench)
 from offripp.deploy.export import example_inputs, load_for_export
 
 require_module("onnxruntime")
@@ -50,3 +51,18 @@ def test_small_bench_run_reports_every_number() -> None:
     assert result["all_nodes_gflop"] * 1e9 == pytest.approx(hand_count(62))
     table = format_deploy_bench(result)
     assert "| network |" in table and "GFLOP/s" in table
+
+
+def test_small_load_test_counts_every_request_and_error() -> None:
+    require_module("fastapi")
+    require_module("httpx")
+    result = load_test("greedy", missions=3, posts=4, pause_s=0.0, num_nodes=40)
+    assert result["errors"] == 0, result["error_messages"]
+    assert result["posts"] == 12 and result["requests"] == 15  # 4 posts cannot finish a 12 m mission
+    assert 0 < result["post_p50_ms"] <= result["post_p95_ms"] <= result["post_max_ms"]
+    assert "| 15 | 0 |" in format_load_test(result)
+
+
+def test_percentile_is_the_nearest_rank() -> None:
+    values = [float(v) for v in range(1, 21)]  # 1..20
+    assert _percentile(values, 50) == 10.0 and _percentile(values, 95) == 19.0 and _percentile(values, 100) == 20.0

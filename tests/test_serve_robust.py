@@ -179,6 +179,23 @@ def test_bad_missions_and_readings_are_4xx(server: ServerProcess) -> None:
     assert state_of(server, mission, headers)["seq"] == 0  # the mission never saw them
 
 
+def test_a_flood_of_readings_is_thinned_and_charged(server: ServerProcess) -> None:
+    # 10,000 readings 0.35 m apart (each passes the 0.3 m spacing rule) with travelled 0:
+    # at most 200 reach the GP, and the reported path is charged.
+    mission, headers = server.create(budget=1500.0)
+    xs = 0.1 + 1.3 * (np.arange(10_000) % 2)
+    ys = np.linspace(0.0, 1.5, 10_000)
+    samples = [{"position": [float(x), float(y)], "value": 0.5} for x, y in zip(xs, ys)]
+    answer = server.client.post(url_of(mission), headers=headers,
+                                json={"position": [0.1, 1.5], "samples": samples, "travelled": 0})
+    assert answer.status_code == 200, answer.text
+    data = answer.json()
+    # The first reading, 0.1 m from the start, is under the spacing; the other 9,999 pass it.
+    assert data["readings_used"] == 200 and data["readings_capped"] == 9_999 - 200
+    path = np.hypot(np.diff(xs), np.diff(ys)).sum() + np.hypot(xs[0], ys[0]) + np.hypot(xs[-1] - 0.1, ys[-1] - 1.5)
+    assert data["remaining_budget"] == pytest.approx(max(1500.0 - path, 0.0), abs=1e-6)
+
+
 def test_two_processes_on_one_state_dir(server: ServerProcess) -> None:
     second = subprocess.run([sys.executable, "-m", "offripp.cli", "serve", "--planner", "greedy", "--port", "1",
                              "--state-dir", str(server.state_dir)], cwd=ROOT, capture_output=True, text=True,

@@ -21,20 +21,31 @@ one onnxruntime thread, one BLAS thread), batch 1, 402 nodes:
    pinned to the same core as the client): client wall time of a ``measurements``
    request minus the decision time the server reports, with the greedy planner so that
    the decision itself is small.
+
+``offripp bench deploy --load`` instead runs a bounded load test (:func:`load_test`):
+``offripp serve`` with its default limits and planner in its own process, and as many
+simulated robots as missions, one thread each on the same machine, each creating its
+mission and then sending ``posts`` measurements requests (with ``seq``), each after a
+pause standing for the drive to the waypoint, with readings of a light field along the
+way. It reports the latency percentiles of creations and of measurements requests, the
+throughput and every error (any answer but 2xx, or no answer).
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import os
 import socket
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -129,54 +140,157 @@ def network_flops(net: torch.nn.Module, kind: str, inputs: tuple[torch.Tensor, .
     return float(counter.get_total_flops())
 
 
-def http_round_trip(requests: int = 40) -> dict[str, float]:
-    """Loopback round trip of ``offripp serve`` minus the server's decision time (greedy).
-
-    The service runs as users run it, ``offripp serve`` in its own process (on the same
-    core as this client when the bench is pinned); a server thread inside the client's
-    process would share its interpreter lock and measure that contention instead."""
+@contextmanager
+def serve_process(planners: list[str], args: tuple[str, ...] = ()) -> Iterator[str]:
+    """``offripp serve`` in its own process on a free loopback port with a temporary state
+    directory, as users run it (a server thread inside the client's process would share
+    its interpreter lock and measure that contention instead); yields its URL once it
+    answers, stops it afterwards."""
     import httpx
 
     with socket.socket() as probe:  # a free loopback port for the service
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
+    command = [sys.executable, "-m", "offripp.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
+    for spec in planners:
+        command += ["--planner", spec]
     with tempfile.TemporaryDirectory() as state:
-        server = subprocess.Popen([sys.executable, "-m", "offripp.cli", "serve", "--planner", "greedy", "--host",
-                                   "127.0.0.1", "--port", str(port), "--state-dir", state],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        overheads, totals = [], []
+        server = subprocess.Popen([*command, "--state-dir", state, *args], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.PIPE, text=True)
+        url = f"http://127.0.0.1:{port}"
         try:
-            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30.0) as client:
-                deadline = time.monotonic() + 60
-                while True:
-                    try:
-                        client.get("/v1/health").raise_for_status()
-                        break
-                    except httpx.TransportError:
-                        if server.poll() is not None or time.monotonic() > deadline:
-                            raise RuntimeError(f"offripp serve did not start: {server.stderr.read()}") from None
-                        time.sleep(0.05)
-                body = {"arena": [0, 0, SIDE, SIDE], "start": [0, 0], "destination": [SIDE, SIDE], "budget": 1e3,
-                        "num_nodes": 400, "seed": 1}
-                created = client.post("/v1/missions", json=body).json()
-                headers = {"Authorization": f"Bearer {created['token']}"}
-                url = f"/v1/missions/{created['mission_id']}/measurements"
-                waypoint = created["waypoint"]
-                for i in range(requests):
-                    sample = {"position": waypoint, "value": 0.5}
-                    started = time.perf_counter()
-                    answer = client.post(url, headers=headers, json={"position": waypoint, "samples": [sample]})
-                    total = 1e3 * (time.perf_counter() - started)
-                    data = answer.json()
-                    if i >= 5:  # warm connection and code paths
-                        totals.append(total)
-                        overheads.append(total - data["decision_ms"])
-                    waypoint = data["waypoint"]
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    httpx.get(url + "/v1/health", timeout=5.0).raise_for_status()
+                    break
+                except httpx.TransportError:
+                    if server.poll() is not None or time.monotonic() > deadline:
+                        raise RuntimeError(f"offripp serve did not start: {server.stderr.read()}") from None
+                    time.sleep(0.05)
+            yield url
         finally:
             server.terminate()
             server.wait(timeout=30)
+
+
+def http_round_trip(requests: int = 40) -> dict[str, float]:
+    """Loopback round trip of ``offripp serve`` minus the server's decision time (greedy),
+    the service in its own process (on the same core as this client when the bench is
+    pinned)."""
+    import httpx
+
+    overheads, totals = [], []
+    with serve_process(["greedy"]) as base, httpx.Client(base_url=base, timeout=30.0) as client:
+        body = {"arena": [0, 0, SIDE, SIDE], "start": [0, 0], "destination": [SIDE, SIDE], "budget": 1e3,
+                "num_nodes": 400, "seed": 1}
+        created = client.post("/v1/missions", json=body).json()
+        headers = {"Authorization": f"Bearer {created['token']}"}
+        url = f"/v1/missions/{created['mission_id']}/measurements"
+        waypoint = created["waypoint"]
+        for i in range(requests):
+            sample = {"position": waypoint, "value": 0.5}
+            started = time.perf_counter()
+            answer = client.post(url, headers=headers, json={"position": waypoint, "samples": [sample]})
+            total = 1e3 * (time.perf_counter() - started)
+            data = answer.json()
+            if i >= 5:  # warm connection and code paths
+                totals.append(total)
+                overheads.append(total - data["decision_ms"])
+            waypoint = data["waypoint"]
     return {"http_overhead_ms": statistics.median(overheads), "http_overhead_min_ms": min(overheads),
             "http_total_ms": statistics.median(totals)}
+
+
+def _percentile(values: list[float], q: float) -> float:
+    """The q-th percentile (nearest rank) of ``values``; NaN for none."""
+    if not values:
+        return float("nan")
+    ranked = sorted(values)
+    return ranked[max(0, math.ceil(q / 100 * len(ranked)) - 1)]
+
+
+def load_test(planner: str, missions: int = 50, posts: int = 20, pause_s: float = 1.0, readings: int = 5,
+              num_nodes: int = 400) -> dict[str, Any]:
+    """``missions`` simulated robots at once against one ``offripp serve`` (its default
+    limits, ``planner``): each creates a mission on a 1.5 m arena with a 12 m budget, then
+    sends up to ``posts`` measurements requests, each after ``pause_s`` (the drive to the
+    waypoint), with ``readings`` readings of the instance's light field along the leg.
+    Returns latency percentiles (ms), throughput and errors."""
+    import httpx
+
+    creations: list[float] = []
+    latencies: list[float] = []
+    errors: list[str] = []
+    lock = threading.Lock()
+
+    def robot(index: int, url: str) -> None:
+        seed = evaluation_seed(0, index)
+        instance = Instance.sample(seed, num_nodes, budget=8.0, start=(0.0, 0.0), destination=(1.0, 1.0))
+        field = GaussianMixtureField(instance.field_means, instance.field_sigmas)
+        body = {"arena": [0.0, 0.0, SIDE, SIDE], "start": [0.0, 0.0], "destination": [SIDE, SIDE],
+                "budget": 8.0 * SIDE, "num_nodes": num_nodes, "seed": seed}
+        try:
+            with httpx.Client(base_url=url, timeout=120.0) as client:
+                started = time.perf_counter()
+                answer = client.post("/v1/missions", json=body)
+                with lock:
+                    creations.append(1e3 * (time.perf_counter() - started))
+                if answer.status_code != 201:
+                    raise RuntimeError(f"create: {answer.status_code} {answer.text[:200]}")
+                created = answer.json()
+                headers = {"Authorization": f"Bearer {created['token']}"}
+                here, data = np.zeros(2), created
+                for seq in range(1, posts + 1):
+                    if data["done"]:
+                        break
+                    time.sleep(pause_s)
+                    target = np.asarray(data["waypoint"])
+                    points = here + np.linspace(0.0, 1.0, readings + 1)[1:, None] * (target - here)
+                    values = field(points / SIDE)
+                    request = {"position": target.tolist(), "seq": seq,
+                               "samples": [{"position": p.tolist(), "value": float(v)} for p, v in zip(points, values)]}
+                    started = time.perf_counter()
+                    answer = client.post(f"/v1/missions/{created['mission_id']}/measurements", headers=headers,
+                                         json=request)
+                    with lock:
+                        latencies.append(1e3 * (time.perf_counter() - started))
+                    if answer.status_code != 200:
+                        raise RuntimeError(f"measurements: {answer.status_code} {answer.text[:200]}")
+                    here, data = target, answer.json()
+        except Exception as err:  # every failure is a finding of the bench
+            with lock:
+                errors.append(f"robot {index}: {err}")
+
+    with serve_process([planner]) as url:
+        started = time.perf_counter()
+        threads = [threading.Thread(target=robot, args=(i, url)) for i in range(missions)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        wall = time.perf_counter() - started
+    return {"planner": planner, "missions": missions, "posts_per_mission": posts, "pause_s": pause_s,
+            "readings_per_post": readings, "requests": len(creations) + len(latencies), "errors": len(errors),
+            "error_messages": errors[:10], "create_p50_ms": _percentile(creations, 50),
+            "create_p95_ms": _percentile(creations, 95), "post_p50_ms": _percentile(latencies, 50),
+            "post_p95_ms": _percentile(latencies, 95), "post_max_ms": max(latencies, default=float("nan")),
+            "posts": len(latencies), "wall_s": wall, "throughput_per_s": (len(creations) + len(latencies)) / wall,
+            "cpu": cpu_name(), "cores": os.cpu_count()}
+
+
+def format_load_test(result: dict[str, Any]) -> str:
+    """The Markdown table of docs/deploy.md's load test."""
+    lines = [f"{result['missions']} missions x {result['posts_per_mission']} posts, planner {result['planner']}, "
+             f"{result['pause_s']:g} s between a robot's posts, {result['readings_per_post']} readings per post; "
+             f"{result['cpu']}, {result['cores']} cores", "",
+             "| requests | errors | create p50 / p95 (ms) | post p50 / p95 / max (ms) | requests/s |",
+             "|---:|---:|---:|---:|---:|",
+             f"| {result['requests']} | {result['errors']} | {result['create_p50_ms']:.0f} / "
+             f"{result['create_p95_ms']:.0f} | {result['post_p50_ms']:.0f} / {result['post_p95_ms']:.0f} / "
+             f"{result['post_max_ms']:.0f} | {result['throughput_per_s']:.1f} |"]
+    lines += [f"error: {message}" for message in result["error_messages"]]
+    return "\n".join(lines)
 
 
 def run_deploy_bench(checkpoint: str = "models/light/catnipp-expert.pt", num_nodes: int = 400, repeats: int = 3,
@@ -257,4 +371,5 @@ def format_deploy_bench(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["format_deploy_bench", "http_round_trip", "network_flops", "run_deploy_bench"]
+__all__ = ["format_deploy_bench", "format_load_test", "http_round_trip", "load_test", "network_flops",
+           "run_deploy_bench", "serve_process"]

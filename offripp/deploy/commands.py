@@ -18,7 +18,7 @@ DEFAULT_MODEL = "offripp:models/offripp/light-expert"
 # the service (FastAPI) would slow every ``offripp`` command down.
 SERVE_LIMITS = (
     ("--cached-missions", "cached_missions", int, 128, "missions kept in memory, least recently used dropped first; "
-     "others are rebuilt from the log when used (a few MB each)"),
+     "others are rebuilt from the log when used (about 6 MB each at 400 nodes)"),
     ("--max-open-missions", "max_open_missions", int, 1000, "open missions; creating one more answers 429"),
     ("--mission-expiry", "mission_expiry_s", float, 86400.0, "seconds an open mission may stay idle before it "
      "expires (0: never)"),
@@ -29,7 +29,7 @@ SERVE_LIMITS = (
      "(422 beyond)"),
     ("--max-readings-per-request", "max_readings_per_request", int, 200, "readings one request feeds to the GP; "
      "more are thinned by distance along the path"),
-    ("--max-readings-per-mission", "max_readings_per_mission", int, 2000, "readings one mission feeds to the GP"),
+    ("--max-readings-per-mission", "max_readings_per_mission", int, 1000, "readings one mission feeds to the GP"),
     ("--mission-rate", "mission_rate", float, 20.0, "requests per second on one mission (0: no limit; 429 beyond)"),
     ("--mission-burst", "mission_burst", int, 40, "burst of requests on one mission"),
     ("--create-rate", "create_rate", float, 2.0, "new missions per second per client address (0: no limit)"),
@@ -125,6 +125,14 @@ def add_bench_command(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--repeats", type=int, default=3, help="timed passes over the decisions, best taken (default 3)")
     p.add_argument("--no-http", action="store_true", help="skip the HTTP round trip")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--load", action="store_true",
+                   help="instead: a bounded load test of `offripp serve` on loopback (simulated robots, one thread "
+                        "each): latency percentiles, throughput and errors")
+    p.add_argument("--load-missions", type=int, default=50, help="robots = missions at once (default 50)")
+    p.add_argument("--load-posts", type=int, default=20, help="measurements requests per mission (default 20)")
+    p.add_argument("--load-pause", type=float, default=1.0,
+                   help="seconds a robot waits between its requests, its drive (default 1)")
+    p.add_argument("--load-planner", default=DEFAULT_MODEL, help=f"the service's planner (default {DEFAULT_MODEL})")
     p.set_defaults(func=_cmd_bench_deploy)
 
 
@@ -173,8 +181,13 @@ def _cmd_sim_robot(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_deploy(args: argparse.Namespace) -> int:
-    from offripp.bench.deploy_bench import format_deploy_bench, run_deploy_bench
+    from offripp.bench.deploy_bench import format_deploy_bench, format_load_test, load_test, run_deploy_bench
 
+    if args.load:
+        result = load_test(args.load_planner, missions=args.load_missions, posts=args.load_posts,
+                           pause_s=args.load_pause)
+        print(json.dumps(result) if args.json else format_load_test(result))
+        return 0 if result["errors"] == 0 else 1
     result = run_deploy_bench(args.checkpoint, num_nodes=args.nodes, repeats=args.repeats, http=not args.no_http)
     print(json.dumps(result) if args.json else format_deploy_bench(result))
     return 0

@@ -80,6 +80,7 @@ from offripp.config import ConfigBase, ConfigError
 from offripp.deploy.arena import DeployError
 from offripp.deploy.online import VALUE_POLICIES, Decision, MissionConfig, OnlinePlanner
 from offripp.deploy.store import SYNCHRONOUS_MODES, MissionStore, token_digest
+from offripp.parallel import blas_controller
 
 MAX_NODES = 2000
 MAX_SAMPLES = 10_000  # the schema's bound; ServiceConfig.max_samples_per_request may be lower
@@ -105,7 +106,7 @@ class ServiceConfig(ConfigBase):
     value_tolerance: float = 0.5  # fraction of the value range a reading may lie outside it (sensor noise)
     max_samples_per_request: int = MAX_SAMPLES
     max_readings_per_request: int = 200  # readings one request feeds to the GP (thinned by distance)
-    max_readings_per_mission: int = 2000  # readings one mission feeds to the GP
+    max_readings_per_mission: int = 1000  # readings one mission feeds to the GP
     max_requests_per_mission: int = 5000  # measurements requests per mission (409 beyond)
     max_waiting_per_mission: int = 8  # requests queued on one mission's lock (429 beyond)
     max_open_missions: int = 1000  # open missions (429 for a new one beyond)
@@ -374,10 +375,14 @@ class PlanningService:
             import torch
 
             torch.set_num_threads(1)  # one core per decision; concurrent missions use the others
+        # The same for BLAS: the GP's small products only contend with more threads (ten
+        # times slower on a busy 2-core machine).
+        self._blas_limit = blas_controller().limit(limits=1, user_api="blas")
 
     def close(self) -> None:
-        """Close the log (and release the state directory)."""
+        """Close the log (and release the state directory); BLAS threads as they were."""
         self.store.close()
+        self._blas_limit.restore_original_limits()
 
     # -------------------------------------------------------------- helpers
     def _config_of(self, request: dict[str, Any]) -> MissionConfig:
