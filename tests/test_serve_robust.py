@@ -24,10 +24,10 @@ require_module("fastapi")
 require_module("uvicorn")
 httpx = require_module("httpx")
 
-from _serve_helpers import ARENA, ROOT, ServerProcess  # noqa: E402
+from _serve_helpers import ARENA, OFFRIPP_SPEC, ROOT, ServerProcess  # noqa: E402
 from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402
 from offripp.deploy.commands import SERVE_LIMITS  # noqa: E402
-from offripp.deploy.service import ServiceConfig  # noqa: E402
+from offripp.deploy.service import MeasurementsRequest, MissionRequest, PlanningService, ServiceConfig  # noqa: E402
 from offripp.deploy.store import token_digest  # noqa: E402
 
 SLOW_RAOR = "raor:iterations=800"  # ~3 s per decision on one core
@@ -103,7 +103,7 @@ def test_concurrent_posts_keep_one_state_also_after_a_restart_and_cache_eviction
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory):
-    process = ServerProcess(tmp_path_factory.mktemp("robust") / "state", ["greedy"],
+    process = ServerProcess(tmp_path_factory.mktemp("robust") / "state", ["greedy", OFFRIPP_SPEC],
                             args=("--mission-burst", "200", "--mission-rate", "100")).start()
     yield process
     process.kill()
@@ -170,13 +170,17 @@ def test_bad_missions_and_readings_are_4xx(server: ServerProcess) -> None:
         answer = server.client.post("/v1/missions", json={**base, **change})
         assert answer.status_code == 422, (change, answer.text)
         assert answer.json()["detail"][0]["loc"][:2] == ["body", field]
-    mission, headers = server.create()
-    for value in (1e39, 255.0):  # a huge reading; raw 0-255 readings with the default range [0, 1]
+    # The default OffRIPP planner: a huge reading, raw 0-255 readings with the default range
+    # [0, 1], 1e10 with a tiny range are refused, and the mission goes on unharmed.
+    for value_range, value in (([0.0, 1.0], 1e39), ([0.0, 1.0], 255.0), ([0.0, 1e-9], 1e10)):
+        mission, headers = server.create(planner=OFFRIPP_SPEC, value_range=value_range)
         answer = server.client.post(url_of(mission), headers=headers,
-                                    json={"position": [0.1, 0.1], "samples": [{"position": [0.1, 0.1], "value": 0.5},
+                                    json={"position": [0.1, 0.1], "samples": [{"position": [0.1, 0.1], "value": 0.0},
                                                                               {"position": [0.2, 0.1], "value": value}]})
         assert answer.status_code == 422 and answer.json()["detail"][0]["loc"] == ["body", "samples", "1", "value"]
-    assert state_of(server, mission, headers)["seq"] == 0  # the mission never saw them
+        assert state_of(server, mission, headers)["seq"] == 0  # the mission never saw them
+        good = server.client.post(url_of(mission), headers=headers, json={"position": mission["waypoint"]})
+        assert good.status_code == 200 and good.json()["seq"] == 1
 
 
 def test_a_flood_of_readings_is_thinned_and_charged(server: ServerProcess) -> None:
@@ -305,6 +309,44 @@ def test_limits_expiry_rates_and_the_admin_token(tmp_path: Path) -> None:
         assert server.create(headers=boss)[0]["mission_id"]  # expired missions no longer count as open
     finally:
         server.kill()
+
+
+def test_a_failure_between_deciding_and_logging_leaves_the_mission_as_it_was(tmp_path: Path,
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    # In process, to inject the faults: the log write fails once, then the planner does.
+    service = PlanningService(ServiceConfig(state_dir=str(tmp_path)))
+    body = {"arena": ARENA, "start": [0.0, 0.0], "destination": [1.5, 1.5], "budget": 12.0, "num_nodes": 60, "seed": 4}
+    try:
+        mission, twin = (service.create(MissionRequest(**body)) for _ in range(2))
+        request = MeasurementsRequest(position=[0.4, 0.3], samples=[{"position": [0.6, 0.2], "value": 0.9}])
+        append = service.store.append
+
+        def broken_append(*args, **kwargs):
+            raise sqlite3.OperationalError("disk I/O error")
+
+        monkeypatch.setattr(service.store, "append", broken_append)
+        with pytest.raises(sqlite3.OperationalError):
+            service.measure(mission["mission_id"], mission["token"], request)
+        monkeypatch.setattr(service.store, "append", append)
+        online = service._load(mission["mission_id"], service.store.mission(mission["mission_id"])).online
+        act = online.planner.act
+
+        def broken_act(obs):
+            online.planner.act = act
+            raise RuntimeError("planner crashed")
+
+        online.planner.act = broken_act
+        with pytest.raises(RuntimeError):
+            service.measure(mission["mission_id"], mission["token"], request)
+        answers = [service.measure(m["mission_id"], m["token"], request) for m in (mission, twin)]
+        untimed = [{k: v for k, v in a.items() if not k.endswith("_ms")} for a in answers]
+        assert untimed[0] == untimed[1]  # as if the failed requests never came
+        assert answers[0]["seq"] == 1 and answers[0]["readings_used"] == 1
+        states = [service.status(m["mission_id"], m["token"]) for m in (mission, twin)]
+        for key in ("cov_trace", "remaining_budget", "path", "readings", "seq"):
+            assert states[0][key] == states[1][key], key
+    finally:
+        service.close()
 
 
 def test_serve_help_shows_the_service_defaults() -> None:

@@ -436,7 +436,7 @@ class PlanningService:
         try:
             with self._deciding:
                 mission = self._replay(mission_id, row)
-        except DeployError as err:
+        except (DeployError, ConfigError) as err:
             raise ServiceError(409, "mission_id", f"mission {mission_id} cannot be rebuilt from its log: {err}") from None
         self._cache(mission)
         return mission
