@@ -9,6 +9,7 @@ import itertools
 import sqlite3
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -178,4 +179,7 @@ def test_store_is_durable_and_opens_logs_written_before_the_updated_column(tmp_p
     store.set_status("m1", "deleted")
     store.append("m1", 2, {"position": [0, 0]}, {"waypoint": [1, 1]}, "open")
     assert store.mission("m1")["status"] == "deleted"  # a delete is final
+    store.create("m2", "token", {}, "open")
+    assert store.purge(ended_before=time.time() + 1) == 1  # ended missions only
+    assert store.mission("m1") is None and store.event("m1", 1) is None and store.mission("m2") is not None
     store.close()

@@ -22,6 +22,8 @@ SERVE_LIMITS = (
     ("--max-open-missions", "max_open_missions", int, 1000, "open missions; creating one more answers 429"),
     ("--mission-expiry", "mission_expiry_s", float, 86400.0, "seconds an open mission may stay idle before it "
      "expires (0: never)"),
+    ("--purge-after", "purge_after_s", float, 0.0, "seconds after its end (done, deleted, expired) a mission's "
+     "log rows are deleted (0: kept for good)"),
     ("--max-requests-per-mission", "max_requests_per_mission", int, 5000, "measurements requests per mission "
      "(409 beyond)"),
     ("--max-waiting-per-mission", "max_waiting_per_mission", int, 8, "requests queued on one mission (429 beyond)"),

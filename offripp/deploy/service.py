@@ -42,7 +42,7 @@ one mission's slow RAOr decision does not hold up the others beyond the machine'
 and a mission feed to the GP (thinned by distance along the reported path), the requests
 per mission, the requests queued on one mission, the open missions (idle missions expire)
 and the request rates per mission and per client address; missions are kept in an LRU
-cache of ``cached_missions``.
+cache of ``cached_missions``; ended missions' log rows can be purged (``purge_after_s``).
 
 Persistence: :class:`~offripp.deploy.store.MissionStore` under ``state_dir`` (one process
 per folder). Open missions are rebuilt after a restart (also after SIGKILL) by replaying
@@ -111,6 +111,7 @@ class ServiceConfig(ConfigBase):
     max_waiting_per_mission: int = 8  # requests queued on one mission's lock (429 beyond)
     max_open_missions: int = 1000  # open missions (429 for a new one beyond)
     mission_expiry_s: float = 86_400.0  # an open mission idle this long expires (0: never)
+    purge_after_s: float = 0.0  # ended missions' log rows are deleted this long after their end (0: kept)
     mission_rate: float = 20.0  # requests per second per mission (token bucket; 0: no limit)
     mission_burst: int = 40
     create_rate: float = 2.0  # mission creations per second per client address (0: no limit)
@@ -132,9 +133,9 @@ class ServiceConfig(ConfigBase):
         if min(self.max_readings_per_request, self.max_readings_per_mission, self.max_requests_per_mission,
                self.max_waiting_per_mission, self.max_open_missions, self.mission_burst, self.create_burst) < 1:
             raise ConfigError("ServiceConfig: the reading, request, mission and burst limits must be >= 1")
-        if min(self.mission_expiry_s, self.mission_rate, self.create_rate, self.arena_margin) < 0:
-            raise ConfigError("ServiceConfig: mission_expiry_s, mission_rate, create_rate and arena_margin "
-                              "must be >= 0 (0: no expiry / no rate limit)")
+        if min(self.mission_expiry_s, self.purge_after_s, self.mission_rate, self.create_rate, self.arena_margin) < 0:
+            raise ConfigError("ServiceConfig: mission_expiry_s, purge_after_s, mission_rate, create_rate and "
+                              "arena_margin must be >= 0 (0: no expiry / kept / no rate limit)")
         if self.admin_token is not None and len(self.admin_token) < 16:
             raise ConfigError("ServiceConfig.admin_token: use at least 16 characters")
 
@@ -375,8 +376,8 @@ class PlanningService:
             import torch
 
             torch.set_num_threads(1)  # one core per decision; concurrent missions use the others
-        # The same for BLAS: the GP's small products only contend with more threads (ten
-        # times slower on a busy 2-core machine).
+        # The same for BLAS: the GP's small products only contend with more threads (2 to 20
+        # times slower on a busy 2-core machine, docs/deploy.md).
         self._blas_limit = blas_controller().limit(limits=1, user_api="blas")
 
     def close(self) -> None:
@@ -482,6 +483,8 @@ class PlanningService:
         with self._create_lock:  # count and insert together: the limit holds under concurrent creations
             if self.config.mission_expiry_s:
                 self._evict(*self.store.expire(time.time() - self.config.mission_expiry_s))
+            if self.config.purge_after_s:
+                self.store.purge(time.time() - self.config.purge_after_s)
             if status == "open" and self.store.count_open() >= self.config.max_open_missions:
                 raise ServiceError(429, "mission_id", f"the service has {self.config.max_open_missions} open "
                                                       f"missions, its limit; end (DELETE) finished ones",

@@ -140,6 +140,22 @@ class MissionStore:
             self._db.executemany("UPDATE missions SET status = 'expired' WHERE id = ? AND status = 'open'", rows)
         return [row[0] for row in rows]
 
+    def purge(self, ended_before: float) -> int:
+        """Delete the rows (mission and log) of missions that ended (done, deleted or
+        expired) with their last request before ``ended_before`` (a time); returns how many."""
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                ids = self._db.execute("SELECT id FROM missions WHERE status != 'open' AND "
+                                       "COALESCE(updated, created) < ?", (ended_before,)).fetchall()
+                self._db.executemany("DELETE FROM events WHERE mission_id = ?", ids)
+                self._db.executemany("DELETE FROM missions WHERE id = ?", ids)
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return len(ids)
+
     def events(self, mission_id: str) -> Iterator[dict[str, Any]]:
         """The mission's measurements requests in order."""
         with self._lock:
