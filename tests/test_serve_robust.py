@@ -166,7 +166,8 @@ def test_bad_missions_and_readings_are_4xx(server: ServerProcess) -> None:
                           ({"arena": [-1e308, -1e308, 1e308, 1e308], "destination": [1, 1]}, "arena"),
                           ({"arena": [0, 0, 1e-300, 1e-300], "destination": [1e-300, 1e-300], "budget": 1e10},
                            "arena"),
-                          ({"budget": 1e10}, "budget"), ({"value_range": [-1e308, 1e308]}, "value_range")]:
+                          ({"budget": 1e10}, "budget"), ({"value_range": [-1e308, 1e308]}, "value_range"),
+                          ({"num_nodes": 1500}, "num_nodes")]:  # over --max-num-nodes
         answer = server.client.post("/v1/missions", json={**base, **change})
         assert answer.status_code == 422, (change, answer.text)
         assert answer.json()["detail"][0]["loc"][:2] == ["body", field]

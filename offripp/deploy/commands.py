@@ -19,6 +19,8 @@ DEFAULT_MODEL = "offripp:models/offripp/light-expert"
 SERVE_LIMITS = (
     ("--cached-missions", "cached_missions", int, 128, "missions kept in memory, least recently used dropped first; "
      "others are rebuilt from the log when used (about 6 MB each at 400 nodes)"),
+    ("--max-num-nodes", "max_num_nodes", int, 1000, "roadmap points a mission may ask for (memory grows with "
+     "their square: about 10 MB a mission at 1000, 43 MB at 2000)"),
     ("--max-open-missions", "max_open_missions", int, 1000, "open missions; creating one more answers 429"),
     ("--mission-expiry", "mission_expiry_s", float, 86400.0, "seconds an open mission may stay idle before it "
      "expires (0: never)"),

@@ -101,6 +101,7 @@ class ServiceConfig(ConfigBase):
     max_body_bytes: int = 2_000_000
     cached_missions: int = 128  # missions kept in memory (LRU); others are replayed from the log when used
     default_num_nodes: int = 400
+    max_num_nodes: int = 1000  # roadmap points of a mission (memory grows with their square: ~10 MB at 1000)
     arena_margin: float = 0.0  # metres outside the arena still accepted (clipped onto it)
     value_policy: str = "refuse"  # readings beyond value_tolerance outside value_range: "refuse" (422) or "clip"
     value_tolerance: float = 0.5  # fraction of the value range a reading may lie outside it (sensor noise)
@@ -128,6 +129,8 @@ class ServiceConfig(ConfigBase):
             raise ConfigError(f"ServiceConfig.value_policy must be one of {VALUE_POLICIES}, got {self.value_policy!r}")
         if self.synchronous.upper() not in SYNCHRONOUS_MODES:
             raise ConfigError(f"ServiceConfig.synchronous must be one of {SYNCHRONOUS_MODES}")
+        if not 18 <= self.default_num_nodes <= self.max_num_nodes <= MAX_NODES:
+            raise ConfigError(f"ServiceConfig: needs 18 <= default_num_nodes <= max_num_nodes <= {MAX_NODES}")
         if not 0 <= self.max_samples_per_request <= MAX_SAMPLES:
             raise ConfigError(f"ServiceConfig.max_samples_per_request must be in [0, {MAX_SAMPLES}]")
         if min(self.max_readings_per_request, self.max_readings_per_mission, self.max_requests_per_mission,
@@ -472,6 +475,9 @@ class PlanningService:
         if planner not in self.config.planners:
             raise ServiceError(422, "planner", f"planner {planner!r} is not served here; choose one of "
                                                f"{list(self.config.planners)}")
+        if body.num_nodes is not None and body.num_nodes > self.config.max_num_nodes:
+            raise ServiceError(422, "num_nodes", f"at most {self.config.max_num_nodes} roadmap points here, "
+                                                 f"got {body.num_nodes}")
         request = body.model_dump()
         request.update(planner=planner, num_nodes=body.num_nodes or self.config.default_num_nodes,
                        seed=body.seed if body.seed is not None else secrets.randbelow(_SEED_LIMIT),
