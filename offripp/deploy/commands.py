@@ -26,7 +26,7 @@ SERVE_LIMITS = (
      "expires (0: never)"),
     ("--purge-after", "purge_after_s", float, 0.0, "seconds after its end (done, deleted, expired) a mission's "
      "log rows are deleted (0: kept for good)"),
-    ("--max-requests-per-mission", "max_requests_per_mission", int, 5000, "measurements requests per mission "
+    ("--max-requests-per-mission", "max_requests_per_mission", int, 1000, "measurements requests per mission "
      "(409 beyond)"),
     ("--max-waiting-per-mission", "max_waiting_per_mission", int, 8, "requests queued on one mission (429 beyond)"),
     ("--max-samples-per-request", "max_samples_per_request", int, 10000, "samples in one measurements request "

@@ -108,7 +108,7 @@ class ServiceConfig(ConfigBase):
     max_samples_per_request: int = MAX_SAMPLES
     max_readings_per_request: int = 200  # readings one request feeds to the GP (thinned by distance)
     max_readings_per_mission: int = 1000  # readings one mission feeds to the GP
-    max_requests_per_mission: int = 5000  # measurements requests per mission (409 beyond)
+    max_requests_per_mission: int = 1000  # measurements requests per mission (409 beyond; a replay redoes them all)
     max_waiting_per_mission: int = 8  # requests queued on one mission's lock (429 beyond)
     max_open_missions: int = 1000  # open missions (429 for a new one beyond)
     mission_expiry_s: float = 86_400.0  # an open mission idle this long expires (0: never)
