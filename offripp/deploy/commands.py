@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -151,8 +152,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    import os
-
     from offripp.config import ConfigError
     from offripp.deploy.service import ServiceConfig, run_service
     from offripp.deploy.store import StateDirInUse
