@@ -17,6 +17,9 @@ httpx = require_module("httpx")  # the serve extra; tests that need a server ski
 ROOT = Path(__file__).resolve().parents[1]
 EXPERT_SPEC = "catnipp:models/light/catnipp-expert.pt"
 OFFRIPP_SPEC = "offripp:models/offripp/light-expert"  # the deploy commands' default planner
+# A decision of several seconds on one core (the reference engine: RAOr's compiled fill would
+# make it ~3x shorter), for tests that need a request that is still running.
+SLOW_RAOR = "raor:iterations=800,engine=reference"
 ARENA = [0.0, 0.0, 1.5, 1.5]
 
 

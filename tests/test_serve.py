@@ -17,10 +17,9 @@ require_module("fastapi")
 require_module("uvicorn")
 httpx = require_module("httpx")
 
-from _serve_helpers import ARENA, EXPERT_SPEC, OFFRIPP_SPEC, ServerProcess  # noqa: E402
+from _serve_helpers import ARENA, EXPERT_SPEC, OFFRIPP_SPEC, SLOW_RAOR, ServerProcess  # noqa: E402
 from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402
 
-SLOW_RAOR = "raor:iterations=800"  # ~3 s per decision on one core
 
 
 @pytest.fixture(scope="module")

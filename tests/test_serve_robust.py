@@ -24,13 +24,12 @@ require_module("fastapi")
 require_module("uvicorn")
 httpx = require_module("httpx")
 
-from _serve_helpers import ARENA, OFFRIPP_SPEC, ROOT, ServerProcess  # noqa: E402
+from _serve_helpers import ARENA, OFFRIPP_SPEC, ROOT, SLOW_RAOR, ServerProcess  # noqa: E402
 from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402
 from offripp.deploy.commands import SERVE_LIMITS  # noqa: E402
 from offripp.deploy.service import MeasurementsRequest, MissionRequest, PlanningService, ServiceConfig  # noqa: E402
 from offripp.deploy.store import token_digest  # noqa: E402
 
-SLOW_RAOR = "raor:iterations=800"  # ~3 s per decision on one core
 
 
 def url_of(mission: dict, suffix: str = "/measurements") -> str:

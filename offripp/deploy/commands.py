@@ -203,16 +203,21 @@ def _cmd_sim_robot(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_ros_node(args: argparse.Namespace) -> int:
-    from offripp.deploy.ros import run_planner_node
+def _ros_node(which: str, args: argparse.Namespace) -> int:
+    # rospy (Debian's ROS 1) is loaded only by the ROS subcommands
+    from offripp.deploy import ros
 
-    return run_planner_node(args.ros_args, default_planner=DEFAULT_MODEL)
+    if which == "planner":
+        return ros.run_planner_node(args.ros_args, default_planner=DEFAULT_MODEL)
+    return ros.run_sim_robot_node(args.ros_args)
+
+
+def _cmd_ros_node(args: argparse.Namespace) -> int:
+    return _ros_node("planner", args)
 
 
 def _cmd_ros_sim_robot(args: argparse.Namespace) -> int:
-    from offripp.deploy.ros import run_sim_robot_node
-
-    return run_sim_robot_node(args.ros_args)
+    return _ros_node("sim-robot", args)
 
 
 def _cmd_bench_deploy(args: argparse.Namespace) -> int:

@@ -198,10 +198,8 @@ def _offripp(path: str, threshold: float | None = None, threshold_rule: str | No
 
 
 def _bc(path: str, mode: str = "greedy", seed: int = 0, task: str | None = None) -> Planner:
-    from offripp.planners.catnipp import CatnippPlanner
-
     model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
-    planner = CatnippPlanner(model, mode=mode, seed=seed, task=task)
+    planner = _catnipp(str(model), mode=mode, seed=seed, task=task)
     planner.name = f"bc:{path}"
     return planner
 
