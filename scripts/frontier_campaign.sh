@@ -32,22 +32,8 @@ HELDOUT_EPISODES=${HELDOUT_EPISODES:-20}
 # label: 12 seeds of RAOr(8) agree on the first move in 32% of states)
 TEMPERATURE=${TEMPERATURE:-0.05}
 
-finished() {  # RUN_DIR: true when RUN_DIR/model.pt is a finished training
-    "$PYTHON" - "$1" <<'EOF'
-import sys
-from pathlib import Path
-
-from offripp.nets.checkpoint import load_checkpoint, training_finished
-
-model = Path(sys.argv[1]) / "model.pt"
-sys.exit(0 if model.is_file() and training_finished(load_checkpoint(model)) else 1)
-EOF
-}
-
-complete() {  # DATASET_DIR: true when its manifest says complete
-    "$PYTHON" -c 'import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))["complete"] else 1)' \
-        "$1/manifest.json" 2>/dev/null
-}
+# finished RUN_DIR, complete DATASET_DIR
+source scripts/campaign_lib.sh
 
 data_dir() { [ "$1" -eq 0 ] && echo runs/data/light-raor || echo "runs/data/light-raor-round$1"; }
 run_dir() { [ "$1" -eq 0 ] && echo runs/bc/light-raor || echo "runs/bc/light-raor-round$1"; }

@@ -17,11 +17,13 @@ pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash
 
 
 def _run(tmp_path: Path, body: str) -> subprocess.CompletedProcess:
-    """``body`` after the script's function and step definitions (from finished() to its
-    command dispatch: none of its side effects), in ``tmp_path``, under the script's own shell
-    options, with this interpreter as its Python."""
+    """``body`` after the script's function and step definitions (the shared library's, then
+    the script's up to its command dispatch: none of its side effects), in ``tmp_path``, under
+    the script's own shell options, with this interpreter as its Python."""
     text = SCRIPT.read_text()
-    definitions = text[text.index("finished() {"):text.index('if [ "${1:-}" = status ]; then')]
+    library = (SCRIPT.parent / "campaign_lib.sh").read_text()
+    source = "source scripts/campaign_lib.sh\n"
+    definitions = library + text[text.index(source) + len(source):text.index('if [ "${1:-}" = status ]; then')]
     stubs = """
 finished() { [ -f "$1/finished" ]; }
 train() { echo "train $*"; [ "$3" != broken ]; }

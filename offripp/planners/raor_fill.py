@@ -77,6 +77,21 @@ def fill_numpy(metric: np.ndarray, metric_t: np.ndarray, route: list[int], cand:
     return route, total
 
 
+def _cheapest_leg(metric, metric_t, route, length, c):  # pragma: no cover - compiled
+    """Candidate ``c``'s cheapest insertion (cost, leg) into ``route[:length]``: the first
+    minimum, as numpy.argmin."""
+    best = np.inf
+    leg_of_best = 0
+    for leg in range(length - 1):
+        h = route[leg]
+        t = route[leg + 1]
+        d = metric[h, c] + metric_t[t, c] - metric[h, t]
+        if leg == 0 or d < best:
+            best = d
+            leg_of_best = leg
+    return best, leg_of_best
+
+
 def _fill_kernel(metric, metric_t, route, cand, total, budget, zero_cost):  # pragma: no cover - compiled
     """The numpy form's loop, element by element (compiled by numba). ``route`` has room for
     every candidate; returns (route, its used length, total)."""
@@ -88,19 +103,8 @@ def _fill_kernel(metric, metric_t, route, cand, total, budget, zero_cost):  # pr
     pos = np.empty(count, np.int64)
     alive = np.zeros(count, np.bool_)
     for j in range(count):
-        c = cand[j]
-        bj = np.inf
-        pj = 0
-        for leg in range(length - 1):
-            h = route[leg]
-            t = route[leg + 1]
-            d = metric[h, c] + metric_t[t, c] - metric[h, t]
-            if leg == 0 or d < bj:  # the first minimum, as numpy.argmin
-                bj = d
-                pj = leg
-        best[j] = bj
-        pos[j] = pj
-        alive[j] = bj > zero_cost and total + bj <= budget
+        best[j], pos[j] = _cheapest_leg(metric, metric_t, route, length, cand[j])
+        alive[j] = best[j] > zero_cost and total + best[j] <= budget
     head = 0
     while True:
         while head < count and not alive[head]:
@@ -132,25 +136,17 @@ def _fill_kernel(metric, metric_t, route, cand, total, budget, zero_cost):  # pr
                 best[j] = fresh
                 pos[j] = p if d1 <= d2 else p + 1
             if stale:  # the cheapest leg (a, b) is gone: look at every leg of the new route
-                bj = np.inf
-                pj = 0
-                for leg in range(length - 1):
-                    h = route[leg]
-                    t = route[leg + 1]
-                    d = metric[h, c] + metric_t[t, c] - metric[h, t]
-                    if leg == 0 or d < bj:
-                        bj = d
-                        pj = leg
-                best[j] = bj
-                pos[j] = pj
+                best[j], pos[j] = _cheapest_leg(metric, metric_t, route, length, c)
             alive[j] = best[j] > zero_cost and total + best[j] <= budget
     return route, length, total
 
 
 if COMPILED:
-    try:  # the compiled kernel cached on disk beside the module (or in numba's user cache folder)
+    try:  # the compiled kernels cached on disk beside the module (or in numba's user cache folder)
+        _cheapest_leg = numba.njit(cache=True, nogil=True)(_cheapest_leg)
         _compiled_kernel = numba.njit(cache=True, nogil=True)(_fill_kernel)
     except RuntimeError:  # no writable cache location (a read-only install run as a service user)
+        _cheapest_leg = numba.njit(cache=False, nogil=True)(getattr(_cheapest_leg, "py_func", _cheapest_leg))
         _compiled_kernel = numba.njit(cache=False, nogil=True)(_fill_kernel)
 
 
