@@ -371,11 +371,16 @@ def _collect(config: CollectConfig, directory: str | Path, ray_address: str | No
         except ConfigError as err:
             raise DatasetError(f"{out}/manifest.json: its collection config is unreadable: {err}") from None
         # Compare in JSON form: the manifest holds lists where the config has tuples.
-        if json.loads(json.dumps(saved_config)) != json.loads(json.dumps(config.identity())):
+        wanted = json.loads(json.dumps(config.identity()))
+        saved = json.loads(json.dumps(saved_config))
+        resized = saved != wanted and {**saved, "episodes": wanted["episodes"]} == wanted
+        if saved != wanted and not resized:
             raise DatasetError(f"{out} holds a dataset collected with another configuration; "
                                "use the same options to resume, or another --out")
         _check_behaviour_weights(out, manifest, weights)
         manifest["shards"] = _verified_shards(out, manifest)
+        if resized:
+            _resize(out, manifest, config)
     else:
         manifest = {"format": DATASET_FORMAT, "created_by": f"offripp {__version__}", "task": config.task,
                     "behaviour": config.behaviour, "behaviour_weights": weights, "config": config.identity(),
@@ -471,6 +476,28 @@ def _check_behaviour_weights(directory: Path, manifest: dict[str, Any], weights:
 def _shard_size(config: CollectConfig, shard: int) -> int:
     start = shard * config.episodes_per_shard
     return min(start + config.episodes_per_shard, config.episodes) - start
+
+
+def _resize(directory: Path, manifest: dict[str, Any], config: CollectConfig) -> None:
+    """Give the dataset in ``directory`` ``config.episodes`` episodes (a dataset-size ladder:
+    2,000 episodes, then more, in one folder). Episode e depends only on (seed, e) and shard i
+    holds episodes [i E, (i + 1) E), so every finished shard that the new size would write
+    with the same episodes is kept as it is. A size that would drop or cut short a finished
+    shard is refused (finished work is never thrown away)."""
+    done = max((entry["episodes"][1] for entry in manifest["shards"].values()), default=0)
+    if config.episodes < done:
+        raise DatasetError(f"{directory}: holds finished episodes up to {done}, more than the {config.episodes} "
+                           f"asked for; a dataset only grows or shrinks to its finished shards (at least {done})")
+    for key, entry in manifest["shards"].items():
+        start, stop = entry["episodes"]
+        if stop - start != _shard_size(config, int(key)):
+            raise DatasetError(f"{directory}: its finished shard {entry['file']} holds episodes [{start}, {stop}), "
+                               f"a partial shard that a dataset of {config.episodes} episodes would write with "
+                               f"other episodes; grow a dataset from a multiple of {config.episodes_per_shard} "
+                               "episodes (or collect into another --out)")
+    manifest["config"] = config.identity()
+    manifest["episodes"] = config.episodes
+    manifest["num_shards"] = config.num_shards
 
 
 def _verified_shards(directory: Path, manifest: dict[str, Any]) -> dict[str, Any]:

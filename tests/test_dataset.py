@@ -492,3 +492,23 @@ def test_raor_collection_stores_its_slot_scores_and_others_do_not(tmp_path):
     entry = read_manifest(tmp_path / "greedy")["shards"]["00000"]
     assert "solver_scores" not in load_shard(tmp_path / "greedy", entry)
     assert all(e.solver_scores is None for e in OfflineDataset(tmp_path / "greedy").iter_episodes())
+
+
+def test_a_dataset_grows_by_whole_shards_and_never_drops_finished_ones(tmp_path):
+    env = LightConfig(num_nodes=40, budget_range=(2.0, 3.0))
+    small = CollectConfig(behaviour="greedy", episodes=4, episodes_per_shard=2, env=env, workers=1)
+    collect(small, tmp_path / "ladder", progress=False)
+    grown = collect(small.replace(episodes=6), tmp_path / "ladder", progress=False)  # the next rung
+    direct = collect(small.replace(episodes=6), tmp_path / "direct", progress=False)
+    assert grown["complete"] and grown["episodes"] == 6
+    assert [e["sha256"] for e in grown["shards"].values()] == [e["sha256"] for e in direct["shards"].values()]
+    assert OfflineDataset(tmp_path / "ladder").num_episodes == 6
+    with pytest.raises(DatasetError, match="only grows or shrinks to its finished shards"):
+        collect(small, tmp_path / "ladder", progress=False)  # finished work is never dropped
+    odd = small.replace(episodes=5)  # its last shard holds one episode, [4, 5)
+    collect(odd, tmp_path / "odd", progress=False)
+    with pytest.raises(DatasetError, match="partial shard"):
+        collect(odd.replace(episodes=6), tmp_path / "odd", progress=False)
+    assert OfflineDataset(tmp_path / "ladder").num_episodes == 6
+    with pytest.raises(DatasetError, match="another configuration"):
+        collect(small.replace(episodes=6, seed=1), tmp_path / "ladder", progress=False)
