@@ -498,6 +498,8 @@ def _resize(directory: Path, manifest: dict[str, Any], config: CollectConfig) ->
     manifest["config"] = config.identity()
     manifest["episodes"] = config.episodes
     manifest["num_shards"] = config.num_shards
+    # until the missing shards are in, a grown dataset is incomplete (a reader refuses it)
+    manifest["complete"] = len(manifest["shards"]) == config.num_shards
 
 
 def _verified_shards(directory: Path, manifest: dict[str, Any]) -> dict[str, Any]:

@@ -498,6 +498,11 @@ def test_a_dataset_grows_by_whole_shards_and_never_drops_finished_ones(tmp_path)
     env = LightConfig(num_nodes=40, budget_range=(2.0, 3.0))
     small = CollectConfig(behaviour="greedy", episodes=4, episodes_per_shard=2, env=env, workers=1)
     collect(small, tmp_path / "ladder", progress=False)
+    # While the next rung's shards are missing the folder is an incomplete dataset (kill -9 then)
+    from offripp.collect import _resize
+    manifest = read_manifest(tmp_path / "ladder")
+    _resize(tmp_path / "ladder", manifest, small.replace(episodes=6))
+    assert manifest["complete"] is False and manifest["num_shards"] == 3
     grown = collect(small.replace(episodes=6), tmp_path / "ladder", progress=False)  # the next rung
     direct = collect(small.replace(episodes=6), tmp_path / "direct", progress=False)
     assert grown["complete"] and grown["episodes"] == 6
