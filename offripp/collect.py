@@ -381,6 +381,8 @@ def _collect(config: CollectConfig, directory: str | Path, ray_address: str | No
         manifest["shards"] = _verified_shards(out, manifest)
         if resized:
             _resize(out, manifest, config)
+        # a damaged shard dropped above (recollected below) makes the dataset incomplete meanwhile
+        manifest["complete"] = len(manifest["shards"]) == config.num_shards
     else:
         manifest = {"format": DATASET_FORMAT, "created_by": f"offripp {__version__}", "task": config.task,
                     "behaviour": config.behaviour, "behaviour_weights": weights, "config": config.identity(),
