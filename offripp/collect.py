@@ -178,11 +178,11 @@ def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos:
     envs = [r.env for r in records]
     lengths = [len(r.actions) for r in records]
     # A solver behaviour's per-slot scores, kept only when every step of the shard has them.
-    scores = ({"solver_scores": np.concatenate([np.reshape(r.scores, (-1, r.k)) for r in records])}
-              if all(r.scores is not None for r in records) else {})
+    optional = ({"solver_scores": np.concatenate([np.reshape(r.scores, (-1, r.k)) for r in records])}
+                if all(r.scores is not None for r in records) else {})
     if records and all(len(r.labels) == len(r.actions) and r.labels for r in records):  # a labelled collection
-        scores["solver_action"] = np.concatenate([r.labels for r in records])
-    return {**scores,
+        optional["solver_action"] = np.concatenate([r.labels for r in records])
+    return {**optional,
         "episode_index": np.array([r.index for r in records]),
         "episode_seed": np.array([r.seed for r in records]),
         "budget": np.array([e.total_budget for e in envs]),
@@ -276,11 +276,13 @@ def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tup
     obs, info = env.reset(seed=seed)
     planner.reset(obs, env)
     labeller = make_planner(config.labeller, seed=labeller_seed(seed), task=config.task) if config.labeller else None
-    drives = np.random.default_rng([labeller_seed(seed), 2])
     if labeller is not None:
         labeller.reset(obs, env)
+        drives = np.random.default_rng([labeller_seed(seed), 2])
     record = _EpisodeRecorder(env, index, seed)
-    probs_known = True
+    # with a labeller that drives, the executed moves come from a mixture, not from the
+    # behaviour's recorded probabilities
+    probs_known = config.labeller_drives == 0.0
     while True:
         action = planner.act(obs)
         probs = getattr(planner, "last_action_probs", None)
@@ -292,8 +294,6 @@ def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tup
             record.labels.append(label)
             if drives.random() < config.labeller_drives:
                 action = label
-            # the executed move then comes from a mixture, not from the recorded probabilities
-            probs_known = probs_known and config.labeller_drives == 0.0
         obs, reward, terminated, truncated, info = env.step(action)
         record.record(action, reward, probs, scores)
         if terminated or truncated:

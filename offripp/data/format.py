@@ -174,13 +174,20 @@ def shard_name(index: int) -> str:
     return f"shard-{index:05d}.npz"
 
 
+def _shard_dtypes(arrays: dict[str, np.ndarray], task: str) -> dict[str, type]:
+    """The dtype of every array a shard of ``task`` holds: the required ones and the optional
+    ones present in ``arrays``."""
+    optional = {key: dtype for key, dtype in OPTIONAL_SHARD_KEYS[task].items() if key in arrays}
+    return {**TASK_SHARD_KEYS[task], **optional}
+
+
 def write_shard(path: Path, arrays: dict[str, np.ndarray], task: str = "light") -> tuple[str, int]:
     """Atomically write one shard of ``task``; returns (sha256, bytes)."""
     keys = TASK_SHARD_KEYS[task]
     missing = set(keys) - set(arrays)
     if missing:
         raise ValueError(f"shard is missing arrays: {sorted(missing)}")
-    keys = {**keys, **{key: dtype for key, dtype in OPTIONAL_SHARD_KEYS[task].items() if key in arrays}}
+    keys = _shard_dtypes(arrays, task)
     buffer = io.BytesIO()
     np.savez(buffer, **{key: np.asarray(arrays[key], dtype=keys[key]) for key in keys})
     data = buffer.getvalue()
@@ -237,8 +244,7 @@ def check_shard_structure(arrays: dict[str, np.ndarray], entry: dict[str, Any], 
     missing = set(keys) - set(arrays)
     if missing:
         fail(f"missing arrays {sorted(missing)}")
-    present = {**keys, **{key: dtype for key, dtype in OPTIONAL_SHARD_KEYS[task].items() if key in arrays}}
-    for key, dtype in present.items():
+    for key, dtype in _shard_dtypes(arrays, task).items():
         if arrays[key].dtype != np.dtype(dtype):
             fail(f"array {key} has dtype {arrays[key].dtype}, expected {np.dtype(dtype)}")
     if "solver_action" in arrays and arrays["solver_action"].shape != arrays["action"].shape:

@@ -99,15 +99,18 @@ def score_targets(scores: np.ndarray, temperature: float) -> np.ndarray:
     return np.divide(weights, total, out=np.zeros_like(weights), where=total > 0).astype(np.float32)
 
 
-def _episode_targets(scores: np.ndarray | None, actions: np.ndarray, temperature: float | None) -> np.ndarray | None:
-    """The soft targets of one episode, or None (no temperature, or no scores in the data).
-    Steps without any score take the one-hot of the episode's action."""
-    if temperature is None or scores is None:
-        return None
-    targets = score_targets(scores, temperature)
+def _actions_and_targets(action: np.ndarray, solver_action: np.ndarray | None, solver_scores: np.ndarray | None,
+                         actions: str, temperature: float | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """One episode's sequence actions (the executed moves, or the labeller's where it has them
+    and ``actions`` is "solver") and its soft targets (None without a temperature or scores;
+    a step without any score takes the one-hot of its action)."""
+    chosen = (solver_action if actions == "solver" and solver_action is not None else action).astype(np.int64)
+    if temperature is None or solver_scores is None:
+        return chosen, None
+    targets = score_targets(solver_scores, temperature)
     empty = targets.sum(axis=1) == 0
-    targets[empty, actions[empty]] = 1.0
-    return targets
+    targets[empty, chosen[empty]] = 1.0
+    return chosen, targets
 
 
 # What an EpisodeSequence's ``actions`` are: the executed moves, or a labeller's where the
@@ -160,9 +163,9 @@ def dataset_sequences(dataset: Any, epoch: int, seed: int = 0, shuffle: bool = T
         for i in order:
             episode = episodes[i]
             rebuild = codec(one.task).training_observations(episode)
-            labels = getattr(episode, "solver_action", None) if actions == "solver" else None
-            chosen = (episode.action if labels is None else labels).astype(np.int64)
-            targets = _episode_targets(getattr(episode, "solver_scores", None), chosen, score_temperature)
+            chosen, targets = _actions_and_targets(episode.action, getattr(episode, "solver_action", None),
+                                                   getattr(episode, "solver_scores", None), actions,
+                                                   score_temperature)
             yield EpisodeSequence(rebuild if lazy else rebuild(), chosen, episode.reward,
                                   bool(episode.terminated), targets)
 
@@ -176,14 +179,13 @@ def _cached_sequences(dataset: Any, entry: dict[str, Any], rng: np.random.Genera
     cache = task.load_cache(dataset.directory, entry, arrays, dataset.env_config)
     count = len(arrays["episode_index"])
     order = rng.permutation(count) if shuffle else range(count)
-    key = "solver_action" if actions == "solver" and "solver_action" in arrays else "action"
     for j in order:
         rebuild = functools.partial(task.cached_observations, arrays, cache, int(j), dataset.env_config)
         s0, s1 = arrays["step_offsets"][j], arrays["step_offsets"][j + 1]
-        chosen = arrays[key][s0:s1].astype(np.int64)
-        scores = arrays["solver_scores"][s0:s1] if "solver_scores" in arrays else None
+        labels, scores = (arrays[key][s0:s1] if key in arrays else None for key in ("solver_action", "solver_scores"))
+        chosen, targets = _actions_and_targets(arrays["action"][s0:s1], labels, scores, actions, score_temperature)
         yield EpisodeSequence(rebuild if lazy else rebuild(), chosen, arrays["reward"][s0:s1].copy(),
-                              bool(arrays["terminated"][j]), _episode_targets(scores, chosen, score_temperature))
+                              bool(arrays["terminated"][j]), targets)
 
 
 def _world_size_from_env() -> int:

@@ -127,11 +127,10 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial.distance import cdist
 
 from offripp.parallel import blas_controller
-from offripp.planners.raor_fill import COMPILED, ZERO_COST, fill_compiled, fill_numpy
+from offripp.planners.raor_fill import COMPILED, fill_compiled, fill_numpy
 
 _SQRT3 = np.sqrt(3.0)
 _MARGIN = 1e-6  # plan against B - margin, so the executed move is strictly feasible
-_ZERO_COST = ZERO_COST  # insertion cost treated as "already on the route"
 ENGINES = ("auto", "compiled", "numpy", "reference")
 
 
@@ -346,7 +345,7 @@ class RAOrPlanner:
         # high-information grid point, and measurement point to node, grown as readings arrive.
         gp = env.gp
         self._cache_kernels = (self.engine != "reference" and self.bias == "info" and self.bias_power != 0.0
-                               and self.fast_scoring and hasattr(gp, "_x"))
+                               and self.fast_scoring and hasattr(gp, "points"))
         if self._cache_kernels:
             self._node_grid_cov = _matern15(self._coords, gp.targets[env.num_nodes:], gp.length_scale)
             self._point_node_cov = np.empty((0, n))
@@ -495,7 +494,7 @@ class RAOrPlanner:
             if len(self._point_node_cov) > m:  # the belief was rebuilt with fewer readings
                 self._point_node_cov = np.empty((0, n))
             if len(self._point_node_cov) < m:
-                fresh = _matern15(env.gp._x[len(self._point_node_cov):m], self._coords, env.gp.length_scale)
+                fresh = _matern15(env.gp.points[len(self._point_node_cov):], self._coords, env.gp.length_scale)
                 self._point_node_cov = np.concatenate([self._point_node_cov, fresh])
             cand = self._candidates
             weight = np.zeros(n)
