@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # The solver-distillation campaign (a learned planner on the quality-vs-planning-time
-# frontier): RAOr's own data, BC on it, then offline expert-iteration rounds in which the
-# learned planner drives and RAOr labels every visited state, BC on the growing dataset, each
-# model checked on held-out instances (base seed 50, not the protocol's 0). One lane at idle
-# priority; every step resumes where it stopped (datasets shard by shard, trainings from their
-# newest checkpoint or the committed copy in models/in-progress/) and is skipped once done:
+# frontier): RAOr's own data, BC and OffRIPP on it (side by side, one core each; OffRIPP
+# learns from RAOr's moves and the env's rewards, BC from RAOr's per-move scores), then
+# offline expert-iteration rounds in which the learned planner drives and RAOr labels every
+# visited state, BC on the growing dataset, each model checked on held-out instances (base
+# seed 50, not the protocol's 0). One lane at idle priority; every step resumes where it
+# stopped (datasets shard by shard, trainings from their newest checkpoint or the committed
+# copy in models/in-progress/) and is skipped once done:
 #
 #     bash scripts/frontier_campaign.sh            # runs the lane in the background
 #     bash scripts/frontier_campaign.sh status     # where each step stands
@@ -53,7 +55,23 @@ collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven 
     fi
 }
 
-train_round() {  # R: BC on rounds 0..R (the solver's scores and labels), from round R-1's model (round 0: INIT)
+offripp_dir() { echo runs/offripp/light-raor; }
+
+train_offripp() {  # OffRIPP (the paper preset) on the solver's own data: RAOr's moves and the env's rewards
+    local run copy
+    run=$(offripp_dir)
+    finished "$run" && return 0
+    copy=models/in-progress/offripp-$(basename "$run")
+    echo "$(date -u +%FT%TZ) train $run on $(data_dir 0)"
+    if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
+        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads 1 --quiet
+    else
+        nice -n 19 "$OFFRIPP" train --algo offripp --dataset "$(data_dir 0)" --epochs "$EPOCHS" --threads 1 \
+            --out "$run" --in-progress "$copy" --quiet
+    fi
+}
+
+train_round() {  # R THREADS: BC on rounds 0..R (the solver's scores and labels), from round R-1's model (round 0: INIT)
     local run datasets=() r init
     run=$(run_dir "$1")
     finished "$run" && return 0
@@ -65,10 +83,10 @@ train_round() {  # R: BC on rounds 0..R (the solver's scores and labels), from r
     copy=models/in-progress/bc-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on ${datasets[*]}"
     if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
-        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads 2 --quiet
+        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads "$2" --quiet
     else
         nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
-            --dataset "${datasets[@]}" ${from[@]+"${from[@]}"} --epochs "$EPOCHS" --threads 2 --out "$run" \
+            --dataset "${datasets[@]}" ${from[@]+"${from[@]}"} --epochs "$EPOCHS" --threads "$2" --out "$run" \
             --in-progress "$copy" --quiet
     fi
 }
@@ -81,12 +99,40 @@ heldout() {  # R: round R's model and RAOr(1) on held-out instances
         --methods "bc:$(run_dir "$1")" "raor:iterations=1" --workers 2 --no-pictures --quiet --out "$out"
 }
 
+heldout_guided() {  # RAOr guided by round 0's student, one and three proposals per decision
+    local out=runs/eval/heldout-guided-light-raor
+    [ -f "$out/summary.md" ] && return 0
+    echo "$(date -u +%FT%TZ) held-out evaluation of guided:$(run_dir 0)"
+    nice -n 19 "$OFFRIPP" evaluate --preset paper --episodes "$HELDOUT_EPISODES" --seed 50 \
+        --methods "guided:path=$(run_dir 0),moves=1" "guided:path=$(run_dir 0),moves=3" \
+        --workers 1 --no-pictures --quiet --out "$out"
+}
+
+heldout_offripp() {  # OffRIPP on the solver data
+    local out=runs/eval/heldout-offripp-light-raor
+    [ -f "$out/summary.md" ] && return 0
+    echo "$(date -u +%FT%TZ) held-out evaluation of $(offripp_dir)"
+    nice -n 19 "$OFFRIPP" evaluate --preset paper --episodes "$HELDOUT_EPISODES" --seed 50 \
+        --methods "offripp:$(offripp_dir)" --workers 2 --no-pictures --quiet --out "$out"
+}
+
 lane() {
     local r
     for r in $(seq 0 "$ROUNDS"); do
         collect_round "$r"
-        train_round "$r"
-        heldout "$r"
+        if [ "$r" -eq 0 ]; then
+            # BC and OffRIPP side by side, one core each
+            train_offripp > runs/campaign/train-offripp-light-raor.log 2>&1 &
+            local offripp_pid=$!
+            train_round 0 1
+            heldout 0
+            heldout_guided
+            wait "$offripp_pid"
+            heldout_offripp
+        else
+            train_round "$r" 2
+            heldout "$r"
+        fi
     done
     echo "$(date -u +%FT%TZ) done"
 }
@@ -101,6 +147,11 @@ status() {
         if finished "$(run_dir "$r")"; then echo "round $r model: trained ($(run_dir "$r"))"
         elif [ -f "$(run_dir "$r")/model.pt" ]; then echo "round $r model: training, checkpoint in $(run_dir "$r")"
         else echo "round $r model: not started"; fi
+        if [ "$r" -eq 0 ]; then
+            if finished "$(offripp_dir)"; then echo "round 0 OffRIPP: trained ($(offripp_dir))"
+            elif [ -f "$(offripp_dir)/model.pt" ]; then echo "round 0 OffRIPP: training, checkpoint in $(offripp_dir)"
+            else echo "round 0 OffRIPP: not started"; fi
+        fi
         local out=runs/eval/heldout-$(basename "$(run_dir "$r")")
         [ -f "$out/summary.md" ] && echo "round $r held-out: $out/summary.md"
     done
