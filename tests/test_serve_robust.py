@@ -25,6 +25,7 @@ require_module("uvicorn")
 httpx = require_module("httpx")
 
 from _serve_helpers import ARENA, OFFRIPP_SPEC, ROOT, SLOW_RAOR, ServerProcess  # noqa: E402
+from offripp.config import ConfigError  # noqa: E402
 from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402
 from offripp.deploy.commands import SERVE_LIMITS  # noqa: E402
 from offripp.deploy.service import MeasurementsRequest, MissionRequest, PlanningService, ServiceConfig  # noqa: E402
@@ -309,6 +310,39 @@ def test_limits_expiry_rates_and_the_admin_token(tmp_path: Path) -> None:
         assert server.create(headers=boss)[0]["mission_id"]  # expired missions no longer count as open
     finally:
         server.kill()
+
+
+def test_one_client_address_may_have_only_so_many_requests_in_flight(tmp_path: Path) -> None:
+    server = ServerProcess(tmp_path / "state", [SLOW_RAOR], args=("--max-inflight-per-client", "2")).start()
+    try:
+        missions = [server.create(budget=12.0) for _ in range(2)]  # two missions: no per-mission queue limit hit
+        answers: list[httpx.Response] = []
+
+        def slow_post(mission: dict, headers: dict) -> None:
+            body = {"position": mission["waypoint"], "samples": [{"position": [0.05, 0.05], "value": 0.6}]}
+            answers.append(httpx.post(server.url + url_of(mission), headers=headers, json=body, timeout=120))
+
+        threads = [threading.Thread(target=slow_post, args=pair) for pair in missions]
+        for thread in threads:
+            thread.start()
+        refused = None
+        deadline = time.monotonic() + 60
+        while refused is None and time.monotonic() < deadline and any(t.is_alive() for t in threads):
+            answer = server.client.get("/v1/health")  # the same address: the third request in flight
+            if answer.status_code == 429:
+                refused = answer
+            time.sleep(0.05)
+        for thread in threads:
+            thread.join(timeout=120)
+        assert refused is not None, "no request was refused while two slow decisions were in flight"
+        assert refused.headers["Retry-After"] == "1"
+        assert refused.json()["detail"][0]["loc"] == ["request", "client"] and "in flight" in refused.text
+        assert [a.status_code for a in answers] == [200, 200]  # the two in flight were served
+        assert server.client.get("/v1/health").status_code == 200  # and the count went back down
+    finally:
+        server.kill()
+    with pytest.raises(ConfigError, match="max_inflight_per_client"):
+        ServiceConfig(planners=("greedy",), max_inflight_per_client=-1).validate()
 
 
 def test_a_failure_between_deciding_and_logging_leaves_the_mission_as_it_was(tmp_path: Path,

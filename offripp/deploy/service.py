@@ -117,6 +117,7 @@ class ServiceConfig(ConfigBase):
     mission_burst: int = 40
     create_rate: float = 2.0  # mission creations per second per client address (0: no limit)
     create_burst: int = 100
+    max_inflight_per_client: int = 64  # requests in flight at once per client address (429 beyond; 0: off)
     admin_token: str | None = None  # required for creation and health details when set
     synchronous: str = "FULL"  # SQLite synchronous: FULL survives a power loss, NORMAL only a crash
 
@@ -136,9 +137,10 @@ class ServiceConfig(ConfigBase):
         if min(self.max_readings_per_request, self.max_readings_per_mission, self.max_requests_per_mission,
                self.max_waiting_per_mission, self.max_open_missions, self.mission_burst, self.create_burst) < 1:
             raise ConfigError("ServiceConfig: the reading, request, mission and burst limits must be >= 1")
-        if min(self.mission_expiry_s, self.purge_after_s, self.mission_rate, self.create_rate, self.arena_margin) < 0:
-            raise ConfigError("ServiceConfig: mission_expiry_s, purge_after_s, mission_rate, create_rate and "
-                              "arena_margin must be >= 0 (0: no expiry / kept / no rate limit)")
+        if min(self.mission_expiry_s, self.purge_after_s, self.mission_rate, self.create_rate, self.arena_margin,
+               self.max_inflight_per_client) < 0:
+            raise ConfigError("ServiceConfig: mission_expiry_s, purge_after_s, mission_rate, create_rate, "
+                              "arena_margin and max_inflight_per_client must be >= 0 (0: no expiry / kept / no limit)")
         if self.admin_token is not None and len(self.admin_token) < 16:
             raise ConfigError("ServiceConfig.admin_token: use at least 16 characters")
 
@@ -662,6 +664,43 @@ class BodyLimit:
         return await self.app(scope, replay, send)
 
 
+class InFlightLimit:
+    """ASGI middleware: 429 (``Retry-After: 1``) for a request from a client address that has
+    ``limit`` requests in flight already, so that one client cannot hold every worker and
+    connection of the service (the per-mission limits do not stop a client that spreads its
+    requests over many missions). The counts live on the event loop's thread, so a plain
+    dict needs no lock; ``limit`` 0 turns the check off."""
+
+    def __init__(self, app: Any, limit: int) -> None:
+        self.app, self.limit = app, limit
+        self.in_flight: dict[str, int] = {}
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or not self.limit:
+            return await self.app(scope, receive, send)
+        client = scope.get("client")
+        address = client[0] if client else ""
+        count = self.in_flight.get(address, 0)
+        if count >= self.limit:
+            body = json.dumps(_detail(["request", "client"], f"{count} requests from this address are in flight "
+                                      f"already (at most {self.limit}); retry when one has finished",
+                                      "offripp")).encode()
+            await send({"type": "http.response.start", "status": 429,
+                        "headers": [(b"content-type", b"application/json"),
+                                    (b"content-length", str(len(body)).encode()), (b"retry-after", b"1")]})
+            await send({"type": "http.response.body", "body": body})
+            return
+        self.in_flight[address] = count + 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            left = self.in_flight[address] - 1
+            if left:
+                self.in_flight[address] = left
+            else:
+                del self.in_flight[address]  # no entry per address ever seen
+
+
 def create_app(config: ServiceConfig) -> FastAPI:
     """The FastAPI application of ``offripp serve``."""
     service = PlanningService(config)
@@ -712,6 +751,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
         return JSONResponse({"detail": errors}, status_code=422)
 
     app.add_middleware(BodyLimit, limit=config.max_body_bytes)
+    # added last, so it runs first: a refused request costs no body read
+    app.add_middleware(InFlightLimit, limit=config.max_inflight_per_client)
 
     @app.get("/v1/health")
     def health(auth: str | None = Depends(optional_token)) -> dict[str, Any]:
@@ -764,5 +805,5 @@ def run_service(config: ServiceConfig, host: str = "127.0.0.1", port: int = 8080
     uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
 
 
-__all__ = ["MissionLocks", "MissionRequest", "MeasurementsRequest", "PlanningService", "RateLimiter", "ServiceConfig",
+__all__ = ["InFlightLimit", "MissionLocks", "MissionRequest", "MeasurementsRequest", "PlanningService", "RateLimiter", "ServiceConfig",
            "create_app", "render_belief", "run_service"]
