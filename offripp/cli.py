@@ -539,6 +539,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                         "running the same command again on an unfinished RUN continues it exactly")
     p.add_argument("--checkpoint-every-steps", type=int, metavar="N",
                    help="offline algorithms: also checkpoint after every N updates")
+    p.add_argument("--snapshot-every-steps", type=int, metavar="N",
+                   help="offline algorithms: keep the weights after every N updates as RUN/snapshots/stepNNNNNNN.pt "
+                        "(to pick one on held-out instances: bc:RUN/snapshots/step0000800.pt); give it again "
+                        "with --resume")
     p.add_argument("--in-progress", type=Path, metavar="DIR",
                    help="offline algorithms: also copy every checkpoint (with config and log) to DIR, e.g. "
                         "models/in-progress/NAME, to commit; resumes from it when RUN is gone; removed at the end")
@@ -600,7 +604,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          f"not of --algo {args.algo}")
     common.update({name: getattr(args, name) for name in spec.train_flags if getattr(args, name) is not None})
     options = FitOptions(checkpoint_every_s=60.0 * args.checkpoint_every,
-                         checkpoint_every_steps=args.checkpoint_every_steps, progress=not args.quiet,
+                         checkpoint_every_steps=args.checkpoint_every_steps,
+                         snapshot_every_steps=args.snapshot_every_steps, progress=not args.quiet,
                          overwrite=args.overwrite, in_progress_dir=args.in_progress, tensorboard=args.tensorboard,
                          micro_batch_transitions=args.micro_batch_transitions or None)
     # offline PPO's passes over the data (its config's epochs are PPO epochs per batch)

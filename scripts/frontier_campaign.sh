@@ -33,6 +33,9 @@ HELDOUT_EPISODES=${HELDOUT_EPISODES:-20}
 # BC imitates the solver's per-slot scores (soft targets; RAOr's single moves are too noisy a
 # label: 12 seeds of RAOr(8) agree on the first move in 32% of states)
 TEMPERATURE=${TEMPERATURE:-0.05}
+# Weights kept every this many updates; the campaign picks the round-0 models among them on the
+# held-out instances (one run's models differed by up to 2.4x in Tr(P) between checkpoints)
+SNAPSHOT_EVERY=${SNAPSHOT_EVERY:-200}
 
 # finished RUN_DIR, complete DATASET_DIR
 source scripts/campaign_lib.sh
@@ -64,10 +67,11 @@ train_offripp() {  # OffRIPP (the paper preset) on the solver's own data: RAOr's
     copy=models/in-progress/offripp-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on $(data_dir 0)"
     if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
-        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads 1 --quiet
+        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads 1 \
+            --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
     else
         nice -n 19 "$OFFRIPP" train --algo offripp --dataset "$(data_dir 0)" --epochs "$EPOCHS" --threads 1 \
-            --out "$run" --in-progress "$copy" --quiet
+            --out "$run" --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
     fi
 }
 
@@ -83,11 +87,12 @@ train_round() {  # R THREADS: BC on rounds 0..R (the solver's scores and labels)
     copy=models/in-progress/bc-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on ${datasets[*]}"
     if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
-        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads "$2" --quiet
+        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads "$2" \
+            --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
     else
         nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
             --dataset "${datasets[@]}" ${from[@]+"${from[@]}"} --epochs "$EPOCHS" --threads "$2" --out "$run" \
-            --in-progress "$copy" --quiet
+            --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
     fi
 }
 
@@ -99,21 +104,29 @@ heldout() {  # R: round R's model and RAOr(1) on held-out instances
         --methods "bc:$(run_dir "$1")" "raor:iterations=1" --workers 2 --no-pictures --quiet --out "$out"
 }
 
-heldout_guided() {  # RAOr guided by round 0's student, one and three proposals per decision
-    local out=runs/eval/heldout-guided-light-raor
+heldout_snapshots() {  # ALGO RUN WORKERS: every snapshot of RUN and its final model, held out
+    local out=runs/eval/heldout-snapshots-$1-$(basename "$2") methods=() snapshot
     [ -f "$out/summary.md" ] && return 0
-    echo "$(date -u +%FT%TZ) held-out evaluation of guided:$(run_dir 0)"
+    for snapshot in "$2"/snapshots/step*.pt; do methods+=("$1:$snapshot"); done
+    echo "$(date -u +%FT%TZ) held-out evaluation of ${#methods[@]} snapshots of $2"
     nice -n 19 "$OFFRIPP" evaluate --preset paper --episodes "$HELDOUT_EPISODES" --seed 50 \
-        --methods "guided:path=$(run_dir 0),moves=1" "guided:path=$(run_dir 0),moves=3" \
-        --workers 1 --no-pictures --quiet --out "$out"
+        --methods "$1:$2" "${methods[@]}" --workers "$3" --no-pictures --quiet --out "$out"
 }
 
-heldout_offripp() {  # OffRIPP on the solver data
-    local out=runs/eval/heldout-offripp-light-raor
+selected() {  # ALGO RUN: the held-out pick among RUN's snapshots and final model (see best_method)
+    "$PYTHON" scripts/best_method.py runs/eval/heldout-snapshots-$1-$(basename "$2")/results.csv \
+        --reference runs/eval/heldout-$(basename "$(run_dir 0)")/results.csv --reference-method raor:iterations=1 \
+        --prefix "$1:"
+}
+
+heldout_guided() {  # RAOr guided by round 0's held-out pick, one and three proposals per decision
+    local out=runs/eval/heldout-guided-light-raor best
     [ -f "$out/summary.md" ] && return 0
-    echo "$(date -u +%FT%TZ) held-out evaluation of $(offripp_dir)"
+    best=$(selected bc "$(run_dir 0)")
+    echo "$(date -u +%FT%TZ) held-out evaluation of guided:$best"
     nice -n 19 "$OFFRIPP" evaluate --preset paper --episodes "$HELDOUT_EPISODES" --seed 50 \
-        --methods "offripp:$(offripp_dir)" --workers 2 --no-pictures --quiet --out "$out"
+        --methods "guided:path=$best,moves=1" "guided:path=$best,moves=3" \
+        --workers 1 --no-pictures --quiet --out "$out"
 }
 
 lane() {
@@ -126,9 +139,12 @@ lane() {
             local offripp_pid=$!
             train_round 0 1
             heldout 0
+            heldout_snapshots bc "$(run_dir 0)" 1
+            echo "$(date -u +%FT%TZ) BC pick: $(selected bc "$(run_dir 0)")"
             heldout_guided
             wait "$offripp_pid"
-            heldout_offripp
+            heldout_snapshots offripp "$(offripp_dir)" 2
+            echo "$(date -u +%FT%TZ) OffRIPP pick: $(selected offripp "$(offripp_dir)")"
         else
             train_round "$r" 2
             heldout "$r"

@@ -232,3 +232,39 @@ def test_sigterm_writes_a_checkpoint_at_the_next_update_and_the_run_resumes(tiny
     resumed = train_offripp(SMALL["offripp"], source, tmp_path / "run", data.num_transitions, options=options)
     straight = train_offripp(SMALL["offripp"], source, tmp_path / "straight", data.num_transitions, options=options)
     _assert_same_weights(straight, resumed)
+
+
+def test_snapshots_keep_the_weights_every_n_updates_also_across_a_resume(tiny_greedy_dataset, tmp_path, monkeypatch):
+    import warnings
+
+    import offripp.algos as algos  # train_offline reads its episodes through this name
+    from offripp.planners import make_planner
+
+    data = OfflineDataset(tiny_greedy_dataset)
+    options = FitOptions(snapshot_every_steps=2, checkpoint_every_steps=3, progress=False)
+    straight = train_offline("offripp", data, tmp_path / "straight", SMALL["offripp"], options=options)
+    steps = load_checkpoint(straight)["steps"]
+    snapshots = sorted((tmp_path / "straight" / "snapshots").glob("*.pt"))
+    assert [p.name for p in snapshots] == [f"step{k:07d}.pt" for k in range(2, steps + 1, 2)]
+    first = load_checkpoint(snapshots[0])
+    assert first["steps"] == 2 and first["snapshot"] is True and first["complete"] is False
+    assert "training" not in first  # weights only, not a resumable checkpoint
+    if steps % 2 == 0:
+        _assert_same_weights(snapshots[-1], straight)  # the last update's snapshot is the final model
+
+    # killed in its second epoch and resumed: the same snapshots, weight for weight
+    source = _dies_after(data, 11)
+    monkeypatch.setattr(algos, "dataset_sequences", lambda d, epoch, seed, lazy, actions="action", score_temperature=None: source(epoch))
+    with pytest.raises(_Killed):
+        train_offline("offripp", data, tmp_path / "run", SMALL["offripp"], options=options)
+    monkeypatch.setattr(algos, "dataset_sequences", real_dataset_sequences)
+    train_offline("offripp", data, tmp_path / "run", SMALL["offripp"], options=options)
+    resumed = sorted((tmp_path / "run" / "snapshots").glob("*.pt"))
+    assert [p.name for p in resumed] == [p.name for p in snapshots]
+    for a, b in zip(snapshots, resumed):
+        _assert_same_weights(a, b)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a snapshot is no unfinished training to warn about
+        planner = make_planner(f"offripp:{snapshots[0]}")
+    assert planner is not None

@@ -13,6 +13,8 @@ else:
   ``model.pt``; TensorBoard event files under ``tensorboard/`` on request;
 * episodes grouped into batches of about ``batch_transitions`` decisions, the progress bar,
   and the transition budget (fractional epochs allowed);
+* snapshots on request (``FitOptions.snapshot_every_steps``): the weights after every N updates
+  as ``snapshots/stepNNNNNNN.pt``, to pick a model on held-out instances;
 * checkpoints: ``model.pt`` is rewritten atomically (:func:`offripp.io.atomic_write`) at
   least every ``FitOptions.checkpoint_every_s`` seconds of training (default 10 minutes),
   every ``checkpoint_every_steps`` updates if set, after every epoch, and when the process
@@ -94,6 +96,9 @@ class FitOptions:
 
     checkpoint_every_s: float = 600.0  # seconds of training between checkpoints
     checkpoint_every_steps: int | None = None  # also checkpoint after every this many updates
+    # Keep the weights after every this many updates as RUN/snapshots/stepNNNNNNN.pt (for picking
+    # one on held-out instances: one run's models can differ a lot from update to update).
+    snapshot_every_steps: int | None = None
     progress: bool = True
     overwrite: bool = False  # replace a finished model (or start an unfinished run afresh)
     in_progress_dir: Path | None = None  # also copy every checkpoint here (see the module docs)
@@ -364,6 +369,9 @@ def fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run_dir:
 def _fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run: Path, num_transitions: int,
          passes: float, metadata: dict[str, Any], options: FitOptions, parallel: Parallel) -> Path:
     config = algorithm.config
+    for name in ("checkpoint_every_steps", "snapshot_every_steps"):
+        if getattr(options, name) is not None and getattr(options, name) < 1:
+            raise ValueError(f"FitOptions.{name} must be >= 1 (or None), got {getattr(options, name)}")
     if parallel.writer and options.in_progress_dir is not None:
         restore_in_progress(Path(options.in_progress_dir), run)
     if parallel.world > 1:
@@ -417,6 +425,10 @@ def _fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run: Pa
                     bar.update(transitions)
                     log.write({algorithm.counter_column: position.step, "epoch": position.epoch, **values,
                                "transitions": position.seen, "wall_s": time.perf_counter() - started})
+                    if options.snapshot_every_steps and position.step % options.snapshot_every_steps == 0 \
+                            and parallel.writer:
+                        _save_snapshot(algorithm, run, passes, metadata, position,
+                                       time.perf_counter() - started)
                     if position.seen >= budget:
                         break
                     if stop.requested:
@@ -476,6 +488,22 @@ def _save(algorithm: OfflineAlgorithm, run: Path, passes: float, metadata: dict[
                 if (run / name).is_file():
                     atomic_write_bytes(in_progress_dir / name, (run / name).read_bytes())
     return path
+
+
+def _save_snapshot(algorithm: OfflineAlgorithm, run: Path, passes: float, metadata: dict[str, Any],
+                   position: _Position, wall_s: float) -> Path:
+    """Write ``run/snapshots/step{steps:07d}.pt``: the weights after ``position.step`` updates
+    in the finished model's format, but ``complete: False`` (it is not the end of the training)
+    and ``snapshot: True`` (so planners load it without the unfinished-training warning).
+    A resumed run writes the same snapshots again, with the same weights."""
+    net = algorithm.network()
+    payload: dict[str, Any] = {
+        "architecture": net.architecture, "model": {name: value.detach().cpu() for name, value in
+                                                    net.state_dict().items()},
+        "algo": algorithm.name, "config": algorithm.config.to_dict(), "steps": position.step,
+        algorithm.counter_column + "s": position.step, "transitions": position.seen, "wall_s": wall_s,
+        "passes": passes, "dataset": metadata, "complete": False, "snapshot": True}
+    return save_checkpoint(payload, run / "snapshots" / f"step{position.step:07d}.pt")
 
 
 def restore_in_progress(folder: Path, run: Path) -> bool:

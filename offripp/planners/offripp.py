@@ -26,7 +26,7 @@ class OffRIPPPlanner:
         if task is not None and self.net.task != task:
             raise CheckpointError(f"{path}: holds a {self.net.task} OffRIPP network ({self.net.architecture}), "
                                   f"which cannot play the {task} task")
-        if not training_finished(payload):
+        if not training_finished(payload) and not payload.get("snapshot"):
             warnings.warn(f"{path} is the epoch checkpoint of an unfinished training ({payload.get('transitions')} "
                           "transitions seen); it is not the trained model", UserWarning, stacklevel=2)
         # Read by the light evaluation to build its env with or without the encoding.

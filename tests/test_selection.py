@@ -1,0 +1,57 @@
+"""Picking a model on held-out instances (offripp.eval.selection): hand-computed ratios."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from offripp.eval.results import EpisodeResult, write_results_csv
+from offripp.eval.selection import rank_methods
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def row(method: str, budget: float, seed: int, trace: float) -> EpisodeResult:
+    return EpisodeResult(method=method, budget=budget, episode=seed, seed=seed, cov_trace=trace, rmse=0.1,
+                         success=True, planning_time_s=0.1, steps=10, env_time_s=0.01, path_length=1.0,
+                         remaining_budget=0.0, episode_return=0.0)
+
+
+def table() -> list[EpisodeResult]:
+    # reference: budget 6 means 20, budget 10 means 4
+    rows = [row("raor:iterations=1", 6, 1, 18), row("raor:iterations=1", 6, 2, 22),
+            row("raor:iterations=1", 10, 1, 3), row("raor:iterations=1", 10, 2, 5)]
+    # a: 30 / 20 = 1.5 at B6, 4 / 4 = 1.0 at B10 -> 1.25; b: 20 / 20 = 1.0, 6 / 4 = 1.5 -> 1.25 (tie: by name);
+    # c: 22 / 20 = 1.1, 4.4 / 4 = 1.1 -> 1.1 (best, though its B = 6 cell is worse than b's)
+    for name, cells in {"bc:a.pt": (30, 30, 4, 4), "bc:b.pt": (20, 20, 6, 6), "bc:c.pt": (21, 23, 4.4, 4.4)}.items():
+        rows += [row(name, 6, 1, cells[0]), row(name, 6, 2, cells[1]), row(name, 10, 1, cells[2]),
+                 row(name, 10, 2, cells[3])]
+    return rows
+
+
+def test_the_lowest_mean_ratio_to_the_reference_wins() -> None:
+    ranked = rank_methods(table(), table(), "raor:iterations=1", prefix="bc:")
+    assert [c.method for c in ranked] == ["bc:c.pt", "bc:a.pt", "bc:b.pt"]
+    assert [c.ratio for c in ranked] == pytest.approx([1.1, 1.25, 1.25])
+    assert ranked[0].by_budget == pytest.approx({6: 22.0, 10: 4.4})
+
+
+def test_other_instances_or_a_missing_reference_are_refused() -> None:
+    rows = table() + [row("bc:d.pt", 6, 1, 1.0)]  # one instance only
+    with pytest.raises(ValueError, match="other instances"):
+        rank_methods(rows, table(), "raor:iterations=1", prefix="bc:")
+    with pytest.raises(ValueError, match="no rows of"):
+        rank_methods(table(), table(), "raor:iterations=8")
+    with pytest.raises(ValueError, match="no method starting"):
+        rank_methods(table(), table(), "raor:iterations=1", prefix="offripp:")
+
+
+def test_the_script_prints_the_pick(tmp_path: Path) -> None:
+    write_results_csv(table(), tmp_path / "results.csv")
+    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "best_method.py"), str(tmp_path / "results.csv"),
+                          "--reference", str(tmp_path / "results.csv"), "--reference-method", "raor:iterations=1",
+                          "--prefix", "bc:"], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == "c.pt" and "1.100" in out.stderr
