@@ -1,5 +1,6 @@
 # Shared by the campaign scripts (scripts/*_campaign.sh), sourced from the repository root after
-# PYTHON is set: whether a training or a collection is done.
+# PYTHON and OFFRIPP are set: whether a training or a collection is done, and the two-lane
+# table campaign (scripts/table1_campaign.sh, scripts/table2_campaign.sh).
 
 finished() {  # RUN_DIR: true when RUN_DIR/model.pt is a finished training
     "$PYTHON" - "$1" <<'EOF'
@@ -16,4 +17,244 @@ EOF
 complete() {  # DATASET_DIR: true when its manifest says complete
     "$PYTHON" -c 'import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))["complete"] else 1)' \
         "$1/manifest.json" 2>/dev/null
+}
+
+cached() {  # DATASET_DIR: true when every shard of the (complete) dataset has its state cache
+    "$PYTHON" - "$1" <<'EOF' 2>/dev/null
+import sys
+
+from offripp.data.cache import has_cache
+from offripp.data.format import read_manifest
+
+manifest = read_manifest(sys.argv[1])
+sys.exit(0 if all(has_cache(sys.argv[1], entry) for entry in manifest["shards"].values()) else 1)
+EOF
+}
+
+# ---------------------------------------------------------------------------------------------
+# The two-lane table campaign. The script that sources this sets, before calling campaign_main:
+#   CAMPAIGN      the script's name in messages, e.g. table1 (runs scripts/$CAMPAIGN_campaign.sh)
+#   TASK          the models' task: runs/ALGO/TASK-NAME, shipped as models/ALGO/TASK-NAME
+#   TABLE         the final table: `offripp reproduce TABLE`, into runs/TABLE-paper-final
+#   FILES         prefix of its files in runs/campaign/ (locks, logs), "" for Table I's own names
+#   DATASETS      the behaviours, in the order lane 1 collects them
+#   COLLECT_ARGS  `offripp collect` options besides --behaviour, --workers and --out
+#   CACHE_DATA    true: a dataset gets its state cache (`offripp dataset cache`) before training
+#   TRAIN_ARGS    further `offripp train` options (all steps; the step's own follow them)
+#   SHIP_ARGS     further `scripts/ship_model.py` options (all steps)
+#   FINAL_ARGS    further `offripp reproduce TABLE --models models` options
+#   LANE_1_STEPS, LANE_2_STEPS  the lanes' trainings, "ALGO DATASET NAME [train options]" each
+NICE=${NICE:-19}
+
+data_dir() {  # BEHAVIOUR: its dataset folder
+    if [ "$TASK" = light ]; then echo "runs/data/$1-paper"; else echo "runs/data/$TASK-$1-paper"; fi
+}
+
+ready() {  # BEHAVIOUR: its dataset is complete (and cached where the campaign trains from caches)
+    complete "$(data_dir "$1")" && { [ "$CACHE_DATA" != true ] || cached "$(data_dir "$1")"; }
+}
+
+wanted() {  # DATASET: true while a step on its data is not shipped (its training or its
+    # shipping, whose q-check and evaluation read the data, still needs them); on a fresh
+    # machine the data of shipped models are not rebuilt
+    local step algo data name
+    for step in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do
+        read -r algo data name _ <<< "$step"
+        [ "$data" = "$1" ] || continue
+        [ -f "models/$algo/$TASK-$name/README.md" ] || return 0
+    done
+    return 1
+}
+
+collect() {  # BEHAVIOUR: a complete dataset is only checked, a partial one resumed; then its cache
+    local out
+    out=$(data_dir "$1")
+    if ! ready "$1" && ! wanted "$1"; then
+        echo "$(date -u +%FT%TZ) collect $1: not needed (every model trained on it is shipped)"
+        return 0
+    fi
+    if ! complete "$out"; then
+        echo "$(date -u +%FT%TZ) collect $1"
+        # 2 workers: lane 2 mostly waits for these datasets meanwhile (the data do not depend on it)
+        nice -n "$NICE" "$OFFRIPP" collect --behaviour "$1" "${COLLECT_ARGS[@]}" --workers 2 --out "$out" --quiet
+    fi
+    if [ "$CACHE_DATA" = true ] && ! cached "$out"; then
+        # shard by shard, resumable: the trainings read the states from it, not by replaying the env
+        echo "$(date -u +%FT%TZ) cache $1"
+        nice -n "$NICE" "$OFFRIPP" dataset cache "$out" --workers 2 --quiet
+    fi
+}
+
+train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/TASK-NAME
+    local algo=$1 data=$2 name=$3
+    shift 3
+    if finished "models/$algo/$TASK-$name" || finished "runs/$algo/$TASK-$name"; then
+        echo "$(date -u +%FT%TZ) $algo $TASK-$name: finished"
+        return 0
+    fi
+    until ready "$data"; do  # e.g. the medium data, collected by lane 1
+        if flock -n "runs/campaign/${FILES}lane-1.lock" true; then
+            echo "$(date -u +%FT%TZ) $algo $TASK-$name: $(data_dir "$data") is incomplete and lane 1," \
+                "which collects it, is not running: start it (bash scripts/${CAMPAIGN}_campaign.sh 1)"
+            return 1
+        fi
+        echo "$(date -u +%FT%TZ) $algo $TASK-$name: waiting for $(data_dir "$data")"
+        sleep "${WAIT_S:-120}"
+    done
+    echo "$(date -u +%FT%TZ) train $algo $TASK-$name"
+    # a checkpoint at least every 10 minutes (the default of --checkpoint-every), copied to
+    # models/in-progress/ to commit: a fresh machine resumes from it when runs/ is gone
+    nice -n "$NICE" "$OFFRIPP" train --algo "$algo" --dataset "$(data_dir "$data")" --out "runs/$algo/$TASK-$name" \
+        --threads 1 --quiet --in-progress "models/in-progress/$algo-$TASK-$name" "${TRAIN_ARGS[@]}" "$@"
+}
+
+ship() {  # ALGO NAME [ship_model options]: models/ALGO/TASK-NAME with its card, once
+    local algo=$1 name=$2 out=models/$1/$TASK-$2
+    shift 2
+    [ -f "$out/README.md" ] && return 0
+    # a folder without its card is a shipping that was killed (kill -9) before it finished
+    # (a shipped folder is committed only with its card): ship it again
+    if [ -d "$out" ] && ! git ls-files --error-unmatch "$out" > /dev/null 2>&1; then rm -rf "$out"; fi
+    echo "$(date -u +%FT%TZ) ship $algo $TASK-$name"
+    # a failed shipping stops only itself: the lane's next training does not depend on it
+    nice -n "$NICE" "$PYTHON" scripts/ship_model.py "$algo" "$name" "$@" > "runs/campaign/${FILES}ship-$algo-$name.log" 2>&1 \
+        || echo "$(date -u +%FT%TZ) ship $algo $TASK-$name failed: see runs/campaign/${FILES}ship-$algo-$name.log"
+}
+
+final_table() {  # once every model of the table is shipped: the table, by whichever lane gets here last
+    local algo behaviour
+    for algo in offripp bc ppo-offline; do
+        for behaviour in "${DATASETS[@]}"; do
+            if [ ! -f "models/$algo/$TASK-$behaviour/README.md" ]; then
+                echo "$(date -u +%FT%TZ) final table: waits for models/$algo/$TASK-$behaviour (the other lane makes it)"
+                return 0
+            fi
+        done
+    done
+    local fd
+    exec {fd}>>"runs/campaign/${FILES}final.lock"
+    if ! flock -n "$fd"; then
+        echo "$(date -u +%FT%TZ) final table: the other lane is making it"
+        exec {fd}>&-
+        return 0
+    fi
+    # the other lane is done, so the evaluation has both cores: one worker process per core
+    echo "$(date -u +%FT%TZ) final table"
+    if nice -n "$NICE" "$OFFRIPP" reproduce "$TABLE" --preset paper --models models "${FINAL_ARGS[@]}" \
+            --workers 2 --out "runs/$TABLE-paper-final" > "runs/campaign/${FILES}final-table.log" 2>&1; then
+        echo "$(date -u +%FT%TZ) final table: runs/$TABLE-paper-final/$TABLE.md"
+    else
+        echo "$(date -u +%FT%TZ) final table failed: see runs/campaign/${FILES}final-table.log"
+    fi
+    exec {fd}>&-
+}
+
+run_steps() {  # STEP...: train each step, then ship it; a step that fails stops only itself
+    local step algo data name options
+    for step in "$@"; do
+        read -r algo data name options <<< "$step"
+        # shellcheck disable=SC2086  # the options are words
+        if train "$algo" "$data" "$name" $options; then
+            ship "$algo" "$name" --data "$data" --dataset "$(data_dir "$data")" "${SHIP_ARGS[@]}" $options
+        else
+            echo "$(date -u +%FT%TZ) $algo $TASK-$name: the training stopped with an error (above); the lane goes on"
+        fi
+    done
+}
+
+lane_1() {
+    local behaviour
+    for behaviour in "${DATASETS[@]}"; do collect "$behaviour"; done
+    run_steps "${LANE_1_STEPS[@]}"
+    final_table
+}
+
+lane_2() {
+    run_steps "${LANE_2_STEPS[@]}"
+    final_table
+}
+
+start_lane() {  # N: lane_N in the background, unless a lane N is running already
+    local lock=runs/campaign/${FILES}lane-$1.lock fd
+    exec {fd}>>"$lock"
+    if ! flock -n "$fd"; then
+        echo "lane $1 is running already (kill -- -$(cat "$lock") stops it): not started again"
+        exec {fd}>&-
+        return 0
+    fi
+    # The lane and its trainings inherit the locked descriptor, so the lock lasts as long as any
+    # of them runs (however they end); this shell lets go of its copy. Job control gives each
+    # lane its own process group, so `kill -- -PID` stops a lane with its training.
+    set -m
+    "lane_$1" > "runs/campaign/${FILES}lane-$1.log" 2>&1 &
+    set +m
+    echo "$!" > "$lock"
+    echo "lane $1 (pid $!, stop it and its training with: kill -- -$!): runs/campaign/${FILES}lane-$1.log"
+    exec {fd}>&-
+}
+
+status() {  # where the campaign stands: each dataset, each step, each lane
+    local behaviour step algo data name options log out
+    for behaviour in "${DATASETS[@]}"; do
+        out=$(data_dir "$behaviour")
+        if complete "$out"; then
+            if [ "$CACHE_DATA" != true ] || cached "$out"; then
+                echo "data $behaviour: complete"
+            else
+                echo "data $behaviour: complete, state cache not built yet (lane 1 builds it)"
+            fi
+        elif [ -f "$out/manifest.json" ]; then
+            echo "data $behaviour: $("$PYTHON" -c 'import json, sys; m = json.load(open(sys.argv[1]))
+print(len(m["shards"]), "of", m["num_shards"], "shards")' "$out/manifest.json")"
+        elif wanted "$behaviour"; then
+            echo "data $behaviour: missing (lane 1 collects it)"
+        else
+            echo "data $behaviour: not needed (every model trained on it is shipped)"
+        fi
+    done
+    for step in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do
+        read -r algo data name options <<< "$step"
+        if [ -f "models/$algo/$TASK-$name/README.md" ]; then
+            echo "$algo $TASK-$name: shipped (models/$algo/$TASK-$name)"
+        elif finished "runs/$algo/$TASK-$name"; then
+            echo "$algo $TASK-$name: trained, not shipped yet (runs/$algo/$TASK-$name)"
+        else
+            log=runs/$algo/$TASK-$name/log.csv
+            [ -f "$log" ] || log=models/in-progress/$algo-$TASK-$name/log.csv
+            if [ -f "$log" ] && [ "$(wc -l < "$log")" -gt 1 ]; then
+                echo "$algo $TASK-$name: unfinished, $(tail -n 1 "$log" | awk -F, '{print $(NF-1)}') transitions" \
+                     "at its last logged update ($log)"
+            else
+                echo "$algo $TASK-$name: not started"
+            fi
+        fi
+    done
+    local n
+    for n in 1 2; do
+        if [ -f "runs/campaign/${FILES}lane-$n.lock" ] && ! flock -n "runs/campaign/${FILES}lane-$n.lock" true; then
+            echo "lane $n: running (runs/campaign/${FILES}lane-$n.log)"
+        else
+            echo "lane $n: not running"
+        fi
+    done
+}
+
+campaign_main() {  # [status | LANE...]: the script's command line
+    if [ "${1:-}" = status ]; then
+        status
+        return 0
+    fi
+    local lane n
+    for lane in "${@:-1 2}"; do
+        for n in $lane; do
+            case $n in
+                1|2) ;;
+                *) echo "usage: bash scripts/${CAMPAIGN}_campaign.sh [1] [2]   (the lanes to start; default both)" \
+                        "| status" >&2; return 2 ;;
+            esac
+        done
+    done
+    for lane in "${@:-1 2}"; do
+        for n in $lane; do start_lane "$n"; done
+    done
 }

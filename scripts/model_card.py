@@ -7,9 +7,11 @@
 
 Copies the run's ``model.pt`` (the finished model: weights, config, dataset metadata),
 ``config.json`` and ``log.csv`` to ``--out`` and writes ``--out/README.md``: what the model
-is and how to use it, its evaluation (mean +- std of final Tr(P) per budget of
-``--method`` and the ``--compare`` rows, read from the evaluation's ``results.csv``, beside
-the paper's numbers), the training dataset with its SHA-256 and the command that rebuilds
+is and how to use it, its evaluation (mean +- std per budget of ``--method`` and the
+``--compare`` rows, read from the evaluation's ``results.csv``, beside the paper's numbers:
+final Tr(P) on the light task; on fruit3d the detection rate in % of the fruit voxels and in
+% of N, the paper's, as Table II's metrics in ``offripp.eval.reproduce.TABLE_METRICS``;
+the task is the model's), the training dataset with its SHA-256 and the command that rebuilds
 it, the config, the training's size and time, the Q-propagation check and how to retrain.
 Refuses an unfinished run.
 """
@@ -26,18 +28,24 @@ from pathlib import Path
 
 
 from offripp.algos import ALGORITHMS
+from offripp.eval.reproduce import TABLE_METRICS
 from offripp.eval.results import read_results_csv
 from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 PAPER_LABEL = "paper (OffRIPP paper, Table I)"
 
 
-def _scores(eval_dir: Path) -> tuple[dict[str, dict[float, list[float]]], dict[str, dict[float, list[float]]]]:
-    """{method: {budget: [final Tr(P)]}} and the same for planning time per trajectory."""
+def _scores(eval_dir: Path, attribute: str = "cov_trace", factor: float = 1.0
+            ) -> tuple[dict[str, dict[float, list[float]]], dict[str, dict[float, list[float]]]]:
+    """{method: {budget: [the row's ``attribute`` x ``factor``]}} (default final Tr(P)) and
+    the same for planning time per trajectory."""
     traces: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
     times: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
     for row in read_results_csv(eval_dir / "results.csv"):
-        traces[row.method][row.budget].append(row.cov_trace)
+        value = getattr(row, attribute)
+        if value is None:
+            raise SystemExit(f"{eval_dir}/results.csv has no {attribute} in its rows of {row.method!r}")
+        traces[row.method][row.budget].append(factor * value)
         times[row.method][row.budget].append(row.planning_time_s)
     return traces, times
 
@@ -47,8 +55,9 @@ def _cell(values: list[float]) -> str:
 
 
 def evaluation_table(eval_dir: Path, method: str, compare: list[tuple[str, str]], paper: list[float] | None,
-                     paper_label: str) -> str:
-    traces, times = _scores(eval_dir)
+                     paper_label: str, attribute: str = "cov_trace", factor: float = 1.0) -> str:
+    """The card's table of one metric (the row attribute ``attribute`` x ``factor``)."""
+    traces, times = _scores(eval_dir, attribute, factor)
     if method not in traces:
         raise SystemExit(f"{eval_dir}/results.csv has no rows of {method!r} (it has {', '.join(sorted(traces))})")
     budgets = sorted(traces[method])
@@ -120,20 +129,32 @@ def main() -> None:
         log = list(csv.DictReader(handle))
     compare = [tuple(item.split("=", 1)) for item in args.compare]
     spec = ALGORITHMS[payload["algo"]].planner(args.out.as_posix())
+    task = dataset["task"]
+    if task == "light":  # the light cards as they always were: one metric, Tr(P)
+        use = [f"offripp evaluate --preset paper --methods {spec} --out runs/eval-{args.out.name}",
+               f"offripp export {args.out.as_posix()} --out {args.out.name}.onnx   # the robot runtime (docs/deploy.md)"]
+        evaluation = ["Final Tr(P) (lower is better), mean ± population std over the instances of each budget, "
+                      "from one run of:", "", "```bash", args.eval_command, "```", "",
+                      evaluation_table(args.eval, args.method, compare, args.paper, args.paper_label), ""]
+    else:  # the metrics of the task's table (fruit3d: detection rate of the fruit voxels and of N)
+        use = [f"offripp evaluate --task {task} --preset paper --methods {spec} --out runs/eval-{args.out.name}"]
+        evaluation = ["Mean ± population std over the instances of each budget, from one run of:", "",
+                      "```bash", args.eval_command, "```", ""]
+        for attribute, factor, _column, title, beside_paper in TABLE_METRICS[task]:
+            per_budget = _scores(args.eval, attribute, factor)[0].get(args.method, {})
+            n = min((len(values) for values in per_budget.values()), default=0)
+            evaluation += [f"{title.format(n=n)}:", "",
+                           evaluation_table(args.eval, args.method, compare, args.paper if beside_paper else None,
+                                            args.paper_label, attribute, factor), ""]
     parts = [
         f"# {args.title}", "",
         f"`{spec}`: {payload['algo']} trained offline on the {dataset['episodes']:,}-episode "
         f"`{dataset['behaviour']}` dataset of the {dataset['task']} task (docs/algorithms.md). The folder holds the finished "
         "model (`model.pt`: weights, config and the dataset's identity), its `config.json` and the training log "
         "(`log.csv`: one row per update).", "",
-        "## Use", "", "```bash",
-        f"offripp evaluate --preset paper --methods {spec} --out runs/eval-{args.out.name}",
-        f"offripp export {args.out.as_posix()} --out {args.out.name}.onnx   # the robot runtime (docs/deploy.md)",
-        "```", "",
+        "## Use", "", "```bash", *use, "```", "",
         "## Evaluation", "",
-        "Final Tr(P) (lower is better), mean ± population std over the instances of each budget, from one run of:",
-        "", "```bash", args.eval_command, "```", "",
-        evaluation_table(args.eval, args.method, compare, args.paper, args.paper_label), "",
+        *evaluation,
         "Planning times are means per trajectory (one process, one thread) on the machine of that run.", "",
         "## Training", "",
         f"- Dataset: `{dataset['path']}`, {dataset['episodes']:,} episodes, {dataset['transitions']:,} transitions, "

@@ -1,9 +1,12 @@
-"""scripts/table1_campaign.sh, the paper-scale Table I campaign: its step logic, run in bash
-with the trainings and shippings stubbed (the real ones take hours): a failed step stops only
-itself, a shipped step is skipped, and a dataset is rebuilt only while a step still needs it."""
+"""scripts/table1_campaign.sh and scripts/table2_campaign.sh, the paper-scale Table I and II
+campaigns (scripts/campaign_lib.sh): their step logic, run in bash with the trainings and
+shippings stubbed (the real ones take hours): a failed step stops only itself, a shipped step
+is skipped, and a dataset is rebuilt only while a step still needs it. The whole Table II
+chain at a tiny scale is `bash scripts/table2_campaign.sh dry-run DIR` (minutes, not a test)."""
 
 from __future__ import annotations
 
+import os
 import shlex
 import shutil
 import subprocess
@@ -12,25 +15,28 @@ from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "table1_campaign.sh"
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+SCRIPT = SCRIPTS / "table1_campaign.sh"
+TABLE2 = SCRIPTS / "table2_campaign.sh"
 pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 
 
-def _run(tmp_path: Path, body: str) -> subprocess.CompletedProcess:
+def _run(tmp_path: Path, body: str, script: Path = SCRIPT) -> subprocess.CompletedProcess:
     """``body`` after the script's function and step definitions (the shared library's, then
     the script's up to its command dispatch: none of its side effects), in ``tmp_path``, under
     the script's own shell options, with this interpreter as its Python."""
-    text = SCRIPT.read_text()
-    library = (SCRIPT.parent / "campaign_lib.sh").read_text()
+    text = script.read_text()
+    library = (SCRIPTS / "campaign_lib.sh").read_text()
     source = "source scripts/campaign_lib.sh\n"
-    definitions = library + text[text.index(source) + len(source):text.index('if [ "${1:-}" = status ]; then')]
+    definitions = library + text[text.index(source) + len(source):text.index('campaign_main "$@"')]
     stubs = """
 finished() { [ -f "$1/finished" ]; }
 train() { echo "train $*"; [ "$3" != broken ]; }
 ship() { echo "ship $*"; }
 """
     program = f"set -euo pipefail\nPYTHON={shlex.quote(sys.executable)}\n" + definitions + stubs + body
-    return subprocess.run(["bash", "-c", program], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    env = {key: value for key, value in os.environ.items() if not key.startswith("TABLE2_")}
+    return subprocess.run(["bash", "-c", program], cwd=tmp_path, capture_output=True, text=True, timeout=60, env=env)
 
 
 def test_a_failed_step_stops_only_itself(tmp_path):
@@ -41,7 +47,8 @@ def test_a_failed_step_stops_only_itself(tmp_path):
     assert lines[0] == "train offripp expert broken --config c.json"
     assert "offripp light-broken: the training stopped with an error" in lines[1]
     assert lines[2:] == ["train ppo-offline greedy greedy --epochs 0.1",
-                         "ship ppo-offline greedy --data greedy --epochs 0.1", "lane goes on"]
+                         "ship ppo-offline greedy --data greedy --dataset runs/data/greedy-paper --epochs 0.1",
+                         "lane goes on"]
 
 
 def test_a_dataset_is_wanted_until_every_step_on_it_is_shipped(tmp_path):
@@ -78,3 +85,48 @@ def test_status_names_each_dataset_step_and_lane(tmp_path):
            "(models/in-progress/ppo-offline-light-medium/log.csv)" in lines
     assert "bc light-expert: not started" in lines
     assert lines[-2:] == ["lane 1: not running", "lane 2: not running"]
+
+
+def test_table2_trains_nine_cells_offripp_first_on_each_dataset(tmp_path):
+    from offripp.algos import ALGORITHMS
+
+    result = _run(tmp_path, 'for s in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do echo "$s"; done\n', TABLE2)
+    steps = [line.split() for line in result.stdout.splitlines()]
+    cells = {(algo, data) for algo, data, _name, *_ in steps}
+    assert len(steps) == 9 and cells == {(a, d) for a in ALGORITHMS for d in ("expert", "medium", "greedy")}
+    assert all(name == data for _algo, data, name, *_ in steps)  # shipped as models/ALGO/fruit3d-DATA
+    assert all(options == ["--epochs", "0.1"] for algo, _, _, *options in steps if algo == "ppo-offline")
+    lanes = {}
+    for lane in (1, 2):
+        out = _run(tmp_path, f'for s in "${{LANE_{lane}_STEPS[@]}}"; do echo "$s"; done\n', TABLE2).stdout
+        lanes[lane] = [line.split()[:2] for line in out.splitlines()]
+    for data in ("expert", "medium", "greedy"):  # within a lane, a dataset's OffRIPP before its BC and PPO
+        for order in lanes.values():
+            on_data = [algo for algo, d in order if d == data]
+            if "offripp" in on_data:
+                assert on_data[0] == "offripp"
+
+
+def test_table2_names_its_data_runs_models_and_files_apart_from_table1(tmp_path):
+    show = 'echo "$(data_dir expert) $FILES $TASK"; status\n'
+    lines = _run(tmp_path, show, TABLE2).stdout.splitlines()
+    assert lines[0] == "runs/data/fruit3d-expert-paper table2- fruit3d"
+    assert lines[1:4] == [f"data {d}: missing (lane 1 collects it)" for d in ("expert", "greedy", "medium")]
+    assert "offripp fruit3d-expert: not started" in lines
+    assert _run(tmp_path, 'echo "$(data_dir expert) [$FILES]"\n').stdout.strip() == "runs/data/expert-paper []"
+    # a shipped model (its card) skips its step and, once all on a dataset are, the dataset
+    for algo in ("offripp", "bc", "ppo-offline"):
+        (tmp_path / "models" / algo / "fruit3d-greedy").mkdir(parents=True)
+        (tmp_path / "models" / algo / "fruit3d-greedy" / "README.md").write_text("card")
+    out = _run(tmp_path, "collect greedy; run_steps 'bc greedy greedy'\n", TABLE2).stdout
+    assert "collect greedy: not needed" in out and "train bc greedy greedy" in out
+    assert "ship bc greedy --data greedy --dataset runs/data/fruit3d-greedy-paper --task fruit3d" in out
+
+
+def test_table2_tiny_scale_is_refused_outside_a_dry_run_copy(tmp_path):
+    shutil.copytree(SCRIPTS, tmp_path / "scripts")
+    env = {**os.environ, "TABLE2_EPISODES": "8", "PYTHON": sys.executable}
+    result = subprocess.run(["bash", "scripts/table2_campaign.sh", "status"], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=60, env=env)
+    assert result.returncode == 2 and "dry run" in result.stderr
+    assert not (tmp_path / "runs" / "data").exists()

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from offripp.algos import ALGORITHMS
+from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
 from offripp.planners import make_planner, weights_digests
 from offripp.shipped import (CHECKOUT_MODELS, DEPLOYABLE, MODELS_ENV_VAR, NAMED_POLICIES, ShippedModelError,
@@ -67,7 +68,9 @@ def test_every_shipped_offline_run_is_finished_documented_and_plays(run, tmp_pat
     assert payload["dataset"]["sha256"] in card and "## Evaluation" in card and "## Retrain" in card
     monkeypatch.chdir(tmp_path)
     planner = make_planner(ALGORITHMS[run.parent.name].planner(f"models/{run.parent.name}/{run.name}"))
-    env = LightIntensityEnv(num_nodes=100, budget_range=(4.0, 4.0))
+    # a Table II model (models/ALGO/fruit3d-NAME) plays the 3D fruit task, on a small lattice
+    env = (Fruit3DEnv(budget=2.0, lattice_size=10) if payload["dataset"]["task"] == "fruit3d"
+           else LightIntensityEnv(num_nodes=100, budget_range=(4.0, 4.0)))
     obs, _ = env.reset(seed=3)
     planner.reset(obs, env)
     done, steps = False, 0

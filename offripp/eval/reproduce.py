@@ -199,7 +199,9 @@ TABLE2_PRESETS: dict[str, ReproduceConfig] = {
                              fruit3d=Fruit3DConfig(lattice_size=15), offripp=offripp_preset("quick"),
                              bc=bc_preset("quick"), eval_episodes=10),
     # The paper: 18,500-episode datasets on the reference's lattice 50, 50 instances per budget.
-    "paper": ReproduceConfig(task="fruit3d"),
+    # Offline PPO as in Table I's paper preset, the first 10% of one pass (a full pass: about
+    # 4 CPU-hours per dataset, scripts/table2_campaign.sh).
+    "paper": ReproduceConfig(task="fruit3d", ppo_offline_passes=0.1),
 }
 
 
@@ -549,8 +551,9 @@ def _row_label(algo: str, config: ReproduceConfig) -> str:
 
 
 # (row attribute, scale, CSV column stem, what the table says it is, whether the paper's
-# table reports this metric: then its numbers stand beside ours) of each table's cells
-_TABLE_METRICS = {
+# table reports this metric: then its numbers stand beside ours) of each table's cells; also
+# the metrics of a shipped model's card (scripts/model_card.py)
+TABLE_METRICS = {
     "light": [("cov_trace", 1.0, "cov_trace", "Final Tr(P), mean ± std over {n} instances per budget (lower is better)",
                True)],
     "fruit3d": [("detection_rate", 100.0, "detection_rate",
@@ -577,7 +580,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     records: dict[tuple[str, str, float], dict[str, Any]] = {}  # (block, label, budget) -> CSV row, all metrics
     paper_only: list[dict[str, Any]] = []  # the paper's cells of rows not evaluated (yet): in the picture only
     row_order: dict[tuple[str, str], int] = {}  # (block, label) -> its position in the table
-    for metric_index, (attribute, factor, column, title, beside_paper) in enumerate(_TABLE_METRICS[config.task]):
+    for metric_index, (attribute, factor, column, title, beside_paper) in enumerate(TABLE_METRICS[config.task]):
         # (block, row, budget) -> training seed (None: not a trained model) -> values per instance
         cells_by_seed: dict[tuple[str, str, float], dict[int | None, list[float]]] = {}
         for key, row in rows:
@@ -643,7 +646,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
         parts_md.append(header + "\n\n" + "\n".join(lines) + "\n")
     table = out / f"{config.table_name}.md"
     table.write_text("\n".join(parts_md))
-    first, *others = [column for _, _, column, _, _ in _TABLE_METRICS[config.task]]
+    first, *others = [column for _, _, column, _, _ in TABLE_METRICS[config.task]]
     columns = ["dataset", "model", "budget", f"mean_{first}", f"std_{first}", "instances", "seeds", "seed_means",
                "std_of_seed_means", "paper_mean", "paper_std"]
     for column in others:
@@ -652,7 +655,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     _write_records(table.with_suffix(".csv"), csv_rows, columns)
     table.with_suffix(".json").write_text(json.dumps(csv_rows, indent=1))
     # the picture of the metric printed beside the paper's
-    column = next(metric[2] for metric in _TABLE_METRICS[config.task] if metric[4])
+    column = next(metric[2] for metric in TABLE_METRICS[config.task] if metric[4])
     in_order = sorted(csv_rows + paper_only, key=lambda r: row_order[r["dataset"], r["model"]])
     plot_table_vs_paper(in_order, table.with_suffix(".png"), value=f"mean_{column}",
                         ylabel=paper_table.plot_label, log_y=paper_table.plot_log_y)

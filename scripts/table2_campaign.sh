@@ -1,0 +1,147 @@
+#!/usr/bin/env bash
+# The paper-scale Table II campaign (the 3D fruit task) on a 2-core machine: three 18,500-episode
+# datasets at lattice 50, nine trainings and one evaluation run, in two lanes (one per core) at
+# idle priority. Every step resumes where it stopped (datasets and their state caches shard by
+# shard, trainings from their newest checkpoint, also from the committed copy in
+# models/in-progress/ when runs/ is gone) and is skipped once it is done, so after any stop the
+# same command picks the campaign up:
+#
+#     bash scripts/table2_campaign.sh            # starts both lanes in the background
+#     bash scripts/table2_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
+#     tail -f runs/campaign/table2-lane-1.log runs/campaign/table2-lane-2.log
+#     bash scripts/table2_campaign.sh status     # each dataset, step and lane, one line each
+#
+# The datasets (docs/fruit3d.md): `offripp collect --task fruit3d --preset paper` (18,500
+# episodes, lattice 50, budgets 7-9) of the expert (the shipped 1,440-episode PPO snapshot,
+# sampling), medium (the 288-, 384- and 480-episode snapshots in turn, sampling) and greedy
+# planning, each with its state cache (`offripp dataset cache`, 1.0 GB), from which the
+# trainings read the observations instead of replaying the env. A dataset is (re)built only
+# while one of its models is unshipped. Each finished training is shipped next in its lane
+# (`python scripts/ship_model.py ALGO NAME --task fruit3d`: q-check, evaluation on the 50
+# protocol instances per budget, model card into models/ALGO/fruit3d-NAME, to commit); a step
+# whose model is shipped is skipped. The lane that finishes last makes the final table,
+# `offripp reproduce table2 --preset paper --models models` (runs/table2-paper-final,
+# resumable). One pass over the data each, as Table I; offline PPO trains on the first 10% of
+# one pass (`--epochs 0.1`, the paper preset of `reproduce table2`, its row says so). The lanes:
+#   lane 1: the datasets (expert, greedy planning, medium; with 2 workers, lane 2 mostly waits
+#           for them meanwhile); OffRIPP on the medium data; BC on the medium data
+#   lane 2: OffRIPP on the expert data; OffRIPP on the greedy-planning data; BC on the expert
+#           and on the greedy-planning data; offline PPO on the expert, greedy-planning and
+#           medium data
+# so that the data come first, each dataset's OffRIPP cell fills first and the BC cells before
+# the offline-PPO baseline's.
+#
+# Estimated cost, CPU-hours (user+sys) on the 2-core AMD EPYC (AVX2), from 3 episodes per
+# behaviour and 40 expert episodes for the updates (lattice 50, nice 10 beside a nice-19 run;
+# 2026-12-24; `python /tmp/measure.py` of docs/results.md#table-ii-at-the-paper-scale-the-campaign):
+#   collect expert 2.5 + cache 1.5; collect medium 2.6 + cache 1.3; greedy 1.4 + cache 1.3
+#   OffRIPP 0.9-1.0 per dataset (1.5 s per 256-transition update, ~590k transitions a pass)
+#   BC 0.6 per dataset; offline PPO 0.4 per dataset (10% of a pass; a full pass ~4.0)
+#   shipping (evaluation, q-check) ~0.05-0.1 each; the final table ~0.3
+#   in all about 17 CPU-hours, about 9 h on the two cores when nothing else runs. An estimate
+#   from few episodes: the episodes' lengths and the machine's load vary it.
+#
+# Dry run at a tiny scale (24 episodes per dataset, lattice 10, 2 instances per budget, both
+# lanes in the foreground at nice 10; a few minutes), in a scratch copy of this checkout, so
+# nothing of it can reach runs/ or models/ here:
+#
+#     bash scripts/table2_campaign.sh dry-run /tmp/table2-dry-run
+#
+# It copies the working tree (tracked and untracked files, not runs/) to the folder, runs the
+# whole chain there (collect, cache, train with a checkpoint after every update into
+# models/in-progress/, ship with model cards, the final table) with this checkout's Python and
+# code (PYTHONPATH), and prints the status and the table. The scale comes from TABLE2_EPISODES,
+# TABLE2_LATTICE, TABLE2_EVAL_EPISODES and TABLE2_CHECKPOINT_STEPS, which are honoured only in
+# such a copy (a .table2-dry-run file marks it).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OFFRIPP=${OFFRIPP:-.venv/bin/offripp}
+PYTHON=${PYTHON:-.venv/bin/python}
+
+if [ "${1:-}" = dry-run ]; then
+    scratch=${2:?usage: bash scripts/table2_campaign.sh dry-run DIR (a new or empty folder)}
+    if [ -e "$scratch" ] && [ -n "$(ls -A "$scratch")" ]; then
+        echo "$scratch exists and is not empty: give a new folder" >&2
+        exit 2
+    fi
+    python=$(cd "$(dirname "$PYTHON")" && pwd)/$(basename "$PYTHON")  # absolute, as the copy runs elsewhere
+    mkdir -p "$scratch"
+    git ls-files -z --cached --others --exclude-standard | tar --null -T - -cf - | tar -C "$scratch" -xf -
+    ln -s "$(dirname "$(dirname "$python")")" "$scratch/.venv"
+    touch "$scratch/.table2-dry-run"
+    cd "$scratch"
+    export PYTHONPATH=$PWD  # the copy's code, not the one the venv has installed
+    export TABLE2_EPISODES=${TABLE2_EPISODES:-24} TABLE2_LATTICE=${TABLE2_LATTICE:-10}
+    export TABLE2_EVAL_EPISODES=${TABLE2_EVAL_EPISODES:-2} TABLE2_CHECKPOINT_STEPS=${TABLE2_CHECKPOINT_STEPS:-1}
+    export NICE=${NICE:-10} WAIT_S=${WAIT_S:-5} PYTHON=$PWD/.venv/bin/python OFFRIPP=$PWD/.venv/bin/offripp
+    git init -q  # ship() asks git whether a model folder is committed
+    bash scripts/table2_campaign.sh
+    sleep 1
+    while ! flock -n runs/campaign/table2-lane-1.lock true || ! flock -n runs/campaign/table2-lane-2.lock true; do
+        sleep 5
+    done
+    cat runs/campaign/table2-lane-1.log runs/campaign/table2-lane-2.log
+    bash scripts/table2_campaign.sh status
+    cat runs/table2-paper-final/table2.md
+    exit 0
+fi
+
+mkdir -p runs/campaign
+
+# the two-lane table campaign (finished, complete, collect, train, ship, final_table, status)
+source scripts/campaign_lib.sh
+
+CAMPAIGN=table2
+TASK=fruit3d
+TABLE=table2
+FILES=table2-  # runs/campaign/table2-lane-1.log, table2-ship-ALGO-NAME.log, ...
+DATASETS=(expert greedy medium)
+COLLECT_ARGS=(--task fruit3d --preset paper)
+CACHE_DATA=true
+TRAIN_ARGS=()
+SHIP_ARGS=(--task fruit3d)
+FINAL_ARGS=()
+
+# The lanes' trainings, in order: "ALGO DATASET NAME [offripp train options]" each, trained into
+# runs/ALGO/fruit3d-NAME and shipped as models/ALGO/fruit3d-NAME (with the same options).
+LANE_1_STEPS=("offripp medium medium" "bc medium medium")
+LANE_2_STEPS=("offripp expert expert" "offripp greedy greedy" "bc expert expert" "bc greedy greedy"
+              "ppo-offline expert expert --epochs 0.1" "ppo-offline greedy greedy --epochs 0.1"
+              "ppo-offline medium medium --epochs 0.1")
+
+if [ -n "${TABLE2_EPISODES:-}${TABLE2_LATTICE:-}${TABLE2_EVAL_EPISODES:-}${TABLE2_CHECKPOINT_STEPS:-}" ]; then
+    if [ ! -f .table2-dry-run ]; then
+        echo "TABLE2_EPISODES, TABLE2_LATTICE, TABLE2_EVAL_EPISODES and TABLE2_CHECKPOINT_STEPS make a dry run:" \
+             "run it in a scratch copy (bash scripts/table2_campaign.sh dry-run DIR), not here" >&2
+        exit 2
+    fi
+    # the tiny scale: in the collections, the shippings' checks, the trainings' checkpoints and
+    # the final table (a config of the paper preset with the same changes)
+    if [ -n "${TABLE2_EPISODES:-}" ]; then COLLECT_ARGS+=(--episodes "$TABLE2_EPISODES" --episodes-per-shard 8); fi
+    if [ -n "${TABLE2_LATTICE:-}" ]; then
+        COLLECT_ARGS+=(--lattice-size "$TABLE2_LATTICE")
+        SHIP_ARGS+=(--lattice-size "$TABLE2_LATTICE")
+    fi
+    if [ -n "${TABLE2_EVAL_EPISODES:-}" ]; then
+        SHIP_ARGS+=(--eval-episodes "$TABLE2_EVAL_EPISODES" --qcheck-episodes 8)
+    fi
+    if [ -n "${TABLE2_CHECKPOINT_STEPS:-}" ]; then TRAIN_ARGS+=(--checkpoint-every-steps "$TABLE2_CHECKPOINT_STEPS"); fi
+    "$PYTHON" - runs/campaign/table2-dry-run.json <<'EOF'
+import os
+import sys
+
+from offripp.eval.reproduce import reproduce_preset
+
+config = reproduce_preset("paper", "fruit3d")
+if os.environ.get("TABLE2_EPISODES"):
+    config = config.replace(dataset_episodes=int(os.environ["TABLE2_EPISODES"]))
+if os.environ.get("TABLE2_LATTICE"):
+    config = config.replace(fruit3d=config.fruit3d.replace(lattice_size=int(os.environ["TABLE2_LATTICE"])))
+if os.environ.get("TABLE2_EVAL_EPISODES"):
+    config = config.replace(eval_episodes=int(os.environ["TABLE2_EVAL_EPISODES"]))
+config.save(sys.argv[1])
+EOF
+    FINAL_ARGS+=(--config runs/campaign/table2-dry-run.json)
+fi
+
+campaign_main "$@"
