@@ -94,8 +94,9 @@ train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/TASK-NAME
     fi
     until ready "$data"; do  # e.g. the medium data, collected by lane 1
         if flock -n "runs/campaign/${FILES}lane-1.lock" true; then
-            echo "$(date -u +%FT%TZ) $algo $TASK-$name: $(data_dir "$data") is incomplete and lane 1," \
-                "which collects it, is not running: start it (bash scripts/${CAMPAIGN}_campaign.sh 1)"
+            echo "$(date -u +%FT%TZ) $algo $TASK-$name: $(data_dir "$data") is incomplete$([ "$CACHE_DATA" != true ] \
+                || echo " or uncached") and lane 1, which collects it, is not running: start it" \
+                "(bash scripts/${CAMPAIGN}_campaign.sh 1)"
             return 1
         fi
         echo "$(date -u +%FT%TZ) $algo $TASK-$name: waiting for $(data_dir "$data")"

@@ -31,19 +31,22 @@
 # so that the data come first, each dataset's OffRIPP cell fills first and the BC cells before
 # the offline-PPO baseline's.
 #
-# Estimated cost, CPU-hours (user+sys) on the 2-core AMD EPYC (AVX2), from 3 episodes per
-# behaviour and 40 expert episodes for the updates (lattice 50, nice 10 beside a nice-19 run;
-# 2026-12-24; `python /tmp/measure.py` of docs/results.md#table-ii-at-the-paper-scale-the-campaign):
-#   collect expert 2.5 + cache 1.5; collect medium 2.6 + cache 1.3; greedy 1.4 + cache 1.3
-#   OffRIPP 0.9-1.0 per dataset (1.5 s per 256-transition update, ~590k transitions a pass)
-#   BC 0.6 per dataset; offline PPO 0.4 per dataset (10% of a pass; a full pass ~4.0)
-#   shipping (evaluation, q-check) ~0.05-0.1 each; the final table ~0.3
-#   in all about 17 CPU-hours, about 9 h on the two cores when nothing else runs. An estimate
-#   from few episodes: the episodes' lengths and the machine's load vary it.
+# Estimated cost, CPU-hours (user+sys; an estimate from 3 episodes per behaviour and 40 expert
+# episodes for the updates, at lattice 50, one torch thread, nice 10 beside a nice-19 run, on
+# the 2-core AMD EPYC (AVX2), 2026-12-24:
+# `nice -n 10 .venv/bin/python docs/table2-cost.py --out runs/table2-cost --episodes 3 --train-episodes 40`;
+# docs/results.md, "Table II at the paper scale: the campaign"):
+#   lane 1  collect expert 2.5 + its cache 1.5; greedy planning 2.0 + 1.5; medium 2.6 + 1.4
+#           (two workers); OffRIPP on the medium data 0.9; BC on it 0.5
+#   lane 2  OffRIPP 0.9 each (expert, greedy); BC 0.5 each; offline PPO 0.4 each (10% of a
+#           pass; a full pass 3.7-3.9 per dataset)
+#   each shipping (q-check, evaluation on 50 instances per budget) 0.04-0.08; the final table 0.3
+#   in all about 18 CPU-hours, about 9-10 h on the two cores when nothing else runs. Few
+#   episodes give the order of magnitude only: episode lengths and the machine's load vary it.
 #
 # Dry run at a tiny scale (24 episodes per dataset, lattice 10, 2 instances per budget, both
-# lanes in the foreground at nice 10; a few minutes), in a scratch copy of this checkout, so
-# nothing of it can reach runs/ or models/ here:
+# lanes at nice 10, waited for; about 8 min on the shared 2-core machine), in a scratch copy
+# of this checkout, so nothing of it can reach runs/ or models/ here:
 #
 #     bash scripts/table2_campaign.sh dry-run /tmp/table2-dry-run
 #

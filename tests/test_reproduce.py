@@ -389,6 +389,8 @@ def test_offline_ppo_gets_an_explicit_labelled_budget(tmp_path):
 
     assert reproduce_preset("paper").ppo_offline_passes == 0.1
     assert reproduce_preset("quick").ppo_offline_passes == 1.0
+    # Table II's paper scale labels the same share (scripts/table2_campaign.sh trains --epochs 0.1)
+    assert reproduce_preset("paper", "fruit3d").ppo_offline_passes == 0.1
     assert _row_label("ppo-offline", TINY) == "CAtNIPP (Offline Trained)"
     assert _row_label("ppo-offline", TINY.replace(ppo_offline_passes=0.1)) == "CAtNIPP (Offline Trained), 10% of one pass"
     assert _row_label("bc", TINY.replace(ppo_offline_passes=0.1)) == "BC"

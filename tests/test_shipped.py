@@ -67,9 +67,10 @@ def test_every_shipped_offline_run_is_finished_documented_and_plays(run, tmp_pat
     card = (run / "README.md").read_text()
     assert payload["dataset"]["sha256"] in card and "## Evaluation" in card and "## Retrain" in card
     monkeypatch.chdir(tmp_path)
-    planner = make_planner(ALGORITHMS[run.parent.name].planner(f"models/{run.parent.name}/{run.name}"))
     # a Table II model (models/ALGO/fruit3d-NAME) plays the 3D fruit task, on a small lattice
-    env = (Fruit3DEnv(budget=2.0, lattice_size=10) if payload["dataset"]["task"] == "fruit3d"
+    task = payload["dataset"]["task"]
+    planner = make_planner(ALGORITHMS[run.parent.name].planner(f"models/{run.parent.name}/{run.name}"), task=task)
+    env = (Fruit3DEnv(budget=2.0, lattice_size=10) if task == "fruit3d"
            else LightIntensityEnv(num_nodes=100, budget_range=(4.0, 4.0)))
     obs, _ = env.reset(seed=3)
     planner.reset(obs, env)
