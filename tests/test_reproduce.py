@@ -49,7 +49,9 @@ def test_table1_has_the_paper_layout(table):
 def test_the_paired_table_by_hand(tmp_path):
     """paired.md: each learned row against its block's behaviour (a behaviour of two policies
     is their mean per instance), then OffRIPP against BC, from made-up rows on 2 instances."""
-    from offripp.eval.reproduce import write_paired_table
+    import dataclasses
+
+    from offripp.eval.reproduce import PairedMetric, write_paired_table
     from offripp.eval.results import EpisodeResult
 
     def row(method, episode, trace):
@@ -63,7 +65,7 @@ def test_the_paired_table_by_hand(tmp_path):
             ("medium/offripp", row("offripp:o", 0, 9.0)), ("medium/offripp", row("offripp:o", 1, 5.0)),
             ("medium/bc", row("bc:b", 0, 13.0)), ("medium/bc", row("bc:b", 1, 3.0)),
             ("solver/greedy", row("greedy", 0, 50.0)), ("solver/greedy", row("greedy", 1, 40.0))]
-    path = write_paired_table(rows, config, tmp_path / "paired.md", ("cov_trace", "final Tr(P)"))
+    path = write_paired_table(rows, config, tmp_path / "paired.md", PairedMetric("cov_trace", "final Tr(P)"))
     lines = [line for line in path.read_text().splitlines() if line.startswith("| medium")]
     # behaviour per instance: (10 + 14) / 2 = 12, (6 + 2) / 2 = 4.
     # BC - behaviour: +1, -1: mean 0, SE = std(+1, -1; ddof 1) / sqrt(2) = sqrt(2) / sqrt(2) = 1, 1 won.
@@ -73,7 +75,29 @@ def test_the_paired_table_by_hand(tmp_path):
                      "| medium | OffRIPP | Behavior Policy (Dataset) | -1.00 ± 2.00 (1/2) |",
                      "| medium | OffRIPP | BC | -1.00 ± 3.00 (1/2) |"]
     # nothing learned to pair: no file, and an earlier one is removed
-    assert write_paired_table(rows[:4], config, path, ("cov_trace", "final Tr(P)")) is None and not path.exists()
+    assert write_paired_table(rows[:4], config, path, PairedMetric("cov_trace", "final Tr(P)")) is None \
+        and not path.exists()
+    # a higher-is-better fraction (Table II's detection rate) shown times a scale (100 there;
+    # 16 here, so that every value is exact): the same rows' values / 16; the differences are
+    # the same, the counts turn round
+    higher = PairedMetric("detection_rate_reference", "detection rate (% of N)", 16.0, lower_is_better=False)
+    detection = [(key, dataclasses.replace(r, cov_trace=0.0, detection_rate_reference=r.cov_trace / 16))
+                 for key, r in rows]
+    text = write_paired_table(detection, config, tmp_path / "paired2.md", higher).read_text()
+    assert "higher is better: positive = first higher" in text and "where the first is higher" in text
+    # BC - behaviour +1, -1: 1 higher; OffRIPP - behaviour -3, +1: 1 higher; OffRIPP - BC -4, +2: 1 higher
+    assert [line for line in text.splitlines() if line.startswith("| medium")] == [
+        "| medium | BC | Behavior Policy (Dataset) | +0.00 ± 1.00 (1/2) |",
+        "| medium | OffRIPP | Behavior Policy (Dataset) | -1.00 ± 2.00 (1/2) |",
+        "| medium | OffRIPP | BC | -1.00 ± 3.00 (1/2) |"]
+    # BC at 12 and 8 (sixteenths) against the behaviour's 12 and 4: +0 (not higher) and +4
+    bc = [(key, r) for key, r in detection if key.startswith("medium/behaviour")] + [
+        ("medium/bc", dataclasses.replace(r, detection_rate_reference=r.detection_rate_reference + 3 / 16))
+        for key, r in detection if key == "medium/offripp"]
+    path = write_paired_table(bc, config.replace(algos=["bc"]), tmp_path / "paired3.md", higher)
+    # mean +2, SE = std(0, 4; ddof 1) / sqrt(2) = 2
+    assert [line for line in path.read_text().splitlines() if line.startswith("| medium")] == [
+        "| medium | BC | Behavior Policy (Dataset) | +2.00 ± 2.00 (1/2) |"]
 
 
 def test_table1_rerun_reuses_every_artifact(table):
@@ -337,6 +361,9 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
                 "| BC |", "| OffRIPP |", "% of the fruit voxels", "% of N"):
         assert row in text
     assert "RAOr" not in text and "Greedy Planning" not in text
+    paired = (out / "paired.md").read_text()  # Table II's learned rows paired, detection rate in % of N
+    assert "| greedy | OffRIPP | BC |" in paired and "| medium | BC | Behavior Policy (Dataset) |" in paired
+    assert "detection rate (% of N) (higher is better" in paired and "`paired.md`" in text
     with (out / "table2.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     assert len(rows) == 2 * 4 * 2  # datasets x rows x budgets

@@ -241,8 +241,9 @@ def paired_rows(rows: Sequence[Any], config: Any) -> list[PairedRow]:
     return out
 
 
-def summarise_pairs(pairs: Sequence[PairedRow]) -> list[PairedSummary]:
-    """One :class:`PairedSummary` per (method, budget), in first-seen order."""
+def summarise_pairs(pairs: Sequence[PairedRow], lower_is_better: bool = True) -> list[PairedSummary]:
+    """One :class:`PairedSummary` per (method, budget), in first-seen order; ``won`` counts the
+    instances where ours is lower (``lower_is_better``, e.g. Tr(P)) or higher (a detection rate)."""
     groups: dict[tuple[str, float], list[PairedRow]] = {}
     for pair in pairs:
         groups.setdefault((pair.method, pair.budget), []).append(pair)
@@ -255,7 +256,8 @@ def summarise_pairs(pairs: Sequence[PairedRow]) -> list[PairedSummary]:
         se = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
         corr = float(np.corrcoef(ours, theirs)[0, 1]) if n > 2 and ours.std() > 0 and theirs.std() > 0 else float("nan")
         out.append(PairedSummary(method, budget, group[0].source, variant_label(group[0].variant), n, float(ours.mean()),
-                                 float(theirs.mean()), float(diff.mean()), se, int((ours < theirs).sum()), corr))
+                                 float(theirs.mean()), float(diff.mean()), se,
+                                 int((ours < theirs).sum() if lower_is_better else (ours > theirs).sum()), corr))
     return out
 
 

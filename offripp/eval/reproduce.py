@@ -212,6 +212,18 @@ def _light_instances_note(config: ReproduceConfig) -> str:
 
 
 @dataclass(frozen=True)
+class PairedMetric:
+    """What a table's within-run paired comparisons (``paired.md``) compare: an EpisodeResult
+    field, its name in prose, the factor it is shown in (100: a fraction in percentage points)
+    and whether lower is better (Tr(P)) or higher (a detection rate)."""
+
+    field: str
+    name: str
+    scale: float = 1.0
+    lower_is_better: bool = True
+
+
+@dataclass(frozen=True)
 class PaperTable:
     """The paper's table that a task's reproduction makes: its file name, presets, whether
     it has the non-learning solver rows, how its scale and instances are described, and the
@@ -224,9 +236,8 @@ class PaperTable:
     instances_note: Callable[[ReproduceConfig], str]
     plot_label: str
     plot_log_y: bool
-    # (EpisodeResult field, its name in prose) of the lower-is-better metric the within-run
-    # paired table compares (paired.md); None: no paired table
-    paired_metric: tuple[str, str] | None = None
+    # the metric the within-run paired table compares (paired.md); None: no paired table
+    paired_metric: PairedMetric | None = None
 
 
 PAPER_TABLES: dict[str, PaperTable] = {
@@ -234,11 +245,14 @@ PAPER_TABLES: dict[str, PaperTable] = {
                         scale=lambda config: f"{config.env.num_nodes}-node graphs",
                         instances_note=_light_instances_note,
                         plot_label="mean final Tr(P) (lower is better)", plot_log_y=True,
-                        paired_metric=("cov_trace", "final Tr(P)")),
+                        paired_metric=PairedMetric("cov_trace", "final Tr(P)")),
     "fruit3d": PaperTable("table2", TABLE2_PRESETS, solver_rows=False,
                           scale=lambda config: f"the {config.fruit3d.lattice_size}^3 x 4 lattice",
                           instances_note=lambda config: "",
-                          plot_label="detection rate, % of N (higher is better)", plot_log_y=False),
+                          plot_label="detection rate, % of N (higher is better)", plot_log_y=False,
+                          # in % of N, as the cells beside the paper's
+                          paired_metric=PairedMetric("detection_rate_reference", "detection rate (% of N)", 100.0,
+                                                     lower_is_better=False)),
 }
 
 
@@ -667,14 +681,15 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
 
 
 def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, path: Path,
-                       metric: tuple[str, str]) -> Path | None:
+                       metric: PairedMetric) -> Path | None:
     """The within-run paired comparisons of a table's learned rows (``path``, Markdown): in
     each dataset block every learned row against the block's behaviour (all its policies'
     mean per instance), then every two learned rows of one training seed against each other,
     the one later in the table first. The rows of one reproduction share their instances, so
-    each (budget, episode) pairs up. ``metric``: (EpisodeResult field, its name in prose), lower
-    is better. None (and no file) when no block has anything to pair."""
-    field_name, metric_name = metric
+    each (budget, episode) pairs up. ``metric``: what is compared (:class:`PairedMetric`: the
+    field, shown times its ``scale``, and which way is better). None (and no file) when no
+    block has anything to pair."""
+    better = "lower" if metric.lower_is_better else "higher"
     specs: dict[str, list[str]] = {}  # table row key without a behaviour's checkpoint -> its specs
     for key, row in rows:
         block, name = key.split("/")[:2]
@@ -683,9 +698,10 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
             specs[f"{block}/{name}"].append(row.method)
     budgets = list(config.budgets)
     lines = [f"Paired on the same {config.eval_episodes} instances per budget (every row of this table plays "
-             f"them): difference = first - second in {metric_name} (lower is better: negative = first lower) ± the "
+             f"them): difference = first - second in {metric.name} ({better} is better: "
+             f"{'negative' if metric.lower_is_better else 'positive'} = first {better}) ± the "
              "standard error of the per-instance differences (- with one instance), (instances where the first is "
-             "lower / n). A behaviour of several policies is their mean on each instance.", "",
+             f"{better} / n). A behaviour of several policies is their mean on each instance.", "",
              "| dataset | first | second | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |",
              "|---|---|---|" + "---|" * len(budgets)]
     compared = 0
@@ -704,8 +720,9 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
         comparisons += [(first[0], first[1], second[0], [second[1]]) for i, first in reversed(list(enumerate(learned)))
                         for second in reversed(learned[:i]) if first[2] == second[2]]
         for first_label, first_spec, second_label, second_specs in comparisons:
-            summaries = {s.budget: s for s in summarise_pairs(pair_in_run(block_rows, first_spec, second_specs,
-                                                                          field_name))}
+            pairs = [dataclasses.replace(pair, ours=metric.scale * pair.ours, theirs=metric.scale * pair.theirs)
+                     for pair in pair_in_run(block_rows, first_spec, second_specs, metric.field)]
+            summaries = {s.budget: s for s in summarise_pairs(pairs, metric.lower_is_better)}
             cells = [summaries[float(b)].cell(won="") if float(b) in summaries else "-" for b in budgets]
             lines.append(f"| {block} | {first_label} | {second_label} | " + " | ".join(cells) + " |")
             compared += 1
