@@ -445,6 +445,8 @@ class TaskCollection:
     lockstep_networks: bool
     check_resume: Callable[[Path, dict[str, Any], CollectConfig], None]  # refuse an incompatible folder
     manifest_extras: Callable[[CollectConfig], dict[str, Any]]  # task-specific manifest keys
+    # the named behaviours that sample their moves (fruit3d's snapshots, as the reference tests them)
+    sampling_behaviours: frozenset[str] = frozenset()
 
 
 COLLECTION: dict[str, TaskCollection] = {
@@ -456,8 +458,15 @@ COLLECTION: dict[str, TaskCollection] = {
     "fruit3d": TaskCollection(
         resolve_behaviour=_resolve_fruit3d_behaviour, behaviour_turns=_fruit3d_behaviour_turns,
         shard_arrays=_fruit3d_shard_arrays, lockstep_networks=False,
-        check_resume=lambda directory, manifest, config: None, manifest_extras=lambda config: {}),
+        check_resume=lambda directory, manifest, config: None, manifest_extras=lambda config: {},
+        sampling_behaviours=frozenset(FRUIT3D_BEHAVIOURS)),
 }
+
+
+def behaviour_samples(spec: str, task: str = "light") -> bool:
+    """True when the named behaviour ``spec`` of ``task`` samples its moves (fruit3d's expert
+    and medium snapshots); its data's arg-max imitation then deploys differently from it."""
+    return spec in COLLECTION[task].sampling_behaviours
 
 
 def _check_behaviour_weights(directory: Path, manifest: dict[str, Any], weights: dict[str, str]) -> None:

@@ -366,7 +366,11 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
     assert "detection rate (% of N) (higher is better" in paired and "`paired.md`" in text
     with (out / "table2.csv").open() as handle:
         rows = list(csv.DictReader(handle))
-    assert len(rows) == 2 * 4 * 2  # datasets x rows x budgets
+    # datasets x rows x budgets, and in the medium block (its snapshots sample) BC deployed sampling
+    assert len(rows) == (2 * 4 + 1) * 2
+    assert {r["dataset"] for r in rows if r["model"] == "BC, deployed sampling (not in the paper)"} == {"medium"}
+    assert (out / "eval" / "medium__bc-sampled").is_dir()
+    assert "| BC, deployed sampling (not in the paper) |" in text
     assert all(0 <= float(r["mean_detection_rate"]) <= 100 and 0 <= float(r["mean_detection_rate_of_n"]) <= 100
                for r in rows)
     greedy = evaluate(EvalConfig(methods=["greedy"], budgets=[1.5, 2.0], episodes=2, seed=0, task="fruit3d",

@@ -38,7 +38,7 @@ from offripp.algos import ALGORITHMS, algorithm, offline_config, train_offline
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 from offripp.algos.trainer import FitOptions
-from offripp.collect import behaviour_specs, collect, resolve_behaviour
+from offripp.collect import behaviour_samples, behaviour_specs, collect, resolve_behaviour
 from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, CollectConfig, ConfigBase, ConfigError,
                             EvalConfig, Fruit3DConfig, LightConfig)
 from offripp.data.reader import OfflineDataset
@@ -56,6 +56,9 @@ from offripp.planners import weights_digests, weights_path
 
 ALGOS = tuple(ALGORITHMS)
 BEHAVIOUR_ROW_NAME = "Behavior Policy (Dataset)"
+# Where a dataset's behaviour samples its moves (fruit3d's snapshots), BC's model also plays
+# sampling, in a row of its own (the paper does not say how its 3D policies were deployed).
+SAMPLED_BC_ROW, SAMPLED_BC_ROW_NAME = "bc-sampled", "BC, deployed sampling (not in the paper)"
 # The paper's row order within a dataset block, after the behaviour's row.
 TABLE_ROW_ORDER = ("ppo-offline", "bc", "offripp")
 
@@ -422,6 +425,14 @@ def _method_spec(algo: str, run_dir: Path) -> str:
     return ALGORITHMS[algo].planner(run_dir)
 
 
+def _sampled_bc(config: ReproduceConfig, behaviour: str, run_dir: Path) -> dict[str, str]:
+    """The row key and spec of BC's model in ``run_dir`` deployed sampling, where the
+    behaviour samples (:func:`offripp.collect.behaviour_samples`); else nothing."""
+    if "bc" not in config.algos or not behaviour_samples(behaviour, config.task):
+        return {}
+    return {f"{behaviour}/{SAMPLED_BC_ROW}": f"bc:path={run_dir},mode=sample"}
+
+
 def shipped_run_dir(models: str | Path, algo: str, task: str, behaviour: str) -> Path:
     """The folder of a trained model shipped (or kept) in ``models``: ``models/<algo>/<task>-<behaviour>``,
     e.g. ``models/offripp/light-expert`` for OffRIPP trained on the light task's expert data."""
@@ -483,6 +494,8 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
                 run_dir = out / "runs" / behaviour / name
                 trainings.append((algo, dataset_dir, run_dir, config.replace(seed=seed)))
                 methods[f"{behaviour}/{name}"] = _method_spec(algo, run_dir)
+                if algo == "bc" and seed == config.seed:  # the first training seed's model
+                    methods.update(_sampled_bc(config, behaviour, run_dir))
     _train_all(trainings, config.workers, progress, None if in_progress is None else Path(in_progress))
     methods.update(_reference_methods(config))
 
@@ -524,6 +537,8 @@ def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, p
                     raise ConfigError(f"{model} made {payload.get('passes')} passes over its data; this "
                                       f"reproduction's {algo} row is {passes} passes")
                 methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
+                if algo == "bc":
+                    methods.update(_sampled_bc(config, behaviour, run_dir))
             else:
                 missing.append(str(run_dir))
     if missing:
@@ -645,6 +660,8 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             for algo in _learned_row_order():
                 if algo in config.algos:
                     add(behaviour, algo, _row_label(algo, config))
+            if _sampled_bc(config, behaviour, Path()):
+                add(behaviour, SAMPLED_BC_ROW, SAMPLED_BC_ROW_NAME, in_paper=False)
         if paper_table.solver_rows:
             lines.append("| **Non-learning IPP solvers** |" + " |" * (len(budgets) + len(paper_header)))
             add("solver", "greedy", "Greedy Planning")
