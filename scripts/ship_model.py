@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from offripp.algos import ALGORITHMS
-from offripp.collect import behaviour_specs
+from offripp.collect import behaviour_samples, behaviour_specs
 from offripp.config import collect_preset
 from offripp.data.reader import OfflineDataset
 from offripp.eval.anchors import paper_table_cell
@@ -122,7 +122,10 @@ def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
     scale = ([] if task == "light" else ["--task", task]) + ["--preset", "paper"]
     scale += ["--episodes", str(args.eval_episodes)] if args.eval_episodes else []
     scale += ["--lattice-size", str(args.lattice_size)] if args.lattice_size else []
-    eval_command = run([*OFFRIPP, "evaluate", *scale, "--methods", spec, *behaviours, "--workers", "1",
+    # BC imitating a behaviour that samples (fruit3d's snapshots) is also shown deployed sampling
+    sampled = ([f"bc:path={out.as_posix()},mode=sample"] if args.algo == "bc" and behaviour_samples(data, task)
+               else [])
+    eval_command = run([*OFFRIPP, "evaluate", *scale, "--methods", spec, *sampled, *behaviours, "--workers", "1",
                         "--no-pictures", "--quiet", "--out", eval_dir])
     budgets = table.presets["paper"].budgets
     paper = [paper_table_cell(task, data, args.algo, budget) for budget in budgets]
@@ -136,7 +139,8 @@ def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
         rebuild += f" && offripp dataset cache {dataset} --workers 2"
     row = ALGORITHMS[args.algo].row(task)
     card += ["--run", str(run_dir), "--eval", eval_dir, "--eval-command", eval_command, "--method", spec,
-             "--compare", *(f"its behaviour ({data} data)={behaviour}" for behaviour in behaviours),
+             "--compare", *(f"this model, deployed sampling={one}" for one in sampled),
+             *(f"its behaviour ({data} data)={behaviour}" for behaviour in behaviours),
              "--rebuild", rebuild, "--retrain", shlex.join(retrain), "--hardware", args.hardware,
              "--title", f"{row}, {TASK_TITLES[task]}, {data} dataset "
                         + ("(paper scale)" if collect_scale == "--preset paper " else "(a dry run's scale)")
