@@ -67,9 +67,15 @@ if [ "${1:-}" = dry-run ]; then
         echo "$scratch exists and is not empty: give a new folder" >&2
         exit 2
     fi
+    if [ ! -x "$PYTHON" ]; then
+        echo "no Python at $PYTHON: run it with PYTHON=/path/to/venv/bin/python (offripp's environment)" >&2
+        exit 2
+    fi
     python=$(cd "$(dirname "$PYTHON")" && pwd)/$(basename "$PYTHON")  # absolute, as the copy runs elsewhere
     mkdir -p "$scratch"
-    git ls-files -z --cached --others --exclude-standard | tar --null -T - -cf - | tar -C "$scratch" -xf -
+    # the working tree as it is (a file deleted but not yet committed is left out)
+    git ls-files -z --cached --others --exclude-standard | tar --null --ignore-failed-read -T - -cf - 2>/dev/null \
+        | tar -C "$scratch" -xf -
     ln -s "$(dirname "$(dirname "$python")")" "$scratch/.venv"
     touch "$scratch/.table2-dry-run"
     cd "$scratch"
