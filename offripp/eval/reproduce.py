@@ -38,7 +38,7 @@ from offripp.algos import ALGORITHMS, algorithm, offline_config, train_offline
 from offripp.algos.bc import BCConfig, bc_preset
 from offripp.algos.offripp import OffRIPPConfig, offripp_preset, train_offripp
 from offripp.algos.trainer import FitOptions
-from offripp.collect import behaviour_specs, collect, resolve_behaviour
+from offripp.collect import behaviour_samples, behaviour_specs, collect, resolve_behaviour
 from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, CollectConfig, ConfigBase, ConfigError,
                             EvalConfig, Fruit3DConfig, LightConfig)
 from offripp.data.reader import OfflineDataset
@@ -56,6 +56,9 @@ from offripp.planners import weights_digests, weights_path
 
 ALGOS = tuple(ALGORITHMS)
 BEHAVIOUR_ROW_NAME = "Behavior Policy (Dataset)"
+# Where a dataset's behaviour samples its moves (fruit3d's snapshots), BC's model also plays
+# sampling, in a row of its own (the paper does not say how its 3D policies were deployed).
+SAMPLED_BC_ROW, SAMPLED_BC_ROW_NAME = "bc-sampled", "BC, deployed sampling (not in the paper)"
 # The paper's row order within a dataset block, after the behaviour's row.
 TABLE_ROW_ORDER = ("ppo-offline", "bc", "offripp")
 
@@ -199,7 +202,9 @@ TABLE2_PRESETS: dict[str, ReproduceConfig] = {
                              fruit3d=Fruit3DConfig(lattice_size=15), offripp=offripp_preset("quick"),
                              bc=bc_preset("quick"), eval_episodes=10),
     # The paper: 18,500-episode datasets on the reference's lattice 50, 50 instances per budget.
-    "paper": ReproduceConfig(task="fruit3d"),
+    # Offline PPO as in Table I's paper preset, the first 10% of one pass (a full pass: about
+    # 4 CPU-hours per dataset, scripts/table2_campaign.sh).
+    "paper": ReproduceConfig(task="fruit3d", ppo_offline_passes=0.1),
 }
 
 
@@ -207,6 +212,18 @@ def _light_instances_note(config: ReproduceConfig) -> str:
     return (" Instances: the reference's own test instances (fields in the interleaved order)."
             if config.eval_field_order == "interleaved" else
             " Instances: offripp's earlier ones (fields in the blocked order), not the reference's.")
+
+
+@dataclass(frozen=True)
+class PairedMetric:
+    """What a table's within-run paired comparisons (``paired.md``) compare: an EpisodeResult
+    field, its name in prose, the factor it is shown in (100: a fraction in percentage points)
+    and whether lower is better (Tr(P)) or higher (a detection rate)."""
+
+    field: str
+    name: str
+    scale: float = 1.0
+    lower_is_better: bool = True
 
 
 @dataclass(frozen=True)
@@ -222,9 +239,8 @@ class PaperTable:
     instances_note: Callable[[ReproduceConfig], str]
     plot_label: str
     plot_log_y: bool
-    # (EpisodeResult field, its name in prose) of the lower-is-better metric the within-run
-    # paired table compares (paired.md); None: no paired table
-    paired_metric: tuple[str, str] | None = None
+    # the metric the within-run paired table compares (paired.md); None: no paired table
+    paired_metric: PairedMetric | None = None
 
 
 PAPER_TABLES: dict[str, PaperTable] = {
@@ -232,11 +248,14 @@ PAPER_TABLES: dict[str, PaperTable] = {
                         scale=lambda config: f"{config.env.num_nodes}-node graphs",
                         instances_note=_light_instances_note,
                         plot_label="mean final Tr(P) (lower is better)", plot_log_y=True,
-                        paired_metric=("cov_trace", "final Tr(P)")),
+                        paired_metric=PairedMetric("cov_trace", "final Tr(P)")),
     "fruit3d": PaperTable("table2", TABLE2_PRESETS, solver_rows=False,
                           scale=lambda config: f"the {config.fruit3d.lattice_size}^3 x 4 lattice",
                           instances_note=lambda config: "",
-                          plot_label="detection rate, % of N (higher is better)", plot_log_y=False),
+                          plot_label="detection rate, % of N (higher is better)", plot_log_y=False,
+                          # in % of N, as the cells beside the paper's
+                          paired_metric=PairedMetric("detection_rate_reference", "detection rate (% of N)", 100.0,
+                                                     lower_is_better=False)),
 }
 
 
@@ -406,6 +425,14 @@ def _method_spec(algo: str, run_dir: Path) -> str:
     return ALGORITHMS[algo].planner(run_dir)
 
 
+def _sampled_bc(config: ReproduceConfig, behaviour: str, run_dir: Path) -> dict[str, str]:
+    """The row key and spec of BC's model in ``run_dir`` deployed sampling, where the
+    behaviour samples (:func:`offripp.collect.behaviour_samples`); else nothing."""
+    if "bc" not in config.algos or not behaviour_samples(behaviour, config.task):
+        return {}
+    return {f"{behaviour}/{SAMPLED_BC_ROW}": f"bc:path={run_dir},mode=sample"}
+
+
 def shipped_run_dir(models: str | Path, algo: str, task: str, behaviour: str) -> Path:
     """The folder of a trained model shipped (or kept) in ``models``: ``models/<algo>/<task>-<behaviour>``,
     e.g. ``models/offripp/light-expert`` for OffRIPP trained on the light task's expert data."""
@@ -467,6 +494,8 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
                 run_dir = out / "runs" / behaviour / name
                 trainings.append((algo, dataset_dir, run_dir, config.replace(seed=seed)))
                 methods[f"{behaviour}/{name}"] = _method_spec(algo, run_dir)
+                if algo == "bc" and seed == config.seed:  # the first training seed's model
+                    methods.update(_sampled_bc(config, behaviour, run_dir))
     _train_all(trainings, config.workers, progress, None if in_progress is None else Path(in_progress))
     methods.update(_reference_methods(config))
 
@@ -508,6 +537,8 @@ def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, p
                     raise ConfigError(f"{model} made {payload.get('passes')} passes over its data; this "
                                       f"reproduction's {algo} row is {passes} passes")
                 methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
+                if algo == "bc":
+                    methods.update(_sampled_bc(config, behaviour, run_dir))
             else:
                 missing.append(str(run_dir))
     if missing:
@@ -549,8 +580,9 @@ def _row_label(algo: str, config: ReproduceConfig) -> str:
 
 
 # (row attribute, scale, CSV column stem, what the table says it is, whether the paper's
-# table reports this metric: then its numbers stand beside ours) of each table's cells
-_TABLE_METRICS = {
+# table reports this metric: then its numbers stand beside ours) of each table's cells; also
+# the metrics of a shipped model's card (scripts/model_card.py)
+TABLE_METRICS = {
     "light": [("cov_trace", 1.0, "cov_trace", "Final Tr(P), mean ± std over {n} instances per budget (lower is better)",
                True)],
     "fruit3d": [("detection_rate", 100.0, "detection_rate",
@@ -577,7 +609,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     records: dict[tuple[str, str, float], dict[str, Any]] = {}  # (block, label, budget) -> CSV row, all metrics
     paper_only: list[dict[str, Any]] = []  # the paper's cells of rows not evaluated (yet): in the picture only
     row_order: dict[tuple[str, str], int] = {}  # (block, label) -> its position in the table
-    for metric_index, (attribute, factor, column, title, beside_paper) in enumerate(_TABLE_METRICS[config.task]):
+    for metric_index, (attribute, factor, column, title, beside_paper) in enumerate(TABLE_METRICS[config.task]):
         # (block, row, budget) -> training seed (None: not a trained model) -> values per instance
         cells_by_seed: dict[tuple[str, str, float], dict[int | None, list[float]]] = {}
         for key, row in rows:
@@ -628,6 +660,8 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             for algo in _learned_row_order():
                 if algo in config.algos:
                     add(behaviour, algo, _row_label(algo, config))
+            if _sampled_bc(config, behaviour, Path()):
+                add(behaviour, SAMPLED_BC_ROW, SAMPLED_BC_ROW_NAME, in_paper=False)
         if paper_table.solver_rows:
             lines.append("| **Non-learning IPP solvers** |" + " |" * (len(budgets) + len(paper_header)))
             add("solver", "greedy", "Greedy Planning")
@@ -643,7 +677,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
         parts_md.append(header + "\n\n" + "\n".join(lines) + "\n")
     table = out / f"{config.table_name}.md"
     table.write_text("\n".join(parts_md))
-    first, *others = [column for _, _, column, _, _ in _TABLE_METRICS[config.task]]
+    first, *others = [column for _, _, column, _, _ in TABLE_METRICS[config.task]]
     columns = ["dataset", "model", "budget", f"mean_{first}", f"std_{first}", "instances", "seeds", "seed_means",
                "std_of_seed_means", "paper_mean", "paper_std"]
     for column in others:
@@ -652,7 +686,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
     _write_records(table.with_suffix(".csv"), csv_rows, columns)
     table.with_suffix(".json").write_text(json.dumps(csv_rows, indent=1))
     # the picture of the metric printed beside the paper's
-    column = next(metric[2] for metric in _TABLE_METRICS[config.task] if metric[4])
+    column = next(metric[2] for metric in TABLE_METRICS[config.task] if metric[4])
     in_order = sorted(csv_rows + paper_only, key=lambda r: row_order[r["dataset"], r["model"]])
     plot_table_vs_paper(in_order, table.with_suffix(".png"), value=f"mean_{column}",
                         ylabel=paper_table.plot_label, log_y=paper_table.plot_log_y)
@@ -664,14 +698,15 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
 
 
 def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, path: Path,
-                       metric: tuple[str, str]) -> Path | None:
+                       metric: PairedMetric) -> Path | None:
     """The within-run paired comparisons of a table's learned rows (``path``, Markdown): in
     each dataset block every learned row against the block's behaviour (all its policies'
     mean per instance), then every two learned rows of one training seed against each other,
     the one later in the table first. The rows of one reproduction share their instances, so
-    each (budget, episode) pairs up. ``metric``: (EpisodeResult field, its name in prose), lower
-    is better. None (and no file) when no block has anything to pair."""
-    field_name, metric_name = metric
+    each (budget, episode) pairs up. ``metric``: what is compared (:class:`PairedMetric`: the
+    field, shown times its ``scale``, and which way is better). None (and no file) when no
+    block has anything to pair."""
+    better = "lower" if metric.lower_is_better else "higher"
     specs: dict[str, list[str]] = {}  # table row key without a behaviour's checkpoint -> its specs
     for key, row in rows:
         block, name = key.split("/")[:2]
@@ -680,9 +715,10 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
             specs[f"{block}/{name}"].append(row.method)
     budgets = list(config.budgets)
     lines = [f"Paired on the same {config.eval_episodes} instances per budget (every row of this table plays "
-             f"them): difference = first - second in {metric_name} (lower is better: negative = first lower) ± the "
+             f"them): difference = first - second in {metric.name} ({better} is better: "
+             f"{'negative' if metric.lower_is_better else 'positive'} = first {better}) ± the "
              "standard error of the per-instance differences (- with one instance), (instances where the first is "
-             "lower / n). A behaviour of several policies is their mean on each instance.", "",
+             f"{better} / n). A behaviour of several policies is their mean on each instance.", "",
              "| dataset | first | second | " + " | ".join(f"Budget {b:g}" for b in budgets) + " |",
              "|---|---|---|" + "---|" * len(budgets)]
     compared = 0
@@ -701,8 +737,9 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
         comparisons += [(first[0], first[1], second[0], [second[1]]) for i, first in reversed(list(enumerate(learned)))
                         for second in reversed(learned[:i]) if first[2] == second[2]]
         for first_label, first_spec, second_label, second_specs in comparisons:
-            summaries = {s.budget: s for s in summarise_pairs(pair_in_run(block_rows, first_spec, second_specs,
-                                                                          field_name))}
+            pairs = [dataclasses.replace(pair, ours=metric.scale * pair.ours, theirs=metric.scale * pair.theirs)
+                     for pair in pair_in_run(block_rows, first_spec, second_specs, metric.field)]
+            summaries = {s.budget: s for s in summarise_pairs(pairs, metric.lower_is_better)}
             cells = [summaries[float(b)].cell(won="") if float(b) in summaries else "-" for b in budgets]
             lines.append(f"| {block} | {first_label} | {second_label} | " + " | ".join(cells) + " |")
             compared += 1
