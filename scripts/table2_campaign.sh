@@ -34,7 +34,7 @@
 # Estimated cost, CPU-hours (user+sys; an estimate from 3 episodes per behaviour and 40 expert
 # episodes for the updates, at lattice 50, one torch thread, nice 10 beside a nice-19 run, on
 # the 2-core AMD EPYC (AVX2), 2026-12-24:
-# `nice -n 10 .venv/bin/python docs/table2-cost.py --out runs/table2-cost --episodes 3 --train-episodes 40`;
+# `nice -n 10 .venv/bin/python benchmarks/table2_cost.py --out runs/table2-cost --episodes 3 --train-episodes 40`;
 # docs/results.md, "Table II at the paper scale: the campaign"):
 #   lane 1  collect expert 2.5 + its cache 1.5; greedy planning 2.0 + 1.5; medium 2.6 + 1.4
 #           (two workers); OffRIPP on the medium data 0.9; BC on it 0.5

@@ -5,7 +5,7 @@ per episode of its state cache, and per update of OffRIPP, BC and offline PPO on
 fruit3d data (one torch thread, as the campaign). A warm-up episode of a planner and of a
 network behaviour comes first, so imports and one-off compilation are not counted.
 
-    nice -n 10 .venv/bin/python docs/table2-cost.py --out runs/table2-cost --episodes 3 --train-episodes 40
+    nice -n 10 .venv/bin/python benchmarks/table2_cost.py --out runs/table2-cost --episodes 3 --train-episodes 40
 """
 
 from __future__ import annotations
