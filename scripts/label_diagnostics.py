@@ -1,0 +1,247 @@
+"""Diagnostics of a solver's soft targets (``solver_scores``) in a light dataset: what BC's
+``--score-temperature`` targets say, whether the stored labels are what the labeller computes,
+and how much they depend on the labeller's own randomness.
+
+    python scripts/label_diagnostics.py targets runs/data/light-raor600-round1
+    python scripts/label_diagnostics.py relabel runs/data/light-raor600-round1 --shard 0 --episodes 0,1,2
+    python scripts/label_diagnostics.py noise runs/data/light-raor600-round1 --shard 2 --episodes 0,1,2,3 --labellers 4
+
+``targets``: per bucket of budget left (fraction of the episode's budget, before the move), the
+soft targets of :func:`offripp.data.sequences.score_targets`: scored slots, entropy (nats),
+largest probability, the median relative gap between the best and second-best score, how often
+the best slot is a node visited before (the start included), the target mass and the score rank
+(0 best, 1 worst) of the move back to the previous node, and how often the executed move (and,
+in a labelled collection, the label) is the best slot.
+
+``relabel``: replays stored episodes (the collection's env, reset with the episode's seed, the
+stored moves) with a fresh labeller (or, for a solver's own collection, a fresh solver) of the
+collection's seed and counts the steps whose label and per-slot scores differ from the stored
+ones: a collection is deterministic, so every count must be 0.
+
+``noise``: labels every ``--every``-th state of stored episodes with ``--labellers`` fresh
+planners of the labeller's spec (seeds ``--seed``, ``--seed`` + 1, ...; no warm start) and
+reports, per budget bucket, how often two of them agree on the best slot, the total variation
+between their targets, the mean entropy of one target and the entropy of their average (the
+average is what cross-entropy training converges to: it is linear in the target).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from offripp.collect import labeller_seed, make_collect_env
+from offripp.config import CollectConfig
+from offripp.data.sequences import score_targets
+from offripp.envs.light.graph import PRMGraph
+from offripp.planners import make_planner
+
+BUCKETS = ((0.75, 1.0), (0.5, 0.75), (0.25, 0.5), (0.0, 0.25))
+
+
+def entropy(probs: np.ndarray) -> np.ndarray:
+    """Entropy in nats of each row of ``probs`` (..., k); zeros contribute nothing."""
+    p = np.asarray(probs, dtype=np.float64)
+    return -np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0).sum(axis=-1)
+
+
+def bucket_of(fraction: float) -> int:
+    """Index in :data:`BUCKETS` of a fraction of the budget left (1.0 falls in the first)."""
+    for i, (lo, hi) in enumerate(BUCKETS):
+        if lo <= fraction <= hi:
+            return i
+    raise ValueError(f"budget fraction {fraction} outside [0, 1]")
+
+
+def step_stats(scores: np.ndarray, temperature: float, revisit: np.ndarray, back: np.ndarray,
+               action: int, label: int | None) -> dict[str, float]:
+    """The ``targets`` report's numbers for one decision: ``scores`` (k,) (NaN = not scored),
+    ``revisit`` / ``back`` (k,) bool (the slot's node was visited / is the previous node)."""
+    q = np.asarray(scores, dtype=np.float64)
+    scored = np.isfinite(q)
+    target = score_targets(q[None, :], temperature)[0].astype(np.float64)
+    best = int(np.argmax(target))
+    ordered = np.sort(q[scored])
+    gap = ordered[1] / ordered[0] - 1.0 if len(ordered) > 1 and ordered[0] > 0 else np.nan
+    back_scored = back & scored
+    if back_scored.any() and scored.sum() > 1:
+        rank = float((ordered < q[back_scored][0]).sum() / (scored.sum() - 1))
+    else:
+        rank = np.nan
+    return {"scored": float(scored.sum()), "entropy": float(entropy(target)), "p_max": float(target.max()),
+            "gap": gap, "best_revisits": float(revisit[best]), "back_mass": float(target[back].sum()),
+            "back_rank": rank, "action_best": float(action == best),
+            "label_best": np.nan if label is None else float(label == best)}
+
+
+def _config(directory: Path) -> CollectConfig:
+    return CollectConfig.from_dict(json.loads((directory / "collect_config.json").read_text()))
+
+
+def _shards(directory: Path) -> list[Path]:
+    manifest = json.loads((directory / "manifest.json").read_text())
+    return [directory / entry["file"] for entry in sorted(manifest["shards"].values(), key=lambda e: e["shard"])]
+
+
+def _episodes(directory: Path, shard: int | None = None,
+              episodes: list[int] | None = None) -> Iterator[tuple[dict[str, np.ndarray], int]]:
+    """(shard arrays, episode index within the shard) of the finished shards' episodes."""
+    files = _shards(directory)
+    for path in files if shard is None else [files[shard]]:
+        with np.load(path) as data:
+            arrays = {key: data[key] for key in data.files}
+        if "solver_scores" not in arrays:
+            raise SystemExit(f"{path}: no solver_scores (collect with --behaviour raor:score_moves=true or a --labeller)")
+        for j in range(len(arrays["episode_index"])) if episodes is None else episodes:
+            yield arrays, j
+
+
+def _replay(config: CollectConfig, arrays: dict[str, np.ndarray], j: int) -> Iterator[tuple[Any, dict, int]]:
+    """(env, observation, t) at each decision t of stored episode j, played as collected."""
+    env = make_collect_env(config)
+    obs, _ = env.reset(seed=int(arrays["episode_seed"][j]))
+    s0, s1 = arrays["step_offsets"][j:j + 2]
+    for t in range(s1 - s0):
+        yield env, obs, t
+        obs, *_ = env.step(int(arrays["action"][s0 + t]))
+
+
+def targets_report(directory: Path, temperature: float) -> list[str]:
+    """The ``targets`` report's lines (no replay: the roadmap's neighbour rows suffice)."""
+    rows: list[list[dict[str, float]]] = [[] for _ in BUCKETS]
+    config = _config(directory)
+    count = 0
+    for arrays, j in _episodes(directory):
+        count += 1
+        n0, n1 = arrays["node_offsets"][j:j + 2]
+        s0, s1 = arrays["step_offsets"][j:j + 2]
+        graph = PRMGraph(arrays["node_coords"][n0:n1], k=config.env.k, all_pairs=False)
+        budget = float(arrays["budget"][j])
+        current, visited, previous, used = 1, {1}, -1, 0.0
+        for t in range(s1 - s0):
+            row = graph.neighbors[current]
+            action = int(arrays["action"][s0 + t])
+            if int(row[action]) != int(arrays["node"][s0 + t]):
+                raise SystemExit(f"episode {arrays['episode_index'][j]} step {t}: the stored move's node is not "
+                                 "the neighbour its slot names")
+            label = int(arrays["solver_action"][s0 + t]) if "solver_action" in arrays else None
+            stats = step_stats(arrays["solver_scores"][s0 + t], temperature,
+                               np.array([int(v) in visited for v in row]), row == previous, action, label)
+            rows[bucket_of(max(budget - used, 0.0) / budget)].append(stats)
+            nxt = int(row[action])
+            used += float(np.hypot(*(graph.coords[nxt] - graph.coords[current])))
+            previous, current = current, nxt
+            visited.add(nxt)
+    steps = sum(len(r) for r in rows)
+    lines = [f"{directory}: {count} episodes, {steps} decisions, temperature {temperature}",
+             "budget left  decisions scored entropy p_max gap(median) best_revisits back_mass back_rank "
+             "action_best label_best"]
+    for (lo, hi), bucket in zip(BUCKETS + ((0.0, 1.0),), rows + [sum(rows, [])]):
+        if not bucket:
+            continue
+        mean = {key: np.nanmean([r[key] for r in bucket]) if not all(np.isnan(r[key]) for r in bucket) else np.nan
+                for key in bucket[0]}
+        gap = np.nanmedian([r["gap"] for r in bucket])
+        lines.append(f"{lo:.2f}-{hi:.2f}    {len(bucket):9d} {mean['scored']:6.1f} {mean['entropy']:7.3f} "
+                     f"{mean['p_max']:5.3f} {gap:12.3f} {mean['best_revisits']:13.3f} {mean['back_mass']:9.3f} "
+                     f"{mean['back_rank']:9.3f} {mean['action_best']:11.3f} {mean['label_best']:10.3f}")
+    return lines
+
+
+def relabel_report(directory: Path, shard: int, episodes: list[int]) -> list[str]:
+    """The ``relabel`` report's lines: per episode, steps whose label or scores differ."""
+    config = _config(directory)
+    lines = []
+    for arrays, j in _episodes(directory, shard, episodes):
+        labelled = "solver_action" in arrays
+        seed = int(arrays["episode_seed"][j])
+        s0 = int(arrays["step_offsets"][j])
+        planner = None
+        label_diff = score_diff = steps = 0
+        for env, obs, t in _replay(config, arrays, j):
+            if planner is None:
+                spec = config.labeller if labelled else config.behaviour
+                planner = make_planner(spec, seed=labeller_seed(seed) if labelled else seed, task=config.task)
+                planner.reset(obs, env)
+            label = planner.act(obs)
+            stored = arrays["solver_action"][s0 + t] if labelled else arrays["action"][s0 + t]
+            label_diff += int(label != stored)
+            score_diff += int(not np.array_equal(np.asarray(planner.last_slot_scores, dtype=np.float32),
+                                                 arrays["solver_scores"][s0 + t], equal_nan=True))
+            steps += 1
+        lines.append(f"episode {int(arrays['episode_index'][j])} (seed {seed}): {steps} decisions, "
+                     f"{label_diff} labels and {score_diff} score rows differ from the stored ones")
+    return lines
+
+
+def noise_report(directory: Path, shard: int, episodes: list[int], labellers: int, every: int,
+                 temperature: float, seed: int, spec: str | None = None) -> list[str]:
+    """The ``noise`` report's lines (see the module docstring)."""
+    if labellers < 2:
+        raise SystemExit("--labellers must be at least 2")
+    config = _config(directory)
+    spec = spec or config.labeller or config.behaviour
+    rows: list[list[tuple[float, float, float, float]]] = [[] for _ in BUCKETS]
+    for arrays, j in _episodes(directory, shard, episodes):
+        for env, obs, t in _replay(config, arrays, j):
+            if t % every:
+                continue
+            scores = []
+            for i in range(labellers):
+                planner = make_planner(spec, seed=seed + i, task=config.task)
+                planner.reset(obs, env)
+                planner.act(obs)
+                scores.append(planner.last_slot_scores)
+            target = score_targets(np.stack(scores), temperature).astype(np.float64)
+            pairs = list(itertools.combinations(range(labellers), 2))
+            agree = np.mean([target[a].argmax() == target[b].argmax() for a, b in pairs])
+            tv = np.mean([0.5 * np.abs(target[a] - target[b]).sum() for a, b in pairs])
+            fraction = env.remaining_budget / env.total_budget
+            rows[bucket_of(min(max(fraction, 0.0), 1.0))].append(
+                (agree, tv, float(entropy(target).mean()), float(entropy(target.mean(axis=0)))))
+    lines = [f"{directory} shard {shard} episodes {episodes}: {labellers} fresh {spec!r} planners per state "
+             f"(seeds {seed}..{seed + labellers - 1}), temperature {temperature}",
+             "budget left  states agree    TV  entropy(one)  entropy(average)"]
+    for (lo, hi), bucket in zip(BUCKETS + ((0.0, 1.0),), rows + [sum(rows, [])]):
+        if bucket:
+            m = np.mean(bucket, axis=0)
+            lines.append(f"{lo:.2f}-{hi:.2f}    {len(bucket):6d} {m[0]:5.3f} {m[1]:5.3f} {m[2]:13.3f} {m[3]:17.3f}")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in ("targets", "relabel", "noise"):
+        p = sub.add_parser(name)
+        p.add_argument("dataset", type=Path)
+        p.add_argument("--temperature", type=float, default=0.05)
+        if name != "targets":
+            p.add_argument("--shard", type=int, default=0)
+            p.add_argument("--episodes", default="0", help="episode positions within the shard, comma-separated")
+        if name == "noise":
+            p.add_argument("--labellers", type=int, default=4)
+            p.add_argument("--every", type=int, default=5, help="label every N-th decision")
+            p.add_argument("--seed", type=int, default=10_000, help="the first fresh labeller's seed")
+            p.add_argument("--spec", help="planner spec of the fresh labellers (default: the collection's)")
+    args = parser.parse_args(argv)
+    if args.command == "targets":
+        lines = targets_report(args.dataset, args.temperature)
+    else:
+        episodes = [int(e) for e in args.episodes.split(",")]
+        if args.command == "relabel":
+            lines = relabel_report(args.dataset, args.shard, episodes)
+        else:
+            lines = noise_report(args.dataset, args.shard, episodes, args.labellers, args.every, args.temperature,
+                                 args.seed, args.spec)
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

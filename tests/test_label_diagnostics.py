@@ -1,0 +1,69 @@
+"""scripts/label_diagnostics.py: the per-decision target statistics against hand-computed
+values, and the relabel / noise reports on a small labelled collection."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offripp.collect import collect
+from offripp.config import CollectConfig, LightConfig
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "label_diagnostics.py"
+
+
+@pytest.fixture(scope="module")
+def diagnostics():
+    spec = importlib.util.spec_from_file_location("label_diagnostics", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def labelled(tmp_path_factory):
+    out = tmp_path_factory.mktemp("labels") / "labelled"
+    config = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2, workers=1, seed=3,
+                           env=LightConfig(num_nodes=40, budget_range=(2.0, 3.0)),
+                           labeller="raor:iterations=2,score_moves=true")
+    collect(config, out, progress=False)
+    return out
+
+
+def test_step_stats_match_hand_computed_targets(diagnostics):
+    nan = float("nan")
+    scores = np.array([nan, 10.0, 10.5, 12.0, nan])
+    # exp(-(q / 10 - 1) / 0.05): weights 1, e^-1, e^-4 on slots 1..3
+    w = np.array([1.0, math.exp(-1.0), math.exp(-4.0)])
+    p = w / w.sum()
+    revisit = np.array([False, False, True, True, False])
+    back = np.array([False, False, True, False, False])
+    stats = diagnostics.step_stats(scores, 0.05, revisit, back, action=1, label=3)
+    assert stats["scored"] == 3
+    assert stats["entropy"] == pytest.approx(-(p * np.log(p)).sum(), rel=1e-6)
+    assert stats["p_max"] == pytest.approx(p[0], rel=1e-6)
+    assert stats["gap"] == pytest.approx(0.05)
+    assert stats["best_revisits"] == 0.0  # the best slot (1) is a new node
+    assert stats["back_mass"] == pytest.approx(p[1], rel=1e-6)
+    assert stats["back_rank"] == pytest.approx(0.5)  # one of the two other scored slots is better
+    assert stats["action_best"] == 1.0 and stats["label_best"] == 0.0
+    assert diagnostics.entropy(np.array([0.5, 0.5, 0.0])) == pytest.approx(math.log(2))
+    assert [diagnostics.bucket_of(f) for f in (1.0, 0.75, 0.3, 0.0)] == [0, 0, 2, 3]
+
+
+def test_reports_on_a_labelled_collection(diagnostics, labelled):
+    # A collection is deterministic: a fresh labeller of its seed gives the stored labels and scores.
+    lines = diagnostics.relabel_report(labelled, 0, [0, 1])
+    assert len(lines) == 2 and all("0 labels and 0 score rows differ" in line for line in lines)
+    report = diagnostics.targets_report(labelled, 0.05)
+    total = int(report[0].split(", ")[1].split()[0])
+    assert total == sum(int(line.split()[1]) for line in report[2:-1])  # the buckets cover every decision
+    noise = diagnostics.noise_report(labelled, 0, [0], labellers=3, every=2, temperature=0.05, seed=7)
+    overall = noise[-1].split()
+    agree, tv, one, average = (float(v) for v in overall[2:6])
+    assert 0.0 <= agree <= 1.0 and 0.0 <= tv <= 1.0
+    assert average >= one - 1e-9  # entropy is concave: the average target is at least as flat
