@@ -526,6 +526,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    help="BC: imitate the solver's per-slot scores where the data has them (soft targets "
                         "exp(-(q / q_min - 1) / T); e.g. 0.05: a move whose best route leaves 5%% more Tr(P) "
                         "gets e^-1 of the best move's weight)")
+    p.add_argument("--offset-penalty", type=float, metavar="W",
+                   help="BC: weight of a penalty on each decision's mean pointer score before the tanh clip "
+                        "(default 0: none); keeps the policy out of the clip's flat part, where it is uniform "
+                        "and stops learning (the log's saturated column), e.g. 1.0 for labelled rounds")
     p.add_argument("--seed", type=int, help="training seed")
     p.add_argument("--threads", type=int, help="torch threads (1 is fastest on a shared machine)")
     p.add_argument("--out", type=Path, help="run folder for a new run")

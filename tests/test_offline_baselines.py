@@ -7,6 +7,7 @@ step-by-step reference and its decrease under training. Tiny greedy dataset (8 e
 from __future__ import annotations
 
 import csv
+import math
 
 import pytest
 import torch
@@ -151,3 +152,46 @@ def test_train_bc_writes_log_and_checkpoint(episodes, tmp_path):
     assert [int(r["step"]) for r in rows] == list(range(1, len(rows) + 1))
     assert int(rows[-1]["transitions"]) == 2 * total
     assert {int(r["epoch"]) for r in rows} == {0, 1}
+
+
+def test_bc_losses_offset_and_saturation_by_hand():
+    """bc_losses on a stub network whose decision and slot embeddings are given: the pointer
+    scores are (q . k_j) / sqrt(2) with identity weights, checked against numbers by hand."""
+    from types import SimpleNamespace
+
+    from offripp.algos.bc import bc_losses
+    from offripp.nets.catnipp import PointerHead
+
+    pointer = PointerHead(dim=2)
+    with torch.no_grad():
+        pointer.w_query.copy_(torch.eye(2))
+        pointer.w_key.copy_(torch.eye(2))
+    root2 = math.sqrt(2.0)
+    # Decision 0: scores (1, 0, 4) / sqrt(2) on slots (allowed, allowed, masked); decision 1:
+    # scores (3, 4) (allowed, allowed) and a masked 0; decision 2 is padding.
+    decision = torch.tensor([[1.0, 0.0], [root2, 0.0], [5.0, 5.0]])
+    slots = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [4.0, 0.0]],
+                          [[3.0, 0.0], [4.0, 0.0], [0.0, 0.0]],
+                          [[1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]])
+    mask = torch.tensor([[True, True, False], [True, True, False], [True, True, True]])
+    trunk = SimpleNamespace(forward_sequence=lambda *args: SimpleNamespace(decision=decision, slots=slots))
+    net = SimpleNamespace(trunk=trunk, pointer=pointer)
+    batch = SimpleNamespace(x=SimpleNamespace(action_mask=mask), steps=3, encoded_rows=None, encoded_index=None,
+                            step_valid=torch.tensor([[True, True, False]]), target_probs=None,
+                            actions=torch.tensor([[0, 1, 0]]))
+    terms = bc_losses(net, batch, offset_penalty=0.5)
+    # offsets: ((1/sqrt2 + 0) / 2)^2 = 1/8 and ((3 + 4) / 2)^2 = 12.25; mean 6.1875
+    assert terms["offset"].item() == pytest.approx((0.125 + 12.25) / 2)
+    # saturated (|score| > 2 among allowed): none of decision 0, both of decision 1
+    assert terms["saturated"].item() == pytest.approx(0.5)
+
+    def nll(scores, action):
+        logits = [10 * math.tanh(s) for s in scores]
+        return -(logits[action] - math.log(sum(math.exp(v) for v in logits)))
+
+    expected = (nll([1 / root2, 0.0], 0) + nll([3.0, 4.0], 1)) / 2
+    assert terms["nll"].item() == pytest.approx(expected, rel=1e-5)
+    assert terms["loss"].item() == pytest.approx(expected + 0.5 * 6.1875, rel=1e-5)
+    assert bc_losses(net, batch)["loss"].item() == pytest.approx(expected, rel=1e-5)  # no penalty: the NLL
+    # the same sums divided by a normalizer (data-parallel ranks)
+    assert bc_losses(net, batch, normalizer=4.0)["offset"].item() == pytest.approx((0.125 + 12.25) / 4)

@@ -48,12 +48,21 @@ class BCConfig(ConfigBase):
     # (solver_scores): cross-entropy against probabilities exp(-(q / q_min - 1) / T) over the
     # scored slots (offripp.data.sequences.score_targets). None: the hard labels only.
     score_temperature: float | None = None
+    # Weight of a penalty on the square of each decision's mean pointer score over its allowed
+    # slots (before the 10 tanh clip). A common offset of the scores does not change the policy
+    # except through the clip, where it flattens every slot at once; where the targets disagree
+    # with the network (its own states in a labelled round) the loss can fall fastest that way,
+    # into the flat part of the tanh, where the policy is uniform and no longer learns.
+    # 0: no penalty (the loss before this option existed).
+    offset_penalty: float = 0.0
 
     def validate(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"BCConfig.task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if self.score_temperature is not None and not self.score_temperature > 0:
             raise ConfigError(f"BCConfig.score_temperature must be positive or null, got {self.score_temperature}")
+        if not self.offset_penalty >= 0:
+            raise ConfigError(f"BCConfig.offset_penalty must be >= 0, got {self.offset_penalty}")
         if self.actions not in ACTION_SOURCES:
             raise ConfigError(f"BCConfig.actions must be one of {', '.join(ACTION_SOURCES)}, got {self.actions!r}")
         if self.device not in ("cpu", "cuda"):
@@ -82,13 +91,24 @@ def init_checkpoint(path: str | Path) -> Path:
     return resolved / "model.pt" if resolved.is_dir() else resolved
 
 
-def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None) -> torch.Tensor:
-    """NLL of the dataset actions over the batch's real decisions: their mean, or (given
-    ``normalizer``, as data-parallel processes do, see :func:`~offripp.algos.trainer.rank_share`)
-    their sum divided by it. With the batch's soft targets (``target_probs``, from a solver's
-    scores) it is their cross-entropy instead (the NLL of the one-hot targets equals the former)."""
+# A pointer score beyond +-2 has tanh' < 0.071: its logit barely moves any more.
+SATURATED_SCORE = 2.0
+
+
+def bc_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None,
+              offset_penalty: float = 0.0) -> dict[str, torch.Tensor]:
+    """BC's terms over the batch's real decisions, each their mean or (given ``normalizer``,
+    as data-parallel processes do, see :func:`~offripp.algos.trainer.rank_share`) their sum
+    divided by it: ``nll``, the NLL of the dataset actions (with the batch's soft targets,
+    ``target_probs`` from a solver's scores, their cross-entropy instead; the NLL of the
+    one-hot targets equals the former); ``offset``, the square of each decision's mean pointer
+    score over its allowed slots (:meth:`~offripp.nets.catnipp.PointerHead.scores`);
+    ``saturated``, the fraction of the allowed slots whose score lies beyond
+    :data:`SATURATED_SCORE` (no gradient); ``loss`` = nll + ``offset_penalty`` * offset."""
     out = net.trunk.forward_sequence(batch.x, batch.steps, batch.encoded_rows, batch.encoded_index)
-    log_probs = net.pointer(out.decision, out.slots, batch.x.action_mask)
+    mask = batch.x.action_mask
+    scores = net.pointer.scores(out.decision, out.slots)
+    log_probs = net.pointer.log_probs(scores, mask)
     valid = batch.step_valid.reshape(-1)
     if batch.target_probs is not None:
         targets = batch.target_probs.reshape(log_probs.shape)
@@ -98,26 +118,42 @@ def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = No
         taken = terms.sum(dim=1)[valid]
     else:
         taken = log_probs.gather(1, batch.actions.reshape(-1, 1))[:, 0][valid]
-    return -taken.mean() if normalizer is None else -taken.sum() / normalizer
+    allowed = mask[valid].to(scores.dtype)
+    count = allowed.sum(dim=1).clamp(min=1.0)  # a decision has an allowed slot; padding rows are not valid
+    real = scores[valid]
+    offset = ((real * allowed).sum(dim=1) / count) ** 2
+    saturated = ((real.detach().abs() > SATURATED_SCORE).to(scores.dtype) * allowed).sum(dim=1) / count
+    reduce = (lambda x: x.mean()) if normalizer is None else (lambda x: x.sum() / normalizer)
+    terms = {"nll": reduce(-taken), "offset": reduce(offset), "saturated": reduce(saturated)}
+    terms["loss"] = terms["nll"] + offset_penalty * terms["offset"] if offset_penalty else terms["nll"]
+    return terms
+
+
+def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None,
+            offset_penalty: float = 0.0) -> torch.Tensor:
+    """BC's training loss, :func:`bc_losses`' ``loss`` (without a penalty: the NLL)."""
+    return bc_losses(net, batch, normalizer, offset_penalty)["loss"]
 
 
 class _BCLoss(nn.Module):
-    """:func:`bc_loss` as a module, so that DistributedDataParallel's hooks see it."""
+    """:func:`bc_losses` as a module, so that DistributedDataParallel's hooks see it."""
 
-    def __init__(self, net: CatnippNet) -> None:
+    def __init__(self, net: CatnippNet, offset_penalty: float) -> None:
         super().__init__()
         self.net = net
+        self.offset_penalty = offset_penalty
 
-    def forward(self, batch: SequenceBatch, normalizer: float | None) -> torch.Tensor:
-        return bc_loss(self.net, batch, normalizer)
+    def forward(self, batch: SequenceBatch, normalizer: float | None) -> dict[str, torch.Tensor]:
+        return bc_losses(self.net, batch, normalizer, self.offset_penalty)
 
 
 class BC(OfflineAlgorithm):
     """BC for the shared fit loop (:func:`offripp.algos.trainer.fit`): the task's CAtNIPP
-    network, Adam, one update = NLL, gradient clipping, step."""
+    network, Adam, one update = NLL (plus the optional offset penalty), gradient clipping,
+    step; the log has the NLL and the fraction of saturated pointer scores."""
 
     name = "bc"
-    metrics = ("nll",)
+    metrics = ("nll", "saturated")
 
     def build(self, parallel: Parallel) -> None:
         self.parallel = parallel
@@ -126,7 +162,7 @@ class BC(OfflineAlgorithm):
             path = init_checkpoint(self.config.init_from)
             load_model_state(self.net, load_checkpoint(path, self.net.architecture), path)
         self.net = self.net.to(parallel.device)
-        self.loss = parallel.wrap(_BCLoss(self.net))
+        self.loss = parallel.wrap(_BCLoss(self.net, self.config.offset_penalty))
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
 
     def network(self) -> CatnippNet:
@@ -134,18 +170,18 @@ class BC(OfflineAlgorithm):
 
     def update(self, batches: list[SequenceBatch], normalizer: float | None, progress: Progress) -> dict[str, Any]:
         self.optimizer.zero_grad()
-        total: torch.Tensor | float = 0.0
+        totals: dict[str, torch.Tensor | float] = {"nll": 0.0, "saturated": 0.0}
         for index, batch in enumerate(batches):  # micro-batches: their normalised losses add up
             with self.parallel.accumulate(self.loss, len(batches), index):
-                loss = self.loss(batch, normalizer)
-                loss.backward()
-            total = total + loss.detach()
-        nll = self.parallel.mean({"nll": total})["nll"]  # the whole batch's, before the step
-        if not math.isfinite(nll):
-            raise RuntimeError(f"BC loss became {nll} at step {progress.step}")
+                terms = self.loss(batch, normalizer)
+                terms["loss"].backward()
+            totals = {name: value + terms[name].detach() for name, value in totals.items()}
+        values = self.parallel.mean(totals)  # the whole batch's, before the step
+        if not math.isfinite(values["nll"]):
+            raise RuntimeError(f"BC loss became {values['nll']} at step {progress.step}")
         torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.config.grad_clip)
         self.optimizer.step()
-        return {"nll": nll}
+        return values
 
     def training_state(self) -> dict[str, Any]:
         return {"optimizer": self.optimizer.state_dict()}

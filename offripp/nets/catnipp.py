@@ -335,9 +335,20 @@ class PointerHead(nn.Module):
             nn.init.uniform_(weight, -bound, bound)
 
     def forward(self, decision: torch.Tensor, slots: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        return self.log_probs(self.scores(decision, slots), action_mask)
+
+    def scores(self, decision: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """(B, k) the slots' scores before the clip, (q W_q) . (M_j W_k) / sqrt(D). Where they
+        all sit far from 0 the tanh is flat: the policy is near uniform and barely learns
+        (BC logs the fraction beyond +-2 and can penalise their per-state mean)."""
         query = decision @ self.w_query  # (B, D)
         keys = slots @ self.w_key  # (B, k, D)
-        logits = LOGIT_CLIP * torch.tanh(torch.einsum("bd,bkd->bk", query, keys) / math.sqrt(query.size(-1)))
+        return torch.einsum("bd,bkd->bk", query, keys) / math.sqrt(query.size(-1))
+
+    @staticmethod
+    def log_probs(scores: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        """Log-probabilities of the slots from their :meth:`scores`: clip, mask, log-softmax."""
+        logits = LOGIT_CLIP * torch.tanh(scores)
         logits = logits.masked_fill(~action_mask, MASKED_LOGIT)
         return torch.log_softmax(logits, dim=-1)
 
