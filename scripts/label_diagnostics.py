@@ -5,6 +5,7 @@ and how much they depend on the labeller's own randomness.
     python scripts/label_diagnostics.py targets runs/data/light-raor600-round1
     python scripts/label_diagnostics.py relabel runs/data/light-raor600-round1 --shard 0 --episodes 0,1,2
     python scripts/label_diagnostics.py noise runs/data/light-raor600-round1 --shard 2 --episodes 0,1,2,3 --labellers 4
+    python scripts/label_diagnostics.py policy runs/data/light-raor600-round1 --model runs/bc/light-raor600-soft
 
 ``targets``: per bucket of budget left (fraction of the episode's budget, before the move), the
 soft targets of :func:`offripp.data.sequences.score_targets`: scored slots, entropy (nats),
@@ -17,6 +18,13 @@ in a labelled collection, the label) is the best slot.
 stored moves) with a fresh labeller (or, for a solver's own collection, a fresh solver) of the
 collection's seed and counts the steps whose label and per-slot scores differ from the stored
 ones: a collection is deterministic, so every count must be 0.
+
+``policy``: networks (CAtNIPP checkpoints or run folders) on the first ``--episodes`` episodes
+of the dataset (its stored order): the cross-entropy against the soft targets, the policy's
+entropy and largest probability, the mean pointer score before the clip and the fraction of
+saturated ones (:func:`offripp.algos.bc.bc_losses`), and the derivative of the cross-entropy
+with respect to a common shift of all the scores (negative: descent raises the common offset,
+which flattens the policy through the clip).
 
 ``noise``: labels every ``--every``-th state of stored episodes with ``--labellers`` fresh
 planners of the labeller's spec (seeds ``--seed``, ``--seed`` + 1, ...; no warm start) and
@@ -34,12 +42,17 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+import torch
 
+from offripp.algos.bc import SATURATED_SCORE
 from offripp.collect import labeller_seed, make_collect_env
 from offripp.config import CollectConfig
-from offripp.data.sequences import score_targets
+from offripp.data.reader import OfflineDataset
+from offripp.data.sequences import dataset_sequences, score_targets
+from offripp.nets.batch import make_sequence_batch
 from offripp.envs.light.graph import PRMGraph
 from offripp.planners import make_planner
+from offripp.planners.catnipp import load_catnipp
 
 BUCKETS = ((0.75, 1.0), (0.5, 0.75), (0.25, 0.5), (0.0, 0.25))
 
@@ -214,14 +227,46 @@ def noise_report(directory: Path, shard: int, episodes: list[int], labellers: in
     return lines
 
 
+def policy_report(directory: Path, models: list[str], episodes: int, temperature: float) -> list[str]:
+    """The ``policy`` report's lines, one per model (see the module docstring)."""
+    dataset = OfflineDataset(directory, allow_incomplete=True)
+    sequences = [s for _, s in zip(range(episodes), dataset_sequences(dataset, 0, shuffle=False, actions="solver",
+                                                                      score_temperature=temperature))]
+    batch = make_sequence_batch(sequences)
+    valid = batch.step_valid.reshape(-1)
+    mask = batch.x.action_mask[valid]
+    targets = batch.target_probs.reshape(-1, mask.shape[1])[valid]
+    lines = [f"{directory}: first {len(sequences)} episodes, {int(valid.sum())} decisions, temperature {temperature}",
+             "model  CE  entropy  p_max  mean_score  saturated  dCE/dshift"]
+    for name in models:
+        path = Path(name)
+        net = load_catnipp(path / "model.pt" if path.is_dir() else path)
+        with torch.no_grad():
+            out = net.trunk.forward_sequence(batch.x, batch.steps, batch.encoded_rows, batch.encoded_index)
+            scores = net.pointer.scores(out.decision[valid], out.slots[valid])
+        shift = torch.zeros((), requires_grad=True)
+        log_probs = net.pointer.log_probs(scores + shift, mask)
+        ce = -torch.where(targets > 0, targets * log_probs, torch.zeros_like(log_probs)).sum(dim=1).mean()
+        ce.backward()
+        probs = log_probs.detach().exp()
+        allowed = scores[mask]
+        lines.append(f"{name}  {ce.item():.3f}  {entropy(probs.numpy()).mean():.3f}  {probs.max(dim=1).values.mean():.3f}"
+                     f"  {allowed.mean():.3f}  {(allowed.abs() > SATURATED_SCORE).float().mean():.3f}"
+                     f"  {shift.grad.item():+.4f}")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in ("targets", "relabel", "noise"):
+    for name in ("targets", "relabel", "noise", "policy"):
         p = sub.add_parser(name)
         p.add_argument("dataset", type=Path)
         p.add_argument("--temperature", type=float, default=0.05)
-        if name != "targets":
+        if name == "policy":
+            p.add_argument("--model", nargs="+", required=True, help="CAtNIPP checkpoints or run folders")
+            p.add_argument("--episodes", type=int, default=24, help="the dataset's first N episodes")
+        elif name != "targets":
             p.add_argument("--shard", type=int, default=0)
             p.add_argument("--episodes", default="0", help="episode positions within the shard, comma-separated")
         if name == "noise":
@@ -232,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "targets":
         lines = targets_report(args.dataset, args.temperature)
+    elif args.command == "policy":
+        lines = policy_report(args.dataset, args.model, args.episodes, args.temperature)
     else:
         episodes = [int(e) for e in args.episodes.split(",")]
         if args.command == "relabel":

@@ -67,3 +67,12 @@ def test_reports_on_a_labelled_collection(diagnostics, labelled):
     agree, tv, one, average = (float(v) for v in overall[2:6])
     assert 0.0 <= agree <= 1.0 and 0.0 <= tv <= 1.0
     assert average >= one - 1e-9  # entropy is concave: the average target is at least as flat
+
+
+def test_policy_report_obeys_gibbs_inequality(diagnostics, labelled):
+    model = Path(__file__).resolve().parents[1] / "models" / "light" / "catnipp-expert.pt"
+    lines = diagnostics.policy_report(labelled, [str(model)], episodes=2, temperature=0.05)
+    ce, policy_entropy, p_max, _, saturated, _ = (float(v) for v in lines[2].split()[1:])
+    target_entropy = float(diagnostics.targets_report(labelled, 0.05)[-1].split()[3])
+    assert ce >= target_entropy - 1e-6  # cross-entropy is at least the targets' entropy
+    assert 0.0 < p_max <= 1.0 and 0.0 <= saturated <= 1.0 and policy_entropy >= 0.0
