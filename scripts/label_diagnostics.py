@@ -26,6 +26,10 @@ saturated ones (:func:`offripp.algos.bc.bc_losses`), and the derivative of the c
 with respect to a common shift of all the scores (negative: descent raises the common offset,
 which flattens the policy through the clip).
 
+``moves``: plays a planner spec on held-out instances (:func:`offripp.eval.runner.evaluation_instance`,
+base seed ``--seed``) and reports its final Tr(P), how often it moves to the nearest neighbour
+(slot 1), to a node it visited before and back to the previous node.
+
 ``noise``: labels every ``--every``-th state of stored episodes with ``--labellers`` fresh
 planners of the labeller's spec (seeds ``--seed``, ``--seed`` + 1, ...; no warm start) and
 reports, per budget bucket, how often two of them agree on the best slot, the total variation
@@ -46,7 +50,9 @@ import torch
 
 from offripp.algos.bc import SATURATED_SCORE
 from offripp.collect import labeller_seed, make_collect_env
-from offripp.config import CollectConfig
+from offripp.config import CollectConfig, LightConfig
+from offripp.envs.light import LightIntensityEnv, evaluation_seed
+from offripp.eval.runner import evaluation_instance
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences, score_targets
 from offripp.nets.batch import make_sequence_batch
@@ -256,9 +262,43 @@ def policy_report(directory: Path, models: list[str], episodes: int, temperature
     return lines
 
 
+def moves_report(spec: str, budget: float, episodes: int, seed: int) -> list[str]:
+    """The ``moves`` report's lines (see the module docstring)."""
+    config = LightConfig()
+    kwargs = {key: value for key, value in config.env_kwargs().items() if key not in ("num_nodes", "budget_range")}
+    finals, nearest, revisits, backs, steps = [], 0, 0, 0, 0
+    for episode in range(episodes):
+        env = LightIntensityEnv.from_instance(evaluation_instance(config, budget, episode, seed),
+                                              invalid_action="raise", **kwargs)
+        obs, _ = env.reset(seed=evaluation_seed(seed, episode))
+        planner = make_planner(spec, seed=evaluation_seed(seed, episode))
+        planner.reset(obs, env)
+        route = [int(obs["current_node"])]
+        while True:
+            slot = planner.act(obs)
+            node = int(obs["neighbors"][obs["current_node"]][slot])
+            nearest += slot == 1
+            revisits += node in route
+            backs += len(route) > 1 and node == route[-2]
+            steps += 1
+            route.append(node)
+            obs, _, terminated, truncated, info = env.step(slot)
+            if terminated or truncated:
+                break
+        finals.append(info["cov_trace"])
+    return [f"{spec} at budget {budget:g} on {episodes} instances (seed {seed}): final Tr(P) {np.mean(finals):.2f}; "
+            f"{steps / episodes:.0f} moves per episode, {nearest / steps:.0%} to the nearest neighbour, "
+            f"{revisits / steps:.0%} to a visited node, {backs / steps:.0%} back to the previous node"]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    moves = sub.add_parser("moves")
+    moves.add_argument("spec", help="a planner spec, e.g. bc:runs/bc/light-raor600-round1")
+    moves.add_argument("--budget", type=float, default=6.0)
+    moves.add_argument("--episodes", type=int, default=3)
+    moves.add_argument("--seed", type=int, default=50)
     for name in ("targets", "relabel", "noise", "policy"):
         p = sub.add_parser(name)
         p.add_argument("dataset", type=Path)
@@ -275,7 +315,9 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--seed", type=int, default=10_000, help="the first fresh labeller's seed")
             p.add_argument("--spec", help="planner spec of the fresh labellers (default: the collection's)")
     args = parser.parse_args(argv)
-    if args.command == "targets":
+    if args.command == "moves":
+        lines = moves_report(args.spec, args.budget, args.episodes, args.seed)
+    elif args.command == "targets":
         lines = targets_report(args.dataset, args.temperature)
     elif args.command == "policy":
         lines = policy_report(args.dataset, args.model, args.episodes, args.temperature)

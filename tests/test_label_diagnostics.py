@@ -76,3 +76,10 @@ def test_policy_report_obeys_gibbs_inequality(diagnostics, labelled):
     target_entropy = float(diagnostics.targets_report(labelled, 0.05)[-1].split()[3])
     assert ce >= target_entropy - 1e-6  # cross-entropy is at least the targets' entropy
     assert 0.0 < p_max <= 1.0 and 0.0 <= saturated <= 1.0 and policy_entropy >= 0.0
+
+
+def test_moves_report_of_greedy_planning(diagnostics):
+    line = diagnostics.moves_report("greedy", 6.0, 1, 50)[0]
+    shares = [int(part.split("%")[0].split()[-1]) for part in line.split(", ")[1:]]
+    assert len(shares) == 3 and all(0 <= share <= 100 for share in shares)
+    assert shares[2] <= shares[1]  # a move back to the previous node is a move to a visited node
