@@ -185,3 +185,23 @@ def test_init_from_takes_a_run_folder_and_is_recorded(folders, tmp_path):
     config = bc_preset("quick").replace(epochs=0.01, batch_transitions=8, init_from=str(tmp_path / "first"))
     again = load_checkpoint(train_offline("bc", folders / "labelled", tmp_path / "again", config, progress=False))
     assert again["dataset"]["init_sha256"] == sha256_file(first)
+
+
+def test_the_offset_penalty_is_a_bc_flag_and_keeps_the_pointer_out_of_the_clip(folders, tmp_path, capsys):
+    import csv
+
+    from offripp.algos.bc import BCConfig
+    from offripp.cli import main
+
+    run = tmp_path / "penalised"
+    assert main(["train", "--algo", "bc", "--preset", "quick", "--dataset", str(folders / "labelled"), "--out", str(run),
+                 "--epochs", "0.5", "--offset-penalty", "1.5", "--threads", "1", "--quiet"]) == 0
+    assert BCConfig.load(run / "config.json").offset_penalty == 1.5
+    with (run / "log.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert rows and all(0.0 <= float(r["saturated"]) <= 1.0 for r in rows)
+    assert main(["train", "--algo", "offripp", "--dataset", str(folders / "labelled"), "--out", str(tmp_path / "x"),
+                 "--offset-penalty", "1", "--quiet"]) == 2
+    assert "--offset-penalty is an option of --algo bc" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="offset_penalty"):
+        BCConfig(offset_penalty=-1.0).validate()
