@@ -36,6 +36,10 @@ TEMPERATURE=${TEMPERATURE:-0.05}
 # Weights kept every this many updates; the campaign picks the round-0 models among them on the
 # held-out instances (one run's models differed by up to 2.4x in Tr(P) between checkpoints)
 SNAPSHOT_EVERY=${SNAPSHOT_EVERY:-200}
+# Labelled rounds train with BC's offset penalty: without it, the first round's student drove
+# its pointer scores into the 10 tanh clip and became uniform (docs/results.md, "Why the
+# labelled round made the student worse"); round 0 keeps the plain loss it started with
+ROUND_PENALTY=${ROUND_PENALTY:-1}
 
 # finished RUN_DIR, complete DATASET_DIR
 source scripts/campaign_lib.sh
@@ -83,6 +87,7 @@ train_round() {  # R THREADS: BC on rounds 0..R (the solver's scores and labels)
     [ "$1" -eq 0 ] && init=$INIT || init=$(run_dir $(($1 - 1)))/model.pt
     local from=()
     [ -n "$init" ] && from=(--init-from "$init")
+    [ "$1" -gt 0 ] && from+=(--offset-penalty "$ROUND_PENALTY")
     local copy
     copy=models/in-progress/bc-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on ${datasets[*]}"
