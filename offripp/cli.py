@@ -571,6 +571,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     resumed = _offline_checkpoint(args.resume, args.in_progress) if args.resume else None
     if args.algo == "ppo" and resumed is None:
+        if args.snapshot_every_steps is not None:
+            raise ValueError("--snapshot-every-steps is an option of the offline algorithms; online PPO keeps "
+                             "its snapshots by PPOConfig.snapshot_every (episodes)")
         return _train_online_ppo(args)
     from offripp.algos import ALGORITHMS, OFFLINE_ALGOS, algorithm, offline_config, train_offline
     from offripp.algos.trainer import FitOptions

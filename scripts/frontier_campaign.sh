@@ -36,6 +36,8 @@ TEMPERATURE=${TEMPERATURE:-0.05}
 # Weights kept every this many updates; the campaign picks the round-0 models among them on the
 # held-out instances (one run's models differed by up to 2.4x in Tr(P) between checkpoints)
 SNAPSHOT_EVERY=${SNAPSHOT_EVERY:-200}
+# (the pick is reported and guides RAOr in the held-out check; the labelled rounds drive and
+# start from round R-1's final model, so that a round's data name the weights they came from)
 # Labelled rounds train with BC's offset penalty: without it, the first round's student drove
 # its pointer scores into the 10 tanh clip and became uniform (docs/results.md, "Why the
 # labelled round made the student worse"); round 0 keeps the plain loss it started with
@@ -112,10 +114,12 @@ heldout() {  # R: round R's model and RAOr(1) on held-out instances
 heldout_snapshots() {  # ALGO RUN WORKERS: every snapshot of RUN and its final model, held out
     local out=runs/eval/heldout-snapshots-$1-$(basename "$2") methods=() snapshot
     [ -f "$out/summary.md" ] && return 0
-    for snapshot in "$2"/snapshots/step*.pt; do methods+=("$1:$snapshot"); done
+    for snapshot in "$2"/snapshots/step*.pt; do
+        [ -e "$snapshot" ] && methods+=("$1:$snapshot")  # no snapshots: the final model alone
+    done
     echo "$(date -u +%FT%TZ) held-out evaluation of ${#methods[@]} snapshots of $2"
     nice -n 19 "$OFFRIPP" evaluate --preset paper --episodes "$HELDOUT_EPISODES" --seed 50 \
-        --methods "$1:$2" "${methods[@]}" --workers "$3" --no-pictures --quiet --out "$out"
+        --methods "$1:$2" ${methods[@]+"${methods[@]}"} --workers "$3" --no-pictures --quiet --out "$out"
 }
 
 selected() {  # ALGO RUN: the held-out pick among RUN's snapshots and final model (see best_method)
@@ -147,9 +151,12 @@ lane() {
             heldout_snapshots bc "$(run_dir 0)" 1
             echo "$(date -u +%FT%TZ) BC pick: $(selected bc "$(run_dir 0)")"
             heldout_guided
-            wait "$offripp_pid"
-            heldout_snapshots offripp "$(offripp_dir)" 2
-            echo "$(date -u +%FT%TZ) OffRIPP pick: $(selected offripp "$(offripp_dir)")"
+            if wait "$offripp_pid"; then  # a failed OffRIPP training stops only itself
+                heldout_snapshots offripp "$(offripp_dir)" 2
+                echo "$(date -u +%FT%TZ) OffRIPP pick: $(selected offripp "$(offripp_dir)")"
+            else
+                echo "$(date -u +%FT%TZ) OffRIPP training failed: runs/campaign/train-offripp-light-raor.log"
+            fi
         else
             train_round "$r" 2
             heldout "$r"

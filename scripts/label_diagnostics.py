@@ -268,10 +268,12 @@ def moves_report(spec: str, budget: float, episodes: int, seed: int) -> list[str
     kwargs = {key: value for key, value in config.env_kwargs().items() if key not in ("num_nodes", "budget_range")}
     finals, nearest, revisits, backs, steps = [], 0, 0, 0, 0
     for episode in range(episodes):
-        env = LightIntensityEnv.from_instance(evaluation_instance(config, budget, episode, seed),
-                                              invalid_action="raise", **kwargs)
-        obs, _ = env.reset(seed=evaluation_seed(seed, episode))
         planner = make_planner(spec, seed=evaluation_seed(seed, episode))
+        # the observation the planner was trained on, as offripp evaluate builds it
+        env = LightIntensityEnv.from_instance(evaluation_instance(config, budget, episode, seed),
+                                              invalid_action="raise", **kwargs,
+                                              include_pos_encoding=getattr(planner, "uses_pos_encoding", True))
+        obs, _ = env.reset(seed=evaluation_seed(seed, episode))
         planner.reset(obs, env)
         route = [int(obs["current_node"])]
         while True:

@@ -55,3 +55,9 @@ def test_the_script_prints_the_pick(tmp_path: Path) -> None:
                           "--reference", str(tmp_path / "results.csv"), "--reference-method", "raor:iterations=1",
                           "--prefix", "bc:"], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "c.pt" and "1.100" in out.stderr
+
+
+def test_fruit3d_results_are_refused() -> None:
+    fruit = [EpisodeResult(**{**row("bc:a.pt", 8, 1, 30.0).__dict__, "detection_rate": 0.5})]
+    with pytest.raises(ValueError, match="detection rate"):
+        rank_methods(fruit, table(), "raor:iterations=1", prefix="bc:")

@@ -242,6 +242,9 @@ def test_snapshots_keep_the_weights_every_n_updates_also_across_a_resume(tiny_gr
 
     data = OfflineDataset(tiny_greedy_dataset)
     options = FitOptions(snapshot_every_steps=2, checkpoint_every_steps=3, progress=False)
+    # a stale snapshot of an earlier training in the folder is not this training's
+    (tmp_path / "straight" / "snapshots").mkdir(parents=True)
+    save_checkpoint({"model": {}}, tmp_path / "straight" / "snapshots" / "step9999999.pt")
     straight = train_offline("offripp", data, tmp_path / "straight", SMALL["offripp"], options=options)
     steps = load_checkpoint(straight)["steps"]
     snapshots = sorted((tmp_path / "straight" / "snapshots").glob("*.pt"))
@@ -249,7 +252,12 @@ def test_snapshots_keep_the_weights_every_n_updates_also_across_a_resume(tiny_gr
     first = load_checkpoint(snapshots[0])
     assert first["steps"] == 2 and first["snapshot"] is True and first["complete"] is False
     assert "training" not in first  # weights only, not a resumable checkpoint
-    if steps % 2 == 0:
+    last = load_checkpoint(snapshots[-1])["steps"]
+    assert last == steps - steps % 2
+    if steps % 2:  # the final model is one update past the last snapshot
+        assert not all(torch.equal(a, b) for a, b in zip(load_checkpoint(snapshots[-1])["model"].values(),
+                                                          load_checkpoint(straight)["model"].values()))
+    else:
         _assert_same_weights(snapshots[-1], straight)  # the last update's snapshot is the final model
 
     # killed in its second epoch and resumed: the same snapshots, weight for weight
@@ -268,3 +276,5 @@ def test_snapshots_keep_the_weights_every_n_updates_also_across_a_resume(tiny_gr
         warnings.simplefilter("error")  # a snapshot is no unfinished training to warn about
         planner = make_planner(f"offripp:{snapshots[0]}")
     assert planner is not None
+    with pytest.raises(ValueError, match="--snapshot-every-steps"):
+        FitOptions(snapshot_every_steps=0)

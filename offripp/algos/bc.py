@@ -103,7 +103,7 @@ def bc_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = 
     ``target_probs`` from a solver's scores, their cross-entropy instead; the NLL of the
     one-hot targets equals the former); ``offset``, the square of each decision's mean pointer
     score over its allowed slots (:meth:`~offripp.nets.catnipp.PointerHead.scores`);
-    ``saturated``, the fraction of the allowed slots whose score lies beyond
+    ``saturated``, per decision the fraction of its allowed slots whose score lies beyond
     :data:`SATURATED_SCORE` (no gradient); ``loss`` = nll + ``offset_penalty`` * offset."""
     out = net.trunk.forward_sequence(batch.x, batch.steps, batch.encoded_rows, batch.encoded_index)
     mask = batch.x.action_mask

@@ -110,6 +110,11 @@ class FitOptions:
     # BC and OffRIPP steps on an AVX2 EPYC core (docs/algorithms.md, "Speed").
     micro_batch_transitions: int | None = 1
 
+    def __post_init__(self) -> None:
+        if self.snapshot_every_steps is not None and self.snapshot_every_steps < 1:
+            raise ValueError(f"snapshots every {self.snapshot_every_steps} updates: give N >= 1 "
+                             "(--snapshot-every-steps)")
+
 
 @dataclass
 class Progress:
@@ -369,9 +374,6 @@ def fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run_dir:
 def _fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run: Path, num_transitions: int,
          passes: float, metadata: dict[str, Any], options: FitOptions, parallel: Parallel) -> Path:
     config = algorithm.config
-    for name in ("checkpoint_every_steps", "snapshot_every_steps"):
-        if getattr(options, name) is not None and getattr(options, name) < 1:
-            raise ValueError(f"FitOptions.{name} must be >= 1 (or None), got {getattr(options, name)}")
     if parallel.writer and options.in_progress_dir is not None:
         restore_in_progress(Path(options.in_progress_dir), run)
     if parallel.world > 1:
@@ -394,6 +396,7 @@ def _fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run: Pa
         run.mkdir(parents=True, exist_ok=True)
         config.save(run / "config.json")
         log.open(resume_after=position.step if saved is not None else None)
+        _drop_stale_snapshots(run, position.step)
 
     budget = int(math.ceil(passes * num_transitions))
     started = time.perf_counter() - position.wall_s
@@ -427,8 +430,8 @@ def _fit(algorithm: OfflineAlgorithm, episodes_per_epoch: EpisodeSource, run: Pa
                                "transitions": position.seen, "wall_s": time.perf_counter() - started})
                     if options.snapshot_every_steps and position.step % options.snapshot_every_steps == 0 \
                             and parallel.writer:
-                        _save_snapshot(algorithm, run, passes, metadata, position,
-                                       time.perf_counter() - started)
+                        _save_snapshot(algorithm, run, passes, metadata,
+                                       dataclasses.replace(position, wall_s=time.perf_counter() - started))
                     if position.seen >= budget:
                         break
                     if stop.requested:
@@ -463,17 +466,22 @@ def _skip(episodes: Iterator[EpisodeSequence], count: int, epoch: int) -> Iterat
     return episodes
 
 
+def _model_payload(algorithm: OfflineAlgorithm, passes: float, metadata: dict[str, Any], position: _Position,
+                   complete: bool) -> dict[str, Any]:
+    """The weights and what they came from, as every model file of a run holds them."""
+    net = algorithm.network()
+    return {"architecture": net.architecture, "model": {name: value.detach().cpu() for name, value in
+                                                        net.state_dict().items()},
+            "algo": algorithm.name, "config": algorithm.config.to_dict(), "steps": position.step,
+            algorithm.counter_column + "s": position.step, "transitions": position.seen, "wall_s": position.wall_s,
+            "passes": passes, "dataset": metadata, "complete": complete}
+
+
 def _save(algorithm: OfflineAlgorithm, run: Path, passes: float, metadata: dict[str, Any], position: _Position,
           in_progress_dir: Path | None, complete: bool = False) -> Path:
     """Write ``run/model.pt``: the finished model (``complete``) or a resumable checkpoint,
     copied to ``in_progress_dir`` (removed there once the training is complete)."""
-    net = algorithm.network()
-    payload: dict[str, Any] = {
-        "architecture": net.architecture, "model": {name: value.detach().cpu() for name, value in
-                                                    net.state_dict().items()},
-        "algo": algorithm.name, "config": algorithm.config.to_dict(), "steps": position.step,
-        algorithm.counter_column + "s": position.step, "transitions": position.seen, "wall_s": position.wall_s,
-        "passes": passes, "dataset": metadata, "complete": complete}
+    payload = _model_payload(algorithm, passes, metadata, position, complete)
     if not complete:
         payload["training"] = {"version": TRAINING_STATE_VERSION, "epoch": position.epoch,
                                "episodes_done": position.episodes_done, "state": algorithm.training_state(),
@@ -491,19 +499,24 @@ def _save(algorithm: OfflineAlgorithm, run: Path, passes: float, metadata: dict[
 
 
 def _save_snapshot(algorithm: OfflineAlgorithm, run: Path, passes: float, metadata: dict[str, Any],
-                   position: _Position, wall_s: float) -> Path:
+                   position: _Position) -> Path:
     """Write ``run/snapshots/step{steps:07d}.pt``: the weights after ``position.step`` updates
     in the finished model's format, but ``complete: False`` (it is not the end of the training)
     and ``snapshot: True`` (so planners load it without the unfinished-training warning).
     A resumed run writes the same snapshots again, with the same weights."""
-    net = algorithm.network()
-    payload: dict[str, Any] = {
-        "architecture": net.architecture, "model": {name: value.detach().cpu() for name, value in
-                                                    net.state_dict().items()},
-        "algo": algorithm.name, "config": algorithm.config.to_dict(), "steps": position.step,
-        algorithm.counter_column + "s": position.step, "transitions": position.seen, "wall_s": wall_s,
-        "passes": passes, "dataset": metadata, "complete": False, "snapshot": True}
+    payload = _model_payload(algorithm, passes, metadata, position, complete=False)
+    payload["snapshot"] = True
     return save_checkpoint(payload, run / "snapshots" / f"step{position.step:07d}.pt")
+
+
+def _drop_stale_snapshots(run: Path, after_step: int) -> None:
+    """Remove the snapshots past ``after_step`` (all of them for a fresh start): they belong to
+    an earlier training of this folder, or to updates a resume is about to redo, and must not
+    be picked as this training's."""
+    for snapshot in (run / "snapshots").glob("step*.pt"):
+        step = snapshot.stem[len("step"):]
+        if not step.isdigit() or int(step) > after_step:
+            snapshot.unlink()
 
 
 def restore_in_progress(folder: Path, run: Path) -> bool:

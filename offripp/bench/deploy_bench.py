@@ -23,9 +23,9 @@ one onnxruntime thread, one BLAS thread), batch 1, 402 nodes:
    the decision itself is small.
 
 ``offripp bench deploy --load`` instead runs a bounded load test (:func:`load_test`):
-``offripp serve`` with its default limits and planner in its own process, and as many
-simulated robots as missions, one thread each on the same machine, each creating its
-mission and then sending ``posts`` measurements requests (with ``seq``), each after a
+``offripp serve`` with its default limits (but no per-address cap: the robots share the
+loopback address) and planner in its own process, and as many simulated robots as
+missions, one thread each on the same machine, each creating its mission and then sending ``posts`` measurements requests (with ``seq``), each after a
 pause standing for the drive to the waypoint, with readings of a light field along the
 way. It reports the latency percentiles of creations and of measurements requests, the
 throughput and every error (any answer but 2xx, or no answer).
@@ -213,7 +213,7 @@ def _percentile(values: list[float], q: float) -> float:
 def load_test(planner: str, missions: int = 50, posts: int = 20, pause_s: float = 1.0, readings: int = 5,
               num_nodes: int = 400) -> dict[str, Any]:
     """``missions`` simulated robots at once against one ``offripp serve`` (its default
-    limits, ``planner``): each creates a mission on a 1.5 m arena with a 12 m budget, then
+    limits but no per-address cap, ``planner``): each creates a mission on a 1.5 m arena with a 12 m budget, then
     sends up to ``posts`` measurements requests, each after ``pause_s`` (the drive to the
     waypoint), with ``readings`` readings of the instance's light field along the leg.
     Returns latency percentiles (ms), throughput and errors."""
@@ -262,7 +262,8 @@ def load_test(planner: str, missions: int = 50, posts: int = 20, pause_s: float 
             with lock:
                 errors.append(f"robot {index}: {err}")
 
-    with serve_process([planner]) as url:
+    # every simulated robot has the loopback address, as behind a proxy: no per-address cap
+    with serve_process([planner], ("--max-inflight-per-client", "0")) as url:
         started = time.perf_counter()
         threads = [threading.Thread(target=robot, args=(i, url)) for i in range(missions)]
         for thread in threads:

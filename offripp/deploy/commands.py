@@ -39,7 +39,7 @@ SERVE_LIMITS = (
     ("--mission-burst", "mission_burst", int, 40, "burst of requests on one mission"),
     ("--create-rate", "create_rate", float, 2.0, "new missions per second per client address (0: no limit)"),
     ("--create-burst", "create_burst", int, 100, "burst of new missions per client address"),
-    ("--max-inflight-per-client", "max_inflight_per_client", int, 64, "requests one client address may have in "
+    ("--max-inflight-per-client", "max_inflight_per_client", int, 32, "requests one client address may have in "
      "flight at once (429 beyond; 0: no limit)"),
     ("--max-body-bytes", "max_body_bytes", int, 2_000_000, "request body size (413 beyond)"),
     ("--arena-margin", "arena_margin", float, 0.0, "metres outside the arena still accepted (clipped onto it)"),

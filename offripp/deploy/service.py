@@ -117,7 +117,7 @@ class ServiceConfig(ConfigBase):
     mission_burst: int = 40
     create_rate: float = 2.0  # mission creations per second per client address (0: no limit)
     create_burst: int = 100
-    max_inflight_per_client: int = 64  # requests in flight at once per client address (429 beyond; 0: off)
+    max_inflight_per_client: int = 32  # requests in flight at once per client address (429 beyond; 0: off)
     admin_token: str | None = None  # required for creation and health details when set
     synchronous: str = "FULL"  # SQLite synchronous: FULL survives a power loss, NORMAL only a crash
 
@@ -666,10 +666,11 @@ class BodyLimit:
 
 class InFlightLimit:
     """ASGI middleware: 429 (``Retry-After: 1``) for a request from a client address that has
-    ``limit`` requests in flight already, so that one client cannot hold every worker and
-    connection of the service (the per-mission limits do not stop a client that spreads its
-    requests over many missions). The counts live on the event loop's thread, so a plain
-    dict needs no lock; ``limit`` 0 turns the check off."""
+    ``limit`` requests in flight already. The endpoints run in the server's thread pool (40
+    threads), and a request waiting for a mission's lock holds one, so a client spreading its
+    requests over many missions could otherwise hold every thread (the per-mission limits do
+    not stop it); the default of 32 leaves other clients threads. The counts live on the event
+    loop's thread, so a plain dict needs no lock; ``limit`` 0 turns the check off."""
 
     def __init__(self, app: Any, limit: int) -> None:
         self.app, self.limit = app, limit

@@ -43,6 +43,9 @@ def rank_methods(rows: Iterable[EpisodeResult], reference: Iterable[EpisodeResul
     docs). Every candidate must have been evaluated at exactly the reference's budgets on the
     same instances (the same episode seeds); otherwise ValueError."""
     rows, reference = list(rows), list(reference)
+    if any(r.detection_rate is not None for r in rows + reference):
+        raise ValueError("fruit3d results: the pick ranks by the light task's final Tr(P) (lower is better), "
+                         "not by a detection rate")
     ref_rows = [r for r in reference if r.method == reference_method]
     if not ref_rows:
         raise ValueError(f"the reference results have no rows of {reference_method!r}")
