@@ -25,9 +25,9 @@ one onnxruntime thread, one BLAS thread), batch 1, 402 nodes:
 ``offripp bench deploy --load`` instead runs a bounded load test (:func:`load_test`):
 ``offripp serve`` with its default limits (but no per-address cap: the robots share the
 loopback address) and planner in its own process, and as many simulated robots as
-missions, one thread each on the same machine, each creating its mission and then sending ``posts`` measurements requests (with ``seq``), each after a
-pause standing for the drive to the waypoint, with readings of a light field along the
-way. It reports the latency percentiles of creations and of measurements requests, the
+missions, one thread each on the same machine, each creating its mission and then sending
+``posts`` measurements requests (with ``seq``), each after a pause standing for the drive
+to the waypoint, with readings of a light field along the way. It reports the latency percentiles of creations and of measurements requests, the
 throughput and every error (any answer but 2xx, or no answer).
 """
 
@@ -213,9 +213,10 @@ def _percentile(values: list[float], q: float) -> float:
 def load_test(planner: str, missions: int = 50, posts: int = 20, pause_s: float = 1.0, readings: int = 5,
               num_nodes: int = 400) -> dict[str, Any]:
     """``missions`` simulated robots at once against one ``offripp serve`` (its default
-    limits but no per-address cap, ``planner``): each creates a mission on a 1.5 m arena with a 12 m budget, then
-    sends up to ``posts`` measurements requests, each after ``pause_s`` (the drive to the
-    waypoint), with ``readings`` readings of the instance's light field along the leg.
+    limits but no per-address cap, ``planner``): each creates a mission on a 1.5 m arena
+    with a 12 m budget, then sends up to ``posts`` measurements requests, each after
+    ``pause_s`` (the drive to the waypoint), with ``readings`` readings of the instance's
+    light field along the leg.
     Returns latency percentiles (ms), throughput and errors."""
     import httpx
 

@@ -66,7 +66,7 @@ import time
 from collections import OrderedDict
 from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass, field
-from typing import Annotated, Any, AsyncIterator, Iterator
+from typing import Annotated, Any, AsyncIterator, Iterator, Sequence
 
 import numpy as np
 from fastapi import Depends, FastAPI, Request
@@ -617,6 +617,16 @@ def render_belief(online: OnlinePlanner, waypoint: tuple[float, float]) -> bytes
 
 
 # ----------------------------------------------------------------------------- the app
+async def _send_error(send: Any, status: int, loc: list[Any], message: str, kind: str,
+                      headers: Sequence[tuple[bytes, bytes]] = ()) -> None:
+    """Answer a plain-ASGI middleware's refusal: ``status`` with the app's JSON error body."""
+    body = json.dumps(_detail(loc, message, kind)).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            *headers]})
+    await send({"type": "http.response.body", "body": body})
+
+
 class BodyLimit:
     """ASGI middleware: 413 for a request body over ``limit`` bytes, by its
     Content-Length or, for a chunked body, by reading it (then replayed to the app). Plain
@@ -627,10 +637,7 @@ class BodyLimit:
         self.app, self.limit = app, limit
 
     async def _refuse(self, send: Any) -> None:
-        body = json.dumps(_detail(["body"], f"request body over {self.limit} bytes", "too_large")).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
-        await send({"type": "http.response.body", "body": body})
+        await _send_error(send, 413, ["body"], f"request body over {self.limit} bytes", "too_large")
 
     async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
         if scope["type"] != "http":
@@ -683,14 +690,10 @@ class InFlightLimit:
         address = client[0] if client else ""
         count = self.in_flight.get(address, 0)
         if count >= self.limit:
-            body = json.dumps(_detail(["request", "client"], f"{count} requests from this address are in flight "
-                                      f"already (at most {self.limit}); retry when one has finished",
-                                      "offripp")).encode()
-            await send({"type": "http.response.start", "status": 429,
-                        "headers": [(b"content-type", b"application/json"),
-                                    (b"content-length", str(len(body)).encode()), (b"retry-after", b"1")]})
-            await send({"type": "http.response.body", "body": body})
-            return
+            return await _send_error(send, 429, ["request", "client"],
+                                     f"{count} requests from this address are in flight already (at most "
+                                     f"{self.limit}); retry when one has finished", "offripp",
+                                     [(b"retry-after", b"1")])
         self.in_flight[address] = count + 1
         try:
             await self.app(scope, receive, send)
