@@ -72,13 +72,9 @@ train_offripp() {  # OffRIPP (the paper preset) on the solver's own data: RAOr's
     finished "$run" && return 0
     copy=models/in-progress/offripp-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on $(data_dir 0)"
-    if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
-        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads 1 \
-            --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
-    else
-        nice -n 19 "$OFFRIPP" train --algo offripp --dataset "$(data_dir 0)" --epochs "$EPOCHS" --threads 1 \
-            --out "$run" --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
-    fi
+    # the same command resumes an unfinished run (from RUN, or from the copy when RUN is gone)
+    nice -n 19 "$OFFRIPP" train --algo offripp --dataset "$(data_dir 0)" --epochs "$EPOCHS" --threads 1 \
+        --out "$run" --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
 }
 
 train_round() {  # R THREADS: BC on rounds 0..R (the solver's scores and labels), from round R-1's model (round 0: INIT)
@@ -93,14 +89,10 @@ train_round() {  # R THREADS: BC on rounds 0..R (the solver's scores and labels)
     local copy
     copy=models/in-progress/bc-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on ${datasets[*]}"
-    if [ -f "$run/model.pt" ] || [ -f "$copy/model.pt" ]; then
-        nice -n 19 "$OFFRIPP" train --resume "$run" --in-progress "$copy" --threads "$2" \
-            --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
-    else
-        nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
-            --dataset "${datasets[@]}" ${from[@]+"${from[@]}"} --epochs "$EPOCHS" --threads "$2" --out "$run" \
-            --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
-    fi
+    # the same command resumes an unfinished run (--init-from is not reloaded then)
+    nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
+        --dataset "${datasets[@]}" ${from[@]+"${from[@]}"} --epochs "$EPOCHS" --threads "$2" --out "$run" \
+        --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
 }
 
 heldout() {  # R: round R's model and RAOr(1) on held-out instances
