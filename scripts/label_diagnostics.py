@@ -22,7 +22,9 @@ ones: a collection is deterministic, so every count must be 0.
 ``policy``: networks (CAtNIPP checkpoints or run folders) on the first ``--episodes`` episodes
 of the dataset (its stored order): the cross-entropy against the soft targets, the policy's
 entropy and largest probability, the mean pointer score before the clip and the fraction of
-saturated ones (:func:`offripp.algos.bc.bc_losses`), and the derivative of the cross-entropy
+saturated ones (beyond :data:`offripp.algos.bc.SATURATED_SCORE`), both pooled over every
+allowed slot of the decisions (BC's logged ``saturated`` averages per decision instead, so the
+two differ where decisions have different numbers of allowed slots), and the derivative of the cross-entropy
 with respect to a common shift of all the scores (negative: descent raises the common offset,
 which flattens the policy through the clip).
 
@@ -41,14 +43,13 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 import torch
 
-from offripp.algos.bc import SATURATED_SCORE
+from offripp.algos.bc import SATURATED_SCORE, init_checkpoint
 from offripp.collect import labeller_seed, make_collect_env
 from offripp.config import CollectConfig, LightConfig
 from offripp.envs.light import LightIntensityEnv, evaluation_seed
@@ -98,24 +99,24 @@ def step_stats(scores: np.ndarray, temperature: float, revisit: np.ndarray, back
             "label_best": np.nan if label is None else float(label == best)}
 
 
+def _dataset(directory: Path) -> OfflineDataset:
+    """The finished shards of a (possibly still growing) collection, as stored."""
+    return OfflineDataset(directory, verify=False, allow_incomplete=True)
+
+
 def _config(directory: Path) -> CollectConfig:
-    return CollectConfig.from_dict(json.loads((directory / "collect_config.json").read_text()))
-
-
-def _shards(directory: Path) -> list[Path]:
-    manifest = json.loads((directory / "manifest.json").read_text())
-    return [directory / entry["file"] for entry in sorted(manifest["shards"].values(), key=lambda e: e["shard"])]
+    return _dataset(directory).config
 
 
 def _episodes(directory: Path, shard: int | None = None,
               episodes: list[int] | None = None) -> Iterator[tuple[dict[str, np.ndarray], int]]:
     """(shard arrays, episode index within the shard) of the finished shards' episodes."""
-    files = _shards(directory)
-    for path in files if shard is None else [files[shard]]:
-        with np.load(path) as data:
-            arrays = {key: data[key] for key in data.files}
+    data = _dataset(directory)
+    for entry in data.shards if shard is None else [data.shards[shard]]:
+        arrays = data.load_shard(entry)
         if "solver_scores" not in arrays:
-            raise SystemExit(f"{path}: no solver_scores (collect with --behaviour raor:score_moves=true or a --labeller)")
+            raise SystemExit(f"{data.directory / entry['file']}: no solver_scores (collect with "
+                             "--behaviour raor:score_moves=true or a --labeller)")
         for j in range(len(arrays["episode_index"])) if episodes is None else episodes:
             yield arrays, j
 
@@ -245,8 +246,7 @@ def policy_report(directory: Path, models: list[str], episodes: int, temperature
     lines = [f"{directory}: first {len(sequences)} episodes, {int(valid.sum())} decisions, temperature {temperature}",
              "model  CE  entropy  p_max  mean_score  saturated  dCE/dshift"]
     for name in models:
-        path = Path(name)
-        net = load_catnipp(path / "model.pt" if path.is_dir() else path)
+        net = load_catnipp(init_checkpoint(name))
         with torch.no_grad():
             out = net.trunk.forward_sequence(batch.x, batch.steps, batch.encoded_rows, batch.encoded_index)
             scores = net.pointer.scores(out.decision[valid], out.slots[valid])
