@@ -294,10 +294,17 @@ def test_documented_topics_services_and_parameters_are_the_nodes(ros_env, tmp_pa
                        state_dir=str(tmp_path / "state"))
     master = xmlrpc.client.ServerProxy(ros_env["ROS_MASTER_URI"])
 
+    expected = {"~status", "~route", "~planned", "~belief_mean", "~belief_std", "~decision_ms", "~remaining_budget",
+                "~start_mission", "~stop_mission", "~get_status", "/state_estimation", "/illuminance", "/way_point"}
+
     def node_graph():
         _, _, (publishers, subscribers, services) = master.getSystemState("/test")
         mine = [{name for name, nodes in kind if NODE in nodes} for kind in (publishers, subscribers, services)]
-        return mine if len(mine[2]) >= 3 else None
+        # rospy registers its logger services first, the node's own names follow one by one:
+        # wait for every name the node should have (a count of 3 services raced the rest),
+        # then check them against the docs below
+        names = {name.replace(NODE + "/", "~") for name in set().union(*mine)}
+        return mine if expected <= names else None
 
     try:
         published, subscribed, served = wait_for(node_graph, 60, "node registered", launch)
@@ -309,9 +316,7 @@ def test_documented_topics_services_and_parameters_are_the_nodes(ros_env, tmp_pa
             ("/state_estimation", "/illuminance", "/way_point")}
     ours = {name.replace(NODE + "/", "~") for name in ours}
     assert ours - {"~get_loggers", "~set_logger_level"} <= documented
-    assert {"~status", "~route", "~planned", "~belief_mean", "~belief_std", "~decision_ms", "~remaining_budget",
-            "~start_mission", "~stop_mission", "~get_status", "/state_estimation", "/illuminance",
-            "/way_point"} <= ours
+    assert expected <= ours
     parameters = {f"~{name}" for name in _config_fields("PlannerNodeConfig")}
     assert parameters <= documented
     assert {name.replace(NODE + "/", "~") for name in names if name.startswith(NODE + "/")} <= parameters
