@@ -168,6 +168,22 @@ class _EpisodeRecorder:
             self.measure_counts.append(env.gp.count - self.last_measurement)
             self.last_measurement = env.gp.count
 
+    def finish(self) -> None:
+        """The episode has ended: keep copies of what the light shard reads from the env and
+        let the env go. A shard's recorders live until the shard is written, and a fruit3d env
+        at lattice 50 holds ~100 MB of GP buffers: a 100-episode shard that kept its envs held
+        about 10 GB per worker."""
+        env = self.env
+        if self.light:
+            self.env_arrays = {
+                "budget": float(env.total_budget), "num_nodes": int(env.num_nodes),
+                "node_coords": np.array(env.graph.coords), "pos_encoding": np.array(env.graph.positional_encoding),
+                "field_means": np.array(env.instance.field_means), "field_sigmas": np.array(env.instance.field_sigmas),
+                "measurement_points": np.array(env.measurement_points),
+                "measurement_values": np.array(env.measurement_values),
+            }
+        self.env = None
+
 
 def _offsets(counts) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
@@ -175,7 +191,7 @@ def _offsets(counts) -> np.ndarray:
 
 def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos: list[dict]) -> dict[str, np.ndarray]:
     """The light shard (:data:`offripp.data.format.SHARD_KEYS`) of played episodes."""
-    envs = [r.env for r in records]
+    envs = [r.env_arrays for r in records]
     lengths = [len(r.actions) for r in records]
     # A solver behaviour's per-slot scores, kept only when every step of the shard has them.
     optional = ({"solver_scores": np.concatenate([np.reshape(r.scores, (-1, r.k)) for r in records])}
@@ -185,13 +201,13 @@ def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos:
     return {**optional,
         "episode_index": np.array([r.index for r in records]),
         "episode_seed": np.array([r.seed for r in records]),
-        "budget": np.array([e.total_budget for e in envs]),
-        "node_offsets": _offsets([e.num_nodes for e in envs]),
-        "node_coords": np.concatenate([e.graph.coords for e in envs]),
-        "pos_encoding": np.concatenate([e.graph.positional_encoding for e in envs]),
-        "field_offsets": _offsets([len(e.instance.field_means) for e in envs]),
-        "field_means": np.concatenate([e.instance.field_means for e in envs]),
-        "field_sigmas": np.concatenate([e.instance.field_sigmas for e in envs]),
+        "budget": np.array([e["budget"] for e in envs]),
+        "node_offsets": _offsets([e["num_nodes"] for e in envs]),
+        "node_coords": np.concatenate([e["node_coords"] for e in envs]),
+        "pos_encoding": np.concatenate([e["pos_encoding"] for e in envs]),
+        "field_offsets": _offsets([len(e["field_means"]) for e in envs]),
+        "field_means": np.concatenate([e["field_means"] for e in envs]),
+        "field_sigmas": np.concatenate([e["field_sigmas"] for e in envs]),
         "step_offsets": _offsets(lengths),
         "action": np.concatenate([r.actions for r in records]),
         "node": np.concatenate([r.nodes for r in records]),
@@ -199,8 +215,8 @@ def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos:
         "behaviour_probs": np.concatenate([np.stack(r.probs) for r in records]),
         "has_probs": np.array(has_probs),
         "measurement_offsets": _offsets(np.concatenate([r.measure_counts for r in records])),
-        "measurement_points": np.concatenate([e.measurement_points for e in envs]),
-        "measurement_values": np.concatenate([e.measurement_values for e in envs]),
+        "measurement_points": np.concatenate([e["measurement_points"] for e in envs]),
+        "measurement_values": np.concatenate([e["measurement_values"] for e in envs]),
         "terminated": np.array([bool(i["success"]) for i in infos]),
         "truncated": np.array([not i["success"] for i in infos]),
         "final_cov_trace": np.array([i["cov_trace"] for i in infos]),
@@ -297,6 +313,7 @@ def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tup
         obs, reward, terminated, truncated, info = env.step(action)
         record.record(action, reward, probs, scores)
         if terminated or truncated:
+            record.finish()
             return record, probs_known, info
 
 
@@ -334,6 +351,7 @@ def _play_network_lockstep(config: CollectConfig, episodes: list[int], seeds: li
                     records[i].record(int(actions[j]), reward, probs[j])
                     if terminated or truncated:
                         infos[i] = info
+                        records[i].finish()
                     else:
                         still.append(i)
             active = sorted(still)

@@ -3,8 +3,10 @@ and the task checks. Fast: lattice 8-10, budgets 1-3, a handful of episodes."""
 
 from __future__ import annotations
 
+import gc
 import json
 import shutil
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,7 @@ from offripp.bench.reference_fruit3d import ReferenceFruit3DEnv
 from offripp.cli import main
 from offripp.config import ConfigError, LightConfig, Fruit3DConfig
 from offripp.config import CollectConfig, collect_preset
+from offripp import collect as collect_module
 from offripp.collect import collect
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
 from offripp.data.fruit3d import Fruit3DEpisodeData
@@ -412,3 +415,29 @@ def test_data_bench_times_replay_and_cache_over_the_same_transitions(capsys):
     assert 1000 < result["cache_bytes_per_state"] < 3000  # ~1.7 kB: the keys documented in offripp.data.cache
     assert main(["bench", "fruit3d-data", "--episodes", "1", "--lattice-size", "6", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["episodes"] == 1
+
+
+@pytest.mark.parametrize("config", [TINY, LIGHT, LIGHT.replace(behaviour="expert")],
+                         ids=["fruit3d", "light", "light-lockstep"])
+def test_a_shard_keeps_no_env_of_a_finished_episode(config, tmp_path, monkeypatch):
+    """By the time a shard is written, no env of its episodes is alive: each recorder keeps
+    copies of what the shard reads and lets its env go (a fruit3d env at lattice 50 holds ~100
+    MB of GP buffers, and a paper shard of 100 envs held ~10 GB per worker)."""
+    made: list[weakref.ref] = []
+    alive_at_write: list[int] = []
+    make_env, write = collect_module.make_collect_env, collect_module.write_shard
+
+    def tracked_env(collect_config):
+        env = make_env(collect_config)
+        made.append(weakref.ref(env))
+        return env
+
+    def checked_write(*args, **kwargs):
+        gc.collect()
+        alive_at_write.append(sum(ref() is not None for ref in made))
+        return write(*args, **kwargs)
+
+    monkeypatch.setattr(collect_module, "make_collect_env", tracked_env)
+    monkeypatch.setattr(collect_module, "write_shard", checked_write)
+    collect(config.replace(episodes=4, episodes_per_shard=4), tmp_path / "data", progress=False)
+    assert len(made) == 4 and alive_at_write == [0]
