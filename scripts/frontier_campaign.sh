@@ -46,12 +46,12 @@ ROUND_PENALTY=${ROUND_PENALTY:-1}
 # finished RUN_DIR, complete DATASET_DIR
 source scripts/campaign_lib.sh
 
-data_dir() { [ "$1" -eq 0 ] && echo runs/data/light-raor || echo "runs/data/light-raor-round$1"; }
+round_data_dir() { [ "$1" -eq 0 ] && echo runs/data/light-raor || echo "runs/data/light-raor-round$1"; }
 run_dir() { [ "$1" -eq 0 ] && echo runs/bc/light-raor || echo "runs/bc/light-raor-round$1"; }
 
 collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven by round R-1's model
     local out
-    out=$(data_dir "$1")
+    out=$(round_data_dir "$1")
     # always through offripp collect: on a complete dataset it only verifies the shards and that
     # the behaviour's weights (round R-1's model) are the ones the data were collected with
     echo "$(date -u +%FT%TZ) collect round $1 into $out"
@@ -71,9 +71,9 @@ train_offripp() {  # OffRIPP (the paper preset) on the solver's own data: RAOr's
     run=$(offripp_dir)
     finished "$run" && return 0
     copy=models/in-progress/offripp-$(basename "$run")
-    echo "$(date -u +%FT%TZ) train $run on $(data_dir 0)"
+    echo "$(date -u +%FT%TZ) train $run on $(round_data_dir 0)"
     # the same command resumes an unfinished run (from RUN, or from the copy when RUN is gone)
-    nice -n 19 "$OFFRIPP" train --algo offripp --dataset "$(data_dir 0)" --epochs "$EPOCHS" --threads 1 \
+    nice -n 19 "$OFFRIPP" train --algo offripp --dataset "$(round_data_dir 0)" --epochs "$EPOCHS" --threads 1 \
         --out "$run" --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
 }
 
@@ -81,7 +81,7 @@ train_round() {  # R THREADS: BC on rounds 0..R (the solver's scores and labels)
     local run datasets=() r init
     run=$(run_dir "$1")
     finished "$run" && return 0
-    for r in $(seq 0 "$1"); do datasets+=("$(data_dir "$r")"); done
+    for r in $(seq 0 "$1"); do datasets+=("$(round_data_dir "$r")"); done
     [ "$1" -eq 0 ] && init=$INIT || init=$(run_dir $(($1 - 1)))/model.pt
     local from=()
     [ -n "$init" ] && from=(--init-from "$init")
@@ -157,12 +157,12 @@ lane() {
     echo "$(date -u +%FT%TZ) done"
 }
 
-status() {
+frontier_status() {  # where each round stands (not campaign_lib's status, which is Table I and II's)
     local r
     for r in $(seq 0 "$ROUNDS"); do
-        if complete "$(data_dir "$r")"; then echo "round $r data: complete ($(data_dir "$r"))"
-        elif [ -f "$(data_dir "$r")/manifest.json" ]; then
-            echo "round $r data: $("$PYTHON" -c 'import json,sys; m=json.load(open(sys.argv[1])); print(sum(e["episodes"][1]-e["episodes"][0] for e in m["shards"].values()), "of", m["episodes"], "episodes")' "$(data_dir "$r")/manifest.json")"
+        if complete "$(round_data_dir "$r")"; then echo "round $r data: complete ($(round_data_dir "$r"))"
+        elif [ -f "$(round_data_dir "$r")/manifest.json" ]; then
+            echo "round $r data: $("$PYTHON" -c 'import json,sys; m=json.load(open(sys.argv[1])); print(sum(e["episodes"][1]-e["episodes"][0] for e in m["shards"].values()), "of", m["episodes"], "episodes")' "$(round_data_dir "$r")/manifest.json")"
         else echo "round $r data: not started"; fi
         if finished "$(run_dir "$r")"; then echo "round $r model: trained ($(run_dir "$r"))"
         elif [ -f "$(run_dir "$r")/model.pt" ]; then echo "round $r model: training, checkpoint in $(run_dir "$r")"
@@ -179,7 +179,7 @@ status() {
 }
 
 case "${1:-start}" in
-    status) status ;;
+    status) frontier_status ;;
     start)
         exec {fd}>>runs/campaign/frontier.lock
         if ! flock -n "$fd"; then echo "the campaign is running already"; exit 0; fi
