@@ -30,7 +30,11 @@ which flattens the policy through the clip).
 
 ``moves``: plays a planner spec on held-out instances (:func:`offripp.eval.runner.evaluation_instance`,
 base seed ``--seed``) and reports its final Tr(P), how often it moves to the nearest neighbour
-(slot 1), to a node it visited before and back to the previous node.
+(slot 1), to a node it visited before, back to the previous node and to a node within
+:data:`BORDER` of the square's edge.
+
+``routes``: plays planner specs on the same held-out instances and draws their routes side by
+side on each instance's final high-information area (a PNG, ``--out``).
 
 ``noise``: labels every ``--every``-th state of stored episodes with ``--labellers`` fresh
 planners of the labeller's spec (seeds ``--seed``, ``--seed`` + 1, ...; no warm start) and
@@ -62,6 +66,8 @@ from offripp.planners import make_planner
 from offripp.planners.catnipp import load_catnipp
 
 BUCKETS = ((0.75, 1.0), (0.5, 0.75), (0.25, 0.5), (0.0, 0.25))
+# "near the border": a node within this distance of the unit square's edge (the moves report)
+BORDER = 0.1
 
 
 def entropy(probs: np.ndarray) -> np.ndarray:
@@ -262,35 +268,79 @@ def policy_report(directory: Path, models: list[str], episodes: int, temperature
     return lines
 
 
-def moves_report(spec: str, budget: float, episodes: int, seed: int) -> list[str]:
-    """The ``moves`` report's lines (see the module docstring)."""
+def play_route(spec: str, budget: float, episode: int, seed: int) -> tuple[list[int], dict[str, Any], LightIntensityEnv]:
+    """Play ``spec`` on held-out instance ``episode`` (base seed ``seed``) at ``budget`` with the
+    observation it was trained on, as offripp evaluate builds it; the route (nodes, the start
+    included), the final info and the env at the end."""
     config = LightConfig()
     kwargs = {key: value for key, value in config.env_kwargs().items() if key not in ("num_nodes", "budget_range")}
-    finals, nearest, revisits, backs, steps = [], 0, 0, 0, 0
+    planner = make_planner(spec, seed=evaluation_seed(seed, episode))
+    env = LightIntensityEnv.from_instance(evaluation_instance(config, budget, episode, seed),
+                                          invalid_action="raise", **kwargs,
+                                          include_pos_encoding=getattr(planner, "uses_pos_encoding", True))
+    obs, _ = env.reset(seed=evaluation_seed(seed, episode))
+    planner.reset(obs, env)
+    route = [int(obs["current_node"])]
+    while True:
+        slot = planner.act(obs)
+        route.append(int(obs["neighbors"][obs["current_node"]][slot]))
+        obs, _, terminated, truncated, info = env.step(slot)
+        if terminated or truncated:
+            return route, info, env
+
+
+def moves_report(spec: str, budget: float, episodes: int, seed: int) -> list[str]:
+    """The ``moves`` report's lines (see the module docstring)."""
+    finals, nearest, revisits, backs, steps, edge = [], 0, 0, 0, 0, 0
     for episode in range(episodes):
-        planner = make_planner(spec, seed=evaluation_seed(seed, episode))
-        # the observation the planner was trained on, as offripp evaluate builds it
-        env = LightIntensityEnv.from_instance(evaluation_instance(config, budget, episode, seed),
-                                              invalid_action="raise", **kwargs,
-                                              include_pos_encoding=getattr(planner, "uses_pos_encoding", True))
-        obs, _ = env.reset(seed=evaluation_seed(seed, episode))
-        planner.reset(obs, env)
-        route = [int(obs["current_node"])]
-        while True:
-            slot = planner.act(obs)
-            node = int(obs["neighbors"][obs["current_node"]][slot])
-            nearest += slot == 1
-            revisits += node in route
-            backs += len(route) > 1 and node == route[-2]
-            steps += 1
-            route.append(node)
-            obs, _, terminated, truncated, info = env.step(slot)
-            if terminated or truncated:
-                break
+        route, info, env = play_route(spec, budget, episode, seed)
+        coords = env.graph.coords
+        for t in range(1, len(route)):
+            node = route[t]
+            nearest += node == env.graph.neighbors[route[t - 1], 1]
+            revisits += node in route[:t]
+            backs += t > 1 and node == route[t - 2]
+            edge += bool(np.min(np.minimum(coords[node], 1.0 - coords[node])) < BORDER)
+        steps += len(route) - 1
         finals.append(info["cov_trace"])
     return [f"{spec} at budget {budget:g} on {episodes} instances (seed {seed}): final Tr(P) {np.mean(finals):.2f}; "
             f"{steps / episodes:.0f} moves per episode, {nearest / steps:.0%} to the nearest neighbour, "
-            f"{revisits / steps:.0%} to a visited node, {backs / steps:.0%} back to the previous node"]
+            f"{revisits / steps:.0%} to a visited node, {backs / steps:.0%} back to the previous node, "
+            f"{edge / steps:.0%} to a node within {BORDER:g} of the border"]
+
+
+def routes_figure(specs: list[str], budget: float, episodes: list[int], seed: int, out: Path) -> list[str]:
+    """The ``routes`` figure: one row per held-out instance, one column per spec, each route drawn
+    on the instance's high-information area at the episode's end (grey)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(episodes), len(specs), figsize=(3.2 * len(specs), 3.2 * len(episodes)),
+                             squeeze=False)
+    lines = []
+    for row, episode in enumerate(episodes):
+        for col, spec in enumerate(specs):
+            route, info, env = play_route(spec, budget, episode, seed)
+            coords, side = env.graph.coords, int(round(np.sqrt(env.high_info.size)))
+            ax = axes[row, col]
+            ax.imshow(env.high_info.reshape(side, side).T, origin="lower", extent=(0, 1, 0, 1), cmap="Greys",
+                      vmin=0, vmax=2.5)
+            ax.plot(coords[route, 0], coords[route, 1], "-", color="tab:blue", lw=1.2)
+            ax.plot(*coords[route[0]], "o", color="tab:green", ms=6)
+            ax.plot(*coords[0], "s", color="tab:red", ms=6)
+            ax.set(xlim=(0, 1), ylim=(0, 1), xticks=[], yticks=[])
+            ax.set_title(f"{spec if len(spec) <= 28 else '...' + spec[-25:]}\ninstance {episode}: Tr(P) "
+                         f"{info['cov_trace']:.1f}", fontsize=8)
+            lines.append(f"{spec} instance {episode}: Tr(P) {info['cov_trace']:.2f}, {len(route) - 1} moves")
+    fig.suptitle(f"Routes at budget {budget:g} (held-out seed {seed}); grey: high-information area at the end",
+                 fontsize=9)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return lines + [f"wrote {out}"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -301,6 +351,12 @@ def main(argv: list[str] | None = None) -> int:
     moves.add_argument("--budget", type=float, default=6.0)
     moves.add_argument("--episodes", type=int, default=3)
     moves.add_argument("--seed", type=int, default=50)
+    routes = sub.add_parser("routes")
+    routes.add_argument("specs", nargs="+", help="planner specs, one column each")
+    routes.add_argument("--budget", type=float, default=6.0)
+    routes.add_argument("--episodes", default="0,3,7", help="held-out instances, comma-separated (one row each)")
+    routes.add_argument("--seed", type=int, default=50)
+    routes.add_argument("--out", type=Path, default=Path("runs/diagnostics/routes.png"))
     for name in ("targets", "relabel", "noise", "policy"):
         p = sub.add_parser(name)
         p.add_argument("dataset", type=Path)
@@ -319,6 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "moves":
         lines = moves_report(args.spec, args.budget, args.episodes, args.seed)
+    elif args.command == "routes":
+        lines = routes_figure(args.specs, args.budget, [int(e) for e in args.episodes.split(",")], args.seed, args.out)
     elif args.command == "targets":
         lines = targets_report(args.dataset, args.temperature)
     elif args.command == "policy":

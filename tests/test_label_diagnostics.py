@@ -81,5 +81,27 @@ def test_policy_report_obeys_gibbs_inequality(diagnostics, labelled):
 def test_moves_report_of_greedy_planning(diagnostics):
     line = diagnostics.moves_report("greedy", 6.0, 1, 50)[0]
     shares = [int(part.split("%")[0].split()[-1]) for part in line.split(", ")[1:]]
-    assert len(shares) == 3 and all(0 <= share <= 100 for share in shares)
+    assert len(shares) == 4 and all(0 <= share <= 100 for share in shares)
     assert shares[2] <= shares[1]  # a move back to the previous node is a move to a visited node
+    # the shares recounted by hand from the same route
+    route, info, env = diagnostics.play_route("greedy", 6.0, 0, 50)
+    coords, moves = env.graph.coords, list(zip(route[:-1], route[1:]))
+    border = [min(x, y, 1 - x, 1 - y) < 0.1 for x, y in coords[route[1:]]]
+    assert route[0] == 1 and route[-1] == 0 and info["success"]  # start node 1, destination node 0
+    expected = [round(100 * np.mean(values)) for values in (
+        [b == env.graph.neighbors[a, 1] for a, b in moves],
+        [route[t] in route[:t] for t in range(1, len(route))],
+        [t > 1 and route[t] == route[t - 2] for t in range(1, len(route))],
+        border)]
+    assert shares == expected
+    assert f"final Tr(P) {info['cov_trace']:.2f}; {len(moves)} moves" in line
+
+
+def test_routes_figure_draws_every_spec_on_every_instance(diagnostics, tmp_path):
+    out = tmp_path / "routes.png"
+    lines = diagnostics.routes_figure(["greedy", "random"], 3.0, [0, 1], 50, out)
+    assert lines[-1] == f"wrote {out}" and out.stat().st_size > 0
+    assert [line.split(":")[0] for line in lines[:-1]] == ["greedy instance 0", "random instance 0",
+                                                           "greedy instance 1", "random instance 1"]
+    _, info, _ = diagnostics.play_route("greedy", 3.0, 1, 50)
+    assert f"Tr(P) {info['cov_trace']:.2f}" in lines[2]
