@@ -10,6 +10,7 @@
 #
 #     bash scripts/frontier_campaign.sh            # runs the lane in the background
 #     bash scripts/frontier_campaign.sh status     # where each step stands
+#     bash scripts/frontier_campaign.sh frontier   # the frontier with every planner, in the foreground
 #     tail -f runs/campaign/frontier.log
 #
 # Datasets are rebuilt byte for byte by the same commands (RAOr is seeded per episode and has
@@ -130,6 +131,26 @@ heldout_guided() {  # RAOr guided by round 0's held-out pick, one and three prop
         --workers 1 --no-pictures --quiet --out "$out"
 }
 
+frontier_run() {  # offripp reproduce frontier with every planner in one sitting (resumable method by method)
+    # One method at a time on one core at normal priority: run it when nothing else but idle-priority
+    # work shares the machine (its times are the frontier's point). The RAOr students: round 0's
+    # held-out pick, the guide of the guided rows, and the newest finished labelled round.
+    local best methods r
+    best=$(selected bc "$(run_dir 0)")
+    methods=("Greedy planning=greedy" "CAtNIPP expert (arg-max)=catnipp:expert"
+             "CAtNIPP expert (TS)=catnipp:path=expert,mode=ts"
+             "OffRIPP (expert data)=offripp:models/offripp/light-expert"
+             "OffRIPP (greedy data)=offripp:models/offripp/light-greedy" "BC (expert data)=bc:models/bc/light-expert"
+             "BC (RAOr data)=bc:$best"
+             "RAOr guided by BC (RAOr data), 1 proposal=guided:path=$best,moves=1"
+             "RAOr guided by BC (RAOr data), 3 proposals=guided:path=$best,moves=3")
+    for r in $(seq "$ROUNDS" -1 1); do
+        if finished "$(run_dir "$r")"; then methods+=("BC (RAOr data, round $r)=bc:$(run_dir "$r")"); break; fi
+    done
+    echo "$(date -u +%FT%TZ) frontier of ${#methods[@]} planners and RAOr into runs/frontier-raor"
+    "$OFFRIPP" reproduce frontier --methods "${methods[@]}" --out runs/frontier-raor
+}
+
 lane() {
     local r
     for r in $(seq 0 "$ROUNDS"); do
@@ -180,6 +201,7 @@ frontier_status() {  # where each round stands (not campaign_lib's status, which
 
 case "${1:-start}" in
     status) frontier_status ;;
+    frontier) frontier_run ;;
     start)
         exec {fd}>>runs/campaign/frontier.lock
         if ! flock -n "$fd"; then echo "the campaign is running already"; exit 0; fi
@@ -188,5 +210,5 @@ case "${1:-start}" in
         set +m
         echo "campaign lane (pid $!, stop it with: kill -- -$!): runs/campaign/frontier.log"
         ;;
-    *) echo "usage: bash scripts/frontier_campaign.sh [start|status]" >&2; exit 2 ;;
+    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier]" >&2; exit 2 ;;
 esac
