@@ -143,6 +143,7 @@ class _EpisodeRecorder:
         self.labels: list[int] = []  # the labeller's slot per step (labelled collections only)
         self.measure_counts: list[int] = []
         self.last_measurement = 0
+        self.env_arrays: dict[str, Any] | None = None  # set by finish()
 
     def record(self, action: int, reward: float, probs: np.ndarray | None,
                scores: np.ndarray | None = None) -> None:
@@ -191,6 +192,8 @@ def _offsets(counts) -> np.ndarray:
 
 def _shard_arrays(records: list[_EpisodeRecorder], has_probs: list[bool], infos: list[dict]) -> dict[str, np.ndarray]:
     """The light shard (:data:`offripp.data.format.SHARD_KEYS`) of played episodes."""
+    if any(r.env_arrays is None for r in records):
+        raise RuntimeError("a light shard's episode was not finished (_EpisodeRecorder.finish)")
     envs = [r.env_arrays for r in records]
     lengths = [len(r.actions) for r in records]
     # A solver behaviour's per-slot scores, kept only when every step of the shard has them.

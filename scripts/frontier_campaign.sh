@@ -134,8 +134,16 @@ heldout_guided() {  # RAOr guided by round 0's held-out pick, one and three prop
 frontier_run() {  # offripp reproduce frontier with every planner in one sitting (resumable method by method)
     # One method at a time on one core at normal priority: run it when nothing else but idle-priority
     # work shares the machine (its times are the frontier's point). The RAOr students: round 0's
-    # held-out pick, the guide of the guided rows, and the newest finished labelled round.
-    local best methods r
+    # held-out pick, the guide of the guided rows, and every finished labelled round.
+    local best methods r picks=runs/eval/heldout-snapshots-bc-$(basename "$(run_dir 0)")/results.csv
+    if ! flock -n runs/campaign/frontier.lock true; then
+        echo "the campaign lane is running: its planning times would share the cores; stop it first" >&2
+        exit 1
+    fi
+    if [ ! -f "$picks" ]; then
+        echo "no held-out results of round 0's snapshots ($picks): run the lane's round 0 first" >&2
+        exit 1
+    fi
     best=$(selected bc "$(run_dir 0)")
     methods=("Greedy planning=greedy" "CAtNIPP expert (arg-max)=catnipp:expert"
              "CAtNIPP expert (TS)=catnipp:path=expert,mode=ts"
@@ -144,8 +152,8 @@ frontier_run() {  # offripp reproduce frontier with every planner in one sitting
              "BC (RAOr data)=bc:$best"
              "RAOr guided by BC (RAOr data), 1 proposal=guided:path=$best,moves=1"
              "RAOr guided by BC (RAOr data), 3 proposals=guided:path=$best,moves=3")
-    for r in $(seq "$ROUNDS" -1 1); do
-        if finished "$(run_dir "$r")"; then methods+=("BC (RAOr data, round $r)=bc:$(run_dir "$r")"); break; fi
+    for r in $(seq 1 "$ROUNDS"); do
+        if finished "$(run_dir "$r")"; then methods+=("BC (RAOr data, round $r)=bc:$(run_dir "$r")"); fi
     done
     echo "$(date -u +%FT%TZ) frontier of ${#methods[@]} planners and RAOr into runs/frontier-raor"
     "$OFFRIPP" reproduce frontier --methods "${methods[@]}" --out runs/frontier-raor

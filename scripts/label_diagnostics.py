@@ -6,6 +6,8 @@ and how much they depend on the labeller's own randomness.
     python scripts/label_diagnostics.py relabel runs/data/light-raor600-round1 --shard 0 --episodes 0,1,2
     python scripts/label_diagnostics.py noise runs/data/light-raor600-round1 --shard 2 --episodes 0,1,2,3 --labellers 4
     python scripts/label_diagnostics.py policy runs/data/light-raor600-round1 --model runs/bc/light-raor600-soft
+    python scripts/label_diagnostics.py border runs/data/light-raor --model runs/bc/light-raor expert
+    python scripts/label_diagnostics.py routes raor:iterations=1 bc:runs/bc/light-raor --budget 6
 
 ``targets``: per bucket of budget left (fraction of the episode's budget, before the move), the
 soft targets of :func:`offripp.data.sequences.score_targets`: scored slots, entropy (nats),
@@ -32,6 +34,12 @@ which flattens the policy through the clip).
 base seed ``--seed``) and reports its final Tr(P), how often it moves to the nearest neighbour
 (slot 1), to a node it visited before, back to the previous node and to a node within
 :data:`BORDER` of the square's edge.
+
+``border``: replays the first ``--episodes`` episodes of shard 0 and reports how much of the
+data points near the border (the scored slots, the soft targets' mass, the executed moves),
+and for each ``--model``, its LSTM following the stored route: its probability mass on
+border slots, how often its arg-max is a border slot, the executed move and the target's
+best slot.
 
 ``routes``: plays planner specs on the same held-out instances and draws their routes side by
 side on each instance's final high-information area (a PNG, ``--out``).
@@ -60,8 +68,10 @@ from offripp.envs.light import LightIntensityEnv, evaluation_seed
 from offripp.eval.runner import evaluation_instance
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences, score_targets
+from offripp.nets import observations_to_input
 from offripp.nets.batch import make_sequence_batch
 from offripp.envs.light.graph import PRMGraph
+from offripp.envs.light.render import grid_image
 from offripp.planners import make_planner
 from offripp.planners.catnipp import load_catnipp
 
@@ -268,6 +278,54 @@ def policy_report(directory: Path, models: list[str], episodes: int, temperature
     return lines
 
 
+def near_border(coords: np.ndarray) -> np.ndarray:
+    """True for each point within :data:`BORDER` of the unit square's edge."""
+    return np.min(np.minimum(coords, 1.0 - coords), axis=-1) < BORDER
+
+
+def border_report(directory: Path, models: list[str], episodes: int, temperature: float) -> list[str]:
+    """The ``border`` report's lines (see the module docstring)."""
+    config = _config(directory)
+    nets = [load_catnipp(init_checkpoint(name)) for name in models]
+    counts = {"decisions": 0, "scored": 0.0, "target": 0.0, "move": 0.0}
+    per_model = [{"mass": 0.0, "argmax": 0.0, "move": 0.0, "best": 0.0} for _ in models]
+    for arrays, j in itertools.islice(_episodes(directory, 0), episodes):
+        s0 = int(arrays["step_offsets"][j])
+        states = [net.initial_state(1) for net in nets]
+        for env, obs, t in _replay(config, arrays, j):
+            row = obs["neighbors"][obs["current_node"]]
+            border = near_border(env.graph.coords[row])
+            scores = arrays["solver_scores"][s0 + t]
+            target = score_targets(scores[None], temperature)[0]
+            action = int(arrays["action"][s0 + t])
+            scored = np.isfinite(scores)
+            counts["decisions"] += 1
+            counts["scored"] += border[scored].mean() if scored.any() else 0.0
+            counts["target"] += target[border].sum()
+            counts["move"] += border[action]
+            for i, net in enumerate(nets):
+                with torch.no_grad():
+                    log_probs, _, out = net(observations_to_input([obs], *states[i]))
+                states[i] = (out.hidden, out.cell)
+                probs = log_probs[0].exp().numpy()
+                choice = int(probs.argmax())
+                stats = per_model[i]
+                stats["mass"] += probs[border].sum()
+                stats["argmax"] += border[choice]
+                stats["move"] += choice == action
+                stats["best"] += choice == int(target.argmax())
+    n = max(counts["decisions"], 1)
+    lines = [f"{directory}: first {episodes} episodes of shard 0, {counts['decisions']} decisions, temperature "
+             f"{temperature}; near the border = within {BORDER:g} of the edge",
+             f"the data: {counts['scored'] / n:.3f} of the scored slots near the border, target mass there "
+             f"{counts['target'] / n:.3f}, the executed move there {counts['move'] / n:.3f}",
+             "model  mass_near_border  argmax_near_border  argmax=move  argmax=target_best"]
+    for name, stats in zip(models, per_model):
+        lines.append(f"{name}  {stats['mass'] / n:.3f}  {stats['argmax'] / n:.3f}  {stats['move'] / n:.3f}  "
+                     f"{stats['best'] / n:.3f}")
+    return lines
+
+
 def play_route(spec: str, budget: float, episode: int, seed: int) -> tuple[list[int], dict[str, Any], LightIntensityEnv]:
     """Play ``spec`` on held-out instance ``episode`` (base seed ``seed``) at ``budget`` with the
     observation it was trained on, as offripp evaluate builds it; the route (nodes, the start
@@ -280,13 +338,10 @@ def play_route(spec: str, budget: float, episode: int, seed: int) -> tuple[list[
                                           include_pos_encoding=getattr(planner, "uses_pos_encoding", True))
     obs, _ = env.reset(seed=evaluation_seed(seed, episode))
     planner.reset(obs, env)
-    route = [int(obs["current_node"])]
     while True:
-        slot = planner.act(obs)
-        route.append(int(obs["neighbors"][obs["current_node"]][slot]))
-        obs, _, terminated, truncated, info = env.step(slot)
+        obs, _, terminated, truncated, info = env.step(planner.act(obs))
         if terminated or truncated:
-            return route, info, env
+            return list(env.route), info, env
 
 
 def moves_report(spec: str, budget: float, episodes: int, seed: int) -> list[str]:
@@ -300,7 +355,7 @@ def moves_report(spec: str, budget: float, episodes: int, seed: int) -> list[str
             nearest += node == env.graph.neighbors[route[t - 1], 1]
             revisits += node in route[:t]
             backs += t > 1 and node == route[t - 2]
-            edge += bool(np.min(np.minimum(coords[node], 1.0 - coords[node])) < BORDER)
+            edge += bool(near_border(coords[node]))
         steps += len(route) - 1
         finals.append(info["cov_trace"])
     return [f"{spec} at budget {budget:g} on {episodes} instances (seed {seed}): final Tr(P) {np.mean(finals):.2f}; "
@@ -323,9 +378,9 @@ def routes_figure(specs: list[str], budget: float, episodes: list[int], seed: in
     for row, episode in enumerate(episodes):
         for col, spec in enumerate(specs):
             route, info, env = play_route(spec, budget, episode, seed)
-            coords, side = env.graph.coords, int(round(np.sqrt(env.high_info.size)))
+            coords = env.graph.coords
             ax = axes[row, col]
-            ax.imshow(env.high_info.reshape(side, side).T, origin="lower", extent=(0, 1, 0, 1), cmap="Greys",
+            ax.imshow(grid_image(env.high_info), origin="lower", extent=(0, 1, 0, 1), cmap="Greys",
                       vmin=0, vmax=2.5)
             ax.plot(coords[route, 0], coords[route, 1], "-", color="tab:blue", lw=1.2)
             ax.plot(*coords[route[0]], "o", color="tab:green", ms=6)
@@ -357,13 +412,15 @@ def main(argv: list[str] | None = None) -> int:
     routes.add_argument("--episodes", default="0,3,7", help="held-out instances, comma-separated (one row each)")
     routes.add_argument("--seed", type=int, default=50)
     routes.add_argument("--out", type=Path, default=Path("runs/diagnostics/routes.png"))
-    for name in ("targets", "relabel", "noise", "policy"):
+    for name in ("targets", "relabel", "noise", "policy", "border"):
         p = sub.add_parser(name)
         p.add_argument("dataset", type=Path)
         p.add_argument("--temperature", type=float, default=0.05)
-        if name == "policy":
-            p.add_argument("--model", nargs="+", required=True, help="CAtNIPP checkpoints or run folders")
-            p.add_argument("--episodes", type=int, default=24, help="the dataset's first N episodes")
+        if name in ("policy", "border"):
+            p.add_argument("--model", nargs="+", required=name == "policy", default=[],
+                           help="CAtNIPP checkpoints or run folders")
+            p.add_argument("--episodes", type=int, default=24 if name == "policy" else 20,
+                           help="the dataset's first N episodes" + (" (of shard 0)" if name == "border" else ""))
         elif name != "targets":
             p.add_argument("--shard", type=int, default=0)
             p.add_argument("--episodes", default="0", help="episode positions within the shard, comma-separated")
@@ -381,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
         lines = targets_report(args.dataset, args.temperature)
     elif args.command == "policy":
         lines = policy_report(args.dataset, args.model, args.episodes, args.temperature)
+    elif args.command == "border":
+        lines = border_report(args.dataset, args.model, args.episodes, args.temperature)
     else:
         episodes = [int(e) for e in args.episodes.split(",")]
         if args.command == "relabel":

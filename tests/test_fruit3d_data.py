@@ -3,7 +3,6 @@ and the task checks. Fast: lattice 8-10, budgets 1-3, a handful of episodes."""
 
 from __future__ import annotations
 
-import gc
 import json
 import shutil
 import weakref
@@ -433,7 +432,7 @@ def test_a_shard_keeps_no_env_of_a_finished_episode(config, tmp_path, monkeypatc
         return env
 
     def checked_write(*args, **kwargs):
-        gc.collect()
+        # no gc.collect(): the envs must go by reference counting, not wait for a cycle collection
         alive_at_write.append(sum(ref() is not None for ref in made))
         return write(*args, **kwargs)
 

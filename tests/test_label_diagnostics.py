@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ import pytest
 
 from offripp.collect import collect
 from offripp.config import CollectConfig, LightConfig
+from offripp.data.reader import OfflineDataset
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "label_diagnostics.py"
 
@@ -83,16 +85,22 @@ def test_moves_report_of_greedy_planning(diagnostics):
     shares = [int(part.split("%")[0].split()[-1]) for part in line.split(", ")[1:]]
     assert len(shares) == 4 and all(0 <= share <= 100 for share in shares)
     assert shares[2] <= shares[1]  # a move back to the previous node is a move to a visited node
-    # the shares recounted by hand from the same route
+    # the shares recounted from the route and the coordinates alone (not the neighbour table)
     route, info, env = diagnostics.play_route("greedy", 6.0, 0, 50)
     coords, moves = env.graph.coords, list(zip(route[:-1], route[1:]))
-    border = [min(x, y, 1 - x, 1 - y) < 0.1 for x, y in coords[route[1:]]]
     assert route[0] == 1 and route[-1] == 0 and info["success"]  # start node 1, destination node 0
+    assert all(b in env.graph.neighbors[a] for a, b in moves)
+
+    def nearest(a):
+        distances = np.linalg.norm(coords - coords[a], axis=1)
+        distances[a] = np.inf
+        return int(np.argmin(distances))
+
     expected = [round(100 * np.mean(values)) for values in (
-        [b == env.graph.neighbors[a, 1] for a, b in moves],
+        [b == nearest(a) for a, b in moves],
         [route[t] in route[:t] for t in range(1, len(route))],
         [t > 1 and route[t] == route[t - 2] for t in range(1, len(route))],
-        border)]
+        [min(x, y, 1 - x, 1 - y) < 0.1 for x, y in coords[route[1:]]])]
     assert shares == expected
     assert f"final Tr(P) {info['cov_trace']:.2f}; {len(moves)} moves" in line
 
@@ -105,3 +113,29 @@ def test_routes_figure_draws_every_spec_on_every_instance(diagnostics, tmp_path)
                                                            "greedy instance 1", "random instance 1"]
     _, info, _ = diagnostics.play_route("greedy", 3.0, 1, 50)
     assert f"Tr(P) {info['cov_trace']:.2f}" in lines[2]
+
+
+def test_near_border_by_hand(diagnostics):
+    points = np.array([[0.05, 0.5], [0.5, 0.5], [0.5, 0.95], [0.11, 0.89], [0.0, 0.0]])
+    assert diagnostics.near_border(points).tolist() == [True, False, True, False, True]
+
+
+def test_border_report_counts_the_stored_moves(diagnostics, labelled):
+    model = Path(__file__).resolve().parents[1] / "models" / "light" / "catnipp-expert.pt"
+    lines = diagnostics.border_report(labelled, [str(model)], episodes=2, temperature=0.05)
+    decisions = int(lines[0].split(", ")[1].split()[0])
+    data = [float(v) for v in re.findall(r"\d+\.\d+", lines[1])]  # scored slots, target mass, moves
+    # the executed moves' share from the stored nodes and coordinates, without a replay
+    dataset = OfflineDataset(labelled)
+    arrays = dataset.load_shard(dataset.shards[0])
+    near = []
+    for j in range(len(arrays["episode_index"])):
+        coords = arrays["node_coords"][arrays["node_offsets"][j]:arrays["node_offsets"][j + 1]]
+        nodes = arrays["node"][arrays["step_offsets"][j]:arrays["step_offsets"][j + 1]]
+        near += [min(x, y, 1 - x, 1 - y) < 0.1 for x, y in coords[nodes]]
+    assert decisions == len(near)
+    assert data[2] == pytest.approx(np.mean(near), abs=5e-4)
+    assert all(0.0 <= share <= 1.0 for share in data)
+    mass, argmax, move, best = (float(v) for v in lines[3].split()[1:])
+    assert all(0.0 <= v <= 1.0 for v in (mass, argmax, move, best))
+    assert round(argmax * decisions) == pytest.approx(argmax * decisions, abs=0.5)  # a count of decisions
