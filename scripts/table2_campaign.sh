@@ -10,6 +10,8 @@
 #     bash scripts/table2_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
 #     tail -f runs/campaign/table2-lane-1.log runs/campaign/table2-lane-2.log
 #     bash scripts/table2_campaign.sh status     # each dataset, step and lane, one line each
+#     chrt --idle 0 bash scripts/table2_campaign.sh   # behind another campaign: Linux's SCHED_IDLE
+#                                                   # gives the lanes only cores nothing else wants
 #
 # The datasets (docs/fruit3d.md): `offripp collect --task fruit3d --preset paper` (18,500
 # episodes, lattice 50, budgets 7-9) of the expert (the shipped 1,440-episode PPO snapshot,
