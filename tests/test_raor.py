@@ -350,3 +350,43 @@ def test_score_moves_scores_every_feasible_first_move_and_executes_the_best():
     plain.reset(obs, env)
     plain.act(obs)
     assert planner.last_score <= plain.last_score  # the same search plus more routes
+
+
+def test_common_fill_gives_every_move_one_draw_order():
+    """With common_fill, the per-move fills of a decision take their candidates in one shared
+    order (the bias weights plus one Gumbel draw): for any two moves, the candidates both
+    consider come in the same relative order. Without it each fill draws its own."""
+    env = make_env(3, num_nodes=80, budget=3.5)
+    obs = advance(env, 2)
+
+    def move_orders(common: bool) -> list[list[int]]:
+        planner = RAOrPlanner(iterations=0, seed=1, score_moves=True, common_fill=common, engine="numpy")
+        planner.reset(obs, env)
+        orders: list[list[int]] = []
+        fill, score_every_move = planner._fill_route, planner._score_every_move
+        inside = []
+
+        def recording(metric, metric_t, route, cand, total, budget):
+            if inside:  # only the per-move fills
+                orders.append([int(c) for c in cand])
+            return fill(metric, metric_t, route, cand, total, budget)
+
+        def per_move(*args):
+            inside.append(True)
+            try:
+                return score_every_move(*args)
+            finally:
+                inside.clear()
+
+        planner._fill_route, planner._score_every_move = recording, per_move
+        planner.act(obs)
+        return orders
+
+    shared, fresh = move_orders(True), move_orders(False)
+    assert len(shared) >= 3
+    assert all(order == shared[0] for order in shared)  # [v, 0] routes: the same candidate list
+    assert any(order != fresh[0] for order in fresh[1:])
+    with pytest.raises(ValueError, match="needs score_moves"):
+        RAOrPlanner(common_fill=True)
+    with pytest.raises(ValueError, match="common_fill must be true or false"):
+        RAOrPlanner(score_moves=True, common_fill="true")

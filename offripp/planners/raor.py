@@ -253,6 +253,10 @@ class RAOrPlanner:
         score_moves: after the iterations, build one more route per feasible first move (that
             move, then a fresh fill), so that every unmasked slot has a score; the best route
             overall is executed (a stronger, slower planner; see "Per-slot scores").
+        common_fill: with score_moves, fill every first move's route in one shared random
+            order (common random numbers) instead of a fresh order per move, so that two
+            slots' scores differ by their first move rather than by their fills' luck. A
+            different random stream: routes differ from score_moves alone.
         engine: how the same routes are computed (see "Engines" in the module docstring):
             "auto" (default: "compiled" when numba is installed, else "numpy"), "compiled",
             "numpy" or "reference" (the original form, for benchmarks and tests).
@@ -265,7 +269,7 @@ class RAOrPlanner:
                  removal_fraction: float = 0.3, max_attempts: int | None = None,
                  horizon: float | None = None, fast_scoring: bool = True,
                  episode_seed: int | None = None, blas_threads: int | None = 1,
-                 engine: str = "auto", score_moves: bool = False) -> None:
+                 engine: str = "auto", score_moves: bool = False, common_fill: bool = False) -> None:
         if int(iterations) < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         if bias not in ("info", "std", "uniform"):
@@ -278,9 +282,11 @@ class RAOrPlanner:
             raise ValueError("time_limit must be positive or None")
         if horizon is not None and not horizon > 0:
             raise ValueError("horizon must be positive or None")
-        for name, flag in (("fast_scoring", fast_scoring), ("score_moves", score_moves)):
+        for name, flag in (("fast_scoring", fast_scoring), ("score_moves", score_moves), ("common_fill", common_fill)):
             if not isinstance(flag, (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {flag!r}")
+        if common_fill and not score_moves:
+            raise ValueError("common_fill applies to the per-move routes: it needs score_moves=true")
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
         if engine == "compiled" and not COMPILED:
@@ -299,6 +305,7 @@ class RAOrPlanner:
         self.max_attempts = max_attempts
         self.horizon = horizon
         self.score_moves = bool(score_moves)
+        self.common_fill = bool(common_fill)
         # With score_moves, the first moves (neighbour nodes) to build a route for at the next
         # decision; None: every feasible one. A guide (offripp.planners.guided) sets it.
         self.move_nodes: set[int] | None = None
@@ -396,16 +403,22 @@ class RAOrPlanner:
             self._first_move_best[first] = value
         return value
 
-    def _fill(self, route: list[int], total: float, budget: float) -> tuple[list[int], float]:
+    def _fill(self, route: list[int], total: float, budget: float,
+              gumbel: np.ndarray | None = None) -> tuple[list[int], float]:
         """Insert candidates in a fresh random (biased) order by cheapest insertion while the
-        route fits in ``budget``; see the module docstring for the equivalence used."""
+        route fits in ``budget``; see the module docstring for the equivalence used. ``gumbel``
+        (one draw per entry of the candidate list) fixes the order's noise instead of a fresh draw."""
         metric, metric_t = self._metric, self._metric_t
         cand = self._candidates
         if len(route) > 2:
-            cand = cand[~np.isin(cand, route)]
+            keep = ~np.isin(cand, route)
+            cand = cand[keep]
+            gumbel = None if gumbel is None else gumbel[keep]
         if len(cand) == 0:
             return route, total
-        keys = self.rng.gumbel(size=len(cand)) + self._log_weight[cand]
+        if gumbel is None:
+            gumbel = self.rng.gumbel(size=len(cand))
+        keys = gumbel + self._log_weight[cand]
         order = np.argsort(-keys, kind="stable")
         if self.max_attempts is not None:
             order = order[: self.max_attempts]
@@ -418,6 +431,8 @@ class RAOrPlanner:
         the budget left (so every unmasked slot gets a score); the best route overall wins."""
         metric = self._metric
         mask = np.asarray(obs["action_mask"]) > 0
+        # common random numbers: one draw for every move's fill (see common_fill)
+        shared = self.rng.gumbel(size=len(self._candidates)) if self.common_fill else None
         for v in np.unique(np.asarray(obs["neighbors"])[cur][mask]):
             v = int(v)
             if self.move_nodes is not None and v not in self.move_nodes:
@@ -427,7 +442,7 @@ class RAOrPlanner:
             rest = budget - metric[cur, v]
             if not metric[v, 0] <= rest:
                 continue
-            tail, _ = self._fill([v, 0], float(metric[v, 0]), rest)
+            tail, _ = self._fill([v, 0], float(metric[v, 0]), rest, shared)
             route = [cur] + tail
             score = self._score(route)
             if score < best_score:
