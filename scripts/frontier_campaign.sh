@@ -49,6 +49,8 @@ source scripts/campaign_lib.sh
 
 round_data_dir() { [ "$1" -eq 0 ] && echo runs/data/light-raor || echo "runs/data/light-raor-round$1"; }
 run_dir() { [ "$1" -eq 0 ] && echo runs/bc/light-raor || echo "runs/bc/light-raor-round$1"; }
+snapshots_eval_dir() { echo "runs/eval/heldout-snapshots-$1-$(basename "$2")"; }  # ALGO RUN: its snapshots, held out
+lane_running() { ! flock -n runs/campaign/frontier.lock true; }
 
 collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven by round R-1's model
     local out
@@ -105,7 +107,8 @@ heldout() {  # R: round R's model and RAOr(1) on held-out instances
 }
 
 heldout_snapshots() {  # ALGO RUN WORKERS: every snapshot of RUN and its final model, held out
-    local out=runs/eval/heldout-snapshots-$1-$(basename "$2") methods=() snapshot
+    local out methods=() snapshot
+    out=$(snapshots_eval_dir "$1" "$2")
     [ -f "$out/summary.md" ] && return 0
     for snapshot in "$2"/snapshots/step*.pt; do
         [ -e "$snapshot" ] && methods+=("$1:$snapshot")  # no snapshots: the final model alone
@@ -116,7 +119,7 @@ heldout_snapshots() {  # ALGO RUN WORKERS: every snapshot of RUN and its final m
 }
 
 selected() {  # ALGO RUN: the held-out pick among RUN's snapshots and final model (see best_method)
-    "$PYTHON" scripts/best_method.py runs/eval/heldout-snapshots-$1-$(basename "$2")/results.csv \
+    "$PYTHON" scripts/best_method.py "$(snapshots_eval_dir "$1" "$2")/results.csv" \
         --reference runs/eval/heldout-$(basename "$(run_dir 0)")/results.csv --reference-method raor:iterations=1 \
         --prefix "$1:"
 }
@@ -135,8 +138,9 @@ frontier_run() {  # offripp reproduce frontier with every planner in one sitting
     # One method at a time on one core at normal priority: run it when nothing else but idle-priority
     # work shares the machine (its times are the frontier's point). The RAOr students: round 0's
     # held-out pick, the guide of the guided rows, and every finished labelled round.
-    local best methods r picks=runs/eval/heldout-snapshots-bc-$(basename "$(run_dir 0)")/results.csv
-    if ! flock -n runs/campaign/frontier.lock true; then
+    local best methods r picks
+    picks=$(snapshots_eval_dir bc "$(run_dir 0)")/results.csv
+    if lane_running; then
         echo "the campaign lane is running: its planning times would share the cores; stop it first" >&2
         exit 1
     fi
@@ -204,7 +208,7 @@ frontier_status() {  # where each round stands (not campaign_lib's status, which
         local out=runs/eval/heldout-$(basename "$(run_dir "$r")")
         [ -f "$out/summary.md" ] && echo "round $r held-out: $out/summary.md"
     done
-    if flock -n runs/campaign/frontier.lock true; then echo "lane: not running"; else echo "lane: running"; fi
+    if lane_running; then echo "lane: running"; else echo "lane: not running"; fi
 }
 
 case "${1:-start}" in
