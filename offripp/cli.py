@@ -530,6 +530,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    help="BC: weight of a penalty on each decision's mean pointer score before the tanh clip "
                         "(default 0: none); keeps the policy out of the clip's flat part, where it is uniform "
                         "and stops learning (the log's saturated column), e.g. 1.0 for labelled rounds")
+    p.add_argument("--weight-average", type=float, metavar="D",
+                   help="BC: the model is an exponential moving average of the trained weights with decay D "
+                        "(default 0: none), updated after every step; snapshots and the final model hold it. "
+                        "Steadier models against noisy targets, e.g. 0.99 (about 100 updates of memory)")
     p.add_argument("--seed", type=int, help="training seed")
     p.add_argument("--threads", type=int, help="torch threads (1 is fastest on a shared machine)")
     p.add_argument("--out", type=Path, help="run folder for a new run")

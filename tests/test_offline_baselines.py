@@ -154,6 +154,40 @@ def test_train_bc_writes_log_and_checkpoint(episodes, tmp_path):
     assert {int(r["epoch"]) for r in rows} == {0, 1}
 
 
+def test_bc_weight_average_is_the_moving_average_of_the_trained_weights(episodes, tmp_path):
+    """With weight_average d the model after update n is A_n = d A_{n-1} + (1 - d) W_n from the
+    starting weights A_0 = W_0, where W_n are the weights of the same training without the
+    average (kept as a snapshot after every update): the average never feeds back into the
+    training, whose logged NLLs are the plain run's."""
+    from offripp.algos.trainer import FitOptions, seed_everything
+
+    total = sum(len(e.actions) for e in episodes)
+    plain = BCConfig(epochs=1.0, batch_transitions=20, lr=1e-3, threads=1)
+    averaged = plain.replace(weight_average=0.75)
+    every_step = FitOptions(progress=False, snapshot_every_steps=1)
+    train_bc(plain, lambda epoch: episodes, tmp_path / "plain", total, options=every_step)
+    path = train_bc(averaged, lambda epoch: episodes, tmp_path / "averaged", total, options=every_step)
+
+    seed_everything(plain.seed)  # what the fit loop does before building the network
+    start = {name: value.double() for name, value in CatnippNet().state_dict().items()}
+    snapshots = sorted((tmp_path / "plain" / "snapshots").glob("step*.pt"))
+    assert len(snapshots) >= 3
+    expected = dict(start)
+    for snapshot in snapshots:
+        trained = load_checkpoint(snapshot)["model"]
+        expected = {name: 0.75 * expected[name] + 0.25 * trained[name].double() for name in expected}
+    model = load_checkpoint(path)["model"]
+    last_plain = load_checkpoint(snapshots[-1])["model"]
+    for name, value in model.items():
+        torch.testing.assert_close(value.double(), expected[name], rtol=0, atol=1e-6)
+    moved = [name for name in model if not torch.equal(start[name].float(), last_plain[name])]
+    assert moved and any(not torch.allclose(model[name], last_plain[name], atol=1e-6) for name in moved)
+    with (tmp_path / "plain" / "log.csv").open() as a, (tmp_path / "averaged" / "log.csv").open() as b:
+        assert [r["nll"] for r in csv.DictReader(a)] == [r["nll"] for r in csv.DictReader(b)]
+    with pytest.raises(ConfigError, match="weight_average"):
+        BCConfig(weight_average=1.0).validate()
+
+
 def test_bc_losses_offset_and_saturation_by_hand():
     """bc_losses on a stub network whose decision and slot embeddings are given: the pointer
     scores are (q . k_j) / sqrt(2) with identity weights, checked against numbers by hand."""

@@ -31,6 +31,8 @@ CHILD = Path(__file__).with_name("_train_child.py")
 # ~6 updates per epoch on the tiny dataset, both OffRIPP phases, target refreshes.
 SMALL = {"offripp": OffRIPPConfig(batch_transitions=10, pretrain_steps=3, target_update_every=2, epochs=2.0),
          "bc": BCConfig(batch_transitions=10, epochs=2.0),
+         # the model is the weight average, the trained weights are training state
+         "bc-averaged": BCConfig(batch_transitions=10, epochs=2.0, weight_average=0.9),
          "ppo-offline": ppo_preset("quick").replace(batch_size=10, epochs=2)}
 
 
@@ -119,12 +121,12 @@ def _dies_after(dataset: OfflineDataset, episodes: int):
     return source
 
 
-@pytest.mark.parametrize("algo", ["offripp", "bc", "ppo-offline"])
-def test_every_algorithm_resumes_exactly_and_appends_its_log(algo, tiny_greedy_dataset, tmp_path, monkeypatch):
+@pytest.mark.parametrize("case", ["offripp", "bc", "bc-averaged", "ppo-offline"])
+def test_every_algorithm_resumes_exactly_and_appends_its_log(case, tiny_greedy_dataset, tmp_path, monkeypatch):
     import offripp.algos as algos  # train_offline reads its episodes through this name
 
     data = OfflineDataset(tiny_greedy_dataset)
-    config = SMALL[algo]
+    algo, config = case.split("-averaged")[0], SMALL[case]
     options = FitOptions(checkpoint_every_steps=1, progress=False)
     straight = train_offline(algo, data, tmp_path / "straight", config, ppo_passes=2.0, options=options)
 

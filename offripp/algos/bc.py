@@ -9,6 +9,7 @@ for fruit3d), so it deploys with ``catnipp:RUN/model.pt`` or ``bc:RUN``.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +56,13 @@ class BCConfig(ConfigBase):
     # into the flat part of the tanh, where the policy is uniform and no longer learns.
     # 0: no penalty (the loss before this option existed).
     offset_penalty: float = 0.0
+    # Decay d of an exponential moving average of the weights, updated after every step
+    # (average <- d * average + (1 - d) * weights; 0: none, the model is the trained weights).
+    # With d > 0 the average is the model: checkpoints' and snapshots' weights and what ships,
+    # while the optimizer goes on training its own copy (kept in the checkpoint's training
+    # state). Against noisy targets the trained weights' arg-max policy can change from one
+    # update to the next; the average (about 1 / (1 - d) updates of memory) moves slowly.
+    weight_average: float = 0.0
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -63,6 +71,8 @@ class BCConfig(ConfigBase):
             raise ConfigError(f"BCConfig.score_temperature must be positive or null, got {self.score_temperature}")
         if not self.offset_penalty >= 0:
             raise ConfigError(f"BCConfig.offset_penalty must be >= 0, got {self.offset_penalty}")
+        if not 0.0 <= self.weight_average < 1.0:
+            raise ConfigError(f"BCConfig.weight_average must be in [0, 1), got {self.weight_average}")
         if self.actions not in ACTION_SOURCES:
             raise ConfigError(f"BCConfig.actions must be one of {', '.join(ACTION_SOURCES)}, got {self.actions!r}")
         if self.device not in ("cpu", "cuda"):
@@ -150,7 +160,8 @@ class _BCLoss(nn.Module):
 class BC(OfflineAlgorithm):
     """BC for the shared fit loop (:func:`offripp.algos.trainer.fit`): the task's CAtNIPP
     network, Adam, one update = NLL (plus the optional offset penalty), gradient clipping,
-    step; the log has the NLL and the fraction of saturated pointer scores."""
+    step (then, with ``weight_average`` d > 0, the average moves towards the new weights by
+    1 - d); the log has the NLL and the fraction of saturated pointer scores."""
 
     name = "bc"
     metrics = ("nll", "saturated")
@@ -164,9 +175,20 @@ class BC(OfflineAlgorithm):
         self.net = self.net.to(parallel.device)
         self.loss = parallel.wrap(_BCLoss(self.net, self.config.offset_penalty))
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
+        # the average starts at the starting weights (a resume then loads the checkpoint's)
+        self.average = copy.deepcopy(self.net).requires_grad_(False) if self.config.weight_average else None
 
     def network(self) -> CatnippNet:
-        return self.net
+        """The model: the weight average where there is one, else the trained weights."""
+        return self.average if self.average is not None else self.net
+
+    @torch.no_grad()
+    def _move_average(self) -> None:
+        keep = self.config.weight_average
+        for average, trained in zip(self.average.parameters(), self.net.parameters()):
+            average.lerp_(trained, 1.0 - keep)
+        for average, trained in zip(self.average.buffers(), self.net.buffers()):
+            average.copy_(trained)
 
     def update(self, batches: list[SequenceBatch], normalizer: float | None, progress: Progress) -> dict[str, Any]:
         self.optimizer.zero_grad()
@@ -181,13 +203,20 @@ class BC(OfflineAlgorithm):
             raise RuntimeError(f"BC loss became {values['nll']} at step {progress.step}")
         torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.config.grad_clip)
         self.optimizer.step()
+        if self.average is not None:
+            self._move_average()
         return values
 
     def training_state(self) -> dict[str, Any]:
-        return {"optimizer": self.optimizer.state_dict()}
+        state = {"optimizer": self.optimizer.state_dict()}
+        if self.average is not None:  # the checkpoint's model is the average: keep the trained weights too
+            state["trained_weights"] = self.net.state_dict()
+        return state
 
     def load_training_state(self, state: dict[str, Any]) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.average is not None:
+            self.net.load_state_dict(state["trained_weights"])
 
 
 def train_bc(config: BCConfig, episodes_per_epoch: EpisodeSource, run_dir: str | Path, num_transitions: int,
