@@ -1,13 +1,39 @@
 """Print the held-out pick among evaluated methods (``offripp.eval.selection``): the method
-name without ``--prefix`` on stdout (e.g. a snapshot's path), the ranking on stderr."""
+name without ``--prefix`` on stdout (e.g. a snapshot's path), the ranking on stderr.
+
+With ``--copy-to DIR`` the pick (a checkpoint file, or a run folder's ``model.pt``) is also
+copied to ``DIR/model.pt`` (atomically), beside ``DIR/pick.json``: where it came from, its
+SHA-256, its held-out Tr(P) per budget and the ranking it won. A folder that holds a pick
+already is left alone (its pick is kept once made; the data of a later round name its weights)."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import sys
+from pathlib import Path
 
 from offripp.eval.results import read_results_csv
-from offripp.eval.selection import rank_methods
+from offripp.eval.selection import Candidate, rank_methods
+from offripp.io import atomic_write_bytes, sha256_file
+
+
+def copy_pick(ranked: list[Candidate], prefix: str, results: str, reference_method: str, folder: Path) -> None:
+    """Copy the winner of ``ranked`` to ``folder/model.pt`` and describe it in ``folder/pick.json``."""
+    source = Path(ranked[0].method[len(prefix):])
+    checkpoint = source / "model.pt" if source.is_dir() else source
+    folder.mkdir(parents=True, exist_ok=True)
+    partial = folder / "model.pt.partial"
+    shutil.copyfile(checkpoint, partial)
+    partial.replace(folder / "model.pt")
+    record = {
+        "source": str(checkpoint), "sha256": sha256_file(folder / "model.pt"),
+        "held_out_results": results, "held_out_cov_trace": {f"{b:g}": v for b, v in ranked[0].by_budget.items()},
+        "rule": f"lowest mean over budgets of Tr(P) / {reference_method}'s on the same held-out instances",
+        "ranking": [{"method": c.method, "ratio": c.ratio} for c in ranked],
+    }
+    atomic_write_bytes(folder / "pick.json", (json.dumps(record, indent=2) + "\n").encode())
 
 
 def main() -> None:
@@ -16,12 +42,16 @@ def main() -> None:
     parser.add_argument("--reference", required=True, help="results.csv holding the reference planner's rows")
     parser.add_argument("--reference-method", required=True, help="e.g. raor:iterations=1")
     parser.add_argument("--prefix", default="", help="only methods starting with this (stripped from the output)")
+    parser.add_argument("--copy-to", type=Path, metavar="DIR",
+                        help="also copy the pick to DIR/model.pt with DIR/pick.json (kept if DIR has a pick)")
     args = parser.parse_args()
     ranked = rank_methods(read_results_csv(args.results), read_results_csv(args.reference),
                           args.reference_method, args.prefix)
     for candidate in ranked:
         cells = " / ".join(f"{value:.2f}" for value in candidate.by_budget.values())
         print(f"{candidate.ratio:7.3f}  {cells}  {candidate.method}", file=sys.stderr)
+    if args.copy_to is not None and not (args.copy_to / "pick.json").is_file():
+        copy_pick(ranked, args.prefix, args.results, args.reference_method, args.copy_to)
     print(ranked[0].method[len(args.prefix):])
 
 

@@ -11,12 +11,16 @@
 #     bash scripts/frontier_campaign.sh            # runs the lane in the background
 #     bash scripts/frontier_campaign.sh status     # where each step stands
 #     bash scripts/frontier_campaign.sh frontier   # the frontier with every planner, in the foreground
+#     bash scripts/frontier_campaign.sh pick R     # round R's student from the snapshots so far (ends its training)
 #     tail -f runs/campaign/frontier.log
 #
 # Datasets are rebuilt byte for byte by the same commands (RAOr is seeded per episode and has
-# no time limit). ROUNDS labelled rounds of ROUND_EPISODES episodes follow the first dataset;
-# round r's behaviour is round r-1's model, so a round's data needs that model's exact weights
-# (the manifest records their SHA-256 and refuses others).
+# no time limit). ROUNDS labelled rounds of ROUND_EPISODES episodes follow the first dataset.
+# A round's student is its held-out pick among the training's snapshots (a labelled round's
+# snapshots swing from beating RAOr(1) to failing episodes within 200 updates), copied to
+# models/frontier/bc-roundR/ (committed: the next round's data name its weights, and the
+# manifest records their SHA-256 and refuses others). Round r's behaviour and starting weights
+# are round r-1's pick; round 1 was collected before picks existed, from round 0's final model.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OFFRIPP=.venv/bin/offripp
@@ -43,6 +47,9 @@ SNAPSHOT_EVERY=${SNAPSHOT_EVERY:-200}
 # its pointer scores into the 10 tanh clip and became uniform (docs/results.md, "Why the
 # labelled round made the student worse"); round 0 keeps the plain loss it started with
 ROUND_PENALTY=${ROUND_PENALTY:-1}
+# Passes of a labelled round's training (round 1 trained with EPOCHS and was picked at update
+# 400 of the 1,937 it ran; no snapshot of its second pass came near that one)
+ROUND_EPOCHS=${ROUND_EPOCHS:-1}
 
 # finished RUN_DIR, complete DATASET_DIR
 source scripts/campaign_lib.sh
@@ -50,6 +57,10 @@ source scripts/campaign_lib.sh
 round_data_dir() { [ "$1" -eq 0 ] && echo runs/data/light-raor || echo "runs/data/light-raor-round$1"; }
 run_dir() { [ "$1" -eq 0 ] && echo runs/bc/light-raor || echo "runs/bc/light-raor-round$1"; }
 snapshots_eval_dir() { echo "runs/eval/heldout-snapshots-$1-$(basename "$2")"; }  # ALGO RUN: its snapshots, held out
+pick_dir() { echo "models/frontier/bc-round$1"; }  # R: round R's student (its held-out pick)
+behaviour_of() {  # R > 0: the student that drives round R's collection and starts its training
+    [ "$1" -eq 1 ] && echo "$(run_dir 0)" || echo "$(pick_dir $(($1 - 1)))"
+}
 lane_running() { ! flock -n runs/campaign/frontier.lock true; }
 
 collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven by round R-1's model
@@ -62,7 +73,7 @@ collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven 
         nice -n 19 "$OFFRIPP" collect --behaviour "$SOLVER" --preset paper --episodes "$FIRST_EPISODES" \
             --workers 2 --out "$out" --quiet
     else
-        nice -n 19 "$OFFRIPP" collect --behaviour "bc:$(run_dir $(($1 - 1)))" --labeller "$SOLVER" --preset paper \
+        nice -n 19 "$OFFRIPP" collect --behaviour "bc:$(behaviour_of "$1")" --labeller "$SOLVER" --preset paper \
             --episodes "$ROUND_EPISODES" --seed "$1" --workers 2 --out "$out" --quiet
     fi
 }
@@ -80,21 +91,23 @@ train_offripp() {  # OffRIPP (the paper preset) on the solver's own data: RAOr's
         --out "$run" --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
 }
 
-train_round() {  # R THREADS: BC on rounds 0..R (the solver's scores and labels), from round R-1's model (round 0: INIT)
+train_round() {  # R THREADS: BC on rounds 0..R (the solver's scores and labels), from round R-1's pick (round 0: INIT)
     local run datasets=() r init
     run=$(run_dir "$1")
     finished "$run" && return 0
+    [ "$1" -gt 0 ] && picked "$1" && return 0  # the round's student is picked already
     for r in $(seq 0 "$1"); do datasets+=("$(round_data_dir "$r")"); done
-    [ "$1" -eq 0 ] && init=$INIT || init=$(run_dir $(($1 - 1)))/model.pt
+    [ "$1" -eq 0 ] && init=$INIT || init=$(behaviour_of "$1")/model.pt
     local from=()
     [ -n "$init" ] && from=(--init-from "$init")
-    [ "$1" -gt 0 ] && from+=(--offset-penalty "$ROUND_PENALTY")
+    local epochs=$EPOCHS
+    [ "$1" -gt 0 ] && from+=(--offset-penalty "$ROUND_PENALTY") && epochs=$ROUND_EPOCHS
     local copy
     copy=models/in-progress/bc-$(basename "$run")
     echo "$(date -u +%FT%TZ) train $run on ${datasets[*]}"
     # the same command resumes an unfinished run (--init-from is not reloaded then)
     nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
-        --dataset "${datasets[@]}" ${from[@]+"${from[@]}"} --epochs "$EPOCHS" --threads "$2" --out "$run" \
+        --dataset "${datasets[@]}" ${from[@]+"${from[@]}"} --epochs "$epochs" --threads "$2" --out "$run" \
         --in-progress "$copy" --snapshot-every-steps "$SNAPSHOT_EVERY" --quiet
 }
 
@@ -118,10 +131,18 @@ heldout_snapshots() {  # ALGO RUN WORKERS: every snapshot of RUN and its final m
         --methods "$1:$2" ${methods[@]+"${methods[@]}"} --workers "$3" --no-pictures --quiet --out "$out"
 }
 
-selected() {  # ALGO RUN: the held-out pick among RUN's snapshots and final model (see best_method)
+picked() { [ -f "$(pick_dir "$1")/pick.json" ]; }  # R: round R's student is picked (pick.json is written last)
+
+pick_round() {  # R: round R's student, the held-out pick among its snapshots, into pick_dir R (kept once made)
+    picked "$1" && return 0
+    heldout_snapshots bc "$(run_dir "$1")" 2
+    echo "$(date -u +%FT%TZ) round $1 student: $(selected bc "$(run_dir "$1")" --copy-to "$(pick_dir "$1")") -> $(pick_dir "$1")"
+}
+
+selected() {  # ALGO RUN [--copy-to DIR]: the held-out pick among RUN's snapshots and final model (see best_method)
     "$PYTHON" scripts/best_method.py "$(snapshots_eval_dir "$1" "$2")/results.csv" \
         --reference runs/eval/heldout-$(basename "$(run_dir 0)")/results.csv --reference-method raor:iterations=1 \
-        --prefix "$1:"
+        --prefix "$1:" "${@:3}"
 }
 
 heldout_guided() {  # RAOr guided by round 0's held-out pick, one and three proposals per decision
@@ -157,7 +178,7 @@ frontier_run() {  # offripp reproduce frontier with every planner in one sitting
              "RAOr guided by BC (RAOr data), 1 proposal=guided:path=$best,moves=1"
              "RAOr guided by BC (RAOr data), 3 proposals=guided:path=$best,moves=3")
     for r in $(seq 1 "$ROUNDS"); do
-        if finished "$(run_dir "$r")"; then methods+=("BC (RAOr data, round $r)=bc:$(run_dir "$r")"); fi
+        if picked "$r"; then methods+=("BC (RAOr data, round $r)=bc:$(pick_dir "$r")"); fi
     done
     echo "$(date -u +%FT%TZ) frontier of ${#methods[@]} planners and RAOr into runs/frontier-raor"
     "$OFFRIPP" reproduce frontier --methods "${methods[@]}" --out runs/frontier-raor
@@ -184,7 +205,7 @@ lane() {
             fi
         else
             train_round "$r" 2
-            heldout "$r"
+            pick_round "$r"
         fi
     done
     echo "$(date -u +%FT%TZ) done"
@@ -197,7 +218,9 @@ frontier_status() {  # where each round stands (not campaign_lib's status, which
         elif [ -f "$(round_data_dir "$r")/manifest.json" ]; then
             echo "round $r data: $("$PYTHON" -c 'import json,sys; m=json.load(open(sys.argv[1])); print(sum(e["episodes"][1]-e["episodes"][0] for e in m["shards"].values()), "of", m["episodes"], "episodes")' "$(round_data_dir "$r")/manifest.json")"
         else echo "round $r data: not started"; fi
-        if finished "$(run_dir "$r")"; then echo "round $r model: trained ($(run_dir "$r"))"
+        if [ "$r" -gt 0 ] && picked "$r"; then
+            echo "round $r model: picked ($(pick_dir "$r"): $("$PYTHON" -c 'import json,sys; print(json.load(open(sys.argv[1]))["source"])' "$(pick_dir "$r")/pick.json"))"
+        elif finished "$(run_dir "$r")"; then echo "round $r model: trained ($(run_dir "$r"))"
         elif [ -f "$(run_dir "$r")/model.pt" ]; then echo "round $r model: training, checkpoint in $(run_dir "$r")"
         else echo "round $r model: not started"; fi
         if [ "$r" -eq 0 ]; then
@@ -214,6 +237,10 @@ frontier_status() {  # where each round stands (not campaign_lib's status, which
 case "${1:-start}" in
     status) frontier_status ;;
     frontier) frontier_run ;;
+    pick)  # R: pick round R's student now, from the snapshots its training has written so far
+        [ -n "${2:-}" ] && [ "$2" -gt 0 ] || { echo "usage: bash scripts/frontier_campaign.sh pick R (R >= 1)" >&2; exit 2; }
+        if lane_running; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
+        pick_round "$2" ;;
     start)
         exec {fd}>>runs/campaign/frontier.lock
         if ! flock -n "$fd"; then echo "the campaign is running already"; exit 0; fi
@@ -222,5 +249,5 @@ case "${1:-start}" in
         set +m
         echo "campaign lane (pid $!, stop it with: kill -- -$!): runs/campaign/frontier.log"
         ;;
-    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier]" >&2; exit 2 ;;
+    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R]" >&2; exit 2 ;;
 esac
