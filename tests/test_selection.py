@@ -61,3 +61,29 @@ def test_fruit3d_results_are_refused() -> None:
     fruit = [EpisodeResult(**{**row("bc:a.pt", 8, 1, 30.0).__dict__, "detection_rate": 0.5})]
     with pytest.raises(ValueError, match="detection rate"):
         rank_methods(fruit, table(), "raor:iterations=1", prefix="bc:")
+
+
+def test_the_script_copies_the_pick_once_with_its_record(tmp_path: Path) -> None:
+    import hashlib
+    import json
+
+    write_results_csv(table(), tmp_path / "results.csv")
+    for name in ("a", "b", "c"):
+        (tmp_path / f"{name}.pt").write_bytes(name.encode() * 100)  # stand-ins for snapshots
+    rows = [r.__class__(**{**r.__dict__, "method": r.method.replace("bc:", f"bc:{tmp_path}/")}) for r in table()]
+    write_results_csv(rows, tmp_path / "candidates.csv")
+    command = [sys.executable, str(ROOT / "scripts" / "best_method.py"), str(tmp_path / "candidates.csv"),
+               "--reference", str(tmp_path / "results.csv"), "--reference-method", "raor:iterations=1",
+               "--prefix", "bc:", "--copy-to", str(tmp_path / "pick")]
+    subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
+    copied = (tmp_path / "pick" / "model.pt").read_bytes()
+    assert copied == b"c" * 100
+    record = json.loads((tmp_path / "pick" / "pick.json").read_text())
+    assert record["source"] == str(tmp_path / "c.pt")
+    assert record["sha256"] == hashlib.sha256(copied).hexdigest()
+    assert record["held_out_cov_trace"] == pytest.approx({"6": 22.0, "10": 4.4})
+    assert [entry["method"].rsplit("/", 1)[1] for entry in record["ranking"]] == ["c.pt", "a.pt", "b.pt"]
+    # a pick is kept once made: another ranking later does not replace it
+    (tmp_path / "c.pt").write_bytes(b"changed")
+    subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
+    assert (tmp_path / "pick" / "model.pt").read_bytes() == b"c" * 100
