@@ -3,30 +3,34 @@ name without ``--prefix`` on stdout (e.g. a snapshot's path), the ranking on std
 
 With ``--copy-to DIR`` the pick (a checkpoint file, or a run folder's ``model.pt``) is also
 copied to ``DIR/model.pt`` (atomically), beside ``DIR/pick.json``: where it came from, its
-SHA-256, its held-out Tr(P) per budget and the ranking it won. A folder that holds a pick
-already is left alone (its pick is kept once made; the data of a later round name its weights)."""
+SHA-256, its held-out Tr(P) per budget and the ranking it won. Only a snapshot or a finished
+model is copied, never the resumable checkpoint of an unfinished training. A folder that
+holds a pick already is left alone: its pick is kept once made (the data of a later round
+name its weights), and stdout then names the kept pick's source."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from pathlib import Path
 
 from offripp.eval.results import read_results_csv
 from offripp.eval.selection import Candidate, rank_methods
 from offripp.io import atomic_write_bytes, sha256_file
+from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 
 def copy_pick(ranked: list[Candidate], prefix: str, results: str, reference_method: str, folder: Path) -> None:
-    """Copy the winner of ``ranked`` to ``folder/model.pt`` and describe it in ``folder/pick.json``."""
+    """Copy the winner of ``ranked`` to ``folder/model.pt`` and describe it in ``folder/pick.json``
+    (written last: a folder without it holds no pick yet)."""
     source = Path(ranked[0].method[len(prefix):])
     checkpoint = source / "model.pt" if source.is_dir() else source
-    folder.mkdir(parents=True, exist_ok=True)
-    partial = folder / "model.pt.partial"
-    shutil.copyfile(checkpoint, partial)
-    partial.replace(folder / "model.pt")
+    payload = load_checkpoint(checkpoint)
+    if not (payload.get("snapshot") or training_finished(payload)):
+        raise SystemExit(f"{checkpoint} is the checkpoint of an unfinished training, not a model to pick; "
+                         "evaluate its snapshots (or let it finish)")
+    atomic_write_bytes(folder / "model.pt", checkpoint.read_bytes())
     record = {
         "source": str(checkpoint), "sha256": sha256_file(folder / "model.pt"),
         "held_out_results": results, "held_out_cov_trace": {f"{b:g}": v for b, v in ranked[0].by_budget.items()},
@@ -50,9 +54,17 @@ def main() -> None:
     for candidate in ranked:
         cells = " / ".join(f"{value:.2f}" for value in candidate.by_budget.values())
         print(f"{candidate.ratio:7.3f}  {cells}  {candidate.method}", file=sys.stderr)
-    if args.copy_to is not None and not (args.copy_to / "pick.json").is_file():
-        copy_pick(ranked, args.prefix, args.results, args.reference_method, args.copy_to)
-    print(ranked[0].method[len(args.prefix):])
+    best = ranked[0].method[len(args.prefix):]
+    if args.copy_to is not None:
+        record = args.copy_to / "pick.json"
+        if record.is_file():
+            kept = json.loads(record.read_text())["source"]
+            if Path(kept) != Path(best) and Path(kept) != Path(best) / "model.pt":
+                print(f"{args.copy_to} keeps its pick {kept}; this ranking's winner is {best}", file=sys.stderr)
+            best = kept
+        else:
+            copy_pick(ranked, args.prefix, args.results, args.reference_method, args.copy_to)
+    print(best)
 
 
 if __name__ == "__main__":

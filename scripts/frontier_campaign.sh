@@ -41,8 +41,8 @@ TEMPERATURE=${TEMPERATURE:-0.05}
 # Weights kept every this many updates; the campaign picks the round-0 models among them on the
 # held-out instances (one run's models differed by up to 2.4x in Tr(P) between checkpoints)
 SNAPSHOT_EVERY=${SNAPSHOT_EVERY:-200}
-# (the pick is reported and guides RAOr in the held-out check; the labelled rounds drive and
-# start from round R-1's final model, so that a round's data name the weights they came from)
+# (round 0's pick is reported and guides RAOr in the held-out check; each labelled round's
+# pick drives the next round and starts its training, see pick_round)
 # Labelled rounds train with BC's offset penalty: without it, the first round's student drove
 # its pointer scores into the 10 tanh clip and became uniform (docs/results.md, "Why the
 # labelled round made the student worse"); round 0 keeps the plain loss it started with
@@ -63,11 +63,11 @@ behaviour_of() {  # R > 0: the student that drives round R's collection and star
 }
 lane_running() { ! flock -n runs/campaign/frontier.lock true; }
 
-collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven by round R-1's model
+collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven by round R-1's student (behaviour_of)
     local out
     out=$(round_data_dir "$1")
     # always through offripp collect: on a complete dataset it only verifies the shards and that
-    # the behaviour's weights (round R-1's model) are the ones the data were collected with
+    # the behaviour's weights (round R-1's student) are the ones the data were collected with
     echo "$(date -u +%FT%TZ) collect round $1 into $out"
     if [ "$1" -eq 0 ]; then
         nice -n 19 "$OFFRIPP" collect --behaviour "$SOLVER" --preset paper --episodes "$FIRST_EPISODES" \
@@ -119,16 +119,19 @@ heldout() {  # R: round R's model and RAOr(1) on held-out instances
         --methods "bc:$(run_dir "$1")" "raor:iterations=1" --workers 2 --no-pictures --quiet --out "$out"
 }
 
-heldout_snapshots() {  # ALGO RUN WORKERS: every snapshot of RUN and its final model, held out
+heldout_snapshots() {  # ALGO RUN WORKERS: every snapshot of RUN and its final model (if finished), held out
     local out methods=() snapshot
     out=$(snapshots_eval_dir "$1" "$2")
     [ -f "$out/summary.md" ] && return 0
+    # an unfinished run's model.pt is a resumable checkpoint, not a candidate
+    finished "$2" && methods+=("$1:$2")
     for snapshot in "$2"/snapshots/step*.pt; do
-        [ -e "$snapshot" ] && methods+=("$1:$snapshot")  # no snapshots: the final model alone
+        [ -e "$snapshot" ] && methods+=("$1:$snapshot")
     done
-    echo "$(date -u +%FT%TZ) held-out evaluation of ${#methods[@]} snapshots of $2"
+    if [ "${#methods[@]}" -eq 0 ]; then echo "no snapshots and no finished model in $2" >&2; return 1; fi
+    echo "$(date -u +%FT%TZ) held-out evaluation of ${#methods[@]} models of $2"
     nice -n 19 "$OFFRIPP" evaluate --preset paper --episodes "$HELDOUT_EPISODES" --seed 50 \
-        --methods "$1:$2" ${methods[@]+"${methods[@]}"} --workers "$3" --no-pictures --quiet --out "$out"
+        --methods "${methods[@]}" --workers "$3" --no-pictures --quiet --out "$out"
 }
 
 picked() { [ -f "$(pick_dir "$1")/pick.json" ]; }  # R: round R's student is picked (pick.json is written last)
@@ -136,7 +139,9 @@ picked() { [ -f "$(pick_dir "$1")/pick.json" ]; }  # R: round R's student is pic
 pick_round() {  # R: round R's student, the held-out pick among its snapshots, into pick_dir R (kept once made)
     picked "$1" && return 0
     heldout_snapshots bc "$(run_dir "$1")" 2
-    echo "$(date -u +%FT%TZ) round $1 student: $(selected bc "$(run_dir "$1")" --copy-to "$(pick_dir "$1")") -> $(pick_dir "$1")"
+    local best  # assigned apart from local, so that a failed pick stops the lane (set -e)
+    best=$(selected bc "$(run_dir "$1")" --copy-to "$(pick_dir "$1")")
+    echo "$(date -u +%FT%TZ) round $1 student: $best -> $(pick_dir "$1")"
 }
 
 selected() {  # ALGO RUN [--copy-to DIR]: the held-out pick among RUN's snapshots and final model (see best_method)
@@ -158,7 +163,7 @@ heldout_guided() {  # RAOr guided by round 0's held-out pick, one and three prop
 frontier_run() {  # offripp reproduce frontier with every planner in one sitting (resumable method by method)
     # One method at a time on one core at normal priority: run it when nothing else but idle-priority
     # work shares the machine (its times are the frontier's point). The RAOr students: round 0's
-    # held-out pick, the guide of the guided rows, and every finished labelled round.
+    # held-out pick, the guide of the guided rows, and every picked labelled round.
     local best methods r picks
     picks=$(snapshots_eval_dir bc "$(run_dir 0)")/results.csv
     if lane_running; then
@@ -229,6 +234,7 @@ frontier_status() {  # where each round stands (not campaign_lib's status, which
             else echo "round 0 OffRIPP: not started"; fi
         fi
         local out=runs/eval/heldout-$(basename "$(run_dir "$r")")
+        [ "$r" -gt 0 ] && out=$(snapshots_eval_dir bc "$(run_dir "$r")")
         [ -f "$out/summary.md" ] && echo "round $r held-out: $out/summary.md"
     done
     if lane_running; then echo "lane: running"; else echo "lane: not running"; fi
@@ -239,7 +245,8 @@ case "${1:-start}" in
     frontier) frontier_run ;;
     pick)  # R: pick round R's student now, from the snapshots its training has written so far
         [ -n "${2:-}" ] && [ "$2" -gt 0 ] || { echo "usage: bash scripts/frontier_campaign.sh pick R (R >= 1)" >&2; exit 2; }
-        if lane_running; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
+        exec {fd}>>runs/campaign/frontier.lock  # held while it runs: the lane cannot start meanwhile
+        if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
         pick_round "$2" ;;
     start)
         exec {fd}>>runs/campaign/frontier.lock

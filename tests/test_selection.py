@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from offripp.eval.results import EpisodeResult, write_results_csv
 from offripp.eval.selection import rank_methods
@@ -68,22 +69,43 @@ def test_the_script_copies_the_pick_once_with_its_record(tmp_path: Path) -> None
     import json
 
     write_results_csv(table(), tmp_path / "results.csv")
-    for name in ("a", "b", "c"):
-        (tmp_path / f"{name}.pt").write_bytes(name.encode() * 100)  # stand-ins for snapshots
+    from offripp.nets.checkpoint import save_checkpoint
+
+    for name in ("a", "b", "c"):  # stand-ins for snapshots
+        save_checkpoint({"model": {"w": torch.full((3,), float(ord(name)))}, "snapshot": True}, tmp_path / f"{name}.pt")
     rows = [r.__class__(**{**r.__dict__, "method": r.method.replace("bc:", f"bc:{tmp_path}/")}) for r in table()]
     write_results_csv(rows, tmp_path / "candidates.csv")
     command = [sys.executable, str(ROOT / "scripts" / "best_method.py"), str(tmp_path / "candidates.csv"),
                "--reference", str(tmp_path / "results.csv"), "--reference-method", "raor:iterations=1",
                "--prefix", "bc:", "--copy-to", str(tmp_path / "pick")]
-    subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
+    out = subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == str(tmp_path / "c.pt")
     copied = (tmp_path / "pick" / "model.pt").read_bytes()
-    assert copied == b"c" * 100
+    assert copied == (tmp_path / "c.pt").read_bytes()
     record = json.loads((tmp_path / "pick" / "pick.json").read_text())
     assert record["source"] == str(tmp_path / "c.pt")
     assert record["sha256"] == hashlib.sha256(copied).hexdigest()
     assert record["held_out_cov_trace"] == pytest.approx({"6": 22.0, "10": 4.4})
     assert [entry["method"].rsplit("/", 1)[1] for entry in record["ranking"]] == ["c.pt", "a.pt", "b.pt"]
-    # a pick is kept once made: another ranking later does not replace it
-    (tmp_path / "c.pt").write_bytes(b"changed")
-    subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
-    assert (tmp_path / "pick" / "model.pt").read_bytes() == b"c" * 100
+    # a pick is kept once made: a later ranking with another winner does not replace it, and
+    # stdout names the kept pick
+    better = [r.__class__(**{**r.__dict__, "cov_trace": 1.0}) if r.method.endswith("/a.pt") else r for r in rows]
+    write_results_csv(better, tmp_path / "candidates.csv")
+    out = subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == str(tmp_path / "c.pt") and "keeps its pick" in out.stderr
+    assert (tmp_path / "pick" / "model.pt").read_bytes() == copied
+
+
+def test_the_checkpoint_of_an_unfinished_training_is_never_picked(tmp_path: Path) -> None:
+    from offripp.nets.checkpoint import save_checkpoint
+
+    rows = [r.__class__(**{**r.__dict__, "method": r.method.replace("bc:c.pt", f"bc:{tmp_path}/run")})
+            for r in table()]
+    write_results_csv(rows, tmp_path / "candidates.csv")
+    save_checkpoint({"model": {}, "complete": False, "training": {}}, tmp_path / "run" / "model.pt")
+    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "best_method.py"), str(tmp_path / "candidates.csv"),
+                          "--reference", str(tmp_path / "candidates.csv"), "--reference-method", "raor:iterations=1",
+                          "--prefix", "bc:", "--copy-to", str(tmp_path / "pick")], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert out.returncode != 0 and "unfinished training" in out.stderr
+    assert not (tmp_path / "pick" / "pick.json").exists()

@@ -101,7 +101,8 @@ register_algorithm(AlgorithmSpec(
     train_flags=("epochs", "threshold", "threshold_rule")))
 register_algorithm(AlgorithmSpec(
     name="bc", config_class=BCConfig, preset=bc_preset, default_presets={"*": "paper"},
-    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC", train_flags=("epochs", "actions", "init_from", "score_temperature", "offset_penalty", "weight_average")))
+    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC",
+    train_flags=("epochs", "actions", "init_from", "score_temperature", "offset_penalty", "weight_average")))
 register_algorithm(AlgorithmSpec(
     name="ppo-offline", config_class=PPOConfig, preset=ppo_preset,
     default_presets={"fruit3d": "fruit3d", "*": "reference"}, train=_train_ppo_offline,
