@@ -163,7 +163,8 @@ heldout_guided() {  # RAOr guided by round 0's held-out pick, one and three prop
 frontier_run() {  # offripp reproduce frontier with every planner in one sitting (resumable method by method)
     # One method at a time on one core at normal priority: run it when nothing else but idle-priority
     # work shares the machine (its times are the frontier's point). The RAOr students: round 0's
-    # held-out pick, the guide of the guided rows, and every picked labelled round.
+    # held-out pick and every picked labelled round, each also as the guide of guided rows.
+    # Evaluations already in runs/frontier-raor/eval are reused, so a rerun adds new rows only.
     local best methods r picks
     picks=$(snapshots_eval_dir bc "$(run_dir 0)")/results.csv
     if lane_running; then
@@ -182,8 +183,11 @@ frontier_run() {  # offripp reproduce frontier with every planner in one sitting
              "BC (RAOr data)=bc:$best"
              "RAOr guided by BC (RAOr data), 1 proposal=guided:path=$best,moves=1"
              "RAOr guided by BC (RAOr data), 3 proposals=guided:path=$best,moves=3")
-    for r in $(seq 1 "$ROUNDS"); do
-        if picked "$r"; then methods+=("BC (RAOr data, round $r)=bc:$(pick_dir "$r")"); fi
+    for r in $(seq 1 "$ROUNDS"); do  # each picked round's student, alone and as RAOr's guide
+        if picked "$r"; then
+            methods+=("BC (RAOr data, round $r)=bc:$(pick_dir "$r")"
+                      "RAOr guided by BC (round $r), 3 proposals=guided:path=$(pick_dir "$r")/model.pt,moves=3")
+        fi
     done
     echo "$(date -u +%FT%TZ) frontier of ${#methods[@]} planners and RAOr into runs/frontier-raor"
     "$OFFRIPP" reproduce frontier --methods "${methods[@]}" --out runs/frontier-raor
