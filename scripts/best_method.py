@@ -21,11 +21,16 @@ from offripp.io import atomic_write_bytes, sha256_file
 from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 
+def checkpoint_file(method_path: str) -> Path:
+    """The checkpoint a method names: the file itself, or a run folder's ``model.pt``."""
+    source = Path(method_path)
+    return source / "model.pt" if source.is_dir() else source
+
+
 def copy_pick(ranked: list[Candidate], prefix: str, results: str, reference_method: str, folder: Path) -> None:
     """Copy the winner of ``ranked`` to ``folder/model.pt`` and describe it in ``folder/pick.json``
     (written last: a folder without it holds no pick yet)."""
-    source = Path(ranked[0].method[len(prefix):])
-    checkpoint = source / "model.pt" if source.is_dir() else source
+    checkpoint = checkpoint_file(ranked[0].method[len(prefix):])
     payload = load_checkpoint(checkpoint)
     if not (payload.get("snapshot") or training_finished(payload)):
         raise SystemExit(f"{checkpoint} is the checkpoint of an unfinished training, not a model to pick; "
@@ -59,7 +64,7 @@ def main() -> None:
         record = args.copy_to / "pick.json"
         if record.is_file():
             kept = json.loads(record.read_text())["source"]
-            if Path(kept) != Path(best) and Path(kept) != Path(best) / "model.pt":
+            if Path(kept) != checkpoint_file(best):
                 print(f"{args.copy_to} keeps its pick {kept}; this ranking's winner is {best}", file=sys.stderr)
             best = kept
         else:

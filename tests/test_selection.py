@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +13,7 @@ import torch
 
 from offripp.eval.results import EpisodeResult, write_results_csv
 from offripp.eval.selection import rank_methods
+from offripp.nets.checkpoint import save_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -65,12 +68,7 @@ def test_fruit3d_results_are_refused() -> None:
 
 
 def test_the_script_copies_the_pick_once_with_its_record(tmp_path: Path) -> None:
-    import hashlib
-    import json
-
     write_results_csv(table(), tmp_path / "results.csv")
-    from offripp.nets.checkpoint import save_checkpoint
-
     for name in ("a", "b", "c"):  # stand-ins for snapshots
         save_checkpoint({"model": {"w": torch.full((3,), float(ord(name)))}, "snapshot": True}, tmp_path / f"{name}.pt")
     rows = [r.__class__(**{**r.__dict__, "method": r.method.replace("bc:", f"bc:{tmp_path}/")}) for r in table()]
@@ -97,8 +95,6 @@ def test_the_script_copies_the_pick_once_with_its_record(tmp_path: Path) -> None
 
 
 def test_the_checkpoint_of_an_unfinished_training_is_never_picked(tmp_path: Path) -> None:
-    from offripp.nets.checkpoint import save_checkpoint
-
     rows = [r.__class__(**{**r.__dict__, "method": r.method.replace("bc:c.pt", f"bc:{tmp_path}/run")})
             for r in table()]
     write_results_csv(rows, tmp_path / "candidates.csv")
