@@ -12,6 +12,7 @@
 #     bash scripts/frontier_campaign.sh status     # where each step stands
 #     bash scripts/frontier_campaign.sh frontier   # the frontier with every planner, in the foreground
 #     bash scripts/frontier_campaign.sh pick R     # round R's student from the snapshots so far (ends its training)
+#     bash scripts/frontier_campaign.sh wide       # the wide-budget round (below), in the foreground
 #     tail -f runs/campaign/frontier.log
 #
 # Datasets are rebuilt byte for byte by the same commands (RAOr is seeded per episode and has
@@ -50,6 +51,15 @@ ROUND_PENALTY=${ROUND_PENALTY:-1}
 # Passes of a labelled round's training (round 1 trained with EPOCHS and was picked at update
 # 400 of the 1,937 it ran; no snapshot of its second pass came near that one)
 ROUND_EPOCHS=${ROUND_EPOCHS:-1}
+
+# The wide-budget round: a labelled round at training budgets WIDE_BUDGETS (the other rounds use
+# the paper's 6-8), driven by round 1's student, which beats RAOr(1) inside 6-8 and falls
+# behind it outside (held out: 0.87x RAOr(1)'s Tr(P) at budget 7, 2.6x at 5); BC on round 1
+# and it from round 1's student, picked like the rounds into models/frontier/bc-wide1
+WIDE_BUDGETS=${WIDE_BUDGETS:-5 11}
+WIDE_EPISODES=${WIDE_EPISODES:-600}
+WIDE_SEED=4  # not a round's seed (1, 2) nor the 64-iteration collection's (3)
+WIDE_SNAPSHOT_EVERY=${WIDE_SNAPSHOT_EVERY:-100}
 
 # finished RUN_DIR, complete DATASET_DIR
 source scripts/campaign_lib.sh
@@ -189,8 +199,36 @@ frontier_run() {  # offripp reproduce frontier with every planner in one sitting
                       "RAOr guided by BC (round $r), 3 proposals=guided:path=$(pick_dir "$r")/model.pt,moves=3")
         fi
     done
+    if [ -f "$(wide_pick_dir)/pick.json" ]; then
+        methods+=("BC (RAOr data, wide budgets)=bc:$(wide_pick_dir)")
+    fi
     echo "$(date -u +%FT%TZ) frontier of ${#methods[@]} planners and RAOr into runs/frontier-raor"
     "$OFFRIPP" reproduce frontier --methods "${methods[@]}" --out runs/frontier-raor
+}
+
+wide_data_dir() { echo runs/data/light-raor-wide-round1; }
+wide_run_dir() { echo runs/bc/light-raor-wide1; }
+wide_pick_dir() { echo models/frontier/bc-wide1; }
+
+wide_round() {  # collect, train and pick the wide-budget round (each step resumes or is skipped once done)
+    local run copy best
+    # shellcheck disable=SC2086  # WIDE_BUDGETS is two numbers
+    nice -n 19 "$OFFRIPP" collect --behaviour "bc:$(pick_dir 1)" --labeller "$SOLVER" --preset paper \
+        --budget-range $WIDE_BUDGETS --episodes "$WIDE_EPISODES" --episodes-per-shard 50 --seed "$WIDE_SEED" \
+        --workers 2 --out "$(wide_data_dir)" --quiet
+    [ -f "$(wide_pick_dir)/pick.json" ] && return 0
+    run=$(wide_run_dir)
+    copy=models/in-progress/bc-$(basename "$run")
+    if ! finished "$run"; then
+        echo "$(date -u +%FT%TZ) train $run on $(round_data_dir 1) $(wide_data_dir)"
+        nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
+            --dataset "$(round_data_dir 1)" "$(wide_data_dir)" --init-from "$(pick_dir 1)/model.pt" \
+            --offset-penalty "$ROUND_PENALTY" --epochs "$ROUND_EPOCHS" --threads 2 --out "$run" \
+            --in-progress "$copy" --snapshot-every-steps "$WIDE_SNAPSHOT_EVERY" --quiet
+    fi
+    heldout_snapshots bc "$run" 2
+    best=$(selected bc "$run" --copy-to "$(wide_pick_dir)")
+    echo "$(date -u +%FT%TZ) wide-budget student: $best -> $(wide_pick_dir)"
 }
 
 lane() {
@@ -252,6 +290,10 @@ case "${1:-start}" in
         exec {fd}>>runs/campaign/frontier.lock  # held while it runs: the lane cannot start meanwhile
         if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
         pick_round "$2" ;;
+    wide)
+        exec {fd}>>runs/campaign/frontier.lock
+        if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
+        wide_round ;;
     start)
         exec {fd}>>runs/campaign/frontier.lock
         if ! flock -n "$fd"; then echo "the campaign is running already"; exit 0; fi
@@ -260,5 +302,5 @@ case "${1:-start}" in
         set +m
         echo "campaign lane (pid $!, stop it with: kill -- -$!): runs/campaign/frontier.log"
         ;;
-    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R]" >&2; exit 2 ;;
+    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R|wide]" >&2; exit 2 ;;
 esac
