@@ -13,6 +13,7 @@
 #     bash scripts/frontier_campaign.sh frontier   # the frontier with every planner, in the foreground
 #     bash scripts/frontier_campaign.sh pick R     # round R's student from the snapshots so far (ends its training)
 #     bash scripts/frontier_campaign.sh wide       # the wide-budget round (below), in the foreground
+#     bash scripts/frontier_campaign.sh ship       # ship the best students as models/{bc,offripp}/light-raor
 #     tail -f runs/campaign/frontier.log
 #
 # Datasets are rebuilt byte for byte by the same commands (RAOr is seeded per episode and has
@@ -231,6 +232,49 @@ wide_round() {  # collect, train and pick the wide-budget round (each step resum
     echo "$(date -u +%FT%TZ) wide-budget student: $best -> $(wide_pick_dir)"
 }
 
+best_pick() {  # the picked BC student with the best held-out ratio to RAOr(1) (every pick is ranked on the same instances)
+    "$PYTHON" - models/frontier/bc-round*/pick.json "$(wide_pick_dir)/pick.json" <<'PY'
+import json, sys
+from pathlib import Path
+picks = [Path(p) for p in sys.argv[1:] if Path(p).is_file()]
+print(min(picks, key=lambda p: json.loads(p.read_text())["ranking"][0]["ratio"]).parent)
+PY
+}
+
+ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models with cards, one protocol evaluation
+    local bc_pick offripp_pick=models/frontier/offripp-round0 eval=runs/eval/protocol-light-raor-shipped bc_run
+    bc_pick=$(best_pick)
+    bc_run=$(dirname "$(dirname "$("$PYTHON" -c 'import json,sys; print(json.load(open(sys.argv[1]))["source"])' "$bc_pick/pick.json")")")
+    [ -f "$offripp_pick/pick.json" ] || "$PYTHON" scripts/best_method.py "$(snapshots_eval_dir offripp "$(offripp_dir)")/results.csv" \
+        --reference runs/eval/heldout-$(basename "$(run_dir 0)")/results.csv --reference-method raor:iterations=1 \
+        --prefix offripp: --copy-to "$offripp_pick" > /dev/null
+    mkdir -p models/bc/light-raor models/offripp/light-raor
+    cp "$bc_pick/model.pt" models/bc/light-raor/model.pt
+    cp "$offripp_pick/model.pt" models/offripp/light-raor/model.pt
+    local command=("$OFFRIPP" evaluate --preset paper --methods bc:models/bc/light-raor offripp:models/offripp/light-raor
+                   raor raor:iterations=1 catnipp:expert --workers 1 --no-pictures --quiet --out "$eval")
+    [ -f "$eval/summary.md" ] || "${command[@]}"
+    local shown="offripp evaluate --preset paper --methods bc:models/bc/light-raor offripp:models/offripp/light-raor raor raor:iterations=1 catnipp:expert --workers 1 --no-pictures --out $eval"
+    local rebuild="bash scripts/frontier_campaign.sh   # RAOr's data and the labelled rounds (docs/datasets.md)"
+    "$PYTHON" scripts/model_card.py --run "$bc_run" --pick "$bc_pick" --eval "$eval" --eval-command "$shown" \
+        --method bc:models/bc/light-raor --compare "the teacher, RAOr (8 iterations)=raor" "RAOr (1 iteration)=raor:iterations=1" \
+        "the shipped expert=catnipp:expert" "OffRIPP on RAOr's data=offripp:models/offripp/light-raor" \
+        --rebuild "$rebuild" --retrain "bash scripts/frontier_campaign.sh && bash scripts/frontier_campaign.sh wide" \
+        --hardware "2 torch threads of a 2-core AMD EPYC (AVX2), nice 19, beside idle-priority collections; torch 2.13.0 CPU" \
+        --title "BC distilled from RAOr, light task" --out models/bc/light-raor
+    "$PYTHON" scripts/model_card.py --run "$(offripp_dir)" --pick "$offripp_pick" --eval "$eval" --eval-command "$shown" \
+        --method offripp:models/offripp/light-raor --compare "the teacher, RAOr (8 iterations)=raor" \
+        "RAOr (1 iteration)=raor:iterations=1" "BC distilled from RAOr=bc:models/bc/light-raor" \
+        --rebuild "$rebuild" --retrain "ROUNDS=0 bash scripts/frontier_campaign.sh" \
+        --hardware "one core of a 2-core AMD EPYC (AVX2), 1 torch thread, nice 19, beside BC's training; torch 2.13.0 CPU" \
+        --title "OffRIPP on RAOr's data, light task" --out models/offripp/light-raor
+    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor > "$eval/paired-bc-raor.md"
+    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against offripp:models/offripp/light-raor > "$eval/paired-bc-offripp.md"
+    "$OFFRIPP" compare "$eval" offripp:models/offripp/light-raor --against raor > "$eval/paired-offripp-raor.md"
+    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor:iterations=1 > "$eval/paired-bc-raor1.md"
+    echo "$(date -u +%FT%TZ) shipped models/bc/light-raor ($bc_pick) and models/offripp/light-raor; paired: $eval/paired-*.md"
+}
+
 lane() {
     local r
     for r in $(seq 0 "$ROUNDS"); do
@@ -290,6 +334,7 @@ case "${1:-start}" in
         exec {fd}>>runs/campaign/frontier.lock  # held while it runs: the lane cannot start meanwhile
         if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
         pick_round "$2" ;;
+    ship) ship_students ;;
     wide)
         exec {fd}>>runs/campaign/frontier.lock
         if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
@@ -302,5 +347,5 @@ case "${1:-start}" in
         set +m
         echo "campaign lane (pid $!, stop it with: kill -- -$!): runs/campaign/frontier.log"
         ;;
-    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R|wide]" >&2; exit 2 ;;
+    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R|wide|ship]" >&2; exit 2 ;;
 esac

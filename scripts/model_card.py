@@ -13,7 +13,14 @@ final Tr(P) on the light task; on fruit3d the detection rate in % of the fruit v
 % of N, the paper's, as Table II's metrics in ``offripp.eval.reproduce.TABLE_METRICS``;
 the task is the model's), the training dataset with its SHA-256 and the command that rebuilds
 it, the config, the training's size and time, the Q-propagation check and how to retrain.
-Refuses an unfinished run.
+Refuses an unfinished run, except with ``--pick DIR``: a held-out pick among a run's snapshots
+(``scripts/best_method.py --copy-to DIR``: ``DIR/model.pt`` and ``DIR/pick.json``). Then the
+shipped weights are that snapshot (checked against the SHA-256 its ``pick.json`` records), the
+log is the run's up to the snapshot's update, ``pick.json`` ships beside them and the card
+says how the snapshot was chosen.
+
+    python scripts/model_card.py --run runs/bc/light-raor-round1 --pick models/frontier/bc-round1 ... \
+        --out models/bc/light-raor
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from pathlib import Path
 from offripp.algos import ALGORITHMS
 from offripp.eval.reproduce import TABLE_METRICS
 from offripp.eval.results import read_results_csv
+from offripp.io import sha256_file
 from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 PAPER_LABEL = "paper (OffRIPP paper, Table I)"
@@ -98,6 +106,27 @@ def qcheck_table(path: Path) -> str:
     return "\n".join(lines)
 
 
+def read_pick(folder: Path, run: Path) -> dict:
+    """``folder/pick.json``, checked: its model.pt is the file it records, a snapshot of ``run``."""
+    record = json.loads((folder / "pick.json").read_text())
+    if sha256_file(folder / "model.pt") != record["sha256"]:
+        raise SystemExit(f"{folder}/model.pt is not the pick {folder}/pick.json records (SHA-256 differs)")
+    source = Path(record["source"])  # RUN/snapshots/stepN.pt, or RUN/model.pt
+    if run.resolve() not in (source.parent.resolve(), source.parent.parent.resolve()):
+        raise SystemExit(f"the pick in {folder} came from {record['source']}, not from the run {run}")
+    return record
+
+
+def pick_lines(pick: dict, payload: dict, run: Path) -> list[str]:
+    """The card's paragraph on how a held-out pick was chosen."""
+    budgets = " / ".join(f"{float(value):.2f}" for value in pick["held_out_cov_trace"].values())
+    names = " / ".join(pick["held_out_cov_trace"])
+    return [f"These weights are the snapshot at update {payload['steps']:,} of the training in `{run}` "
+            f"(`{pick['source']}`), picked among its {len(pick['ranking'])} snapshots and models on held-out "
+            f"instances (`{pick['held_out_results']}`) by the {pick['rule']}: Tr(P) {budgets} at budgets {names} "
+            "there. The ranking and the weights' SHA-256 are in `pick.json`; `log.csv` ends at that update.", ""]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True, type=Path, help="finished run folder (model.pt, config.json, log.csv)")
@@ -114,19 +143,35 @@ def main() -> None:
     parser.add_argument("--hardware", required=True, help="where and how it trained (CPU, threads, what shared it)")
     parser.add_argument("--title", required=True)
     parser.add_argument("--notes", type=Path, help="Markdown appended under 'Notes'")
+    parser.add_argument("--pick", type=Path, metavar="DIR",
+                        help="ship this held-out pick among --run's snapshots (DIR/model.pt, DIR/pick.json) "
+                             "instead of the run's finished model")
     parser.add_argument("--out", required=True, type=Path)
     args = parser.parse_args()
 
-    payload = load_checkpoint(args.run / "model.pt")
-    if not training_finished(payload):
-        raise SystemExit(f"{args.run}/model.pt is an unfinished training; ship it when it has finished")
+    pick = read_pick(args.pick, args.run) if args.pick else None
+    payload = load_checkpoint(args.pick / "model.pt" if pick else args.run / "model.pt")
+    if pick is None and not training_finished(payload):
+        raise SystemExit(f"{args.run}/model.pt is an unfinished training; ship it when it has finished "
+                         "(or a held-out pick among its snapshots with --pick)")
+    with open(args.run / "log.csv", newline="") as handle:
+        reader = csv.DictReader(handle)
+        columns, log = reader.fieldnames or [], list(reader)
+    if pick:  # the updates that made the snapshot
+        log = [row for row in log if int(row["step"]) <= payload["steps"]]
     args.out.mkdir(parents=True, exist_ok=True)
-    for name in ("model.pt", "config.json", "log.csv"):
-        shutil.copy2(args.run / name, args.out / name)
+    shutil.copy2(args.pick / "model.pt" if pick else args.run / "model.pt", args.out / "model.pt")
+    shutil.copy2(args.run / "config.json", args.out / "config.json")
+    if pick:
+        shutil.copy2(args.pick / "pick.json", args.out / "pick.json")
+        with open(args.out / "log.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=columns, lineterminator="\n")
+            writer.writeheader()
+            writer.writerows(log)
+    else:
+        shutil.copy2(args.run / "log.csv", args.out / "log.csv")
     dataset = payload["dataset"]
     config = json.loads((args.run / "config.json").read_text())
-    with open(args.run / "log.csv", newline="") as handle:
-        log = list(csv.DictReader(handle))
     compare = [tuple(item.split("=", 1)) for item in args.compare]
     spec = ALGORITHMS[payload["algo"]].planner(args.out.as_posix())
     task = dataset["task"]
@@ -152,6 +197,7 @@ def main() -> None:
         f"`{dataset['behaviour']}` dataset of the {dataset['task']} task (docs/algorithms.md). The folder holds the finished "
         "model (`model.pt`: weights, config and the dataset's identity), its `config.json` and the training log "
         "(`log.csv`: one row per update).", "",
+        *(pick_lines(pick, payload, args.run) if pick else []),
         "## Use", "", "```bash", *use, "```", "",
         "## Evaluation", "",
         *evaluation,
@@ -159,6 +205,8 @@ def main() -> None:
         "## Training", "",
         f"- Dataset: `{dataset['path']}`, {dataset['episodes']:,} episodes, {dataset['transitions']:,} transitions, "
         f"SHA-256 `{dataset['sha256']}`. Rebuild it byte for byte with `{args.rebuild}`.",
+        f"- {payload['steps']:,} updates, {payload['transitions']:,} transitions seen "
+        f"({payload['transitions'] / dataset['transitions']:.2g} of a pass), " if pick else
         f"- {payload['steps']:,} updates, {payload['transitions']:,} transitions seen ({payload['passes']:g} pass), "
         f"{float(log[-1]['wall_s']) / 3600:.2f} h of training wall time as logged "
         "(it also counts time the process was paused, for instance stopped while tests ran beside it).",

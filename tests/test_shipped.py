@@ -4,6 +4,7 @@ scripts/check_wheel.sh, which installs it outside the checkout)."""
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import pytest
@@ -12,6 +13,7 @@ import torch
 from offripp.algos import ALGORITHMS
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.envs.light import LightIntensityEnv
+from offripp.io import sha256_file
 from offripp.planners import make_planner, weights_digests
 from offripp.shipped import (CHECKOUT_MODELS, DEPLOYABLE, MODELS_ENV_VAR, NAMED_POLICIES, ShippedModelError,
                              models_dir, resolve_model_path, shipped_model)
@@ -59,13 +61,24 @@ def _shipped_runs() -> list:
 
 @pytest.mark.parametrize("run", _shipped_runs(), ids=lambda path: f"{path.parent.name}/{path.name}")
 def test_every_shipped_offline_run_is_finished_documented_and_plays(run, tmp_path, monkeypatch):
-    """A shipped run folder holds a finished model (no training state), its config and its
-    card, and its documented spec plays a whole episode from another folder."""
+    """A shipped run folder holds a finished model, or a held-out pick among a training's
+    snapshots (``pick.json`` records its SHA-256), without training state; its config and its
+    card; a paper table's cell (``light-expert``, ``fruit3d-greedy``, ...) trained on the
+    paper's 18,500 episodes; and its documented spec plays a whole episode from another folder."""
     payload = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
-    assert payload["complete"] is True and "training" not in payload
-    assert payload["dataset"]["episodes"] == 18500 and len(payload["dataset"]["sha256"]) == 64
+    assert "training" not in payload
+    if (run / "pick.json").exists():
+        assert payload["snapshot"] is True
+        assert json.loads((run / "pick.json").read_text())["sha256"] == sha256_file(run / "model.pt")
+    else:
+        assert payload["complete"] is True
+    episodes = payload["dataset"]["episodes"]
+    if run.name.split("-")[1] in ("expert", "medium", "greedy"):
+        assert episodes == 18500
+    assert len(payload["dataset"]["sha256"]) == 64
     card = (run / "README.md").read_text()
     assert payload["dataset"]["sha256"] in card and "## Evaluation" in card and "## Retrain" in card
+    assert f"{episodes:,}-episode" in card
     monkeypatch.chdir(tmp_path)
     # a Table II model (models/ALGO/fruit3d-NAME) plays the 3D fruit task, on a small lattice
     task = payload["dataset"]["task"]
