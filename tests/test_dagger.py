@@ -99,6 +99,21 @@ def test_bc_trains_on_solver_labels_of_several_datasets(folders, tmp_path):
     assert payload["config"]["actions"] == "solver"
 
 
+def test_rounds_at_other_budgets_train_together_other_envs_do_not(folders, tmp_path):
+    """A round collected at a wider budget range is the same env (each episode keeps its own
+    budget): it trains with the others. A round on other graphs (node count) is refused."""
+    base = CollectConfig(behaviour="greedy", episodes=2, episodes_per_shard=2, workers=1, labeller="raor:iterations=2")
+    collect(base.replace(env=ENV.replace(budget_range=(3.0, 4.0))), tmp_path / "wider", progress=False)
+    collect(base.replace(env=ENV.replace(num_nodes=30)), tmp_path / "smaller", progress=False)
+    budgets = [e.instance.budget for e in OfflineDataset(tmp_path / "wider").iter_episodes()]
+    assert all(3.0 <= b <= 4.0 for b in budgets)  # not ENV's (2, 3)
+    config = bc_preset("quick").replace(epochs=1.0, actions="solver", batch_transitions=32)
+    model = train_offline("bc", [folders / "labelled", tmp_path / "wider"], tmp_path / "run", config, progress=False)
+    assert load_checkpoint(model)["dataset"]["episodes"] == 5
+    with pytest.raises(ConfigError, match="not of one task and env configuration"):
+        train_offline("bc", [folders / "labelled", tmp_path / "smaller"], tmp_path / "refused", config, progress=False)
+
+
 def test_bc_starts_from_a_given_checkpoint(folders, tmp_path):
     import torch
 

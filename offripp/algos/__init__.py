@@ -145,6 +145,14 @@ def _check_solver_arrays(datasets: list[OfflineDataset], actions: str, temperatu
                           "solver's data nor a labelled collection (--behaviour raor, --labeller raor)")
 
 
+def _trained_env(data: OfflineDataset) -> dict[str, Any]:
+    """The env settings that datasets trained together must share: all but the range the
+    collection drew its episodes' budgets from. Each dataset replays its episodes with its own
+    settings and every episode keeps its own budget, so rounds collected at other budgets
+    (a wider training range) are the same observations and rewards of the same env."""
+    return {key: value for key, value in data.env_config.to_dict().items() if key != "budget_range"}
+
+
 def train_offline(algo: str, dataset: str | Path | OfflineDataset | list[str | Path | OfflineDataset], run_dir: str | Path,
                   config: ConfigBase | None = None, progress: bool = True, ppo_passes: float = 1.0,
                   overwrite: bool = False, options: FitOptions | None = None) -> Path:
@@ -180,9 +188,10 @@ def train_offline(algo: str, dataset: str | Path | OfflineDataset | list[str | P
         raise ValueError("train_offline needs at least one dataset")
     data = datasets[0]
     for other in datasets[1:]:  # rounds of one growing dataset: one task, one env
-        if other.task != data.task or other.env_config != data.env_config:
+        if other.task != data.task or _trained_env(other) != _trained_env(data):
             raise ConfigError(f"{other.directory} and {data.directory} are not of one task and env configuration; "
-                              "only datasets collected with the same env settings train together")
+                              "only datasets collected with the same env settings (budget ranges aside) "
+                              "train together")
     config = offline_config(algo, task=data.task).replace(task=data.task) if config is None else config
     if config.task != data.task:
         raise ConfigError(f"{data.directory} is a {data.task} dataset, but the {type(config).__name__} is for task "
