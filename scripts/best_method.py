@@ -6,7 +6,12 @@ copied to ``DIR/model.pt`` (atomically), beside ``DIR/pick.json``: where it came
 SHA-256, its held-out Tr(P) per budget and the ranking it won. Only a snapshot or a finished
 model is copied, never the resumable checkpoint of an unfinished training. A folder that
 holds a pick already is left alone: its pick is kept once made (the data of a later round
-name its weights), and stdout then names the kept pick's source."""
+name its weights), and stdout then names the kept pick's source.
+
+With ``--must-beat PICK_JSON`` (another pick's record, ranked against the same reference) the
+winner is copied only if its ratio is lower than that pick's; otherwise nothing is copied and
+stdout names the other pick's source: a round whose training made the student worse keeps
+the student it started from."""
 
 from __future__ import annotations
 
@@ -53,6 +58,8 @@ def main() -> None:
     parser.add_argument("--prefix", default="", help="only methods starting with this (stripped from the output)")
     parser.add_argument("--copy-to", type=Path, metavar="DIR",
                         help="also copy the pick to DIR/model.pt with DIR/pick.json (kept if DIR has a pick)")
+    parser.add_argument("--must-beat", type=Path, metavar="PICK_JSON",
+                        help="with --copy-to: copy only a winner with a lower ratio than this pick.json's")
     args = parser.parse_args()
     ranked = rank_methods(read_results_csv(args.results), read_results_csv(args.reference),
                           args.reference_method, args.prefix)
@@ -67,9 +74,18 @@ def main() -> None:
             if Path(kept) != checkpoint_file(best):
                 print(f"{args.copy_to} keeps its pick {kept}; this ranking's winner is {best}", file=sys.stderr)
             best = kept
+        elif args.must_beat is not None and not ranked[0].ratio < (rival := must_beat_ratio(args.must_beat)):
+            print(f"{best} ({ranked[0].ratio:.3f}) does not beat {args.must_beat} ({rival:.3f}): nothing copied",
+                  file=sys.stderr)
+            best = json.loads(args.must_beat.read_text())["source"]
         else:
             copy_pick(ranked, args.prefix, args.results, args.reference_method, args.copy_to)
     print(best)
+
+
+def must_beat_ratio(record: Path) -> float:
+    """The ratio a pick won with (its ranking's first entry)."""
+    return float(json.loads(record.read_text())["ranking"][0]["ratio"])
 
 
 if __name__ == "__main__":

@@ -55,8 +55,10 @@ ROUND_EPOCHS=${ROUND_EPOCHS:-1}
 
 # The wide-budget round: a labelled round at training budgets WIDE_BUDGETS (the other rounds use
 # the paper's 6-8), driven by round 1's student, which beats RAOr(1) inside 6-8 and falls
-# behind it outside (held out: 0.87x RAOr(1)'s Tr(P) at budget 7, 2.6x at 5); BC on round 1
-# and it from round 1's student, picked like the rounds into models/frontier/bc-wide1
+# behind it outside (held out: 0.87x RAOr(1)'s Tr(P) at budget 7, 2.6x at 5); BC on rounds 0,
+# 1 and it from round 1's student at a tenth of the learning rate (docs/bc-finetune.json: at
+# the default rate every snapshot of a training on round 1 and this round alone collapsed),
+# picked like the rounds into models/frontier/bc-wide1, and kept only if it beats round 1's
 WIDE_BUDGETS=${WIDE_BUDGETS:-5 11}
 WIDE_EPISODES=${WIDE_EPISODES:-600}
 WIDE_SEED=4  # not a round's seed (1, 2) nor the 64-iteration collection's (3)
@@ -208,7 +210,7 @@ frontier_run() {  # offripp reproduce frontier with every planner in one sitting
 }
 
 wide_data_dir() { echo runs/data/light-raor-wide-round1; }
-wide_run_dir() { echo runs/bc/light-raor-wide1; }
+wide_run_dir() { echo runs/bc/light-raor-wide1-lr1e5; }
 wide_pick_dir() { echo models/frontier/bc-wide1; }
 
 wide_round() {  # collect, train and pick the wide-budget round (each step resumes or is skipped once done)
@@ -221,15 +223,16 @@ wide_round() {  # collect, train and pick the wide-budget round (each step resum
     run=$(wide_run_dir)
     copy=models/in-progress/bc-$(basename "$run")
     if ! finished "$run"; then
-        echo "$(date -u +%FT%TZ) train $run on $(round_data_dir 1) $(wide_data_dir)"
-        nice -n 19 "$OFFRIPP" train --algo bc --actions solver --score-temperature "$TEMPERATURE" \
-            --dataset "$(round_data_dir 1)" "$(wide_data_dir)" --init-from "$(pick_dir 1)/model.pt" \
-            --offset-penalty "$ROUND_PENALTY" --epochs "$ROUND_EPOCHS" --threads 2 --out "$run" \
-            --in-progress "$copy" --snapshot-every-steps "$WIDE_SNAPSHOT_EVERY" --quiet
+        echo "$(date -u +%FT%TZ) train $run on $(round_data_dir 0) $(round_data_dir 1) $(wide_data_dir)"
+        # two torch threads: pause idle-priority lanes meanwhile (scripts/table2_campaign.sh)
+        nice -n 19 "$OFFRIPP" train --algo bc --config docs/bc-finetune.json --actions solver \
+            --score-temperature "$TEMPERATURE" --dataset "$(round_data_dir 0)" "$(round_data_dir 1)" "$(wide_data_dir)" \
+            --init-from "$(pick_dir 1)/model.pt" --offset-penalty "$ROUND_PENALTY" --epochs "$ROUND_EPOCHS" \
+            --threads 2 --out "$run" --in-progress "$copy" --snapshot-every-steps "$WIDE_SNAPSHOT_EVERY" --quiet
     fi
     heldout_snapshots bc "$run" 2
-    best=$(selected bc "$run" --copy-to "$(wide_pick_dir)")
-    echo "$(date -u +%FT%TZ) wide-budget student: $best -> $(wide_pick_dir)"
+    best=$(selected bc "$run" --copy-to "$(wide_pick_dir)" --must-beat "$(pick_dir 1)/pick.json")
+    echo "$(date -u +%FT%TZ) wide-budget student: $best"
 }
 
 best_pick() {  # the picked BC student with the best held-out ratio to RAOr(1) (every pick is ranked on the same instances)

@@ -12,6 +12,12 @@
 #     bash scripts/table2_campaign.sh status     # each dataset, step and lane, one line each
 #     chrt --idle 0 bash scripts/table2_campaign.sh   # behind another campaign: Linux's SCHED_IDLE
 #                                                   # gives the lanes only cores nothing else wants
+#     kill -STOP -- -PGID; kill -CONT -- -PGID         # pause a lane (PGID: its bash's pid) and resume it
+#
+# Idle priority does not leave a multi-threaded torch training alone: BC with --threads 2 beside
+# both lanes at SCHED_IDLE took 4-15 s per update, 0.75-1 s with the lanes paused (2-core AMD
+# EPYC, 2026-12-24; its threads wait for each other while one shares its core). Pause the lanes
+# for such a training, or give it one thread.
 #
 # The datasets (docs/fruit3d.md): `offripp collect --task fruit3d --preset paper` (18,500
 # episodes, lattice 50, budgets 7-9) of the expert (the shipped 1,440-episode PPO snapshot,

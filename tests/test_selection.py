@@ -94,6 +94,27 @@ def test_the_script_copies_the_pick_once_with_its_record(tmp_path: Path) -> None
     assert (tmp_path / "pick" / "model.pt").read_bytes() == copied
 
 
+def test_a_pick_that_does_not_beat_the_student_it_started_from_is_not_copied(tmp_path: Path) -> None:
+    write_results_csv(table(), tmp_path / "results.csv")
+    save_checkpoint({"model": {}, "snapshot": True}, tmp_path / "c.pt")
+    rows = [r.__class__(**{**r.__dict__, "method": r.method.replace("bc:", f"bc:{tmp_path}/")}) for r in table()]
+    write_results_csv(rows, tmp_path / "candidates.csv")
+    command = [sys.executable, str(ROOT / "scripts" / "best_method.py"), str(tmp_path / "candidates.csv"),
+               "--reference", str(tmp_path / "results.csv"), "--reference-method", "raor:iterations=1",
+               "--prefix", "bc:", "--copy-to", str(tmp_path / "pick"), "--must-beat", str(tmp_path / "old.json")]
+    # the winner c.pt has ratio 1.1 (test_the_script_prints_the_pick): a student at 1.05 stays
+    (tmp_path / "old.json").write_text(json.dumps({"source": "old.pt", "ranking": [{"method": "bc:old.pt",
+                                                                                     "ratio": 1.05}]}))
+    out = subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == "old.pt" and "nothing copied" in out.stderr
+    assert not (tmp_path / "pick").exists()
+    # one at 1.2 is beaten: the winner is copied
+    (tmp_path / "old.json").write_text(json.dumps({"source": "old.pt", "ranking": [{"method": "bc:old.pt",
+                                                                                     "ratio": 1.2}]}))
+    out = subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == str(tmp_path / "c.pt") and (tmp_path / "pick" / "pick.json").is_file()
+
+
 def test_the_checkpoint_of_an_unfinished_training_is_never_picked(tmp_path: Path) -> None:
     rows = [r.__class__(**{**r.__dict__, "method": r.method.replace("bc:c.pt", f"bc:{tmp_path}/run")})
             for r in table()]
