@@ -244,6 +244,14 @@ print(min(picks, key=lambda p: json.loads(p.read_text())["ranking"][0]["ratio"])
 PY
 }
 
+retrain_of() {  # PICK_DIR: the commands that remake a BC pick (round 1's training was stopped at update 1,937)
+    case "$(basename "$1")" in
+        bc-round1) echo "ROUNDS=1 ROUND_EPOCHS=3 bash scripts/frontier_campaign.sh   # stop it after update 1,900, then: bash scripts/frontier_campaign.sh pick 1" ;;
+        bc-round*) echo "ROUNDS=${1##*bc-round} bash scripts/frontier_campaign.sh" ;;
+        *) echo "bash scripts/frontier_campaign.sh && bash scripts/frontier_campaign.sh wide" ;;
+    esac
+}
+
 ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models with cards, one protocol evaluation
     local bc_pick offripp_pick=models/frontier/offripp-round0 eval=runs/eval/protocol-light-raor-shipped bc_run
     bc_pick=$(best_pick)
@@ -259,22 +267,31 @@ ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models
     [ -f "$eval/summary.md" ] || "${command[@]}"
     local shown="offripp evaluate --preset paper --methods bc:models/bc/light-raor offripp:models/offripp/light-raor raor raor:iterations=1 catnipp:expert --workers 1 --no-pictures --out $eval"
     local rebuild="bash scripts/frontier_campaign.sh   # RAOr's data and the labelled rounds (docs/datasets.md)"
+    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor > "$eval/paired-bc-raor.md"
+    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor:iterations=1 > "$eval/paired-bc-raor1.md"
+    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against offripp:models/offripp/light-raor > "$eval/paired-bc-offripp.md"
+    "$OFFRIPP" compare "$eval" offripp:models/offripp/light-raor --against raor > "$eval/paired-offripp-raor.md"
+    # the cards' notes: the paired comparisons of that evaluation (offripp compare)
+    { echo "Paired comparisons on the instances of the evaluation above (\`offripp compare $eval ...\`)."
+      echo "Against the teacher:"; echo; cat "$eval/paired-bc-raor.md"; echo
+      echo "Against RAOr's cheapest setting, the frontier's bar (docs/results.md):"; echo; cat "$eval/paired-bc-raor1.md"; echo
+      echo "Against OffRIPP on RAOr's data:"; echo; cat "$eval/paired-bc-offripp.md"; } > "$eval/notes-bc.md"
+    { echo "Paired comparison on the instances of the evaluation above (\`offripp compare $eval ...\`), against the teacher:"
+      echo; cat "$eval/paired-offripp-raor.md"; echo
+      echo "OffRIPP learns from RAOr's executed moves and the env's rewards only, BC from RAOr's per-move scores;"
+      echo "BC's comparison with it: models/bc/light-raor/README.md."; } > "$eval/notes-offripp.md"
     "$PYTHON" scripts/model_card.py --run "$bc_run" --pick "$bc_pick" --eval "$eval" --eval-command "$shown" \
         --method bc:models/bc/light-raor --compare "the teacher, RAOr (8 iterations)=raor" "RAOr (1 iteration)=raor:iterations=1" \
         "the shipped expert=catnipp:expert" "OffRIPP on RAOr's data=offripp:models/offripp/light-raor" \
-        --rebuild "$rebuild" --retrain "bash scripts/frontier_campaign.sh && bash scripts/frontier_campaign.sh wide" \
+        --rebuild "$rebuild" --retrain "$(retrain_of "$bc_pick")" \
         --hardware "2 torch threads of a 2-core AMD EPYC (AVX2), nice 19, beside idle-priority collections; torch 2.13.0 CPU" \
-        --title "BC distilled from RAOr, light task" --out models/bc/light-raor
+        --title "BC distilled from RAOr, light task" --notes "$eval/notes-bc.md" --out models/bc/light-raor
     "$PYTHON" scripts/model_card.py --run "$(offripp_dir)" --pick "$offripp_pick" --eval "$eval" --eval-command "$shown" \
         --method offripp:models/offripp/light-raor --compare "the teacher, RAOr (8 iterations)=raor" \
         "RAOr (1 iteration)=raor:iterations=1" "BC distilled from RAOr=bc:models/bc/light-raor" \
         --rebuild "$rebuild" --retrain "ROUNDS=0 bash scripts/frontier_campaign.sh" \
         --hardware "one core of a 2-core AMD EPYC (AVX2), 1 torch thread, nice 19, beside BC's training; torch 2.13.0 CPU" \
-        --title "OffRIPP on RAOr's data, light task" --out models/offripp/light-raor
-    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor > "$eval/paired-bc-raor.md"
-    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against offripp:models/offripp/light-raor > "$eval/paired-bc-offripp.md"
-    "$OFFRIPP" compare "$eval" offripp:models/offripp/light-raor --against raor > "$eval/paired-offripp-raor.md"
-    "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor:iterations=1 > "$eval/paired-bc-raor1.md"
+        --title "OffRIPP on RAOr's data, light task" --notes "$eval/notes-offripp.md" --out models/offripp/light-raor
     echo "$(date -u +%FT%TZ) shipped models/bc/light-raor ($bc_pick) and models/offripp/light-raor; paired: $eval/paired-*.md"
 }
 

@@ -191,23 +191,26 @@ def main() -> None:
             evaluation += [f"{title.format(n=n)}:", "",
                            evaluation_table(args.eval, args.method, compare, args.paper if beside_paper else None,
                                             args.paper_label, attribute, factor), ""]
+    # a pick is a snapshot of the training, seen so far of its data (a finished run: its passes)
+    seen = (f"{payload['transitions'] / dataset['transitions']:.2g} of a pass" if pick else
+            f"{payload['passes']:g} pass")
+    # several datasets trained together (solver data and labelled rounds) are named each
+    folders = " + ".join(f"`{path}`" for path in dataset.get("paths", [dataset["path"]]))
     parts = [
         f"# {args.title}", "",
         f"`{spec}`: {payload['algo']} trained offline on the {dataset['episodes']:,}-episode "
-        f"`{dataset['behaviour']}` dataset of the {dataset['task']} task (docs/algorithms.md). The folder holds the finished "
-        "model (`model.pt`: weights, config and the dataset's identity), its `config.json` and the training log "
-        "(`log.csv`: one row per update).", "",
+        f"`{dataset['behaviour']}` dataset of the {dataset['task']} task (docs/algorithms.md). The folder holds the "
+        f"{'model' if pick else 'finished model'} (`model.pt`: weights, config and the dataset's identity), its "
+        "`config.json` and the training log (`log.csv`: one row per update).", "",
         *(pick_lines(pick, payload, args.run) if pick else []),
         "## Use", "", "```bash", *use, "```", "",
         "## Evaluation", "",
         *evaluation,
         "Planning times are means per trajectory (one process, one thread) on the machine of that run.", "",
         "## Training", "",
-        f"- Dataset: `{dataset['path']}`, {dataset['episodes']:,} episodes, {dataset['transitions']:,} transitions, "
+        f"- Dataset: {folders}, {dataset['episodes']:,} episodes, {dataset['transitions']:,} transitions, "
         f"SHA-256 `{dataset['sha256']}`. Rebuild it byte for byte with `{args.rebuild}`.",
-        f"- {payload['steps']:,} updates, {payload['transitions']:,} transitions seen "
-        f"({payload['transitions'] / dataset['transitions']:.2g} of a pass), " if pick else
-        f"- {payload['steps']:,} updates, {payload['transitions']:,} transitions seen ({payload['passes']:g} pass), "
+        f"- {payload['steps']:,} updates, {payload['transitions']:,} transitions seen ({seen}), "
         f"{float(log[-1]['wall_s']) / 3600:.2f} h of training wall time as logged "
         "(it also counts time the process was paused, for instance stopped while tests ran beside it).",
         f"- Hardware: {args.hardware}.",
