@@ -232,7 +232,7 @@ wide_round() {  # collect, train and pick the wide-budget round (each step resum
     fi
     heldout_snapshots bc "$run" 2
     best=$(selected bc "$run" --copy-to "$(wide_pick_dir)" --must-beat "$(pick_dir 1)/pick.json")
-    echo "$(date -u +%FT%TZ) wide-budget student: $best"
+    echo "$(date -u +%FT%TZ) wide-budget round done; the student it leaves: $best"
 }
 
 best_pick() {  # the picked BC student with the best held-out ratio to RAOr(1) (every pick is ranked on the same instances)
@@ -248,14 +248,19 @@ retrain_of() {  # PICK_DIR: the commands that remake a BC pick (round 1's traini
     case "$(basename "$1")" in
         bc-round1) echo "ROUNDS=1 ROUND_EPOCHS=3 bash scripts/frontier_campaign.sh   # stop it after update 1,900, then: bash scripts/frontier_campaign.sh pick 1" ;;
         bc-round*) echo "ROUNDS=${1##*bc-round} bash scripts/frontier_campaign.sh" ;;
-        *) echo "bash scripts/frontier_campaign.sh && bash scripts/frontier_campaign.sh wide" ;;
+        *) echo "bash scripts/frontier_campaign.sh   # when the lane is done (... status): bash scripts/frontier_campaign.sh wide" ;;
     esac
 }
 
 ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models with cards, one protocol evaluation
-    local bc_pick offripp_pick=models/frontier/offripp-round0 eval=runs/eval/protocol-light-raor-shipped bc_run
+    local bc_pick offripp_pick=models/frontier/offripp-round0 eval=runs/eval/protocol-light-raor-shipped bc_run source
     bc_pick=$(best_pick)
-    bc_run=$(dirname "$(dirname "$("$PYTHON" -c 'import json,sys; print(json.load(open(sys.argv[1]))["source"])' "$bc_pick/pick.json")")")
+    source=$("$PYTHON" -c 'import json,sys; print(json.load(open(sys.argv[1]))["source"])' "$bc_pick/pick.json")
+    case "$source" in  # the training run the pick came from: RUN/snapshots/stepN.pt or RUN/model.pt
+        */snapshots/*) bc_run=$(dirname "$(dirname "$source")") ;;
+        */model.pt) bc_run=$(dirname "$source") ;;
+        *) echo "$bc_pick/pick.json: $source is neither a snapshot nor a run's model.pt" >&2; return 1 ;;
+    esac
     [ -f "$offripp_pick/pick.json" ] || "$PYTHON" scripts/best_method.py "$(snapshots_eval_dir offripp "$(offripp_dir)")/results.csv" \
         --reference runs/eval/heldout-$(basename "$(run_dir 0)")/results.csv --reference-method raor:iterations=1 \
         --prefix offripp: --copy-to "$offripp_pick" > /dev/null
@@ -264,7 +269,14 @@ ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models
     cp "$offripp_pick/model.pt" models/offripp/light-raor/model.pt
     local command=("$OFFRIPP" evaluate --preset paper --methods bc:models/bc/light-raor offripp:models/offripp/light-raor
                    raor raor:iterations=1 catnipp:expert --workers 1 --no-pictures --quiet --out "$eval")
-    [ -f "$eval/summary.md" ] || "${command[@]}"
+    # the evaluation is of these weights: a later, better pick is evaluated afresh
+    local weights
+    weights=$(sha256sum models/bc/light-raor/model.pt models/offripp/light-raor/model.pt | cut -d' ' -f1 | tr '\n' ' ')
+    if [ ! -f "$eval/summary.md" ] || [ "$(cat "$eval/weights.sha256" 2>/dev/null)" != "$weights" ]; then
+        rm -rf "$eval"
+        "${command[@]}"
+        echo "$weights" > "$eval/weights.sha256"
+    fi
     local shown="offripp evaluate --preset paper --methods bc:models/bc/light-raor offripp:models/offripp/light-raor raor raor:iterations=1 catnipp:expert --workers 1 --no-pictures --out $eval"
     local rebuild="bash scripts/frontier_campaign.sh   # RAOr's data and the labelled rounds (docs/datasets.md)"
     "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor > "$eval/paired-bc-raor.md"
@@ -289,7 +301,8 @@ ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models
     "$PYTHON" scripts/model_card.py --run "$(offripp_dir)" --pick "$offripp_pick" --eval "$eval" --eval-command "$shown" \
         --method offripp:models/offripp/light-raor --compare "the teacher, RAOr (8 iterations)=raor" \
         "RAOr (1 iteration)=raor:iterations=1" "BC distilled from RAOr=bc:models/bc/light-raor" \
-        --rebuild "$rebuild" --retrain "ROUNDS=0 bash scripts/frontier_campaign.sh" \
+        --rebuild "ROUNDS=0 bash scripts/frontier_campaign.sh   # RAOr's data, and this training on it (docs/datasets.md)" \
+        --retrain "bash scripts/frontier_campaign.sh ship   # when the lane is done: the held-out pick ($offripp_pick) and this card" \
         --hardware "one core of a 2-core AMD EPYC (AVX2), 1 torch thread, nice 19, beside BC's training; torch 2.13.0 CPU" \
         --title "OffRIPP on RAOr's data, light task" --notes "$eval/notes-offripp.md" --out models/offripp/light-raor
     echo "$(date -u +%FT%TZ) shipped models/bc/light-raor ($bc_pick) and models/offripp/light-raor; paired: $eval/paired-*.md"

@@ -106,13 +106,20 @@ def qcheck_table(path: Path) -> str:
     return "\n".join(lines)
 
 
+def run_of_pick(source: Path) -> Path | None:
+    """The training run a picked checkpoint belongs to: ``RUN/snapshots/stepN.pt`` or
+    ``RUN/model.pt`` (a finished model) give RUN (resolved); any other path None."""
+    if source.parent.name == "snapshots":
+        return source.parent.parent.resolve()
+    return source.parent.resolve() if source.name == "model.pt" else None
+
+
 def read_pick(folder: Path, run: Path) -> dict:
     """``folder/pick.json``, checked: its model.pt is the file it records, a snapshot of ``run``."""
     record = json.loads((folder / "pick.json").read_text())
     if sha256_file(folder / "model.pt") != record["sha256"]:
         raise SystemExit(f"{folder}/model.pt is not the pick {folder}/pick.json records (SHA-256 differs)")
-    source = Path(record["source"])  # RUN/snapshots/stepN.pt, or RUN/model.pt
-    if run.resolve() not in (source.parent.resolve(), source.parent.parent.resolve()):
+    if run_of_pick(Path(record["source"])) != run.resolve():
         raise SystemExit(f"the pick in {folder} came from {record['source']}, not from the run {run}")
     return record
 
@@ -121,7 +128,8 @@ def pick_lines(pick: dict, payload: dict, run: Path) -> list[str]:
     """The card's paragraph on how a held-out pick was chosen."""
     budgets = " / ".join(f"{float(value):.2f}" for value in pick["held_out_cov_trace"].values())
     names = " / ".join(pick["held_out_cov_trace"])
-    return [f"These weights are the snapshot at update {payload['steps']:,} of the training in `{run}` "
+    what = f"snapshot at update {payload['steps']:,}" if payload.get("snapshot") else "finished model"
+    return [f"These weights are the {what} of the training in `{run}` "
             f"(`{pick['source']}`), picked among its {len(pick['ranking'])} snapshots and models on held-out "
             f"instances (`{pick['held_out_results']}`) by the {pick['rule']}: Tr(P) {budgets} at budgets {names} "
             "there. The ranking and the weights' SHA-256 are in `pick.json`; `log.csv` ends at that update.", ""]
@@ -157,7 +165,7 @@ def main() -> None:
     with open(args.run / "log.csv", newline="") as handle:
         reader = csv.DictReader(handle)
         columns, log = reader.fieldnames or [], list(reader)
-    if pick:  # the updates that made the snapshot
+    if pick:  # the updates that made the picked weights
         log = [row for row in log if int(row["step"]) <= payload["steps"]]
     args.out.mkdir(parents=True, exist_ok=True)
     shutil.copy2(args.pick / "model.pt" if pick else args.run / "model.pt", args.out / "model.pt")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import subprocess
 import sys
@@ -126,3 +127,41 @@ def test_the_checkpoint_of_an_unfinished_training_is_never_picked(tmp_path: Path
                          cwd=ROOT)
     assert out.returncode != 0 and "unfinished training" in out.stderr
     assert not (tmp_path / "pick" / "pick.json").exists()
+
+
+def _model_card_script():
+    spec = importlib.util.spec_from_file_location("model_card", ROOT / "scripts" / "model_card.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_shipped_pick_must_be_the_recorded_weights_of_the_named_run(tmp_path: Path) -> None:
+    card = _model_card_script()
+    run, other = tmp_path / "runs" / "bc" / "a", tmp_path / "runs" / "bc" / "b"
+    for folder in (run, other):
+        save_checkpoint({"model": {}, "snapshot": True}, folder / "snapshots" / "step0000400.pt")
+    pick = tmp_path / "pick"
+
+    def picked(source: Path, digest: str | None = None) -> None:
+        pick.mkdir(exist_ok=True)
+        (pick / "model.pt").write_bytes(source.read_bytes())
+        digest = digest or hashlib.sha256(source.read_bytes()).hexdigest()
+        (pick / "pick.json").write_text(json.dumps({"source": str(source), "sha256": digest}))
+
+    picked(run / "snapshots" / "step0000400.pt")
+    assert card.read_pick(pick, run)["source"].endswith("step0000400.pt")
+    with pytest.raises(SystemExit, match="not from the run"):
+        card.read_pick(pick, other)
+    with pytest.raises(SystemExit, match="not from the run"):  # the folder above the run is not the run
+        card.read_pick(pick, run.parent)
+    picked(run / "snapshots" / "step0000400.pt", digest="0" * 64)
+    with pytest.raises(SystemExit, match="SHA-256 differs"):
+        card.read_pick(pick, run)
+    # a finished model picked from its run folder
+    save_checkpoint({"model": {}, "complete": True}, run / "model.pt")
+    picked(run / "model.pt")
+    assert card.read_pick(pick, run)["source"] == str(run / "model.pt")
+    with pytest.raises(SystemExit, match="not from the run"):
+        card.read_pick(pick, run.parent)
+    assert card.run_of_pick(Path("runs/bc/a/elsewhere.pt")) is None

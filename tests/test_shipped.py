@@ -67,8 +67,8 @@ def test_every_shipped_offline_run_is_finished_documented_and_plays(run, tmp_pat
     paper's 18,500 episodes; and its documented spec plays a whole episode from another folder."""
     payload = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
     assert "training" not in payload
-    if (run / "pick.json").exists():
-        assert payload["snapshot"] is True
+    if (run / "pick.json").exists():  # a snapshot, or a finished model that won the pick
+        assert payload.get("snapshot") is True or payload["complete"] is True
         assert json.loads((run / "pick.json").read_text())["sha256"] == sha256_file(run / "model.pt")
     else:
         assert payload["complete"] is True
