@@ -24,7 +24,7 @@ from offripp.nets.batch import episode_batches
 from offripp.data.reader import OfflineDataset, dataset_info, format_dataset_info, validate_dataset
 from offripp.envs.fruit3d import Fruit3DEnv
 from offripp.eval.runner import evaluation_fruit3d_env
-from offripp.nets.checkpoint import CheckpointError
+from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 from offripp.planners import UnsupportedTaskError, make_planner
 
 from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
@@ -285,8 +285,6 @@ def _play(planner, lattice: int = 8, budget: float = 2.0) -> dict:
 
 
 def test_offline_algorithms_train_on_fruit3d_and_their_planners_play_it(tiny, runs, tmp_path):
-    from offripp.nets.checkpoint import load_checkpoint
-
     assert load_checkpoint(runs["offripp"] / "model.pt")["architecture"] == "offripp3d-v1"
     assert load_checkpoint(runs["bc"] / "model.pt")["architecture"] == "catnipp3d-v1"
     assert load_checkpoint(runs["bc"] / "model.pt")["dataset"]["task"] == "fruit3d"
@@ -440,3 +438,16 @@ def test_a_shard_keeps_no_env_of_a_finished_episode(config, tmp_path, monkeypatc
     monkeypatch.setattr(collect_module, "write_shard", checked_write)
     collect(config.replace(episodes=4, episodes_per_shard=4), tmp_path / "data", progress=False)
     assert len(made) == 4 and alive_at_write == [0]
+
+
+def test_fruit3d_rounds_at_other_budgets_train_together(tiny, tmp_path):
+    """A fruit3d episode's budget comes from its seed and its dataset's budget range: each
+    dataset replays with its own range, so datasets that differ only there train together."""
+    wider = TINY.replace(episodes=3, fruit3d=F3D.replace(budget_range=(3.0, 4.0)))
+    collect(wider, tmp_path / "wider", progress=False)
+    budgets = [e.budget for e in OfflineDataset(tmp_path / "wider").iter_episodes()]
+    assert all(3.0 <= b <= 4.0 for b in budgets)
+    assert validate_dataset(tmp_path / "wider", replay=True) == []
+    config = offline_config("bc", "quick").replace(task="fruit3d", threads=1, epochs=1.0, batch_transitions=16)
+    model = train_offline("bc", [tiny, tmp_path / "wider"], tmp_path / "run", config, progress=False)
+    assert load_checkpoint(model)["dataset"]["episodes"] == 9
