@@ -229,3 +229,47 @@ def test_bc_losses_offset_and_saturation_by_hand():
     assert bc_losses(net, batch)["loss"].item() == pytest.approx(expected, rel=1e-5)  # no penalty: the NLL
     # the same sums divided by a normalizer (data-parallel ranks)
     assert bc_losses(net, batch, normalizer=4.0)["offset"].item() == pytest.approx((0.125 + 12.25) / 4)
+
+
+def test_bc_logit_mse_by_hand():
+    """score_loss="logit_mse" on the stub network of the test above, soft targets given: the
+    centred clipped logits against the centred relative log-probabilities, by hand."""
+    from types import SimpleNamespace
+
+    from offripp.algos.bc import bc_losses, logit_targets
+    from offripp.nets.catnipp import PointerHead
+
+    pointer = PointerHead(dim=2)
+    with torch.no_grad():
+        pointer.w_query.copy_(torch.eye(2))
+        pointer.w_key.copy_(torch.eye(2))
+    root2 = math.sqrt(2.0)
+    # decision 0: scores (1, 0, -) on (allowed, allowed, masked); decision 1: (0.5, 0, 0), all allowed
+    decision = torch.tensor([[1.0, 0.0], [root2 / 2, 0.0]])
+    slots = torch.tensor([[[root2, 0.0], [0.0, 1.0], [4.0, 0.0]],
+                          [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
+    mask = torch.tensor([[True, True, False], [True, True, True]])
+    # targets: decision 0 gives slot 1 e^-2 of slot 0's weight; decision 1 scores slot 0 only
+    # (probability 1), so slots 1 and 2 take the floor -10
+    w = math.exp(-2.0)
+    targets = torch.tensor([[[1 / (1 + w), w / (1 + w), 0.0], [1.0, 0.0, 0.0]]])
+    trunk = SimpleNamespace(forward_sequence=lambda *args: SimpleNamespace(decision=decision, slots=slots))
+    net = SimpleNamespace(trunk=trunk, pointer=pointer)
+    batch = SimpleNamespace(x=SimpleNamespace(action_mask=mask), steps=2, encoded_rows=None, encoded_index=None,
+                            step_valid=torch.tensor([[True, True]]), target_probs=targets,
+                            actions=torch.tensor([[0, 0]]))
+    # relative log-probabilities (0, -2) -> centred (1, -1); (0, -10, -10) -> (20/3, -10/3, -10/3)
+    got = logit_targets(targets[0], mask)
+    assert got.flatten().tolist() == pytest.approx([1.0, -1.0, 0.0, 20 / 3, -10 / 3, -10 / 3], rel=1e-5)
+    terms = bc_losses(net, batch, score_loss="logit_mse")
+    # logits 10 tanh(score): decision 0 (10 tanh 1, 0) centred +-5 tanh 1; decision 1 (10 tanh 0.5, 0, 0)
+    a = 5 * math.tanh(1.0)
+    first = ((a - 1) ** 2 + (-a + 1) ** 2) / 2
+    b = 10 * math.tanh(0.5)
+    c = [b - b / 3, -b / 3, -b / 3]
+    second = sum((x - y) ** 2 for x, y in zip(c, [20 / 3, -10 / 3, -10 / 3])) / 3
+    assert terms["logit_mse"].item() == pytest.approx((first + second) / 2, rel=1e-5)
+    assert terms["loss"].item() == pytest.approx(terms["logit_mse"].item())
+    assert "logit_mse" not in bc_losses(net, batch)  # the default fits the cross-entropy
+    with pytest.raises(ConfigError, match="score_loss"):
+        BCConfig(score_loss="hinge").validate()

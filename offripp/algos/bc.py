@@ -16,15 +16,20 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, Parallel, Progress, fit
 from offripp.config import TASKS, ConfigBase, ConfigError
 from offripp.data.sequences import ACTION_SOURCES
 from offripp.nets import TASK_NETWORKS, CatnippNet
+from offripp.nets.catnipp import LOGIT_CLIP
 from offripp.nets.checkpoint import load_checkpoint, load_model_state
 from offripp.shipped import resolve_model_path
 from offripp.nets.batch import SequenceBatch
+
+
+SCORE_LOSSES = ("cross_entropy", "logit_mse")
 
 
 @dataclass
@@ -63,6 +68,14 @@ class BCConfig(ConfigBase):
     # state). Against noisy targets the trained weights' arg-max policy can change from one
     # update to the next; the average (about 1 / (1 - d) updates of memory) moves slowly.
     weight_average: float = 0.0
+    # What the policy is fit to: "cross_entropy" (the NLL of the actions, or the cross-entropy
+    # against the soft targets), or "logit_mse": the squared distance between the network's
+    # clipped logits and the targets' log-probabilities relative to their best slot, floored
+    # at -LOGIT_CLIP, both centred over the allowed slots (a move without a target probability
+    # counts as the floor). Cross-entropy converges to the average of the targets, whose arg-max
+    # is the slot most often near the best; the squared distance to their log-probabilities,
+    # linear in the solver's relative scores, converges to the slot with the best mean score.
+    score_loss: str = "cross_entropy"
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -73,6 +86,8 @@ class BCConfig(ConfigBase):
             raise ConfigError(f"BCConfig.offset_penalty must be >= 0, got {self.offset_penalty}")
         if not 0.0 <= self.weight_average < 1.0:
             raise ConfigError(f"BCConfig.weight_average must be in [0, 1), got {self.weight_average}")
+        if self.score_loss not in SCORE_LOSSES:
+            raise ConfigError(f"BCConfig.score_loss must be one of {', '.join(SCORE_LOSSES)}, got {self.score_loss!r}")
         if self.actions not in ACTION_SOURCES:
             raise ConfigError(f"BCConfig.actions must be one of {', '.join(ACTION_SOURCES)}, got {self.actions!r}")
         if self.device not in ("cpu", "cuda"):
@@ -105,8 +120,20 @@ def init_checkpoint(path: str | Path) -> Path:
 SATURATED_SCORE = 2.0
 
 
+def logit_targets(target_probs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+    """(N, k) the ``logit_mse`` targets of soft targets (or one-hots): per decision the log of
+    each allowed slot's probability relative to the largest, floored at -LOGIT_CLIP (a slot
+    with probability 0 takes the floor), centred over the allowed slots; 0 where not allowed."""
+    floor = -LOGIT_CLIP
+    relative = torch.log(target_probs.clamp_min(1e-30)) - torch.log(target_probs.amax(dim=1, keepdim=True).clamp_min(1e-30))
+    relative = torch.where(target_probs > 0, relative, torch.full_like(relative, floor)).clamp_min(floor)
+    allowed = action_mask.to(relative.dtype)
+    mean = (relative * allowed).sum(dim=1, keepdim=True) / allowed.sum(dim=1, keepdim=True).clamp_min(1.0)
+    return (relative - mean) * allowed
+
+
 def bc_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None,
-              offset_penalty: float = 0.0) -> dict[str, torch.Tensor]:
+              offset_penalty: float = 0.0, score_loss: str = "cross_entropy") -> dict[str, torch.Tensor]:
     """BC's terms over the batch's real decisions, each their mean or (given ``normalizer``,
     as data-parallel processes do, see :func:`~offripp.algos.trainer.rank_share`) their sum
     divided by it: ``nll``, the NLL of the dataset actions (with the batch's soft targets,
@@ -114,7 +141,10 @@ def bc_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = 
     one-hot targets equals the former); ``offset``, the square of each decision's mean pointer
     score over its allowed slots (:meth:`~offripp.nets.catnipp.PointerHead.scores`);
     ``saturated``, per decision the fraction of its allowed slots whose score lies beyond
-    :data:`SATURATED_SCORE` (no gradient); ``loss`` = nll + ``offset_penalty`` * offset."""
+    :data:`SATURATED_SCORE` (no gradient); ``loss`` = nll + ``offset_penalty`` * offset. With
+    ``score_loss="logit_mse"`` there is also ``logit_mse``, per decision the mean over its allowed
+    slots of the squared difference between the centred clipped logits and
+    :func:`logit_targets`, and it replaces the nll in ``loss``."""
     out = net.trunk.forward_sequence(batch.x, batch.steps, batch.encoded_rows, batch.encoded_index)
     mask = batch.x.action_mask
     scores = net.pointer.scores(out.decision, out.slots)
@@ -135,7 +165,15 @@ def bc_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = 
     saturated = ((real.detach().abs() > SATURATED_SCORE).to(scores.dtype) * allowed).sum(dim=1) / count
     reduce = (lambda x: x.mean()) if normalizer is None else (lambda x: x.sum() / normalizer)
     terms = {"nll": reduce(-taken), "offset": reduce(offset), "saturated": reduce(saturated)}
-    terms["loss"] = terms["nll"] + offset_penalty * terms["offset"] if offset_penalty else terms["nll"]
+    fitted = terms["nll"]
+    if score_loss == "logit_mse":
+        targets = (batch.target_probs.reshape(log_probs.shape) if batch.target_probs is not None else
+                   F.one_hot(batch.actions.reshape(-1), log_probs.shape[1]).to(log_probs.dtype))[valid]
+        logits = LOGIT_CLIP * torch.tanh(real)
+        centred = (logits - (logits * allowed).sum(dim=1, keepdim=True) / count[:, None]) * allowed
+        terms["logit_mse"] = reduce(((centred - logit_targets(targets, mask[valid])) ** 2).sum(dim=1) / count)
+        fitted = terms["logit_mse"]
+    terms["loss"] = fitted + offset_penalty * terms["offset"] if offset_penalty else fitted
     return terms
 
 
@@ -148,13 +186,14 @@ def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = No
 class _BCLoss(nn.Module):
     """:func:`bc_losses` as a module, so that DistributedDataParallel's hooks see it."""
 
-    def __init__(self, net: CatnippNet, offset_penalty: float) -> None:
+    def __init__(self, net: CatnippNet, offset_penalty: float, score_loss: str = "cross_entropy") -> None:
         super().__init__()
         self.net = net
         self.offset_penalty = offset_penalty
+        self.score_loss = score_loss
 
     def forward(self, batch: SequenceBatch, normalizer: float | None) -> dict[str, torch.Tensor]:
-        return bc_losses(self.net, batch, normalizer, self.offset_penalty)
+        return bc_losses(self.net, batch, normalizer, self.offset_penalty, self.score_loss)
 
 
 class BC(OfflineAlgorithm):
@@ -168,12 +207,14 @@ class BC(OfflineAlgorithm):
 
     def build(self, parallel: Parallel) -> None:
         self.parallel = parallel
+        if self.config.score_loss == "logit_mse":  # logged beside the NLL
+            self.metrics = (*BC.metrics, "logit_mse")
         self.net = TASK_NETWORKS[self.config.task]()
         if self.config.init_from and not self.resuming:  # a resumed run loads its own weights
             path = init_checkpoint(self.config.init_from)
             load_model_state(self.net, load_checkpoint(path, self.net.architecture), path)
         self.net = self.net.to(parallel.device)
-        self.loss = parallel.wrap(_BCLoss(self.net, self.config.offset_penalty))
+        self.loss = parallel.wrap(_BCLoss(self.net, self.config.offset_penalty, self.config.score_loss))
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
         # the average starts at the starting weights (a resume then loads the checkpoint's)
         self.average = copy.deepcopy(self.net).requires_grad_(False) if self.config.weight_average else None
@@ -192,7 +233,7 @@ class BC(OfflineAlgorithm):
 
     def update(self, batches: list[SequenceBatch], normalizer: float | None, progress: Progress) -> dict[str, Any]:
         self.optimizer.zero_grad()
-        totals: dict[str, torch.Tensor | float] = {"nll": 0.0, "saturated": 0.0}
+        totals: dict[str, torch.Tensor | float] = {name: 0.0 for name in self.metrics}
         for index, batch in enumerate(batches):  # micro-batches: their normalised losses add up
             with self.parallel.accumulate(self.loss, len(batches), index):
                 terms = self.loss(batch, normalizer)
