@@ -61,6 +61,8 @@ def main() -> None:
     parser.add_argument("--must-beat", type=Path, metavar="PICK_JSON",
                         help="with --copy-to: copy only a winner with a lower ratio than this pick.json's")
     args = parser.parse_args()
+    if args.must_beat is not None and args.copy_to is None:
+        parser.error("--must-beat says when --copy-to copies: give both")
     ranked = rank_methods(read_results_csv(args.results), read_results_csv(args.reference),
                           args.reference_method, args.prefix)
     for candidate in ranked:

@@ -367,7 +367,10 @@ case "${1:-start}" in
         exec {fd}>>runs/campaign/frontier.lock  # held while it runs: the lane cannot start meanwhile
         if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
         pick_round "$2" ;;
-    ship) ship_students ;;
+    ship)  # its evaluation's planning times go into the cards: not beside the lane
+        exec {fd}>>runs/campaign/frontier.lock
+        if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
+        ship_students ;;
     wide)
         exec {fd}>>runs/campaign/frontier.lock
         if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
