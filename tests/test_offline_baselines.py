@@ -244,23 +244,32 @@ def test_bc_logit_mse_by_hand():
         pointer.w_query.copy_(torch.eye(2))
         pointer.w_key.copy_(torch.eye(2))
     root2 = math.sqrt(2.0)
-    # decision 0: scores (1, 0, -) on (allowed, allowed, masked); decision 1: (0.5, 0, 0), all allowed
-    decision = torch.tensor([[1.0, 0.0], [root2 / 2, 0.0]])
+    # decision 0: scores (1, 0, -) on (allowed, allowed, masked); decision 1: (0.5, 0, 0), all
+    # allowed; decision 2 is padding (junk scores and targets that must not count)
+    decision = torch.tensor([[1.0, 0.0], [root2 / 2, 0.0], [3.0, -2.0]])
     slots = torch.tensor([[[root2, 0.0], [0.0, 1.0], [4.0, 0.0]],
-                          [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
-    mask = torch.tensor([[True, True, False], [True, True, True]])
-    # targets: decision 0 gives slot 1 e^-2 of slot 0's weight; decision 1 scores slot 0 only
-    # (probability 1), so slots 1 and 2 take the floor -10
-    w = math.exp(-2.0)
-    targets = torch.tensor([[[1 / (1 + w), w / (1 + w), 0.0], [1.0, 0.0, 0.0]]])
+                          [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]],
+                          [[1.0, 1.0], [2.0, 0.0], [0.0, 3.0]]])
+    mask = torch.tensor([[True, True, False], [True, True, True], [True, True, True]])
+    # targets: decision 0 gives slot 1 e^-2 of slot 0's weight; decision 1 scores slot 0 and
+    # slot 1 at e^-12 of its weight (below the floor: -10) and slot 2 not at all (the floor),
+    # so its best slot's probability is below 1 and only the ratio to it counts
+    w, tiny = math.exp(-2.0), math.exp(-12.0)
+    targets = torch.tensor([[[1 / (1 + w), w / (1 + w), 0.0], [1 / (1 + tiny), tiny / (1 + tiny), 0.0],
+                             [0.2, 0.3, 0.5]]])
     trunk = SimpleNamespace(forward_sequence=lambda *args: SimpleNamespace(decision=decision, slots=slots))
     net = SimpleNamespace(trunk=trunk, pointer=pointer)
-    batch = SimpleNamespace(x=SimpleNamespace(action_mask=mask), steps=2, encoded_rows=None, encoded_index=None,
-                            step_valid=torch.tensor([[True, True]]), target_probs=targets,
-                            actions=torch.tensor([[0, 0]]))
+    batch = SimpleNamespace(x=SimpleNamespace(action_mask=mask), steps=3, encoded_rows=None, encoded_index=None,
+                            step_valid=torch.tensor([[True, True, False]]), target_probs=targets,
+                            actions=torch.tensor([[0, 0, 2]]))
     # relative log-probabilities (0, -2) -> centred (1, -1); (0, -10, -10) -> (20/3, -10/3, -10/3)
-    got = logit_targets(targets[0], mask)
+    got = logit_targets(targets[0, :2], mask[:2])
     assert got.flatten().tolist() == pytest.approx([1.0, -1.0, 0.0, 20 / 3, -10 / 3, -10 / 3], rel=1e-5)
+    # a best slot well below probability 1 gives the same targets (only ratios count), and
+    # the floor applies to a small positive probability as to 0
+    halved = torch.tensor([[0.5, 0.5 * tiny, 0.0]])
+    assert logit_targets(halved, mask[1:2]).flatten().tolist() == pytest.approx([20 / 3, -10 / 3, -10 / 3],
+                                                                                 rel=1e-5)
     terms = bc_losses(net, batch, score_loss="logit_mse")
     # logits 10 tanh(score): decision 0 (10 tanh 1, 0) centred +-5 tanh 1; decision 1 (10 tanh 0.5, 0, 0)
     a = 5 * math.tanh(1.0)
@@ -270,6 +279,15 @@ def test_bc_logit_mse_by_hand():
     second = sum((x - y) ** 2 for x, y in zip(c, [20 / 3, -10 / 3, -10 / 3])) / 3
     assert terms["logit_mse"].item() == pytest.approx((first + second) / 2, rel=1e-5)
     assert terms["loss"].item() == pytest.approx(terms["logit_mse"].item())
+    # summed over the real decisions and divided by a normalizer, as the other terms
+    assert bc_losses(net, batch, normalizer=4.0, score_loss="logit_mse")["logit_mse"].item() == pytest.approx(
+        (first + second) / 4, rel=1e-5)
+    # without soft targets the labels are one-hots: decision 0 as above but (0, -10) -> (5, -5)
+    # and decision 1 (0, -10, -10) as above
+    hard = SimpleNamespace(**{**vars(batch), "target_probs": None})
+    first_hard = ((a - 5) ** 2 + (-a + 5) ** 2) / 2
+    assert bc_losses(net, hard, score_loss="logit_mse")["logit_mse"].item() == pytest.approx(
+        (first_hard + second) / 2, rel=1e-5)
     assert "logit_mse" not in bc_losses(net, batch)  # the default fits the cross-entropy
     with pytest.raises(ConfigError, match="score_loss"):
         BCConfig(score_loss="hinge").validate()

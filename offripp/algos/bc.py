@@ -74,7 +74,8 @@ class BCConfig(ConfigBase):
     # at -LOGIT_CLIP, both centred over the allowed slots (a move without a target probability
     # counts as the floor). Cross-entropy converges to the average of the targets, whose arg-max
     # is the slot most often near the best; the squared distance to their log-probabilities,
-    # linear in the solver's relative scores, converges to the slot with the best mean score.
+    # linear in the solver's relative scores down to the floor, converges to the slot with the
+    # best mean (floored) score.
     score_loss: str = "cross_entropy"
 
     def validate(self) -> None:
@@ -198,9 +199,10 @@ class _BCLoss(nn.Module):
 
 class BC(OfflineAlgorithm):
     """BC for the shared fit loop (:func:`offripp.algos.trainer.fit`): the task's CAtNIPP
-    network, Adam, one update = NLL (plus the optional offset penalty), gradient clipping,
-    step (then, with ``weight_average`` d > 0, the average moves towards the new weights by
-    1 - d); the log has the NLL and the fraction of saturated pointer scores."""
+    network, Adam, one update = the config's ``score_loss`` (the NLL, or ``logit_mse``) plus
+    the optional offset penalty, gradient clipping, step (then, with ``weight_average`` d > 0,
+    the average moves towards the new weights by 1 - d); the log has the NLL, the fraction of
+    saturated pointer scores and, when fitted, ``logit_mse``."""
 
     name = "bc"
     metrics = ("nll", "saturated")
