@@ -63,6 +63,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.must_beat is not None and args.copy_to is None:
         parser.error("--must-beat says when --copy-to copies: give both")
+    rival = json.loads(args.must_beat.read_text()) if args.must_beat is not None else None  # the pick to beat
     ranked = rank_methods(read_results_csv(args.results), read_results_csv(args.reference),
                           args.reference_method, args.prefix)
     for candidate in ranked:
@@ -76,18 +77,13 @@ def main() -> None:
             if Path(kept) != checkpoint_file(best):
                 print(f"{args.copy_to} keeps its pick {kept}; this ranking's winner is {best}", file=sys.stderr)
             best = kept
-        elif args.must_beat is not None and not ranked[0].ratio < (rival := must_beat_ratio(args.must_beat)):
-            print(f"{best} ({ranked[0].ratio:.3f}) does not beat {args.must_beat} ({rival:.3f}): nothing copied",
-                  file=sys.stderr)
-            best = json.loads(args.must_beat.read_text())["source"]
+        elif rival is not None and not ranked[0].ratio < rival["ranking"][0]["ratio"]:
+            print(f"{best} ({ranked[0].ratio:.3f}) does not beat {args.must_beat} "
+                  f"({rival['ranking'][0]['ratio']:.3f}): nothing copied", file=sys.stderr)
+            best = rival["source"]
         else:
             copy_pick(ranked, args.prefix, args.results, args.reference_method, args.copy_to)
     print(best)
-
-
-def must_beat_ratio(record: Path) -> float:
-    """The ratio a pick won with (its ranking's first entry)."""
-    return float(json.loads(record.read_text())["ranking"][0]["ratio"])
 
 
 if __name__ == "__main__":

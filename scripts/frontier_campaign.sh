@@ -75,6 +75,10 @@ behaviour_of() {  # R > 0: the student that drives round R's collection and star
     [ "$1" -eq 1 ] && echo "$(run_dir 0)" || echo "$(pick_dir $(($1 - 1)))"
 }
 lane_running() { ! flock -n runs/campaign/frontier.lock true; }
+hold_lane_lock() {  # a foreground step holds the lane's lock while it runs: the lane cannot start meanwhile
+    exec {lock_fd}>>runs/campaign/frontier.lock
+    if ! flock -n "$lock_fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
+}
 
 collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven by round R-1's student (behaviour_of)
     local out
@@ -253,31 +257,25 @@ retrain_of() {  # PICK_DIR: the commands that remake a BC pick (round 1's traini
 }
 
 ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models with cards, one protocol evaluation
-    local bc_pick offripp_pick=models/frontier/offripp-round0 eval=runs/eval/protocol-light-raor-shipped bc_run source
+    local bc_pick offripp_pick=models/frontier/offripp-round0 eval=runs/eval/protocol-light-raor-shipped
     bc_pick=$(best_pick)
-    source=$("$PYTHON" -c 'import json,sys; print(json.load(open(sys.argv[1]))["source"])' "$bc_pick/pick.json")
-    case "$source" in  # the training run the pick came from: RUN/snapshots/stepN.pt or RUN/model.pt
-        */snapshots/*) bc_run=$(dirname "$(dirname "$source")") ;;
-        */model.pt) bc_run=$(dirname "$source") ;;
-        *) echo "$bc_pick/pick.json: $source is neither a snapshot nor a run's model.pt" >&2; return 1 ;;
-    esac
     [ -f "$offripp_pick/pick.json" ] || "$PYTHON" scripts/best_method.py "$(snapshots_eval_dir offripp "$(offripp_dir)")/results.csv" \
         --reference runs/eval/heldout-$(basename "$(run_dir 0)")/results.csv --reference-method raor:iterations=1 \
         --prefix offripp: --copy-to "$offripp_pick" > /dev/null
     mkdir -p models/bc/light-raor models/offripp/light-raor
     cp "$bc_pick/model.pt" models/bc/light-raor/model.pt
     cp "$offripp_pick/model.pt" models/offripp/light-raor/model.pt
-    local command=("$OFFRIPP" evaluate --preset paper --methods bc:models/bc/light-raor offripp:models/offripp/light-raor
-                   raor raor:iterations=1 catnipp:expert --workers 1 --no-pictures --quiet --out "$eval")
+    local evaluate=(evaluate --preset paper --methods bc:models/bc/light-raor offripp:models/offripp/light-raor
+                    raor raor:iterations=1 catnipp:expert --workers 1 --no-pictures --out "$eval")
     # the evaluation is of these weights: a later, better pick is evaluated afresh
     local weights
     weights=$(sha256sum models/bc/light-raor/model.pt models/offripp/light-raor/model.pt | cut -d' ' -f1 | tr '\n' ' ')
     if [ ! -f "$eval/summary.md" ] || [ "$(cat "$eval/weights.sha256" 2>/dev/null)" != "$weights" ]; then
         rm -rf "$eval"
-        "${command[@]}"
+        "$OFFRIPP" "${evaluate[@]}" --quiet
         echo "$weights" > "$eval/weights.sha256"
     fi
-    local shown="offripp evaluate --preset paper --methods bc:models/bc/light-raor offripp:models/offripp/light-raor raor raor:iterations=1 catnipp:expert --workers 1 --no-pictures --out $eval"
+    local shown="offripp ${evaluate[*]}"
     local rebuild="bash scripts/frontier_campaign.sh   # RAOr's data and the labelled rounds (docs/datasets.md)"
     "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor > "$eval/paired-bc-raor.md"
     "$OFFRIPP" compare "$eval" bc:models/bc/light-raor --against raor:iterations=1 > "$eval/paired-bc-raor1.md"
@@ -292,13 +290,13 @@ ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models
       echo; cat "$eval/paired-offripp-raor.md"; echo
       echo "OffRIPP learns from RAOr's executed moves and the env's rewards only, BC from RAOr's per-move scores;"
       echo "BC's comparison with it: models/bc/light-raor/README.md."; } > "$eval/notes-offripp.md"
-    "$PYTHON" scripts/model_card.py --run "$bc_run" --pick "$bc_pick" --eval "$eval" --eval-command "$shown" \
+    "$PYTHON" scripts/model_card.py --pick "$bc_pick" --eval "$eval" --eval-command "$shown" \
         --method bc:models/bc/light-raor --compare "the teacher, RAOr (8 iterations)=raor" "RAOr (1 iteration)=raor:iterations=1" \
         "the shipped expert=catnipp:expert" "OffRIPP on RAOr's data=offripp:models/offripp/light-raor" \
         --rebuild "$rebuild" --retrain "$(retrain_of "$bc_pick")" \
         --hardware "2 torch threads of a 2-core AMD EPYC (AVX2), nice 19, beside idle-priority collections; torch 2.13.0 CPU" \
         --title "BC distilled from RAOr, light task" --notes "$eval/notes-bc.md" --out models/bc/light-raor
-    "$PYTHON" scripts/model_card.py --run "$(offripp_dir)" --pick "$offripp_pick" --eval "$eval" --eval-command "$shown" \
+    "$PYTHON" scripts/model_card.py --pick "$offripp_pick" --eval "$eval" --eval-command "$shown" \
         --method offripp:models/offripp/light-raor --compare "the teacher, RAOr (8 iterations)=raor" \
         "RAOr (1 iteration)=raor:iterations=1" "BC distilled from RAOr=bc:models/bc/light-raor" \
         --rebuild "ROUNDS=0 bash scripts/frontier_campaign.sh   # RAOr's data, and this training on it (docs/datasets.md)" \
@@ -364,17 +362,10 @@ case "${1:-start}" in
     frontier) frontier_run ;;
     pick)  # R: pick round R's student now, from the snapshots its training has written so far
         [ -n "${2:-}" ] && [ "$2" -gt 0 ] || { echo "usage: bash scripts/frontier_campaign.sh pick R (R >= 1)" >&2; exit 2; }
-        exec {fd}>>runs/campaign/frontier.lock  # held while it runs: the lane cannot start meanwhile
-        if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
+        hold_lane_lock
         pick_round "$2" ;;
-    ship)  # its evaluation's planning times go into the cards: not beside the lane
-        exec {fd}>>runs/campaign/frontier.lock
-        if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
-        ship_students ;;
-    wide)
-        exec {fd}>>runs/campaign/frontier.lock
-        if ! flock -n "$fd"; then echo "the campaign lane is running: stop it first" >&2; exit 1; fi
-        wide_round ;;
+    ship) hold_lane_lock; ship_students ;;  # its evaluation's planning times go into the cards: not beside the lane
+    wide) hold_lane_lock; wide_round ;;
     start)
         exec {fd}>>runs/campaign/frontier.lock
         if ! flock -n "$fd"; then echo "the campaign is running already"; exit 0; fi

@@ -108,18 +108,20 @@ def qcheck_table(path: Path) -> str:
 
 def run_of_pick(source: Path) -> Path | None:
     """The training run a picked checkpoint belongs to: ``RUN/snapshots/stepN.pt`` or
-    ``RUN/model.pt`` (a finished model) give RUN (resolved); any other path None."""
+    ``RUN/model.pt`` (a finished model) give RUN (as written there); any other path None."""
     if source.parent.name == "snapshots":
-        return source.parent.parent.resolve()
-    return source.parent.resolve() if source.name == "model.pt" else None
+        return source.parent.parent
+    return source.parent if source.name == "model.pt" else None
 
 
-def read_pick(folder: Path, run: Path) -> dict:
-    """``folder/pick.json``, checked: its model.pt is the file it records, a snapshot of ``run``."""
+def read_pick(folder: Path, run: Path | None = None) -> dict:
+    """``folder/pick.json``, checked: its model.pt is the file it records, a snapshot or the
+    model of a training run (of ``run``, when given)."""
     record = json.loads((folder / "pick.json").read_text())
     if sha256_file(folder / "model.pt") != record["sha256"]:
         raise SystemExit(f"{folder}/model.pt is not the pick {folder}/pick.json records (SHA-256 differs)")
-    if run_of_pick(Path(record["source"])) != run.resolve():
+    source_run = run_of_pick(Path(record["source"]))
+    if source_run is None or (run is not None and source_run.resolve() != run.resolve()):
         raise SystemExit(f"the pick in {folder} came from {record['source']}, not from the run {run}")
     return record
 
@@ -137,7 +139,8 @@ def pick_lines(pick: dict, payload: dict, run: Path) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, type=Path, help="finished run folder (model.pt, config.json, log.csv)")
+    parser.add_argument("--run", type=Path, help="finished run folder (model.pt, config.json, log.csv); "
+                                                  "with --pick, the run the pick came from (the default)")
     parser.add_argument("--eval", required=True, type=Path, help="offripp evaluate output folder (results.csv)")
     parser.add_argument("--eval-command", required=True, help="the evaluate command that wrote --eval")
     parser.add_argument("--method", required=True, help="this model's method label in results.csv")
@@ -157,7 +160,11 @@ def main() -> None:
     parser.add_argument("--out", required=True, type=Path)
     args = parser.parse_args()
 
+    if args.run is None and args.pick is None:
+        parser.error("give --run, or --pick (whose pick.json names its run)")
     pick = read_pick(args.pick, args.run) if args.pick else None
+    if pick and args.run is None:
+        args.run = run_of_pick(Path(pick["source"]))
     payload = load_checkpoint(args.pick / "model.pt" if pick else args.run / "model.pt")
     if pick is None and not training_finished(payload):
         raise SystemExit(f"{args.run}/model.pt is an unfinished training; ship it when it has finished "
