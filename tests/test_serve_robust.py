@@ -319,12 +319,21 @@ def test_one_client_address_may_have_only_so_many_requests_in_flight(tmp_path: P
         answers: list[httpx.Response] = []
 
         def slow_post(mission: dict, headers: dict) -> None:
+            # A poll being answered holds a slot too, so a decision arriving just then is the one
+            # refused; it tries again, as a client honouring Retry-After would (sooner, to stay
+            # within the other decision's seconds).
             body = {"position": mission["waypoint"], "samples": [{"position": [0.05, 0.05], "value": 0.6}]}
-            answers.append(httpx.post(server.url + url_of(mission), headers=headers, json=body, timeout=120))
+            for _ in range(100):
+                answer = httpx.post(server.url + url_of(mission), headers=headers, json=body, timeout=120)
+                if answer.status_code != 429:
+                    break
+                time.sleep(0.05)
+            answers.append(answer)
 
         threads = [threading.Thread(target=slow_post, args=pair) for pair in missions]
         for thread in threads:
             thread.start()
+        time.sleep(0.3)  # both decisions reach the server before the first poll
         refused = None
         deadline = time.monotonic() + 60
         while refused is None and time.monotonic() < deadline and any(t.is_alive() for t in threads):
