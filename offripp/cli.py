@@ -442,6 +442,18 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
     cache.add_argument("--rebuild", action="store_true", help="rewrite existing shard caches too")
     cache.add_argument("--quiet", action="store_true", help="no progress bar")
     cache.set_defaults(func=_cmd_dataset_cache)
+    plot = verbs.add_parser(
+        "plot", help="a picture of the episodes: the behaviour's final trace and metric against the budget, "
+                     "lengths and returns",
+        description="Draw a dataset's episodes (complete or not; no replay): the final Tr(P) (fruit3d: the "
+                    "trace) and the task's metric (light: RMSE; fruit3d: detection rate) against the budget "
+                    "with the mean per budget bin and the episodes that missed the destination in red, and "
+                    "histograms of episode length and return.")
+    plot.add_argument("directory", type=Path)
+    plot.add_argument("--out", type=Path, help="PNG path (default: DIR/episodes.png)")
+    plot.add_argument("--title", help="figure title (default: the folder and its behaviour)")
+    plot.add_argument("--bins", type=int, default=8, help="budget bins for the mean line (default 8)")
+    plot.set_defaults(func=_cmd_dataset_plot)
     export = verbs.add_parser("export-minari", help="write a Minari dataset (pip install 'offripp[minari]')")
     export.add_argument("directory", type=Path)
     export.add_argument("--id", required=True, help="Minari dataset id, e.g. offripp/light-expert-v0")
@@ -454,6 +466,22 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
 
     info = dataset_info(args.directory)
     print(json.dumps(info) if args.json else format_dataset_info(info))
+    return 0
+
+
+def _cmd_dataset_plot(args: argparse.Namespace) -> int:
+    from offripp.data.codecs import codec
+    from offripp.data.reader import episode_columns
+    from offripp.eval.plots import plot_dataset
+
+    if args.bins < 1:
+        raise ValueError("--bins must be >= 1")
+    data, columns = episode_columns(args.directory)
+    labels = codec(data.task)
+    title = args.title or f"{args.directory} ({data.behaviour}, {len(columns['budget'])} episodes)"
+    out = plot_dataset(columns, args.out or args.directory / "episodes.png", metric=labels.metric,
+                       metric_label=labels.metric_label, trace_label=labels.trace_label, title=title, bins=args.bins)
+    print(f"wrote {out}")
     return 0
 
 

@@ -10,14 +10,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
+from offripp.cli import main
 from offripp.config import CollectConfig, LightConfig
 from offripp.collect import collect
 from offripp.data.format import DatasetError, load_shard, read_manifest, write_manifest, write_shard
 from offripp.nets.batch import episode_batches, transition_input
-from offripp.data.reader import (EpisodeData, OfflineDataset, dataset_info, format_dataset_info,
+from offripp.data.reader import (EpisodeData, OfflineDataset, dataset_info, episode_columns, format_dataset_info,
                                  validate_dataset)
 from offripp.envs.light import LightIntensityEnv
+from offripp.eval.plots import plot_dataset
 
 from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
 from _helpers import assert_same_observations
@@ -230,6 +233,27 @@ def test_dataset_info(tiny):
     assert 2.0 <= info["budget"]["min"] <= info["budget"]["max"] <= 3.0
     text = format_dataset_info(info)
     assert "greedy" in text and "12 in 3 shards" in text and "Tr(P)" in text and "RMSE" in text
+
+
+def test_episode_columns_hold_each_episode_in_order_and_plot(tiny, tmp_path):
+    episodes = list(OfflineDataset(tiny).iter_episodes())
+    data, columns = episode_columns(tiny)
+    assert data.behaviour == "greedy" and data.task == "light"
+    assert [len(columns[key]) for key in ("budget", "return", "length", "final_rmse")] == [12] * 4
+    # each column is the episodes' own value, in episode order (read here through the episode API)
+    assert columns["length"].tolist() == [len(e.action) for e in episodes]
+    assert columns["return"] == pytest.approx([e.episode_return for e in episodes])
+    assert columns["terminated"].tolist() == [e.terminated for e in episodes]
+    assert columns["final_cov_trace"] == pytest.approx([e.final_cov_trace for e in episodes])
+
+    out = tmp_path / "episodes.png"
+    assert main(["dataset", "plot", str(tiny), "--out", str(out)]) == 0
+    with Image.open(out) as image:
+        assert image.format == "PNG" and image.size == (1100, 825)  # 10 x 7.5 in at 110 dpi
+    assert validate_dataset(tiny) == []  # the dataset is untouched
+    assert main(["dataset", "plot", str(tiny), "--out", str(out), "--bins", "0"]) == 2
+    with pytest.raises(ValueError, match="no episodes"):
+        plot_dataset({key: np.empty(0) for key in columns}, tmp_path / "none.png", "final_rmse", "final RMSE")
 
 
 # ----------------------------------------------------------------------------- corruption

@@ -81,7 +81,7 @@ from offripp.data.sequences import EpisodeSequence, dataset_sequences
 from offripp.parallel import single_threaded_children
 
 __all__ = ["OfflineDataset", "EpisodeData", "Fruit3DEpisodeData", "DatasetError",
-           "dataset_info", "format_dataset_info", "validate_dataset"]
+           "dataset_info", "episode_columns", "format_dataset_info", "validate_dataset"]
 
 _SHARD_FILE = re.compile(r"shard-(\d{5})\.npz(\.tmp)?$")
 
@@ -447,18 +447,14 @@ def _stats(values: Sequence[float] | np.ndarray) -> dict[str, float] | None:
             "max": float(values.max())}
 
 
-def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
-    """Summary of a dataset (complete or not) as a JSON-serialisable dict: counts and sizes,
-    budgets, returns (sum of rewards per episode), lengths, success rate and the behaviour's
-    performance (final Tr(P) and RMSE; fruit3d: final trace T and detection rate). Reads the
-    shards one at a time; no replay."""
-    data = OfflineDataset(directory, verify=verify, allow_incomplete=True)
-    task = codec(data.task)
-    # The per-episode arrays summarised; ``metric`` is the task's own performance measure.
-    metric = task.metric
-    columns: dict[str, list[np.ndarray]] = {key: [] for key in ("budget", "return", "length", "terminated",
-                                                                 "final_cov_trace", metric, "remaining_budget",
-                                                                 "has_probs")}
+EPISODE_COLUMNS = ("budget", "return", "length", "terminated", "final_cov_trace", "remaining_budget", "has_probs")
+
+
+def _episode_columns(data: OfflineDataset) -> tuple[dict[str, np.ndarray], int]:
+    """Per-episode arrays of every shard of ``data`` (:data:`EPISODE_COLUMNS` and the task's
+    metric, in episode order) and the shards' bytes on disk. Reads the shards one at a time."""
+    metric = codec(data.task).metric
+    columns: dict[str, list[np.ndarray]] = {key: [] for key in (*EPISODE_COLUMNS, metric)}
     shard_bytes = 0
     for entry in data.shards:
         arrays = data.load_shard(entry)
@@ -469,6 +465,27 @@ def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
         for key in ("budget", "terminated", "final_cov_trace", metric, "remaining_budget", "has_probs"):
             columns[key].append(arrays[key])
     joined = {key: np.concatenate(parts) if parts else np.empty(0) for key, parts in columns.items()}
+    return joined, shard_bytes
+
+
+def episode_columns(directory: str | Path, verify: bool = True) -> tuple[OfflineDataset, dict[str, np.ndarray]]:
+    """(the dataset, its per-episode arrays), complete or not: its episodes' budget, return
+    (sum of rewards), length (decisions), terminated (reached the destination), final trace,
+    remaining budget, has_probs and the task's own metric (light: ``final_rmse``; fruit3d:
+    ``final_detection_rate``), each an array in episode order. No replay."""
+    data = OfflineDataset(directory, verify=verify, allow_incomplete=True)
+    return data, _episode_columns(data)[0]
+
+
+def dataset_info(directory: str | Path, verify: bool = True) -> dict[str, Any]:
+    """Summary of a dataset (complete or not) as a JSON-serialisable dict: counts and sizes,
+    budgets, returns (sum of rewards per episode), lengths, success rate and the behaviour's
+    performance (final Tr(P) and RMSE; fruit3d: final trace T and detection rate). Reads the
+    shards one at a time; no replay."""
+    data = OfflineDataset(directory, verify=verify, allow_incomplete=True)
+    task = codec(data.task)
+    metric = task.metric  # the task's own performance measure
+    joined, shard_bytes = _episode_columns(data)
     other_bytes = sum(p.stat().st_size for p in (data.directory / MANIFEST, data.directory / "collect_config.json")
                       if p.is_file())
     episodes = data.num_episodes

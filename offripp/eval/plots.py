@@ -13,6 +13,8 @@ worker processes and threads without a display.
   fruit3d's detection rate) against mean planning time per (method, budget), log time axis.
 * :func:`plot_table_vs_paper` -- a reproduced table's cells beside the paper's, one panel
   per dataset block.
+* :func:`plot_dataset` -- an offline dataset's episodes: the behaviour's final trace and
+  metric against the budget, and how long and how rewarding its episodes are.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from matplotlib.ticker import FuncFormatter
 
 from offripp.envs.light.render import episode_figure
 
-__all__ = ["plot_episode", "save_gif", "save_png", "plot_quality_vs_time", "plot_table_vs_paper"]
+__all__ = ["plot_episode", "save_gif", "save_png", "plot_quality_vs_time", "plot_table_vs_paper", "plot_dataset"]
 
 PNG_DPI = 110
 
@@ -383,3 +385,62 @@ def table_vs_paper_figure(records: Sequence[Mapping[str, Any]], value: str = "me
                 labels.append(label)
     axes[-1].legend(handles, labels, fontsize=6, loc="best")
     return fig
+
+
+def _budget_panel(ax: Any, budget: np.ndarray, values: np.ndarray, failed: np.ndarray, ylabel: str,
+                  log: bool, bins: int) -> None:
+    """One value per episode against its budget: the episodes as faint points (failed ones
+    red), the mean of each of ``bins`` equal budget bins as a line."""
+    alpha = float(np.clip(20.0 / np.sqrt(len(budget)), 0.05, 0.6))  # visible for 100 episodes, a haze for 18,500
+    ax.scatter(budget[~failed], values[~failed], s=3, alpha=alpha, color="C0", linewidths=0, label="episodes")
+    if failed.any():
+        ax.scatter(budget[failed], values[failed], s=6, alpha=0.6, color="C3", linewidths=0,
+                   label=f"did not reach the destination ({int(failed.sum())})")
+    edges = np.linspace(budget.min(), budget.max(), bins + 1) if budget.max() > budget.min() else None
+    if edges is not None:
+        which = np.clip(np.digitize(budget, edges[1:-1]), 0, bins - 1)
+        centres, means = [], []
+        for b in range(bins):
+            chosen = values[which == b]
+            if chosen.size:
+                centres.append(0.5 * (edges[b] + edges[b + 1]))
+                means.append(float(chosen.mean()))
+        ax.plot(centres, means, color="k", marker="o", markersize=3, linewidth=1.2, label="mean per budget bin")
+    if log and (values > 0).all():
+        ax.set_yscale("log")
+    ax.set_xlabel("budget")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+
+
+def plot_dataset(columns: Mapping[str, np.ndarray], path: str | Path, metric: str, metric_label: str,
+                 trace_label: str = "Tr(P)", title: str | None = None, bins: int = 8) -> Path:
+    """Four panels on an offline dataset's episodes (``columns``: the per-episode arrays of
+    :func:`offripp.data.reader.episode_columns`): the final ``trace_label`` (log scale) and
+    ``metric`` against the budget, with the mean per budget bin and the episodes that did not
+    reach the destination in red, and histograms of the episode length (decisions) and
+    return. ValueError for a dataset without episodes. Returns the PNG's path."""
+    budget = np.asarray(columns["budget"], dtype=np.float64)
+    if budget.size == 0:
+        raise ValueError("the dataset has no episodes yet: nothing to plot")
+    failed = ~np.asarray(columns["terminated"], dtype=bool)
+    fig = Figure(figsize=(10, 7.5), dpi=PNG_DPI)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 2)
+    _budget_panel(axes[0, 0], budget, np.asarray(columns["final_cov_trace"], dtype=np.float64), failed,
+                  f"final {trace_label}", log=True, bins=bins)
+    _budget_panel(axes[0, 1], budget, np.asarray(columns[metric], dtype=np.float64), failed,
+                  metric_label.strip(), log=False, bins=bins)
+    for ax, key, label in ((axes[1, 0], "length", "decisions per episode"), (axes[1, 1], "return", "return")):
+        values = np.asarray(columns[key], dtype=np.float64)
+        span = values.max() - values.min()
+        # lengths are whole decisions: one bar each while they fit, no empty gaps between bars
+        edges = (np.arange(values.min(), values.max() + 2) - 0.5) if key == "length" and span < 80 else 40
+        ax.hist(values, bins=edges, color="C0", alpha=0.8)
+        ax.axvline(values.mean(), color="k", linewidth=1.2, label=f"mean {values.mean():.3g}")
+        ax.set_xlabel(label)
+        ax.set_ylabel("episodes")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    return _save_figure(fig, path, title)
