@@ -447,7 +447,8 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
                      "lengths and returns",
         description="Draw a dataset's episodes (complete or not; no replay): the final Tr(P) (fruit3d: the "
                     "trace) and the task's metric (light: RMSE; fruit3d: detection rate) against the budget "
-                    "with the mean per budget bin and the episodes that missed the destination in red, and "
+                    "with the mean per budget bin and the episodes that did not terminate in red (light: missed the "
+                    "destination; fruit3d: stopped at the decision cap), and "
                     "histograms of episode length and return.")
     plot.add_argument("directory", type=Path)
     plot.add_argument("--out", type=Path, help="PNG path (default: DIR/episodes.png)")
@@ -480,7 +481,8 @@ def _cmd_dataset_plot(args: argparse.Namespace) -> int:
     labels = codec(data.task)
     title = args.title or f"{args.directory} ({data.behaviour}, {len(columns['budget'])} episodes)"
     out = plot_dataset(columns, args.out or args.directory / "episodes.png", metric=labels.metric,
-                       metric_label=labels.metric_label, trace_label=labels.trace_label, title=title, bins=args.bins)
+                       metric_axis=labels.metric_axis, trace_label=labels.trace_label,
+                       unfinished_label=labels.unfinished_label, title=title, bins=args.bins)
     print(f"wrote {out}")
     return 0
 

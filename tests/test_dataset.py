@@ -20,7 +20,6 @@ from offripp.nets.batch import episode_batches, transition_input
 from offripp.data.reader import (EpisodeData, OfflineDataset, dataset_info, episode_columns, format_dataset_info,
                                  validate_dataset)
 from offripp.envs.light import LightIntensityEnv
-from offripp.eval.plots import plot_dataset
 
 from _collect_child import kill_after_first_shard  # tests/ is on sys.path under pytest
 from _helpers import assert_same_observations
@@ -245,6 +244,8 @@ def test_episode_columns_hold_each_episode_in_order_and_plot(tiny, tmp_path):
     assert columns["return"] == pytest.approx([e.episode_return for e in episodes])
     assert columns["terminated"].tolist() == [e.terminated for e in episodes]
     assert columns["final_cov_trace"] == pytest.approx([e.final_cov_trace for e in episodes])
+    assert columns["budget"] == pytest.approx([e.budget for e in episodes])
+    assert columns["final_rmse"] == pytest.approx([e.final_rmse for e in episodes])
 
     out = tmp_path / "episodes.png"
     assert main(["dataset", "plot", str(tiny), "--out", str(out)]) == 0
@@ -252,8 +253,6 @@ def test_episode_columns_hold_each_episode_in_order_and_plot(tiny, tmp_path):
         assert image.format == "PNG" and image.size == (1100, 825)  # 10 x 7.5 in at 110 dpi
     assert validate_dataset(tiny) == []  # the dataset is untouched
     assert main(["dataset", "plot", str(tiny), "--out", str(out), "--bins", "0"]) == 2
-    with pytest.raises(ValueError, match="no episodes"):
-        plot_dataset({key: np.empty(0) for key in columns}, tmp_path / "none.png", "final_rmse", "final RMSE")
 
 
 # ----------------------------------------------------------------------------- corruption

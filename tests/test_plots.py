@@ -10,7 +10,7 @@ from PIL import Image
 
 from offripp.envs.light import Instance, LightIntensityEnv
 from offripp.envs.light.render import grid_image, render_frame
-from offripp.eval.plots import plot_episode, plot_quality_vs_time, save_gif
+from offripp.eval.plots import budget_bin_means, dataset_figure, plot_episode, plot_quality_vs_time, save_gif
 from offripp.planners.greedy import GreedyPlanner
 
 
@@ -153,6 +153,39 @@ def test_table_vs_paper_draws_each_cell_where_its_numbers_are(tmp_path):
         assert image.format == "PNG"
     with pytest.raises(ValueError):
         table_vs_paper_figure([])
+
+
+def test_budget_bin_means_by_hand():
+    # two bins over [6, 8]: edges 6, 7, 8; the largest budget (8) falls in the last bin
+    centres, means = budget_bin_means(np.array([6.0, 6.5, 7.5, 8.0]), np.array([1.0, 3.0, 10.0, 20.0]), 2)
+    assert centres.tolist() == [6.5, 7.5] and means.tolist() == [2.0, 15.0]
+    # an empty bin is left out; a non-finite value is left out of its bin's mean
+    centres, means = budget_bin_means(np.array([6.0, 6.1, 8.0]), np.array([4.0, np.nan, 2.0]), 4)
+    assert centres.tolist() == [6.25, 7.75] and means.tolist() == [4.0, 2.0]
+    # one budget: one point at it
+    centres, means = budget_bin_means(np.array([7.0, 7.0]), np.array([1.0, 2.0]), 8)
+    assert centres.tolist() == [7.0] and means.tolist() == [1.5]
+
+
+def test_dataset_figure_draws_every_episode_and_marks_the_unfinished_ones():
+    columns = {"budget": np.array([6.0, 6.5, 7.0, 7.5, 8.0]), "terminated": np.array([True, True, False, True, True]),
+               "final_cov_trace": np.array([9.0, 8.0, 50.0, 0.0, 5.0]),  # a 0 cannot go on the log axis
+               "final_rmse": np.array([0.1, 0.09, 0.3, 0.07, np.nan]),
+               "length": np.array([60, 61, 256, 62, 70]), "return": np.array([4.0, 4.1, -9.0, 4.3, 4.6])}
+    fig = dataset_figure(columns, "final_rmse", "final RMSE", unfinished_label="did not reach the destination",
+                         title="t", bins=2)
+    trace, metric, lengths, returns = fig.axes
+    # (finished, unfinished) points per panel: the trace drops its 0, the metric its nan
+    assert [len(c.get_offsets()) for c in trace.collections] == [3, 1]
+    assert [len(c.get_offsets()) for c in metric.collections] == [3, 1]
+    assert "did not reach the destination (1)" in [t.get_text() for t in trace.get_legend().get_texts()]
+    assert trace.get_yscale() == "log" and metric.get_yscale() == "linear"
+    # the bin means of the trace's points: [6, 7) holds 9 and 8; [7, 8] holds 50 (at the edge 7) and 5
+    line = trace.get_lines()[0]
+    assert list(line.get_xdata()) == [6.5, 7.5] and list(line.get_ydata()) == [8.5, 27.5]
+    assert sum(p.get_height() for p in lengths.patches) == 5 and sum(p.get_height() for p in returns.patches) == 5
+    with pytest.raises(ValueError, match="no episodes"):
+        dataset_figure({key: np.empty(0) for key in columns}, "final_rmse", "final RMSE")
 
 
 def test_env_checker_with_render():

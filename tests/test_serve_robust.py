@@ -333,7 +333,7 @@ def test_one_client_address_may_have_only_so_many_requests_in_flight(tmp_path: P
         threads = [threading.Thread(target=slow_post, args=pair) for pair in missions]
         for thread in threads:
             thread.start()
-        time.sleep(0.3)  # both decisions reach the server before the first poll
+        time.sleep(0.3)  # usually both decisions reach the server before the first poll (else the retry)
         refused = None
         deadline = time.monotonic() + 60
         while refused is None and time.monotonic() < deadline and any(t.is_alive() for t in threads):
@@ -345,7 +345,9 @@ def test_one_client_address_may_have_only_so_many_requests_in_flight(tmp_path: P
             thread.join(timeout=120)
         assert refused is not None, "no request was refused while two slow decisions were in flight"
         assert refused.headers["Retry-After"] == "1"
-        assert refused.json()["detail"][0]["loc"] == ["request", "client"] and "in flight" in refused.text
+        # refused because two were in flight (a limit that admitted one would refuse at 1)
+        assert refused.json()["detail"][0]["loc"] == ["request", "client"]
+        assert refused.json()["detail"][0]["msg"].startswith("2 requests from this address are in flight")
         assert [a.status_code for a in answers] == [200, 200]  # the two in flight were served
         assert server.client.get("/v1/health").status_code == 200  # and the count went back down
     finally:

@@ -52,10 +52,15 @@ class DatasetCodec:
     # Whether flat transition batches (OfflineDataset.iter_transitions) exist for the task.
     flat_transitions: bool
     # The dataset summary (offripp dataset info): the shard array of the task's own final
-    # metric, its label, the name of the trace, and the env's settings (dict and one line).
+    # metric, its label (padded for the summary's column), the name of the trace, and the
+    # env's settings (dict and one line).
     metric: str
     metric_label: str
     trace_label: str
+    # The picture (offripp dataset plot): the metric's axis label, and what an episode that
+    # did not terminate is.
+    metric_axis: str
+    unfinished_label: str
     env_info: Callable[[Any], dict[str, Any]]
     env_line: Callable[[dict[str, Any]], str]
     # (manifest, env config, manifest path): the manifest's task-specific fields agree with its
@@ -90,6 +95,7 @@ CODECS: dict[str, DatasetCodec] = {
         cached_observations=lambda arrays, shard_cache, j, config: cache.light_cached_observations(
             arrays, shard_cache, j, config.k),
         flat_transitions=True, metric="final_rmse", metric_label="final RMSE   ", trace_label="Tr(P)",
+        metric_axis="final RMSE", unfinished_label="did not reach the destination",
         env_info=lambda env: {"num_nodes": env.num_nodes + 2, "k": env.k,
                               "measurement_noise_std": env.measurement_noise_std, "field_order": env.field_order},
         env_line=lambda info: (f"{info['num_nodes']} nodes, k = {info['k']}, budgets {tuple(info['budget_range'])}, "
@@ -108,6 +114,7 @@ CODECS: dict[str, DatasetCodec] = {
         cached_observations=lambda arrays, shard_cache, j, config: cache.fruit3d_cached_observations(
             shard_cache, j),
         flat_transitions=False, metric="final_detection_rate", metric_label="detection    ", trace_label="trace",
+        metric_axis="detection rate", unfinished_label="stopped at the decision cap",
         env_info=lambda env: {"lattice_size": env.lattice_size, "layout": env.layout},
         env_line=lambda info: (f"fruit3d, lattice {info['lattice_size']}^3 x 4, layout {info['layout']}, "
                                f"budgets {tuple(info['budget_range'])}, seed {info['seed']} "

@@ -447,14 +447,14 @@ def _stats(values: Sequence[float] | np.ndarray) -> dict[str, float] | None:
             "max": float(values.max())}
 
 
-EPISODE_COLUMNS = ("budget", "return", "length", "terminated", "final_cov_trace", "remaining_budget", "has_probs")
+_EPISODE_COLUMNS = ("budget", "return", "length", "terminated", "final_cov_trace", "remaining_budget", "has_probs")
 
 
 def _episode_columns(data: OfflineDataset) -> tuple[dict[str, np.ndarray], int]:
-    """Per-episode arrays of every shard of ``data`` (:data:`EPISODE_COLUMNS` and the task's
+    """Per-episode arrays of every shard of ``data`` (:data:`_EPISODE_COLUMNS` and the task's
     metric, in episode order) and the shards' bytes on disk. Reads the shards one at a time."""
     metric = codec(data.task).metric
-    columns: dict[str, list[np.ndarray]] = {key: [] for key in (*EPISODE_COLUMNS, metric)}
+    columns: dict[str, list[np.ndarray]] = {key: [] for key in (*_EPISODE_COLUMNS, metric)}
     shard_bytes = 0
     for entry in data.shards:
         arrays = data.load_shard(entry)

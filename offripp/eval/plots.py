@@ -33,7 +33,8 @@ from matplotlib.ticker import FuncFormatter
 
 from offripp.envs.light.render import episode_figure
 
-__all__ = ["plot_episode", "save_gif", "save_png", "plot_quality_vs_time", "plot_table_vs_paper", "plot_dataset"]
+__all__ = ["plot_episode", "save_gif", "save_png", "plot_quality_vs_time", "plot_table_vs_paper", "plot_dataset",
+           "dataset_figure", "budget_bin_means"]
 
 PNG_DPI = 110
 
@@ -387,26 +388,41 @@ def table_vs_paper_figure(records: Sequence[Mapping[str, Any]], value: str = "me
     return fig
 
 
-def _budget_panel(ax: Any, budget: np.ndarray, values: np.ndarray, failed: np.ndarray, ylabel: str,
-                  log: bool, bins: int) -> None:
-    """One value per episode against its budget: the episodes as faint points (failed ones
-    red), the mean of each of ``bins`` equal budget bins as a line."""
-    alpha = float(np.clip(20.0 / np.sqrt(len(budget)), 0.05, 0.6))  # visible for 100 episodes, a haze for 18,500
-    ax.scatter(budget[~failed], values[~failed], s=3, alpha=alpha, color="C0", linewidths=0, label="episodes")
-    if failed.any():
-        ax.scatter(budget[failed], values[failed], s=6, alpha=0.6, color="C3", linewidths=0,
-                   label=f"did not reach the destination ({int(failed.sum())})")
-    edges = np.linspace(budget.min(), budget.max(), bins + 1) if budget.max() > budget.min() else None
-    if edges is not None:
-        which = np.clip(np.digitize(budget, edges[1:-1]), 0, bins - 1)
-        centres, means = [], []
-        for b in range(bins):
-            chosen = values[which == b]
-            if chosen.size:
-                centres.append(0.5 * (edges[b] + edges[b + 1]))
-                means.append(float(chosen.mean()))
-        ax.plot(centres, means, color="k", marker="o", markersize=3, linewidth=1.2, label="mean per budget bin")
-    if log and (values > 0).all():
+def budget_bin_means(budget: np.ndarray, values: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """(centres, means) of the finite ``values`` in ``bins`` equal bins spanning the budgets
+    (the largest budget falls in the last bin); empty bins are left out. With a single budget
+    the one point is (that budget, the mean)."""
+    budget, values = np.asarray(budget, dtype=np.float64), np.asarray(values, dtype=np.float64)
+    keep = np.isfinite(values) & np.isfinite(budget)
+    budget, values = budget[keep], values[keep]
+    if budget.size == 0:
+        return np.empty(0), np.empty(0)
+    low, high = float(budget.min()), float(budget.max())
+    if high == low:
+        return np.array([low]), np.array([values.mean()])
+    edges = np.linspace(low, high, bins + 1)
+    which = np.clip(np.digitize(budget, edges[1:-1]), 0, bins - 1)
+    counts = np.bincount(which, minlength=bins)
+    sums = np.bincount(which, weights=values, minlength=bins)
+    used = counts > 0
+    return (0.5 * (edges[:-1] + edges[1:]))[used], sums[used] / counts[used]
+
+
+def _budget_panel(ax: Any, budget: np.ndarray, values: np.ndarray, unfinished: np.ndarray, ylabel: str,
+                  unfinished_label: str, log: bool, bins: int) -> None:
+    """One value per episode against its budget: the episodes as faint points (unfinished
+    ones red), the mean of each budget bin (:func:`budget_bin_means`) as a line. Non-finite
+    values are left out, and with ``log`` so are values <= 0 (the axis is logarithmic)."""
+    keep = np.isfinite(values) & (values > 0 if log else True)
+    budget, values, unfinished = budget[keep], values[keep], unfinished[keep]
+    alpha = float(np.clip(20.0 / np.sqrt(max(len(budget), 1)), 0.05, 0.6))  # visible for 100 episodes, a haze for 18,500
+    ax.scatter(budget[~unfinished], values[~unfinished], s=3, alpha=alpha, color="C0", linewidths=0, label="episodes")
+    if unfinished.any():
+        ax.scatter(budget[unfinished], values[unfinished], s=6, alpha=0.6, color="C3", linewidths=0,
+                   label=f"{unfinished_label} ({int(unfinished.sum())})")
+    centres, means = budget_bin_means(budget, values, bins)
+    ax.plot(centres, means, color="k", marker="o", markersize=3, linewidth=1.2, label="mean per budget bin")
+    if log:
         ax.set_yscale("log")
     ax.set_xlabel("budget")
     ax.set_ylabel(ylabel)
@@ -414,33 +430,50 @@ def _budget_panel(ax: Any, budget: np.ndarray, values: np.ndarray, failed: np.nd
     ax.legend(fontsize=7, loc="best")
 
 
-def plot_dataset(columns: Mapping[str, np.ndarray], path: str | Path, metric: str, metric_label: str,
-                 trace_label: str = "Tr(P)", title: str | None = None, bins: int = 8) -> Path:
-    """Four panels on an offline dataset's episodes (``columns``: the per-episode arrays of
-    :func:`offripp.data.reader.episode_columns`): the final ``trace_label`` (log scale) and
-    ``metric`` against the budget, with the mean per budget bin and the episodes that did not
-    reach the destination in red, and histograms of the episode length (decisions) and
-    return. ValueError for a dataset without episodes. Returns the PNG's path."""
+def dataset_figure(columns: Mapping[str, np.ndarray], metric: str, metric_axis: str, trace_label: str = "Tr(P)",
+                   unfinished_label: str = "did not terminate", title: str | None = None, bins: int = 8) -> Figure:
+    """The figure of :func:`plot_dataset` (four axes), not yet laid out or saved."""
     budget = np.asarray(columns["budget"], dtype=np.float64)
     if budget.size == 0:
         raise ValueError("the dataset has no episodes yet: nothing to plot")
-    failed = ~np.asarray(columns["terminated"], dtype=bool)
+    if bins < 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    unfinished = ~np.asarray(columns["terminated"], dtype=bool)
     fig = Figure(figsize=(10, 7.5), dpi=PNG_DPI)
     FigureCanvasAgg(fig)
     axes = fig.subplots(2, 2)
-    _budget_panel(axes[0, 0], budget, np.asarray(columns["final_cov_trace"], dtype=np.float64), failed,
-                  f"final {trace_label}", log=True, bins=bins)
-    _budget_panel(axes[0, 1], budget, np.asarray(columns[metric], dtype=np.float64), failed,
-                  metric_label.strip(), log=False, bins=bins)
+    _budget_panel(axes[0, 0], budget, np.asarray(columns["final_cov_trace"], dtype=np.float64), unfinished,
+                  f"final {trace_label}", unfinished_label, log=True, bins=bins)
+    _budget_panel(axes[0, 1], budget, np.asarray(columns[metric], dtype=np.float64), unfinished,
+                  metric_axis, unfinished_label, log=False, bins=bins)
     for ax, key, label in ((axes[1, 0], "length", "decisions per episode"), (axes[1, 1], "return", "return")):
         values = np.asarray(columns[key], dtype=np.float64)
-        span = values.max() - values.min()
-        # lengths are whole decisions: one bar each while they fit, no empty gaps between bars
-        edges = (np.arange(values.min(), values.max() + 2) - 0.5) if key == "length" and span < 80 else 40
+        values = values[np.isfinite(values)]
+        if key == "length" and values.size:  # whole decisions: bars on the integers, never a comb of empty bins
+            step = max(1, math.ceil((values.max() - values.min() + 1) / 80))
+            edges: Any = np.arange(values.min(), values.max() + step + 1, step) - 0.5
+        else:
+            edges = 40
         ax.hist(values, bins=edges, color="C0", alpha=0.8)
-        ax.axvline(values.mean(), color="k", linewidth=1.2, label=f"mean {values.mean():.3g}")
+        if values.size:
+            ax.axvline(values.mean(), color="k", linewidth=1.2, label=f"mean {values.mean():.3g}")
+            ax.legend(fontsize=7)
         ax.set_xlabel(label)
         ax.set_ylabel("episodes")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    return _save_figure(fig, path, title)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def plot_dataset(columns: Mapping[str, np.ndarray], path: str | Path, metric: str, metric_axis: str,
+                 trace_label: str = "Tr(P)", unfinished_label: str = "did not terminate", title: str | None = None,
+                 bins: int = 8) -> Path:
+    """Four panels on an offline dataset's episodes (``columns``: the per-episode arrays of
+    :func:`offripp.data.reader.episode_columns`), saved as a PNG: the final ``trace_label``
+    (log scale) and ``metric`` (axis label ``metric_axis``) against the budget, with the mean
+    per budget bin and the episodes that did not terminate (``unfinished_label``) in red, and
+    histograms of the episode length (decisions) and return. Non-finite values are left out.
+    ValueError for a dataset without episodes or ``bins`` < 1. Returns the PNG's path."""
+    return _save_figure(dataset_figure(columns, metric, metric_axis, trace_label, unfinished_label, title, bins),
+                        path)
