@@ -20,6 +20,8 @@ OFFRIPP_SPEC = "offripp:models/offripp/light-expert"  # the deploy commands' def
 # A decision of several seconds on one core (the reference engine: RAOr's compiled fill would
 # make it ~3x shorter), for tests that need a request that is still running.
 SLOW_RAOR = "raor:iterations=800,engine=reference"
+# A decision that runs exactly while the test holds its gate (tests/_gated_planner.py).
+GATED = "_gated_planner:Gated"
 ARENA = [0.0, 0.0, 1.5, 1.5]
 
 
@@ -78,3 +80,30 @@ class ServerProcess:
         assert answer.status_code == 201, answer.text
         data = answer.json()
         return data, {"Authorization": f"Bearer {data['token']}"}
+
+
+class Gate:
+    """The gate of :data:`GATED` decisions in one folder: pass ``env()`` to the ServerProcess,
+    ``arm()`` before the request, ``wait_entered()`` to know its decision is running, and
+    ``release()`` to let it finish."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def env(self) -> dict[str, str]:
+        return {"PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")]), "OFFRIPP_TEST_GATE": str(self.folder)}
+
+    def arm(self) -> None:
+        (self.folder / "entered").unlink(missing_ok=True)
+        (self.folder / "armed").touch()
+
+    def wait_entered(self, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not (self.folder / "entered").exists():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no gated decision started within {timeout} s")
+            time.sleep(0.01)
+
+    def release(self) -> None:
+        (self.folder / "armed").unlink(missing_ok=True)

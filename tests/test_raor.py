@@ -142,6 +142,9 @@ def test_beats_random_feasible_planner():
 def test_time_limit_caps_decision_time():
     env = make_env(61, 100, 4.0)
     obs, _ = env.reset()
+    warm = RAOrPlanner(iterations=1)  # the compiled fill's first call compiles it (seconds on a cold cache)
+    warm.reset(obs, env)
+    warm.act(obs)
     planner = RAOrPlanner(iterations=100000, time_limit=0.05)
     planner.reset(obs, env)
     start = time.perf_counter()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,7 @@ require_module("fastapi")
 require_module("uvicorn")
 httpx = require_module("httpx")
 
-from _serve_helpers import ARENA, EXPERT_SPEC, OFFRIPP_SPEC, SLOW_RAOR, ServerProcess  # noqa: E402
+from _serve_helpers import ARENA, EXPERT_SPEC, GATED, OFFRIPP_SPEC, SLOW_RAOR, Gate, ServerProcess  # noqa: E402
 from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402
 
 
@@ -163,29 +162,32 @@ def test_auth_unknown_missions_and_spent_budgets(server: ServerProcess) -> None:
     assert data["waypoint"] == [1.5, 1.5] and steps == len(home)  # the last one reports arriving
 
 
-def test_a_slow_raor_mission_does_not_block_other_missions(server: ServerProcess) -> None:
-    slow, slow_headers = server.create(planner=SLOW_RAOR)
-    fast, fast_headers = server.create()
-    finished: dict[str, float] = {}
+def test_a_slow_decision_does_not_block_other_missions(tmp_path: Path) -> None:
+    gate = Gate(tmp_path / "gate")
+    server = ServerProcess(tmp_path / "state", ["greedy", GATED], env=gate.env()).start()
+    try:
+        slow, slow_headers = server.create(planner=GATED)
+        fast, fast_headers = server.create()
+        answers: list[int] = []
 
-    def slow_request() -> None:
-        with httpx.Client(base_url=server.url, timeout=60) as client:
-            answer = client.post(f"/v1/missions/{slow['mission_id']}/measurements", headers=slow_headers,
-                                 json={"position": slow["waypoint"]})
-            assert answer.status_code == 200
-        finished["slow"] = time.monotonic()
+        def slow_request() -> None:
+            with httpx.Client(base_url=server.url, timeout=60) as client:
+                answers.append(client.post(f"/v1/missions/{slow['mission_id']}/measurements", headers=slow_headers,
+                                           json={"position": slow["waypoint"]}).status_code)
 
-    thread = threading.Thread(target=slow_request)
-    started = time.monotonic()
-    thread.start()
-    time.sleep(0.3)  # the RAOr decision is running
-    data = fast
-    for _ in range(5):
-        data = measure(server, fast, fast_headers, {"position": data["waypoint"]}).json()
-    finished["fast"] = time.monotonic()
-    thread.join(timeout=60)
-    assert finished["fast"] < finished["slow"], "the greedy mission waited for the RAOr decision"
-    assert finished["slow"] - started > 1.0  # the RAOr decision really was slow
+        gate.arm()
+        thread = threading.Thread(target=slow_request)
+        thread.start()
+        gate.wait_entered()  # the slow decision is running, and stays so until the gate opens
+        data = fast
+        for _ in range(5):
+            data = measure(server, fast, fast_headers, {"position": data["waypoint"]}).json()
+        assert thread.is_alive() and not answers, "the greedy mission waited for the slow decision"
+        gate.release()
+        thread.join(timeout=60)
+        assert answers == [200]
+    finally:
+        server.kill()
 
 
 def test_kill_9_and_restart_continue_every_open_mission_exactly(tmp_path: Path) -> None:

@@ -24,7 +24,7 @@ require_module("fastapi")
 require_module("uvicorn")
 httpx = require_module("httpx")
 
-from _serve_helpers import ARENA, OFFRIPP_SPEC, ROOT, SLOW_RAOR, ServerProcess  # noqa: E402
+from _serve_helpers import ARENA, GATED, OFFRIPP_SPEC, ROOT, SLOW_RAOR, Gate, ServerProcess  # noqa: E402
 from offripp.config import ConfigError  # noqa: E402
 from offripp.deploy import MissionConfig, OnlinePlanner  # noqa: E402
 from offripp.deploy.commands import SERVE_LIMITS  # noqa: E402
@@ -210,7 +210,8 @@ def test_two_processes_on_one_state_dir(server: ServerProcess) -> None:
 
 
 def test_kill_9_in_the_middle_of_a_request_then_retry(tmp_path: Path) -> None:
-    first = ServerProcess(tmp_path / "state", [SLOW_RAOR]).start()
+    gate = Gate(tmp_path / "gate")
+    first = ServerProcess(tmp_path / "state", [GATED], env=gate.env()).start()
     mission, headers = first.create(budget=12.0)
     body = {"position": mission["waypoint"], "samples": [{"position": [0.05, 0.05], "value": 0.6}], "seq": 1}
     failed: list[Exception] = []
@@ -221,13 +222,15 @@ def test_kill_9_in_the_middle_of_a_request_then_retry(tmp_path: Path) -> None:
         except httpx.TransportError as err:
             failed.append(err)
 
+    gate.arm()
     thread = threading.Thread(target=request)
     thread.start()
-    time.sleep(1.0)  # the RAOr decision is running
+    gate.wait_entered()  # the decision is running, and stays so until the gate opens
     first.kill()
     thread.join(timeout=60)
     assert failed  # the robot never got its answer
-    second = ServerProcess(tmp_path / "state", [SLOW_RAOR], port=first.port).start()
+    gate.release()
+    second = ServerProcess(tmp_path / "state", [GATED], port=first.port, env=gate.env()).start()
     try:
         retry = second.client.post(url_of(mission), headers=headers, json=body)
         assert retry.status_code == 200 and retry.json()["seq"] == 1 and not retry.json()["repeated"]
