@@ -280,7 +280,8 @@ def test_belief_settings_are_saved_with_the_mission_and_old_logs_replay(tmp_path
 
 def test_limits_expiry_rates_and_the_admin_token(tmp_path: Path) -> None:
     admin = "a-very-secret-admin-token"
-    args = ("--max-open-missions", "2", "--mission-expiry", "3", "--mission-rate", "2", "--mission-burst", "4",
+    # missions expire after an hour idle; the test ages them in the log instead of waiting
+    args = ("--max-open-missions", "2", "--mission-expiry", "3600", "--mission-rate", "2", "--mission-burst", "4",
             "--max-requests-per-mission", "2", "--max-readings-per-request", "5")
     server = ServerProcess(tmp_path / "state", ["greedy"], args=args, env={"OFFRIPP_SERVE_ADMIN_TOKEN": admin})
     # start() polls /v1/health, which still answers liveness without the token
@@ -307,7 +308,9 @@ def test_limits_expiry_rates_and_the_admin_token(tmp_path: Path) -> None:
         # The rate: a burst of 4 per mission, then 2 per second.
         codes = [server.client.get(url_of(two, ""), headers=two_headers).status_code for _ in range(8)]
         assert codes[:3] == [200] * 3 and 429 in codes
-        time.sleep(3.5)  # both missions idle past their expiry
+        with sqlite3.connect(server.state_dir / "missions.sqlite") as db:  # both missions idle for two hours
+            db.execute("UPDATE missions SET updated = COALESCE(updated, created) - 7200")
+        time.sleep(1.0)  # at least one rate token back (2 per second), so the next request is not a 429
         expired = server.client.post(url_of(two), headers=two_headers, json={"position": [0.1, 0.1]})
         assert expired.status_code == 409 and "expired" in expired.json()["detail"][0]["msg"]
         assert server.create(headers=boss)[0]["mission_id"]  # expired missions no longer count as open
