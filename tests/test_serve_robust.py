@@ -133,30 +133,41 @@ def test_sequence_numbers_make_retries_harmless(server: ServerProcess) -> None:
 def test_a_delete_wins_over_concurrent_posts(server: ServerProcess) -> None:
     mission, headers = server.create(budget=1000.0)
     deleted_at: list[float] = []
-    late: list[int] = []
+    answered: list[int] = []  # answers before the delete
+    late: list[list[int]] = [[] for _ in range(4)]  # per poster, answers to requests sent after it
+    errors: list[BaseException] = []
     stop = threading.Event()
 
     def poster(seed: int) -> None:
         rng = np.random.default_rng(seed)
-        with httpx.Client(base_url=server.url, timeout=60) as client:
-            while not stop.is_set():
-                sent = time.monotonic()
-                answer = client.post(url_of(mission), headers=headers, json=random_body(rng))
-                assert answer.status_code in (200, 404), answer.text
-                if deleted_at and sent > deleted_at[0]:
-                    late.append(answer.status_code)
+        try:
+            with httpx.Client(base_url=server.url, timeout=60) as client:
+                while not stop.is_set():
+                    sent = time.monotonic()
+                    answer = client.post(url_of(mission), headers=headers, json=random_body(rng))
+                    assert answer.status_code in (200, 404), answer.text
+                    (late[seed] if deleted_at and sent > deleted_at[0] else answered).append(answer.status_code)
+        except BaseException as err:  # an assertion in a thread would otherwise only warn
+            errors.append(err)
+
+    def wait_until(done, what: str) -> None:
+        deadline = time.monotonic() + 60
+        while not done():
+            assert time.monotonic() < deadline and not errors, (what, errors)
+            time.sleep(0.01)
 
     threads = [threading.Thread(target=poster, args=(i,)) for i in range(4)]
     for thread in threads:
         thread.start()
-    time.sleep(0.5)
+    wait_until(lambda: answered.count(200) >= 4, "four readings applied before the delete")
     assert server.client.delete(url_of(mission, ""), headers=headers).status_code == 200
     deleted_at.append(time.monotonic())
-    time.sleep(0.5)
+    wait_until(lambda: all(late), "every poster answered after the delete")
     stop.set()
     for thread in threads:
         thread.join(timeout=60)
-    assert late and set(late) == {404}  # nothing after the delete was applied
+    assert not errors, errors
+    assert {code for codes in late for code in codes} == {404}  # nothing after the delete was applied
     assert server.client.get(url_of(mission, ""), headers=headers).status_code == 404
 
 
