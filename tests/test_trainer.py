@@ -59,14 +59,14 @@ def test_sigkill_mid_epoch_then_the_same_command_gives_bit_identical_weights(tin
     config = tmp_path / "offripp.json"
     SMALL["offripp"].replace(threads=1).save(config)
 
-    def command(run: Path, delay: float) -> list[str]:
-        return [sys.executable, str(CHILD), str(delay), "train", "--algo", "offripp", "--dataset",
+    def command(run: Path, mode: str) -> list[str]:
+        return [sys.executable, str(CHILD), mode, "train", "--algo", "offripp", "--dataset",
                 str(tiny_greedy_dataset), "--config", str(config), "--out", str(run), "--quiet",
                 "--checkpoint-every-steps", "2"]
 
     straight, killed = tmp_path / "straight", tmp_path / "killed"
-    subprocess.run(command(straight, 0.0), env=_env(), check=True, timeout=120, capture_output=True)
-    child = subprocess.Popen(command(killed, 0.3), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    subprocess.run(command(straight, "run"), env=_env(), check=True, timeout=120, capture_output=True)
+    child = subprocess.Popen(command(killed, "pause"), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 90
         while True:  # until the first mid-epoch checkpoint is on disk
@@ -81,7 +81,7 @@ def test_sigkill_mid_epoch_then_the_same_command_gives_bit_identical_weights(tin
         # once, naming it, and leaves its checkpoint alone.
         child.send_signal(signal.SIGSTOP)
         held = (killed / "model.pt").read_bytes()
-        second = subprocess.run(command(killed, 0.0), env=_env(), timeout=120, capture_output=True, text=True)
+        second = subprocess.run(command(killed, "run"), env=_env(), timeout=120, capture_output=True, text=True)
         assert second.returncode != 0
         assert f"in use: another offripp process (pid {child.pid}) trains into it" in second.stderr, second.stderr
         assert (killed / "model.pt").read_bytes() == held
@@ -93,7 +93,7 @@ def test_sigkill_mid_epoch_then_the_same_command_gives_bit_identical_weights(tin
     assert child.returncode == -signal.SIGKILL
     before = load_checkpoint(killed / "model.pt")
     assert before["complete"] is False and before["training"]["epoch"] == 0
-    subprocess.run(command(killed, 0.0), env=_env(), check=True, timeout=120, capture_output=True)
+    subprocess.run(command(killed, "run"), env=_env(), check=True, timeout=120, capture_output=True)
 
     _assert_same_weights(straight / "model.pt", killed / "model.pt")
     after = load_checkpoint(killed / "model.pt")
