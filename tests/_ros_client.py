@@ -24,16 +24,16 @@ def status(node: str) -> dict:
     return json.loads(rospy.ServiceProxy(f"{node}/get_status", Trigger)().message)
 
 
-def odometry(x: float, y: float, age: float = 0.0) -> Odometry:
+def odometry(x: float, y: float, age: float = 0.0, stamp: rospy.Time | None = None) -> Odometry:
     message = Odometry()
-    message.header.stamp = rospy.Time.from_sec(rospy.get_time() - age)
+    message.header.stamp = stamp if stamp is not None else rospy.Time.from_sec(rospy.get_time() - age)
     message.pose.pose.position.x, message.pose.pose.position.y = x, y
     return message
 
 
-def reading(value: float, variance: float = 0.0, age: float = 0.0) -> Illuminance:
+def reading(value: float, variance: float = 0.0, age: float = 0.0, stamp: rospy.Time | None = None) -> Illuminance:
     message = Illuminance()
-    message.header.stamp = rospy.Time.from_sec(rospy.get_time() - age)
+    message.header.stamp = stamp if stamp is not None else rospy.Time.from_sec(rospy.get_time() - age)
     message.illuminance, message.variance = value, variance
     return message
 
@@ -48,17 +48,24 @@ def malformed(node: str) -> None:
         time.sleep(0.05)
     for message in (odometry(float("nan"), 0.5), odometry(5.0, 5.0), odometry(0.5, 0.5, age=60.0)):
         odom.publish(message)
-    odom.publish(odometry(0.0, 0.0))  # starts the mission
+    start = odometry(0.0, 0.0)
+    odom.publish(start)  # starts the mission
     deadline = time.monotonic() + 60
     while status(node)["state"] != "open" and time.monotonic() < deadline:
         time.sleep(0.1)
-    odom.publish(odometry(0.01, 0.0))
-    odom.publish(odometry(0.02, 0.0, age=1.0))  # older than the one before
+    moved = odometry(0.01, 0.0)
+    odom.publish(moved)
+    # stamped just before the one before, however late either is handled
+    odom.publish(odometry(0.02, 0.0, stamp=moved.header.stamp - rospy.Duration.from_sec(0.001)))
     for message in (reading(float("nan")), reading(500.0, variance=float("inf")), reading(500.0, age=60.0),
-                    reading(500.0, age=1.5)):  # fresh enough, but from before the mission's first decision
+                    reading(500.0, stamp=start.header.stamp)):  # from before the mission's first decision
         light.publish(message)
-    time.sleep(1.0)
-    print(json.dumps(status(node)))
+    deadline = time.monotonic() + 60  # until the node has counted all eight bad messages
+    answer = status(node)
+    while sum(answer["dropped"].values()) < 8 and time.monotonic() < deadline:
+        time.sleep(0.1)
+        answer = status(node)
+    print(json.dumps(answer))
 
 
 def main() -> None:

@@ -255,12 +255,16 @@ def test_kill_9_then_restart_continues_the_logged_mission(ros_env, tmp_path) -> 
     try:
         mission_id = wait_for(lambda: (lambda m: m[0][0] if m and len(events(state, m[0][0])) >= 15 else None)(
             missions(state)), 120, "15 decisions", node, robot)
+        os.killpg(robot.proc.pid, signal.SIGSTOP)  # no more arrivals: the mission cannot end before the kill
         node.stop(signal.SIGKILL)
         before = events(state, mission_id)
         node = Process(offripp_command("ros-node", *planner_args), ros_env, tmp_path / "node2.log")
+        os.killpg(robot.proc.pid, signal.SIGCONT)
         found = wait_for(lambda: done_mission(state), 120, "mission done after the restart", node, robot)
     finally:
         node.stop()
+        if robot.proc.poll() is None:
+            os.killpg(robot.proc.pid, signal.SIGCONT)  # a stopped robot would not see SIGINT
         robot.stop()
     assert [m[0] for m in found] == [mission_id]  # the same mission, continued
     after = events(state, mission_id)
