@@ -60,7 +60,9 @@ class ServerProcess:
                     return self
             except httpx.TransportError:
                 time.sleep(0.2)
-        raise RuntimeError(f"offripp serve did not answer within {timeout} s")
+        self.process.kill()  # a server that never answered does not outlive the test
+        self.process.wait(timeout=30)
+        raise RuntimeError(f"offripp serve did not answer within {timeout} s; see {self.log.name}")
 
     def log_text(self) -> str:
         return (self.state_dir.parent / f"serve-{self.port}.log").read_text(errors="replace")

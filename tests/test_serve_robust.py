@@ -6,6 +6,7 @@ token."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import subprocess
@@ -159,13 +160,15 @@ def test_a_delete_wins_over_concurrent_posts(server: ServerProcess) -> None:
     threads = [threading.Thread(target=poster, args=(i,)) for i in range(4)]
     for thread in threads:
         thread.start()
-    wait_until(lambda: answered.count(200) >= 4, "four readings applied before the delete")
-    assert server.client.delete(url_of(mission, ""), headers=headers).status_code == 200
-    deleted_at.append(time.monotonic())
-    wait_until(lambda: all(late), "every poster answered after the delete")
-    stop.set()
-    for thread in threads:
-        thread.join(timeout=60)
+    try:
+        wait_until(lambda: answered.count(200) >= 4, "four readings applied before the delete")
+        assert server.client.delete(url_of(mission, ""), headers=headers).status_code == 200
+        deleted_at.append(time.monotonic())
+        wait_until(lambda: all(late), "every poster answered after the delete")
+    finally:  # the posters never outlive the test (the server is the module's)
+        stop.set()
+        for thread in threads:
+            thread.join(timeout=60)
     assert not errors, errors
     assert {code for codes in late for code in codes} == {404}  # nothing after the delete was applied
     assert server.client.get(url_of(mission, ""), headers=headers).status_code == 404
@@ -223,24 +226,26 @@ def test_two_processes_on_one_state_dir(server: ServerProcess) -> None:
 def test_kill_9_in_the_middle_of_a_request_then_retry(tmp_path: Path) -> None:
     gate = Gate(tmp_path / "gate")
     first = ServerProcess(tmp_path / "state", [GATED], env=gate.env()).start()
-    mission, headers = first.create(budget=12.0)
-    body = {"position": mission["waypoint"], "samples": [{"position": [0.05, 0.05], "value": 0.6}], "seq": 1}
     failed: list[Exception] = []
+    try:
+        mission, headers = first.create(budget=12.0)
+        body = {"position": mission["waypoint"], "samples": [{"position": [0.05, 0.05], "value": 0.6}], "seq": 1}
 
-    def request() -> None:
-        try:
-            httpx.post(first.url + url_of(mission), headers=headers, json=body, timeout=60)
-        except httpx.TransportError as err:
-            failed.append(err)
+        def request() -> None:
+            try:
+                httpx.post(first.url + url_of(mission), headers=headers, json=body, timeout=60)
+            except httpx.TransportError as err:
+                failed.append(err)
 
-    gate.arm()
-    thread = threading.Thread(target=request)
-    thread.start()
-    gate.wait_entered()  # the decision is running, and stays so until the gate opens
-    first.kill()
+        gate.arm()
+        thread = threading.Thread(target=request)
+        thread.start()
+        gate.wait_entered()  # the decision is running, and stays so until the gate opens
+    finally:
+        first.kill()
+        gate.release()
     thread.join(timeout=60)
     assert failed  # the robot never got its answer
-    gate.release()
     second = ServerProcess(tmp_path / "state", [GATED], port=first.port, env=gate.env()).start()
     try:
         retry = second.client.post(url_of(mission), headers=headers, json=body)
@@ -319,8 +324,8 @@ def test_limits_expiry_rates_and_the_admin_token(tmp_path: Path) -> None:
         # The rate: a burst of 4 per mission, then 2 per second.
         codes = [server.client.get(url_of(two, ""), headers=two_headers).status_code for _ in range(8)]
         assert codes[:3] == [200] * 3 and 429 in codes
-        with sqlite3.connect(server.state_dir / "missions.sqlite") as db:  # both missions idle for two hours
-            db.execute("UPDATE missions SET updated = COALESCE(updated, created) - 7200")
+        with contextlib.closing(sqlite3.connect(server.state_dir / "missions.sqlite")) as db, db:
+            db.execute("UPDATE missions SET updated = COALESCE(updated, created) - 7200")  # both idle for two hours
         time.sleep(1.0)  # at least one rate token back (2 per second), so the next request is not a 429
         expired = server.client.post(url_of(two), headers=two_headers, json={"position": [0.1, 0.1]})
         assert expired.status_code == 409 and "expired" in expired.json()["detail"][0]["msg"]
