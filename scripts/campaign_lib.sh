@@ -151,8 +151,17 @@ final_table() {  # once every model of the table is shipped: the table, by which
 }
 
 run_steps() {  # STEP...: train each step, then ship it; a step that fails stops only itself
-    local step algo data name options
-    for step in "$@"; do
+    local pending=("$@") step algo data name options pick i
+    while [ "${#pending[@]}" -gt 0 ]; do
+        # the first step whose data are ready, so that a lane does not wait for one dataset
+        # while another's steps could train; with none ready, the first (it waits for its data)
+        pick=0
+        for i in "${!pending[@]}"; do
+            read -r algo data name options <<< "${pending[$i]}"
+            if ready "$data"; then pick=$i; break; fi
+        done
+        step=${pending[$pick]}
+        pending=("${pending[@]:0:$pick}" "${pending[@]:$((pick + 1))}")
         read -r algo data name options <<< "$step"
         # shellcheck disable=SC2086  # the options are words
         if train "$algo" "$data" "$name" $options; then

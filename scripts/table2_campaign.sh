@@ -37,7 +37,8 @@
 #           and on the greedy-planning data; offline PPO on the expert, greedy-planning and
 #           medium data
 # so that the data come first, each dataset's OffRIPP cell fills first and the BC cells before
-# the offline-PPO baseline's.
+# the offline-PPO baseline's. A lane takes its first step whose data are ready (collected and
+# cached), so lane 2 trains on the expert data while lane 1 still builds the others.
 #
 # Estimated cost, CPU-hours (user+sys; an estimate from 3 episodes per behaviour and 40 expert
 # episodes for the updates, at lattice 50, one torch thread, nice 10 beside a nice-19 run, on

@@ -130,3 +130,17 @@ def test_table2_tiny_scale_is_refused_outside_a_dry_run_copy(tmp_path):
                             text=True, timeout=60, env=env)
     assert result.returncode == 2 and "dry run" in result.stderr
     assert not (tmp_path / "runs" / "data").exists()
+
+
+def test_a_lane_trains_a_step_whose_data_are_ready_before_one_that_waits(tmp_path):
+    # only the greedy data complete: the lane trains on them first instead of idling until
+    # the expert data are collected, then comes back to the expert step (train waits there)
+    body = ('ready() { [ "$1" = greedy ]; }\n'
+            'run_steps "offripp expert expert" "bc greedy greedy" "offripp greedy greedy" "bc expert expert"\n')
+    trained = [line for line in _run(tmp_path, body).stdout.splitlines() if line.startswith("train ")]
+    assert trained == ["train bc greedy greedy", "train offripp greedy greedy",
+                       "train offripp expert expert", "train bc expert expert"]
+    # with every dataset ready, the lane keeps its order
+    body = 'ready() { true; }\nrun_steps "offripp expert expert" "bc greedy greedy" "bc expert expert"\n'
+    trained = [line for line in _run(tmp_path, body).stdout.splitlines() if line.startswith("train ")]
+    assert trained == ["train offripp expert expert", "train bc greedy greedy", "train bc expert expert"]
