@@ -291,3 +291,18 @@ def test_bc_logit_mse_by_hand():
     assert "logit_mse" not in bc_losses(net, batch)  # the default fits the cross-entropy
     with pytest.raises(ConfigError, match="score_loss"):
         BCConfig(score_loss="hinge").validate()
+
+    # score_loss="good_set": minus the log of the probability summed over the slots whose
+    # target is at least e^-1 of the best. Decision 0 with slot 1 at e^-0.5 of slot 0: both
+    # allowed slots are good, the set holds all the probability and costs 0. Decision 1 with
+    # targets (0.6, 0.3, 0.1): slot 1 is good (1/2 of the best), slot 2 (1/6) is not. Its
+    # logits are (10 tanh 0.5, 0, 0).
+    v = math.exp(-0.5)
+    sets = torch.tensor([[[1 / (1 + v), v / (1 + v), 0.0], [0.6, 0.3, 0.1], [0.2, 0.3, 0.5]]])
+    good = bc_losses(net, SimpleNamespace(**{**vars(batch), "target_probs": sets}), score_loss="good_set")
+    e = math.exp(b)
+    assert good["good_set_nll"].item() == pytest.approx((0.0 - math.log((e + 1) / (e + 2))) / 2, rel=1e-5)
+    assert good["loss"].item() == pytest.approx(good["good_set_nll"].item())
+    # with hard labels the set is the label: the NLL itself
+    hard_good = bc_losses(net, hard, score_loss="good_set")
+    assert hard_good["good_set_nll"].item() == pytest.approx(hard_good["nll"].item(), rel=1e-6)

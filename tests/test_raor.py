@@ -393,3 +393,28 @@ def test_common_fill_gives_every_move_one_draw_order():
         RAOrPlanner(common_fill=True)
     with pytest.raises(ValueError, match="common_fill must be true or false"):
         RAOrPlanner(score_moves=True, common_fill="true")
+
+
+def test_move_fills_scores_each_move_by_its_best_of_several_fills():
+    """move_fills=M: the first of each move's M fills draws what the single fill draws (the
+    iterations before it draw the same), so every slot's score is at most the one-fill score,
+    each extra fill is one more route per move, and the executed route is the best of all."""
+    env = make_env(3, num_nodes=80, budget=3.5)
+    obs = advance(env, 2)
+    results = {}
+    for fills in (1, 4):
+        planner = RAOrPlanner(iterations=2, seed=1, score_moves=True, move_fills=fills, engine="numpy")
+        planner.reset(obs, env)
+        slot = planner.act(obs)
+        results[fills] = (slot, planner.last_slot_scores.copy(), planner.stats["routes"], planner.last_score)
+    (_, one, routes_one, _), (slot, four, routes_four, best) = results[1], results[4]
+    scored = np.isfinite(one)
+    assert np.array_equal(np.isfinite(four), scored)
+    assert np.all(four[scored] <= one[scored]) and np.any(four[scored] < one[scored])
+    assert routes_four > routes_one
+    assert four[slot] == np.nanmin(four) == best
+    with pytest.raises(ValueError, match="needs score_moves"):
+        RAOrPlanner(move_fills=2)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="move_fills"):
+            RAOrPlanner(score_moves=True, move_fills=bad)

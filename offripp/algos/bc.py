@@ -29,7 +29,7 @@ from offripp.shipped import resolve_model_path
 from offripp.nets.batch import SequenceBatch
 
 
-SCORE_LOSSES = ("cross_entropy", "logit_mse")
+SCORE_LOSSES = ("cross_entropy", "logit_mse", "good_set")
 
 
 @dataclass
@@ -75,7 +75,13 @@ class BCConfig(ConfigBase):
     # counts as the floor). Cross-entropy converges to the average of the targets, whose arg-max
     # is the slot most often near the best; the squared distance to their log-probabilities,
     # linear in the solver's relative scores down to the floor, converges to the slot with the
-    # best mean (floored) score.
+    # best mean (floored) score. "good_set": the NLL of the set of good moves, minus the log of
+    # the policy's total probability over the slots whose target probability is at least
+    # GOOD_SET_RATIO of the best one's (with soft targets at temperature T: whose route leaves
+    # at most T relatively more Tr(P) than the best route; with hard labels, the label).
+    # Both losses above cover every near-best move, so a solver with many near-ties teaches a
+    # flat policy; this one is met by any policy that keeps its mass inside the set, so the
+    # network may pick one good move and put a margin behind it (mode-seeking).
     score_loss: str = "cross_entropy"
 
     def validate(self) -> None:
@@ -117,6 +123,11 @@ def init_checkpoint(path: str | Path) -> Path:
     return resolved / "model.pt" if resolved.is_dir() else resolved
 
 
+# score_loss="good_set": a slot is in a decision's good set when its target probability is at
+# least this fraction of the largest one's: at temperature T, a route within T (relative) of the
+# best route's Tr(P) (score_targets' weight exp(-(q / q_min - 1) / T) >= e^-1).
+GOOD_SET_RATIO = math.exp(-1.0)
+
 # A pointer score beyond +-2 has tanh' < 0.071: its logit barely moves any more.
 SATURATED_SCORE = 2.0
 
@@ -145,7 +156,9 @@ def bc_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = 
     :data:`SATURATED_SCORE` (no gradient); ``loss`` = nll + ``offset_penalty`` * offset. With
     ``score_loss="logit_mse"`` there is also ``logit_mse``, per decision the mean over its allowed
     slots of the squared difference between the centred clipped logits and
-    :func:`logit_targets`, and it replaces the nll in ``loss``."""
+    :func:`logit_targets`, and it replaces the nll in ``loss``. With ``score_loss="good_set"``
+    there is ``good_set_nll``, minus the log of the policy's probability summed over the
+    decision's good slots (:data:`GOOD_SET_RATIO`), which replaces the nll in ``loss``."""
     out = net.trunk.forward_sequence(batch.x, batch.steps, batch.encoded_rows, batch.encoded_index)
     mask = batch.x.action_mask
     scores = net.pointer.scores(out.decision, out.slots)
@@ -174,6 +187,13 @@ def bc_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = 
         centred = (logits - (logits * allowed).sum(dim=1, keepdim=True) / count[:, None]) * allowed
         terms["logit_mse"] = reduce(((centred - logit_targets(targets, mask[valid])) ** 2).sum(dim=1) / count)
         fitted = terms["logit_mse"]
+    if score_loss == "good_set":
+        targets = (batch.target_probs.reshape(log_probs.shape) if batch.target_probs is not None else
+                   F.one_hot(batch.actions.reshape(-1), log_probs.shape[1]).to(log_probs.dtype))[valid]
+        good = (targets > 0) & (targets >= GOOD_SET_RATIO * targets.amax(dim=1, keepdim=True))
+        in_set = torch.logsumexp(torch.where(good, log_probs[valid], torch.full_like(targets, -math.inf)), dim=1)
+        terms["good_set_nll"] = reduce(-in_set)
+        fitted = terms["good_set_nll"]
     terms["loss"] = fitted + offset_penalty * terms["offset"] if offset_penalty else fitted
     return terms
 
@@ -199,18 +219,18 @@ class _BCLoss(nn.Module):
 
 class BC(OfflineAlgorithm):
     """BC for the shared fit loop (:func:`offripp.algos.trainer.fit`): the task's CAtNIPP
-    network, Adam, one update = the config's ``score_loss`` (the NLL, or ``logit_mse``) plus
+    network, Adam, one update = the config's ``score_loss`` (the NLL, ``logit_mse`` or ``good_set``) plus
     the optional offset penalty, gradient clipping, step (then, with ``weight_average`` d > 0,
     the average moves towards the new weights by 1 - d); the log has the NLL, the fraction of
-    saturated pointer scores and, when fitted, ``logit_mse``."""
+    saturated pointer scores and, when fitted, ``logit_mse`` or ``good_set_nll``."""
 
     name = "bc"
     metrics = ("nll", "saturated")
 
     def build(self, parallel: Parallel) -> None:
         self.parallel = parallel
-        if self.config.score_loss == "logit_mse":  # logged beside the NLL
-            self.metrics = (*BC.metrics, "logit_mse")
+        if self.config.score_loss != "cross_entropy":  # the fitted loss, logged beside the NLL
+            self.metrics = (*BC.metrics, {"logit_mse": "logit_mse", "good_set": "good_set_nll"}[self.config.score_loss])
         self.net = TASK_NETWORKS[self.config.task]()
         if self.config.init_from and not self.resuming:  # a resumed run loads its own weights
             path = init_checkpoint(self.config.init_from)

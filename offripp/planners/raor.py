@@ -257,6 +257,10 @@ class RAOrPlanner:
             order (common random numbers) instead of a fresh order per move, so that two
             slots' scores differ by their first move rather than by their fills' luck. A
             different random stream: routes differ from score_moves alone.
+        move_fills: with score_moves, fills per first move (each slot's score is its best
+            route over them; with common_fill, fill f of every move shares one order). More
+            fills make the per-slot scores less noisy and cost as many routes again; 1: the
+            single fill (the routes before this option existed).
         engine: how the same routes are computed (see "Engines" in the module docstring):
             "auto" (default: "compiled" when numba is installed, else "numpy"), "compiled",
             "numpy" or "reference" (the original form, for benchmarks and tests).
@@ -269,7 +273,8 @@ class RAOrPlanner:
                  removal_fraction: float = 0.3, max_attempts: int | None = None,
                  horizon: float | None = None, fast_scoring: bool = True,
                  episode_seed: int | None = None, blas_threads: int | None = 1,
-                 engine: str = "auto", score_moves: bool = False, common_fill: bool = False) -> None:
+                 engine: str = "auto", score_moves: bool = False, common_fill: bool = False,
+                 move_fills: int = 1) -> None:
         if int(iterations) < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         if bias not in ("info", "std", "uniform"):
@@ -287,6 +292,10 @@ class RAOrPlanner:
                 raise ValueError(f"{name} must be true or false, got {flag!r}")
         if common_fill and not score_moves:
             raise ValueError("common_fill applies to the per-move routes: it needs score_moves=true")
+        if isinstance(move_fills, bool) or int(move_fills) != move_fills or move_fills < 1:
+            raise ValueError(f"move_fills must be a whole number >= 1, got {move_fills!r}")
+        if move_fills > 1 and not score_moves:
+            raise ValueError("move_fills applies to the per-move routes: it needs score_moves=true")
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
         if engine == "compiled" and not COMPILED:
@@ -306,6 +315,7 @@ class RAOrPlanner:
         self.horizon = horizon
         self.score_moves = bool(score_moves)
         self.common_fill = bool(common_fill)
+        self.move_fills = int(move_fills)
         # With score_moves, the first moves (neighbour nodes) to build a route for at the next
         # decision; None: every feasible one. A guide (offripp.planners.guided) sets it.
         self.move_nodes: set[int] | None = None
@@ -427,12 +437,12 @@ class RAOrPlanner:
 
     def _score_every_move(self, obs: dict[str, Any], cur: int, budget: float, best_route: list[int],
                           best_score: float) -> tuple[list[int], float]:
-        """One more route per feasible first move: the move, then a fresh fill from its end with
-        the budget left (so every unmasked slot gets a score); the best route overall wins."""
+        """``move_fills`` more routes per feasible first move: the move, then a fresh fill from
+        its end with the budget left (so every unmasked slot gets a score, the best of its
+        fills); the best route overall wins."""
         metric = self._metric
         mask = np.asarray(obs["action_mask"]) > 0
-        # common random numbers: one draw for every move's fill (see common_fill)
-        shared = self.rng.gumbel(size=len(self._candidates)) if self.common_fill else None
+        moves = []
         for v in np.unique(np.asarray(obs["neighbors"])[cur][mask]):
             v = int(v)
             if self.move_nodes is not None and v not in self.move_nodes:
@@ -440,13 +450,17 @@ class RAOrPlanner:
             if v == cur or v == 0:  # staying scores nothing new; the direct route is already scored
                 continue
             rest = budget - metric[cur, v]
-            if not metric[v, 0] <= rest:
-                continue
-            tail, _ = self._fill([v, 0], float(metric[v, 0]), rest, shared)
-            route = [cur] + tail
-            score = self._score(route)
-            if score < best_score:
-                best_route, best_score = route, score
+            if metric[v, 0] <= rest:
+                moves.append((v, rest))
+        for _ in range(self.move_fills):
+            # common random numbers: one draw for every move's fill (see common_fill)
+            shared = self.rng.gumbel(size=len(self._candidates)) if self.common_fill else None
+            for v, rest in moves:
+                tail, _ = self._fill([v, 0], float(metric[v, 0]), rest, shared)
+                route = [cur] + tail
+                score = self._score(route)
+                if score < best_score:
+                    best_route, best_score = route, score
         return best_route, best_score
 
     def _repair(self, route: list[int], budget: float) -> tuple[list[int], float]:
