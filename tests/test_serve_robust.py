@@ -321,9 +321,13 @@ def test_limits_expiry_rates_and_the_admin_token(tmp_path: Path) -> None:
         assert server.client.post(url_of(one), headers=one_headers, json={"position": [1.4, 0.1]}).status_code == 200
         over = server.client.post(url_of(one), headers=one_headers, json={"position": [1.4, 0.1]})
         assert over.status_code == 409 and "limit" in over.json()["detail"][0]["msg"]  # 2 requests per mission
-        # The rate: a burst of 4 per mission, then 2 per second.
-        codes = [server.client.get(url_of(two, ""), headers=two_headers).status_code for _ in range(8)]
-        assert codes[:3] == [200] * 3 and 429 in codes
+        # The rate: a burst of 4 per mission, then 2 per second. Polled until the first
+        # refusal: 40 polls outrun 2 tokens a second on any machine that answers a poll in
+        # under 0.4 s; the first 3 are within the burst whatever the machine's speed.
+        codes = []
+        while len(codes) < 40 and 429 not in codes:
+            codes.append(server.client.get(url_of(two, ""), headers=two_headers).status_code)
+        assert codes[:3] == [200] * 3 and codes[-1] == 429 and set(codes[:-1]) == {200}
         with contextlib.closing(sqlite3.connect(server.state_dir / "missions.sqlite")) as db, db:
             db.execute("UPDATE missions SET updated = COALESCE(updated, created) - 7200")  # both idle for two hours
         time.sleep(1.0)  # at least one rate token back (2 per second), so the next request is not a 429
