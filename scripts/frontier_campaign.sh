@@ -209,6 +209,9 @@ frontier_run() {  # offripp reproduce frontier with every planner in one sitting
     if [ -f "$(wide_pick_dir)/pick.json" ]; then
         methods+=("BC (RAOr data, wide budgets)=bc:$(wide_pick_dir)")
     fi
+    if [ -f models/frontier/bc-waypoint8/pick.json ]; then  # the waypoint student (docs/bc-waypoint8.json)
+        methods+=("BC waypoints (RAOr data)=waypoint:models/frontier/bc-waypoint8")
+    fi
     echo "$(date -u +%FT%TZ) frontier of ${#methods[@]} planners and RAOr into runs/frontier-raor"
     "$OFFRIPP" reproduce frontier --methods "${methods[@]}" --out runs/frontier-raor
 }

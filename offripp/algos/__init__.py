@@ -30,7 +30,7 @@ from offripp.algos.trainer import FitOptions
 from offripp.config import ConfigBase, ConfigError
 from offripp.io import sha256_file
 from offripp.data.reader import OfflineDataset
-from offripp.data.sequences import as_datasets, dataset_sequences, dataset_sha256
+from offripp.data.sequences import as_datasets, dataset_sequences, dataset_sha256, waypoint_sequence
 from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 # (config, episodes_per_epoch, run_dir, num_transitions, passes, metadata, options) -> model path
@@ -211,9 +211,14 @@ def train_offline(algo: str, dataset: str | Path | OfflineDataset | list[str | P
         metadata["init_sha256"] = sha256_file(init_checkpoint(config.init_from))
     source = datasets if len(datasets) > 1 else data
 
+    every = int(getattr(config, "waypoint_steps", 0))
+
     def episodes(epoch: int):
         # Lazy: a resume skips the episodes trained on before its checkpoint without rebuilding
         # them; the order and the observations are those of eager sequences.
-        return dataset_sequences(source, epoch, seed, lazy=True, actions=actions, score_temperature=temperature)
+        sequences = dataset_sequences(source, epoch, seed, lazy=True, actions=actions, score_temperature=temperature)
+        return (waypoint_sequence(one, every) for one in sequences) if every else sequences
 
-    return spec.train(config, episodes, run_dir, metadata["transitions"], ppo_passes, metadata, options)
+    # a pass over waypoint sequences is a pass over their decisions, one per ``every`` moves
+    decisions = (sum(len(one.actions) for one in episodes(0)) if every else metadata["transitions"])
+    return spec.train(config, episodes, run_dir, decisions, ppo_passes, metadata, options)

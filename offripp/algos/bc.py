@@ -23,7 +23,7 @@ from offripp.algos.trainer import EpisodeSource, FitOptions, OfflineAlgorithm, P
 from offripp.config import TASKS, ConfigBase, ConfigError
 from offripp.data.sequences import ACTION_SOURCES
 from offripp.nets import TASK_NETWORKS, CatnippNet
-from offripp.nets.catnipp import LOGIT_CLIP
+from offripp.nets.catnipp import LOGIT_CLIP, NetInput, select_rows
 from offripp.nets.checkpoint import load_checkpoint, load_model_state
 from offripp.shipped import resolve_model_path
 from offripp.nets.batch import SequenceBatch
@@ -83,6 +83,13 @@ class BCConfig(ConfigBase):
     # flat policy; this one is met by any policy that keeps its mass inside the set, so the
     # network may pick one good move and put a margin behind it (mode-seeking).
     score_loss: str = "cross_entropy"
+    # Waypoint targets: 0 imitates the next move (a neighbour slot). N > 0 imitates where the
+    # trajectory is N moves later: the network decides only at every N-th state (its LSTM
+    # steps once per decision), and its pointer scores every node of the graph instead of the
+    # neighbour slots (offripp.data.sequences.waypoint_sequence; the planner ``waypoint:RUN``
+    # drives the shortest path to the node it points at, then decides again). The executed
+    # trajectory is the teacher, so it needs actions "action" and no soft targets.
+    waypoint_steps: int = 0
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -95,6 +102,14 @@ class BCConfig(ConfigBase):
             raise ConfigError(f"BCConfig.weight_average must be in [0, 1), got {self.weight_average}")
         if self.score_loss not in SCORE_LOSSES:
             raise ConfigError(f"BCConfig.score_loss must be one of {', '.join(SCORE_LOSSES)}, got {self.score_loss!r}")
+        if isinstance(self.waypoint_steps, bool) or int(self.waypoint_steps) != self.waypoint_steps \
+                or self.waypoint_steps < 0:
+            raise ConfigError(f"BCConfig.waypoint_steps must be a whole number >= 0, got {self.waypoint_steps!r}")
+        if self.waypoint_steps and (self.actions != "action" or self.score_temperature is not None
+                                    or self.score_loss != "cross_entropy" or self.task != "light"):
+            raise ConfigError("BCConfig.waypoint_steps imitates the executed trajectory of a light dataset: it "
+                              "needs actions \"action\", no score_temperature, score_loss \"cross_entropy\" "
+                              "and task \"light\"")
         if self.actions not in ACTION_SOURCES:
             raise ConfigError(f"BCConfig.actions must be one of {', '.join(ACTION_SOURCES)}, got {self.actions!r}")
         if self.device not in ("cpu", "cuda"):
@@ -142,6 +157,44 @@ def logit_targets(target_probs: torch.Tensor, action_mask: torch.Tensor) -> torc
     allowed = action_mask.to(relative.dtype)
     mean = (relative * allowed).sum(dim=1, keepdim=True) / allowed.sum(dim=1, keepdim=True).clamp_min(1.0)
     return (relative - mean) * allowed
+
+
+def waypoint_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None,
+                    offset_penalty: float = 0.0) -> dict[str, torch.Tensor]:
+    """BC's terms for a batch of waypoint sequences (:func:`~offripp.data.sequences.waypoint_sequence`):
+    decision t's target is the node of observation t + 1, and its policy the pointer's
+    log-softmax over every valid node but the current one (each node's context-aware
+    embedding against the decision embedding). ``nll``, ``offset`` and ``saturated`` as in
+    :func:`bc_losses`, over those nodes; a decision whose target is its own node (the
+    trajectory stood still) does not count."""
+    x = batch.x
+    out = net.trunk.forward_sequence(x, batch.steps, batch.encoded_rows, batch.encoded_index)
+    current = x.current.view(-1, batch.steps)
+    following = torch.minimum(torch.arange(batch.steps)[None, :] + 1, batch.step_valid.sum(dim=1, keepdim=True))
+    targets = torch.gather(current, 1, following).reshape(-1)
+    valid = batch.step_valid.reshape(-1) & (targets != x.current)
+    rows = valid.nonzero()[:, 0]
+    chosen = select_rows(x, rows)
+    scores = net.pointer.scores(out.decision[rows], net.trunk.node_embeddings(chosen))
+    allowed = waypoint_mask(chosen)
+    log_probs = net.pointer.log_probs(scores, allowed)
+    taken = log_probs.gather(1, targets[rows, None])[:, 0]
+    allowed_f = allowed.to(scores.dtype)
+    count = allowed_f.sum(dim=1).clamp(min=1.0)
+    offset = ((scores * allowed_f).sum(dim=1) / count) ** 2
+    saturated = ((scores.detach().abs() > SATURATED_SCORE).to(scores.dtype) * allowed_f).sum(dim=1) / count
+    reduce = (lambda v: v.mean()) if normalizer is None else (lambda v: v.sum() / normalizer)
+    terms = {"nll": reduce(-taken), "offset": reduce(offset), "saturated": reduce(saturated)}
+    terms["loss"] = terms["nll"] + offset_penalty * terms["offset"] if offset_penalty else terms["nll"]
+    return terms
+
+
+def waypoint_mask(x: NetInput) -> torch.Tensor:
+    """(B, n) the nodes a waypoint decision may point at: every valid node but the current one."""
+    n = x.node_features.shape[1]
+    allowed = x.node_valid.clone() if x.node_valid is not None else torch.ones(len(x.current), n, dtype=torch.bool)
+    allowed[torch.arange(len(x.current)), x.current] = False
+    return allowed
 
 
 def bc_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = None,
@@ -207,13 +260,17 @@ def bc_loss(net: CatnippNet, batch: SequenceBatch, normalizer: float | None = No
 class _BCLoss(nn.Module):
     """:func:`bc_losses` as a module, so that DistributedDataParallel's hooks see it."""
 
-    def __init__(self, net: CatnippNet, offset_penalty: float, score_loss: str = "cross_entropy") -> None:
+    def __init__(self, net: CatnippNet, offset_penalty: float, score_loss: str = "cross_entropy",
+                 waypoints: bool = False) -> None:
         super().__init__()
         self.net = net
         self.offset_penalty = offset_penalty
         self.score_loss = score_loss
+        self.waypoints = waypoints
 
     def forward(self, batch: SequenceBatch, normalizer: float | None) -> dict[str, torch.Tensor]:
+        if self.waypoints:
+            return waypoint_losses(self.net, batch, normalizer, self.offset_penalty)
         return bc_losses(self.net, batch, normalizer, self.offset_penalty, self.score_loss)
 
 
@@ -236,7 +293,8 @@ class BC(OfflineAlgorithm):
             path = init_checkpoint(self.config.init_from)
             load_model_state(self.net, load_checkpoint(path, self.net.architecture), path)
         self.net = self.net.to(parallel.device)
-        self.loss = parallel.wrap(_BCLoss(self.net, self.config.offset_penalty, self.config.score_loss))
+        self.loss = parallel.wrap(_BCLoss(self.net, self.config.offset_penalty, self.config.score_loss,
+                                          waypoints=bool(self.config.waypoint_steps)))
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
         # the average starts at the starting weights (a resume then loads the checkpoint's)
         self.average = copy.deepcopy(self.net).requires_grad_(False) if self.config.weight_average else None

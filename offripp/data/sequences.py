@@ -62,6 +62,33 @@ class EpisodeSequence:
                 f"{'built' if self.built else 'lazy'})")
 
 
+def waypoint_indices(steps: int, every: int) -> np.ndarray:
+    """The observations a waypoint sequence keeps of an episode of ``steps`` moves: every
+    ``every``-th (0, every, 2 every, ...) and the last (index ``steps``) if not among them."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    kept = np.arange(0, steps + 1, every)
+    return kept if kept[-1] == steps else np.append(kept, steps)
+
+
+def waypoint_sequence(sequence: EpisodeSequence, every: int) -> EpisodeSequence:
+    """An episode as decisions between waypoints: its observations at
+    :func:`waypoint_indices` (lazy stays lazy). Decision i's target is the node of kept
+    observation i + 1 (the node the trajectory reached ``every`` moves later), which the
+    loss reads from the observations themselves, so ``actions`` (one per decision) are
+    zeros and ``rewards`` the episode's rewards summed between waypoints."""
+    kept = waypoint_indices(len(sequence.actions), every)
+    rewards = np.add.reduceat(np.asarray(sequence.rewards, dtype=np.float64), kept[:-1]).astype(np.float32) \
+        if len(kept) > 1 else np.zeros(0, dtype=np.float32)
+
+    def rebuild() -> list[dict[str, Any]]:
+        observations = sequence.observations
+        return [observations[i] for i in kept]
+
+    observations = rebuild if not sequence.built else rebuild()
+    return EpisodeSequence(observations, np.zeros(len(kept) - 1, dtype=np.int64), rewards, sequence.terminated)
+
+
 def as_datasets(dataset: Any) -> list[Any]:
     """One dataset or a sequence of them (the rounds of a growing dataset) as a list."""
     return list(dataset) if isinstance(dataset, (list, tuple)) else [dataset]

@@ -1,6 +1,6 @@
 """The deploy sub-commands of the ``offripp`` CLI: ``export``, ``serve``, ``sim-robot``,
-``ros-node``, ``ros-sim-robot`` and ``bench deploy``. Only argparse at import time, so
-``offripp --help`` stays fast; each handler imports what it runs."""
+``ros-node``, ``ros-sim-robot`` and ``bench deploy``. Only argparse and the config layer at
+import time, so ``offripp --help`` stays fast; each handler imports what it runs."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import json
 import os
 import sys
 from pathlib import Path
+
+from offripp.config import ConfigError  # loaded by the CLI anyway (offripp.cli imports offripp.config)
 
 # The paper's planner: OffRIPP trained on the paper-scale expert data (models/offripp/light-expert,
 # also in the wheel); it plans about as well as the expert it learned from (docs/results.md).
@@ -174,7 +176,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from offripp.config import ConfigError
     from offripp.deploy.service import ServiceConfig, run_service
     from offripp.deploy.store import StateDirInUse
 

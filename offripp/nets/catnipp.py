@@ -243,7 +243,12 @@ class CatnippTrunk(nn.Module):
         rounding (tested against the all-nodes path). Where m >= n (fruit3d: 80 slots of 80
         nodes) nothing is saved and the all-nodes path runs.
         """
-        rows = self.decision_rows(x)
+        return self.rows_embeddings(x, self.decision_rows(x))
+
+    def rows_embeddings(self, x: NetInput, rows: torch.Tensor) -> torch.Tensor:
+        """(B, m, D): ``node_embeddings(x)`` at the node indices ``rows`` (B, m), computing
+        only those rows past the encoder's keys and values (see
+        :meth:`decision_rows_embeddings`; with ``rows_needed`` off, or m >= n, all nodes)."""
         if not self.rows_needed or rows.shape[1] >= x.node_features.shape[1]:
             nodes = self.node_embeddings(x)
             return torch.gather(nodes, 1, rows[:, :, None].expand(-1, -1, nodes.shape[-1]))
@@ -268,6 +273,18 @@ class CatnippTrunk(nn.Module):
         context = torch.cat([hidden, destination], dim=-1) if destination is not None else hidden
         query = self.query(context)[:, None, :]
         return self.decoder(query, slots, action_mask)[:, 0]
+
+    def forward_with_nodes(self, x: NetInput, nodes: torch.Tensor) -> tuple[TrunkOutput, torch.Tensor]:
+        """:meth:`forward` and the embeddings (B, m, D) of the nodes ``nodes`` (B, m) from one
+        encoder pass (:meth:`rows_embeddings` of the decision rows and those nodes together),
+        for a decision that scores nodes beyond the neighbour slots (the waypoint planner);
+        the same outputs as ``forward`` and ``node_embeddings`` up to float32 rounding."""
+        decision_rows = self.decision_rows(x)
+        both = self.rows_embeddings(x, torch.cat([decision_rows, nodes], dim=1))
+        destination, current, slots = self._split_rows(both[:, : decision_rows.shape[1]])
+        hidden, cell = self.lstm(current, (x.hidden, x.cell))
+        out = TrunkOutput(self._decide(destination, hidden, slots, x.action_mask), slots, hidden, cell)
+        return out, both[:, decision_rows.shape[1]:]
 
     def forward(self, x: NetInput) -> TrunkOutput:
         destination, current, slots = self._split_rows(self.decision_rows_embeddings(x))
@@ -298,7 +315,7 @@ class CatnippTrunk(nn.Module):
         if encoded_rows is None:
             nodes = self.decision_rows_embeddings(x)
         else:
-            nodes = self.decision_rows_embeddings(_select_rows(x, encoded_rows))[encoded_index]
+            nodes = self.decision_rows_embeddings(select_rows(x, encoded_rows))[encoded_index]
         destination, current, slots = self._split_rows(nodes)
         lstm_input = current.view(batch, steps, -1)
         hidden, cell = x.hidden, x.cell
@@ -312,7 +329,7 @@ class CatnippTrunk(nn.Module):
         return TrunkOutput(self._decide(destination, hidden_all, slots, x.action_mask), slots, hidden_all, cell_all)
 
 
-def _select_rows(x: NetInput, rows: torch.Tensor) -> NetInput:
+def select_rows(x: NetInput, rows: torch.Tensor) -> NetInput:
     """The observations ``rows`` of ``x`` (the LSTM states, one per sequence, are kept)."""
     def pick(value: torch.Tensor | None) -> torch.Tensor | None:
         return None if value is None else value[rows]

@@ -142,7 +142,7 @@ def make_planner(spec: str, seed: int | None = None, task: str = "light") -> Pla
 
 
 # Registered methods whose ``path`` option names trained weights (a file or a run folder).
-_WEIGHTS_METHODS = ("catnipp", "bc", "offripp", "guided")
+_WEIGHTS_METHODS = ("catnipp", "bc", "offripp", "guided", "waypoint")
 
 
 def weights_path(spec: str) -> Path | None:
@@ -212,6 +212,16 @@ def _guided(path: str, moves: int = 3, iterations: int = 0, seed: int = 0, task:
 
 
 register_planner("guided", _guided)
+
+
+def _waypoint(path: str, task: str | None = None) -> Planner:
+    # Imported lazily, as catnipp: torch is only needed when a learned planner is used.
+    from offripp.planners.waypoint import WaypointPlanner
+
+    return WaypointPlanner(path, task=task)
+
+
+register_planner("waypoint", _waypoint)
 
 # Offline-trained runs of either task; the planner refuses a run of the other task.
 register_planner("offripp", _offripp, tasks=TASKS)

@@ -228,6 +228,10 @@ class CatnippPlanner:
             raise ValueError("plan_steps, num_samples and execute must be >= 1")
         self.path = Path(path)
         self.net = load_catnipp(self.path, task)
+        if load_checkpoint(self.path).get("config", {}).get("waypoint_steps"):
+            # its pointer was trained over every node, not the neighbour slots this planner scores
+            raise CheckpointError(f"{self.path}: trained with waypoint targets (BCConfig.waypoint_steps); "
+                                  f"play it as waypoint:{self.path}")
         if mode == "ts" and self.net.task != "light":
             raise ValueError(f"{self.path}: trajectory sampling (mode='ts') is implemented for the light task "
                              f"only, this is a {self.net.task} network ({self.net.architecture}); "

@@ -1,0 +1,172 @@
+"""BC with waypoint targets (BCConfig.waypoint_steps) and the waypoint planner: the kept
+observations by hand, the loss against a step-by-step reference (the network run one kept
+observation at a time, a log-softmax over the allowed nodes written out), training through
+``train_offline`` on the tiny greedy dataset, and the planner's episodes (feasible, one
+network decision per waypoint, the same route for the same weights)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from offripp.algos import train_offline
+from offripp.algos.bc import BCConfig, waypoint_losses
+from offripp.config import ConfigError
+from offripp.data.reader import OfflineDataset
+from offripp.data.sequences import EpisodeSequence, dataset_sequences, waypoint_indices, waypoint_sequence
+from offripp.envs.light.env import LightIntensityEnv
+from offripp.envs.light.instance import Instance
+from offripp.nets import CatnippNet, observations_to_input
+from offripp.nets.batch import make_sequence_batch
+from offripp.nets.checkpoint import CheckpointError
+from offripp.planners import make_planner
+
+
+@pytest.fixture(scope="module")
+def episodes(tiny_greedy_dataset):
+    return list(dataset_sequences(OfflineDataset(tiny_greedy_dataset), 0, shuffle=False))
+
+
+def test_waypoint_indices_and_sequences_by_hand():
+    assert waypoint_indices(10, 4).tolist() == [0, 4, 8, 10]
+    assert waypoint_indices(8, 4).tolist() == [0, 4, 8]
+    assert waypoint_indices(3, 8).tolist() == [0, 3]
+    assert waypoint_indices(5, 1).tolist() == [0, 1, 2, 3, 4, 5]
+    with pytest.raises(ValueError):
+        waypoint_indices(5, 0)
+    observations = [{"t": t} for t in range(11)]
+    sequence = EpisodeSequence(observations, np.arange(10), np.arange(10, dtype=np.float32), True)
+    kept = waypoint_sequence(sequence, 4)
+    assert [o["t"] for o in kept.observations] == [0, 4, 8, 10]
+    assert kept.actions.tolist() == [0, 0, 0] and kept.terminated
+    # rewards summed between waypoints: 0+1+2+3, 4+...+7, 8+9
+    assert kept.rewards.tolist() == [6.0, 22.0, 17.0]
+    lazy = waypoint_sequence(EpisodeSequence(lambda: observations, np.arange(10), np.zeros(10), False), 4)
+    assert not lazy.built and len(lazy.actions) == 3 and [o["t"] for o in lazy.observations] == [0, 4, 8, 10]
+
+
+@torch.no_grad()
+def test_waypoint_loss_matches_a_step_by_step_reference(episodes):
+    every = 3
+    chosen = [waypoint_sequence(episode, every) for episode in episodes[:3]]
+    torch.manual_seed(2)
+    net = CatnippNet()
+    terms = waypoint_losses(net, make_sequence_batch(chosen))
+    reference = []
+    for sequence in chosen:
+        hidden, cell = net.initial_state(1)
+        observations = sequence.observations
+        for obs, following in zip(observations[:-1], observations[1:]):
+            x = observations_to_input([obs], hidden, cell)
+            out = net.trunk(x)
+            hidden, cell = out.hidden, out.cell
+            current, target = int(obs["current_node"]), int(following["current_node"])
+            if target == current:
+                continue
+            scores = net.pointer.scores(out.decision, net.trunk.node_embeddings(x))[0].tolist()
+            logits = {j: 10.0 * math.tanh(s) for j, s in enumerate(scores) if j != current}
+            top = max(logits.values())
+            log_sum = top + math.log(sum(math.exp(v - top) for v in logits.values()))
+            reference.append(-(logits[target] - log_sum))
+    assert len(reference) >= 6
+    assert terms["nll"].item() == pytest.approx(sum(reference) / len(reference), rel=1e-5)
+    assert terms["loss"].item() == terms["nll"].item()
+
+
+def test_waypoint_steps_are_checked():
+    with pytest.raises(ConfigError, match="waypoint_steps"):
+        BCConfig(waypoint_steps=-1).validate()
+    with pytest.raises(ConfigError, match="waypoint_steps"):
+        BCConfig(waypoint_steps=2.5).validate()
+    for clash in ({"actions": "solver"}, {"score_temperature": 0.05}, {"score_loss": "logit_mse"}, {"task": "fruit3d"}):
+        with pytest.raises(ConfigError, match="waypoint_steps"):
+            BCConfig(waypoint_steps=4, **clash).validate()
+
+
+@pytest.fixture(scope="module")
+def waypoint_run(tiny_greedy_dataset, tmp_path_factory):
+    run = tmp_path_factory.mktemp("waypoint") / "run"
+    config = BCConfig(epochs=2.0, batch_transitions=4, lr=1e-3, waypoint_steps=3)
+    return run, train_offline("bc", tiny_greedy_dataset, run, config=config, progress=False)
+
+
+def test_a_waypoint_training_counts_decisions_and_lowers_its_loss(waypoint_run, episodes):
+    import csv
+
+    from offripp.nets.checkpoint import load_checkpoint
+
+    run, model = waypoint_run
+    decisions = sum(len(waypoint_indices(len(e.actions), 3)) - 1 for e in episodes)
+    payload = load_checkpoint(model)
+    assert payload["config"]["waypoint_steps"] == 3 and payload["transitions"] == 2 * decisions
+    with (run / "log.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert int(rows[-1]["transitions"]) == 2 * decisions
+    assert all(math.isfinite(float(row["nll"])) for row in rows)
+
+
+def test_the_waypoint_loss_falls_on_a_fixed_batch(episodes):
+    batch = make_sequence_batch([waypoint_sequence(episode, 3) for episode in episodes[:4]])
+    torch.manual_seed(0)
+    net = CatnippNet()
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    initial = waypoint_losses(net, batch)["nll"].item()
+    for _ in range(20):
+        loss = waypoint_losses(net, batch)["loss"]
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert waypoint_losses(net, batch)["nll"].item() < 0.9 * initial  # a clear decrease, not noise
+
+
+def _instance_env(seed: int, budget: float) -> LightIntensityEnv:
+    instance = Instance.sample(seed, 30, budget=budget, start=(0, 0), destination=(1, 1))
+    return LightIntensityEnv.from_instance(instance, invalid_action="raise", include_pos_encoding=True)
+
+
+def _play(planner, env):
+    obs, _ = env.reset()
+    planner.reset(obs, env)
+    nodes, done = [int(obs["current_node"])], False
+    while not done:
+        obs, _, terminated, truncated, _ = env.step(planner.act(obs))
+        nodes.append(int(obs["current_node"]))
+        done = terminated or truncated
+    return nodes, terminated
+
+
+def test_the_waypoint_planner_plays_feasible_episodes_with_few_decisions(waypoint_run, tiny_greedy_dataset):
+    run, _ = waypoint_run
+    for seed, budget in ((0, 2.2), (1, 3.0), (2, 4.0)):
+        planner = make_planner(f"waypoint:{run}", task="light")
+        routes = []
+        decide = planner._decide
+
+        def recording(obs, cur, decide=decide, routes=routes):
+            routes.append(decide(obs, cur))
+            return routes[-1]
+
+        planner._decide = recording
+        env = _instance_env(seed, budget)
+        nodes, terminated = _play(planner, env)
+        assert terminated and nodes[-1] == 0  # reached the destination within the budget
+        assert env.remaining_budget >= 0.0
+        # one network decision per waypoint: the robot drives each route to its end, and the
+        # next route starts where the last one ended
+        assert planner.decisions == len(routes) >= 1
+        driven = [routes[0][0]] + [node for route in routes for node in route[1:]]
+        assert driven == nodes
+        again = make_planner(f"waypoint:{run}", task="light")
+        assert _play(again, _instance_env(seed, budget))[0] == nodes  # deterministic
+    with pytest.raises(CheckpointError, match="waypoint"):  # a next-move BC model is not a waypoint model
+        plain = run.parent / "plain"
+        train_offline("bc", tiny_greedy_dataset, plain, config=BCConfig(epochs=0.2, batch_transitions=8),
+                      progress=False)
+        make_planner(f"waypoint:{plain}", task="light")
+    with pytest.raises(Exception, match="light"):
+        make_planner(f"waypoint:{run}", task="fruit3d")
+    with pytest.raises(CheckpointError, match="play it as waypoint:"):  # its pointer scores nodes, not slots
+        make_planner(f"bc:{run}", task="light")
