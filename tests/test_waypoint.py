@@ -22,7 +22,8 @@ from offripp.envs.light.instance import Instance
 from offripp.nets import CatnippNet, observations_to_input
 from offripp.nets.batch import make_sequence_batch
 from offripp.nets.checkpoint import CheckpointError
-from offripp.planners import make_planner
+from offripp.planners import UnsupportedTaskError, make_planner
+from offripp.planners.catnipp import load_catnipp
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +73,9 @@ def test_waypoint_loss_matches_a_step_by_step_reference(episodes):
             log_sum = top + math.log(sum(math.exp(v - top) for v in logits.values()))
             reference.append(-(logits[target] - log_sum))
     assert len(reference) >= 6
-    assert terms["nll"].item() == pytest.approx(sum(reference) / len(reference), rel=1e-5)
+    # summed over the decisions with a target and divided by all of them (a skipped one adds 0)
+    decisions = sum(len(sequence.actions) for sequence in chosen)
+    assert terms["nll"].item() == pytest.approx(sum(reference) / decisions, rel=1e-5)
     assert terms["loss"].item() == terms["nll"].item()
 
 
@@ -161,12 +164,47 @@ def test_the_waypoint_planner_plays_feasible_episodes_with_few_decisions(waypoin
         assert driven == nodes
         again = make_planner(f"waypoint:{run}", task="light")
         assert _play(again, _instance_env(seed, budget))[0] == nodes  # deterministic
-    with pytest.raises(CheckpointError, match="waypoint"):  # a next-move BC model is not a waypoint model
-        plain = run.parent / "plain"
-        train_offline("bc", tiny_greedy_dataset, plain, config=BCConfig(epochs=0.2, batch_transitions=8),
-                      progress=False)
+    plain = run.parent / "plain"
+    train_offline("bc", tiny_greedy_dataset, plain, config=BCConfig(epochs=0.2, batch_transitions=8), progress=False)
+    with pytest.raises(CheckpointError, match="not trained with waypoint targets"):  # a next-move model
         make_planner(f"waypoint:{plain}", task="light")
-    with pytest.raises(Exception, match="light"):
+    with pytest.raises(UnsupportedTaskError, match="fruit3d"):
         make_planner(f"waypoint:{run}", task="fruit3d")
-    with pytest.raises(CheckpointError, match="play it as waypoint:"):  # its pointer scores nodes, not slots
+    # its pointer scores nodes, not slots: no next-move planner (nor export or collection) loads it
+    with pytest.raises(CheckpointError, match="play it as waypoint:"):
         make_planner(f"bc:{run}", task="light")
+    with pytest.raises(CheckpointError, match="play it as waypoint:"):
+        load_catnipp(run / "model.pt")
+
+
+def test_rows_embeddings_are_node_embeddings_at_those_rows(episodes):
+    """Any node rows (here the reachable-node candidates of the waypoint planner), with and
+    without the row restriction, and forward_with_nodes against forward and node_embeddings."""
+    torch.manual_seed(4)
+    net = CatnippNet()
+    obs = episodes[0].observations[2]
+    x = observations_to_input([obs], *net.initial_state(1))
+    everything = net.trunk.node_embeddings(x)
+    n = everything.shape[1]
+    rows = torch.tensor([[5, 0, 17, 3, 3, n - 1]])
+    expected = everything[:, rows[0]]
+    assert torch.allclose(net.trunk.rows_embeddings(x, rows), expected, rtol=1e-5, atol=1e-6)
+    all_rows = torch.arange(n)[None, :]
+    assert torch.allclose(net.trunk.rows_embeddings(x, all_rows), everything, rtol=1e-5, atol=1e-6)  # m >= n
+    out, nodes = net.trunk.forward_with_nodes(x, rows)
+    plain = net.trunk(x)
+    assert torch.allclose(nodes, expected, rtol=1e-5, atol=1e-6)
+    for name in ("decision", "hidden", "cell"):
+        assert torch.allclose(getattr(out, name), getattr(plain, name), rtol=1e-5, atol=1e-6)
+
+
+def test_micro_batches_give_the_waypoint_loss_of_the_whole_batch(episodes):
+    """The fit loop's micro-batches (one episode each, summed and divided by the batch's
+    decisions) add up to the whole batch's loss: the same denominator either way."""
+    chosen = [waypoint_sequence(episode, 3) for episode in episodes[:4]]
+    torch.manual_seed(5)
+    net = CatnippNet()
+    whole = waypoint_losses(net, make_sequence_batch(chosen))["nll"].item()
+    decisions = sum(len(one.actions) for one in chosen)
+    parts = sum(waypoint_losses(net, make_sequence_batch([one]), normalizer=decisions)["nll"].item() for one in chosen)
+    assert parts == pytest.approx(whole, rel=1e-5)

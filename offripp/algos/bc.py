@@ -165,12 +165,14 @@ def waypoint_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | N
     decision t's target is the node of observation t + 1, and its policy the pointer's
     log-softmax over every valid node but the current one (each node's context-aware
     embedding against the decision embedding). ``nll``, ``offset`` and ``saturated`` as in
-    :func:`bc_losses`, over those nodes; a decision whose target is its own node (the
-    trajectory stood still) does not count."""
+    :func:`bc_losses`, over those nodes, each summed and divided by the batch's decisions (or
+    ``normalizer``); a decision whose target is its own node (the trajectory came back to it)
+    adds 0."""
     x = batch.x
     out = net.trunk.forward_sequence(x, batch.steps, batch.encoded_rows, batch.encoded_index)
     current = x.current.view(-1, batch.steps)
-    following = torch.minimum(torch.arange(batch.steps)[None, :] + 1, batch.step_valid.sum(dim=1, keepdim=True))
+    steps = torch.arange(batch.steps, device=current.device)
+    following = torch.minimum(steps[None, :] + 1, batch.step_valid.sum(dim=1, keepdim=True))
     targets = torch.gather(current, 1, following).reshape(-1)
     valid = batch.step_valid.reshape(-1) & (targets != x.current)
     rows = valid.nonzero()[:, 0]
@@ -183,8 +185,10 @@ def waypoint_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | N
     count = allowed_f.sum(dim=1).clamp(min=1.0)
     offset = ((scores * allowed_f).sum(dim=1) / count) ** 2
     saturated = ((scores.detach().abs() > SATURATED_SCORE).to(scores.dtype) * allowed_f).sum(dim=1) / count
-    reduce = (lambda v: v.mean()) if normalizer is None else (lambda v: v.sum() / normalizer)
-    terms = {"nll": reduce(-taken), "offset": reduce(offset), "saturated": reduce(saturated)}
+    # divided by every decision of the batch (the skipped ones count as 0), which is what the
+    # fit loop's normalizer counts too: one batch or its micro-batches give the same loss
+    total = float(normalizer) if normalizer is not None else batch.step_valid.sum().clamp(min=1).to(scores.dtype)
+    terms = {"nll": -taken.sum() / total, "offset": offset.sum() / total, "saturated": saturated.sum() / total}
     terms["loss"] = terms["nll"] + offset_penalty * terms["offset"] if offset_penalty else terms["nll"]
     return terms
 
@@ -192,7 +196,8 @@ def waypoint_losses(net: CatnippNet, batch: SequenceBatch, normalizer: float | N
 def waypoint_mask(x: NetInput) -> torch.Tensor:
     """(B, n) the nodes a waypoint decision may point at: every valid node but the current one."""
     n = x.node_features.shape[1]
-    allowed = x.node_valid.clone() if x.node_valid is not None else torch.ones(len(x.current), n, dtype=torch.bool)
+    allowed = (x.node_valid.clone() if x.node_valid is not None
+               else torch.ones(len(x.current), n, dtype=torch.bool, device=x.current.device))
     allowed[torch.arange(len(x.current)), x.current] = False
     return allowed
 

@@ -80,13 +80,22 @@ CARRY_STATES = ("rollout_end", "executed")
 _BUDGET_FEATURE_SCALE = 10.0  # the env's constant (envs/light/env.py), repeated for the fantasy belief
 
 
-def load_catnipp(path: str | Path, task: str | None = None) -> CatnippNet:
+def load_catnipp(path: str | Path, task: str | None = None, waypoints: bool = False) -> CatnippNet:
     """Load the policy network of any checkpoint with CAtNIPP weights (PPO last.pt or
     snapshot), light or fruit3d (the class its architecture names); given ``task``, a
-    network of the other task raises CheckpointError naming the file."""
+    network of the other task raises CheckpointError naming the file. A network trained with
+    waypoint targets (``BCConfig.waypoint_steps``) points at nodes, not neighbour slots: it
+    loads only with ``waypoints=True`` (the waypoint planner), which in turn refuses any other."""
     if task is not None and task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
     payload = load_checkpoint(path, tuple(ARCHITECTURES))
+    trained_on_waypoints = bool((payload.get("config") or {}).get("waypoint_steps"))
+    if trained_on_waypoints and not waypoints:
+        raise CheckpointError(f"{path}: trained with waypoint targets (BCConfig.waypoint_steps): its pointer "
+                              f"scores nodes, not neighbour slots; play it as waypoint:{path}")
+    if waypoints and not trained_on_waypoints:
+        raise CheckpointError(f"{path}: not trained with waypoint targets (BCConfig.waypoint_steps is 0); "
+                              f"play it as bc:{path} or catnipp:{path}")
     network = ARCHITECTURES[payload["architecture"]]
     if task is not None and network.task != task:
         raise CheckpointError(f"{path}: holds a {network.task} network ({network.architecture}), "
@@ -228,10 +237,6 @@ class CatnippPlanner:
             raise ValueError("plan_steps, num_samples and execute must be >= 1")
         self.path = Path(path)
         self.net = load_catnipp(self.path, task)
-        if load_checkpoint(self.path).get("config", {}).get("waypoint_steps"):
-            # its pointer was trained over every node, not the neighbour slots this planner scores
-            raise CheckpointError(f"{self.path}: trained with waypoint targets (BCConfig.waypoint_steps); "
-                                  f"play it as waypoint:{self.path}")
         if mode == "ts" and self.net.task != "light":
             raise ValueError(f"{self.path}: trajectory sampling (mode='ts') is implemented for the light task "
                              f"only, this is a {self.net.task} network ({self.net.architecture}); "

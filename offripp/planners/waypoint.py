@@ -22,7 +22,6 @@ from scipy.sparse.csgraph import dijkstra
 
 from offripp.envs.light.graph import UNREACHABLE
 from offripp.nets import observations_to_input
-from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 from offripp.planners.catnipp import load_catnipp
 
 # Plan against the budget left minus this, so every executed move is strictly feasible.
@@ -43,12 +42,7 @@ class WaypointPlanner:
         if task not in (None, "light"):
             raise ValueError(f"the waypoint planner plays the light task only, not {task!r}")
         model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
-        config = load_checkpoint(model).get("config", {})
-        self.waypoint_steps = int(config.get("waypoint_steps", 0) or 0)
-        if self.waypoint_steps < 1:
-            raise CheckpointError(f"{model}: not trained with waypoint targets (BCConfig.waypoint_steps is "
-                                  f"{self.waypoint_steps}); play it as bc:{path}")
-        self.net = load_catnipp(model, "light")
+        self.net = load_catnipp(model, "light", waypoints=True)  # refuses a next-move network
         self.net.eval()
         self.uses_pos_encoding = self.net.uses_pos_encoding
         self.name = f"waypoint:{path}"
