@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -110,13 +111,17 @@ def shipped_planners() -> list[str]:
     """greedy, RAOr and every shipped light policy: the CAtNIPP behaviour policies, the
     OffRIPP, BC and offline PPO runs (the deploy commands' default OffRIPP model among them)."""
     root = ROOT / "models"
+
+    def light_runs(algo: str) -> list[Path]:
+        # the service plans the light task: the fruit3d runs (Table II) are not its planners
+        return [run for run in sorted((root / algo).iterdir()) if (run / "model.pt").is_file()
+                and json.loads((run / "config.json").read_text()).get("task", "light") == "light"]
+
     specs = ["greedy", "raor:iterations=20"]
     specs += [f"catnipp:models/light/{name}.pt" for name in ("catnipp-expert", "catnipp-medium")]
-    specs += [f"offripp:models/offripp/{run.name}" for run in sorted((root / "offripp").iterdir())
-              if (run / "model.pt").is_file()]
-    specs += [f"bc:models/bc/{run.name}" for run in sorted((root / "bc").iterdir()) if (run / "model.pt").is_file()]
-    specs += [f"catnipp:models/ppo-offline/{run.name}/model.pt" for run in sorted((root / "ppo-offline").iterdir())
-              if (run / "model.pt").is_file()]
+    specs += [f"offripp:models/offripp/{run.name}" for run in light_runs("offripp")]
+    specs += [f"bc:models/bc/{run.name}" for run in light_runs("bc")]
+    specs += [f"catnipp:models/ppo-offline/{run.name}/model.pt" for run in light_runs("ppo-offline")]
     return specs
 
 
