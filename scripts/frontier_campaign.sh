@@ -211,6 +211,10 @@ frontier_run() {  # offripp reproduce frontier with every planner in one sitting
     fi
     if [ -f models/frontier/bc-waypoint8/pick.json ]; then  # the waypoint student (docs/bc-waypoint8.json)
         methods+=("BC waypoints (RAOr data)=waypoint:models/frontier/bc-waypoint8")
+        # the same network on onnxruntime (offripp export models/frontier/bc-waypoint8 --out .../model.onnx)
+        if [ -f models/frontier/bc-waypoint8/model.onnx ]; then
+            methods+=("BC waypoints (RAOr data), onnxruntime=waypoint:models/frontier/bc-waypoint8/model.onnx")
+        fi
     fi
     echo "$(date -u +%FT%TZ) frontier of ${#methods[@]} planners and RAOr into runs/frontier-raor"
     "$OFFRIPP" reproduce frontier --methods "${methods[@]}" --out runs/frontier-raor

@@ -16,6 +16,8 @@ from offripp.algos import train_offline
 from offripp.algos.bc import BCConfig, waypoint_losses
 from offripp.config import ConfigError
 from offripp.data.reader import OfflineDataset
+from offripp.deploy.export import check_export, export_onnx
+from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.data.sequences import EpisodeSequence, dataset_sequences, waypoint_indices, waypoint_sequence
 from offripp.envs.light.env import LightIntensityEnv
 from offripp.envs.light.instance import Instance
@@ -24,6 +26,7 @@ from offripp.nets.batch import make_sequence_batch
 from offripp.nets.checkpoint import CheckpointError
 from offripp.planners import UnsupportedTaskError, make_planner
 from offripp.planners.catnipp import load_catnipp
+from offripp.planners.waypoint import OnnxWaypointNetwork
 
 
 @pytest.fixture(scope="module")
@@ -208,3 +211,36 @@ def test_micro_batches_give_the_waypoint_loss_of_the_whole_batch(episodes):
     decisions = sum(len(one.actions) for one in chosen)
     parts = sum(waypoint_losses(net, make_sequence_batch([one]), normalizer=decisions)["nll"].item() for one in chosen)
     assert parts == pytest.approx(whole, rel=1e-5)
+
+
+def test_the_exported_waypoint_network_plays_the_same_episodes_on_onnxruntime(waypoint_run, tmp_path):
+    """offripp export writes a waypoint graph (every node's score); waypoint:MODEL.onnx plays
+    it on onnxruntime, node for node the PyTorch planner's episodes."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    run, _ = waypoint_run
+    model = export_onnx(run, tmp_path / "waypoint.onnx")
+    stats = check_export(run, model, episodes=2, budget=3.0, num_nodes=30)
+    assert stats["decisions"] > 2 and stats["different_actions"] == 0
+    assert stats["max_rel_score"] < 1e-4
+    for seed, budget in ((0, 2.2), (1, 3.0), (2, 4.0)):
+        in_torch = _play(make_planner(f"waypoint:{run}", task="light"), _instance_env(seed, budget))
+        exported = make_planner(f"waypoint:{model}", task="light")
+        assert exported.name == f"waypoint:{model}"
+        assert _play(exported, _instance_env(seed, budget)) == in_torch
+    # each runtime refuses the other kind of export
+    with pytest.raises(ValueError, match="play it as waypoint:"):
+        OnnxPlanner(model)
+    plain_model = export_onnx("models/light/catnipp-expert.pt", tmp_path / "expert.onnx")
+    with pytest.raises(ValueError, match="not a waypoint network"):
+        OnnxWaypointNetwork(plain_model)
+
+
+def test_legs_avoiding_the_destination_drop_exactly_its_incoming_edges():
+    env = _instance_env(3, 3.0)
+    env.reset()
+    graph = env.graph
+    full = graph.adjacency.toarray()
+    avoiding = graph.adjacency_avoiding_destination.toarray()
+    assert not avoiding[:, 0].any() and full[:, 0].any()
+    np.testing.assert_array_equal(avoiding[:, 1:], full[:, 1:])

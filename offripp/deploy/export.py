@@ -23,6 +23,7 @@ import json
 import math
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,8 +35,9 @@ from offripp.io import sha256_file
 from offripp.nets import ARCHITECTURES, MultiHeadAttention, NetInput, observations_to_input
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 from offripp.nets.offripp import OFFRIPP_ARCHITECTURES, allowed_slots, constrained_argmax
-from offripp.planners.catnipp import load_catnipp
+from offripp.planners.catnipp import TorchWaypointNetwork, load_catnipp
 from offripp.planners.offripp import OffRIPPPlanner
+from offripp.planners.waypoint import OnnxWaypointNetwork, WaypointPlanner
 
 INPUT_NAMES = ["node_features", "pos_encoding", "budget_feature", "current", "neighbor_slots", "action_mask",
                "hidden", "cell"]
@@ -113,6 +115,32 @@ class DecisionGraph(nn.Module):
         return log_probs, second, out.hidden, out.cell
 
 
+class WaypointGraph(nn.Module):
+    """A waypoint network's decision (``BCConfig.waypoint_steps``) as a function of plain
+    tensors: the pointer's scores of every node (the encoder over all nodes, the network as
+    specified) and the LSTM state after it. The waypoint planner masks the nodes it cannot
+    reach; in PyTorch it computes only the reachable ones' rows, the same function up to
+    float32 rounding."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, node_features: torch.Tensor, pos_encoding: torch.Tensor, budget_feature: torch.Tensor,
+                current: torch.Tensor, neighbor_slots: torch.Tensor, action_mask: torch.Tensor,
+                hidden: torch.Tensor, cell: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        x = NetInput(node_features, pos_encoding, budget_feature, current, neighbor_slots, action_mask, hidden, cell)
+        trunk, pointer = self.net.trunk, self.net.pointer
+        nodes = trunk.node_embeddings(x)
+        rows = trunk.decision_rows(x)
+        out = trunk.decide_from_rows(x, torch.gather(nodes, 1, rows[:, :, None].expand(-1, -1, nodes.shape[-1])))
+        # PointerHead.scores, (q W_q) . (E_j W_k) / sqrt(D), as E_j . (W_k (q W_q)) / sqrt(D):
+        # one matrix-vector product over the nodes instead of projecting every node's key.
+        query = (out.decision @ pointer.w_query) @ pointer.w_key.T
+        scores = torch.matmul(nodes, query[:, :, None])[:, :, 0] / math.sqrt(query.shape[-1])
+        return scores, out.hidden, out.cell
+
+
 def checkpoint_file(path: str | Path) -> Path:
     """The weights file of a run folder (``model.pt``) or a checkpoint file."""
     path = Path(path)
@@ -133,6 +161,8 @@ def load_for_export(path: str | Path) -> tuple[nn.Module, str, dict[str, str]]:
             planner = OffRIPPPlanner(file, task="light")
         metadata.update(threshold=repr(planner.threshold), threshold_rule=planner.rule)
         return planner.net, "offripp", metadata
+    if (payload.get("config") or {}).get("waypoint_steps"):
+        return load_catnipp(file, task="light", waypoints=True), "waypoint", metadata
     return load_catnipp(file, task="light"), "policy", metadata
 
 
@@ -152,15 +182,20 @@ def export_onnx(path: str | Path, out: str | Path) -> Path:
     import onnx  # the export needs the onnx package; running the model needs only onnxruntime
 
     net, kind, metadata = load_for_export(path)
-    graph = DecisionGraph(with_matmul_attention(net), kind).eval()
-    second = "q" if kind == "offripp" else "value"
-    output_names = ["log_probs", second, "hidden_out", "cell_out"]
+    if kind == "waypoint":
+        graph: nn.Module = WaypointGraph(with_matmul_attention(net)).eval()
+        output_names = ["node_scores", "hidden_out", "cell_out"]
+    else:
+        graph = DecisionGraph(with_matmul_attention(net), kind).eval()
+        output_names = ["log_probs", "q" if kind == "offripp" else "value", "hidden_out", "cell_out"]
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     dynamic = {"node_features": {0: "batch", 1: "nodes"}, "pos_encoding": {0: "batch", 1: "nodes"},
                "budget_feature": {0: "batch", 1: "nodes"}, "current": {0: "batch"},
                "neighbor_slots": {0: "batch"}, "action_mask": {0: "batch"}, "hidden": {0: "batch"},
                "cell": {0: "batch"}}
+    if kind == "waypoint":
+        dynamic["node_scores"] = {0: "batch", 1: "nodes"}
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the exporter's tracer warnings are about Python control flow we do not have
         torch.onnx.export(graph, example_inputs(), str(out), input_names=INPUT_NAMES, output_names=output_names,
@@ -184,6 +219,8 @@ def check_export(path: str | Path, onnx_path: str | Path, episodes: int = 1, bud
     1e-6, relative to max(1, |log p|); ``max_rel_second`` likewise for Q (OffRIPP) or the
     value (policy networks)."""
     net, kind, _ = load_for_export(path)
+    if kind == "waypoint":
+        return _check_waypoint_export(path, onnx_path, episodes, budget, num_nodes)
     net.eval()
     onnx_planner = OnnxPlanner(onnx_path)
     second_name = "q" if kind == "offripp" else "value"
@@ -226,5 +263,50 @@ def check_export(path: str | Path, onnx_path: str | Path, episodes: int = 1, bud
     return stats
 
 
+class _BothWaypointNetworks:
+    """The PyTorch network driving, the ONNX one fed every observation beside it (its own
+    carried LSTM state); records how far their scores and choices differ."""
+
+    uses_pos_encoding = True
+
+    def __init__(self, reference: TorchWaypointNetwork, exported: OnnxWaypointNetwork) -> None:
+        self.reference, self.exported = reference, exported
+        self.stats = {"decisions": 0, "different_actions": 0, "max_rel_score": 0.0}
+
+    def initial_state(self) -> tuple[Any, Any]:
+        return self.reference.initial_state(), self.exported.initial_state()
+
+    def decide(self, obs: dict[str, Any], state: tuple[Any, Any], candidates: np.ndarray) -> tuple[np.ndarray, Any]:
+        scores, reference_state = self.reference.decide(obs, state[0], candidates)
+        exported, exported_state = self.exported.decide(obs, state[1], candidates)
+        self.stats["decisions"] += 1
+        if len(candidates):
+            scale = np.maximum(1.0, np.abs(scores))
+            self.stats["max_rel_score"] = max(self.stats["max_rel_score"],
+                                              float(np.max(np.abs(exported - scores) / scale)))
+            self.stats["different_actions"] += int(np.argmax(exported) != np.argmax(scores))
+        return scores, (reference_state, exported_state)
+
+
+def _check_waypoint_export(path: str | Path, onnx_path: str | Path, episodes: int, budget: float,
+                           num_nodes: int) -> dict[str, float]:
+    """:func:`check_export` of a waypoint network: the waypoint planner in PyTorch plays the
+    protocol's episodes; returns its decisions, how many the ONNX model would have chosen
+    differently, and the largest score difference relative to max(1, |score|)."""
+    both = _BothWaypointNetworks(TorchWaypointNetwork(checkpoint_file(path)), OnnxWaypointNetwork(onnx_path))
+    planner = WaypointPlanner(both)
+    for episode in range(episodes):
+        instance = Instance.sample(evaluation_seed(0, episode), num_nodes, budget=budget, start=(0.0, 0.0),
+                                   destination=(1.0, 1.0))
+        env = LightIntensityEnv.from_instance(instance, invalid_action="raise")
+        obs, _ = env.reset(seed=episode)
+        planner.reset(obs, env)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(planner.act(obs))
+            done = terminated or truncated
+    return both.stats
+
+
 __all__ = ["CheckpointError", "check_export", "DecisionGraph", "INPUT_NAMES", "checkpoint_file", "example_inputs", "export_onnx",
-           "load_for_export"]
+           "load_for_export", "WaypointGraph"]

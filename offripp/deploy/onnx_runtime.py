@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from offripp.planners.onnx import decision_feeds, onnx_session
+
 MODES = ("greedy", "sample")
 
 
@@ -47,20 +49,15 @@ class OnnxPlanner:
     uses_pos_encoding = True
 
     def __init__(self, path: str | Path, mode: str = "greedy", seed: int = 0, threads: int = 1) -> None:
-        import onnxruntime as ort  # the optional deploy dependency
-
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         self.path = Path(path)
-        if not self.path.is_file():
-            raise FileNotFoundError(f"ONNX model not found: {self.path}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = int(threads)
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        self.session = onnx_session(self.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.kind = meta.get("offripp_kind")
+        if self.kind == "waypoint":
+            raise ValueError(f"{self.path}: a waypoint network (it points at nodes, not neighbour slots); "
+                             f"play it as waypoint:{self.path}")
         if self.kind not in ("policy", "offripp"):
             raise ValueError(f"{self.path}: not an offripp export (no offripp_kind metadata); "
                              "write it with `offripp export`")
@@ -83,16 +80,7 @@ class OnnxPlanner:
 
     def forward(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
         """Run one decision on ``obs`` with the carried LSTM state (not advanced)."""
-        current = int(obs["current_node"])
-        feeds = {
-            "node_features": np.asarray(obs["node_features"], np.float32)[None],
-            "pos_encoding": np.asarray(obs["pos_encoding"], np.float32)[None],
-            "budget_feature": np.asarray(obs["budget_feature"], np.float32)[None],
-            "current": np.array([current], np.int64),
-            "neighbor_slots": np.asarray(obs["neighbors"], np.int64)[current][None],
-            "action_mask": (np.asarray(obs["action_mask"]) > 0)[None],
-            "hidden": self.hidden, "cell": self.cell,
-        }
+        feeds = decision_feeds(obs, self.hidden, self.cell)
         return dict(zip(self.output_names, self.session.run(None, feeds)))
 
     def act(self, obs: dict[str, Any]) -> int:

@@ -281,15 +281,17 @@ class CatnippTrunk(nn.Module):
         the same outputs as ``forward`` and ``node_embeddings`` up to float32 rounding."""
         decision_rows = self.decision_rows(x)
         both = self.rows_embeddings(x, torch.cat([decision_rows, nodes], dim=1))
-        destination, current, slots = self._split_rows(both[:, : decision_rows.shape[1]])
-        hidden, cell = self.lstm(current, (x.hidden, x.cell))
-        out = TrunkOutput(self._decide(destination, hidden, slots, x.action_mask), slots, hidden, cell)
-        return out, both[:, decision_rows.shape[1]:]
+        return self.decide_from_rows(x, both[:, : decision_rows.shape[1]]), both[:, decision_rows.shape[1]:]
 
-    def forward(self, x: NetInput) -> TrunkOutput:
-        destination, current, slots = self._split_rows(self.decision_rows_embeddings(x))
+    def decide_from_rows(self, x: NetInput, rows: torch.Tensor) -> TrunkOutput:
+        """The decision from the embeddings (B, m, D) of :meth:`decision_rows`: the LSTM
+        steps on the current node's row, the decoder reads the neighbour slots."""
+        destination, current, slots = self._split_rows(rows)
         hidden, cell = self.lstm(current, (x.hidden, x.cell))
         return TrunkOutput(self._decide(destination, hidden, slots, x.action_mask), slots, hidden, cell)
+
+    def forward(self, x: NetInput) -> TrunkOutput:
+        return self.decide_from_rows(x, self.decision_rows_embeddings(x))
 
     def forward_sequence(self, x: NetInput, steps: int, encoded_rows: torch.Tensor | None = None,
                          encoded_index: torch.Tensor | None = None) -> TrunkOutput:

@@ -37,6 +37,7 @@ from offripp.shipped import resolve_model_path
 from offripp.planners.greedy import GreedyPlanner
 from offripp.planners.random import RandomPlanner
 from offripp.planners.raor import RAOrPlanner
+from offripp.planners.waypoint import OnnxWaypointNetwork, WaypointNetwork, WaypointPlanner
 
 PlannerFactory = Callable[..., Planner]
 _REGISTRY: dict[str, PlannerFactory] = {}
@@ -214,11 +215,20 @@ def _guided(path: str, moves: int = 3, iterations: int = 0, seed: int = 0, task:
 register_planner("guided", _guided)
 
 
-def _waypoint(path: str, task: str | None = None) -> Planner:
-    # Imported lazily, as catnipp: torch is only needed when a learned planner is used.
-    from offripp.planners.waypoint import WaypointPlanner
+def _waypoint(path: str, task: str | None = None, threads: int = 1) -> Planner:
+    """A waypoint network: a run folder or checkpoint in PyTorch, an exported ``.onnx`` file
+    on onnxruntime (``threads`` intra-op threads; no torch needed)."""
+    if task not in (None, "light"):
+        raise ValueError(f"the waypoint planner plays the light task only, not {task!r}")
+    network: WaypointNetwork
+    if Path(path).suffix == ".onnx":
+        network = OnnxWaypointNetwork(path, threads=threads)
+    else:
+        # Imported lazily, as catnipp: torch is only needed when a network runs in PyTorch.
+        from offripp.planners.catnipp import TorchWaypointNetwork
 
-    return WaypointPlanner(path, task=task)
+        network = TorchWaypointNetwork(path)
+    return WaypointPlanner(network, name=f"waypoint:{path}")
 
 
 register_planner("waypoint", _waypoint)

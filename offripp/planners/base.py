@@ -10,6 +10,10 @@ from __future__ import annotations
 
 from typing import Any, Protocol, runtime_checkable
 
+# Planners that reason about the budget plan against the budget left minus this, so every
+# move they execute is strictly feasible despite float rounding (RAOr, the waypoint planner).
+FEASIBILITY_MARGIN = 1e-6
+
 
 @runtime_checkable
 class Planner(Protocol):

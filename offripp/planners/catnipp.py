@@ -106,6 +106,31 @@ def load_catnipp(path: str | Path, task: str | None = None, waypoints: bool = Fa
     return net
 
 
+class TorchWaypointNetwork:
+    """A network trained with waypoint targets, in PyTorch, for the waypoint planner
+    (:class:`~offripp.planners.waypoint.WaypointPlanner`; ``path``: a BC run folder or
+    checkpoint). One encoder pass per decision computes the decision rows and the
+    candidates' rows alone (:meth:`~offripp.nets.CatnippTrunk.forward_with_nodes`)."""
+
+    def __init__(self, path: str | Path) -> None:
+        model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
+        self.net = load_catnipp(model, "light", waypoints=True)  # refuses a next-move network
+        self.uses_pos_encoding = self.net.uses_pos_encoding
+
+    def initial_state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.net.initial_state(1)
+
+    @torch.no_grad()
+    def decide(self, obs: dict[str, Any], state: tuple[torch.Tensor, torch.Tensor],
+               candidates: np.ndarray) -> tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]]:
+        x = observations_to_input([obs], *state)
+        if not len(candidates):
+            out = self.net.trunk(x)
+            return np.empty(0, np.float32), (out.hidden, out.cell)
+        out, embeddings = self.net.trunk.forward_with_nodes(x, torch.from_numpy(candidates)[None, :])
+        return self.net.pointer.scores(out.decision, embeddings)[0].numpy(), (out.hidden, out.cell)
+
+
 class FantasyBelief:
     """A private copy of the robot's belief for "measurement off" rollouts.
 

@@ -122,15 +122,14 @@ from typing import Any
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
-from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial.distance import cdist
 
 from offripp.parallel import blas_controller
+from offripp.planners.base import FEASIBILITY_MARGIN
 from offripp.planners.raor_fill import COMPILED, fill_compiled, fill_numpy
 
 _SQRT3 = np.sqrt(3.0)
-_MARGIN = 1e-6  # plan against B - margin, so the executed move is strictly feasible
 ENGINES = ("auto", "compiled", "numpy", "reference")
 
 
@@ -344,12 +343,7 @@ class RAOrPlanner:
         self._coords = np.asarray(graph.coords)
         # SP metric for legs ending at an intermediate waypoint: no path may pass through the
         # destination (arriving there ends the episode). Legs ending at node 0 use graph.shortest.
-        rows = np.repeat(np.arange(n), graph.k - 1)
-        cols = np.asarray(graph.neighbors)[:, 1:].ravel()
-        vals = np.asarray(graph.edge_lengths)[:, 1:].ravel()
-        keep = cols != 0
-        adjacency = csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n, n))
-        metric, pred = dijkstra(adjacency, directed=True, return_predecessors=True)
+        metric, pred = dijkstra(graph.adjacency_avoiding_destination, directed=True, return_predecessors=True)
         full = np.asarray(graph.shortest, dtype=np.float64)
         metric[:, 0] = np.where(full[:, 0] >= 1000.0, np.inf, full[:, 0])
         metric[0, :] = np.inf  # never leave the destination
@@ -501,7 +495,7 @@ class RAOrPlanner:
     def _act(self, obs: dict[str, Any], started: float) -> int:
         env = self.env
         cur = int(obs["current_node"])
-        budget = float(env.remaining_budget) - _MARGIN
+        budget = float(env.remaining_budget) - FEASIBILITY_MARGIN
         metric = self._metric
         n = env.graph.num_nodes
 

@@ -8,44 +8,86 @@ is the arg-max of the pointer over the nodes from which the destination is still
 within the budget left (shortest paths on the graph, the destination's own legs excluded
 until the last one); with none left, the robot heads for the destination. No solver runs:
 the only planning is a single-source shortest path per decision.
+
+The network runs in PyTorch (``waypoint:RUN`` with a run folder or checkpoint:
+:class:`~offripp.planners.catnipp.TorchWaypointNetwork`) or on onnxruntime
+(``waypoint:MODEL.onnx``, written by ``offripp export RUN``: :class:`OnnxWaypointNetwork`).
+Both score the same nodes with the same function up to float32 rounding; this module and
+the onnxruntime one need no torch.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
-import torch
-from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from offripp.envs.light.graph import UNREACHABLE
-from offripp.nets import observations_to_input
-from offripp.planners.catnipp import load_catnipp
+from offripp.planners.base import FEASIBILITY_MARGIN
+from offripp.planners.onnx import decision_feeds, onnx_session
 
-# Plan against the budget left minus this, so every executed move is strictly feasible.
-_MARGIN = 1e-6
+
+class WaypointNetwork(Protocol):
+    """What the planner needs of a waypoint network, whatever runs it."""
+
+    uses_pos_encoding: bool
+
+    def initial_state(self) -> tuple[Any, Any]:
+        """The LSTM state (hidden, cell) at an episode's start."""
+        ...
+
+    def decide(self, obs: dict[str, Any], state: tuple[Any, Any],
+               candidates: np.ndarray) -> tuple[np.ndarray, tuple[Any, Any]]:
+        """One decision: the pointer's scores (m,) of the nodes ``candidates`` (m,) and the
+        LSTM state after it. With no candidates, only the LSTM steps (empty scores)."""
+        ...
+
+
+class OnnxWaypointNetwork:
+    """A waypoint network exported by ``offripp export`` (kind "waypoint"), on onnxruntime.
+
+    The exported graph scores every node (the encoder over all of them, the network as
+    specified); the planner reads the candidates' scores. ``threads``: onnxruntime's
+    intra-op threads (default 1).
+    """
+
+    uses_pos_encoding = True
+
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
+        self.path = Path(path)
+        self.session = onnx_session(self.path, threads)
+        kind = self.session.get_modelmeta().custom_metadata_map.get("offripp_kind")
+        if kind != "waypoint":
+            raise ValueError(f"{self.path}: not a waypoint network (offripp_kind {kind!r}); "
+                             f"play it as onnx:{self.path} (offripp serve, sim-robot, the online API)")
+        self.dim = int(self.session.get_inputs()[-1].shape[-1])
+
+    def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros((1, self.dim), np.float32), np.zeros((1, self.dim), np.float32)
+
+    def decide(self, obs: dict[str, Any], state: tuple[np.ndarray, np.ndarray],
+               candidates: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        node_scores, hidden, cell = self.session.run(None, decision_feeds(obs, *state))
+        return node_scores[0][candidates], (hidden, cell)
 
 
 class WaypointPlanner:
-    """Acts with a waypoint-trained BC network (see the module docstring).
+    """Acts with a waypoint network (see the module docstring).
 
     Args:
-        path: a BC run folder (its ``model.pt``) or checkpoint trained with ``waypoint_steps > 0``.
-        task: given by ``make_planner``; only "light" is supported.
+        network: a :class:`WaypointNetwork` (``make_planner("waypoint:...")`` builds one
+            from a run folder, a checkpoint or an exported ``.onnx`` file).
+        name: the planner's name in results.
 
     ``decisions`` counts the network's decisions of the current episode.
     """
 
-    def __init__(self, path: str | Path, task: str | None = None) -> None:
-        if task not in (None, "light"):
-            raise ValueError(f"the waypoint planner plays the light task only, not {task!r}")
-        model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
-        self.net = load_catnipp(model, "light", waypoints=True)  # refuses a next-move network
-        self.net.eval()
-        self.uses_pos_encoding = self.net.uses_pos_encoding
-        self.name = f"waypoint:{path}"
+    def __init__(self, network: WaypointNetwork, name: str = "waypoint") -> None:
+        self.network = network
+        self.uses_pos_encoding = network.uses_pos_encoding
+        self.name = name
         self.env: Any = None
         self.route: list[int] = []
         self.decisions = 0
@@ -54,47 +96,34 @@ class WaypointPlanner:
         if env is None:
             raise ValueError("WaypointPlanner needs the environment (its graph and budget) at reset")
         self.env = env
-        graph = env.graph
-        n = graph.num_nodes
-        rows = np.repeat(np.arange(n), graph.k - 1)
-        cols = np.asarray(graph.neighbors)[:, 1:].ravel()
-        lengths = np.asarray(graph.edge_lengths)[:, 1:].ravel()
-        # every edge for the last leg, to the destination; none into it for the others
-        # (arriving there ends the episode)
-        self._all_edges = csr_matrix((lengths, (rows, cols)), shape=(n, n))
-        keep = cols != 0
-        self._adjacency = csr_matrix((lengths[keep], (rows[keep], cols[keep])), shape=(n, n))
         # the env's own distances to the destination (one Dijkstra, no all-pairs table)
-        to_destination = np.asarray(graph.to_destination, dtype=np.float64)
+        to_destination = np.asarray(env.graph.to_destination, dtype=np.float64)
         self._to_destination = np.where(to_destination >= UNREACHABLE, np.inf, to_destination)
-        self.hidden, self.cell = self.net.initial_state(1)
+        self.state = self.network.initial_state()
         self.route = []
         self.decisions = 0
 
     def _decide(self, obs: dict[str, Any], cur: int) -> list[int]:
         """The route (node list from ``cur``) to the next waypoint."""
-        x = observations_to_input([obs], self.hidden, self.cell)
+        graph = self.env.graph
         self.decisions += 1
-        distance, previous = dijkstra(self._adjacency, directed=True, indices=cur, return_predecessors=True)
-        reachable = distance + self._to_destination <= float(self.env.remaining_budget) - _MARGIN
+        # No leg passes through the destination: arriving there ends the episode.
+        distance, previous = dijkstra(graph.adjacency_avoiding_destination, directed=True, indices=cur,
+                                      return_predecessors=True)
+        reachable = distance + self._to_destination <= float(self.env.remaining_budget) - FEASIBILITY_MARGIN
         reachable[[cur, 0]] = False
-        if not reachable.any():  # only the destination is left (the LSTM still steps)
-            out = self.net.trunk(x)
-            _, previous = dijkstra(self._all_edges, directed=True, indices=cur, return_predecessors=True)
+        candidates = np.flatnonzero(reachable)
+        scores, self.state = self.network.decide(obs, self.state, candidates)
+        if len(candidates):
+            node = int(candidates[int(np.argmax(scores))])  # ties: the lower node, as torch.argmax
+        else:  # only the destination is left (the LSTM still stepped)
+            _, previous = dijkstra(graph.adjacency, directed=True, indices=cur, return_predecessors=True)
             node = 0
-        else:
-            # one encoder pass for the decision and the reachable nodes alone
-            candidates = torch.from_numpy(np.flatnonzero(reachable))
-            out, embeddings = self.net.trunk.forward_with_nodes(x, candidates[None, :])
-            scores = self.net.pointer.scores(out.decision, embeddings)[0]
-            node = int(candidates[int(torch.argmax(scores))])
-        self.hidden, self.cell = out.hidden, out.cell
         route = [node]
         while route[-1] != cur:
             route.append(int(previous[route[-1]]))
         return route[::-1]
 
-    @torch.no_grad()
     def act(self, obs: dict[str, Any]) -> int:
         if self.env is None:
             raise RuntimeError("call reset(obs, env) before act()")
@@ -107,3 +136,6 @@ class WaypointPlanner:
         if not len(slots):  # cannot happen: the route's legs are graph edges within the budget
             raise RuntimeError(f"the route's next node {following} is not an allowed move from node {cur}")
         return int(slots[0])
+
+
+__all__ = ["OnnxWaypointNetwork", "WaypointNetwork", "WaypointPlanner"]

@@ -96,6 +96,23 @@ class PRMGraph:
             self._all_pairs()
         return self._predecessors
 
+    @property
+    def adjacency(self) -> csr_matrix:
+        """(n, n) sparse directed edge lengths: every neighbour slot but the node itself."""
+        return self._adjacency
+
+    @cached_property
+    def adjacency_avoiding_destination(self) -> csr_matrix:
+        """:attr:`adjacency` without the edges into the destination (node 0): the metric of a
+        leg that ends anywhere but there, since arriving at the destination ends the episode
+        (RAOr's intermediate legs, the waypoint planner's legs)."""
+        n = self.num_nodes
+        rows = np.repeat(np.arange(n), self.k - 1)
+        cols = self.neighbors[:, 1:].ravel()
+        lengths = self.edge_lengths[:, 1:].ravel()
+        keep = cols != 0
+        return csr_matrix((lengths[keep], (rows[keep], cols[keep])), shape=(n, n))
+
     def shortest_row(self, source: int) -> np.ndarray:
         """(n,) shortest distances from ``source``: a row of ``shortest`` (bit-identical:
         the same single-source Dijkstra), computed alone when the graph is lazy."""
