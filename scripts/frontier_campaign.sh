@@ -14,6 +14,7 @@
 #     bash scripts/frontier_campaign.sh pick R     # round R's student from the snapshots so far (ends its training)
 #     bash scripts/frontier_campaign.sh wide       # the wide-budget round (below), in the foreground
 #     bash scripts/frontier_campaign.sh ship       # ship the best students as models/{bc,offripp}/light-raor
+#     bash scripts/frontier_campaign.sh ship-waypoints   # the waypoint student as models/bc/light-raor-waypoints
 #     tail -f runs/campaign/frontier.log
 #
 # Datasets are rebuilt byte for byte by the same commands (RAOr is seeded per episode and has
@@ -259,6 +260,7 @@ retrain_of() {  # PICK_DIR: the commands that remake a BC pick (round 1's traini
     case "$(basename "$1")" in
         bc-round1) echo "ROUNDS=1 ROUND_EPOCHS=3 bash scripts/frontier_campaign.sh   # stop it after update 1,900, then: bash scripts/frontier_campaign.sh pick 1" ;;
         bc-round*) echo "ROUNDS=${1##*bc-round} bash scripts/frontier_campaign.sh" ;;
+        bc-waypoint8) echo "offripp train --algo bc --config docs/bc-waypoint8.json --dataset runs/data/light-raor --init-from models/frontier/bc-round0-final/model.pt --epochs 1 --threads 2 --out runs/bc/light-raor-waypoint8 --snapshot-every-steps 25   # then the held-out pick of docs/results.md" ;;
         *) echo "bash scripts/frontier_campaign.sh   # when the lane is done (... status): bash scripts/frontier_campaign.sh wide" ;;
     esac
 }
@@ -311,6 +313,42 @@ ship_students() {  # BC's best pick and round 0's OffRIPP pick as shipped models
         --hardware "one core of a 2-core AMD EPYC (AVX2), 1 torch thread, nice 19, beside BC's training; torch 2.13.0 CPU" \
         --title "OffRIPP on RAOr's data, light task" --notes "$eval/notes-offripp.md" --out models/offripp/light-raor
     echo "$(date -u +%FT%TZ) shipped models/bc/light-raor ($bc_pick) and models/offripp/light-raor; paired: $eval/paired-*.md"
+}
+
+ship_waypoints() {  # the waypoint student as models/bc/light-raor-waypoints, in PyTorch and on onnxruntime
+    local pick=models/frontier/bc-waypoint8 out=models/bc/light-raor-waypoints eval=runs/eval/protocol-light-raor-waypoints
+    local method=waypoint:models/bc/light-raor-waypoints onnx=waypoint:models/bc/light-raor-waypoints/model.onnx
+    mkdir -p "$out"
+    cp "$pick/model.pt" "$out/model.pt"
+    # the export plays the protocol's instance 0 with both networks: stop unless every decision agrees
+    "$OFFRIPP" export "$out" --out "$out/model.onnx" --check | tail -n 1 | "$PYTHON" -c \
+        'import json, sys; stats = json.loads(sys.stdin.read()); sys.exit(stats["different_actions"] != 0 and f"the ONNX export decides otherwise: {stats}")'
+    local evaluate=(evaluate --preset paper --methods "$method" "$onnx" raor raor:iterations=1 bc:models/bc/light-raor
+                    catnipp:expert --workers 1 --no-pictures --out "$eval")
+    local weights
+    weights=$(sha256sum "$out/model.pt" "$out/model.onnx" models/bc/light-raor/model.pt | cut -d' ' -f1 | tr '\n' ' ')
+    if [ ! -f "$eval/summary.md" ] || [ "$(cat "$eval/weights.sha256" 2>/dev/null)" != "$weights" ]; then
+        rm -rf "$eval"
+        "$OFFRIPP" "${evaluate[@]}" --quiet
+        echo "$weights" > "$eval/weights.sha256"
+    fi
+    "$OFFRIPP" compare "$eval" "$onnx" --against raor:iterations=1 > "$eval/paired-raor1.md"
+    "$OFFRIPP" compare "$eval" "$onnx" --against raor > "$eval/paired-raor.md"
+    "$OFFRIPP" compare "$eval" "$onnx" --against bc:models/bc/light-raor > "$eval/paired-bc.md"
+    { echo "The same network in PyTorch (\`$method\`) and on onnxruntime (\`$onnx\`, \`model.onnx\`, written by"
+      echo "\`offripp export $out --out $out/model.onnx\`) takes the same decisions (tested); only the planning time differs."
+      echo; echo "Paired comparisons on the instances of the evaluation above (\`offripp compare $eval ...\`)."
+      echo "Against RAOr's cheapest setting, the distillation campaign's bar (docs/results.md):"; echo; cat "$eval/paired-raor1.md"; echo
+      echo "Against the teacher:"; echo; cat "$eval/paired-raor.md"; echo
+      echo "Against the next-move RAOr student:"; echo; cat "$eval/paired-bc.md"; } > "$eval/notes.md"
+    "$PYTHON" scripts/model_card.py --pick "$pick" --eval "$eval" --eval-command "offripp ${evaluate[*]}" \
+        --method "$method" --compare "this model on onnxruntime=$onnx" "the teacher, RAOr (8 iterations)=raor" \
+        "RAOr (1 iteration)=raor:iterations=1" "the next-move RAOr student=bc:models/bc/light-raor" \
+        "the shipped expert=catnipp:expert" \
+        --rebuild "ROUNDS=0 bash scripts/frontier_campaign.sh   # RAOr's data (docs/datasets.md)" --retrain "$(retrain_of "$pick")" \
+        --hardware "2 torch threads of a 2-core AMD EPYC (AVX2), the Table II lanes stopped; torch 2.13.0 CPU" \
+        --title "BC distilled from RAOr with waypoint targets, light task" --notes "$eval/notes.md" --out "$out"
+    echo "$(date -u +%FT%TZ) shipped $out ($pick); paired: $eval/paired-*.md"
 }
 
 lane() {
@@ -372,6 +410,7 @@ case "${1:-start}" in
         hold_lane_lock
         pick_round "$2" ;;
     ship) hold_lane_lock; ship_students ;;  # its evaluation's planning times go into the cards: not beside the lane
+    ship-waypoints) hold_lane_lock; ship_waypoints ;;
     wide) hold_lane_lock; wide_round ;;
     start)
         exec {fd}>>runs/campaign/frontier.lock
@@ -381,5 +420,5 @@ case "${1:-start}" in
         set +m
         echo "campaign lane (pid $!, stop it with: kill -- -$!): runs/campaign/frontier.log"
         ;;
-    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R|wide|ship]" >&2; exit 2 ;;
+    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R|wide|ship|ship-waypoints]" >&2; exit 2 ;;
 esac

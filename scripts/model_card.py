@@ -209,6 +209,12 @@ def main() -> None:
     # a pick is a snapshot of the training, seen so far of its data (a finished run: its passes)
     seen = (f"{payload['transitions'] / dataset['transitions']:.2g} of a pass" if pick else
             f"{payload['passes']:g} pass")
+    counted = "transitions"
+    waypoint_steps = (payload.get("config") or {}).get("waypoint_steps")
+    if waypoint_steps:  # a waypoint training counts decisions, one per waypoint_steps states
+        counted = f"decisions (one per {waypoint_steps} states)"
+        if pick:
+            seen = f"about {waypoint_steps * payload['transitions'] / dataset['transitions']:.2g} of a pass"
     # several datasets trained together (solver data and labelled rounds) are named each
     folders = " + ".join(f"`{path}`" for path in dataset.get("paths", [dataset["path"]]))
     parts = [
@@ -225,7 +231,7 @@ def main() -> None:
         "## Training", "",
         f"- Dataset: {folders}, {dataset['episodes']:,} episodes, {dataset['transitions']:,} transitions, "
         f"SHA-256 `{dataset['sha256']}`. Rebuild it byte for byte with `{args.rebuild}`.",
-        f"- {payload['steps']:,} updates, {payload['transitions']:,} transitions seen ({seen}), "
+        f"- {payload['steps']:,} updates, {payload['transitions']:,} {counted} seen ({seen}), "
         f"{float(log[-1]['wall_s']) / 3600:.2f} h of training wall time as logged "
         "(it also counts time the process was paused, for instance stopped while tests ran beside it).",
         f"- Hardware: {args.hardware}.",

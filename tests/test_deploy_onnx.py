@@ -120,7 +120,7 @@ TORCH_FREE = textwrap.dedent("""
     else:
         raise SystemExit("the blocker does not work")
     from offripp.deploy import OnlinePlanner
-    online = OnlinePlanner.from_spec("onnx:" + sys.argv[1])
+    online = OnlinePlanner.from_spec(sys.argv[1])
     decision = online.start(arena=(0, 0, 1.5, 1.5), start=(0, 0), destination=(1.5, 1.5), budget=12, num_nodes=100)
     for _ in range(3):
         online.observe(decision.waypoint, 0.5)
@@ -132,10 +132,12 @@ TORCH_FREE = textwrap.dedent("""
 
 def test_onnx_planner_runs_with_torch_unimportable(expert_onnx: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    done = subprocess.run([sys.executable, "-c", TORCH_FREE, str(expert_onnx)], capture_output=True, text=True,
-                          env=env, cwd=ROOT, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.startswith("ok")
+    # the next-move runtime, and the shipped waypoint student's export on the waypoint planner
+    for spec in (f"onnx:{expert_onnx}", "waypoint:models/bc/light-raor-waypoints/model.onnx"):
+        done = subprocess.run([sys.executable, "-c", TORCH_FREE, spec], capture_output=True, text=True,
+                              env=env, cwd=ROOT, timeout=120)
+        assert done.returncode == 0, (spec, done.stderr)
+        assert done.stdout.startswith("ok")
 
 
 def test_onnx_planner_in_online_planner_matches_pytorch_planner(expert_onnx: Path) -> None:

@@ -120,7 +120,11 @@ def shipped_planners() -> list[str]:
     specs = ["greedy", "raor:iterations=20"]
     specs += [f"catnipp:models/light/{name}.pt" for name in ("catnipp-expert", "catnipp-medium")]
     specs += [f"offripp:models/offripp/{run.name}" for run in light_runs("offripp")]
-    specs += [f"bc:models/bc/{run.name}" for run in light_runs("bc")]
+    for run in light_runs("bc"):  # a BC run trained with waypoint targets plays as waypoint:, also on onnxruntime
+        if json.loads((run / "config.json").read_text()).get("waypoint_steps"):
+            specs += [f"waypoint:models/bc/{run.name}", f"waypoint:models/bc/{run.name}/model.onnx"]
+        else:
+            specs.append(f"bc:models/bc/{run.name}")
     specs += [f"catnipp:models/ppo-offline/{run.name}/model.pt" for run in light_runs("ppo-offline")]
     return specs
 

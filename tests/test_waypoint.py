@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from offripp.algos import train_offline
+from offripp.algos import ALGORITHMS, train_offline
 from offripp.algos.bc import BCConfig, waypoint_losses
 from offripp.config import ConfigError
 from offripp.data.reader import OfflineDataset
-from offripp.deploy.export import check_export, export_onnx
+from offripp.deploy.export import INPUT_NAMES, WaypointGraph, check_export, export_onnx
 from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.data.sequences import EpisodeSequence, dataset_sequences, waypoint_indices, waypoint_sequence
 from offripp.envs.light.env import LightIntensityEnv
@@ -169,6 +169,8 @@ def test_the_waypoint_planner_plays_feasible_episodes_with_few_decisions(waypoin
         assert _play(again, _instance_env(seed, budget))[0] == nodes  # deterministic
     plain = run.parent / "plain"
     train_offline("bc", tiny_greedy_dataset, plain, config=BCConfig(epochs=0.2, batch_transitions=8), progress=False)
+    # BC's registered spec of a run follows its training targets
+    assert (ALGORITHMS["bc"].planner(run), ALGORITHMS["bc"].planner(plain)) == (f"waypoint:{run}", f"bc:{plain}")
     with pytest.raises(CheckpointError, match="not trained with waypoint targets"):  # a next-move model
         make_planner(f"waypoint:{plain}", task="light")
     with pytest.raises(UnsupportedTaskError, match="fruit3d"):
@@ -242,5 +244,27 @@ def test_legs_avoiding_the_destination_drop_exactly_its_incoming_edges():
     graph = env.graph
     full = graph.adjacency.toarray()
     avoiding = graph.adjacency_avoiding_destination.toarray()
+    n, k = graph.num_nodes, graph.k
+    # every node's k - 1 nearest other nodes, at their Euclidean distance, no self-loops
+    assert graph.adjacency.nnz == n * (k - 1) and not np.diag(full).any()
+    for i in (0, 1, n - 1):
+        for j in np.flatnonzero(full[i]):
+            assert math.isclose(full[i, j], float(np.linalg.norm(graph.coords[i] - graph.coords[j])), rel_tol=1e-12)
     assert not avoiding[:, 0].any() and full[:, 0].any()
     np.testing.assert_array_equal(avoiding[:, 1:], full[:, 1:])
+
+
+def test_the_waypoint_graph_scores_every_node_as_the_pointer_does(waypoint_run, episodes):
+    """The export's rewrite E_j . (W_k (q W_q)) / sqrt(D) against PointerHead.scores of the
+    decision and every node's embedding, in PyTorch."""
+    run, _ = waypoint_run
+    net = load_catnipp(run / "model.pt", "light", waypoints=True)
+    obs = episodes[0].observations[3]
+    x = observations_to_input([obs], *net.initial_state(1))
+    with torch.no_grad():
+        scores, hidden, cell = WaypointGraph(net)(*[getattr(x, name) for name in INPUT_NAMES])
+        out = net.trunk(x)
+        expected = net.pointer.scores(out.decision, net.trunk.node_embeddings(x))
+    assert scores.shape == (1, len(obs["node_features"]))
+    assert torch.allclose(scores, expected, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(hidden, out.hidden, atol=1e-6) and torch.allclose(cell, out.cell, atol=1e-6)

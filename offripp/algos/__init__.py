@@ -18,6 +18,7 @@ A new offline algorithm is one file with its config, its :class:`~offripp.algos.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -28,6 +29,7 @@ from offripp.algos.ppo import PPOConfig, ppo_preset
 from offripp.algos.ppo_offline import train_ppo_offline
 from offripp.algos.trainer import FitOptions
 from offripp.config import ConfigBase, ConfigError
+from offripp.shipped import resolve_model_path
 from offripp.io import sha256_file
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import as_datasets, dataset_sequences, dataset_sha256, waypoint_sequence
@@ -95,13 +97,21 @@ def _train_ppo_offline(config: PPOConfig, episodes, run_dir, num_transitions: in
     return train_ppo_offline(config, episodes, run_dir, num_transitions, passes, metadata=metadata, options=options)
 
 
+def _bc_planner(run: Path) -> str:
+    """``bc:RUN``, or ``waypoint:RUN`` for a run trained with waypoint targets (its
+    ``config.json`` has ``waypoint_steps``), whose pointer scores nodes, not slots."""
+    config = resolve_model_path(run) / "config.json"  # a shipped models/... run from any folder
+    waypoints = config.is_file() and json.loads(config.read_text()).get("waypoint_steps")
+    return f"waypoint:{run}" if waypoints else f"bc:{run}"
+
+
 register_algorithm(AlgorithmSpec(
     name="offripp", config_class=OffRIPPConfig, preset=offripp_preset, default_presets={"*": "paper"},
     train=_train_offripp, planner=lambda run: f"offripp:{run}", row_name="OffRIPP", learns_q=True,
     train_flags=("epochs", "threshold", "threshold_rule")))
 register_algorithm(AlgorithmSpec(
     name="bc", config_class=BCConfig, preset=bc_preset, default_presets={"*": "paper"},
-    train=_train_bc, planner=lambda run: f"bc:{run}", row_name="BC",
+    train=_train_bc, planner=_bc_planner, row_name="BC",
     train_flags=("epochs", "actions", "init_from", "score_temperature", "offset_penalty", "weight_average")))
 register_algorithm(AlgorithmSpec(
     name="ppo-offline", config_class=PPOConfig, preset=ppo_preset,

@@ -9,12 +9,16 @@ int64, ``neighbor_slots`` (B, k) int64 (the current node's neighbour row), ``act
 
 Outputs: a CAtNIPP policy (``catnipp:`` checkpoints and ``bc:`` runs) gives ``log_probs``
 (B, k) and ``value`` (B,); an OffRIPP run gives ``log_probs`` (the behaviour model
-pi_beta) and ``q`` (B, k; -inf at masked slots). Both end with ``hidden_out`` and
-``cell_out``, the LSTM state after the decision.
+pi_beta) and ``q`` (B, k; -inf at masked slots); a BC run trained with waypoint targets
+(``waypoint:`` runs) gives ``node_scores`` (B, n), the pointer's score of every node
+(:class:`WaypointGraph`). All end with ``hidden_out`` and ``cell_out``, the LSTM state
+after the decision.
 
-Metadata (``metadata_props``): ``offripp_kind`` ("policy" or "offripp"), ``architecture``,
-``source`` and ``source_sha256`` of the checkpoint, and for OffRIPP the deployed rule's
-``threshold`` and ``threshold_rule``. :class:`~offripp.deploy.onnx_runtime.OnnxPlanner` reads them.
+Metadata (``metadata_props``): ``offripp_kind`` ("policy", "offripp" or "waypoint"),
+``architecture``, ``source`` and ``source_sha256`` of the checkpoint, and for OffRIPP the
+deployed rule's ``threshold`` and ``threshold_rule``.
+:class:`~offripp.deploy.onnx_runtime.OnnxPlanner` reads them (policy and OffRIPP), as does
+:class:`~offripp.planners.waypoint.OnnxWaypointNetwork` (waypoint).
 """
 
 from __future__ import annotations
@@ -149,8 +153,8 @@ def checkpoint_file(path: str | Path) -> Path:
 
 def load_for_export(path: str | Path) -> tuple[nn.Module, str, dict[str, str]]:
     """(network, kind, metadata) of a light checkpoint or run: "offripp" for an OffRIPP run,
-    "policy" for a CAtNIPP checkpoint or a BC run. fruit3d networks are refused (the
-    deploy API plans the light task)."""
+    "waypoint" for a BC run trained with waypoint targets, "policy" for a CAtNIPP checkpoint
+    or another BC run. fruit3d networks are refused (the deploy API plans the light task)."""
     file = checkpoint_file(path)
     payload = load_checkpoint(file, tuple(ARCHITECTURES) + tuple(OFFRIPP_ARCHITECTURES))
     architecture = payload["architecture"]
@@ -217,7 +221,8 @@ def check_export(path: str | Path, onnx_path: str | Path, episodes: int = 1, bud
     Returns the decision count, how many actions differ (0 for a faithful export) and the
     largest differences: ``max_rel_log_prob`` over allowed slots with probability above
     1e-6, relative to max(1, |log p|); ``max_rel_second`` likewise for Q (OffRIPP) or the
-    value (policy networks)."""
+    value (policy networks). A waypoint network plays with the waypoint planner and reports
+    ``max_rel_score`` over the scored nodes instead (:func:`_check_waypoint_export`)."""
     net, kind, _ = load_for_export(path)
     if kind == "waypoint":
         return _check_waypoint_export(path, onnx_path, episodes, budget, num_nodes)
@@ -267,10 +272,9 @@ class _BothWaypointNetworks:
     """The PyTorch network driving, the ONNX one fed every observation beside it (its own
     carried LSTM state); records how far their scores and choices differ."""
 
-    uses_pos_encoding = True
-
     def __init__(self, reference: TorchWaypointNetwork, exported: OnnxWaypointNetwork) -> None:
         self.reference, self.exported = reference, exported
+        self.uses_pos_encoding = reference.uses_pos_encoding
         self.stats = {"decisions": 0, "different_actions": 0, "max_rel_score": 0.0}
 
     def initial_state(self) -> tuple[Any, Any]:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from offripp.planners.onnx import decision_feeds, onnx_session
+from offripp.planners.onnx import decision_feeds, onnx_session, zero_state
 
 MODES = ("greedy", "sample")
 
@@ -67,15 +67,13 @@ class OnnxPlanner:
         self.rule = meta.get("threshold_rule", "relative")
         self.mode = mode
         self.seed = int(seed)
-        self.dim = int(self.session.get_inputs()[-1].shape[-1])
         self.output_names = [o.name for o in self.session.get_outputs()]
         self.name = f"onnx:{self.path}"
         self.last: dict[str, np.ndarray] = {}
         self.reset({})
 
     def reset(self, obs: dict[str, Any], env: Any = None) -> None:
-        self.hidden = np.zeros((1, self.dim), np.float32)
-        self.cell = np.zeros((1, self.dim), np.float32)
+        self.hidden, self.cell = zero_state(self.session)
         self.rng = np.random.default_rng(self.seed)
 
     def forward(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:

@@ -11,6 +11,9 @@ Method specs (used by ``offripp evaluate --methods`` and later ``collect --behav
   ``bc:RUN`` - offline-trained runs;
 * ``guided:PATH`` or ``guided:path=PATH,moves=3,iterations=0`` - RAOr scoring the first moves a
   light CAtNIPP network ranks highest (:mod:`offripp.planners.guided`);
+* ``waypoint:RUN`` or ``waypoint:MODEL.onnx`` - a BC run trained with waypoint targets,
+  driving to the node it points at (:mod:`offripp.planners.waypoint`; the ``.onnx`` export
+  on onnxruntime);
 * ``package.module:ClassName`` - any importable class implementing :class:`Planner`.
 
 Register more with :func:`register_planner`. Each registered planner names the evaluation
@@ -215,14 +218,19 @@ def _guided(path: str, moves: int = 3, iterations: int = 0, seed: int = 0, task:
 register_planner("guided", _guided)
 
 
-def _waypoint(path: str, task: str | None = None, threads: int = 1) -> Planner:
+def _waypoint(path: str, task: str | None = None, threads: int | None = None) -> Planner:
     """A waypoint network: a run folder or checkpoint in PyTorch, an exported ``.onnx`` file
-    on onnxruntime (``threads`` intra-op threads; no torch needed)."""
+    on onnxruntime (``threads`` intra-op threads, default 1; no torch needed)."""
     if task not in (None, "light"):
         raise ValueError(f"the waypoint planner plays the light task only, not {task!r}")
     network: WaypointNetwork
     if Path(path).suffix == ".onnx":
-        network = OnnxWaypointNetwork(path, threads=threads)
+        if threads is not None and (not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be a whole number >= 1, got {threads!r}")
+        network = OnnxWaypointNetwork(path, threads=threads or 1)
+    elif threads is not None:
+        raise ValueError("threads= sets onnxruntime's threads (waypoint:path=MODEL.onnx,threads=T); "
+                         "a network in PyTorch uses torch's own thread setting")
     else:
         # Imported lazily, as catnipp: torch is only needed when a network runs in PyTorch.
         from offripp.planners.catnipp import TorchWaypointNetwork

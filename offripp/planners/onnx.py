@@ -30,6 +30,12 @@ def onnx_session(path: str | Path, threads: int = 1) -> Any:
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
+def zero_state(session: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The LSTM state (hidden, cell) at an episode's start, as wide as the model's ``cell`` input."""
+    width = int(next(node for node in session.get_inputs() if node.name == "cell").shape[-1])
+    return np.zeros((1, width), np.float32), np.zeros((1, width), np.float32)
+
+
 def decision_feeds(obs: dict[str, Any], hidden: np.ndarray, cell: np.ndarray) -> dict[str, np.ndarray]:
     """The inputs of one decision at batch 1: ``obs`` (a light observation) and the LSTM state."""
     current = int(obs["current_node"])
@@ -44,4 +50,4 @@ def decision_feeds(obs: dict[str, Any], hidden: np.ndarray, cell: np.ndarray) ->
     }
 
 
-__all__ = ["decision_feeds", "onnx_session"]
+__all__ = ["decision_feeds", "onnx_session", "zero_state"]

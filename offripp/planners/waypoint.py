@@ -26,7 +26,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from offripp.envs.light.graph import UNREACHABLE
 from offripp.planners.base import FEASIBILITY_MARGIN
-from offripp.planners.onnx import decision_feeds, onnx_session
+from offripp.planners.onnx import decision_feeds, onnx_session, zero_state
 
 
 class WaypointNetwork(Protocol):
@@ -59,13 +59,15 @@ class OnnxWaypointNetwork:
         self.path = Path(path)
         self.session = onnx_session(self.path, threads)
         kind = self.session.get_modelmeta().custom_metadata_map.get("offripp_kind")
+        if kind is None:
+            raise ValueError(f"{self.path}: not an offripp export (no offripp_kind metadata); "
+                             "write it with `offripp export`")
         if kind != "waypoint":
-            raise ValueError(f"{self.path}: not a waypoint network (offripp_kind {kind!r}); "
-                             f"play it as onnx:{self.path} (offripp serve, sim-robot, the online API)")
-        self.dim = int(self.session.get_inputs()[-1].shape[-1])
+            raise ValueError(f"{self.path}: not a waypoint network but a {kind} network (it scores neighbour "
+                             f"slots); plan with it as onnx:{self.path} in the online API, offripp serve or sim-robot")
 
     def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.zeros((1, self.dim), np.float32), np.zeros((1, self.dim), np.float32)
+        return zero_state(self.session)
 
     def decide(self, obs: dict[str, Any], state: tuple[np.ndarray, np.ndarray],
                candidates: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:

@@ -98,7 +98,8 @@ class PRMGraph:
 
     @property
     def adjacency(self) -> csr_matrix:
-        """(n, n) sparse directed edge lengths: every neighbour slot but the node itself."""
+        """(n, n) sparse directed edge lengths: every neighbour slot but the node itself.
+        Shared with the graph's own shortest paths: read it, never write to it."""
         return self._adjacency
 
     @cached_property
