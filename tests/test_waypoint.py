@@ -268,3 +268,27 @@ def test_the_waypoint_graph_scores_every_node_as_the_pointer_does(waypoint_run, 
     assert scores.shape == (1, len(obs["node_features"]))
     assert torch.allclose(scores, expected, rtol=1e-5, atol=1e-6)
     assert torch.allclose(hidden, out.hidden, atol=1e-6) and torch.allclose(cell, out.cell, atol=1e-6)
+
+
+def test_a_masked_next_move_falls_back_to_the_shortest_way_home(waypoint_run):
+    """Where float rounding at the budget's end masks the route's next move, the planner
+    takes the allowed move with the shortest way home and re-decides, instead of failing."""
+    run, _ = waypoint_run
+    planner = make_planner(f"waypoint:{run}", task="light")
+    env = _instance_env(5, 3.0)
+    obs, _ = env.reset()
+    planner.reset(obs, env)
+    first = planner.act(obs)
+    route = list(planner.route)
+    blocked = dict(obs, action_mask=np.array(obs["action_mask"]))
+    blocked["action_mask"][first] = 0  # as if rounding masked it
+    cur = int(obs["current_node"])
+    planner.route = route
+    slot = planner.act(blocked)
+    row, allowed = obs["neighbors"][cur], blocked["action_mask"] > 0
+    home = env.graph.edge_lengths[cur] + np.asarray(env.graph.to_destination)[row]
+    assert slot != first and allowed[slot] and home[slot] == home[allowed].min()
+    assert planner.route == []  # the next act decides afresh
+    with pytest.raises(RuntimeError, match="no move is allowed"):
+        planner.route = route
+        planner.act(dict(obs, action_mask=np.zeros_like(obs["action_mask"])))

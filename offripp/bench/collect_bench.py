@@ -31,6 +31,7 @@ from offripp.envs import make_env
 from offripp.nets import CatnippNet
 from offripp.nets.checkpoint import save_checkpoint
 from offripp.planners import make_planner
+from offripp.planners.base import play_episode
 
 PAPER_EPISODES = 18500
 
@@ -43,11 +44,7 @@ def _plain_loop(config: CollectConfig, spec: str) -> float:
         env = make_env(config.env, invalid_action="raise")
         planner = make_planner(spec, seed=seed)
         obs, _ = env.reset(seed=seed)
-        planner.reset(obs, env)
-        done = False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(planner.act(obs))
-            done = terminated or truncated
+        play_episode(planner, env, obs)
     return time.perf_counter() - started
 
 

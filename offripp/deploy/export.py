@@ -39,6 +39,7 @@ from offripp.io import sha256_file
 from offripp.nets import ARCHITECTURES, MultiHeadAttention, NetInput, observations_to_input
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 from offripp.nets.offripp import OFFRIPP_ARCHITECTURES, allowed_slots, constrained_argmax
+from offripp.planners.base import play_episode
 from offripp.planners.catnipp import TorchWaypointNetwork, load_catnipp
 from offripp.planners.offripp import OffRIPPPlanner
 from offripp.planners.waypoint import OnnxWaypointNetwork, WaypointPlanner
@@ -231,11 +232,7 @@ def check_export(path: str | Path, onnx_path: str | Path, episodes: int = 1, bud
     second_name = "q" if kind == "offripp" else "value"
     stats = {"decisions": 0, "different_actions": 0, "max_rel_log_prob": 0.0, "max_rel_second": 0.0}
     for episode in range(episodes):
-        # The evaluation protocol's instance (start (0, 0), destination (1, 1), base seed 0).
-        instance = Instance.sample(evaluation_seed(0, episode), num_nodes, budget=budget, start=(0.0, 0.0),
-                                   destination=(1.0, 1.0))
-        env = LightIntensityEnv.from_instance(instance, invalid_action="raise")
-        obs, _ = env.reset(seed=episode)
+        env, obs = _protocol_env(episode, budget, num_nodes)
         hidden, cell = net.initial_state(1)
         onnx_planner.reset(obs)
         done = False
@@ -300,16 +297,18 @@ def _check_waypoint_export(path: str | Path, onnx_path: str | Path, episodes: in
     both = _BothWaypointNetworks(TorchWaypointNetwork(checkpoint_file(path)), OnnxWaypointNetwork(onnx_path))
     planner = WaypointPlanner(both)
     for episode in range(episodes):
-        instance = Instance.sample(evaluation_seed(0, episode), num_nodes, budget=budget, start=(0.0, 0.0),
-                                   destination=(1.0, 1.0))
-        env = LightIntensityEnv.from_instance(instance, invalid_action="raise")
-        obs, _ = env.reset(seed=episode)
-        planner.reset(obs, env)
-        done = False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(planner.act(obs))
-            done = terminated or truncated
+        play_episode(planner, *_protocol_env(episode, budget, num_nodes))
     return both.stats
+
+
+def _protocol_env(episode: int, budget: float, num_nodes: int) -> tuple[LightIntensityEnv, dict[str, Any]]:
+    """The evaluation protocol's instance ``episode`` (start (0, 0), destination (1, 1), base
+    seed 0) as a fresh env, reset: (env, first observation)."""
+    instance = Instance.sample(evaluation_seed(0, episode), num_nodes, budget=budget, start=(0.0, 0.0),
+                               destination=(1.0, 1.0))
+    env = LightIntensityEnv.from_instance(instance, invalid_action="raise")
+    obs, _ = env.reset(seed=episode)
+    return env, obs
 
 
 __all__ = ["CheckpointError", "check_export", "DecisionGraph", "INPUT_NAMES", "checkpoint_file", "example_inputs", "export_onnx",

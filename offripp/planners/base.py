@@ -26,3 +26,13 @@ class Planner(Protocol):
 
     def act(self, obs: dict[str, Any]) -> int:
         ...
+
+
+def play_episode(planner: Planner, env: Any, obs: dict[str, Any]) -> dict[str, Any]:
+    """Play ``planner`` on ``env`` from ``obs`` (the env just reset) until the episode ends;
+    returns the last step's ``info``."""
+    planner.reset(obs, env)
+    while True:
+        obs, _, terminated, truncated, info = env.step(planner.act(obs))
+        if terminated or truncated:
+            return info

@@ -134,10 +134,18 @@ class WaypointPlanner:
             self.route = self._decide(obs, cur)
         following = self.route[self.route.index(cur) + 1]
         row = np.asarray(obs["neighbors"])[cur]
-        slots = np.flatnonzero((row == following) & (np.asarray(obs["action_mask"]) > 0))
-        if not len(slots):  # cannot happen: the route's legs are graph edges within the budget
-            raise RuntimeError(f"the route's next node {following} is not an allowed move from node {cur}")
-        return int(slots[0])
+        allowed = np.asarray(obs["action_mask"]) > 0
+        slots = np.flatnonzero((row == following) & allowed)
+        if len(slots):
+            return int(slots[0])
+        # Only float rounding at the budget's very end can mask the route's next move (the
+        # legs fit the budget with FEASIBILITY_MARGIN to spare; the last leg home may not):
+        # then take the allowed move that leaves the shortest way home, and decide afresh.
+        if not allowed.any():
+            raise RuntimeError(f"no move is allowed from node {cur} (the episode should have ended)")
+        home = np.asarray(self.env.graph.edge_lengths)[cur] + self._to_destination[row]
+        self.route = []
+        return int(np.flatnonzero(allowed)[np.argmin(home[allowed])])
 
 
 __all__ = ["OnnxWaypointNetwork", "WaypointNetwork", "WaypointPlanner"]
