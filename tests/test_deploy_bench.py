@@ -51,6 +51,18 @@ def test_small_bench_run_reports_every_number() -> None:
     assert result["all_nodes_gflop"] * 1e9 == pytest.approx(hand_count(62))
     table = format_deploy_bench(result)
     assert "| network |" in table and "GFLOP/s" in table
+    # the shipped waypoint student on the same decisions: every node's score in the export
+    assert result["waypoint_torch_ms"] > 0 and result["waypoint_onnx_ms"] > 0
+    assert 0 < result["waypoint_candidates"] <= 60
+    assert result["waypoint_gflop"] * 1e9 == pytest.approx(waypoint_hand_count(62))
+    assert "A waypoint network" in table
+
+
+def waypoint_hand_count(n: int, k: int = 20, d: int = 128) -> int:
+    """2 x multiply-adds of a waypoint decision (WaypointGraph): the decision with every
+    node's row, the next-move pointer and value heads replaced by the pointer's query
+    (two d x d products) against every node's embedding."""
+    return hand_count(n, k=k, d=d) - 2 * (d * d + k * d * d + k * d + d) + 2 * (2 * d * d + n * d)
 
 
 def test_small_load_test_counts_every_request_and_error() -> None:

@@ -17,7 +17,11 @@ one onnxruntime thread, one BLAS thread), batch 1, 402 nodes:
 3. The same core's dense float32 matmul rate (1024 x 1024, the best of numpy and torch),
    the FLOPs per decision as run and with every node's row
    (``torch.utils.flop_counter``: matmuls, 2 per multiply-add) and the rates achieved.
-4. The HTTP round trip of ``offripp serve`` on loopback (the service in its own process,
+4. A waypoint network (default the shipped ``models/bc/light-raor-waypoints``) on the
+   same observations: one decision in PyTorch as the waypoint planner runs it (the
+   decision rows and the candidates' rows; the candidates: the nodes the budget feature
+   allows) and its export on onnxruntime (every node's score), and the export's FLOPs.
+5. The HTTP round trip of ``offripp serve`` on loopback (the service in its own process,
    pinned to the same core as the client): client wall time of a ``measurements``
    request minus the decision time the server reports, with the greedy planner so that
    the decision itself is small.
@@ -53,12 +57,16 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from offripp.bench.timing import cpu_flags, cpu_name, matmul_gflops
 from offripp.deploy import MissionConfig, OnlinePlanner
-from offripp.deploy.export import DecisionGraph, export_onnx, load_for_export, with_matmul_attention
+from offripp.deploy.export import (INPUT_NAMES, DecisionGraph, WaypointGraph, checkpoint_file, export_onnx,
+                                   load_for_export, with_matmul_attention)
 from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.envs.light import GaussianMixtureField, Instance, evaluation_seed
 from offripp.envs.light.measurements import place_measurements
 from offripp.nets import observations_to_input
 from offripp.parallel import blas_controller
+from offripp.planners.catnipp import TorchWaypointNetwork
+from offripp.planners.waypoint import OnnxWaypointNetwork
+from offripp.shipped import resolve_model_path
 
 SIDE = 1.5
 
@@ -127,6 +135,41 @@ def time_networks(model: str, onnx_path: Path, observations: list[dict[str, Any]
     times = {f"{name}_ms": 1e3 * statistics.fmean(values) for name, values in best.items()}
     return {**times, "flops": network_flops(net, kind, inputs, rows_needed=True),
             "all_nodes_flops": network_flops(net, kind, inputs, rows_needed=False)}
+
+
+def time_waypoint_network(model: str, onnx_path: Path, observations: list[dict[str, Any]],
+                          repeats: int) -> dict[str, float]:
+    """A waypoint network (``BCConfig.waypoint_steps``, the waypoint planner's) on the same
+    recorded observations: mean over decisions of the best-of-``repeats`` wall time of one
+    decision in PyTorch (``TorchWaypointNetwork.decide``: the decision rows and the reachable
+    candidates' rows) and on onnxruntime (the exported graph, every node's score), the
+    candidates being the nodes the budget feature allows (as the planner's reachable set);
+    the FLOPs of the exported graph (every node's row) and the mean candidate count."""
+    torch_network = TorchWaypointNetwork(checkpoint_file(model))
+    onnx_network = OnnxWaypointNetwork(onnx_path, threads=1)
+    candidates = []
+    for obs in observations:
+        allowed = np.asarray(obs["budget_feature"])[:, 0] > 0
+        allowed[[int(obs["current_node"]), 0]] = False
+        candidates.append(np.flatnonzero(allowed))
+    best = {name: [float("inf")] * len(observations) for name in ("torch", "onnx")}
+    state_torch, state_onnx = torch_network.initial_state(), onnx_network.initial_state()
+    for _ in range(max(1, repeats)):
+        for i, (obs, nodes) in enumerate(zip(observations, candidates)):
+            started = time.perf_counter()
+            torch_network.decide(obs, state_torch, nodes)
+            best["torch"][i] = min(best["torch"][i], time.perf_counter() - started)
+            started = time.perf_counter()
+            onnx_network.decide(obs, state_onnx, nodes)
+            best["onnx"][i] = min(best["onnx"][i], time.perf_counter() - started)
+    x = observations_to_input([observations[0]], *torch_network.initial_state())
+    graph = WaypointGraph(with_matmul_attention(copy.deepcopy(torch_network.net))).eval()
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        graph(*[getattr(x, name) for name in INPUT_NAMES])
+    return {"waypoint_torch_ms": 1e3 * statistics.fmean(best["torch"]),
+            "waypoint_onnx_ms": 1e3 * statistics.fmean(best["onnx"]),
+            "waypoint_gflop": float(counter.get_total_flops()) / 1e9,
+            "waypoint_candidates": statistics.fmean(len(nodes) for nodes in candidates)}
 
 
 def network_flops(net: torch.nn.Module, kind: str, inputs: tuple[torch.Tensor, ...], rows_needed: bool) -> float:
@@ -296,10 +339,12 @@ def format_load_test(result: dict[str, Any]) -> str:
 
 
 def run_deploy_bench(checkpoint: str = "models/light/catnipp-expert.pt", num_nodes: int = 400, repeats: int = 3,
-                     http: bool = True, core: int | None = None) -> dict[str, Any]:
+                     http: bool = True, core: int | None = None,
+                     waypoint_model: str | None = "models/bc/light-raor-waypoints") -> dict[str, Any]:
     """Every measurement of the module docstring; returns a dict. The process runs pinned
     to ``core`` (default: the last one it may use) and with one torch thread while it
-    measures; both are restored afterwards."""
+    measures; both are restored afterwards. ``waypoint_model`` (None: skipped) adds a
+    waypoint network's decision on the same observations (:func:`time_waypoint_network`)."""
     affinity = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
     threads = torch.get_num_threads()
     if affinity is not None:
@@ -307,14 +352,15 @@ def run_deploy_bench(checkpoint: str = "models/light/catnipp-expert.pt", num_nod
         os.sched_setaffinity(0, {core})
     torch.set_num_threads(1)
     try:
-        return _measure(checkpoint, num_nodes, repeats, http, core)
+        return _measure(checkpoint, num_nodes, repeats, http, core, waypoint_model)
     finally:
         torch.set_num_threads(threads)
         if affinity is not None:
             os.sched_setaffinity(0, affinity)
 
 
-def _measure(checkpoint: str, num_nodes: int, repeats: int, http: bool, core: int | None) -> dict[str, Any]:
+def _measure(checkpoint: str, num_nodes: int, repeats: int, http: bool, core: int | None,
+             waypoint_model: str | None) -> dict[str, Any]:
     with blas_controller().limit(limits=1, user_api="blas"), tempfile.TemporaryDirectory() as folder:
         onnx_path = export_onnx(checkpoint, Path(folder) / "model.onnx")
         online, observations, states = record_mission(checkpoint, onnx_path, num_nodes)
@@ -339,6 +385,13 @@ def _measure(checkpoint: str, num_nodes: int, repeats: int, http: bool, core: in
         result["onnx_gflops"] = network["flops"] / 1e6 / result["network_onnx_ms"]
         result["decision_onnx_ms"] = result["belief_ms"] + result["observation_ms"] + result["network_onnx_ms"]
         result["decision_torch_ms"] = result["belief_ms"] + result["observation_ms"] + result["network_torch_ms"]
+        if waypoint_model is not None:
+            waypoint_model = str(resolve_model_path(waypoint_model))
+            waypoint_onnx = export_onnx(waypoint_model, Path(folder) / "waypoint.onnx")
+            result.update(time_waypoint_network(waypoint_model, waypoint_onnx, observations, repeats))
+            result["waypoint_model"] = str(waypoint_model)
+            result["waypoint_speedup_onnx"] = result["waypoint_torch_ms"] / result["waypoint_onnx_ms"]
+            result["waypoint_onnx_gflops"] = result["waypoint_gflop"] * 1e3 / result["waypoint_onnx_ms"]
         if http:
             result.update(http_round_trip())
     return result
@@ -370,8 +423,16 @@ def format_deploy_bench(result: dict[str, Any]) -> str:
               f"specified, {result['all_nodes_gflop']:.3f} GFLOP) PyTorch takes "
               f"{result['network_torch_all_nodes_ms']:.2f} ms ({result['all_nodes_torch_gflops']:.1f} GFLOP/s), "
               f"{result['speedup_rows_needed']:.2f}x the time."]
+    if "waypoint_onnx_ms" in result:
+        lines += ["", f"A waypoint network ({result['waypoint_model']}) on the same observations scores every node "
+                  f"the budget allows ({result['waypoint_candidates']:.0f} on average): "
+                  f"{result['waypoint_torch_ms']:.2f} ms per decision in PyTorch (the decision rows and the "
+                  f"candidates' rows), {result['waypoint_onnx_ms']:.2f} ms on onnxruntime (every node's row, "
+                  f"{result['waypoint_gflop']:.3f} GFLOP: {result['waypoint_onnx_gflops']:.1f} GFLOP/s, "
+                  f"{100 * result['waypoint_onnx_gflops'] / matmul:.0f}% of the matmul rate), "
+                  f"{result['waypoint_speedup_onnx']:.2f}x faster."]
     return "\n".join(lines)
 
 
 __all__ = ["format_deploy_bench", "format_load_test", "http_round_trip", "load_test", "network_flops",
-           "run_deploy_bench", "serve_process"]
+           "run_deploy_bench", "serve_process", "time_waypoint_network"]

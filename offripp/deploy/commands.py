@@ -153,6 +153,9 @@ def add_bench_command(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--nodes", type=int, default=400, help="roadmap points (default 400 = 402 nodes)")
     p.add_argument("--repeats", type=int, default=3, help="timed passes over the decisions, best taken (default 3)")
     p.add_argument("--no-http", action="store_true", help="skip the HTTP round trip")
+    p.add_argument("--waypoint-model", default="models/bc/light-raor-waypoints",
+                   help="a waypoint network timed on the same decisions, PyTorch vs onnxruntime (default the shipped "
+                        "waypoint student; 'none' skips it)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--load", action="store_true",
                    help="instead: a bounded load test of `offripp serve` on loopback (simulated robots, one thread "
@@ -231,6 +234,8 @@ def _cmd_bench_deploy(args: argparse.Namespace) -> int:
                            pause_s=args.load_pause)
         print(json.dumps(result) if args.json else format_load_test(result))
         return 0 if result["errors"] == 0 else 1
-    result = run_deploy_bench(args.checkpoint, num_nodes=args.nodes, repeats=args.repeats, http=not args.no_http)
+    waypoint_model = None if args.waypoint_model.lower() == "none" else args.waypoint_model
+    result = run_deploy_bench(args.checkpoint, num_nodes=args.nodes, repeats=args.repeats, http=not args.no_http,
+                              waypoint_model=waypoint_model)
     print(json.dumps(result) if args.json else format_deploy_bench(result))
     return 0
