@@ -15,6 +15,7 @@
 #     bash scripts/frontier_campaign.sh wide       # the wide-budget round (below), in the foreground
 #     bash scripts/frontier_campaign.sh ship       # ship the best students as models/{bc,offripp}/light-raor
 #     bash scripts/frontier_campaign.sh ship-waypoints   # the waypoint student as models/bc/light-raor-waypoints
+#     bash scripts/frontier_campaign.sh ladder     # RAOr's data on 2,000 more instances (runs/data/light-raor-seed3)
 #     tail -f runs/campaign/frontier.log
 #
 # Datasets are rebuilt byte for byte by the same commands (RAOr is seeded per episode and has
@@ -94,6 +95,13 @@ collect_round() {  # R: round 0 is the solver's own data, round R > 0 is driven 
         nice -n 19 "$OFFRIPP" collect --behaviour "bc:$(behaviour_of "$1")" --labeller "$SOLVER" --preset paper \
             --episodes "$ROUND_EPISODES" --seed "$1" --workers 2 --out "$out" --quiet
     fi
+}
+
+ladder_collect() {  # the dataset-size ladder's next rung: RAOr's own data on 2,000 fresh instances (seed 3)
+    # (seeds 1 and 2 drew the labelled rounds' instances); with runs/data/light-raor, 4,000 episodes
+    echo "$(date -u +%FT%TZ) collect the ladder's rung into runs/data/light-raor-seed3"
+    nice -n 19 "$OFFRIPP" collect --behaviour "$SOLVER" --preset paper --episodes "${LADDER_EPISODES:-2000}" \
+        --seed 3 --workers "${LADDER_WORKERS:-1}" --out runs/data/light-raor-seed3 --quiet
 }
 
 offripp_dir() { echo runs/offripp/light-raor; }
@@ -411,6 +419,7 @@ case "${1:-start}" in
         pick_round "$2" ;;
     ship) hold_lane_lock; ship_students ;;  # its evaluation's planning times go into the cards: not beside the lane
     ship-waypoints) hold_lane_lock; ship_waypoints ;;
+    ladder) hold_lane_lock; ladder_collect ;;  # resumable: the same command goes on shard by shard
     wide) hold_lane_lock; wide_round ;;
     start)
         exec {fd}>>runs/campaign/frontier.lock
@@ -420,5 +429,5 @@ case "${1:-start}" in
         set +m
         echo "campaign lane (pid $!, stop it with: kill -- -$!): runs/campaign/frontier.log"
         ;;
-    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R|wide|ship|ship-waypoints]" >&2; exit 2 ;;
+    *) echo "usage: bash scripts/frontier_campaign.sh [start|status|frontier|pick R|wide|ship|ship-waypoints|ladder]" >&2; exit 2 ;;
 esac
