@@ -37,6 +37,8 @@ DEPLOYABLE: tuple[str, ...] = (
     # Offline-trained run folders (models/offripp/NAME/, models/bc/NAME/): weights, config, card.
     "offripp/*/model.pt", "offripp/*/config.json", "offripp/*/README.md",
     "bc/*/model.pt", "bc/*/config.json", "bc/*/README.md",
+    # A waypoint run's ONNX export: its torch-free planner (waypoint:models/bc/NAME/model.onnx).
+    "bc/*/model.onnx",
 )
 
 # Short names for the shipped policies, usable wherever a weights path is expected.

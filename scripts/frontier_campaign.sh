@@ -345,6 +345,9 @@ ship_waypoints() {  # the waypoint student as models/bc/light-raor-waypoints, in
     "$OFFRIPP" compare "$eval" "$onnx" --against bc:models/bc/light-raor > "$eval/paired-bc.md"
     { echo "The same network in PyTorch (\`$method\`) and on onnxruntime (\`$onnx\`, \`model.onnx\`, written by"
       echo "\`offripp export $out --out $out/model.onnx\`) takes the same decisions (tested); only the planning time differs."
+      echo; echo "The evaluation above ran one method at a time on one core, beside idle-priority jobs (the Table II"
+      echo "campaign's lanes): its times compare within the run. The frontier in docs/results.md has them with nothing"
+      echo "else running (RAOr(1) 0.35 / 0.50 / 0.74 s, this model on onnxruntime 0.20 / 0.23 / 0.28 s)."
       echo; echo "Paired comparisons on the instances of the evaluation above (\`offripp compare $eval ...\`)."
       echo "Against RAOr's cheapest setting, the distillation campaign's bar (docs/results.md):"; echo; cat "$eval/paired-raor1.md"; echo
       echo "Against the teacher:"; echo; cat "$eval/paired-raor.md"; echo

@@ -193,6 +193,9 @@ def main() -> None:
     if task == "light":  # the light cards as they always were: one metric, Tr(P)
         use = [f"offripp evaluate --preset paper --methods {spec} --out runs/eval-{args.out.name}",
                f"offripp export {args.out.as_posix()} --out {args.out.name}.onnx   # the robot runtime (docs/deploy.md)"]
+        if (args.out / "model.onnx").is_file() and spec.startswith("waypoint:"):  # the export ships beside it
+            use.append(f"offripp evaluate --preset paper --methods {spec}/model.onnx "
+                       f"--out runs/eval-{args.out.name}-onnx   # the same decisions on onnxruntime")
         evaluation = ["Final Tr(P) (lower is better), mean ± population std over the instances of each budget, "
                       "from one run of:", "", "```bash", args.eval_command, "```", "",
                       evaluation_table(args.eval, args.method, compare, args.paper, args.paper_label), ""]
@@ -222,7 +225,9 @@ def main() -> None:
         f"`{spec}`: {payload['algo']} trained offline on the {dataset['episodes']:,}-episode "
         f"`{dataset['behaviour']}` dataset of the {dataset['task']} task (docs/algorithms.md). The folder holds the "
         f"{'model' if pick else 'finished model'} (`model.pt`: weights, config and the dataset's identity), its "
-        "`config.json` and the training log (`log.csv`: one row per update).", "",
+        "`config.json` and the training log (`log.csv`: one row per update)"
+        + (", and its ONNX export (`model.onnx`, written by `offripp export`)" if (args.out / "model.onnx").is_file()
+           else "") + ".", "",
         *(pick_lines(pick, payload, args.run) if pick else []),
         "## Use", "", "```bash", *use, "```", "",
         "## Evaluation", "",

@@ -143,7 +143,8 @@ def time_waypoint_network(model: str, onnx_path: Path, observations: list[dict[s
     recorded observations: mean over decisions of the best-of-``repeats`` wall time of one
     decision in PyTorch (``TorchWaypointNetwork.decide``: the decision rows and the reachable
     candidates' rows) and on onnxruntime (the exported graph, every node's score), the
-    candidates being the nodes the budget feature allows (as the planner's reachable set);
+    candidates being the nodes the budget feature allows (close to the planner's reachable
+    set, whose paths avoid the destination and keep a margin);
     the FLOPs of the exported graph (every node's row) and the mean candidate count."""
     torch_network = TorchWaypointNetwork(checkpoint_file(model))
     onnx_network = OnnxWaypointNetwork(onnx_path, threads=1)
@@ -361,6 +362,10 @@ def run_deploy_bench(checkpoint: str = "models/light/catnipp-expert.pt", num_nod
 
 def _measure(checkpoint: str, num_nodes: int, repeats: int, http: bool, core: int | None,
              waypoint_model: str | None) -> dict[str, Any]:
+    if waypoint_model is not None:  # before any measurement, not after them all
+        waypoint_model = str(resolve_model_path(waypoint_model))
+        if not checkpoint_file(waypoint_model).is_file():
+            raise FileNotFoundError(f"waypoint network not found: {waypoint_model} (--waypoint-model none skips it)")
     with blas_controller().limit(limits=1, user_api="blas"), tempfile.TemporaryDirectory() as folder:
         onnx_path = export_onnx(checkpoint, Path(folder) / "model.onnx")
         online, observations, states = record_mission(checkpoint, onnx_path, num_nodes)
@@ -386,7 +391,6 @@ def _measure(checkpoint: str, num_nodes: int, repeats: int, http: bool, core: in
         result["decision_onnx_ms"] = result["belief_ms"] + result["observation_ms"] + result["network_onnx_ms"]
         result["decision_torch_ms"] = result["belief_ms"] + result["observation_ms"] + result["network_torch_ms"]
         if waypoint_model is not None:
-            waypoint_model = str(resolve_model_path(waypoint_model))
             waypoint_onnx = export_onnx(waypoint_model, Path(folder) / "waypoint.onnx")
             result.update(time_waypoint_network(waypoint_model, waypoint_onnx, observations, repeats))
             result["waypoint_model"] = str(waypoint_model)

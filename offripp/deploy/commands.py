@@ -62,7 +62,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         description="Write the per-decision network of a checkpoint (catnipp .pt) or a run folder (bc, offripp) "
                     "as ONNX: inputs are one observation and the LSTM state, outputs the log-probabilities, the "
                     "value (policy networks) or Q (OffRIPP runs) and the next LSTM state. Run it without torch "
-                    "with OnlinePlanner.from_spec('onnx:MODEL.onnx') (pip install 'offripp[deploy]').")
+                    "with OnlinePlanner.from_spec('onnx:MODEL.onnx') (pip install 'offripp[deploy]'). A bc run "
+                    "trained with waypoint targets exports every node's score instead: play it as "
+                    "waypoint:MODEL.onnx.")
     p.add_argument("path", type=Path, metavar="RUN_OR_CHECKPOINT", help="a .pt checkpoint or a run folder")
     p.add_argument("--format", choices=["onnx"], default="onnx", help="export format (default onnx)")
     p.add_argument("--out", type=Path, required=True, help="file to write, e.g. model.onnx")

@@ -105,6 +105,13 @@ class WaypointPlanner:
         self.route = []
         self.decisions = 0
 
+    def candidate_nodes(self, obs: dict[str, Any], cur: int, reachable: np.ndarray,
+                        distance: np.ndarray) -> np.ndarray:
+        """The nodes the network chooses among: every node from which the destination stays
+        reachable (``reachable``, sorted; ``distance``: path lengths from ``cur``). A
+        subclass may narrow them (an empty result sends the robot home)."""
+        return reachable
+
     def _decide(self, obs: dict[str, Any], cur: int) -> list[int]:
         """The route (node list from ``cur``) to the next waypoint."""
         graph = self.env.graph
@@ -114,7 +121,7 @@ class WaypointPlanner:
                                       return_predecessors=True)
         reachable = distance + self._to_destination <= float(self.env.remaining_budget) - FEASIBILITY_MARGIN
         reachable[[cur, 0]] = False
-        candidates = np.flatnonzero(reachable)
+        candidates = self.candidate_nodes(obs, cur, np.flatnonzero(reachable), distance)
         scores, self.state = self.network.decide(obs, self.state, candidates)
         if len(candidates):
             node = int(candidates[int(np.argmax(scores))])  # ties: the lower node, as torch.argmax
