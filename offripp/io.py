@@ -35,6 +35,12 @@ class FolderBusyError(RuntimeError):
     """Another process holds the folder (see :func:`exclusive_folder`)."""
 
 
+def checkpoint_file(path: str | Path) -> Path:
+    """The weights file of a run folder (its ``model.pt``) or a checkpoint file as given."""
+    path = Path(path)
+    return path / "model.pt" if path.is_dir() else path
+
+
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
     """Create or replace ``path`` atomically with what ``write(handle)`` writes into a binary
     handle; makes the parent folder if needed; returns the path."""

@@ -25,6 +25,7 @@ from offripp.data.sequences import ACTION_SOURCES
 from offripp.nets import TASK_NETWORKS, CatnippNet
 from offripp.nets.catnipp import LOGIT_CLIP, NetInput, select_rows
 from offripp.nets.checkpoint import load_checkpoint, load_model_state
+from offripp.io import checkpoint_file
 from offripp.shipped import resolve_model_path
 from offripp.nets.batch import SequenceBatch
 
@@ -134,8 +135,7 @@ def bc_preset(name: str) -> BCConfig:
 def init_checkpoint(path: str | Path) -> Path:
     """The checkpoint file behind an ``init_from`` as a user names it: a file, a run folder
     (its ``model.pt``), or a shipped name (``models/...``, ``expert``)."""
-    resolved = resolve_model_path(str(path))
-    return resolved / "model.pt" if resolved.is_dir() else resolved
+    return checkpoint_file(resolve_model_path(str(path)))
 
 
 # score_loss="good_set": a slot is in a decision's good set when its target probability is at

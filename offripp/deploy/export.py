@@ -35,7 +35,7 @@ from torch import nn
 
 from offripp.deploy.onnx_runtime import OnnxPlanner
 from offripp.envs.light import Instance, LightIntensityEnv, evaluation_seed
-from offripp.io import sha256_file
+from offripp.io import checkpoint_file, sha256_file
 from offripp.nets import ARCHITECTURES, MultiHeadAttention, NetInput, observations_to_input
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint
 from offripp.nets.offripp import OFFRIPP_ARCHITECTURES, allowed_slots, constrained_argmax
@@ -146,12 +146,6 @@ class WaypointGraph(nn.Module):
         return scores, out.hidden, out.cell
 
 
-def checkpoint_file(path: str | Path) -> Path:
-    """The weights file of a run folder (``model.pt``) or a checkpoint file."""
-    path = Path(path)
-    return path / "model.pt" if path.is_dir() else path
-
-
 def load_for_export(path: str | Path) -> tuple[nn.Module, str, dict[str, str]]:
     """(network, kind, metadata) of a light checkpoint or run: "offripp" for an OffRIPP run,
     "waypoint" for a BC run trained with waypoint targets, "policy" for a CAtNIPP checkpoint
@@ -187,20 +181,19 @@ def export_onnx(path: str | Path, out: str | Path) -> Path:
     import onnx  # the export needs the onnx package; running the model needs only onnxruntime
 
     net, kind, metadata = load_for_export(path)
-    if kind == "waypoint":
-        graph: nn.Module = WaypointGraph(with_matmul_attention(net)).eval()
-        output_names = ["node_scores", "hidden_out", "cell_out"]
-    else:
-        graph = DecisionGraph(with_matmul_attention(net), kind).eval()
-        output_names = ["log_probs", "q" if kind == "offripp" else "value", "hidden_out", "cell_out"]
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     dynamic = {"node_features": {0: "batch", 1: "nodes"}, "pos_encoding": {0: "batch", 1: "nodes"},
                "budget_feature": {0: "batch", 1: "nodes"}, "current": {0: "batch"},
                "neighbor_slots": {0: "batch"}, "action_mask": {0: "batch"}, "hidden": {0: "batch"},
                "cell": {0: "batch"}}
     if kind == "waypoint":
+        graph: nn.Module = WaypointGraph(with_matmul_attention(net)).eval()
+        output_names = ["node_scores", "hidden_out", "cell_out"]
         dynamic["node_scores"] = {0: "batch", 1: "nodes"}
+    else:
+        graph = DecisionGraph(with_matmul_attention(net), kind).eval()
+        output_names = ["log_probs", "q" if kind == "offripp" else "value", "hidden_out", "cell_out"]
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the exporter's tracer warnings are about Python control flow we do not have
         torch.onnx.export(graph, example_inputs(), str(out), input_names=INPUT_NAMES, output_names=output_names,
@@ -294,7 +287,7 @@ def _check_waypoint_export(path: str | Path, onnx_path: str | Path, episodes: in
     """:func:`check_export` of a waypoint network: the waypoint planner in PyTorch plays the
     protocol's episodes; returns its decisions, how many the ONNX model would have chosen
     differently, and the largest score difference relative to max(1, |score|)."""
-    both = _BothWaypointNetworks(TorchWaypointNetwork(checkpoint_file(path)), OnnxWaypointNetwork(onnx_path))
+    both = _BothWaypointNetworks(TorchWaypointNetwork(path), OnnxWaypointNetwork(onnx_path))
     planner = WaypointPlanner(both)
     for episode in range(episodes):
         play_episode(planner, *_protocol_env(episode, budget, num_nodes))

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from offripp.config import TASKS
-from offripp.io import sha256_file
+from offripp.io import checkpoint_file, sha256_file
 from offripp.planners.base import Planner
 from offripp.shipped import resolve_model_path
 from offripp.planners.greedy import GreedyPlanner
@@ -202,8 +202,7 @@ def _offripp(path: str, threshold: float | None = None, threshold_rule: str | No
 
 
 def _bc(path: str, mode: str = "greedy", seed: int = 0, task: str | None = None) -> Planner:
-    model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
-    planner = _catnipp(str(model), mode=mode, seed=seed, task=task)
+    planner = _catnipp(str(checkpoint_file(path)), mode=mode, seed=seed, task=task)
     planner.name = f"bc:{path}"
     return planner
 

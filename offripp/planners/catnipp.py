@@ -71,6 +71,7 @@ import numpy as np
 import torch
 
 from offripp.config import TASKS
+from offripp.io import checkpoint_file
 from offripp.envs.light.measurements import place_measurements
 from offripp.nets import ARCHITECTURES, CatnippNet, observations_to_input
 from offripp.nets.checkpoint import CheckpointError, load_checkpoint, load_model_state
@@ -113,8 +114,7 @@ class TorchWaypointNetwork:
     candidates' rows alone (:meth:`~offripp.nets.CatnippTrunk.forward_with_nodes`)."""
 
     def __init__(self, path: str | Path) -> None:
-        model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
-        self.net = load_catnipp(model, "light", waypoints=True)  # refuses a next-move network
+        self.net = load_catnipp(checkpoint_file(path), "light", waypoints=True)  # refuses a next-move network
         self.uses_pos_encoding = self.net.uses_pos_encoding
 
     def initial_state(self) -> tuple[torch.Tensor, torch.Tensor]:

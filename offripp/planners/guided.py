@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from offripp.io import checkpoint_file
 from offripp.planners.catnipp import CatnippPlanner
 from offripp.planners.raor import RAOrPlanner
 
@@ -44,7 +45,7 @@ class GuidedPlanner:
                  episode_seed: int | None = None, task: str | None = None) -> None:
         if int(moves) < 1:
             raise ValueError(f"moves must be >= 1, got {moves}")
-        model = Path(path) / "model.pt" if Path(path).is_dir() else Path(path)
+        model = checkpoint_file(path)
         self.policy = CatnippPlanner(model, mode="greedy", task=task)
         if self.policy.net.task != "light":
             raise ValueError(f"{model}: the guided planner scores routes with the light GP; this is a "
