@@ -214,8 +214,7 @@ status() {  # where the campaign stands: each dataset, each step, each lane
                 echo "data $behaviour: complete, state cache not built yet (lane 1 builds it)"
             fi
         elif [ -f "$out/manifest.json" ]; then
-            echo "data $behaviour: $("$PYTHON" -c 'import json, sys; m = json.load(open(sys.argv[1]))
-print(len(m["shards"]), "of", m["num_shards"], "shards")' "$out/manifest.json")"
+            echo "data $behaviour: $("$PYTHON" scripts/campaign_progress.py data "$out")"
         elif wanted "$behaviour"; then
             echo "data $behaviour: missing (lane 1 collects it)"
         else
@@ -232,8 +231,8 @@ print(len(m["shards"]), "of", m["num_shards"], "shards")' "$out/manifest.json")"
             log=runs/$algo/$TASK-$name/log.csv
             [ -f "$log" ] || log=models/in-progress/$algo-$TASK-$name/log.csv
             if [ -f "$log" ] && [ "$(wc -l < "$log")" -gt 1 ]; then
-                echo "$algo $TASK-$name: unfinished, $(tail -n 1 "$log" | awk -F, '{print $(NF-1)}') transitions" \
-                     "at its last logged update ($log)"
+                echo "$algo $TASK-$name: unfinished, $("$PYTHON" scripts/campaign_progress.py training \
+                     "runs/$algo/$TASK-$name" "$(data_dir "$data")" --log "$log") ($log)"
             else
                 echo "$algo $TASK-$name: not started"
             fi

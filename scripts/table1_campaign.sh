@@ -8,7 +8,8 @@
 #     bash scripts/table1_campaign.sh            # starts both lanes in the background
 #     bash scripts/table1_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
 #     tail -f runs/campaign/lane-1.log runs/campaign/lane-2.log
-#     bash scripts/table1_campaign.sh status     # each dataset, step and lane, one line each
+#     bash scripts/table1_campaign.sh status     # each dataset, step and lane, one line each: the share
+#                                                  # done and the time left at the recent pace
 #
 # Each finished training is shipped next in its lane (`python scripts/ship_model.py ALGO NAME`:
 # q-check, evaluation, model card into models/ALGO/light-NAME, to commit); a step whose model

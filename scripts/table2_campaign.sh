@@ -9,7 +9,8 @@
 #     bash scripts/table2_campaign.sh            # starts both lanes in the background
 #     bash scripts/table2_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
 #     tail -f runs/campaign/table2-lane-1.log runs/campaign/table2-lane-2.log
-#     bash scripts/table2_campaign.sh status     # each dataset, step and lane, one line each
+#     bash scripts/table2_campaign.sh status     # each dataset, step and lane, one line each: the share
+#                                                  # done and the time left at the recent pace
 #     chrt --idle 0 bash scripts/table2_campaign.sh   # behind another campaign: Linux's SCHED_IDLE
 #                                                   # gives the lanes only cores nothing else wants
 #     kill -STOP -- -PGID; kill -CONT -- -PGID         # pause a lane (PGID: its bash's pid) and resume it
