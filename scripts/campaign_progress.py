@@ -6,11 +6,15 @@ recent pace: one line for `bash scripts/table1_campaign.sh status` (and table2's
 
 ``data``: "134 of 185 shards (72%)", and while shards keep arriving (the newest is under
 ``--recent-min`` minutes old) the pace of the last ``--window`` shards (a gap of over 4x
-their median between two of them, a stop, left out) and the time left at it. ``training``: "432,823 of 582,521 transitions (74%)" (the run's ``config.json`` gives its
+their median between two of them, a stop, left out) and the time left at it.
+
+``training``: "432,823 of 582,521 transitions (74%)" (the run's ``config.json`` gives its
 passes, the dataset's manifest its transitions), the pace of the last ``--window`` logged
 updates (``log.csv``'s ``wall_s``: the training's own clock, which stands still while it is
-stopped) and the time left at it. The time left is the recent pace carried forward: a lane
-that gains or loses a neighbour on the cores changes it.
+stopped) and the time left at it.
+
+The time left is the recent pace carried forward: a lane that gains or loses a neighbour on
+the cores changes it.
 """
 
 from __future__ import annotations

@@ -17,11 +17,14 @@ checks for a dry run of a campaign at a tiny scale (``scripts/table2_campaign.sh
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import torch
 
 from offripp.algos import ALGORITHMS
 from offripp.collect import behaviour_samples, behaviour_specs
@@ -33,8 +36,27 @@ from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 ROOT = Path(__file__).resolve().parent.parent
 OFFRIPP = [sys.executable, "-m", "offripp.cli"]
-HARDWARE = ("one core of a 2-core AMD EPYC (AVX2), 1 torch thread, nice 19, side by side with another "
-            "paper-scale run; torch 2.13.0 CPU")
+
+
+def describe_hardware() -> str:
+    """Where the run trained, as this machine and this process see it: the campaign's lanes
+    train and then ship under the same priority, beside the campaign's other lane."""
+    cpu, flags = "CPU", ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and cpu == "CPU":
+                cpu = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = value
+    except OSError:  # not Linux
+        pass
+    isa = "AVX-512" if " avx512f" in f" {flags}" else "AVX2" if " avx2" in f" {flags}" else "no AVX2"
+    priority = f"nice {os.nice(0)}"
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) == getattr(os, "SCHED_IDLE", None):
+        priority += " at Linux's idle priority (SCHED_IDLE)"
+    return (f"one core of a {os.cpu_count()}-core {cpu} ({isa}), 1 torch thread, {priority}, beside the "
+            f"campaign's other lane; torch {torch.__version__.split('+')[0]} CPU")
 
 
 def run(command: list[str]) -> str:
@@ -75,7 +97,8 @@ def main() -> None:
                                           "runs/data/fruit3d-DATA-paper on fruit3d)")
     parser.add_argument("--config", help="the config file the run was trained with (for the retrain command)")
     parser.add_argument("--epochs", help="the --epochs the run was trained with (offline PPO: 0.1)")
-    parser.add_argument("--hardware", default=HARDWARE)
+    parser.add_argument("--hardware", help="the card's hardware line (default: this machine, this process's "
+                                           "priority, which a campaign's training shared)")
     parser.add_argument("--notes", type=Path, help="Markdown for the card's Notes")
     parser.add_argument("--out", type=Path, help="model folder (default models/ALGO/TASK-NAME)")
     parser.add_argument("--eval-episodes", type=int, help="instances per budget (default: the paper preset's 50)")
@@ -141,7 +164,8 @@ def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
     card += ["--run", str(run_dir), "--eval", eval_dir, "--eval-command", eval_command, "--method", spec,
              "--compare", *(f"this model, deployed sampling={one}" for one in sampled),
              *(f"its behaviour ({data} data)={behaviour}" for behaviour in behaviours),
-             "--rebuild", rebuild, "--retrain", shlex.join(retrain), "--hardware", args.hardware,
+             "--rebuild", rebuild, "--retrain", shlex.join(retrain),
+             "--hardware", args.hardware or describe_hardware(),
              "--title", f"{row}, {TASK_TITLES[task]}, {data} dataset "
                         + ("(paper scale)" if collect_scale == "--preset paper " else "(a dry run's scale)")
                         + (f", run {args.name}" if args.name != data else ""),
