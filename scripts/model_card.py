@@ -232,7 +232,8 @@ def main() -> None:
         "## Use", "", "```bash", *use, "```", "",
         "## Evaluation", "",
         *evaluation,
-        "Planning times are means per trajectory (one process, one thread) on the machine of that run.", "",
+        "Planning times are means per trajectory (one process, one thread) on the machine of that run, "
+        "under whatever else ran on it then (see Hardware): compare them within one card, not across cards.", "",
         "## Training", "",
         f"- Dataset: {folders}, {dataset['episodes']:,} episodes, {dataset['transitions']:,} transitions, "
         f"SHA-256 `{dataset['sha256']}`. Rebuild it byte for byte with `{args.rebuild}`.",
