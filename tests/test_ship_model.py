@@ -1,0 +1,40 @@
+"""scripts/ship_model.py's hardware line for a model card: this machine and the priority the
+shipping (and so the campaign lane's training before it) ran under."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ship_model.py"
+PROBE = ("import importlib.util; spec = importlib.util.spec_from_file_location('ship_model', {script!r}); "
+         "module = importlib.util.module_from_spec(spec); spec.loader.exec_module(module); "
+         "print(module.describe_hardware())")
+
+
+def _hardware(*prefix: str) -> str:
+    command = [*prefix, sys.executable, "-c", PROBE.format(script=str(SCRIPT))]
+    return subprocess.run(command, capture_output=True, text=True, check=True, timeout=120).stdout.strip()
+
+
+@pytest.mark.skipif(shutil.which("nice") is None, reason="needs nice")
+def test_the_line_names_the_cores_the_torch_version_and_the_nice_value():
+    line = _hardware("nice", "-n", "7")
+    assert line.startswith(f"one core of a {os.cpu_count()}-core ")
+    assert f"torch {torch.__version__.split('+')[0]} CPU" in line
+    # nice adds to the priority this test already runs at, up to 19
+    assert f"nice {min(os.nice(0) + 7, 19)}" in line
+    assert "SCHED_IDLE" not in line or os.sched_getscheduler(0) == os.SCHED_IDLE
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    assert ("(AVX-512)" in line) == (" avx512f" in flags)
+
+
+@pytest.mark.skipif(shutil.which("chrt") is None or not hasattr(os, "SCHED_IDLE"), reason="needs Linux's chrt")
+def test_idle_priority_is_named():
+    assert "at Linux's idle priority (SCHED_IDLE)" in _hardware("chrt", "--idle", "0")
