@@ -21,6 +21,7 @@ Sub-commands:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -163,30 +164,42 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
         "compare", help="paired comparison of methods on the same instances of one evaluation run",
         description="Pair each instance of METHOD in one evaluation run with the same instance (budget, episode) "
                     "of the --against methods (their mean per instance when several, e.g. the medium data's "
-                    "checkpoints as one behaviour) and print, per budget, the mean final Tr(P) of both, the "
-                    "mean difference with its standard error, the instances won and the correlation. Also "
+                    "checkpoints as one behaviour) and print, per budget, the mean of both (final Tr(P) on "
+                    "the light task, the detection rate in % of N on fruit3d, or --metric), the mean "
+                    "difference with its standard error, the instances won and the correlation. Also "
                     "writes the pairs as CSV with --csv.")
     p.add_argument("run", type=Path, help="an evaluation folder (with results.csv) or a results.csv")
     p.add_argument("method", help="the method spec as in results.csv, e.g. offripp:models/offripp/light-expert")
     p.add_argument("--against", nargs="+", required=True, metavar="SPEC",
                    help="the method(s) to pair with, as in results.csv")
+    p.add_argument("--metric", choices=["cov_trace", "detection_rate", "detection_rate_reference"],
+                   help="what to compare: cov_trace (final Tr(P), lower is better), detection_rate (% of the "
+                        "fruit voxels) or detection_rate_reference (% of N, the paper's Table II; higher is "
+                        "better); default: cov_trace on a light run, detection_rate_reference on a fruit3d run")
     p.add_argument("--csv", type=Path, help="also write every pair (one row per instance) to this CSV")
     p.set_defaults(func=_cmd_compare)
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from offripp.config import ConfigError
-    from offripp.eval.paired import in_run_markdown, pair_in_run, summarise_pairs, write_paired_csv
+    from offripp.eval.paired import PAIRED_METRICS, in_run_markdown, pair_in_run, summarise_pairs, write_paired_csv
+    from offripp.eval.reproduce import PAPER_TABLES
     from offripp.eval.results import read_results_csv
 
     path = args.run / "results.csv" if args.run.is_dir() else args.run
     if not path.is_file():
         raise ConfigError(f"{path} does not exist: give an evaluation folder or its results.csv")
+    rows = read_results_csv(path)
+    task = "fruit3d" if rows and rows[0].detection_rate is not None else "light"
+    metric = PAIRED_METRICS[args.metric] if args.metric else PAPER_TABLES[task].paired_metric
+    if task == "light" and metric.field != "cov_trace":
+        raise ConfigError(f"{path} is a light-task run: it has no {metric.field} (compare cov_trace)")
     try:
-        pairs = pair_in_run(read_results_csv(path), args.method, args.against)
+        pairs = [dataclasses.replace(pair, ours=metric.scale * pair.ours, theirs=metric.scale * pair.theirs)
+                 for pair in pair_in_run(rows, args.method, args.against, metric.field)]
     except ValueError as err:
         raise ConfigError(f"{path}: {err}") from None
-    print("\n".join(in_run_markdown(summarise_pairs(pairs), args.against)))
+    print("\n".join(in_run_markdown(summarise_pairs(pairs, metric.lower_is_better), args.against, metric)))
     if args.csv:
         write_paired_csv(pairs, args.csv)
         print(f"wrote {args.csv}")

@@ -204,14 +204,15 @@ start_lane() {  # N: lane_N in the background, unless a lane N is running alread
 }
 
 status() {  # where the campaign stands: each dataset, each step, each lane
-    local behaviour step algo data name options log out
+    local behaviour step algo data name options log out passes
     for behaviour in "${DATASETS[@]}"; do
         out=$(data_dir "$behaviour")
         if complete "$out"; then
             if [ "$CACHE_DATA" != true ] || cached "$out"; then
                 echo "data $behaviour: complete"
             else
-                echo "data $behaviour: complete, state cache not built yet (lane 1 builds it)"
+                echo "data $behaviour: complete, state cache $("$PYTHON" scripts/campaign_progress.py cache "$out")" \
+                     "(lane 1 builds it)"
             fi
         elif [ -f "$out/manifest.json" ]; then
             echo "data $behaviour: $("$PYTHON" scripts/campaign_progress.py data "$out")"
@@ -231,8 +232,10 @@ status() {  # where the campaign stands: each dataset, each step, each lane
             log=runs/$algo/$TASK-$name/log.csv
             [ -f "$log" ] || log=models/in-progress/$algo-$TASK-$name/log.csv
             if [ -f "$log" ] && [ "$(wc -l < "$log")" -gt 1 ]; then
+                passes=1  # the step's --epochs (offline PPO's share of a pass), else one pass
+                if [[ " $options " =~ \ --epochs\ ([^ ]+) ]]; then passes=${BASH_REMATCH[1]}; fi
                 echo "$algo $TASK-$name: unfinished, $("$PYTHON" scripts/campaign_progress.py training \
-                     "runs/$algo/$TASK-$name" "$(data_dir "$data")" --log "$log") ($log)"
+                     "runs/$algo/$TASK-$name" "$(data_dir "$data")" --passes "$passes" --log "$log") ($log)"
             else
                 echo "$algo $TASK-$name: not started"
             fi

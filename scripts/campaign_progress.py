@@ -2,87 +2,127 @@
 recent pace: one line for `bash scripts/table1_campaign.sh status` (and table2's).
 
     python scripts/campaign_progress.py data DATASET_DIR
-    python scripts/campaign_progress.py training RUN_DIR DATASET_DIR
+    python scripts/campaign_progress.py cache DATASET_DIR
+    python scripts/campaign_progress.py training RUN_DIR DATASET_DIR [--passes 0.1] [--log LOG]
 
 ``data``: "134 of 185 shards (72%)", and while shards keep arriving (the newest is under
-``--recent-min`` minutes old) the pace of the last ``--window`` shards (a gap of over 4x
-their median between two of them, a stop, left out) and the time left at it.
+``--recent-min`` minutes old) the pace of the last ``--window`` shards and the time left at
+it. ``cache``: the same for a complete dataset's state cache (``offripp dataset cache``).
 
-``training``: "432,823 of 582,521 transitions (74%)" (the run's ``config.json`` gives its
-passes, the dataset's manifest its transitions), the pace of the last ``--window`` logged
-updates (``log.csv``'s ``wall_s``: the training's own clock, which stands still while it is
-stopped) and the time left at it.
+``training``: "432,823 of 582,521 transitions (74%)" (``--passes``, the step's ``--epochs``,
+times the transitions of the complete dataset: the budget the fit loop counts to) and, while
+its log is being written (its newest row under ``--recent-min`` minutes old), the pace of the
+last ``--window`` logged updates (``log.csv``'s ``wall_s``) and the time left at it.
 
-The time left is the recent pace carried forward: a lane that gains or loses a neighbour on
-the cores changes it.
+A pace leaves out the stops in its window (a paused or restarted lane; ``wall_s`` also runs on
+while a process is stopped with SIGSTOP): a gap between two shards longer than 1.5x the
+window's longest shard (each shard's ``seconds`` in the manifest), a gap between two updates
+or two cache shards of over 4x the window's mean gap. The time left is the recent pace carried forward: a lane that gains or
+loses a neighbour on the cores changes it.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 import sys
 import time
 from pathlib import Path
 
+from offripp.data.cache import cache_path
+from offripp.data.format import read_manifest
+
 
 def _duration(seconds: float) -> str:
-    minutes = seconds / 60.0
-    return f"{minutes:.0f} min" if minutes < 90 else f"{minutes / 60.0:.1f} h"
+    minutes = round(seconds / 60.0)
+    return f"{minutes} min" if minutes < 90 else f"{seconds / 3600.0:.1f} h"
+
+
+def seconds_per_step(times: list[float], longest_step: float | None = None) -> float | None:
+    """Mean seconds between consecutive ``times`` (ascending), less the stops. A stop is a gap
+    longer than 1.5x ``longest_step`` where that is known (a collection worker's longest shard
+    in the window: with the workers busy, no two shards finish further apart), else a gap of
+    over 4x the mean gap (a training's updates, one at a time). None without a positive gap."""
+    gaps = [later - earlier for earlier, later in zip(times, times[1:])]
+    if not gaps or sum(gaps) <= 0:
+        return None
+    limit = 1.5 * longest_step if longest_step else 4.0 * sum(gaps) / len(gaps)
+    kept = [gap for gap in gaps if gap <= limit]
+    return sum(kept) / len(kept) if kept and sum(kept) > 0 else None
 
 
 def data_progress(directory: Path, window: int = 10, recent_min: float = 30.0, now: float | None = None) -> str:
     """The line for a dataset being collected (its manifest lists the shards written)."""
-    manifest = json.loads((directory / "manifest.json").read_text())
-    done, total = len(manifest["shards"]), int(manifest["num_shards"])
-    line = f"{done} of {total} shards ({100.0 * done / total:.0f}%)"
-    times = sorted((directory / entry["file"]).stat().st_mtime for entry in manifest["shards"].values()
-                   if (directory / entry["file"]).is_file())
+    manifest = read_manifest(directory)
+    entries = sorted(manifest["shards"].values(), key=lambda entry: (directory / entry["file"]).stat().st_mtime)
+    # each shard's own collection time (seconds): the longest of the window bounds a gap without a stop
+    longest = max((float(entry.get("seconds", 0.0)) for entry in entries[-1 - window:]), default=0.0)
+    return _shards_line([directory / entry["file"] for entry in entries], int(manifest["num_shards"]), window,
+                        recent_min, now, longest or None)
+
+
+def cache_progress(directory: Path, window: int = 10, recent_min: float = 30.0, now: float | None = None) -> str:
+    """The line for the state cache of a complete dataset being built (a file per shard)."""
+    manifest = read_manifest(directory)
+    files = [cache_path(directory, entry) for entry in manifest["shards"].values()]
+    return _shards_line([file for file in files if file.is_file()], len(files), window, recent_min, now)
+
+
+def _shards_line(files: list[Path], total: int, window: int, recent_min: float, now: float | None,
+                 longest_step: float | None = None) -> str:
+    done = len(files)
+    line = f"{done} of {total} shards ({100.0 * done / max(total, 1):.0f}%)"
+    times = sorted(file.stat().st_mtime for file in files if file.is_file())
     now = time.time() if now is None else now
     if done < total and len(times) > window and now - times[-1] < 60.0 * recent_min:
-        # the gaps between the last shards, less any stop of the collection: a gap over 4x the
-        # median positive gap (workers finish shards in bunches, so many gaps are ~0)
-        gaps = [later - earlier for earlier, later in zip(times[-1 - window:-1], times[-window:])]
-        positive = sorted(gap for gap in gaps if gap > 0)
-        gaps = [gap for gap in gaps if positive and gap <= 4.0 * positive[len(positive) // 2]]
-        if sum(gaps) > 0:
-            per_shard = sum(gaps) / len(gaps)
-            line += (f"; {60.0 / per_shard * 60.0:.0f} shards an hour of late, "
+        per_shard = seconds_per_step(times[-1 - window:], longest_step)
+        if per_shard:
+            line += (f"; {3600.0 / per_shard:.0f} shards an hour recently, "
                      f"about {_duration(per_shard * (total - done))} more at that pace")
     return line
 
 
-def dataset_transitions(directory: Path) -> int:
-    """Transitions in a complete dataset, from its manifest."""
-    manifest = json.loads((directory / "manifest.json").read_text())
+def dataset_transitions(directory: Path) -> int | None:
+    """Transitions in a complete dataset (its manifest), None while it is incomplete."""
+    manifest = read_manifest(directory)
+    if not manifest.get("complete"):
+        return None
     return sum(int(entry["transitions"]) for entry in manifest["shards"].values())
 
 
-def training_progress(run: Path, dataset: Path, log: Path | None = None, window: int = 100) -> str:
-    """The line for an unfinished training: its last logged update against its budget of
-    transitions (passes x the dataset's transitions, as the fit loop counts them)."""
-    log = log or run / "log.csv"
+def _logged_updates(log: Path) -> list[dict[str, str]]:
+    """The log's rows with a transition count and a time (a row being written has neither)."""
     with log.open(newline="") as handle:
         rows = list(csv.DictReader(handle))
+    return [row for row in rows if (row.get("transitions") or "").isdigit() and row.get("wall_s")]
+
+
+def training_progress(run: Path, dataset: Path, passes: float = 1.0, log: Path | None = None, window: int = 100,
+                      recent_min: float = 30.0, now: float | None = None) -> str:
+    """The line for an unfinished training: its last logged update against its budget of
+    transitions (``passes`` x the dataset's transitions, as the fit loop counts them)."""
+    log = log or run / "log.csv"
+    rows = _logged_updates(log)
     if not rows:
         return "no update logged yet"
     seen = int(rows[-1]["transitions"])
-    config = run / "config.json" if (run / "config.json").is_file() else log.parent / "config.json"
-    passes = float(json.loads(config.read_text()).get("epochs", 1.0))
     try:
-        budget = int(math.ceil(passes * dataset_transitions(dataset)))  # as the fit loop counts it
-    except OSError:  # a fresh machine before its data are rebuilt
-        return f"{seen:,} transitions (no dataset at {dataset} to give the total)"
+        transitions = dataset_transitions(dataset)
+    except ValueError:  # a fresh machine before its data are rebuilt (no manifest)
+        transitions = None
+    if not transitions:
+        return f"{seen:,} transitions (no complete dataset at {dataset} to give the total)"
+    budget = int(math.ceil(passes * transitions))
     line = f"{seen:,} of {budget:,} transitions ({100.0 * seen / budget:.0f}%)"
-    if len(rows) > window:
-        first, last = rows[-1 - window], rows[-1]
-        seconds = float(last["wall_s"]) - float(first["wall_s"])
-        transitions = int(last["transitions"]) - int(first["transitions"])
-        if seconds > 0 and transitions > 0:
-            line += (f"; the last {window} updates took {seconds / window:.1f} s each, "
-                     f"about {_duration(seconds / transitions * max(budget - seen, 0))} more at that pace")
+    now = time.time() if now is None else now
+    if len(rows) > window and now - log.stat().st_mtime < 60.0 * recent_min and seen < budget:
+        recent = rows[-1 - window:]
+        per_update = seconds_per_step([float(row["wall_s"]) for row in recent])
+        per_transition = (int(recent[-1]["transitions"]) - int(recent[0]["transitions"])) / window
+        if per_update and per_transition > 0:
+            line += (f"; the last {window} updates took {per_update:.1f} s each, "
+                     f"about {_duration(per_update / per_transition * (budget - seen))} more at that pace")
     return line
 
 
@@ -95,18 +135,28 @@ def main(argv: list[str] | None = None) -> int:
     data.add_argument("--window", type=int, default=10, help="shards the pace is taken over (default 10)")
     data.add_argument("--recent-min", type=float, default=30.0,
                       help="no pace unless the newest shard is younger than this (default 30 min)")
+    cache = commands.add_parser("cache", help="a complete dataset's state cache being built")
+    cache.add_argument("dataset", type=Path)
+    cache.add_argument("--window", type=int, default=10, help="shards the pace is taken over (default 10)")
+    cache.add_argument("--recent-min", type=float, default=30.0,
+                       help="no pace unless the newest cache shard is younger than this (default 30 min)")
     training = commands.add_parser("training", help="an unfinished training")
     training.add_argument("run", type=Path, help="its run folder (runs/ALGO/NAME)")
     training.add_argument("dataset", type=Path, help="the dataset it trains on")
+    training.add_argument("--passes", type=float, default=1.0,
+                          help="passes over the data, the training's --epochs (default 1; offline PPO's 0.1)")
     training.add_argument("--log", type=Path, help="its log.csv, if not in the run folder (a committed copy)")
     training.add_argument("--window", type=int, default=100, help="updates the pace is taken over (default 100)")
+    training.add_argument("--recent-min", type=float, default=30.0,
+                          help="no pace unless the log was written within this (default 30 min)")
     args = parser.parse_args(argv)
     try:
-        if args.command == "data":
-            print(data_progress(args.dataset, args.window, args.recent_min))
+        if args.command in ("data", "cache"):
+            progress = data_progress if args.command == "data" else cache_progress
+            print(progress(args.dataset, args.window, args.recent_min))
         else:
-            print(training_progress(args.run, args.dataset, args.log, args.window))
-    except (OSError, ValueError, KeyError) as err:  # a half-written or missing file: say so, no traceback
+            print(training_progress(args.run, args.dataset, args.passes, args.log, args.window, args.recent_min))
+    except (OSError, ValueError, KeyError, TypeError) as err:  # a missing or corrupt file: say so, no traceback
         print(f"progress unknown ({err})")
         return 1
     return 0

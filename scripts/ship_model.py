@@ -17,6 +17,7 @@ checks for a dry run of a campaign at a tiny scale (``scripts/table2_campaign.sh
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import shutil
@@ -27,6 +28,7 @@ from pathlib import Path
 import torch
 
 from offripp.algos import ALGORITHMS
+from offripp.bench.timing import cpu_flags, cpu_name
 from offripp.collect import behaviour_samples, behaviour_specs
 from offripp.config import collect_preset
 from offripp.data.reader import OfflineDataset
@@ -38,25 +40,18 @@ ROOT = Path(__file__).resolve().parent.parent
 OFFRIPP = [sys.executable, "-m", "offripp.cli"]
 
 
-def describe_hardware() -> str:
-    """Where the run trained, as this machine and this process see it: the campaign's lanes
-    train and then ship under the same priority, beside the campaign's other lane."""
-    cpu, flags = "CPU", ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and cpu == "CPU":
-                cpu = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = value
-    except OSError:  # not Linux
-        pass
-    isa = "AVX-512" if " avx512f" in f" {flags}" else "AVX2" if " avx2" in f" {flags}" else "no AVX2"
+def describe_hardware(threads: int) -> str:
+    """Where the run trained, as this machine and this process see it (a campaign's lane
+    trains and then ships under the same priority): the CPU, the torch threads the run's
+    config asked for (0: torch's default, one per core), the priority, the torch version."""
+    flags = cpu_flags()
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     priority = f"nice {os.nice(0)}"
     if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) == getattr(os, "SCHED_IDLE", None):
         priority += " at Linux's idle priority (SCHED_IDLE)"
-    return (f"one core of a {os.cpu_count()}-core {cpu} ({isa}), 1 torch thread, {priority}, beside the "
-            f"campaign's other lane; torch {torch.__version__.split('+')[0]} CPU")
+    used = f"{threads} torch thread{'s' if threads != 1 else ''}" if threads else "torch's default threads"
+    return f"{used} on a {cores}-core {cpu_name()} ({isa}), {priority}; torch {torch.__version__.split('+')[0]} CPU"
 
 
 def run(command: list[str]) -> str:
@@ -128,6 +123,12 @@ def main() -> None:
     print(f"shipped {out}; commit it, and run `python -m pytest tests/test_shipped.py`")
 
 
+def _run_config(run_dir: Path) -> dict:
+    """The run's saved config (``config.json``), {} without one."""
+    path = ROOT / run_dir / "config.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
 def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
     """Q-check, evaluation and card of the run copied to ``out``."""
     spec = ALGORITHMS[args.algo].planner(out.as_posix())  # e.g. offline PPO plays as catnipp:RUN/model.pt
@@ -165,7 +166,7 @@ def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
              "--compare", *(f"this model, deployed sampling={one}" for one in sampled),
              *(f"its behaviour ({data} data)={behaviour}" for behaviour in behaviours),
              "--rebuild", rebuild, "--retrain", shlex.join(retrain),
-             "--hardware", args.hardware or describe_hardware(),
+             "--hardware", args.hardware or describe_hardware(int(_run_config(run_dir).get("threads", 0))),
              "--title", f"{row}, {TASK_TITLES[task]}, {data} dataset "
                         + ("(paper scale)" if collect_scale == "--preset paper " else "(a dry run's scale)")
                         + (f", run {args.name}" if args.name != data else ""),

@@ -78,14 +78,21 @@ def test_status_names_each_dataset_step_and_lane(tmp_path):
     log = tmp_path / "models" / "in-progress" / "ppo-offline-light-medium" / "log.csv"
     log.parent.mkdir(parents=True)
     log.write_text("update,epoch,policy_loss,value_loss,entropy,transitions,wall_s\n1,0,0.1,0.2,2.7,1072,37.5\n")
-    (log.parent / "config.json").write_text('{"kind": "PPOConfig", "epochs": 0.1}')
     (tmp_path / "runs" / "campaign").mkdir(parents=True)
     (tmp_path / "scripts").symlink_to(SCRIPTS)  # status reads scripts/campaign_progress.py
     lines = _run(tmp_path, "status\n").stdout.splitlines()
     assert lines[:3] == [f"data {d}: missing (lane 1 collects it)" for d in ("expert", "greedy", "medium")]
     # on a fresh machine, the committed log before its data are rebuilt
-    assert "ppo-offline light-medium: unfinished, 1,072 transitions (no dataset at runs/data/medium-paper to " \
-           "give the total) (models/in-progress/ppo-offline-light-medium/log.csv)" in lines
+    assert "ppo-offline light-medium: unfinished, 1,072 transitions (no complete dataset at runs/data/medium-paper " \
+           "to give the total) (models/in-progress/ppo-offline-light-medium/log.csv)" in lines
+    # with its 21,440 transitions: the step's --epochs 0.1 makes a budget of 2,144
+    data = tmp_path / "runs" / "data" / "medium-paper"
+    data.mkdir(parents=True)
+    (data / "manifest.json").write_text('{"format": "offripp-dataset-v1", "num_shards": 1, "complete": true, '
+                                        '"shards": {"0": {"file": "shard-00000.npz", "transitions": 21440}}}')
+    lines = _run(tmp_path, "status\n").stdout.splitlines()
+    assert "ppo-offline light-medium: unfinished, 1,072 of 2,144 transitions (50%) " \
+           "(models/in-progress/ppo-offline-light-medium/log.csv)" in lines
     assert "bc light-expert: not started" in lines
     assert lines[-2:] == ["lane 1: not running", "lane 2: not running"]
 

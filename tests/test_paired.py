@@ -187,3 +187,30 @@ def test_pairing_two_methods_of_one_run_by_hand(tmp_path, capsys):
     with open(tmp_path / "pairs.csv") as f:
         assert [float(r["difference"]) for r in csv.DictReader(f)] == [-2.0, 0.0, 1.0]
     assert main(["compare", str(tmp_path), "a", "--against", "zz"]) != 0
+
+
+def test_compare_on_a_fruit3d_run_pairs_detection_rates_higher_is_better(tmp_path, capsys):
+    """``offripp compare`` on fruit3d rows: by default the detection rate in % of N (the
+    paper's Table II), higher is better, so a win is an instance where the method is higher;
+    ``--metric`` picks the % of the fruit voxels; a light run has no detection rate."""
+    from offripp.cli import main
+    from offripp.eval.results import write_results_csv
+
+    def fruit(method, episode, of_voxels, of_n):
+        return dataclasses.replace(_row(method, 8.0, episode, 1000.0), detection_rate=of_voxels,
+                                   detection_rate_reference=of_n)
+
+    rows = [fruit("a", 0, 0.50, 0.40), fruit("a", 1, 0.30, 0.20), fruit("a", 2, 0.40, 0.35),
+            fruit("b", 0, 0.45, 0.30), fruit("b", 1, 0.35, 0.30), fruit("b", 2, 0.40, 0.30)]
+    write_results_csv(rows, tmp_path / "results.csv")
+    assert main(["compare", str(tmp_path), "a", "--against", "b"]) == 0
+    out = capsys.readouterr().out
+    # % of N: a 40 / 20 / 35, b 30 / 30 / 30: differences +10, -10, +5, mean +1.67, higher on 2 of 3;
+    # SE = std(+10, -10, +5; ddof 1) / sqrt(3) = sqrt((8.33^2 + 11.67^2 + 3.33^2) / 2) / sqrt(3) = 6.01
+    assert "detection rate (% of N) (higher is better" in out
+    assert "| a | 8 | 3 | 31.67 | 30.00 | +1.67 ± 6.01 | 2/3 |" in out
+    assert main(["compare", str(tmp_path), "a", "--against", "b", "--metric", "detection_rate"]) == 0
+    # % of the voxels: a 50 / 30 / 40, b 45 / 35 / 40: differences +5, -5, 0, higher on 1 of 3
+    assert "| a | 8 | 3 | 40.00 | 40.00 | +0.00 ± 2.89 | 1/3 |" in capsys.readouterr().out
+    write_results_csv([_row("a", 8.0, 0, 5.0), _row("b", 8.0, 0, 6.0)], tmp_path / "light.csv")
+    assert main(["compare", str(tmp_path / "light.csv"), "a", "--against", "b", "--metric", "detection_rate"]) != 0

@@ -51,7 +51,8 @@ def test_the_paired_table_by_hand(tmp_path):
     is their mean per instance), then OffRIPP against BC, from made-up rows on 2 instances."""
     import dataclasses
 
-    from offripp.eval.reproduce import PairedMetric, write_paired_table
+    from offripp.eval.paired import PairedMetric
+    from offripp.eval.reproduce import write_paired_table
     from offripp.eval.results import EpisodeResult
 
     def row(method, episode, trace):

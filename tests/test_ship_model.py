@@ -15,24 +15,32 @@ import torch
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ship_model.py"
 PROBE = ("import importlib.util; spec = importlib.util.spec_from_file_location('ship_model', {script!r}); "
          "module = importlib.util.module_from_spec(spec); spec.loader.exec_module(module); "
-         "print(module.describe_hardware())")
+         "print(module.describe_hardware({threads}))")
 
 
-def _hardware(*prefix: str) -> str:
-    command = [*prefix, sys.executable, "-c", PROBE.format(script=str(SCRIPT))]
+def _hardware(*prefix: str, threads: int = 1) -> str:
+    command = [*prefix, sys.executable, "-c", PROBE.format(script=str(SCRIPT), threads=threads)]
     return subprocess.run(command, capture_output=True, text=True, check=True, timeout=120).stdout.strip()
 
 
 @pytest.mark.skipif(shutil.which("nice") is None, reason="needs nice")
-def test_the_line_names_the_cores_the_torch_version_and_the_nice_value():
+def test_the_line_names_the_threads_cores_cpu_torch_version_and_nice_value():
     line = _hardware("nice", "-n", "7")
-    assert line.startswith(f"one core of a {os.cpu_count()}-core ")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert line.startswith(f"1 torch thread on a {cores}-core ")
     assert f"torch {torch.__version__.split('+')[0]} CPU" in line
     # nice adds to the priority this test already runs at, up to 19
     assert f"nice {min(os.nice(0) + 7, 19)}" in line
-    assert "SCHED_IDLE" not in line or os.sched_getscheduler(0) == os.SCHED_IDLE
-    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    assert ("(AVX-512)" in line) == (" avx512f" in flags)
+    flags = set()
+    if Path("/proc/cpuinfo").exists():
+        for row in Path("/proc/cpuinfo").read_text().splitlines():
+            if row.startswith("flags"):
+                flags = set(row.partition(":")[2].split())
+                break
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    assert f"({isa})" in line
+    assert _hardware(threads=0).startswith("torch's default threads on a ")
+    assert _hardware(threads=2).startswith("2 torch threads on a ")
 
 
 @pytest.mark.skipif(shutil.which("chrt") is None or not hasattr(os, "SCHED_IDLE"), reason="needs Linux's chrt")

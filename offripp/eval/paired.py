@@ -167,6 +167,28 @@ def pairing_problem(config: Any) -> str | None:
 
 
 @dataclass(frozen=True)
+class PairedMetric:
+    """What a within-run paired comparison compares (``offripp compare``, a table's
+    ``paired.md``): an EpisodeResult field, its name in prose, the factor it is shown in (100:
+    a fraction in percentage points) and whether lower is better (Tr(P)) or higher (a
+    detection rate)."""
+
+    field: str
+    name: str
+    scale: float = 1.0
+    lower_is_better: bool = True
+
+
+PAIRED_METRICS: dict[str, PairedMetric] = {
+    "cov_trace": PairedMetric("cov_trace", "final Tr(P)"),
+    "detection_rate": PairedMetric("detection_rate", "detection rate (% of the fruit voxels)", 100.0,
+                                   lower_is_better=False),
+    "detection_rate_reference": PairedMetric("detection_rate_reference", "detection rate (% of N)", 100.0,
+                                             lower_is_better=False),
+}
+
+
+@dataclass(frozen=True)
 class PairedRow:
     """One instance of one method at one budget, ours against the published value."""
 
@@ -353,12 +375,16 @@ def pair_in_run(rows: Sequence[Any], method: str, against: Sequence[str], metric
     return sorted(out, key=lambda p: (p.budget, p.episode))
 
 
-def in_run_markdown(summaries: Sequence[PairedSummary], against: Sequence[str]) -> list[str]:
-    """The lines of a within-run paired table (:func:`pair_in_run`, :func:`summarise_pairs`)."""
+def in_run_markdown(summaries: Sequence[PairedSummary], against: Sequence[str],
+                    metric: PairedMetric = PAIRED_METRICS["cov_trace"]) -> list[str]:
+    """The lines of a within-run paired table (:func:`pair_in_run`, :func:`summarise_pairs`)
+    of ``metric``, its values already in the metric's scale."""
+    better = "lower" if metric.lower_is_better else "higher"
+    sign = "negative" if metric.lower_is_better else "positive"
     lines = [f"Paired on the same instances of one run against {', '.join(f'`{a}`' for a in against)}"
              + (" (their mean per instance)" if len(against) > 1 else "")
-             + " (difference = method - other, negative = method lower; SE = std of the differences / sqrt(n); "
-               "won = instances where the method is lower):", "",
+             + f", {metric.name} ({better} is better; difference = method - other, {sign} = method {better}; "
+               f"SE = std of the differences / sqrt(n); won = instances where the method is {better}):", "",
              "| method | budget | n | mean (method) | mean (other) | difference ± SE | won | r |",
              "|---|---|---|---|---|---|---|---|"]
     lines.extend(f"| {s.method} | {s.budget:g} | {s.row_tail()}" for s in summaries)

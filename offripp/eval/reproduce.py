@@ -44,7 +44,7 @@ from offripp.config import (LEGACY_FIELD_ORDER, REFERENCE_FIELD_ORDER, TASKS, Co
 from offripp.data.reader import OfflineDataset
 from offripp.data.sequences import dataset_sequences
 from offripp.eval.anchors import PUBLISHED_PLANNING_TIME_S, paper_table_cell
-from offripp.eval.paired import pair_in_run, summarise_pairs
+from offripp.eval.paired import PAIRED_METRICS, PairedMetric, pair_in_run, summarise_pairs
 from offripp.eval.plots import plot_datasize, plot_frontier, plot_table_vs_paper
 from offripp.eval.results import mean_std, read_results_csv
 from offripp.eval.runner import evaluate
@@ -215,18 +215,6 @@ def _light_instances_note(config: ReproduceConfig) -> str:
 
 
 @dataclass(frozen=True)
-class PairedMetric:
-    """What a table's within-run paired comparisons (``paired.md``) compare: an EpisodeResult
-    field, its name in prose, the factor it is shown in (100: a fraction in percentage points)
-    and whether lower is better (Tr(P)) or higher (a detection rate)."""
-
-    field: str
-    name: str
-    scale: float = 1.0
-    lower_is_better: bool = True
-
-
-@dataclass(frozen=True)
 class PaperTable:
     """The paper's table that a task's reproduction makes: its file name, presets, whether
     it has the non-learning solver rows, how its scale and instances are described, and the
@@ -248,14 +236,13 @@ PAPER_TABLES: dict[str, PaperTable] = {
                         scale=lambda config: f"{config.env.num_nodes}-node graphs",
                         instances_note=_light_instances_note,
                         plot_label="mean final Tr(P) (lower is better)", plot_log_y=True,
-                        paired_metric=PairedMetric("cov_trace", "final Tr(P)")),
+                        paired_metric=PAIRED_METRICS["cov_trace"]),
     "fruit3d": PaperTable("table2", TABLE2_PRESETS, solver_rows=False,
                           scale=lambda config: f"the {config.fruit3d.lattice_size}^3 x 4 lattice",
                           instances_note=lambda config: "",
                           plot_label="detection rate, % of N (higher is better)", plot_log_y=False,
                           # in % of N, as the cells beside the paper's
-                          paired_metric=PairedMetric("detection_rate_reference", "detection rate (% of N)", 100.0,
-                                                     lower_is_better=False)),
+                          paired_metric=PAIRED_METRICS["detection_rate_reference"]),
 }
 
 
