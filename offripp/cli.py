@@ -184,13 +184,13 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from offripp.config import ConfigError
     from offripp.eval.paired import PAIRED_METRICS, in_run_markdown, pair_in_run, summarise_pairs, write_paired_csv
     from offripp.eval.reproduce import PAPER_TABLES
-    from offripp.eval.results import read_results_csv
+    from offripp.eval.results import read_results_csv, rows_task
 
     path = args.run / "results.csv" if args.run.is_dir() else args.run
     if not path.is_file():
         raise ConfigError(f"{path} does not exist: give an evaluation folder or its results.csv")
     rows = read_results_csv(path)
-    task = "fruit3d" if rows and rows[0].detection_rate is not None else "light"
+    task = rows_task(rows)
     metric = PAIRED_METRICS[args.metric] if args.metric else PAPER_TABLES[task].paired_metric
     if task == "light" and metric.field != "cov_trace":
         raise ConfigError(f"{path} is a light-task run: it has no {metric.field} (compare cov_trace)")

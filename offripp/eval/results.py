@@ -11,7 +11,7 @@ import csv
 import io
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -99,6 +99,12 @@ def read_results_csv(path: str | Path) -> list[EpisodeResult]:
                     values[key] = raw
             rows.append(EpisodeResult(**values))
     return rows
+
+
+def rows_task(rows: Sequence[EpisodeResult]) -> str:
+    """The task an evaluation's rows come from: fruit3d rows carry detection rates, light
+    rows none."""
+    return "fruit3d" if rows and rows[0].detection_rate is not None else "light"
 
 
 def mean_std(values: Iterable[float]) -> tuple[float, float]:

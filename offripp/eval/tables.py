@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence
 from offripp.eval.anchors import FRUIT3D_DENOMINATOR, PUBLISHED_FRUIT3D, published
 from offripp.eval.paired import (PairedRow, paired_markdown, paired_rows, pairing_problem, reference_variant,
                                  summarise_pairs)
-from offripp.eval.results import EpisodeResult, mean_std
+from offripp.eval.results import EpisodeResult, mean_std, rows_task
 
 DETECTION_METRICS = ("detection_rate", "detection_rate_reference")
 
@@ -81,8 +81,7 @@ def summary_markdown(rows: Sequence[EpisodeResult], config: Any = None) -> str:
     """Markdown table of the run: final Tr(P) for light (the paper's metric; lower is
     better), detection rate for fruit3d (higher is better). The task is the config's, or
     fruit3d when the rows carry detection rates."""
-    task = getattr(config, "task", None) or (
-        "fruit3d" if rows and rows[0].detection_rate is not None else "light")
+    task = getattr(config, "task", None) or rows_task(rows)
     return SUMMARIES[task](rows, config)
 
 
