@@ -43,7 +43,8 @@ EOF
 #   TRAIN_ARGS    further `offripp train` options (all steps; the step's own follow them)
 #   SHIP_ARGS     further `scripts/ship_model.py` options (all steps)
 #   FINAL_ARGS    further `offripp reproduce TABLE --models models` options
-#   LANE_1_STEPS, LANE_2_STEPS  the lanes' trainings, "ALGO DATASET NAME [train options]" each
+#   STEPS         the trainings, "ALGO DATASET NAME [train options]" each, in the order they are
+#                 taken: one queue for both lanes (run_queue)
 NICE=${NICE:-19}
 
 data_dir() {  # BEHAVIOUR: its dataset folder
@@ -58,7 +59,7 @@ wanted() {  # DATASET: true while a step on its data is not shipped (its trainin
     # shipping, whose q-check and evaluation read the data, still needs them); on a fresh
     # machine the data of shipped models are not rebuilt
     local step algo data name
-    for step in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do
+    for step in "${STEPS[@]}"; do
         read -r algo data name _ <<< "$step"
         [ "$data" = "$1" ] || continue
         [ -f "models/$algo/$TASK-$name/README.md" ] || return 0
@@ -85,23 +86,13 @@ collect() {  # BEHAVIOUR: a complete dataset is only checked, a partial one resu
     fi
 }
 
-train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/TASK-NAME
+train() {  # ALGO DATASET NAME [offripp train options]: runs/ALGO/TASK-NAME (its data are ready)
     local algo=$1 data=$2 name=$3
     shift 3
     if finished "models/$algo/$TASK-$name" || finished "runs/$algo/$TASK-$name"; then
         echo "$(date -u +%FT%TZ) $algo $TASK-$name: finished"
         return 0
     fi
-    until ready "$data"; do  # e.g. the medium data, collected by lane 1
-        if flock -n "runs/campaign/${FILES}lane-1.lock" true; then
-            echo "$(date -u +%FT%TZ) $algo $TASK-$name: $(data_dir "$data") is incomplete$([ "$CACHE_DATA" != true ] \
-                || echo " or uncached") and lane 1, which collects it, is not running: start it" \
-                "(bash scripts/${CAMPAIGN}_campaign.sh 1)"
-            return 1
-        fi
-        echo "$(date -u +%FT%TZ) $algo $TASK-$name: waiting for $(data_dir "$data")"
-        sleep "${WAIT_S:-120}"
-    done
     echo "$(date -u +%FT%TZ) train $algo $TASK-$name"
     # a checkpoint at least every 10 minutes (the default of --checkpoint-every), copied to
     # models/in-progress/ to commit: a fresh machine resumes from it when runs/ is gone
@@ -117,9 +108,13 @@ ship() {  # ALGO NAME [ship_model options]: models/ALGO/TASK-NAME with its card,
     # (a shipped folder is committed only with its card): ship it again
     if [ -d "$out" ] && ! git ls-files --error-unmatch "$out" > /dev/null 2>&1; then rm -rf "$out"; fi
     echo "$(date -u +%FT%TZ) ship $algo $TASK-$name"
-    # a failed shipping stops only itself: the lane's next training does not depend on it
-    nice -n "$NICE" "$PYTHON" scripts/ship_model.py "$algo" "$name" "$@" > "runs/campaign/${FILES}ship-$algo-$name.log" 2>&1 \
-        || echo "$(date -u +%FT%TZ) ship $algo $TASK-$name failed: see runs/campaign/${FILES}ship-$algo-$name.log"
+    # a failed shipping stops only itself (false: the lane does not take the step again; the
+    # next training does not depend on it)
+    if ! nice -n "$NICE" "$PYTHON" scripts/ship_model.py "$algo" "$name" "$@" \
+            > "runs/campaign/${FILES}ship-$algo-$name.log" 2>&1; then
+        echo "$(date -u +%FT%TZ) ship $algo $TASK-$name failed: see runs/campaign/${FILES}ship-$algo-$name.log"
+        return 1
+    fi
 }
 
 final_table() {  # once every model of the table is shipped: the table, by whichever lane gets here last
@@ -150,37 +145,69 @@ final_table() {  # once every model of the table is shipped: the table, by which
     exec {fd}>&-
 }
 
-run_steps() {  # STEP...: train each step, then ship it; a step that fails stops only itself
-    local pending=("$@") step algo data name options pick i
-    while [ "${#pending[@]}" -gt 0 ]; do
-        # the first step whose data are ready, so that a lane does not wait for one dataset
-        # while another's steps could train; with none ready, the first (it waits for its data)
-        pick=0
-        for i in "${!pending[@]}"; do
-            read -r algo data name options <<< "${pending[$i]}"
-            if ready "$data"; then pick=$i; break; fi
+step_lock() {  # ALGO NAME: the file a lane holds while it trains and ships that step
+    echo "runs/campaign/${FILES}step-$1-$2.lock"
+}
+
+run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both lanes
+    # A lane takes the first step that is not shipped, that no lane holds (step_lock, held
+    # while it trains and ships, and by the training itself, which inherits it) and whose
+    # data are ready, so that the steps go in the queue's order whichever lane is free (a
+    # lane does not sit on a fixed list while the other has work left), and a lane does not
+    # wait for one dataset while another's steps could train. With no step ready it waits
+    # for the data (lane 1 collects them) and looks again. A step that fails stops only
+    # itself: the lane does not take it again.
+    local lane=$1 step algo data name options fd pick waiting failed=" "
+    shift
+    mkdir -p runs/campaign
+    while true; do
+        pick="" waiting=""
+        for step in "$@"; do
+            read -r algo data name options <<< "$step"
+            [ -f "models/$algo/$TASK-$name/README.md" ] && continue
+            [[ "$failed" == *" $algo/$name "* ]] && continue
+            flock -n "$(step_lock "$algo" "$name")" true || continue  # the other lane has it
+            if ready "$data"; then pick=$step; break; fi
+            [ -n "$waiting" ] || waiting=$step
         done
-        step=${pending[$pick]}
-        pending=("${pending[@]:0:$pick}" "${pending[@]:$((pick + 1))}")
-        read -r algo data name options <<< "$step"
+        if [ -z "$pick" ]; then
+            [ -n "$waiting" ] || return 0  # every step shipped, failed here or held by the other lane
+            read -r algo data name options <<< "$waiting"
+            if [ "$lane" = 1 ] || flock -n "runs/campaign/${FILES}lane-1.lock" true; then
+                echo "$(date -u +%FT%TZ) $algo $TASK-$name: $(data_dir "$data") is incomplete$([ "$CACHE_DATA" != true ] \
+                    || echo " or uncached") and lane 1, which collects it, is not running: start it" \
+                    "(bash scripts/${CAMPAIGN}_campaign.sh 1)"
+                return 0
+            fi
+            echo "$(date -u +%FT%TZ) $algo $TASK-$name: waiting for $(data_dir "$data")"
+            sleep "${WAIT_S:-120}"
+            continue
+        fi
+        read -r algo data name options <<< "$pick"
+        exec {fd}>>"$(step_lock "$algo" "$name")"
+        if ! flock -n "$fd"; then exec {fd}>&-; continue; fi  # the other lane took it just now
         # shellcheck disable=SC2086  # the options are words
         if train "$algo" "$data" "$name" $options; then
-            ship "$algo" "$name" --data "$data" --dataset "$(data_dir "$data")" "${SHIP_ARGS[@]}" $options
+            if ! ship "$algo" "$name" --data "$data" --dataset "$(data_dir "$data")" "${SHIP_ARGS[@]}" $options; then
+                failed+="$algo/$name "
+            fi
         else
             echo "$(date -u +%FT%TZ) $algo $TASK-$name: the training stopped with an error (above); the lane goes on"
+            failed+="$algo/$name "
         fi
+        exec {fd}>&-
     done
 }
 
 lane_1() {
     local behaviour
     for behaviour in "${DATASETS[@]}"; do collect "$behaviour"; done
-    run_steps "${LANE_1_STEPS[@]}"
+    run_queue 1 "${STEPS[@]}"
     final_table
 }
 
 lane_2() {
-    run_steps "${LANE_2_STEPS[@]}"
+    run_queue 2 "${STEPS[@]}"
     final_table
 }
 
@@ -222,7 +249,7 @@ status() {  # where the campaign stands: each dataset, each step, each lane
             echo "data $behaviour: not needed (every model trained on it is shipped)"
         fi
     done
-    for step in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do
+    for step in "${STEPS[@]}"; do
         read -r algo data name options <<< "$step"
         if [ -f "models/$algo/$TASK-$name/README.md" ]; then
             echo "$algo $TASK-$name: shipped (models/$algo/$TASK-$name)"

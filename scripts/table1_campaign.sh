@@ -6,7 +6,7 @@
 # and is skipped once it is done, so after any stop the same command picks the campaign up:
 #
 #     bash scripts/table1_campaign.sh            # starts both lanes in the background
-#     bash scripts/table1_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
+#     bash scripts/table1_campaign.sh 1          # only lane 1 (e.g. after changing the steps)
 #     tail -f runs/campaign/lane-1.log runs/campaign/lane-2.log
 #     bash scripts/table1_campaign.sh status     # each dataset, step and lane, one line each: the share
 #                                                  # done and the time left at the recent pace
@@ -16,19 +16,17 @@
 # is shipped in models/ is skipped. The lane that finishes last makes the final table, one
 # evaluation run over every shipped model (runs/table1-paper-final, resumable). The lanes:
 #   lane 1: the datasets that are missing or incomplete and that an unfinished training
-#           still needs (expert, greedy planning, medium);
-#           OffRIPP on the expert data with a target refresh every 25
-#           updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
-#           shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`);
-#           offline PPO on the expert data; BC on the medium data; offline PPO on the
-#           medium data
-#   lane 2: BC on the expert data; OffRIPP on the medium data (the paper preset, as the
-#           shipped expert- and greedy-data models); BC on the greedy-planning data;
-#           offline PPO on the greedy-planning data
-# Offline PPO trains on the first 10% of one pass, as the paper preset of `reproduce table1`
-# (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make a full pass ~16 h on one core). The
-# order: OffRIPP before BC, so each OffRIPP cell of the table is filled first, and every BC
-# cell before the offline-PPO baseline's last two rows.
+#           still needs (expert, greedy planning, medium), then the trainings;
+#   lane 2: the trainings;
+# from one queue (STEPS below): a lane that is free takes the first step that neither lane has
+# taken and whose data are ready. The steps: OffRIPP on the expert data with a target refresh
+# every 25 updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
+# shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`), OffRIPP
+# on the medium data (the paper preset, as the shipped expert- and greedy-data models), BC on
+# each dataset, offline PPO on each. Offline PPO trains on the first 10% of one pass, as the
+# paper preset of `reproduce table1` (`--epochs 0.1`; its recipe's 8 PPO epochs per batch make
+# a full pass ~16 h on one core). The order: OffRIPP before BC, so each OffRIPP cell of the
+# table is filled first, and every BC cell before the offline-PPO baseline's last rows.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OFFRIPP=.venv/bin/offripp
@@ -52,12 +50,12 @@ TRAIN_ARGS=()
 SHIP_ARGS=()
 FINAL_ARGS=(--raor-extra raor:iterations=16)
 
-# The lanes' trainings, in order: "ALGO DATASET NAME [offripp train options]" each, trained into
-# runs/ALGO/light-NAME and shipped as models/ALGO/light-NAME (with the same options).
-LANE_1_STEPS=("offripp expert expert-refresh25 --config docs/offripp-refresh25.json"
-              "ppo-offline expert expert --epochs 0.1" "bc medium medium"
-              "ppo-offline medium medium --epochs 0.1")
-LANE_2_STEPS=("bc expert expert" "offripp medium medium" "bc greedy greedy"
-              "ppo-offline greedy greedy --epochs 0.1")
+# The trainings, one queue for both lanes, in the order they are taken: "ALGO DATASET NAME
+# [offripp train options]" each, trained into runs/ALGO/light-NAME and shipped as
+# models/ALGO/light-NAME (with the same options).
+STEPS=("offripp expert expert-refresh25 --config docs/offripp-refresh25.json" "offripp medium medium"
+       "bc expert expert" "bc medium medium" "bc greedy greedy"
+       "ppo-offline expert expert --epochs 0.1" "ppo-offline medium medium --epochs 0.1"
+       "ppo-offline greedy greedy --epochs 0.1")
 
 campaign_main "$@"

@@ -7,7 +7,7 @@
 # same command picks the campaign up:
 #
 #     bash scripts/table2_campaign.sh            # starts both lanes in the background
-#     bash scripts/table2_campaign.sh 1          # only lane 1 (e.g. after changing its steps)
+#     bash scripts/table2_campaign.sh 1          # only lane 1 (e.g. after changing the steps)
 #     tail -f runs/campaign/table2-lane-1.log runs/campaign/table2-lane-2.log
 #     bash scripts/table2_campaign.sh status     # each dataset, step and lane, one line each: the share
 #                                                  # done and the time left at the recent pace
@@ -33,13 +33,11 @@
 # resumable). One pass over the data each, as Table I; offline PPO trains on the first 10% of
 # one pass (`--epochs 0.1`, the paper preset of `reproduce table2`, its row says so). The lanes:
 #   lane 1: the datasets (expert, greedy planning, medium; with 2 workers, lane 2 mostly waits
-#           for them meanwhile); OffRIPP on the medium data; BC on the medium data
-#   lane 2: OffRIPP on the expert data; OffRIPP on the greedy-planning data; BC on the expert
-#           and on the greedy-planning data; offline PPO on the expert, greedy-planning and
-#           medium data
-# so that the data come first, each dataset's OffRIPP cell fills first and the BC cells before
-# the offline-PPO baseline's. A lane takes its first step whose data are ready (collected and
-# cached), so lane 2 trains on the expert data while lane 1 still builds the others.
+#           for them meanwhile), then the trainings;
+#   lane 2: the trainings;
+# from one queue (STEPS below): a lane that is free takes the first step that neither lane has
+# taken and whose data are ready (collected and cached), so lane 2 trains on the expert data
+# while lane 1 still builds the others, and neither lane idles while the other has steps left.
 #
 # Estimated cost, CPU-hours (user+sys; an estimate from 3 episodes per behaviour and 40 expert
 # episodes for the updates, at lattice 50, one torch thread, nice 10 beside a nice-19 run, on
@@ -60,7 +58,8 @@
 #
 #     bash scripts/table2_campaign.sh dry-run /tmp/table2-dry-run
 #
-# It copies the working tree (tracked and untracked files, not runs/) to the folder, runs the
+# It copies the working tree (tracked and untracked files, not runs/, and without the fruit3d
+# models shipped or in progress here) to the folder, runs the
 # whole chain there (collect, cache, train with a checkpoint after every update into
 # models/in-progress/, ship with model cards, the final table) with this checkout's Python and
 # code (PYTHONPATH), and prints the status and the table. The scale comes from TABLE2_EPISODES,
@@ -87,6 +86,9 @@ if [ "${1:-}" = dry-run ]; then
     git ls-files -z --cached --others --exclude-standard | tar --null --ignore-failed-read -T - -cf - 2>/dev/null \
         | tar -C "$scratch" -xf -
     ln -s "$(dirname "$(dirname "$python")")" "$scratch/.venv"
+    # the copy trains its own tiny models: the paper-scale ones shipped or in progress here
+    # would be skipped (or resumed) there, and the final table refuses a model of another scale
+    rm -rf "$scratch"/models/{offripp,bc,ppo-offline}/fruit3d-* "$scratch"/models/in-progress/*-fruit3d-*
     touch "$scratch/.table2-dry-run"
     cd "$scratch"
     export PYTHONPATH=$PWD  # the copy's code, not the one the venv has installed
@@ -121,12 +123,14 @@ TRAIN_ARGS=()
 SHIP_ARGS=(--task fruit3d)
 FINAL_ARGS=()
 
-# The lanes' trainings, in order: "ALGO DATASET NAME [offripp train options]" each, trained into
-# runs/ALGO/fruit3d-NAME and shipped as models/ALGO/fruit3d-NAME (with the same options).
-LANE_1_STEPS=("offripp medium medium" "bc medium medium")
-LANE_2_STEPS=("offripp expert expert" "offripp greedy greedy" "bc expert expert" "bc greedy greedy"
-              "ppo-offline expert expert --epochs 0.1" "ppo-offline greedy greedy --epochs 0.1"
-              "ppo-offline medium medium --epochs 0.1")
+# The trainings, one queue for both lanes, in the order they are taken: "ALGO DATASET NAME
+# [offripp train options]" each, trained into runs/ALGO/fruit3d-NAME and shipped as
+# models/ALGO/fruit3d-NAME (with the same options). Each dataset's OffRIPP cell first, the BC
+# cells before the offline-PPO baseline's, the long trainings before the short ones.
+STEPS=("offripp expert expert" "offripp greedy greedy" "offripp medium medium"
+       "bc expert expert" "bc greedy greedy" "bc medium medium"
+       "ppo-offline expert expert --epochs 0.1" "ppo-offline greedy greedy --epochs 0.1"
+       "ppo-offline medium medium --epochs 0.1")
 
 if [ -n "${TABLE2_EPISODES:-}${TABLE2_LATTICE:-}${TABLE2_EVAL_EPISODES:-}${TABLE2_CHECKPOINT_STEPS:-}" ]; then
     if [ ! -f .table2-dry-run ]; then

@@ -40,15 +40,39 @@ ship() { echo "ship $*"; }
 
 
 def test_a_failed_step_stops_only_itself(tmp_path):
-    result = _run(tmp_path, 'run_steps "offripp expert broken --config c.json" "ppo-offline greedy greedy --epochs 0.1"\n'
-                            'echo "lane goes on"\n')
+    # the stubbed ship() makes the card, as the real one does, so the queue moves on
+    body = ('ready() { true; }\n'
+            'ship() { echo "ship $*"; mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            'run_queue 1 "offripp expert broken --config c.json" "ppo-offline greedy greedy --epochs 0.1"\n'
+            'echo "lane goes on"\n')
+    result = _run(tmp_path, body)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert lines[0] == "train offripp expert broken --config c.json"
     assert "offripp light-broken: the training stopped with an error" in lines[1]
+    # the failed step is not taken again, the next one is trained and shipped once
     assert lines[2:] == ["train ppo-offline greedy greedy --epochs 0.1",
                          "ship ppo-offline greedy --data greedy --dataset runs/data/greedy-paper --epochs 0.1",
                          "lane goes on"]
+
+
+def test_a_failed_shipping_is_not_retried_in_a_loop(tmp_path):
+    body = ('ready() { true; }\nship() { echo "ship $*"; return 1; }\n'
+            'run_queue 1 "bc greedy greedy"\necho "lane goes on"\n')
+    lines = _run(tmp_path, body).stdout.splitlines()
+    assert lines == ["train bc greedy greedy", "ship bc greedy --data greedy --dataset runs/data/greedy-paper",
+                     "lane goes on"]
+
+
+def test_a_step_the_other_lane_holds_is_left_to_it(tmp_path):
+    # the other lane trains "bc expert" (it holds the step's lock): this lane takes the next step
+    (tmp_path / "runs" / "campaign").mkdir(parents=True)
+    body = ('ready() { true; }\n'
+            'ship() { echo "ship $1 $2"; mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            'exec 7>>"$(step_lock bc expert)"; flock -n 7\n'
+            '( exec 7>&-; run_queue 2 "bc expert expert" "bc greedy greedy" )\n')
+    lines = _run(tmp_path, body).stdout.splitlines()
+    assert lines == ["train bc greedy greedy", "ship bc greedy"]
 
 
 def test_a_dataset_is_wanted_until_every_step_on_it_is_shipped(tmp_path):
@@ -67,7 +91,7 @@ def test_a_dataset_is_wanted_until_every_step_on_it_is_shipped(tmp_path):
 def test_every_step_names_a_known_algorithm_and_dataset(tmp_path):
     from offripp.algos import ALGORITHMS
 
-    result = _run(tmp_path, 'for s in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do echo "$s"; done\n')
+    result = _run(tmp_path, 'for s in "${STEPS[@]}"; do echo "$s"; done\n')
     steps = [line.split() for line in result.stdout.splitlines()]
     assert len(steps) == 8
     for algo, data, _name, *_options in steps:
@@ -100,21 +124,14 @@ def test_status_names_each_dataset_step_and_lane(tmp_path):
 def test_table2_trains_nine_cells_offripp_first_on_each_dataset(tmp_path):
     from offripp.algos import ALGORITHMS
 
-    result = _run(tmp_path, 'for s in "${LANE_1_STEPS[@]}" "${LANE_2_STEPS[@]}"; do echo "$s"; done\n', TABLE2)
+    result = _run(tmp_path, 'for s in "${STEPS[@]}"; do echo "$s"; done\n', TABLE2)
     steps = [line.split() for line in result.stdout.splitlines()]
     cells = {(algo, data) for algo, data, _name, *_ in steps}
     assert len(steps) == 9 and cells == {(a, d) for a in ALGORITHMS for d in ("expert", "medium", "greedy")}
     assert all(name == data for _algo, data, name, *_ in steps)  # shipped as models/ALGO/fruit3d-DATA
     assert all(options == ["--epochs", "0.1"] for algo, _, _, *options in steps if algo == "ppo-offline")
-    lanes = {}
-    for lane in (1, 2):
-        out = _run(tmp_path, f'for s in "${{LANE_{lane}_STEPS[@]}}"; do echo "$s"; done\n', TABLE2).stdout
-        lanes[lane] = [line.split()[:2] for line in out.splitlines()]
-    for data in ("expert", "medium", "greedy"):  # within a lane, a dataset's OffRIPP before its BC and PPO
-        for order in lanes.values():
-            on_data = [algo for algo, d in order if d == data]
-            if "offripp" in on_data:
-                assert on_data[0] == "offripp"
+    # the queue: every OffRIPP cell, then every BC cell, then the offline-PPO baseline
+    assert [algo for algo, *_ in steps] == ["offripp"] * 3 + ["bc"] * 3 + ["ppo-offline"] * 3
 
 
 def test_table2_names_its_data_runs_models_and_files_apart_from_table1(tmp_path):
@@ -128,9 +145,13 @@ def test_table2_names_its_data_runs_models_and_files_apart_from_table1(tmp_path)
     for algo in ("offripp", "bc", "ppo-offline"):
         (tmp_path / "models" / algo / "fruit3d-greedy").mkdir(parents=True)
         (tmp_path / "models" / algo / "fruit3d-greedy" / "README.md").write_text("card")
-    out = _run(tmp_path, "collect greedy; run_steps 'bc greedy greedy'\n", TABLE2).stdout
-    assert "collect greedy: not needed" in out and "train bc greedy greedy" in out
-    assert "ship bc greedy --data greedy --dataset runs/data/fruit3d-greedy-paper --task fruit3d" in out
+    body = ("collect greedy; ready() { true; }\n"
+            'ship() { echo "ship $*"; mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            "run_queue 1 'bc greedy greedy' 'bc expert expert'\n")
+    out = _run(tmp_path, body, TABLE2).stdout
+    assert "collect greedy: not needed" in out and "train bc greedy greedy" not in out
+    assert "train bc expert expert" in out
+    assert "ship bc expert --data expert --dataset runs/data/fruit3d-expert-paper --task fruit3d" in out
 
 
 def test_table2_tiny_scale_is_refused_outside_a_dry_run_copy(tmp_path):
@@ -143,14 +164,32 @@ def test_table2_tiny_scale_is_refused_outside_a_dry_run_copy(tmp_path):
 
 
 def test_a_lane_trains_a_step_whose_data_are_ready_before_one_that_waits(tmp_path):
-    # only the greedy data complete: the lane trains on them first instead of idling until
-    # the expert data are collected, then comes back to the expert step (train waits there)
-    body = ('ready() { [ "$1" = greedy ]; }\n'
-            'run_steps "offripp expert expert" "bc greedy greedy" "offripp greedy greedy" "bc expert expert"\n')
-    trained = [line for line in _run(tmp_path, body).stdout.splitlines() if line.startswith("train ")]
+    # only the greedy data complete: lane 2 trains on them first instead of idling until the
+    # expert data are collected, then waits for them (lane 1 runs: it holds its lock) and
+    # comes back to the expert steps once they are ready
+    (tmp_path / "runs" / "campaign").mkdir(parents=True)
+    body = ('ready() { [ "$1" = greedy ] || [ -f expert-ready ]; }\n'
+            'ship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            'sleep() { touch expert-ready; }\n'  # waiting: the data arrive meanwhile
+            'exec 8>>runs/campaign/lane-1.lock; flock -n 8\n'
+            '( exec 8>&-; run_queue 2 "offripp expert expert" "bc greedy greedy" "offripp greedy greedy" '
+            '"bc expert expert" )\n')
+    lines = _run(tmp_path, body).stdout.splitlines()
+    trained = [line for line in lines if line.startswith("train ")]
     assert trained == ["train bc greedy greedy", "train offripp greedy greedy",
                        "train offripp expert expert", "train bc expert expert"]
-    # with every dataset ready, the lane keeps its order
-    body = 'ready() { true; }\nrun_steps "offripp expert expert" "bc greedy greedy" "bc expert expert"\n'
-    trained = [line for line in _run(tmp_path, body).stdout.splitlines() if line.startswith("train ")]
+    assert any("offripp light-expert: waiting for runs/data/expert-paper" in line for line in lines)
+    # with every dataset ready, the queue's order
+    body = ('ready() { true; }\nship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            'run_queue 1 "offripp expert expert" "bc greedy greedy" "bc expert expert"\n')
+    (tmp_path / "again").mkdir()
+    trained = [line for line in _run(tmp_path / "again", body).stdout.splitlines() if line.startswith("train ")]
     assert trained == ["train offripp expert expert", "train bc greedy greedy", "train bc expert expert"]
+
+
+def test_lane_2_stops_waiting_when_lane_1_is_not_running(tmp_path):
+    (tmp_path / "runs" / "campaign").mkdir(parents=True)
+    body = 'ready() { false; }\nrun_queue 2 "bc expert expert"\necho "lane ends"\n'
+    lines = _run(tmp_path, body).stdout.splitlines()
+    assert "is incomplete and lane 1, which collects it, is not running: start it" in lines[0]
+    assert lines[1:] == ["lane ends"]
