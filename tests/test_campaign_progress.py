@@ -3,22 +3,17 @@ paces against hand-computed values on made-up manifests, shard times and trainin
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "campaign_progress.py"
+from _helpers import load_script
 
 
 @pytest.fixture(scope="module")
 def progress():
-    spec = importlib.util.spec_from_file_location("campaign_progress", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("campaign_progress")
 
 
 def _dataset(folder: Path, shard_times: list[float], num_shards: int, transitions: int = 100,

@@ -3,27 +3,22 @@ values, and the relabel / noise reports on a small labelled collection."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import re
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _helpers import load_script
 
 from offripp.collect import collect
 from offripp.config import CollectConfig, LightConfig
 from offripp.data.reader import OfflineDataset
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "label_diagnostics.py"
-
 
 @pytest.fixture(scope="module")
 def diagnostics():
-    spec = importlib.util.spec_from_file_location("label_diagnostics", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("label_diagnostics")
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import subprocess
 import sys
@@ -11,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _helpers import load_script
 
 from offripp.eval.results import EpisodeResult, write_results_csv
 from offripp.eval.selection import rank_methods
@@ -130,10 +130,7 @@ def test_the_checkpoint_of_an_unfinished_training_is_never_picked(tmp_path: Path
 
 
 def _model_card_script():
-    spec = importlib.util.spec_from_file_location("model_card", ROOT / "scripts" / "model_card.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("model_card")
 
 
 def test_a_shipped_pick_must_be_the_recorded_weights_of_the_named_run(tmp_path: Path) -> None:
