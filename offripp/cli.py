@@ -404,6 +404,9 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, help="local worker processes (0 = one per core, 1 = in-process)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster: 'auto', an address, or 'local'")
     p.add_argument("--out", type=Path, required=True, help="dataset folder")
+    p.add_argument("--state-cache", action="store_true",
+                   help="fruit3d: write each shard's state cache while collecting it (what `offripp dataset cache` "
+                        "would build afterwards by replaying every episode; the dataset is the same)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_collect)
 
@@ -425,7 +428,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                if value is not None}
     changes.update(_with_env_flags(args, config))
     config = config.replace(**changes)
-    manifest = collect(config, args.out, ray_address=args.ray, progress=not args.quiet)
+    manifest = collect(config, args.out, ray_address=args.ray, progress=not args.quiet,
+                       state_cache=args.state_cache)
     done = sum(e["episodes"][1] - e["episodes"][0] for e in manifest["shards"].values())
     print(f"{args.out}: {done} of {config.episodes} episodes in {len(manifest['shards'])} shards"
           + ("" if manifest["complete"] else " (incomplete: run the same command again to resume)"))

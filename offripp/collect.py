@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 
 from offripp import __version__
 from offripp.config import CollectConfig, ConfigError, task_config
+from offripp.data.cache import Fruit3DStateRows, write_fruit3d_cache
 from offripp.data.format import (DATASET_FORMAT, DatasetError, load_shard, manifest_field_order, manifest_task,
                                  read_manifest, shard_name, write_manifest, write_shard)
 from offripp.envs import make_env
@@ -257,8 +258,14 @@ def make_collect_env(config: CollectConfig) -> LightIntensityEnv | Fruit3DEnv:
     return make_env(task_config(config), invalid_action="raise")
 
 
-def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> dict[str, Any]:
-    """Play and write shard ``shard``; returns its manifest entry (picklable task)."""
+def collect_shard(config_dict: dict[str, Any], shard: int, directory: str,
+                  state_cache: bool = False) -> dict[str, Any]:
+    """Play and write shard ``shard``; returns its manifest entry (picklable task).
+
+    ``state_cache`` (fruit3d): also write the shard's state cache from the observations the
+    episodes were played on, after the shard itself (the arrays a replay of the written
+    shard would give, :func:`~offripp.data.cache.build_fruit3d_shard_cache`), so that the
+    dataset needs no replay before training."""
     config = CollectConfig.from_dict(config_dict)
     start = shard * config.episodes_per_shard
     stop = min(start + config.episodes_per_shard, config.episodes)
@@ -266,21 +273,27 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str) -> di
     seeds = [episode_seed(config.seed, e) for e in episodes]
     started = time.perf_counter()
     specs = [resolve_behaviour(config.behaviour, e, config.task) for e in episodes]
+    if state_cache and config.task != "fruit3d":
+        raise ConfigError(f"a state cache during collection is for fruit3d datasets, not {config.task}")
+    rows = Fruit3DStateRows() if state_cache else None
     if (COLLECTION[config.task].lockstep_networks and not config.labeller
             and all(spec.startswith("catnipp:") for spec in specs)):
         records, has_probs, infos = _play_network_lockstep(config, episodes, seeds, specs)
     else:
         records, has_probs, infos = [], [], []
         for e, s, spec in zip(episodes, seeds, specs):
-            record, probs_known, info = _play_single(config, e, s, spec)
+            record, probs_known, info = _play_single(config, e, s, spec, rows)
             records.append(record)
             has_probs.append(probs_known)
             infos.append(info)
     arrays = COLLECTION[config.task].shard_arrays(records, has_probs, infos)
     name = shard_name(shard)
     checksum, size = write_shard(Path(directory) / name, arrays, config.task)
-    return {"shard": shard, "file": name, "sha256": checksum, "bytes": size, "episodes": [start, stop],
-            "transitions": int(arrays["step_offsets"][-1]), "seconds": time.perf_counter() - started}
+    entry = {"shard": shard, "file": name, "sha256": checksum, "bytes": size, "episodes": [start, stop],
+             "transitions": int(arrays["step_offsets"][-1])}
+    if rows is not None:
+        write_fruit3d_cache(directory, entry, rows)
+    return {**entry, "seconds": time.perf_counter() - started}
 
 
 def labeller_seed(seed: int) -> int:
@@ -289,10 +302,15 @@ def labeller_seed(seed: int) -> int:
     return int(np.random.SeedSequence([int(seed), 1]).generate_state(1)[0])
 
 
-def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tuple[_EpisodeRecorder, bool, dict]:
+def _play_single(config: CollectConfig, index: int, seed: int, spec: str,
+                 rows: Fruit3DStateRows | None = None) -> tuple[_EpisodeRecorder, bool, dict]:
+    """Play episode ``index`` with the behaviour ``spec``; ``rows`` (fruit3d) gathers the
+    state cache rows of its observations s_0 ... s_T."""
     env = make_collect_env(config)
     planner = make_planner(spec, seed=seed, task=config.task)
     obs, info = env.reset(seed=seed)
+    if rows is not None:
+        rows.add(obs)
     planner.reset(obs, env)
     labeller = make_planner(config.labeller, seed=labeller_seed(seed), task=config.task) if config.labeller else None
     if labeller is not None:
@@ -315,7 +333,11 @@ def _play_single(config: CollectConfig, index: int, seed: int, spec: str) -> tup
                 action = label
         obs, reward, terminated, truncated, info = env.step(action)
         record.record(action, reward, probs, scores)
+        if rows is not None:
+            rows.add(obs)
         if terminated or truncated:
+            if rows is not None:
+                rows.end_episode()
             record.finish()
             return record, probs_known, info
 
@@ -363,18 +385,28 @@ def _play_network_lockstep(config: CollectConfig, episodes: list[int], seeds: li
 
 # ----------------------------------------------------------------------------- driver
 def collect(config: CollectConfig, directory: str | Path, ray_address: str | None = None,
-            progress: bool = True) -> dict[str, Any]:
+            progress: bool = True, state_cache: bool = False) -> dict[str, Any]:
     """Collect (or resume collecting) ``config`` into ``directory``; returns the manifest.
-    Raises :class:`~offripp.io.FolderBusyError` while another process collects into it."""
+    Raises :class:`~offripp.io.FolderBusyError` while another process collects into it.
+
+    ``state_cache`` (fruit3d only): write each new shard's state cache as it is collected
+    (``DIR/cache/``, :mod:`offripp.data.cache`), from the observations the episodes were
+    played on, which saves the replay of ``offripp dataset cache`` (about as long again
+    as the env's share of the collection). It changes nothing in the dataset; shards
+    collected before without it are left to ``offripp dataset cache``."""
     config.validate()
+    if state_cache and config.task != "fruit3d":
+        raise ConfigError(f"a state cache during collection is for fruit3d datasets; build a {config.task} "
+                          "dataset's cache after collecting it with `offripp dataset cache DIR`")
     validate_method(resolve_behaviour(config.behaviour, 0, config.task), task=config.task)
     if config.labeller:
         validate_method(config.labeller, task=config.task)
     with exclusive_folder(directory, "collects into"):
-        return _collect(config, directory, ray_address, progress)
+        return _collect(config, directory, ray_address, progress, state_cache)
 
 
-def _collect(config: CollectConfig, directory: str | Path, ray_address: str | None, progress: bool) -> dict[str, Any]:
+def _collect(config: CollectConfig, directory: str | Path, ray_address: str | None, progress: bool,
+             state_cache: bool) -> dict[str, Any]:
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     weights = behaviour_weights(config.behaviour, config.task)
@@ -428,7 +460,7 @@ def _collect(config: CollectConfig, directory: str | Path, ray_address: str | No
 
     config_dict = config.to_dict()
     try:
-        for entry in run_tasks(collect_shard, [(config_dict, shard, str(out)) for shard in todo],
+        for entry in run_tasks(collect_shard, [(config_dict, shard, str(out), state_cache) for shard in todo],
                                config.workers, ray_address):
             finished(entry)
     finally:

@@ -37,7 +37,8 @@ EOF
 #   TASK          the models' task: runs/ALGO/TASK-NAME, shipped as models/ALGO/TASK-NAME
 #   TABLE         the final table: `offripp reproduce TABLE`, into runs/TABLE-paper-final
 #   FILES         prefix of its files in runs/campaign/ (locks, logs), "" for Table I's own names
-#   DATASETS      the behaviours, in the order lane 1 collects them
+#   DATASETS      the behaviours (the status lists them in this order; the queue decides
+#                 when each is collected)
 #   COLLECT_ARGS  `offripp collect` options besides --behaviour, --workers and --out
 #   CACHE_DATA    true: a dataset gets its state cache (`offripp dataset cache`) before training
 #   TRAIN_ARGS    further `offripp train` options (all steps; the step's own follow them)
@@ -76,13 +77,14 @@ collect() {  # BEHAVIOUR: a complete dataset is only checked, a partial one resu
     fi
     if ! complete "$out"; then
         echo "$(date -u +%FT%TZ) collect $1"
-        # 2 workers: lane 2 mostly waits for these datasets meanwhile (the data do not depend on it)
-        nice -n "$NICE" "$OFFRIPP" collect --behaviour "$1" "${COLLECT_ARGS[@]}" --workers 2 --out "$out" --quiet
+        # 2 workers: the other lane trains meanwhile, or waits for these data
+        nice -n "$NICE" "$OFFRIPP" collect --behaviour "$1" "${COLLECT_ARGS[@]}" --workers 2 --out "$out" --quiet \
+            || return 1
     fi
     if [ "$CACHE_DATA" = true ] && ! cached "$out"; then
         # shard by shard, resumable: the trainings read the states from it, not by replaying the env
         echo "$(date -u +%FT%TZ) cache $1"
-        nice -n "$NICE" "$OFFRIPP" dataset cache "$out" --workers 2 --quiet
+        nice -n "$NICE" "$OFFRIPP" dataset cache "$out" --workers 2 --quiet || return 1
     fi
 }
 
@@ -149,15 +151,22 @@ step_lock() {  # ALGO NAME: the file a lane holds while it trains and ships that
     echo "runs/campaign/${FILES}step-$1-$2.lock"
 }
 
+data_lock() {  # DATASET: the file a lane holds while it collects (and caches) that dataset
+    echo "runs/campaign/${FILES}data-$1.lock"
+}
+
 run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both lanes
     # A lane takes the first step that is not shipped, that no lane holds (step_lock, held
     # while it trains and ships, and by the training itself, which inherits it) and whose
     # data are ready, so that the steps go in the queue's order whichever lane is free (a
     # lane does not sit on a fixed list while the other has work left), and a lane does not
-    # wait for one dataset while another's steps could train. With no step ready it waits
-    # for the data (lane 1 collects them) and looks again. A step that fails stops only
+    # wait for one dataset while another's steps could train. With no step ready, the lane
+    # builds the data of the first step that waits (data_lock: one lane per dataset), or
+    # waits while the other lane builds them, and looks again: so the datasets come in the
+    # order the queue needs them, and on a fresh machine a lane trains on the first dataset
+    # rebuilt instead of collecting the next. A step or a dataset that fails stops only
     # itself: the lane does not take it again.
-    local lane=$1 step algo data name options fd pick waiting failed=" "
+    local lane=$1 step algo data name options fd pick waiting failed=" " failed_data=" "
     shift
     mkdir -p runs/campaign
     while true; do
@@ -166,6 +175,7 @@ run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both
             read -r algo data name options <<< "$step"
             [ -f "models/$algo/$TASK-$name/README.md" ] && continue
             [[ "$failed" == *" $algo/$name "* ]] && continue
+            [[ "$failed_data" == *" $data "* ]] && continue
             flock -n "$(step_lock "$algo" "$name")" true || continue  # the other lane has it
             if ready "$data"; then pick=$step; break; fi
             [ -n "$waiting" ] || waiting=$step
@@ -173,13 +183,18 @@ run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both
         if [ -z "$pick" ]; then
             [ -n "$waiting" ] || return 0  # every step shipped, failed here or held by the other lane
             read -r algo data name options <<< "$waiting"
-            if [ "$lane" = 1 ] || flock -n "runs/campaign/${FILES}lane-1.lock" true; then
-                echo "$(date -u +%FT%TZ) $algo $TASK-$name: $(data_dir "$data") is incomplete$([ "$CACHE_DATA" != true ] \
-                    || echo " or uncached") and lane 1, which collects it, is not running: start it" \
-                    "(bash scripts/${CAMPAIGN}_campaign.sh 1)"
-                return 0
+            exec {fd}>>"$(data_lock "$data")"
+            if flock -n "$fd"; then
+                # the collection and its workers inherit the lock, as a training its step's
+                if ! collect "$data"; then
+                    echo "$(date -u +%FT%TZ) collect $data failed (above); the lane leaves the steps on it"
+                    failed_data+="$data "
+                fi
+                exec {fd}>&-
+                continue
             fi
-            echo "$(date -u +%FT%TZ) $algo $TASK-$name: waiting for $(data_dir "$data")"
+            exec {fd}>&-
+            echo "$(date -u +%FT%TZ) $algo $TASK-$name: waiting for $(data_dir "$data") (the other lane builds it)"
             sleep "${WAIT_S:-120}"
             continue
         fi
@@ -199,15 +214,8 @@ run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both
     done
 }
 
-lane_1() {
-    local behaviour
-    for behaviour in "${DATASETS[@]}"; do collect "$behaviour"; done
-    run_queue 1 "${STEPS[@]}"
-    final_table
-}
-
-lane_2() {
-    run_queue 2 "${STEPS[@]}"
+lane() {  # N: one lane of the campaign: the queue (trainings, and the data they wait for), then the table
+    run_queue "$1" "${STEPS[@]}"
     final_table
 }
 
@@ -223,7 +231,7 @@ start_lane() {  # N: lane_N in the background, unless a lane N is running alread
     # of them runs (however they end); this shell lets go of its copy. Job control gives each
     # lane its own process group, so `kill -- -PID` stops a lane with its training.
     set -m
-    "lane_$1" > "runs/campaign/${FILES}lane-$1.log" 2>&1 &
+    lane "$1" > "runs/campaign/${FILES}lane-$1.log" 2>&1 &
     set +m
     echo "$!" > "$lock"
     echo "lane $1 (pid $!, stop it and its training with: kill -- -$!): runs/campaign/${FILES}lane-$1.log"
@@ -239,12 +247,12 @@ status() {  # where the campaign stands: each dataset, each step, each lane
                 echo "data $behaviour: complete"
             else
                 echo "data $behaviour: complete, state cache $("$PYTHON" scripts/campaign_progress.py cache "$out")" \
-                     "(lane 1 builds it)"
+                     "(the first lane free builds it)"
             fi
         elif [ -f "$out/manifest.json" ]; then
             echo "data $behaviour: $("$PYTHON" scripts/campaign_progress.py data "$out")"
         elif wanted "$behaviour"; then
-            echo "data $behaviour: missing (lane 1 collects it)"
+            echo "data $behaviour: missing (the first lane free collects it)"
         else
             echo "data $behaviour: not needed (every model trained on it is shipped)"
         fi

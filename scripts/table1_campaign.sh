@@ -15,11 +15,10 @@
 # q-check, evaluation, model card into models/ALGO/light-NAME, to commit); a step whose model
 # is shipped in models/ is skipped. The lane that finishes last makes the final table, one
 # evaluation run over every shipped model (runs/table1-paper-final, resumable). The lanes:
-#   lane 1: the datasets that are missing or incomplete and that an unfinished training
-#           still needs (expert, greedy planning, medium), then the trainings;
-#   lane 2: the trainings;
-# from one queue (STEPS below): a lane that is free takes the first step that neither lane has
-# taken and whose data are ready. The steps: OffRIPP on the expert data with a target refresh
+# both take their work from one queue (STEPS below): a lane that is free takes the first step
+# that neither lane has taken and whose data are ready; with none ready, it collects the data of
+# the first step that waits (datasets an unfinished training still needs only), or waits while
+# the other lane collects them. The steps: OffRIPP on the expert data with a target refresh
 # every 25 updates (docs/offripp-refresh25.json: the Q-propagation test, compared with the
 # shipped paper-preset model on the held-out instances, `offripp evaluate --seed 50`), OffRIPP
 # on the medium data (the paper preset, as the shipped expert- and greedy-data models), BC on

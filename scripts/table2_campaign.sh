@@ -23,31 +23,34 @@
 # The datasets (docs/fruit3d.md): `offripp collect --task fruit3d --preset paper` (18,500
 # episodes, lattice 50, budgets 7-9) of the expert (the shipped 1,440-episode PPO snapshot,
 # sampling), medium (the 288-, 384- and 480-episode snapshots in turn, sampling) and greedy
-# planning, each with its state cache (`offripp dataset cache`, 1.0 GB), from which the
-# trainings read the observations instead of replaying the env. A dataset is (re)built only
-# while one of its models is unshipped. Each finished training is shipped next in its lane
-# (`python scripts/ship_model.py ALGO NAME --task fruit3d`: q-check, evaluation on the 50
-# protocol instances per budget, model card into models/ALGO/fruit3d-NAME, to commit); a step
-# whose model is shipped is skipped. The lane that finishes last makes the final table,
-# `offripp reproduce table2 --preset paper --models models` (runs/table2-paper-final,
-# resumable). One pass over the data each, as Table I; offline PPO trains on the first 10% of
-# one pass (`--epochs 0.1`, the paper preset of `reproduce table2`, its row says so). The lanes:
-#   lane 1: the datasets (expert, greedy planning, medium; with 2 workers, lane 2 mostly waits
-#           for them meanwhile), then the trainings;
-#   lane 2: the trainings;
-# from one queue (STEPS below): a lane that is free takes the first step that neither lane has
-# taken and whose data are ready (collected and cached), so lane 2 trains on the expert data
-# while lane 1 still builds the others, and neither lane idles while the other has steps left.
+# planning, each with its state cache (1.0 GB), from which the trainings read the observations
+# instead of replaying the env: written shard by shard as the data are collected
+# (`--state-cache`), or afterwards by `offripp dataset cache` for shards collected without it. A
+# dataset is (re)built only while one of its models is unshipped. Each finished training is
+# shipped next in its lane (`python scripts/ship_model.py ALGO NAME --task fruit3d`: q-check,
+# evaluation on the 50 protocol instances per budget, model card into models/ALGO/fruit3d-NAME,
+# to commit); a step whose model is shipped is skipped. The lane that finishes last makes the
+# final table, `offripp reproduce table2 --preset paper --models models`
+# (runs/table2-paper-final, resumable). One pass over the data each, as Table I; offline PPO
+# trains on the first 10% of one pass (`--epochs 0.1`, the paper preset of `reproduce table2`,
+# its row says so). Both lanes take their work from one queue (STEPS below): a lane that is free
+# takes the first step that neither lane has taken and whose data are ready (collected and
+# cached); with none ready, it builds the data of the first step that waits (two workers, one
+# lane per dataset) or waits while the other lane builds them. So the datasets come in the
+# order the steps need them, a lane trains on the first dataset ready while the other builds
+# the next, and neither lane idles while the other has steps left. On a fresh machine, where
+# only the unshipped models' data are rebuilt, a lane resumes the first checkpointed training
+# as soon as its data are back, instead of collecting every dataset first.
 #
 # Estimated cost, CPU-hours (user+sys; an estimate from 3 episodes per behaviour and 40 expert
 # episodes for the updates, at lattice 50, one torch thread, nice 10 beside a nice-19 run, on
 # the 2-core AMD EPYC (AVX2), 2026-12-24:
 # `nice -n 10 .venv/bin/python benchmarks/table2_cost.py --out runs/table2-cost --episodes 3 --train-episodes 40`;
 # docs/results.md, "Table II at the paper scale: the campaign"):
-#   lane 1  collect expert 2.5 + its cache 1.5; greedy planning 2.0 + 1.5; medium 2.6 + 1.4
-#           (two workers); OffRIPP on the medium data 0.9; BC on it 0.5
-#   lane 2  OffRIPP 0.9 each (expert, greedy); BC 0.5 each; offline PPO 0.4 each (10% of a
-#           pass; a full pass 3.7-3.9 per dataset)
+#   collect expert 2.5 + its cache 1.5; greedy planning 2.0 + 1.5; medium 2.6 + 1.4 (two
+#           workers; the cache's share is saved where it is written while collecting)
+#   OffRIPP 0.9 each; BC 0.5 each; offline PPO 0.4 each (10% of a pass; a full pass 3.7-3.9
+#           per dataset)
 #   each shipping (q-check, evaluation on 50 instances per budget) 0.04-0.08; the final table 0.3
 #   in all about 18 CPU-hours, about 9-10 h on the two cores when nothing else runs. Few
 #   episodes give the order of magnitude only: episode lengths and the machine's load vary it.
@@ -117,7 +120,8 @@ TASK=fruit3d
 TABLE=table2
 FILES=table2-  # runs/campaign/table2-lane-1.log, table2-ship-ALGO-NAME.log, ...
 DATASETS=(expert greedy medium)
-COLLECT_ARGS=(--task fruit3d --preset paper)
+# --state-cache: each shard's state cache is written as it is collected (no replay afterwards)
+COLLECT_ARGS=(--task fruit3d --preset paper --state-cache)
 CACHE_DATA=true
 TRAIN_ARGS=()
 SHIP_ARGS=(--task fruit3d)

@@ -105,7 +105,7 @@ def test_status_names_each_dataset_step_and_lane(tmp_path):
     (tmp_path / "runs" / "campaign").mkdir(parents=True)
     (tmp_path / "scripts").symlink_to(SCRIPTS)  # status reads scripts/campaign_progress.py
     lines = _run(tmp_path, "status\n").stdout.splitlines()
-    assert lines[:3] == [f"data {d}: missing (lane 1 collects it)" for d in ("expert", "greedy", "medium")]
+    assert lines[:3] == [f"data {d}: missing (the first lane free collects it)" for d in ("expert", "greedy", "medium")]
     # on a fresh machine, the committed log before its data are rebuilt
     assert "ppo-offline light-medium: unfinished, 1,072 transitions (no complete dataset at runs/data/medium-paper " \
            "to give the total) (models/in-progress/ppo-offline-light-medium/log.csv)" in lines
@@ -138,7 +138,7 @@ def test_table2_names_its_data_runs_models_and_files_apart_from_table1(tmp_path)
     show = 'echo "$(data_dir expert) $FILES $TASK"; status\n'
     lines = _run(tmp_path, show, TABLE2).stdout.splitlines()
     assert lines[0] == "runs/data/fruit3d-expert-paper table2- fruit3d"
-    assert lines[1:4] == [f"data {d}: missing (lane 1 collects it)" for d in ("expert", "greedy", "medium")]
+    assert lines[1:4] == [f"data {d}: missing (the first lane free collects it)" for d in ("expert", "greedy", "medium")]
     assert "offripp fruit3d-expert: not started" in lines
     assert _run(tmp_path, 'echo "$(data_dir expert) [$FILES]"\n').stdout.strip() == "runs/data/expert-paper []"
     # a shipped model (its card) skips its step and, once all on a dataset are, the dataset
@@ -165,20 +165,21 @@ def test_table2_tiny_scale_is_refused_outside_a_dry_run_copy(tmp_path):
 
 def test_a_lane_trains_a_step_whose_data_are_ready_before_one_that_waits(tmp_path):
     # only the greedy data complete: lane 2 trains on them first instead of idling until the
-    # expert data are collected, then waits for them (lane 1 runs: it holds its lock) and
-    # comes back to the expert steps once they are ready
+    # expert data are collected, then waits for them (the other lane collects them: it holds
+    # their lock) and comes back to the expert steps once they are ready
     (tmp_path / "runs" / "campaign").mkdir(parents=True)
     body = ('ready() { [ "$1" = greedy ] || [ -f expert-ready ]; }\n'
             'ship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
             'sleep() { touch expert-ready; }\n'  # waiting: the data arrive meanwhile
-            'exec 8>>runs/campaign/lane-1.lock; flock -n 8\n'
+            'exec 8>>"$(data_lock expert)"; flock -n 8\n'
             '( exec 8>&-; run_queue 2 "offripp expert expert" "bc greedy greedy" "offripp greedy greedy" '
             '"bc expert expert" )\n')
     lines = _run(tmp_path, body).stdout.splitlines()
     trained = [line for line in lines if line.startswith("train ")]
     assert trained == ["train bc greedy greedy", "train offripp greedy greedy",
                        "train offripp expert expert", "train bc expert expert"]
-    assert any("offripp light-expert: waiting for runs/data/expert-paper" in line for line in lines)
+    assert any("offripp light-expert: waiting for runs/data/expert-paper (the other lane builds it)" in line
+               for line in lines)
     # with every dataset ready, the queue's order
     body = ('ready() { true; }\nship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
             'run_queue 1 "offripp expert expert" "bc greedy greedy" "bc expert expert"\n')
@@ -187,9 +188,28 @@ def test_a_lane_trains_a_step_whose_data_are_ready_before_one_that_waits(tmp_pat
     assert trained == ["train offripp expert expert", "train bc greedy greedy", "train bc expert expert"]
 
 
-def test_lane_2_stops_waiting_when_lane_1_is_not_running(tmp_path):
+def test_a_free_lane_builds_the_data_the_first_waiting_step_needs_then_trains_on_them(tmp_path):
+    # nothing ready: the lane collects the medium data (the first unshipped step's), not the
+    # expert data the queue's later step needs, then trains the steps on them before going on
     (tmp_path / "runs" / "campaign").mkdir(parents=True)
-    body = 'ready() { false; }\nrun_queue 2 "bc expert expert"\necho "lane ends"\n'
+    body = ('ready() { [ -f "$1-ready" ]; }\n'
+            'collect() { echo "collect $1"; flock -n "$(data_lock "$1")" true || echo "holds its lock"; '
+            'touch "$1-ready"; }\n'
+            'ship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            'run_queue 2 "offripp medium medium" "bc medium medium" "bc expert expert"\n')
     lines = _run(tmp_path, body).stdout.splitlines()
-    assert "is incomplete and lane 1, which collects it, is not running: start it" in lines[0]
-    assert lines[1:] == ["lane ends"]
+    actions = [line for line in lines if line.startswith(("collect", "train", "holds"))]
+    assert actions == ["collect medium", "holds its lock", "train offripp medium medium", "train bc medium medium",
+                       "collect expert", "holds its lock", "train bc expert expert"]
+
+
+def test_a_failed_collection_stops_only_the_steps_on_its_data(tmp_path):
+    (tmp_path / "runs" / "campaign").mkdir(parents=True)
+    body = ('ready() { [ -f "$1-ready" ]; }\n'
+            'collect() { echo "collect $1"; [ "$1" != medium ] && touch "$1-ready"; }\n'
+            'ship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            'run_queue 1 "offripp medium medium" "bc expert expert" "bc medium medium"\necho "lane ends"\n')
+    lines = _run(tmp_path, body).stdout.splitlines()
+    assert lines[0] == "collect medium"
+    assert "collect medium failed" in lines[1]
+    assert lines[2:] == ["collect expert", "train bc expert expert", "lane ends"]

@@ -364,6 +364,30 @@ def test_state_cache_rebuilds_the_replayed_observations_exactly(tiny, tmp_path):
         assert_same_observations(b.observations, a.observations)
 
 
+def test_a_state_cache_written_while_collecting_equals_the_replays(tiny, tmp_path):
+    # the same collection with --state-cache: the same shards, and the cache the replay of
+    # `offripp dataset cache` builds from them, array for array
+    from offripp.data.cache import cache_path
+
+    collected = tmp_path / "collected"
+    assert main(["collect", "--config", str(tiny / "collect_config.json"), "--out", str(collected),
+                 "--state-cache", "--quiet"]) == 0
+    replayed = tmp_path / "replayed"
+    shutil.copytree(tiny, replayed)
+    assert main(["dataset", "cache", str(replayed), "--quiet"]) == 0
+    shards = read_manifest(collected)["shards"]
+    assert {k: e["sha256"] for k, e in shards.items()} == {k: e["sha256"] for k, e in read_manifest(tiny)["shards"].items()}
+    for entry in shards.values():
+        with np.load(cache_path(collected, entry)) as a, np.load(cache_path(replayed, entry)) as b:
+            assert sorted(a.files) == sorted(b.files)
+            for key in a.files:
+                assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+    assert dataset_info(collected)["cached_shards"] == len(shards)
+    with pytest.raises(ConfigError, match="for fruit3d datasets"):
+        collect(collect_preset("quick", "light").replace(episodes=2), tmp_path / "light", progress=False,
+                state_cache=True)
+
+
 def test_a_damaged_or_foreign_state_cache_is_refused_naming_the_file(tiny, tmp_path):
     from offripp.data.cache import cache_path, load_fruit3d_cache
     from offripp.data.codecs import build_cache

@@ -118,6 +118,63 @@ def _write_cache(directory: str, entry: dict[str, Any], cache: dict[str, np.ndar
     return {"shard": entry["shard"], "bytes": buffer.tell(), "states": states}
 
 
+class Fruit3DStateRows:
+    """The state cache rows of fruit3d observations, gathered one observation at a time.
+
+    One accumulator for both places that see a shard's observations: the replay
+    (:func:`build_fruit3d_shard_cache`) and the collection that plays the episodes
+    (``offripp collect --state-cache``), so that both write the same arrays. Each
+    observation is reduced to its ~1.7 kB of cache rows when it is added (the env's
+    observation, with its 80 x 80 neighbour table, is ~60 kB).
+    """
+
+    def __init__(self) -> None:
+        self._rows: dict[str, list[Any]] = {key: [] for key in FRUIT3D_CACHE_KEYS[2:]}
+        self._lengths: list[int] = []
+        self._episode_states = 0
+
+    def add(self, obs: dict[str, Any]) -> None:
+        """One observation s_t of the current episode (s_0 first)."""
+        features = obs["node_features"]
+        self._rows["positions"].append(np.array(features[::NUM_YAWS, :3], np.float32))
+        self._rows["position_order"].append((obs["neighbors"][::NUM_YAWS, ::NUM_YAWS] // NUM_YAWS).astype(np.int8))
+        self._rows["current_node"].append(obs["current_node"])
+        self._rows["gp_features"].append(np.array(features[:, 4:], np.float32))
+        self._rows["budget_feature"].append(np.array(obs["budget_feature"][:, 0]))
+        self._rows["action_mask"].append(np.array(obs["action_mask"], np.bool_))
+        self._episode_states += 1
+
+    def end_episode(self) -> None:
+        """The current episode's observations are all added."""
+        self._lengths.append(self._episode_states)
+        self._episode_states = 0
+
+    @property
+    def states(self) -> int:
+        return sum(self._lengths)
+
+    def arrays(self, source_sha256: str) -> dict[str, np.ndarray]:
+        """The cache arrays (:data:`FRUIT3D_CACHE_KEYS`) of the finished episodes of the shard
+        whose SHA-256 is ``source_sha256``."""
+        if self._episode_states:
+            raise RuntimeError("an episode's observations were added but the episode was not ended")
+        rows = self._rows
+        return {
+            "source_sha256": np.array(source_sha256),
+            "state_offsets": np.concatenate([[0], np.cumsum(self._lengths)]).astype(np.int64),
+            "positions": np.stack(rows["positions"]), "position_order": np.stack(rows["position_order"]),
+            "current_node": np.array(rows["current_node"], np.int16),
+            "gp_features": np.stack(rows["gp_features"]), "budget_feature": np.stack(rows["budget_feature"]),
+            "action_mask": np.stack(rows["action_mask"]),
+        }
+
+
+def write_fruit3d_cache(directory: str | Path, entry: dict[str, Any], rows: Fruit3DStateRows) -> dict[str, Any]:
+    """Write the state cache of the fruit3d shard ``entry`` (its ``file`` and ``sha256``) from
+    the rows of all its episodes, atomically; returns {"shard", "bytes", "states"}."""
+    return _write_cache(str(directory), entry, rows.arrays(entry["sha256"]), rows.states)
+
+
 def build_fruit3d_shard_cache(directory: str, entry: dict[str, Any], env_config: dict[str, Any]) -> dict[str, Any]:
     """Replay fruit3d shard ``entry`` (every check of :func:`~offripp.data.fruit3d.replay_fruit3d`,
     checksum verified) and write its state cache atomically; as :func:`build_shard_cache`."""
@@ -125,25 +182,11 @@ def build_fruit3d_shard_cache(directory: str, entry: dict[str, Any], env_config:
     shard_file = Path(directory) / entry["file"]
     arrays = load_shard(Path(directory), entry, verify=True, task="fruit3d")
     check_fruit3d_shard_shapes(arrays, shard_file)
-    observations: list[dict[str, Any]] = []
-    lengths = []
+    rows = Fruit3DStateRows()
     for episode in fruit3d_episodes_of_shard(arrays, config, str(shard_file)):
-        before = len(observations)
-        replay_fruit3d(episode, observations.append)
-        lengths.append(len(observations) - before)
-    features = np.stack([obs["node_features"] for obs in observations])
-    neighbors = np.stack([obs["neighbors"] for obs in observations])
-    cache = {
-        "source_sha256": np.array(entry["sha256"]),
-        "state_offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-        "positions": np.ascontiguousarray(features[:, ::NUM_YAWS, :3]),
-        "position_order": (neighbors[:, ::NUM_YAWS, ::NUM_YAWS] // NUM_YAWS).astype(np.int8),
-        "current_node": np.array([obs["current_node"] for obs in observations], np.int16),
-        "gp_features": np.ascontiguousarray(features[:, :, 4:]),
-        "budget_feature": np.stack([obs["budget_feature"][:, 0] for obs in observations]),
-        "action_mask": np.stack([obs["action_mask"] for obs in observations]).astype(np.bool_),
-    }
-    return _write_cache(directory, entry, cache, len(observations))
+        replay_fruit3d(episode, rows.add)
+        rows.end_episode()
+    return write_fruit3d_cache(directory, entry, rows)
 
 
 def _read_cache(directory: str | Path, entry: dict[str, Any], arrays: dict[str, np.ndarray],
