@@ -185,6 +185,7 @@ run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both
             read -r algo data name options <<< "$waiting"
             exec {fd}>>"$(data_lock "$data")"
             if flock -n "$fd"; then
+                echo "$lane" > "$(data_lock "$data")"
                 # the collection and its workers inherit the lock, as a training its step's
                 if ! collect "$data"; then
                     echo "$(date -u +%FT%TZ) collect $data failed (above); the lane leaves the steps on it"
@@ -201,6 +202,7 @@ run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both
         read -r algo data name options <<< "$pick"
         exec {fd}>>"$(step_lock "$algo" "$name")"
         if ! flock -n "$fd"; then exec {fd}>&-; continue; fi  # the other lane took it just now
+        echo "$lane" > "$(step_lock "$algo" "$name")"  # for the status (the lock is the open descriptor's)
         # shellcheck disable=SC2086  # the options are words
         if train "$algo" "$data" "$name" $options; then
             if ! ship "$algo" "$name" --data "$data" --dataset "$(data_dir "$data")" "${SHIP_ARGS[@]}" $options; then
@@ -238,6 +240,10 @@ start_lane() {  # N: lane_N in the background, unless a lane N is running alread
     exec {fd}>&-
 }
 
+held_by() {  # LOCK_FILE: ", lane N at it" while a lane holds the lock (the lane wrote its number into it)
+    if [ -f "$1" ] && ! flock -n "$1" true; then echo ", lane $(cat "$1") at it"; fi
+}
+
 status() {  # where the campaign stands: each dataset, each step, each lane
     local behaviour step algo data name options log out passes
     for behaviour in "${DATASETS[@]}"; do
@@ -246,11 +252,11 @@ status() {  # where the campaign stands: each dataset, each step, each lane
             if [ "$CACHE_DATA" != true ] || cached "$out"; then
                 echo "data $behaviour: complete"
             else
-                echo "data $behaviour: complete, state cache $("$PYTHON" scripts/campaign_progress.py cache "$out")" \
-                     "(the first lane free builds it)"
+                echo "data $behaviour: complete, state cache $("$PYTHON" scripts/campaign_progress.py cache \
+                     "$out")$(held_by "$(data_lock "$behaviour")")"
             fi
         elif [ -f "$out/manifest.json" ]; then
-            echo "data $behaviour: $("$PYTHON" scripts/campaign_progress.py data "$out")"
+            echo "data $behaviour: $("$PYTHON" scripts/campaign_progress.py data "$out")$(held_by "$(data_lock "$behaviour")")"
         elif wanted "$behaviour"; then
             echo "data $behaviour: missing (the first lane free collects it)"
         else
@@ -270,7 +276,8 @@ status() {  # where the campaign stands: each dataset, each step, each lane
                 passes=1  # the step's --epochs (offline PPO's share of a pass), else one pass
                 if [[ " $options " =~ \ --epochs\ ([^ ]+) ]]; then passes=${BASH_REMATCH[1]}; fi
                 echo "$algo $TASK-$name: unfinished, $("$PYTHON" scripts/campaign_progress.py training \
-                     "runs/$algo/$TASK-$name" "$(data_dir "$data")" --passes "$passes" --log "$log") ($log)"
+                     "runs/$algo/$TASK-$name" "$(data_dir "$data")" --passes "$passes" --log "$log") ($log)$(held_by \
+                     "$(step_lock "$algo" "$name")")"
             else
                 echo "$algo $TASK-$name: not started"
             fi

@@ -52,28 +52,37 @@ def seconds_per_step(times: list[float], longest_step: float | None = None) -> f
     return sum(kept) / len(kept) if kept and sum(kept) > 0 else None
 
 
+def _mtime(path: Path) -> float | None:
+    try:
+        return path.stat().st_mtime
+    except OSError:  # removed meanwhile (a damaged shard dropped, a cache rebuilt)
+        return None
+
+
 def data_progress(directory: Path, window: int = 10, recent_min: float = 30.0, now: float | None = None) -> str:
     """The line for a dataset being collected (its manifest lists the shards written)."""
     manifest = read_manifest(directory)
-    entries = sorted(manifest["shards"].values(), key=lambda entry: (directory / entry["file"]).stat().st_mtime)
+    written = sorted((mtime, entry) for entry in manifest["shards"].values()
+                     if (mtime := _mtime(directory / entry["file"])) is not None)
     # each shard's own collection time (seconds): the longest of the window bounds a gap without a stop
-    longest = max((float(entry.get("seconds", 0.0)) for entry in entries[-1 - window:]), default=0.0)
-    return _shards_line([directory / entry["file"] for entry in entries], int(manifest["num_shards"]), window,
-                        recent_min, now, longest or None)
+    longest = max((float(entry.get("seconds", 0.0)) for _, entry in written[-1 - window:]), default=0.0)
+    return _shards_line(len(manifest["shards"]), [mtime for mtime, _ in written], int(manifest["num_shards"]),
+                        window, recent_min, now, longest or None)
 
 
 def cache_progress(directory: Path, window: int = 10, recent_min: float = 30.0, now: float | None = None) -> str:
     """The line for the state cache of a complete dataset being built (a file per shard)."""
     manifest = read_manifest(directory)
     files = [cache_path(directory, entry) for entry in manifest["shards"].values()]
-    return _shards_line([file for file in files if file.is_file()], len(files), window, recent_min, now)
+    times = sorted(mtime for file in files if (mtime := _mtime(file)) is not None)
+    return _shards_line(len(times), times, len(files), window, recent_min, now)
 
 
-def _shards_line(files: list[Path], total: int, window: int, recent_min: float, now: float | None,
+def _shards_line(done: int, times: list[float], total: int, window: int, recent_min: float, now: float | None,
                  longest_step: float | None = None) -> str:
-    done = len(files)
+    """``done`` of ``total`` shards, and the pace of the last ``window`` ones from their
+    sorted modification ``times``."""
     line = f"{done} of {total} shards ({100.0 * done / max(total, 1):.0f}%)"
-    times = sorted(file.stat().st_mtime for file in files if file.is_file())
     now = time.time() if now is None else now
     if done < total and len(times) > window and now - times[-1] < 60.0 * recent_min:
         per_shard = seconds_per_step(times[-1 - window:], longest_step)

@@ -146,8 +146,9 @@ def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
     scale = ([] if task == "light" else ["--task", task]) + ["--preset", "paper"]
     scale += ["--episodes", str(args.eval_episodes)] if args.eval_episodes else []
     scale += ["--lattice-size", str(args.lattice_size)] if args.lattice_size else []
-    # BC imitating a behaviour that samples (fruit3d's snapshots) is also shown deployed sampling
-    sampled = ([f"bc:path={out.as_posix()},mode=sample"] if args.algo == "bc" and behaviour_samples(data, task)
+    # a policy learned from a behaviour that samples (fruit3d's snapshots) is also shown deployed sampling
+    sampled_planner = ALGORITHMS[args.algo].sampled_planner
+    sampled = ([sampled_planner(out.as_posix())] if sampled_planner is not None and behaviour_samples(data, task)
                else [])
     eval_command = run([*OFFRIPP, "evaluate", *scale, "--methods", spec, *sampled, *behaviours, "--workers", "1",
                         "--no-pictures", "--quiet", "--out", eval_dir])

@@ -119,6 +119,12 @@ def test_status_names_each_dataset_step_and_lane(tmp_path):
            "(models/in-progress/ppo-offline-light-medium/log.csv)" in lines
     assert "bc light-expert: not started" in lines
     assert lines[-2:] == ["lane 1: not running", "lane 2: not running"]
+    # the lane that holds a step's lock (and wrote its number into it) is named
+    held = ('exec 7>>"$(step_lock ppo-offline medium)"; flock -n 7; echo 2 > "$(step_lock ppo-offline medium)"\n'
+            '( exec 7>&-; status )\n')
+    lines = _run(tmp_path, held).stdout.splitlines()
+    assert "ppo-offline light-medium: unfinished, 1,072 of 2,144 transitions (50%) " \
+           "(models/in-progress/ppo-offline-light-medium/log.csv), lane 2 at it" in lines
 
 
 def test_table2_trains_nine_cells_offripp_first_on_each_dataset(tmp_path):

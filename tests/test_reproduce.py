@@ -367,11 +367,15 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
     assert "detection rate (% of N) (higher is better" in paired and "`paired.md`" in text
     with (out / "table2.csv").open() as handle:
         rows = list(csv.DictReader(handle))
-    # datasets x rows x budgets, and in the medium block (its snapshots sample) BC deployed sampling
-    assert len(rows) == (2 * 4 + 1) * 2
-    assert {r["dataset"] for r in rows if r["model"] == "BC, deployed sampling (not in the paper)"} == {"medium"}
-    assert (out / "eval" / "medium__bc-sampled").is_dir()
-    assert "| BC, deployed sampling (not in the paper) |" in text
+    # datasets x rows x budgets, and in the medium block (its snapshots sample) BC and offline
+    # PPO deployed sampling
+    assert len(rows) == (2 * 4 + 2) * 2
+    for name, key in (("BC", "bc"), ("3D RL-based IPP (Offline Trained)", "ppo-offline")):
+        assert {r["dataset"] for r in rows if r["model"] == f"{name}, deployed sampling (not in the paper)"} == {"medium"}
+        assert (out / "eval" / f"medium__{key}-sampled").is_dir()
+        assert f"| {name}, deployed sampling (not in the paper) |" in text
+    assert "| medium | BC, deployed sampling (not in the paper) | OffRIPP |" in paired
+    assert "| greedy | BC, deployed sampling" not in paired
     assert all(0 <= float(r["mean_detection_rate"]) <= 100 and 0 <= float(r["mean_detection_rate_of_n"]) <= 100
                for r in rows)
     greedy = evaluate(EvalConfig(methods=["greedy"], budgets=[1.5, 2.0], episodes=2, seed=0, task="fruit3d",

@@ -50,7 +50,10 @@ class AlgorithmSpec:
     it learns a Q-function, whose propagation ``offripp q-check`` tests; ``passes_outside_config``:
     its passes over the data are an argument of the training (``ppo_passes``, ``offripp train
     --epochs``), because its config's ``epochs`` mean something else (PPO epochs per batch);
-    ``train_flags``: the config fields that ``offripp train`` sets from flags of the same name.
+    ``train_flags``: the config fields that ``offripp train`` sets from flags of the same name;
+    ``sampled_planner``: the method spec that plays the trained model sampling its moves from its
+    policy (None: it has no policy to sample), which the tables and model cards add as a row of
+    its own where the dataset's behaviour samples (fruit3d's PPO snapshots).
     """
 
     name: str
@@ -64,6 +67,7 @@ class AlgorithmSpec:
     learns_q: bool = False
     passes_outside_config: bool = False
     train_flags: tuple[str, ...] = ()
+    sampled_planner: Callable[[Path], str] | None = None
 
     def default_preset(self, task: str) -> str:
         return self.default_presets.get(task, self.default_presets["*"])
@@ -112,12 +116,15 @@ register_algorithm(AlgorithmSpec(
 register_algorithm(AlgorithmSpec(
     name="bc", config_class=BCConfig, preset=bc_preset, default_presets={"*": "paper"},
     train=_train_bc, planner=_bc_planner, row_name="BC",
+    sampled_planner=lambda run: f"bc:path={run},mode=sample",
     train_flags=("epochs", "actions", "init_from", "score_temperature", "offset_penalty", "weight_average")))
 register_algorithm(AlgorithmSpec(
     name="ppo-offline", config_class=PPOConfig, preset=ppo_preset,
     default_presets={"fruit3d": "fruit3d", "*": "reference"}, train=_train_ppo_offline,
     planner=lambda run: f"catnipp:{Path(run) / 'model.pt'}", row_name="CAtNIPP (Offline Trained)",
-    task_row_names={"fruit3d": "3D RL-based IPP (Offline Trained)"}, passes_outside_config=True))
+    task_row_names={"fruit3d": "3D RL-based IPP (Offline Trained)"}, passes_outside_config=True,
+    # its arg-max can turn on the spot until the step cap, as the PPO snapshots' does (docs/results.md)
+    sampled_planner=lambda run: f"catnipp:path={Path(run) / 'model.pt'},mode=sample"))
 
 OFFLINE_ALGOS = tuple(ALGORITHMS)
 

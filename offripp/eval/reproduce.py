@@ -56,9 +56,11 @@ from offripp.planners import weights_digests, weights_path
 
 ALGOS = tuple(ALGORITHMS)
 BEHAVIOUR_ROW_NAME = "Behavior Policy (Dataset)"
-# Where a dataset's behaviour samples its moves (fruit3d's snapshots), BC's model also plays
-# sampling, in a row of its own (the paper does not say how its 3D policies were deployed).
-SAMPLED_BC_ROW, SAMPLED_BC_ROW_NAME = "bc-sampled", "BC, deployed sampling (not in the paper)"
+# Where a dataset's behaviour samples its moves (fruit3d's snapshots), the models of the
+# algorithms that have a policy to sample (AlgorithmSpec.sampled_planner: BC, offline PPO) also
+# play sampling, in a row of their own: "ALGO-sampled", named by sampled_row_name (the paper
+# does not say how its 3D policies were deployed).
+SAMPLED_ROW_SUFFIX = "-sampled"
 # The paper's row order within a dataset block, after the behaviour's row.
 TABLE_ROW_ORDER = ("ppo-offline", "bc", "offripp")
 
@@ -412,12 +414,19 @@ def _method_spec(algo: str, run_dir: Path) -> str:
     return ALGORITHMS[algo].planner(run_dir)
 
 
-def _sampled_bc(config: ReproduceConfig, behaviour: str, run_dir: Path) -> dict[str, str]:
-    """The row key and spec of BC's model in ``run_dir`` deployed sampling, where the
-    behaviour samples (:func:`offripp.collect.behaviour_samples`); else nothing."""
-    if "bc" not in config.algos or not behaviour_samples(behaviour, config.task):
+def sampled_row_name(algo: str, task: str) -> str:
+    """The table row of ``algo``'s model deployed sampling, e.g. "BC, deployed sampling (not in the paper)"."""
+    return f"{ALGORITHMS[algo].row(task)}, deployed sampling (not in the paper)"
+
+
+def _sampled(config: ReproduceConfig, algo: str, behaviour: str, run_dir: Path) -> dict[str, str]:
+    """The row key and spec of ``algo``'s model in ``run_dir`` deployed sampling, where the
+    algorithm has a policy to sample and the behaviour samples
+    (:func:`offripp.collect.behaviour_samples`); else nothing."""
+    sampled_planner = ALGORITHMS[algo].sampled_planner
+    if algo not in config.algos or sampled_planner is None or not behaviour_samples(behaviour, config.task):
         return {}
-    return {f"{behaviour}/{SAMPLED_BC_ROW}": f"bc:path={run_dir},mode=sample"}
+    return {f"{behaviour}/{algo}{SAMPLED_ROW_SUFFIX}": sampled_planner(run_dir)}
 
 
 def shipped_run_dir(models: str | Path, algo: str, task: str, behaviour: str) -> Path:
@@ -481,8 +490,8 @@ def reproduce_table(config: ReproduceConfig, out: str | Path, progress: bool = T
                 run_dir = out / "runs" / behaviour / name
                 trainings.append((algo, dataset_dir, run_dir, config.replace(seed=seed)))
                 methods[f"{behaviour}/{name}"] = _method_spec(algo, run_dir)
-                if algo == "bc" and seed == config.seed:  # the first training seed's model
-                    methods.update(_sampled_bc(config, behaviour, run_dir))
+                if seed == config.seed:  # the first training seed's model
+                    methods.update(_sampled(config, algo, behaviour, run_dir))
     _train_all(trainings, config.workers, progress, None if in_progress is None else Path(in_progress))
     methods.update(_reference_methods(config))
 
@@ -524,8 +533,7 @@ def _table_of_trained_models(config: ReproduceConfig, out: Path, models: Path, p
                     raise ConfigError(f"{model} made {payload.get('passes')} passes over its data; this "
                                       f"reproduction's {algo} row is {passes} passes")
                 methods[f"{behaviour}/{algo}"] = _method_spec(algo, run_dir)
-                if algo == "bc":
-                    methods.update(_sampled_bc(config, behaviour, run_dir))
+                methods.update(_sampled(config, algo, behaviour, run_dir))
             else:
                 missing.append(str(run_dir))
     if missing:
@@ -647,8 +655,9 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
             for algo in _learned_row_order():
                 if algo in config.algos:
                     add(behaviour, algo, _row_label(algo, config))
-            if _sampled_bc(config, behaviour, Path()):
-                add(behaviour, SAMPLED_BC_ROW, SAMPLED_BC_ROW_NAME, in_paper=False)
+            for algo in _learned_row_order():
+                if _sampled(config, algo, behaviour, Path()):
+                    add(behaviour, f"{algo}{SAMPLED_ROW_SUFFIX}", sampled_row_name(algo, config.task), in_paper=False)
         if paper_table.solver_rows:
             lines.append("| **Non-learning IPP solvers** |" + " |" * (len(budgets) + len(paper_header)))
             add("solver", "greedy", "Greedy Planning")
@@ -686,8 +695,8 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
 
 def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, path: Path,
                        metric: PairedMetric) -> Path | None:
-    """The within-run paired comparisons of a table's learned rows (``path``, Markdown): in
-    each dataset block every learned row against the block's behaviour (all its policies'
+    """The within-run paired comparisons of a table's learned rows (``path``, Markdown; the
+    models deployed sampling among them): in each dataset block every learned row against the block's behaviour (all its policies'
     mean per instance), then every two learned rows of one training seed against each other,
     the one later in the table first. The rows of one reproduction share their instances, so
     each (budget, episode) pairs up. ``metric``: what is compared (:class:`PairedMetric`: the
@@ -717,6 +726,10 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
                 if algo in config.algos and key in specs:
                     label = _row_label(algo, config) + (f" (seed {seed})" if len(config.seeds()) > 1 else "")
                     learned.append((label, specs[key][0], seed))
+        for algo in _learned_row_order():  # the models deployed sampling (the first seed's), as in the table
+            key = f"{block}/{algo}{SAMPLED_ROW_SUFFIX}"
+            if key in specs:
+                learned.append((sampled_row_name(algo, config.task), specs[key][0], config.seed))
         # the block's own rows (greedy planning is also the solvers' row, evaluated again there)
         block_rows = [row for key, row in rows if key.split("/")[0] == block]
         behaviour = specs.get(f"{block}/behaviour")
