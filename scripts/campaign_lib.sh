@@ -187,7 +187,7 @@ run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both
             if flock -n "$fd"; then
                 echo "$lane" > "$(data_lock "$data")"
                 # the collection and its workers inherit the lock, as a training its step's
-                if ! collect "$data"; then
+                if ! collect "$data" || ! ready "$data"; then  # (ready: no loop on data a collection left unready)
                     echo "$(date -u +%FT%TZ) collect $data failed (above); the lane leaves the steps on it"
                     failed_data+="$data "
                 fi
@@ -241,7 +241,18 @@ start_lane() {  # N: lane_N in the background, unless a lane N is running alread
 }
 
 held_by() {  # LOCK_FILE: ", lane N at it" while a lane holds the lock (the lane wrote its number into it)
-    if [ -f "$1" ] && ! flock -n "$1" true; then echo ", lane $(cat "$1") at it"; fi
+    # read from /proc/locks, not by trying the lock: a status that held it for an instant could
+    # make a lane looking at that moment pass its step by
+    [ -f "$1" ] || return 0
+    local inode
+    inode=$(stat -c %i "$1")
+    if [ -r /proc/locks ]; then
+        awk -v inode="$inode" '$2 == "FLOCK" { n = split($6, id, ":"); if (id[n] == inode) found = 1 }
+                               END { exit !found }' /proc/locks || return 0
+    elif flock -n "$1" true; then
+        return 0
+    fi
+    echo ", lane $(cat "$1" 2> /dev/null || true) at it"
 }
 
 status() {  # where the campaign stands: each dataset, each step, each lane

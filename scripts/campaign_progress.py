@@ -62,8 +62,8 @@ def _mtime(path: Path) -> float | None:
 def data_progress(directory: Path, window: int = 10, recent_min: float = 30.0, now: float | None = None) -> str:
     """The line for a dataset being collected (its manifest lists the shards written)."""
     manifest = read_manifest(directory)
-    written = sorted((mtime, entry) for entry in manifest["shards"].values()
-                     if (mtime := _mtime(directory / entry["file"])) is not None)
+    written = sorted(((mtime, entry) for entry in manifest["shards"].values()
+                      if (mtime := _mtime(directory / entry["file"])) is not None), key=lambda pair: pair[0])
     # each shard's own collection time (seconds): the longest of the window bounds a gap without a stop
     longest = max((float(entry.get("seconds", 0.0)) for _, entry in written[-1 - window:]), default=0.0)
     return _shards_line(len(manifest["shards"]), [mtime for mtime, _ in written], int(manifest["num_shards"]),

@@ -37,8 +37,8 @@
 # takes the first step that neither lane has taken and whose data are ready (collected and
 # cached); with none ready, it builds the data of the first step that waits (two workers, one
 # lane per dataset) or waits while the other lane builds them. So the datasets come in the
-# order the steps need them, a lane trains on the first dataset ready while the other builds
-# the next, and neither lane idles while the other has steps left. On a fresh machine, where
+# order the steps need them, one at a time (its two workers take both cores), and a lane
+# trains on a dataset as soon as it is ready while the other goes on. On a fresh machine, where
 # only the unshipped models' data are rebuilt, a lane resumes the first checkpointed training
 # as soon as its data are back, instead of collecting every dataset first.
 #

@@ -370,7 +370,8 @@ def test_table2_on_fruit3d_has_the_papers_rows_and_detection_rates(tmp_path, cap
     # datasets x rows x budgets, and in the medium block (its snapshots sample) BC and offline
     # PPO deployed sampling
     assert len(rows) == (2 * 4 + 2) * 2
-    for name, key in (("BC", "bc"), ("3D RL-based IPP (Offline Trained)", "ppo-offline")):
+    ppo_row = next(r["model"] for r in rows if r["model"].startswith("3D RL-based IPP (Offline Trained)"))
+    for name, key in (("BC", "bc"), (ppo_row, "ppo-offline")):  # the PPO row with its share of a pass, if any
         assert {r["dataset"] for r in rows if r["model"] == f"{name}, deployed sampling (not in the paper)"} == {"medium"}
         assert (out / "eval" / f"medium__{key}-sampled").is_dir()
         assert f"| {name}, deployed sampling (not in the paper) |" in text

@@ -414,9 +414,10 @@ def _method_spec(algo: str, run_dir: Path) -> str:
     return ALGORITHMS[algo].planner(run_dir)
 
 
-def sampled_row_name(algo: str, task: str) -> str:
-    """The table row of ``algo``'s model deployed sampling, e.g. "BC, deployed sampling (not in the paper)"."""
-    return f"{ALGORITHMS[algo].row(task)}, deployed sampling (not in the paper)"
+def sampled_row_name(algo: str, config: ReproduceConfig) -> str:
+    """The table row of ``algo``'s model deployed sampling, e.g. "BC, deployed sampling (not in
+    the paper)" (with the share of a pass, as its arg-max row: :func:`_row_label`)."""
+    return f"{_row_label(algo, config)}, deployed sampling (not in the paper)"
 
 
 def _sampled(config: ReproduceConfig, algo: str, behaviour: str, run_dir: Path) -> dict[str, str]:
@@ -657,7 +658,7 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
                     add(behaviour, algo, _row_label(algo, config))
             for algo in _learned_row_order():
                 if _sampled(config, algo, behaviour, Path()):
-                    add(behaviour, f"{algo}{SAMPLED_ROW_SUFFIX}", sampled_row_name(algo, config.task), in_paper=False)
+                    add(behaviour, f"{algo}{SAMPLED_ROW_SUFFIX}", sampled_row_name(algo, config), in_paper=False)
         if paper_table.solver_rows:
             lines.append("| **Non-learning IPP solvers** |" + " |" * (len(budgets) + len(paper_header)))
             add("solver", "greedy", "Greedy Planning")
@@ -729,7 +730,7 @@ def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, pat
         for algo in _learned_row_order():  # the models deployed sampling (the first seed's), as in the table
             key = f"{block}/{algo}{SAMPLED_ROW_SUFFIX}"
             if key in specs:
-                learned.append((sampled_row_name(algo, config.task), specs[key][0], config.seed))
+                learned.append((sampled_row_name(algo, config), specs[key][0], config.seed))
         # the block's own rows (greedy planning is also the solvers' row, evaluated again there)
         block_rows = [row for key, row in rows if key.split("/")[0] == block]
         behaviour = specs.get(f"{block}/behaviour")
