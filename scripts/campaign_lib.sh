@@ -252,7 +252,9 @@ held_by() {  # LOCK_FILE: ", lane N at it" while a lane holds the lock (the lane
     elif flock -n "$1" true; then
         return 0
     fi
-    echo ", lane $(cat "$1" 2> /dev/null || true) at it"
+    local lane
+    lane=$(cat "$1" 2> /dev/null || true)
+    if [ -n "$lane" ]; then echo ", lane $lane at it"; else echo ", a lane at it"; fi
 }
 
 status() {  # where the campaign stands: each dataset, each step, each lane

@@ -595,7 +595,10 @@ def _resumable_checkpoint(algorithm: OfflineAlgorithm, run: Path, passes: float,
     if saved_sha and sha and saved_sha != sha:
         raise ResumeError(f"{model} was trained on a dataset with SHA-256 {saved_sha}, but "
                           f"{metadata.get('path', 'this dataset')} has {sha}; rebuild the dataset with its "
-                          "collection command (the shards are byte-identical), or --overwrite to start afresh")
+                          "collection command (the shards are byte-identical where torch runs the same CPU "
+                          "kernels: a network behaviour's stored probabilities differ in their last bits between "
+                          "AVX2 and AVX-512 kernels, set ATEN_CPU_CAPABILITY to the collecting machine's, "
+                          "docs/datasets.md), or --overwrite to start afresh")
     if int(payload["training"].get("version", 0)) != TRAINING_STATE_VERSION:
         raise ResumeError(f"{model}: training state version {payload['training'].get('version')} is not "
                           f"{TRAINING_STATE_VERSION}")
