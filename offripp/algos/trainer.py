@@ -597,8 +597,7 @@ def _resumable_checkpoint(algorithm: OfflineAlgorithm, run: Path, passes: float,
                           f"{metadata.get('path', 'this dataset')} has {sha}; rebuild the dataset with its "
                           "collection command (the shards are byte-identical where torch runs the same CPU "
                           "kernels: a network behaviour's stored probabilities differ in their last bits between "
-                          "AVX2 and AVX-512 kernels, set ATEN_CPU_CAPABILITY to the collecting machine's, "
-                          "docs/datasets.md), or --overwrite to start afresh")
+                          "AVX2 and AVX-512 machines, docs/datasets.md), or --overwrite to start afresh")
     if int(payload["training"].get("version", 0)) != TRAINING_STATE_VERSION:
         raise ResumeError(f"{model}: training state version {payload['training'].get('version')} is not "
                           f"{TRAINING_STATE_VERSION}")
