@@ -21,6 +21,10 @@ TABLE2 = SCRIPTS / "table2_campaign.sh"
 pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 
 
+# a shipping stub that writes the model's card, as the real one does, so the queue moves on
+SHIP_WITH_CARD = 'ship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+
+
 def _run(tmp_path: Path, body: str, script: Path = SCRIPT) -> subprocess.CompletedProcess:
     """``body`` after the script's function and step definitions (the shared library's, then
     the script's up to its command dispatch: none of its side effects), in ``tmp_path``, under
@@ -175,7 +179,7 @@ def test_a_lane_trains_a_step_whose_data_are_ready_before_one_that_waits(tmp_pat
     # their lock) and comes back to the expert steps once they are ready
     (tmp_path / "runs" / "campaign").mkdir(parents=True)
     body = ('ready() { [ "$1" = greedy ] || [ -f expert-ready ]; }\n'
-            'ship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            + SHIP_WITH_CARD +
             'sleep() { touch expert-ready; }\n'  # waiting: the data arrive meanwhile
             'exec 8>>"$(data_lock expert)"; flock -n 8\n'
             '( exec 8>&-; run_queue 2 "offripp expert expert" "bc greedy greedy" "offripp greedy greedy" '
@@ -187,7 +191,7 @@ def test_a_lane_trains_a_step_whose_data_are_ready_before_one_that_waits(tmp_pat
     assert any("offripp light-expert: waiting for runs/data/expert-paper (the other lane builds it)" in line
                for line in lines)
     # with every dataset ready, the queue's order
-    body = ('ready() { true; }\nship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+    body = ('ready() { true; }\n' + SHIP_WITH_CARD +
             'run_queue 1 "offripp expert expert" "bc greedy greedy" "bc expert expert"\n')
     (tmp_path / "again").mkdir()
     trained = [line for line in _run(tmp_path / "again", body).stdout.splitlines() if line.startswith("train ")]
@@ -201,7 +205,7 @@ def test_a_free_lane_builds_the_data_the_first_waiting_step_needs_then_trains_on
     body = ('ready() { [ -f "$1-ready" ]; }\n'
             'collect() { echo "collect $1"; flock -n "$(data_lock "$1")" true || echo "holds its lock"; '
             'touch "$1-ready"; }\n'
-            'ship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            + SHIP_WITH_CARD +
             'run_queue 2 "offripp medium medium" "bc medium medium" "bc expert expert"\n')
     lines = _run(tmp_path, body).stdout.splitlines()
     actions = [line for line in lines if line.startswith(("collect", "train", "holds"))]
@@ -213,7 +217,7 @@ def test_a_failed_collection_stops_only_the_steps_on_its_data(tmp_path):
     (tmp_path / "runs" / "campaign").mkdir(parents=True)
     body = ('ready() { [ -f "$1-ready" ]; }\n'
             'collect() { echo "collect $1"; [ "$1" != medium ] && touch "$1-ready"; }\n'
-            'ship() { mkdir -p "models/$1/$TASK-$2"; touch "models/$1/$TASK-$2/README.md"; }\n'
+            + SHIP_WITH_CARD +
             'run_queue 1 "offripp medium medium" "bc expert expert" "bc medium medium"\necho "lane ends"\n')
     lines = _run(tmp_path, body).stdout.splitlines()
     assert lines[0] == "collect medium"
