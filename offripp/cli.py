@@ -173,8 +173,8 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--against", nargs="+", required=True, metavar="SPEC",
                    help="the method(s) to pair with, as in results.csv")
     p.add_argument("--metric", choices=["cov_trace", "detection_rate", "detection_rate_reference"],
-                   help="what to compare: cov_trace (final Tr(P), lower is better), detection_rate (% of the "
-                        "fruit voxels) or detection_rate_reference (% of N, the paper's Table II; higher is "
+                   help="what to compare: cov_trace (final Tr(P), lower is better), detection_rate (%% of the "
+                        "fruit voxels) or detection_rate_reference (%% of N, the paper's Table II; higher is "
                         "better); default: cov_trace on a light run, detection_rate_reference on a fruit3d run")
     p.add_argument("--csv", type=Path, help="also write every pair (one row per instance) to this CSV")
     p.set_defaults(func=_cmd_compare)

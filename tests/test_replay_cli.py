@@ -246,3 +246,25 @@ def test_help_in_a_subprocess():
     for command in ("evaluate", "replay", "instance", "bench"):
         assert command in result.stdout
     assert result.stderr == ""
+
+
+def test_every_subcommand_prints_its_help():
+    # a help text with a bare '%' (argparse formats help strings) crashes --help; walk every
+    # subcommand, nested ones too, and format its help
+    import argparse
+
+    from offripp.cli import build_parser
+
+    def walk(parser: argparse.ArgumentParser, path: tuple[str, ...]):
+        yield path, parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    yield from walk(sub, (*path, name))
+
+    seen = 0
+    for path, parser in walk(build_parser(), ()):
+        text = parser.format_help()
+        assert text.startswith("usage:"), path
+        seen += 1
+    assert seen > 20  # the commands and their verbs
