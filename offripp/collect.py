@@ -273,9 +273,7 @@ def collect_shard(config_dict: dict[str, Any], shard: int, directory: str,
     seeds = [episode_seed(config.seed, e) for e in episodes]
     started = time.perf_counter()
     specs = [resolve_behaviour(config.behaviour, e, config.task) for e in episodes]
-    if state_cache and config.task != "fruit3d":
-        raise ConfigError(f"a state cache during collection is for fruit3d datasets, not {config.task}")
-    rows = Fruit3DStateRows() if state_cache else None
+    rows = Fruit3DStateRows() if state_cache else None  # fruit3d only: collect() refuses it otherwise
     if (COLLECTION[config.task].lockstep_networks and not config.labeller
             and all(spec.startswith("catnipp:") for spec in specs)):
         records, has_probs, infos = _play_network_lockstep(config, episodes, seeds, specs)

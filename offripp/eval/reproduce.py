@@ -697,8 +697,9 @@ def write_table(rows: list[tuple[str, Any]], config: ReproduceConfig, out: Path)
 def write_paired_table(rows: list[tuple[str, Any]], config: ReproduceConfig, path: Path,
                        metric: PairedMetric) -> Path | None:
     """The within-run paired comparisons of a table's learned rows (``path``, Markdown; the
-    models deployed sampling among them): in each dataset block every learned row against the block's behaviour (all its policies'
-    mean per instance), then every two learned rows of one training seed against each other,
+    models deployed sampling among them): in each dataset block every learned row against the
+    block's behaviour (all its policies' mean per instance), then every two learned rows of one
+    training seed against each other,
     the one later in the table first. The rows of one reproduction share their instances, so
     each (budget, episode) pairs up. ``metric``: what is compared (:class:`PairedMetric`: the
     field, shown times its ``scale``, and which way is better). None (and no file) when no
