@@ -29,11 +29,11 @@ import torch
 
 from offripp.algos import ALGORITHMS
 from offripp.bench.timing import cpu_flags, cpu_name
-from offripp.collect import behaviour_samples, behaviour_specs
+from offripp.collect import behaviour_specs
 from offripp.config import collect_preset
 from offripp.data.reader import OfflineDataset
 from offripp.eval.anchors import paper_table_cell
-from offripp.eval.reproduce import PAPER_TABLES
+from offripp.eval.reproduce import PAPER_TABLES, sampled_method_spec
 from offripp.nets.checkpoint import load_checkpoint, training_finished
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -147,9 +147,8 @@ def ship(args: argparse.Namespace, data: str, run_dir: Path, out: Path) -> None:
     scale += ["--episodes", str(args.eval_episodes)] if args.eval_episodes else []
     scale += ["--lattice-size", str(args.lattice_size)] if args.lattice_size else []
     # a policy learned from a behaviour that samples (fruit3d's snapshots) is also shown deployed sampling
-    sampled_planner = ALGORITHMS[args.algo].sampled_planner
-    sampled = ([sampled_planner(out.as_posix())] if sampled_planner is not None and behaviour_samples(data, task)
-               else [])
+    sampled_spec = sampled_method_spec(args.algo, data, task, out)
+    sampled = [] if sampled_spec is None else [sampled_spec]
     eval_command = run([*OFFRIPP, "evaluate", *scale, "--methods", spec, *sampled, *behaviours, "--workers", "1",
                         "--no-pictures", "--quiet", "--out", eval_dir])
     budgets = table.presets["paper"].budgets

@@ -11,7 +11,7 @@ from PIL import Image
 
 from offripp.cli import main
 from offripp.config import LightConfig
-from offripp.eval.reproduce import ReproduceConfig, reproduce_datasize, reproduce_table
+from offripp.eval.reproduce import ReproduceConfig, reproduce_datasize, reproduce_table, sampled_method_spec
 
 TINY = ReproduceConfig(behaviours=["greedy"], dataset_episodes=8, episodes_per_shard=4, env=LightConfig(num_nodes=30),
                        eval_episodes=2, budgets=[2.5, 3.0], raor="raor:iterations=1", workers=1)
@@ -582,3 +582,13 @@ def test_the_papers_numbers_stand_beside_ours(tmp_path):
     assert float(csv_rows[("medium", "BC", 8.0)]["paper_std"]) == 19.07
     assert csv_rows[("medium", "BC", 7.0)]["paper_mean"] == ""
     assert csv_rows[("expert", "Behavior Policy (Dataset)", 6.0)]["paper_mean"] == "18.48"
+
+
+def test_a_sampled_row_exists_only_for_a_sampling_policy_on_a_sampling_behaviours_data():
+    run = Path("runs/bc/fruit3d-medium")
+    # BC and offline PPO have a policy to sample; fruit3d's snapshots sample, greedy planning does not
+    assert sampled_method_spec("bc", "medium", "fruit3d", run) == f"bc:path={run},mode=sample"
+    assert sampled_method_spec("ppo-offline", "expert", "fruit3d", run) == f"catnipp:path={run / 'model.pt'},mode=sample"
+    assert sampled_method_spec("bc", "greedy", "fruit3d", run) is None
+    assert sampled_method_spec("bc", "expert", "light", run) is None  # light's expert is a solver: it does not sample
+    assert sampled_method_spec("offripp", "medium", "fruit3d", run) is None  # OffRIPP deploys arg-max (Eq. 6)

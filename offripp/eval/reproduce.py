@@ -420,14 +420,22 @@ def sampled_row_name(algo: str, config: ReproduceConfig) -> str:
     return f"{_row_label(algo, config)}, deployed sampling (not in the paper)"
 
 
-def _sampled(config: ReproduceConfig, algo: str, behaviour: str, run_dir: Path) -> dict[str, str]:
-    """The row key and spec of ``algo``'s model in ``run_dir`` deployed sampling, where the
-    algorithm has a policy to sample and the behaviour samples
-    (:func:`offripp.collect.behaviour_samples`); else nothing."""
+def sampled_method_spec(algo: str, behaviour: str, task: str, run_dir: Path) -> str | None:
+    """The method spec of ``algo``'s model in ``run_dir`` deployed sampling its moves, where the
+    algorithm has a policy to sample (``AlgorithmSpec.sampled_planner``) and the behaviour that
+    made its data samples (:func:`offripp.collect.behaviour_samples`); else None. The one rule for
+    the sampled rows of the tables and the model cards."""
     sampled_planner = ALGORITHMS[algo].sampled_planner
-    if algo not in config.algos or sampled_planner is None or not behaviour_samples(behaviour, config.task):
-        return {}
-    return {f"{behaviour}/{algo}{SAMPLED_ROW_SUFFIX}": sampled_planner(run_dir)}
+    if sampled_planner is None or not behaviour_samples(behaviour, task):
+        return None
+    return sampled_planner(run_dir)
+
+
+def _sampled(config: ReproduceConfig, algo: str, behaviour: str, run_dir: Path) -> dict[str, str]:
+    """The row key and spec of ``algo``'s model in ``run_dir`` deployed sampling
+    (:func:`sampled_method_spec`), where ``algo`` is one of the run's; else nothing."""
+    spec = sampled_method_spec(algo, behaviour, config.task, run_dir) if algo in config.algos else None
+    return {} if spec is None else {f"{behaviour}/{algo}{SAMPLED_ROW_SUFFIX}": spec}
 
 
 def shipped_run_dir(models: str | Path, algo: str, task: str, behaviour: str) -> Path:
