@@ -20,6 +20,7 @@ worker processes and threads without a display.
 from __future__ import annotations
 
 import math
+import textwrap
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -349,12 +350,16 @@ def table_vs_paper_figure(records: Sequence[Mapping[str, Any]], value: str = "me
     if not blocks:
         raise ValueError("plot_table_vs_paper needs at least one record")
     budgets = sorted({float(r["budget"]) for r in records})
-    fig = Figure(figsize=(3.3 * len(blocks), 4.0), dpi=PNG_DPI)
+    block_models = {block: list(dict.fromkeys(str(r["model"]) for r in records if str(r["dataset"]) == block))
+                    for block in blocks}
+    # each panel as wide as its rows need: Table II's blocks hold up to six rows, its solver block one
+    columns = [len(models) for models in block_models.values()]
+    fig = Figure(figsize=(1.5 + 0.95 * sum(columns), 4.6), dpi=PNG_DPI)
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, len(blocks), squeeze=False, sharey=True)[0]
+    axes = fig.subplots(1, len(blocks), squeeze=False, sharey=True, gridspec_kw={"width_ratios": columns})[0]
     width = 0.6 / max(len(budgets), 1)
     for ax, block in zip(axes, blocks):
-        models = list(dict.fromkeys(str(r["model"]) for r in records if str(r["dataset"]) == block))
+        models = block_models[block]
         for b, budget in enumerate(budgets):
             offset = (b - (len(budgets) - 1) / 2) * width
             for m, model in enumerate(models):
@@ -372,7 +377,9 @@ def table_vs_paper_figure(records: Sequence[Mapping[str, Any]], value: str = "me
                     ax.plot(x, paper, "D", mfc="none", mec=f"C{b}", ms=5,
                             label=f"paper, B = {budget:g}" if m == 0 else None)
         ax.set_xticks(range(len(models)))
-        ax.set_xticklabels(models, rotation=30, ha="right", fontsize=7)
+        ax.set_xlim(-0.5, len(models) - 0.5)
+        # row names run to 90 characters ("..., deployed sampling (not in the paper)"): wrapped, level
+        ax.set_xticklabels([textwrap.fill(model, 16) for model in models], fontsize=6)
         ax.set_title(f"{block} dataset" if block != "solver" else "non-learning solvers", fontsize=9)
         if log_y:
             _plain_log_y(ax, minor_size=6)
@@ -384,7 +391,8 @@ def table_vs_paper_figure(records: Sequence[Mapping[str, Any]], value: str = "me
             if label not in labels:
                 handles.append(handle)
                 labels.append(label)
-    axes[-1].legend(handles, labels, fontsize=6, loc="best")
+    # beside the last panel, not over its points
+    axes[-1].legend(handles, labels, fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     return fig
 
 
