@@ -5,6 +5,7 @@ scripts/check_wheel.sh, which installs it outside the checkout)."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import pytest
@@ -94,34 +95,87 @@ def test_every_shipped_offline_run_is_finished_documented_and_plays(run, tmp_pat
     assert steps > 1
 
 
+_README_BLOCKS = {"Expert dataset": "expert", "Medium dataset": "medium", "Greedy planning dataset": "greedy"}
+
+
+def _readme_headline_rows(title: str) -> list[tuple[str, str, list[float]]]:
+    """(dataset, row name, numbers) of each row of the README's headline table under ``title``."""
+    readme = (CHECKOUT_MODELS.parent / "README.md").read_text()
+    section = readme[readme.index(f"## {title}\n"):]
+    section = section[:section.index("\n## ")]
+    block, rows = None, []
+    for line in section.splitlines():
+        if not line.startswith("| ") or line.startswith("|---") or line.startswith("| Model |"):
+            continue
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if cells[0].startswith("**"):
+            block = _README_BLOCKS.get(cells[0].strip("*"))
+            continue
+        if block is not None:
+            rows.append((block, cells[0], [float(c) for c in cells[1:7]]))
+    return rows
+
+
+def _card_means(card: str, table: int = 0) -> list[float]:
+    """The means of a model card's ``| **this model** |`` row in its ``table``-th results table."""
+    line = card.split("| **this model** |")[1 + table].splitlines()[0]
+    return [float(m) for m in re.findall(r"([\d.]+) ± [\d.]+ \(n = 50\)", line)]
+
+
 def test_the_readme_headline_table_is_the_model_cards_and_the_paper():
     """Every learned row of the README's Table I is the evaluation its model card records
     (``| **this model** | mean ± std ...``) and, beside it, the paper's cell
     (offripp.eval.anchors): the landing page cannot drift from the shipped models."""
-    import re
+    from offripp.eval.anchors import paper_table_cell
+
+    rows = {"OffRIPP": "offripp", "BC": "bc", "CAtNIPP (Offline Trained), 10% of one pass": "ppo-offline"}
+    checked = set()
+    for block, name, numbers in _readme_headline_rows("Headline result: Table I at paper scale"):
+        if name not in rows:
+            continue
+        algo = rows[name]
+        card = (CHECKOUT_MODELS / algo / f"light-{block}" / "README.md").read_text()
+        assert numbers[:3] == _card_means(card), (block, algo)
+        assert numbers[3:] == [paper_table_cell("light", block, algo, b)[0] for b in (6, 8, 10)]
+        checked.add((block, algo))
+    assert {(b, a) for b in _README_BLOCKS.values() for a in ("offripp", "bc")} <= checked
+
+
+# The machine kind of Table II's one evaluation run (docs/results.md, "Table II at paper scale")
+TABLE2_RUN_CPU = "AVX-512"
+
+
+def test_the_readme_table2_is_its_evaluation_run_the_cards_and_the_paper():
+    """Every row of the README's Table II is the committed CSV of its one evaluation run
+    (docs/figures/table2-paper.csv, % of N) beside the paper's cell; every learned row of that
+    run is its model card's own evaluation: to the last digit where the card was evaluated on
+    the run's CPU kind, within 0.1 points where not (AVX2 and AVX-512 kernels round a few
+    float32 results differently, and a network can then take another move)."""
+    import csv
 
     from offripp.eval.anchors import paper_table_cell
 
-    readme = (CHECKOUT_MODELS.parent / "README.md").read_text()
-    section = readme[readme.index("## Headline result"):]
-    section = section[:section.index("\n## ")]
-    blocks = {"Expert dataset": "expert", "Medium dataset": "medium", "Greedy planning dataset": "greedy"}
-    rows = {"OffRIPP": "offripp", "BC": "bc", "CAtNIPP (Offline Trained), 10% of one pass": "ppo-offline"}
-    block, checked = None, set()
-    for line in section.splitlines():
-        if not line.startswith("| ") or line.startswith("|---"):
+    rows = {"Behavior Policy (Dataset)": "behaviour", "OffRIPP": "offripp", "BC": "bc",
+            "3D RL-based IPP (Offline Trained), 10% of one pass": "ppo-offline"}
+    run = list(csv.DictReader((CHECKOUT_MODELS.parent / "docs/figures/table2-paper.csv").open()))
+
+    def means(block: str, name: str, column: str) -> list[float]:
+        cells = sorted((float(r["budget"]), float(r[column])) for r in run if r["dataset"] == block and r["model"] == name)
+        return [round(value, 2) for _, value in cells]
+
+    readme = _readme_headline_rows("Headline result: Table II at paper scale")
+    assert {(b, rows[n]) for b, n, _ in readme} == {(b, a) for b in _README_BLOCKS.values() for a in rows.values()}
+    for block, name, numbers in readme:
+        algo = rows[name]
+        assert numbers[:3] == means(block, name, "mean_detection_rate_of_n"), (block, algo)
+        assert numbers[3:] == [paper_table_cell("fruit3d", block, algo, b)[0] for b in (6, 8, 10)], (block, algo)
+        if algo == "behaviour":
             continue
-        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
-        if cells[0].startswith("**"):
-            block = blocks.get(cells[0].strip("*"))
-            continue
-        if block is None or cells[0] not in rows:
-            continue
-        algo = rows[cells[0]]
-        card = (CHECKOUT_MODELS / algo / f"light-{block}" / "README.md").read_text()
-        means = [float(m) for m in re.findall(r"([\d.]+) ± [\d.]+ \(n = 50\)", card.split("| **this model** |")[1]
-                                                                             .splitlines()[0])]
-        assert [float(c) for c in cells[1:4]] == means, (block, algo)
-        assert [float(c) for c in cells[4:7]] == [paper_table_cell("light", block, algo, b)[0] for b in (6, 8, 10)]
-        checked.add((block, algo))
-    assert {(b, a) for b in blocks.values() for a in ("offripp", "bc")} <= checked
+        card = (CHECKOUT_MODELS / algo / f"fruit3d-{block}" / "README.md").read_text()
+        hardware = next(line for line in card.splitlines() if line.startswith("- Hardware:"))
+        for table, column in ((0, "mean_detection_rate"), (1, "mean_detection_rate_of_n")):
+            ours, card_means = means(block, name, column), _card_means(card, table)
+            if f"({TABLE2_RUN_CPU})" in hardware:
+                assert ours == card_means, (block, algo, column)
+            else:
+                assert ours == pytest.approx(card_means, abs=0.1), (block, algo, column)
