@@ -119,6 +119,15 @@ ship() {  # ALGO NAME [ship_model options]: models/ALGO/TASK-NAME with its card,
     fi
 }
 
+try_lock() {  # FILE: lock FILE without waiting, on a descriptor left open in LOCK_FD (close it,
+    # `exec {LOCK_FD}>&-`, to let go; a child process inherits it and holds the lock while it
+    # runs); false, with nothing left open, when another process holds it
+    exec {LOCK_FD}>>"$1"
+    flock -n "$LOCK_FD" && return 0
+    exec {LOCK_FD}>&-
+    return 1
+}
+
 final_table() {  # once every model of the table is shipped: the table, by whichever lane gets here last
     local algo behaviour
     for algo in offripp bc ppo-offline; do
@@ -130,12 +139,11 @@ final_table() {  # once every model of the table is shipped: the table, by which
         done
     done
     local fd
-    exec {fd}>>"runs/campaign/${FILES}final.lock"
-    if ! flock -n "$fd"; then
+    if ! try_lock "runs/campaign/${FILES}final.lock"; then
         echo "$(date -u +%FT%TZ) final table: the other lane is making it"
-        exec {fd}>&-
         return 0
     fi
+    fd=$LOCK_FD
     # the other lane is done, so the evaluation has both cores: one worker process per core
     echo "$(date -u +%FT%TZ) final table"
     if nice -n "$NICE" "$OFFRIPP" reproduce "$TABLE" --preset paper --models models "${FINAL_ARGS[@]}" \
@@ -183,8 +191,8 @@ run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both
         if [ -z "$pick" ]; then
             [ -n "$waiting" ] || return 0  # every step shipped, failed here or held by the other lane
             read -r algo data name options <<< "$waiting"
-            exec {fd}>>"$(data_lock "$data")"
-            if flock -n "$fd"; then
+            if try_lock "$(data_lock "$data")"; then
+                fd=$LOCK_FD
                 echo "$lane" > "$(data_lock "$data")"
                 # the collection and its workers inherit the lock, as a training its step's
                 if ! collect "$data" || ! ready "$data"; then  # (ready: no loop on data a collection left unready)
@@ -194,14 +202,13 @@ run_queue() {  # LANE STEP...: the campaign's one queue of steps, shared by both
                 exec {fd}>&-
                 continue
             fi
-            exec {fd}>&-
             echo "$(date -u +%FT%TZ) $algo $TASK-$name: waiting for $(data_dir "$data") (the other lane builds it)"
             sleep "${WAIT_S:-120}"
             continue
         fi
         read -r algo data name options <<< "$pick"
-        exec {fd}>>"$(step_lock "$algo" "$name")"
-        if ! flock -n "$fd"; then exec {fd}>&-; continue; fi  # the other lane took it just now
+        try_lock "$(step_lock "$algo" "$name")" || continue  # the other lane took it just now
+        fd=$LOCK_FD
         echo "$lane" > "$(step_lock "$algo" "$name")"  # for the status (the lock is the open descriptor's)
         # shellcheck disable=SC2086  # the options are words
         if train "$algo" "$data" "$name" $options; then
@@ -223,12 +230,11 @@ lane() {  # N: one lane of the campaign: the queue (trainings, and the data they
 
 start_lane() {  # N: lane_N in the background, unless a lane N is running already
     local lock=runs/campaign/${FILES}lane-$1.lock fd
-    exec {fd}>>"$lock"
-    if ! flock -n "$fd"; then
+    if ! try_lock "$lock"; then
         echo "lane $1 is running already (kill -- -$(cat "$lock") stops it): not started again"
-        exec {fd}>&-
         return 0
     fi
+    fd=$LOCK_FD
     # The lane and its trainings inherit the locked descriptor, so the lock lasts as long as any
     # of them runs (however they end); this shell lets go of its copy. Job control gives each
     # lane its own process group, so `kill -- -PID` stops a lane with its training.
