@@ -590,5 +590,5 @@ def test_a_sampled_row_exists_only_for_a_sampling_policy_on_a_sampling_behaviour
     assert sampled_method_spec("bc", "medium", "fruit3d", run) == f"bc:path={run},mode=sample"
     assert sampled_method_spec("ppo-offline", "expert", "fruit3d", run) == f"catnipp:path={run / 'model.pt'},mode=sample"
     assert sampled_method_spec("bc", "greedy", "fruit3d", run) is None
-    assert sampled_method_spec("bc", "expert", "light", run) is None  # light's expert is a solver: it does not sample
+    assert sampled_method_spec("bc", "expert", "light", run) is None  # light's behaviours play arg-max
     assert sampled_method_spec("offripp", "medium", "fruit3d", run) is None  # OffRIPP deploys arg-max (Eq. 6)

@@ -141,16 +141,17 @@ def test_the_readme_headline_table_is_the_model_cards_and_the_paper():
     assert {(b, a) for b in _README_BLOCKS.values() for a in ("offripp", "bc")} <= checked
 
 
-# The machine kind of Table II's one evaluation run (docs/results.md, "Table II at paper scale")
-TABLE2_RUN_CPU = "AVX-512"
+# The one cell of Table II's evaluation run (AVX-512) that differs from its model card
+# (evaluated on AVX2, where a few float32 results round otherwise and an episode went another
+# way): docs/results.md, "Table II at paper scale"
+TABLE2_CELLS_OFF_THEIR_CARD = {("greedy", "offripp", 2)}  # (dataset, algorithm, budget index)
 
 
 def test_the_readme_table2_is_its_evaluation_run_the_cards_and_the_paper():
     """Every row of the README's Table II is the committed CSV of its one evaluation run
-    (docs/figures/table2-paper.csv, % of N) beside the paper's cell; every learned row of that
-    run is its model card's own evaluation: to the last digit where the card was evaluated on
-    the run's CPU kind, within 0.1 points where not (AVX2 and AVX-512 kernels round a few
-    float32 results differently, and a network can then take another move)."""
+    (docs/figures/table2-paper.csv, % of N) beside the paper's cell; every learned cell of that
+    run is its model card's own evaluation to the last digit, but the one documented cell
+    evaluated on another CPU kind (within 0.1 points)."""
     import csv
 
     from offripp.eval.anchors import paper_table_cell
@@ -172,10 +173,9 @@ def test_the_readme_table2_is_its_evaluation_run_the_cards_and_the_paper():
         if algo == "behaviour":
             continue
         card = (CHECKOUT_MODELS / algo / f"fruit3d-{block}" / "README.md").read_text()
-        hardware = next(line for line in card.splitlines() if line.startswith("- Hardware:"))
         for table, column in ((0, "mean_detection_rate"), (1, "mean_detection_rate_of_n")):
-            ours, card_means = means(block, name, column), _card_means(card, table)
-            if f"({TABLE2_RUN_CPU})" in hardware:
-                assert ours == card_means, (block, algo, column)
-            else:
-                assert ours == pytest.approx(card_means, abs=0.1), (block, algo, column)
+            for b, (ours, theirs) in enumerate(zip(means(block, name, column), _card_means(card, table), strict=True)):
+                if (block, algo, b) in TABLE2_CELLS_OFF_THEIR_CARD:
+                    assert ours == pytest.approx(theirs, abs=0.1) and ours != theirs, (block, algo, column, b)
+                else:
+                    assert ours == theirs, (block, algo, column, b)

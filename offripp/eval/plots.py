@@ -379,7 +379,7 @@ def table_vs_paper_figure(records: Sequence[Mapping[str, Any]], value: str = "me
         ax.set_xticks(range(len(models)))
         ax.set_xlim(-0.5, len(models) - 0.5)
         # row names run to 90 characters ("..., deployed sampling (not in the paper)"): wrapped, level
-        ax.set_xticklabels([textwrap.fill(model, 16) for model in models], fontsize=6)
+        ax.set_xticklabels([textwrap.fill(model, 16, break_long_words=False) for model in models], fontsize=6)
         ax.set_title(f"{block} dataset" if block != "solver" else "non-learning solvers", fontsize=9)
         if log_y:
             _plain_log_y(ax, minor_size=6)
