@@ -179,3 +179,35 @@ def test_the_readme_table2_is_its_evaluation_run_the_cards_and_the_paper():
                     assert ours == pytest.approx(theirs, abs=0.1) and ours != theirs, (block, algo, column, b)
                 else:
                     assert ours == theirs, (block, algo, column, b)
+
+
+def test_the_results_pages_table2_is_its_evaluation_run_and_the_paper():
+    """docs/results.md's Table II at paper scale (mean ± std in % of N, the paper's cells
+    beside) is the committed CSV of its one evaluation run, row by row, and the paper's
+    numbers: the hand-kept page cannot drift from the run it quotes."""
+    import csv
+
+    from offripp.eval.anchors import paper_table_cell
+
+    page = (CHECKOUT_MODELS.parent / "docs/results.md").read_text()
+    section = page[page.index("### Table II at paper scale\n"):]
+    section = section[:section.index("\n### ")]
+    table = section[section.index("| Model |"):]
+    table = table[:table.index("\n\n")]
+    run = list(csv.DictReader((CHECKOUT_MODELS.parent / "docs/figures/table2-paper.csv").open()))
+    algos = {"Behavior Policy (Dataset)": "behaviour", "OffRIPP": "offripp", "BC": "bc",
+             "3D RL-based IPP (Offline Trained), 10% of one pass": "ppo-offline"}
+    block, seen = None, []
+    for line in table.splitlines()[2:]:
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if cells[0].startswith("**"):
+            block = {"Expert": "expert", "Medium": "medium", "Greedy": "greedy"}[cells[0].strip("*").split()[0]]
+            continue
+        ours = sorted((float(r["budget"]), r) for r in run if r["dataset"] == block and r["model"] == cells[0])
+        assert [f"{float(r['mean_detection_rate_of_n']):.2f} ± {float(r['std_detection_rate_of_n']):.2f}"
+                for _, r in ours] == cells[1:4], (block, cells[0])
+        paper = [paper_table_cell("fruit3d", block, algos[cells[0]], b) for b in (6, 8, 10)] if cells[0] in algos else []
+        expected = " / ".join(f"{mean:.2f} ± {std:.2f}" for mean, std in paper) if paper else "-"
+        assert cells[4] == expected, (block, cells[0])
+        seen.append((block, cells[0]))
+    assert sorted(seen) == sorted({(r["dataset"], r["model"]) for r in run})  # every row of the run, once
