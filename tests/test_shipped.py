@@ -145,6 +145,21 @@ def test_the_readme_headline_table_is_the_model_cards_and_the_paper():
 # (evaluated on AVX2, where a few float32 results round otherwise and an episode went another
 # way): docs/results.md, "Table II at paper scale"
 TABLE2_CELLS_OFF_THEIR_CARD = {("greedy", "offripp", 2)}  # (dataset, algorithm, budget index)
+# Table II's row names (the paper's) and the rows of anchors.paper_table_cell
+_TABLE2_ROWS = {"Behavior Policy (Dataset)": "behaviour", "OffRIPP": "offripp", "BC": "bc",
+                "3D RL-based IPP (Offline Trained), 10% of one pass": "ppo-offline"}
+
+
+def _table2_run() -> list[dict[str, str]]:
+    """The committed CSV of Table II's one evaluation run, one record per (dataset, row, budget)."""
+    import csv
+
+    return list(csv.DictReader((CHECKOUT_MODELS.parent / "docs/figures/table2-paper.csv").open()))
+
+
+def _table2_cells(run: list[dict[str, str]], block: str, name: str) -> list[dict[str, str]]:
+    """The run's records of one row of one dataset block, by budget."""
+    return sorted((r for r in run if r["dataset"] == block and r["model"] == name), key=lambda r: float(r["budget"]))
 
 
 def test_the_readme_table2_is_its_evaluation_run_the_cards_and_the_paper():
@@ -152,17 +167,12 @@ def test_the_readme_table2_is_its_evaluation_run_the_cards_and_the_paper():
     (docs/figures/table2-paper.csv, % of N) beside the paper's cell; every learned cell of that
     run is its model card's own evaluation to the last digit, but the one documented cell
     evaluated on another CPU kind (within 0.1 points)."""
-    import csv
-
     from offripp.eval.anchors import paper_table_cell
 
-    rows = {"Behavior Policy (Dataset)": "behaviour", "OffRIPP": "offripp", "BC": "bc",
-            "3D RL-based IPP (Offline Trained), 10% of one pass": "ppo-offline"}
-    run = list(csv.DictReader((CHECKOUT_MODELS.parent / "docs/figures/table2-paper.csv").open()))
+    rows, run = _TABLE2_ROWS, _table2_run()
 
     def means(block: str, name: str, column: str) -> list[float]:
-        cells = sorted((float(r["budget"]), float(r[column])) for r in run if r["dataset"] == block and r["model"] == name)
-        return [round(value, 2) for _, value in cells]
+        return [round(float(r[column]), 2) for r in _table2_cells(run, block, name)]
 
     readme = _readme_headline_rows("Headline result: Table II at paper scale")
     assert {(b, rows[n]) for b, n, _ in readme} == {(b, a) for b in _README_BLOCKS.values() for a in rows.values()}
@@ -185,8 +195,6 @@ def test_the_results_pages_table2_is_its_evaluation_run_and_the_paper():
     """docs/results.md's Table II at paper scale (mean ± std in % of N, the paper's cells
     beside) is the committed CSV of its one evaluation run, row by row, and the paper's
     numbers: the hand-kept page cannot drift from the run it quotes."""
-    import csv
-
     from offripp.eval.anchors import paper_table_cell
 
     page = (CHECKOUT_MODELS.parent / "docs/results.md").read_text()
@@ -194,18 +202,15 @@ def test_the_results_pages_table2_is_its_evaluation_run_and_the_paper():
     section = section[:section.index("\n### ")]
     table = section[section.index("| Model |"):]
     table = table[:table.index("\n\n")]
-    run = list(csv.DictReader((CHECKOUT_MODELS.parent / "docs/figures/table2-paper.csv").open()))
-    algos = {"Behavior Policy (Dataset)": "behaviour", "OffRIPP": "offripp", "BC": "bc",
-             "3D RL-based IPP (Offline Trained), 10% of one pass": "ppo-offline"}
+    run, algos = _table2_run(), _TABLE2_ROWS
     block, seen = None, []
     for line in table.splitlines()[2:]:
         cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
         if cells[0].startswith("**"):
             block = {"Expert": "expert", "Medium": "medium", "Greedy": "greedy"}[cells[0].strip("*").split()[0]]
             continue
-        ours = sorted((float(r["budget"]), r) for r in run if r["dataset"] == block and r["model"] == cells[0])
         assert [f"{float(r['mean_detection_rate_of_n']):.2f} ± {float(r['std_detection_rate_of_n']):.2f}"
-                for _, r in ours] == cells[1:4], (block, cells[0])
+                for r in _table2_cells(run, block, cells[0])] == cells[1:4], (block, cells[0])
         paper = [paper_table_cell("fruit3d", block, algos[cells[0]], b) for b in (6, 8, 10)] if cells[0] in algos else []
         expected = " / ".join(f"{mean:.2f} ± {std:.2f}" for mean, std in paper) if paper else "-"
         assert cells[4] == expected, (block, cells[0])
